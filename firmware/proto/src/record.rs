@@ -1,0 +1,132 @@
+//! The flight-record schema: what the daemon (and `sim-harness eval --record`) writes for
+//! every tick, and what `xnav replay` and `xnav report` read back.
+//!
+//! The container (file framing, rotation, crash tolerance) lives in [`crate::recorder`];
+//! this module is only the content, so a reader needs nothing but this crate.
+
+use serde::{Deserialize, Serialize};
+
+/// One record in a flight log.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Record {
+    /// First record of every file: who wrote it and with which model.
+    Meta(LogMeta),
+    /// One control tick.
+    Tick(Box<TickRecord>),
+    /// Something that happened outside the tick: link, mode, recorder, safety transitions.
+    Event(EventRecord),
+    /// End of a harness episode (outcome and metrics).
+    Episode(EpisodeRecord),
+}
+
+/// Provenance of a log file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LogMeta {
+    /// `xnavd` or `sim-harness`.
+    pub writer: String,
+    /// Writer's version (crate version, git commit when known).
+    pub version: String,
+    /// Path of the model as given in the config.
+    pub model_path: String,
+    /// The model's metadata document (JSON of `xnav_policy::ModelMeta`).
+    pub model_meta: serde_json::Value,
+    /// Control rate (Hz).
+    pub rate_hz: f32,
+    /// Every how many ticks the 80x100 input is stored (1 = every tick; 0 = never).
+    pub input_decimation: u32,
+    /// Wall-clock start, Unix microseconds.
+    pub start_unix_us: u64,
+    /// World description when the log comes from the harness (seed, kind, obstacles).
+    #[serde(default)]
+    pub world: Option<serde_json::Value>,
+}
+
+/// Everything one tick saw, decided and explained.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TickRecord {
+    /// Tick counter since start.
+    pub tick: u64,
+    /// Monotonic time since start, microseconds.
+    pub t_us: u64,
+    /// Harness episode index (0 for the daemon).
+    #[serde(default)]
+    pub episode: u32,
+    /// Id of the depth frame used.
+    pub frame_id: u32,
+    /// Age of that frame at the tick (ms).
+    pub frame_age_ms: f32,
+    /// Age of the telemetry at the tick (ms).
+    pub telemetry_age_ms: f32,
+    /// Vehicle position NED (m) and yaw (rad) from telemetry.
+    pub pos_ned: [f32; 3],
+    /// Vehicle velocity NED (m/s).
+    pub vel_ned: [f32; 3],
+    /// Heading (rad).
+    pub yaw: f32,
+    /// Goal NED (m).
+    pub goal_ned: [f32; 3],
+    /// The six state features fed to the network (network units).
+    pub state: [f32; 6],
+    /// Nearest valid depth in the frame (m; infinity if none).
+    pub depth_min_m: f32,
+    /// Mean of the network input image (0..1).
+    pub depth_mean: f32,
+    /// The 80x100 network input, row-major, when this tick is on the decimation grid.
+    #[serde(default)]
+    pub depth_input: Option<Vec<f32>>,
+    /// Network output (tanh units).
+    pub action: [f32; 3],
+    /// Network output for the reference input.
+    pub reference_action: [f32; 3],
+    /// The 14 head inputs (8 CNN, 6 state).
+    pub head_features: Vec<f32>,
+    /// Head DeepSHAP, `[action][14]`.
+    pub head_shap: Vec<Vec<f32>>,
+    /// SHAP-CAM, `[action][20*25]` row-major.
+    pub shap_cam: Vec<Vec<f32>>,
+    /// The sentence.
+    pub text: String,
+    /// What was commanded after safety: `[v_forward m/s, v_down m/s, yaw_rate rad/s]` (body frame).
+    pub command: [f32; 3],
+    /// Whether a setpoint was actually sent this tick.
+    pub sent: bool,
+    /// Safety supervisor state: `nominal`, or the rule that overrode the policy.
+    pub safety: String,
+    /// Handshake/navigation state (`waiting`, `priming`, `requesting`, `navigating`, `pilot`, ...).
+    pub mode: String,
+    /// Tick duration (µs) and whether the deadline was missed.
+    pub tick_us: u32,
+    /// Deadline overrun on this tick.
+    pub overrun: bool,
+}
+
+/// An event outside the regular tick stream.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EventRecord {
+    /// Monotonic time since start, microseconds.
+    pub t_us: u64,
+    /// Short machine-readable name: `link_up`, `link_lost`, `mode`, `pilot_override`, `records_dropped`, ...
+    pub name: String,
+    /// Human-readable detail.
+    pub detail: String,
+}
+
+/// Outcome and metrics of one harness episode.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    /// Episode index in the run.
+    pub episode: u32,
+    /// Seed that made the world and goal.
+    pub seed: u64,
+    /// `success`, `crash`, `timeout`, `out_of_area`.
+    pub outcome: String,
+    /// Simulated duration (s).
+    pub time_s: f32,
+    /// Flown path length (m).
+    pub path_m: f32,
+    /// Closest approach to any obstacle (m).
+    pub min_obstacle_m: f32,
+    /// Mean absolute change of the command between ticks (smoothness).
+    pub smoothness: f32,
+}

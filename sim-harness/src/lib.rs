@@ -1,0 +1,2 @@
+//! The desktop stand-in for camera and flight controller.
+#![warn(missing_docs)]

@@ -1,0 +1,1 @@
+//! Helpers for the HIL tests in `tests/tests/`: spawning `xnavd` and `sim-harness`.
