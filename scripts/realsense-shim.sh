@@ -13,15 +13,15 @@
 #     with its `buildtime-bindgen` feature, which we do not enable.
 # So the wheel is pinned to 2.56.5 (same C API and enum values as those bindings).
 #
-# Output (default target/realsense-shim, inside the target dir so `cargo test` puts it on
-# LD_LIBRARY_PATH by itself):
+# Output (default target/realsense-shim):
 #   lib/librealsense2.so.2.56   the module, SONAME set to that name, libpython3.11 added to
 #                               its NEEDED (patchelf)
 #   lib/librealsense2.so        -> librealsense2.so.2.56, what `-lrealsense2` finds
 #   lib/libpython3.11.so.1.0    -> the system's libpython (satisfies the module's Py* refs;
 #                               the interpreter is loaded, never initialised or called)
 #   lib/pkgconfig/realsense2.pc
-# Then: PKG_CONFIG_PATH=$OUT/lib/pkgconfig cargo build -p xnavd --features realsense
+# Then: PKG_CONFIG_PATH=$OUT/lib/pkgconfig cargo build -p xnavd --features realsense, and run
+# with LD_LIBRARY_PATH=$OUT/lib (cargo only adds link paths under target/<profile> itself).
 #
 # Usage: scripts/realsense-shim.sh [OUT_DIR]   (prints the PKG_CONFIG_PATH line to use last)
 # Idempotent: a finished shim of the same version is kept.
