@@ -12,6 +12,12 @@
 # A step whose tools are missing is skipped with the reason; CI installs them
 # (scripts/setup.sh), so there nothing is skipped. Ends with "deploy: N passed, N failed, N skipped".
 #
+# The RealSense steps build the whole workspace (--workspace --features xnavd/realsense), not
+# `-p xnavd`: the same feature unification as the plain workspace build, so the dependencies
+# compiled here are the ones `cargo test --workspace` and clippy reuse (no second tract build).
+# The aarch64 binary's path is written to target/xnav-aarch64-xnavd.path when it was built and
+# checked in this run (scripts/test.sh hands it to the HIL tests as XNAV_AARCH64_XNAVD).
+#
 # Env: XNAV_SKIP_AARCH64=1 / XNAV_SKIP_REALSENSE=1 skip those (slow) parts on purpose.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -113,8 +119,11 @@ elif ! have cargo-zigbuild || { ! have zig && ! python3 -m ziglang version >/dev
     skipped "aarch64: cargo-zigbuild, zig (pip ziglang) or the rust target missing (scripts/setup.sh installs them)"
 else
     tic
+    PATH_FILE="${CARGO_TARGET_DIR:-target}/xnav-aarch64-xnavd.path"
+    rm -f "$PATH_FILE"
     if BIN="$(scripts/build-aarch64.sh 2>"$TMP/aarch64.log" | tail -n 1)" && [ -f "$BIN" ]; then
         ok "aarch64: cross build + glibc <= 2.27 ($(toc)): $BIN"
+        (cd "$(dirname "$BIN")" && pwd -P | sed 's#$#/xnavd#') >"$PATH_FILE"
         grep "check-glibc:" "$TMP/aarch64.log" | sed 's/^/    /'
         if ! have qemu-aarch64 || [ ! -e /usr/aarch64-linux-gnu/lib/ld-linux-aarch64.so.1 ]; then
             skipped "qemu: qemu-aarch64 or the arm64 libc (libc6-arm64-cross) missing"
@@ -173,7 +182,7 @@ else
         tic
         RS_LIB="${PKG_CONFIG_PATH%/pkgconfig}"
         if LD_LIBRARY_PATH="$RS_LIB${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" \
-            cargo test -p xnavd --features realsense --lib -- depth::realsense >"$TMP/rs-test.log" 2>&1; then
+            cargo test --workspace --features xnavd/realsense --lib -- depth::realsense >"$TMP/rs-test.log" 2>&1; then
             if grep -q "no_camera_gives_the_clear_no_device_error ... ok" "$TMP/rs-test.log"; then
                 ok "realsense: backend tests with librealsense linked, no camera -> clear message ($(toc))"
             else
@@ -183,7 +192,7 @@ else
             bad "realsense: cargo test --features realsense: $(grep -E '^(error|test .* FAILED|thread .* panicked)' "$TMP/rs-test.log" | head -n 10) $(tail -n 5 "$TMP/rs-test.log")"
         fi
         tic
-        if cargo clippy -p xnavd --features realsense --all-targets -- -D warnings >"$TMP/rs-clippy.log" 2>&1; then
+        if cargo clippy --workspace --all-targets --features xnavd/realsense -- -D warnings >"$TMP/rs-clippy.log" 2>&1; then
             ok "realsense: clippy -D warnings with the feature ($(toc))"
         else
             bad "realsense: clippy with the feature: $(grep -E -A5 '^(error|warning)' "$TMP/rs-clippy.log" | head -n 20)"

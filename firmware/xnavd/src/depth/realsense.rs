@@ -4,12 +4,13 @@
 //! - **All of librealsense lives on one camera thread.** The context, the pipeline and every
 //!   frame are created, used and dropped there; the control loop only ever sees
 //!   [`FrameBuf`]s through a preallocated triple buffer ([`crate::slots::triple_buffer`]):
-//!   [`DepthSource::latest`] takes no lock, makes no call into C and allocates nothing.
+//!   [`crate::hw::DepthSource::latest`] takes no lock, makes no call into C and allocates nothing.
 //! - **The frame watchdog decides, not the disconnect callback.** librealsense does not always
 //!   report an unplugged camera, so the camera thread restarts the stream whenever no frame
-//!   arrived for `depth.watchdog_ms` (or the daemon asks through [`RestartHandle`]): it drops
-//!   the pipeline and the context, re-enumerates the devices once a second until the camera is
-//!   back, and starts the same stream again. Meanwhile the loop sees frames age and holds.
+//!   arrived for `depth.watchdog_ms`, or the loop's [`crate::depth::Watchdog`] calls the
+//!   camera stalled: it drops the pipeline and the context, re-enumerates the devices once a
+//!   second until the camera is back, and starts the same stream again. Meanwhile the loop
+//!   sees frames age and holds.
 //! - **The camera's depth scale is applied**, read from the first frame of each stream start
 //!   (`RS2_OPTION_DEPTH_UNITS`, 1 mm on a D435 unless changed), into
 //!   [`FrameBuf::depth_scale_m`]; the z16 values are copied as they are (0 = no return).
@@ -123,15 +124,14 @@ pub fn copy_z16(
 }
 
 #[cfg(feature = "realsense")]
-pub use device::{RealsenseError, RealsenseSource, RealsenseStats, RestartHandle};
+pub use device::{spawn, RealsenseError};
 
 #[cfg(feature = "realsense")]
 mod device {
     use std::collections::HashSet;
     use std::ffi::CString;
-    use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+    use std::sync::atomic::Ordering;
     use std::sync::{mpsc, Arc};
-    use std::thread::JoinHandle;
     use std::time::Duration;
 
     use realsense_rust::config::Config;
@@ -144,14 +144,15 @@ mod device {
 
     use super::copy_z16;
     use crate::config::RealsenseConfig;
-    use crate::hw::{Clock, DepthSource, FrameBuf};
-    use crate::slots::{triple_buffer, TripleConsumer, TripleProducer};
+    use crate::depth::{Producer, SlotSource, WatchdogHandle};
+    use crate::hw::Clock;
 
-    /// How long one wait for a frame blocks the camera thread (it then checks stop/restart).
+    /// How long one wait for a frame blocks the camera thread (then it checks stop/restart;
+    /// [`Producer::stop`] must be seen within 100 ms).
     const WAIT: Duration = Duration::from_millis(100);
     /// Between two attempts to find the camera again after it went away.
     const RETRY: Duration = Duration::from_secs(1);
-    /// How long [`RealsenseSource::open`] waits for the first stream start.
+    /// How long [`spawn`] waits for the first stream start.
     const OPEN_TIMEOUT: Duration = Duration::from_secs(15);
     /// The same complaint is logged at most this often (µs).
     const LOG_EVERY_US: u64 = 10_000_000;
@@ -209,58 +210,6 @@ mod device {
         Thread(#[from] std::io::Error),
     }
 
-    /// Counters of the camera thread, for logs and the flight record.
-    #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-    pub struct RealsenseStats {
-        /// Frames published to the loop.
-        pub frames: u64,
-        /// Frames refused by [`copy_z16`] (wrong format or size).
-        pub bad_frames: u64,
-        /// Stream restarts (watchdog or requested).
-        pub restarts: u32,
-        /// Whether a stream is running right now.
-        pub streaming: bool,
-    }
-
-    #[derive(Debug, Default)]
-    struct Shared {
-        stop: AtomicBool,
-        restart: AtomicBool,
-        frames: AtomicU64,
-        bad_frames: AtomicU64,
-        restarts: AtomicU32,
-        streaming: AtomicBool,
-    }
-
-    /// Asks the camera thread to restart the stream (the daemon's frame watchdog holds one).
-    /// Cheap to clone, callable from any thread, never blocks.
-    #[derive(Clone, Debug)]
-    pub struct RestartHandle(Arc<Shared>);
-
-    impl RestartHandle {
-        /// Restart the stream at the camera thread's next check (within ~100 ms).
-        pub fn request_restart(&self) {
-            self.0.restart.store(true, Ordering::Relaxed);
-        }
-    }
-
-    /// The RealSense [`DepthSource`]: a camera thread filling a triple buffer of [`FrameBuf`]s.
-    pub struct RealsenseSource {
-        frames: TripleConsumer<FrameBuf>,
-        shared: Arc<Shared>,
-        thread: Option<JoinHandle<()>>,
-        device: String,
-    }
-
-    impl std::fmt::Debug for RealsenseSource {
-        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-            f.debug_struct("RealsenseSource")
-                .field("device", &self.device)
-                .field("stats", &self.stats())
-                .finish()
-        }
-    }
-
     /// What the camera thread needs to (re)start the stream.
     #[derive(Clone, Debug)]
     struct Settings {
@@ -287,108 +236,62 @@ mod device {
         }
     }
 
-    impl RealsenseSource {
-        /// Find the camera, start the configured depth stream and the camera thread.
-        ///
-        /// Blocks until the first stream start succeeded or failed (at most 15 s). `watchdog`
-        /// is `depth.watchdog_ms`: no frame for that long restarts the stream. Frames are
-        /// stamped on `clock`, the daemon's clock.
-        pub fn open(
-            cfg: &RealsenseConfig,
-            watchdog: Duration,
-            clock: Arc<dyn Clock>,
-        ) -> Result<Self, RealsenseError> {
-            let settings = Settings {
-                width: cfg.width,
-                height: cfg.height,
-                fps: cfg.fps,
-                serial: cfg.serial.trim().to_string(),
-                watchdog_us: u64::try_from(watchdog.as_micros())
-                    .unwrap_or(u64::MAX)
-                    .max(1),
-            };
-            let (producer, frames) = triple_buffer(FrameBuf::new);
-            let shared = Arc::new(Shared::default());
-            let (started_tx, started_rx) = mpsc::channel::<Result<String, RealsenseError>>();
-            let thread_shared = shared.clone();
-            let thread = std::thread::Builder::new()
-                .name("xnavd-realsense".into())
-                .spawn(move || {
-                    // The first start is reported to open(); later ones only logged.
-                    match start_stream(&settings) {
-                        Ok(session) => {
-                            let _ = started_tx.send(Ok(session.device.clone()));
-                            thread_shared.streaming.store(true, Ordering::Relaxed);
-                            camera_thread(settings, session, producer, thread_shared, clock);
-                        }
-                        Err(e) => {
-                            let _ = started_tx.send(Err(e));
-                        }
-                    }
-                })?;
-            let device = match started_rx.recv_timeout(OPEN_TIMEOUT) {
-                Ok(Ok(device)) => device,
-                Ok(Err(e)) => {
-                    let _ = thread.join();
-                    return Err(e);
+    /// Find the camera, start the configured depth stream, and hand its frames to the loop
+    /// through a [`SlotSource`] (name `realsense`).
+    ///
+    /// Blocks until the first stream start succeeded or failed (at most 15 s), so a missing
+    /// camera is a start-up error ([`RealsenseError::NoDevice`]). Afterwards the camera thread
+    /// restarts the stream by itself when no frame came for `watchdog` (`depth.watchdog_ms`)
+    /// or when the loop's frame watchdog (`verdict`, from [`crate::depth::Watchdog::handle`])
+    /// calls the camera stalled, and keeps looking for the camera once a second while it is
+    /// gone. Frames are stamped on `clock`, the daemon's clock. In the [`SlotSource`]'s
+    /// stats: `frames` published, `rejected` frames refused by [`copy_z16`], `errors` device
+    /// errors and stream restarts.
+    pub fn spawn(
+        cfg: &RealsenseConfig,
+        watchdog: Duration,
+        verdict: WatchdogHandle,
+        clock: Arc<dyn Clock>,
+    ) -> Result<SlotSource, RealsenseError> {
+        let settings = Settings {
+            width: cfg.width,
+            height: cfg.height,
+            fps: cfg.fps,
+            serial: cfg.serial.trim().to_string(),
+            watchdog_us: u64::try_from(watchdog.as_micros())
+                .unwrap_or(u64::MAX)
+                .max(1),
+        };
+        let (started_tx, started_rx) = mpsc::channel::<Result<String, RealsenseError>>();
+        let source = SlotSource::spawn("realsense", move |p| {
+            // The first start is reported to spawn(); later ones are only logged.
+            match start_stream(&settings) {
+                Ok(session) => {
+                    let _ = started_tx.send(Ok(session.device.clone()));
+                    camera_thread(settings, session, p, verdict, clock);
                 }
-                Err(_) => {
-                    shared.stop.store(true, Ordering::Relaxed);
-                    // Not joined: it may be stuck inside librealsense; it stops at its next check.
-                    return Err(RealsenseError::Timeout(OPEN_TIMEOUT));
+                Err(e) => {
+                    let _ = started_tx.send(Err(e));
                 }
-            };
-            tracing::info!(
-                "realsense: {device}: depth {}x{} z16 at {} fps",
-                cfg.width,
-                cfg.height,
-                cfg.fps
-            );
-            Ok(Self {
-                frames,
-                shared,
-                thread: Some(thread),
-                device,
-            })
-        }
-
-        /// A handle to ask for a stream restart from elsewhere (the daemon's frame watchdog).
-        pub fn restart_handle(&self) -> RestartHandle {
-            RestartHandle(self.shared.clone())
-        }
-
-        /// The camera thread's counters.
-        pub fn stats(&self) -> RealsenseStats {
-            RealsenseStats {
-                frames: self.shared.frames.load(Ordering::Relaxed),
-                bad_frames: self.shared.bad_frames.load(Ordering::Relaxed),
-                restarts: self.shared.restarts.load(Ordering::Relaxed),
-                streaming: self.shared.streaming.load(Ordering::Relaxed),
             }
-        }
-
-        /// Name and serial number of the camera opened first.
-        pub fn device(&self) -> &str {
-            &self.device
-        }
-    }
-
-    impl DepthSource for RealsenseSource {
-        fn latest(&mut self) -> Option<&FrameBuf> {
-            self.frames.latest()
-        }
-
-        fn name(&self) -> &'static str {
-            "realsense"
-        }
-    }
-
-    impl Drop for RealsenseSource {
-        fn drop(&mut self) {
-            self.shared.stop.store(true, Ordering::Relaxed);
-            if let Some(t) = self.thread.take() {
-                t.thread().unpark();
-                let _ = t.join();
+        })?;
+        match started_rx.recv_timeout(OPEN_TIMEOUT) {
+            Ok(Ok(device)) => {
+                tracing::info!(
+                    "realsense: {device}: depth {}x{} z16 at {} fps",
+                    cfg.width,
+                    cfg.height,
+                    cfg.fps
+                );
+                Ok(source)
+            }
+            // Dropping the source stops and joins its thread (already returned here).
+            Ok(Err(e)) => Err(e),
+            Err(_) => {
+                // The thread may be stuck inside librealsense: leak it rather than block
+                // start-up on a join; the daemon exits with this error anyway.
+                std::mem::forget(source);
+                Err(RealsenseError::Timeout(OPEN_TIMEOUT))
             }
         }
     }
@@ -416,6 +319,7 @@ mod device {
                 )
             })
             .collect();
+        drop(devices);
         let chosen = if s.serial.is_empty() {
             listed.first()
         } else {
@@ -431,7 +335,6 @@ mod device {
                     .join(", "),
             });
         };
-        drop(devices);
         let device = format!("{name} serial {serial}");
         let stream_err = |reason: String| RealsenseError::Stream {
             width: s.width,
@@ -483,36 +386,61 @@ mod device {
         }
     }
 
-    /// The camera thread: wait for frames and publish them; restart on stall or request.
+    /// Whether to restart the stream now: silent for longer than the watchdog since the
+    /// last frame or (re)start, or called stalled by the loop's watchdog and not restarted
+    /// within the last watchdog period (one restart per period, however long the stall).
+    pub(super) fn restart_due(
+        now_us: u64,
+        last_frame_us: u64,
+        last_start_us: u64,
+        watchdog_us: u64,
+        loop_says_stalled: bool,
+    ) -> bool {
+        let since_start = now_us.saturating_sub(last_start_us);
+        let silent = now_us.saturating_sub(last_frame_us.max(last_start_us));
+        silent > watchdog_us || (loop_says_stalled && since_start > watchdog_us)
+    }
+
+    /// Sleep `total` in steps short enough to see `stop` within [`WAIT`].
+    fn sleep_unless_stopped(p: &Producer, total: Duration) {
+        let mut left = total;
+        while !left.is_zero() && !p.stop.load(Ordering::Relaxed) {
+            let step = left.min(WAIT);
+            std::thread::sleep(step);
+            left -= step;
+        }
+    }
+
+    /// The camera thread: wait for frames and publish them; restart on stall.
     fn camera_thread(
         settings: Settings,
         first: Session,
-        mut producer: TripleProducer<FrameBuf>,
-        shared: Arc<Shared>,
+        mut p: Producer,
+        verdict: WatchdogHandle,
         clock: Arc<dyn Clock>,
     ) {
         let mut session = Some(first);
-        let mut last_frame_us = clock.now_us();
+        let mut last_frame_us = 0;
+        let mut last_start_us = clock.now_us();
         let mut frame_id: u32 = 0;
         let mut last_wait_err = None;
         let mut last_bad_frame = None;
         let mut last_retry_log = None;
-        while !shared.stop.load(Ordering::Relaxed) {
+        while !p.stop.load(Ordering::Relaxed) {
             let Some(s) = session.as_mut() else {
                 // The camera went away: look for it again, once a second.
                 match start_stream(&settings) {
                     Ok(s) => {
                         tracing::info!("realsense: {} streaming again", s.device);
                         session = Some(s);
-                        last_frame_us = clock.now_us();
+                        last_start_us = clock.now_us();
                         last_retry_log = None;
-                        shared.streaming.store(true, Ordering::Relaxed);
                     }
                     Err(e) => {
                         if due(&mut last_retry_log, clock.now_us()) {
                             tracing::warn!("realsense: {e}; retrying every {RETRY:?}");
                         }
-                        std::thread::park_timeout(RETRY);
+                        sleep_unless_stopped(&p, RETRY);
                     }
                 }
                 continue;
@@ -525,12 +453,17 @@ mod device {
                 Ok(composite) => {
                     for frame in composite.frames_of_type::<DepthFrame>() {
                         let scale = *s.depth_scale_m.get_or_insert_with(|| {
-                            frame.depth_units().ok().filter(|u| u.is_finite() && *u > 0.0).unwrap_or_else(|| {
-                                tracing::warn!(
-                                    "realsense: camera reports no depth units; assuming {DEFAULT_DEPTH_SCALE_M} m"
-                                );
-                                DEFAULT_DEPTH_SCALE_M
-                            })
+                            frame
+                                .depth_units()
+                                .ok()
+                                .filter(|u| u.is_finite() && *u > 0.0)
+                                .unwrap_or_else(|| {
+                                    tracing::warn!(
+                                        "realsense: camera reports no depth units; assuming \
+                                         {DEFAULT_DEPTH_SCALE_M} m"
+                                    );
+                                    DEFAULT_DEPTH_SCALE_M
+                                })
                         });
                         // SAFETY: librealsense guarantees `get_data_size()` readable bytes at
                         // `get_data()` for as long as the frame is alive; `frame` outlives
@@ -541,7 +474,7 @@ mod device {
                                 frame.get_data_size(),
                             )
                         };
-                        let buf = producer.back_mut();
+                        let buf = p.tx.back_mut();
                         match copy_z16(
                             data,
                             frame.width(),
@@ -552,6 +485,7 @@ mod device {
                             buf,
                         ) {
                             Ok(()) => {
+                                // Our own counter: the camera's restarts at each stream start.
                                 frame_id = frame_id.wrapping_add(1);
                                 buf.frame_id = frame_id;
                                 buf.received_us = clock.now_us();
@@ -562,11 +496,11 @@ mod device {
                                     0
                                 };
                                 last_frame_us = buf.received_us;
-                                producer.publish();
-                                shared.frames.fetch_add(1, Ordering::Relaxed);
+                                p.tx.publish();
+                                p.stats.frames.fetch_add(1, Ordering::Relaxed);
                             }
                             Err(e) => {
-                                shared.bad_frames.fetch_add(1, Ordering::Relaxed);
+                                p.stats.rejected.fetch_add(1, Ordering::Relaxed);
                                 if due(&mut last_bad_frame, clock.now_us()) {
                                     tracing::warn!("realsense: frame refused: {e}");
                                 }
@@ -576,30 +510,30 @@ mod device {
                 }
                 Err(FrameWaitError::DidTimeoutBeforeFrameArrival) => {}
                 Err(e) => {
+                    p.stats.errors.fetch_add(1, Ordering::Relaxed);
                     if due(&mut last_wait_err, clock.now_us()) {
                         tracing::warn!("realsense: {e}");
                     }
                     // An error returns at once: do not spin on a dead device.
-                    std::thread::park_timeout(WAIT);
+                    std::thread::sleep(WAIT);
                 }
             }
-            let silent_us = clock.now_us().saturating_sub(last_frame_us);
-            let requested = shared.restart.swap(false, Ordering::Relaxed);
-            if silent_us > settings.watchdog_us || requested {
-                if requested {
-                    tracing::warn!("realsense: restart requested, restarting the stream");
-                } else {
-                    tracing::warn!(
-                        "realsense: no depth frame for {} ms (unplugged?), restarting the stream",
-                        silent_us / 1000
-                    );
-                }
+            let now = clock.now_us();
+            if restart_due(
+                now,
+                last_frame_us,
+                last_start_us,
+                settings.watchdog_us,
+                verdict.stalled(),
+            ) {
+                tracing::warn!(
+                    "realsense: no depth frame for {} ms (unplugged?): restarting the stream",
+                    now.saturating_sub(last_frame_us.max(last_start_us)) / 1000
+                );
                 session = None; // stops the pipeline, drops the context
-                shared.streaming.store(false, Ordering::Relaxed);
-                shared.restarts.fetch_add(1, Ordering::Relaxed);
+                p.stats.errors.fetch_add(1, Ordering::Relaxed);
             }
         }
-        shared.streaming.store(false, Ordering::Relaxed);
     }
 
     #[cfg(test)]
@@ -612,8 +546,14 @@ mod device {
         #[test]
         fn no_camera_gives_the_clear_no_device_error() {
             let cfg = RealsenseConfig::default();
-            let err = RealsenseSource::open(&cfg, Duration::from_secs(1), Arc::new(MonotonicClock))
-                .expect_err("a camera is connected: this test expects none");
+            let err = spawn(
+                &cfg,
+                Duration::from_secs(1),
+                WatchdogHandle::default(),
+                Arc::new(MonotonicClock),
+            )
+            .map(|_| ())
+            .expect_err("a camera is connected: this test expects none");
             assert!(matches!(err, RealsenseError::NoDevice), "{err:?}");
             let msg = err.to_string();
             assert!(msg.starts_with("no RealSense camera found"), "{msg}");
@@ -624,10 +564,24 @@ mod device {
         }
 
         #[test]
-        fn restart_handle_sets_the_flag_the_thread_reads() {
-            let shared = Arc::new(Shared::default());
-            RestartHandle(shared.clone()).request_restart();
-            assert!(shared.restart.swap(false, Ordering::Relaxed));
+        fn restart_when_silent_longer_than_the_watchdog() {
+            let w = 1_000_000;
+            // Frames flowing: no restart, whatever the start time.
+            assert!(!restart_due(5_000_000, 4_990_000, 0, w, false));
+            // Silent for just over the watchdog since the last frame: restart.
+            assert!(restart_due(6_000_001, 5_000_000, 0, w, false));
+            // Just restarted: the silence counts from the restart, not the last frame.
+            assert!(!restart_due(6_500_000, 1_000_000, 6_000_000, w, false));
+            assert!(restart_due(7_000_001, 1_000_000, 6_000_000, w, false));
+        }
+
+        #[test]
+        fn the_loops_stall_verdict_restarts_once_per_watchdog_period() {
+            let w = 1_000_000;
+            // The loop calls it stalled (frames reach us but not it, or it timed out
+            // first): restart, unless we restarted less than a period ago.
+            assert!(restart_due(5_000_000, 4_990_000, 3_000_000, w, true));
+            assert!(!restart_due(5_000_000, 4_990_000, 4_500_000, w, true));
         }
 
         #[test]
