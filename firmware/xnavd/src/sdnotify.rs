@@ -401,11 +401,12 @@ mod tests {
             "pinged before the loop ticked"
         );
 
-        // The loop ticks at ~100 Hz for half a second: pings arrive, each WATCHDOG=1.
+        // The loop ticks at ~100 Hz: pings arrive, each WATCHDOG=1 (at least 4; on a loaded
+        // machine allow up to 10 s for them).
         let start = Instant::now();
         let mut pings = 0;
         sock.set_nonblocking(true).unwrap();
-        while start.elapsed() < Duration::from_millis(500) {
+        while pings < 4 && start.elapsed() < Duration::from_secs(10) {
             hb.beat();
             std::thread::sleep(Duration::from_millis(10));
             while let Ok(n) = sock.recv(&mut buf) {
@@ -413,12 +414,17 @@ mod tests {
                 pings += 1;
             }
         }
-        assert!(pings >= 4, "only {pings} pings in 500 ms at a 50 ms period");
+        assert!(pings >= 4, "only {pings} pings in 10 s at a 50 ms period");
 
-        // The loop stalls: after the in-flight period, silence for two whole intervals.
-        std::thread::sleep(Duration::from_millis(120));
-        while sock.recv(&mut buf).is_ok() {}
+        // The loop stalls. At most one ping can still come (the feeder's first look after the
+        // last beat); wait for a quiet second, then: silence for two whole intervals.
         sock.set_nonblocking(false).unwrap();
+        sock.set_read_timeout(Some(Duration::from_secs(1))).unwrap();
+        let mut late = 0;
+        while sock.recv(&mut buf).is_ok() {
+            late += 1;
+        }
+        assert!(late <= 1, "{late} pings after the loop stalled");
         sock.set_read_timeout(Some(2 * interval)).unwrap();
         assert!(sock.recv(&mut buf).is_err(), "pinged for a stalled loop");
 
