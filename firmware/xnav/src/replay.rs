@@ -1,0 +1,324 @@
+//! `xnav replay LOG [--model M]`: re-run the policy on a flight log's recorded inputs and
+//! check that it reproduces the recorded actions and explanations bit for bit.
+//!
+//! Every tick that carries its 80x100 `depth_input` (the recorder's `input_decimation`
+//! grid; 1 = every tick) is re-explained from that input and the recorded `state`, and
+//! compared with `f32::to_bits` equality: `action`, `reference_action`, `head_features`,
+//! `head_shap`, `shap_cam`, and the sentence. The recorded sentence is the policy's own on
+//! ticks the safety supervisor left alone (`safety = "nominal"`), and
+//! `"<override clause>; policy: <policy sentence>"` otherwise; the policy's part is what is
+//! compared. Ticks without an input are counted and skipped.
+//!
+//! The model is the one the log names (`Meta.model_path`) unless `--model` says otherwise;
+//! the inner-loop kernels are the ones the log's writer used when it says (`xnavd` writes
+//! "(kernels Fused)" into `Meta.version`): fused multiply-add and separate multiply-add
+//! round differently, and bit-for-bit means the same arithmetic.
+//!
+//! Output (stdout), one JSON object:
+//! ```json
+//! {"log": "...", "model": "...", "kernels": "fused", "model_meta_matches": true,
+//!  "ticks": 600, "checked": 100, "skipped_no_input": 500,
+//!  "agree": 100, "disagree": 0,
+//!  "fields": {"action": 0, "reference_action": 0, "head_features": 0, "head_shap": 0,
+//!             "shap_cam": 0, "text": 0},
+//!  "max_abs_diff": {"action": 0.0, ...},
+//!  "first_mismatch": null, "bit_exact": true,
+//!  "log_truncated": false, "damaged_frames": 0}
+//! ```
+//! Exit 0 when every checked tick agrees (and at least one was checked); otherwise the
+//! JSON is still printed, and the exit is 1 with the reason on stderr.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
+use xnav_policy::{DepthImage, Explanation, Kernels, Policy, StateVec, DEPTH_LEN, STATE_LEN};
+use xnav_proto::record::{Record, TickRecord};
+use xnav_proto::recorder::read_log;
+
+/// Separator between the safety supervisor's clause and the policy's sentence in a
+/// recorded sentence (`xnavd::safety::POLICY_MARKER`; the two must stay equal).
+pub const POLICY_MARKER: &str = "; policy: ";
+
+/// Arguments of `xnav replay`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// The flight log: one `.xnlog` file or a directory of rotated files.
+    log: PathBuf,
+    /// The ONNX actor to re-run (default: the model the log names).
+    #[arg(long)]
+    model: Option<PathBuf>,
+}
+
+const FIELDS: [&str; 6] = [
+    "action",
+    "reference_action",
+    "head_features",
+    "head_shap",
+    "shap_cam",
+    "text",
+];
+
+#[derive(Serialize)]
+struct Mismatch {
+    tick: u64,
+    field: &'static str,
+    index: usize,
+    recorded: serde_json::Value,
+    replayed: serde_json::Value,
+}
+
+#[derive(Serialize)]
+struct Report {
+    log: String,
+    model: String,
+    kernels: String,
+    model_meta_matches: bool,
+    ticks: u64,
+    checked: u64,
+    skipped_no_input: u64,
+    agree: u64,
+    disagree: u64,
+    fields: BTreeMap<&'static str, u64>,
+    max_abs_diff: BTreeMap<&'static str, f64>,
+    first_mismatch: Option<Mismatch>,
+    bit_exact: bool,
+    log_truncated: bool,
+    damaged_frames: u64,
+}
+
+/// Compare two float slices bit for bit; returns (first differing index, max |diff|).
+fn compare(rec: &[f32], got: &[f32]) -> (Option<usize>, f64) {
+    let mut first = None;
+    let mut max = 0f64;
+    if rec.len() != got.len() {
+        return (Some(rec.len().min(got.len())), f64::INFINITY);
+    }
+    for (i, (a, b)) in rec.iter().zip(got).enumerate() {
+        if a.to_bits() != b.to_bits() {
+            first.get_or_insert(i);
+            let d = (*a as f64 - *b as f64).abs();
+            max = max.max(if d.is_nan() { f64::INFINITY } else { d });
+        }
+    }
+    (first, max)
+}
+
+fn json_f32(v: f32) -> serde_json::Value {
+    if v.is_finite() {
+        serde_json::json!(v)
+    } else {
+        serde_json::json!(v.to_string())
+    }
+}
+
+/// The policy's own sentence inside a recorded one.
+fn policy_part<'a>(t: &'a TickRecord) -> &'a str {
+    if t.safety == "nominal" || t.safety.is_empty() {
+        return &t.text;
+    }
+    match t.text.find(POLICY_MARKER) {
+        Some(i) => &t.text[i + POLICY_MARKER.len()..],
+        None => &t.text,
+    }
+}
+
+/// Kernels named in a writer's version string, e.g. `0.1.0 (kernels Fused)`.
+fn kernels_from_version(v: &str) -> Option<Kernels> {
+    let rest = &v[v.find("kernels ")? + "kernels ".len()..];
+    let word: String = rest
+        .chars()
+        .take_while(|c| c.is_ascii_alphabetic())
+        .collect();
+    match word.to_ascii_lowercase().as_str() {
+        "fused" => Some(Kernels::Fused),
+        "portable" => Some(Kernels::Portable),
+        _ => None,
+    }
+}
+
+/// Run `xnav replay`.
+pub fn run(args: Args) -> Result<()> {
+    let log = read_log(&args.log).with_context(|| format!("reading {}", args.log.display()))?;
+    let meta = log.records.iter().find_map(|r| match r {
+        Record::Meta(m) => Some(m),
+        _ => None,
+    });
+    let model_path = match (&args.model, meta) {
+        (Some(m), _) => m.clone(),
+        (None, Some(m)) if !m.model_path.is_empty() => PathBuf::from(&m.model_path),
+        _ => bail!(
+            "{}: the log names no model; give one with --model",
+            args.log.display()
+        ),
+    };
+    let mut policy = Policy::load(&model_path)
+        .map_err(|e| anyhow::anyhow!("model {}: {e}", model_path.display()))?;
+    if let Some(k) = meta.and_then(|m| kernels_from_version(&m.version)) {
+        policy.set_kernels(k);
+        if policy.kernels() != k {
+            eprintln!(
+                "xnav: warning: the log was written with {k:?} kernels, this CPU runs {:?}: results may differ in the last bits",
+                policy.kernels()
+            );
+        }
+    }
+    let model_meta_matches =
+        meta.is_none_or(|m| serde_json::to_value(policy.meta()).is_ok_and(|v| v == m.model_meta));
+
+    let mut expl = Explanation::new();
+    let mut depth: Box<DepthImage> = Box::new([0.0; DEPTH_LEN]);
+    let mut fields: BTreeMap<&'static str, u64> = FIELDS.iter().map(|f| (*f, 0)).collect();
+    let mut max_abs: BTreeMap<&'static str, f64> = FIELDS[..5].iter().map(|f| (*f, 0.0)).collect();
+    let (mut ticks, mut checked, mut skipped, mut agree, mut disagree) =
+        (0u64, 0u64, 0u64, 0u64, 0u64);
+    let mut first: Option<Mismatch> = None;
+
+    for rec in &log.records {
+        let Record::Tick(t) = rec else { continue };
+        ticks += 1;
+        let Some(input) = t.depth_input.as_deref() else {
+            skipped += 1;
+            continue;
+        };
+        if input.len() != DEPTH_LEN {
+            bail!(
+                "tick {}: depth_input has {} values, expected {DEPTH_LEN}",
+                t.tick,
+                input.len()
+            );
+        }
+        depth.copy_from_slice(input);
+        let state: StateVec = t.state;
+        debug_assert_eq!(state.len(), STATE_LEN);
+        policy.explain(&depth, &state, &mut expl);
+        checked += 1;
+
+        let flat = |rows: &[Vec<f32>]| rows.iter().flatten().copied().collect::<Vec<f32>>();
+        let got_shap: Vec<f32> = expl.head_shap.iter().flatten().copied().collect();
+        let got_cam: Vec<f32> = expl.shap_cam.iter().flatten().copied().collect();
+        let rec_shap = flat(&t.head_shap);
+        let rec_cam = flat(&t.shap_cam);
+        let pairs: [(&'static str, &[f32], &[f32]); 5] = [
+            ("action", &t.action, &expl.action),
+            (
+                "reference_action",
+                &t.reference_action,
+                &expl.reference_action,
+            ),
+            ("head_features", &t.head_features, &expl.head_features),
+            ("head_shap", &rec_shap, &got_shap),
+            ("shap_cam", &rec_cam, &got_cam),
+        ];
+        let mut ok = true;
+        for (name, r, g) in pairs {
+            let (idx, d) = compare(r, g);
+            if let Some(i) = idx {
+                ok = false;
+                *fields.get_mut(name).unwrap_or(&mut 0) += 1;
+                if let Some(m) = max_abs.get_mut(name) {
+                    *m = m.max(d);
+                }
+                if first.is_none() {
+                    first = Some(Mismatch {
+                        tick: t.tick,
+                        field: name,
+                        index: i,
+                        recorded: r.get(i).map_or(serde_json::Value::Null, |v| json_f32(*v)),
+                        replayed: g.get(i).map_or(serde_json::Value::Null, |v| json_f32(*v)),
+                    });
+                }
+            }
+        }
+        let rec_text = policy_part(t);
+        if rec_text != expl.text.as_str() {
+            ok = false;
+            *fields.get_mut("text").unwrap_or(&mut 0) += 1;
+            if first.is_none() {
+                first = Some(Mismatch {
+                    tick: t.tick,
+                    field: "text",
+                    index: 0,
+                    recorded: serde_json::json!(rec_text),
+                    replayed: serde_json::json!(expl.text.as_str()),
+                });
+            }
+        }
+        if ok {
+            agree += 1;
+        } else {
+            disagree += 1;
+        }
+    }
+
+    let report = Report {
+        log: args.log.display().to_string(),
+        model: model_path.display().to_string(),
+        kernels: format!("{:?}", policy.kernels()).to_ascii_lowercase(),
+        model_meta_matches,
+        ticks,
+        checked,
+        skipped_no_input: skipped,
+        agree,
+        disagree,
+        fields,
+        max_abs_diff: max_abs,
+        first_mismatch: first,
+        bit_exact: checked > 0 && disagree == 0,
+        log_truncated: log.truncated,
+        damaged_frames: log.bad_frames + log.undecodable,
+    };
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    if checked == 0 {
+        bail!(
+            "{}: no tick carries depth_input ({} ticks); record with recorder.input_decimation = 1",
+            args.log.display(),
+            ticks
+        );
+    }
+    if disagree > 0 {
+        bail!("{disagree} of {checked} replayed ticks differ from the log");
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kernels_are_read_from_the_writer_version() {
+        assert_eq!(
+            kernels_from_version("0.1.0 (kernels Fused)"),
+            Some(Kernels::Fused)
+        );
+        assert_eq!(
+            kernels_from_version("0.1.0 (kernels Portable)"),
+            Some(Kernels::Portable)
+        );
+        assert_eq!(kernels_from_version("0.1.0"), None);
+    }
+
+    #[test]
+    fn the_policy_sentence_is_found_behind_the_override_clause() {
+        let mut t = TickRecord {
+            safety: "nominal".into(),
+            text: "speed up".into(),
+            ..Default::default()
+        };
+        assert_eq!(policy_part(&t), "speed up");
+        t.safety = "depth_stale".into();
+        t.text = "holding: depth frame stale (230 ms); policy: speed up".into();
+        assert_eq!(policy_part(&t), "speed up");
+    }
+
+    #[test]
+    fn comparison_is_bitwise() {
+        assert_eq!(compare(&[1.0, 2.0], &[1.0, 2.0]).0, None);
+        assert_eq!(compare(&[0.0], &[-0.0]).0, Some(0));
+        assert_eq!(compare(&[f32::NAN], &[f32::NAN]).0, None);
+        let (i, d) = compare(&[1.0, 2.0], &[1.0, 2.5]);
+        assert_eq!((i, d), (Some(1), 0.5));
+    }
+}

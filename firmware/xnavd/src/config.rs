@@ -1,0 +1,755 @@
+//! The daemon's configuration: one TOML file, read once at start-up.
+//!
+//! Every table and field is `deny_unknown_fields`: a misspelt key is an error that names
+//! it, never a silent default. Every field has a default that flies the paper's set-up
+//! (60 Hz, 4 m/s, ±1 m/s vertical, ±60 deg/s yaw, goal 70 m ahead), so a minimal file
+//! only says where the autopilot, the camera and the model are. After parsing,
+//! [`Config::validate`] checks ranges and cross-field rules, and its messages start with
+//! the dotted path of the bad field (`limits.max_v_xy: ...`).
+//!
+//! Relative paths (model, replay log, recorder directory, signing key) are taken relative
+//! to the directory of the config file, so a config and its model can travel together.
+//!
+//! `deploy/xnavd.example.toml` is the complete, commented example; a test below parses it,
+//! so it cannot drift from this file.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context as _};
+use serde::{Deserialize, Serialize};
+
+use crate::gcs::GcsConfig;
+use crate::handshake::HandshakeConfig;
+use crate::link::LinkConfig;
+
+/// The whole file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// The ONNX actor (with its `xnav` metadata or a `<model>.xnav.json` sidecar).
+    pub model: PathBuf,
+    /// `[link]`: the MAVLink connection to the autopilot.
+    pub link: LinkConfig,
+    /// `[handshake]`: how control is taken and given back (PX4 OFFBOARD / ArduPilot GUIDED).
+    pub handshake: HandshakeConfig,
+    /// `[gcs]`: explanations to the ground station.
+    pub gcs: GcsConfig,
+    /// `[depth]`: where depth frames come from.
+    pub depth: DepthConfig,
+    /// `[control]`: the loop's rate.
+    pub control: ControlConfig,
+    /// `[goal]`: where to fly.
+    pub goal: GoalConfig,
+    /// `[limits]`: the envelope every setpoint is clamped to.
+    pub limits: LimitsConfig,
+    /// `[failsafe]`: stale inputs and what to do when they stay stale.
+    pub failsafe: FailsafeConfig,
+    /// `[geofence]`: a cylinder around home.
+    pub geofence: GeofenceConfig,
+    /// `[clearance]`: the minimum-clearance guard.
+    pub clearance: ClearanceConfig,
+    /// `[recorder]`: the flight log.
+    pub recorder: RecorderConfig,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            model: PathBuf::from("/etc/xnav/actor.onnx"),
+            link: LinkConfig::default(),
+            handshake: HandshakeConfig::default(),
+            gcs: GcsConfig::default(),
+            depth: DepthConfig::default(),
+            control: ControlConfig::default(),
+            goal: GoalConfig::default(),
+            limits: LimitsConfig::default(),
+            failsafe: FailsafeConfig::default(),
+            geofence: GeofenceConfig::default(),
+            clearance: ClearanceConfig::default(),
+            recorder: RecorderConfig::default(),
+        }
+    }
+}
+
+/// Which camera backend feeds the loop.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DepthKind {
+    /// The sim-harness camera stream over UDP ([`xnav_proto::camera`] datagrams).
+    Sim,
+    /// The depth inputs of a recorded flight log, at their recorded pace.
+    Replay,
+    /// An Intel RealSense D435(i) (needs the `realsense` cargo feature).
+    Realsense,
+}
+
+/// `[depth]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DepthConfig {
+    /// `sim`, `replay` or `realsense`.
+    pub source: DepthKind,
+    /// `[depth.sim]`, used when `source = "sim"`.
+    pub sim: SimDepthConfig,
+    /// `[depth.replay]`, used when `source = "replay"`.
+    pub replay: ReplayDepthConfig,
+    /// `[depth.realsense]`, used when `source = "realsense"`.
+    pub realsense: RealsenseConfig,
+    /// The frame watchdog reports the camera stalled after this long without a new frame
+    /// (ms) and asks the backend to restart it (librealsense's disconnect callback does
+    /// not always fire). The loop itself holds much earlier, at `failsafe.depth_stale_ms`.
+    pub watchdog_ms: u32,
+}
+
+impl Default for DepthConfig {
+    fn default() -> Self {
+        Self {
+            source: DepthKind::Sim,
+            sim: SimDepthConfig::default(),
+            replay: ReplayDepthConfig::default(),
+            realsense: RealsenseConfig::default(),
+            watchdog_ms: 1000,
+        }
+    }
+}
+
+/// `[depth.sim]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimDepthConfig {
+    /// UDP address to receive the harness's camera datagrams on (`host:port`).
+    pub bind: String,
+}
+
+impl Default for SimDepthConfig {
+    fn default() -> Self {
+        Self {
+            bind: "127.0.0.1:14800".to_string(),
+        }
+    }
+}
+
+/// `[depth.replay]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReplayDepthConfig {
+    /// A flight log (file or directory of rotated files) whose ticks carry `depth_input`.
+    pub path: PathBuf,
+    /// Playback speed (1 = as recorded).
+    pub speed: f32,
+    /// Start over at the end instead of stopping (a stopped replay makes the watchdog
+    /// report a stalled camera, and the loop holds).
+    pub repeat: bool,
+}
+
+impl Default for ReplayDepthConfig {
+    fn default() -> Self {
+        Self {
+            path: PathBuf::new(),
+            speed: 1.0,
+            repeat: false,
+        }
+    }
+}
+
+/// `[depth.realsense]`: the D435 depth stream (z16).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RealsenseConfig {
+    /// Columns (D435: 848, 640, 480, 424, 256).
+    pub width: u32,
+    /// Rows (D435: 480, 360, 270, 240, 144).
+    pub height: u32,
+    /// Frames per second (D435: 6, 15, 30, 60, 90).
+    pub fps: u32,
+    /// Serial number of the camera to open; empty = the first one found.
+    pub serial: String,
+}
+
+impl Default for RealsenseConfig {
+    fn default() -> Self {
+        Self {
+            width: 848,
+            height: 480,
+            fps: 60,
+            serial: String::new(),
+        }
+    }
+}
+
+/// `[control]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControlConfig {
+    /// Control-loop rate (Hz): one explained setpoint per tick. PX4 needs > 2 Hz.
+    pub rate_hz: f32,
+    /// Log a deadline overrun at most once per this many seconds (they are all counted).
+    pub overrun_log_interval_s: f32,
+}
+
+impl Default for ControlConfig {
+    fn default() -> Self {
+        Self {
+            rate_hz: 60.0,
+            overrun_log_interval_s: 5.0,
+        }
+    }
+}
+
+/// How the goal's coordinates are meant.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GoalFrame {
+    /// `[forward, right, up]` metres from where navigation starts, along the heading there
+    /// (the paper's "goal 70 m away at a bearing").
+    StartBody,
+    /// `[north, east, down]` metres offset from where navigation starts.
+    StartNed,
+    /// `[north, east, down]` in the autopilot's local NED frame.
+    Ned,
+}
+
+/// `[goal]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GoalConfig {
+    /// `start_body`, `start_ned` or `ned` (see [`GoalFrame`]).
+    pub frame: GoalFrame,
+    /// The three coordinates in that frame (m).
+    pub position: [f32; 3],
+    /// The goal counts as reached within this horizontal distance (m; paper: 2).
+    pub tolerance_m: f32,
+}
+
+impl Default for GoalConfig {
+    fn default() -> Self {
+        Self {
+            frame: GoalFrame::StartBody,
+            position: [70.0, 0.0, 0.0],
+            tolerance_m: 2.0,
+        }
+    }
+}
+
+/// `[limits]`: applied after the policy, whatever the model's action ranges say.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LimitsConfig {
+    /// Largest forward speed (m/s). Backwards is never commanded (the camera looks ahead).
+    pub max_v_xy: f32,
+    /// Largest climb rate (m/s, up).
+    pub max_climb: f32,
+    /// Largest descent rate (m/s, down).
+    pub max_descent: f32,
+    /// Largest yaw rate either way (deg/s).
+    pub max_yaw_rate_deg_s: f32,
+}
+
+impl Default for LimitsConfig {
+    fn default() -> Self {
+        Self {
+            max_v_xy: 4.0,
+            max_climb: 1.0,
+            max_descent: 1.0,
+            max_yaw_rate_deg_s: 60.0,
+        }
+    }
+}
+
+/// What the supervisor asks the autopilot to do when a hold has lasted too long.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FailsafeAction {
+    /// Keep streaming zero-velocity setpoints.
+    Hold,
+    /// Ask the autopilot to land (`MAV_CMD_NAV_LAND`) and stop commanding.
+    Land,
+    /// Ask the autopilot to return to launch (`MAV_CMD_NAV_RETURN_TO_LAUNCH`) and stop commanding.
+    Return,
+}
+
+/// `[failsafe]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FailsafeConfig {
+    /// A depth frame older than this (ms) is not flown on: zero-velocity hold.
+    pub depth_stale_ms: u32,
+    /// Telemetry older than this (ms) is not flown on: zero-velocity hold.
+    pub telemetry_stale_ms: u32,
+    /// A hold forced by the supervisor (stale input, non-finite value, geofence) that
+    /// lasts this long (s) escalates to `action`.
+    pub action_after_s: f32,
+    /// `hold`, `land` or `return`.
+    pub action: FailsafeAction,
+}
+
+impl Default for FailsafeConfig {
+    fn default() -> Self {
+        Self {
+            depth_stale_ms: 100,
+            telemetry_stale_ms: 200,
+            action_after_s: 5.0,
+            action: FailsafeAction::Hold,
+        }
+    }
+}
+
+/// `[geofence]`: a cylinder around home (where navigation started).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GeofenceConfig {
+    /// Check the fence at all.
+    pub enabled: bool,
+    /// Horizontal radius around home (m; the paper's area is a 200 m square).
+    pub radius_m: f32,
+    /// Lowest allowed altitude relative to home (m, up positive; negative = below home).
+    pub min_rel_alt_m: f32,
+    /// Highest allowed altitude relative to home (m, up positive).
+    pub max_rel_alt_m: f32,
+}
+
+impl Default for GeofenceConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            radius_m: 100.0,
+            min_rel_alt_m: -5.0,
+            max_rel_alt_m: 10.0,
+        }
+    }
+}
+
+/// `[clearance]`: no forward speed while anything in the depth image is nearer than `d_min_m`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClearanceConfig {
+    /// Apply the guard.
+    pub enabled: bool,
+    /// Nearest allowed depth (m; the paper's crash distance is 1 m).
+    pub d_min_m: f32,
+}
+
+impl Default for ClearanceConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            d_min_m: 1.0,
+        }
+    }
+}
+
+/// `[recorder]`: the flight log ([`xnav_proto::recorder`] container).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecorderConfig {
+    /// Write a flight log at all.
+    pub enabled: bool,
+    /// Directory of the logs; each run writes `xnavd-<unix seconds>-NNNN.xnlog` files.
+    pub dir: PathBuf,
+    /// Store the 80x100 network input every this many ticks (1 = every tick, needed for
+    /// `xnav replay` on every tick; 0 = never).
+    pub input_decimation: u32,
+    /// Start a new file after this many MiB.
+    pub max_file_mb: u32,
+    /// Ticks the queue between loop and writer holds; when it is full, ticks are dropped
+    /// (counted, and recorded as a `records_dropped` event), the loop never waits.
+    pub queue_len: u32,
+    /// `fdatasync` at least this often (s): what a power loss can lose.
+    pub sync_interval_s: f32,
+}
+
+impl Default for RecorderConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            dir: PathBuf::from("/var/log/xnav"),
+            input_decimation: 6,
+            max_file_mb: 64,
+            queue_len: 120,
+            sync_interval_s: 1.0,
+        }
+    }
+}
+
+fn range(field: &str, v: f32, lo: f32, hi: f32) -> anyhow::Result<()> {
+    if !(v.is_finite() && v >= lo && v <= hi) {
+        bail!("{field}: {v} is outside {lo}..{hi}");
+    }
+    Ok(())
+}
+
+fn range_u32(field: &str, v: u32, lo: u32, hi: u32) -> anyhow::Result<()> {
+    if !(lo..=hi).contains(&v) {
+        bail!("{field}: {v} is outside {lo}..{hi}");
+    }
+    Ok(())
+}
+
+impl Config {
+    /// Parse a TOML document; relative paths are resolved against `base_dir`.
+    pub fn from_toml(text: &str, base_dir: &Path) -> anyhow::Result<Config> {
+        let mut cfg: Config = toml::from_str(text).map_err(|e| anyhow::anyhow!("{e}"))?;
+        cfg.resolve_paths(base_dir);
+        Ok(cfg)
+    }
+
+    /// Read, parse and validate the file at `path`: what `xnavd` does at start-up.
+    pub fn load(path: &Path) -> anyhow::Result<Config> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read config file {}", path.display()))?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        let cfg = Self::from_toml(&text, base)
+            .with_context(|| format!("config file {}", path.display()))?;
+        cfg.validate()
+            .with_context(|| format!("config file {}", path.display()))?;
+        Ok(cfg)
+    }
+
+    fn resolve_paths(&mut self, base: &Path) {
+        let fix = |p: &mut PathBuf| {
+            if !p.as_os_str().is_empty() && p.is_relative() {
+                *p = base.join(&*p);
+            }
+        };
+        fix(&mut self.model);
+        fix(&mut self.depth.replay.path);
+        fix(&mut self.recorder.dir);
+        if let Some(s) = self.link.signing.as_mut() {
+            fix(&mut s.key_file);
+        }
+    }
+
+    /// Check ranges and cross-field rules. Files are checked for existence (model, replay
+    /// log), not loaded: loading the model is the start-up's job and has its own messages.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        if self.model.as_os_str().is_empty() {
+            bail!("model: no model path given");
+        }
+        if !self.model.is_file() {
+            bail!("model: {} is not a file", self.model.display());
+        }
+        self.link.validate()?;
+        self.handshake.validate()?;
+        self.gcs.validate()?;
+
+        let d = &self.depth;
+        range_u32("depth.watchdog_ms", d.watchdog_ms, 50, 60_000)?;
+        match d.source {
+            DepthKind::Sim => {
+                d.sim.bind.parse::<SocketAddr>().map_err(|e| {
+                    anyhow::anyhow!(
+                        "depth.sim.bind: {:?} is not a host:port UDP address ({e})",
+                        d.sim.bind
+                    )
+                })?;
+            }
+            DepthKind::Replay => {
+                if d.replay.path.as_os_str().is_empty() {
+                    bail!("depth.replay.path: source is \"replay\" but no log path is given");
+                }
+                if !d.replay.path.exists() {
+                    bail!(
+                        "depth.replay.path: {} does not exist",
+                        d.replay.path.display()
+                    );
+                }
+                range("depth.replay.speed", d.replay.speed, 0.01, 100.0)?;
+            }
+            DepthKind::Realsense => {
+                if !cfg!(feature = "realsense") {
+                    bail!(
+                        "depth.source: \"realsense\" needs xnavd built with the `realsense` \
+                         feature (cargo build --features realsense)"
+                    );
+                }
+                range_u32("depth.realsense.width", d.realsense.width, 16, 1280)?;
+                range_u32("depth.realsense.height", d.realsense.height, 16, 720)?;
+                range_u32("depth.realsense.fps", d.realsense.fps, 1, 300)?;
+            }
+        }
+
+        range("control.rate_hz", self.control.rate_hz, 5.0, 500.0)?;
+        range(
+            "control.overrun_log_interval_s",
+            self.control.overrun_log_interval_s,
+            0.1,
+            3600.0,
+        )?;
+
+        for (i, v) in self.goal.position.iter().enumerate() {
+            range(&format!("goal.position[{i}]"), *v, -10_000.0, 10_000.0)?;
+        }
+        range("goal.tolerance_m", self.goal.tolerance_m, 0.1, 100.0)?;
+
+        let l = &self.limits;
+        range("limits.max_v_xy", l.max_v_xy, 0.0, 20.0)?;
+        range("limits.max_climb", l.max_climb, 0.0, 10.0)?;
+        range("limits.max_descent", l.max_descent, 0.0, 10.0)?;
+        range(
+            "limits.max_yaw_rate_deg_s",
+            l.max_yaw_rate_deg_s,
+            0.0,
+            360.0,
+        )?;
+
+        let f = &self.failsafe;
+        range_u32("failsafe.depth_stale_ms", f.depth_stale_ms, 10, 10_000)?;
+        range_u32(
+            "failsafe.telemetry_stale_ms",
+            f.telemetry_stale_ms,
+            10,
+            10_000,
+        )?;
+        range("failsafe.action_after_s", f.action_after_s, 0.1, 600.0)?;
+        let period_ms = 1000.0 / self.control.rate_hz;
+        if (f.depth_stale_ms as f32) < period_ms {
+            bail!(
+                "failsafe.depth_stale_ms: {} ms is shorter than one control period ({period_ms:.1} ms)",
+                f.depth_stale_ms
+            );
+        }
+
+        let g = &self.geofence;
+        range("geofence.radius_m", g.radius_m, 1.0, 100_000.0)?;
+        range(
+            "geofence.min_rel_alt_m",
+            g.min_rel_alt_m,
+            -10_000.0,
+            10_000.0,
+        )?;
+        range(
+            "geofence.max_rel_alt_m",
+            g.max_rel_alt_m,
+            -10_000.0,
+            10_000.0,
+        )?;
+        if g.min_rel_alt_m >= g.max_rel_alt_m {
+            bail!(
+                "geofence.min_rel_alt_m: {} must be below geofence.max_rel_alt_m ({})",
+                g.min_rel_alt_m,
+                g.max_rel_alt_m
+            );
+        }
+        if g.enabled && self.goal.frame != GoalFrame::Ned {
+            let p = self.goal.position;
+            let r = (p[0] * p[0] + p[1] * p[1]).sqrt();
+            if r > g.radius_m {
+                bail!(
+                    "goal.position: the goal is {r:.1} m from the start, outside geofence.radius_m ({})",
+                    g.radius_m
+                );
+            }
+        }
+
+        range("clearance.d_min_m", self.clearance.d_min_m, 0.0, 50.0)?;
+
+        let r = &self.recorder;
+        if r.enabled && r.dir.as_os_str().is_empty() {
+            bail!("recorder.dir: the recorder is enabled but no directory is given");
+        }
+        range_u32("recorder.input_decimation", r.input_decimation, 0, 100_000)?;
+        range_u32("recorder.max_file_mb", r.max_file_mb, 1, 1_000_000)?;
+        range_u32("recorder.queue_len", r.queue_len, 2, 10_000)?;
+        range("recorder.sync_interval_s", r.sync_interval_s, 0.05, 60.0)?;
+        Ok(())
+    }
+
+    /// A few lines for `--check-config` and the start-up log.
+    pub fn summary(&self) -> String {
+        let depth = match self.depth.source {
+            DepthKind::Sim => format!("sim udp {}", self.depth.sim.bind),
+            DepthKind::Replay => format!("replay {}", self.depth.replay.path.display()),
+            DepthKind::Realsense => format!(
+                "realsense {}x{} @ {} fps",
+                self.depth.realsense.width, self.depth.realsense.height, self.depth.realsense.fps
+            ),
+        };
+        let recorder = if self.recorder.enabled {
+            format!(
+                "{} (input every {} ticks, {} MiB files)",
+                self.recorder.dir.display(),
+                self.recorder.input_decimation,
+                self.recorder.max_file_mb
+            )
+        } else {
+            "off".to_string()
+        };
+        format!(
+            "model:     {}\n\
+             link:      {} (autopilot {}/{}, signing {})\n\
+             handshake: {:?}, {:?}, at goal {:?}\n\
+             depth:     {}\n\
+             control:   {} Hz\n\
+             goal:      {:?} {:?} (within {} m)\n\
+             limits:    v_xy {} m/s, climb {} m/s, descent {} m/s, yaw {} deg/s\n\
+             failsafe:  depth {} ms, telemetry {} ms, then {:?} after {} s\n\
+             geofence:  {}\n\
+             clearance: {}\n\
+             recorder:  {}",
+            self.model.display(),
+            self.link.address,
+            self.link.autopilot_system_id,
+            self.link.autopilot_component_id,
+            if self.link.signing.is_some() {
+                "on"
+            } else {
+                "off"
+            },
+            self.handshake.flavour,
+            self.handshake.engage,
+            self.handshake.at_goal,
+            depth,
+            self.control.rate_hz,
+            self.goal.frame,
+            self.goal.position,
+            self.goal.tolerance_m,
+            self.limits.max_v_xy,
+            self.limits.max_climb,
+            self.limits.max_descent,
+            self.limits.max_yaw_rate_deg_s,
+            self.failsafe.depth_stale_ms,
+            self.failsafe.telemetry_stale_ms,
+            self.failsafe.action,
+            self.failsafe.action_after_s,
+            if self.geofence.enabled {
+                format!(
+                    "radius {} m, altitude {}..{} m around home",
+                    self.geofence.radius_m,
+                    self.geofence.min_rel_alt_m,
+                    self.geofence.max_rel_alt_m
+                )
+            } else {
+                "off".to_string()
+            },
+            if self.clearance.enabled {
+                format!("no forward speed under {} m", self.clearance.d_min_m)
+            } else {
+                "off".to_string()
+            },
+            recorder,
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn with_model(extra: &str) -> (tempfile::TempDir, String) {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("m.onnx"), b"x").unwrap();
+        (dir, format!("model = \"m.onnx\"\n{extra}"))
+    }
+
+    fn check(extra: &str) -> anyhow::Result<Config> {
+        let (dir, text) = with_model(extra);
+        let cfg = Config::from_toml(&text, dir.path())?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    fn err(extra: &str) -> String {
+        format!("{:#}", check(extra).expect_err("should be refused"))
+    }
+
+    #[test]
+    fn minimal_file_gets_the_paper_defaults() {
+        let cfg = check("").unwrap();
+        assert_eq!(cfg.control.rate_hz, 60.0);
+        assert_eq!(cfg.limits.max_v_xy, 4.0);
+        assert_eq!(cfg.limits.max_yaw_rate_deg_s, 60.0);
+        assert_eq!(cfg.failsafe.depth_stale_ms, 100);
+        assert_eq!(cfg.failsafe.telemetry_stale_ms, 200);
+        assert_eq!(cfg.goal.position, [70.0, 0.0, 0.0]);
+        assert!(cfg.model.is_absolute());
+    }
+
+    #[test]
+    fn unknown_fields_are_errors_that_name_them() {
+        let e = err("[limits]\nmax_vxy = 2.0\n");
+        assert!(e.contains("max_vxy"), "{e}");
+        let e = err("[link]\nadress = \"udpin:0.0.0.0:14540\"\n");
+        assert!(e.contains("adress"), "{e}");
+        let e = err("[depth.sim]\nport = 5\n");
+        assert!(e.contains("port"), "{e}");
+        let e = err("colour = 1\n");
+        assert!(e.contains("colour"), "{e}");
+    }
+
+    #[test]
+    fn bad_values_name_the_field() {
+        for (toml, field) in [
+            ("[control]\nrate_hz = 0.0\n", "control.rate_hz"),
+            ("[limits]\nmax_v_xy = -1.0\n", "limits.max_v_xy"),
+            ("[limits]\nmax_climb = nan\n", "limits.max_climb"),
+            (
+                "[failsafe]\ndepth_stale_ms = 5\n",
+                "failsafe.depth_stale_ms",
+            ),
+            (
+                "[geofence]\nmin_rel_alt_m = 5.0\nmax_rel_alt_m = 1.0\n",
+                "geofence.min_rel_alt_m",
+            ),
+            ("[goal]\nposition = [500.0, 0.0, 0.0]\n", "goal.position"),
+            ("[depth.sim]\nbind = \"nowhere\"\n", "depth.sim.bind"),
+            ("[depth]\nsource = \"replay\"\n", "depth.replay.path"),
+            ("[recorder]\nqueue_len = 1\n", "recorder.queue_len"),
+            ("[link]\naddress = \"carrier-pigeon:1\"\n", "link.address"),
+            ("[handshake]\nprestream_s = 0.1\n", "handshake.prestream_s"),
+            ("[gcs]\nshap_hz = 0.0\n", "gcs.shap_hz"),
+        ] {
+            let e = err(toml);
+            assert!(e.contains(field), "{toml:?} gave {e:?}, wanted {field}");
+        }
+        let e = err("[failsafe]\naction = \"panic\"\n");
+        assert!(e.contains("panic") && e.contains("land"), "{e}");
+    }
+
+    #[test]
+    fn missing_model_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = Config::from_toml("model = \"nope.onnx\"\n", dir.path()).unwrap();
+        let e = format!("{:#}", cfg.validate().unwrap_err());
+        assert!(e.starts_with("model:"), "{e}");
+    }
+
+    #[test]
+    fn realsense_without_the_feature_says_how_to_get_it() {
+        if cfg!(feature = "realsense") {
+            return;
+        }
+        let e = err("[depth]\nsource = \"realsense\"\n");
+        assert!(e.contains("--features realsense"), "{e}");
+    }
+
+    #[test]
+    fn the_sim_config_validates_as_is() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/xnavd-sim.toml");
+        let cfg = Config::load(&path).expect("deploy/xnavd-sim.toml is a valid config");
+        assert_eq!(cfg.depth.source, DepthKind::Sim);
+        assert_eq!(cfg.recorder.input_decimation, 1);
+    }
+
+    #[test]
+    fn the_example_config_parses_and_matches_the_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/xnavd.example.toml");
+        let text = std::fs::read_to_string(&path).expect("deploy/xnavd.example.toml exists");
+        let cfg = Config::from_toml(&text, Path::new("/etc/xnav")).expect("example parses");
+        // The example spells out the defaults (and the deploy paths), so a change to one
+        // without the other is caught here.
+        let want = Config::default();
+        assert_eq!(cfg.model, want.model);
+        assert_eq!(cfg.handshake, want.handshake);
+        assert_eq!(cfg.gcs, want.gcs);
+        assert_eq!(cfg.control, want.control);
+        assert_eq!(cfg.goal, want.goal);
+        assert_eq!(cfg.limits, want.limits);
+        assert_eq!(cfg.failsafe, want.failsafe);
+        assert_eq!(cfg.geofence, want.geofence);
+        assert_eq!(cfg.clearance, want.clearance);
+        assert_eq!(cfg.recorder, want.recorder);
+        assert_eq!(cfg.depth.realsense, want.depth.realsense);
+        assert_eq!(cfg.depth.watchdog_ms, want.depth.watchdog_ms);
+    }
+}

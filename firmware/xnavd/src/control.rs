@@ -1,0 +1,788 @@
+//! The control loop: one thread, an absolute-deadline ticker, and per tick
+//! depth → preprocess → state features → policy + explanation → safety → handshake →
+//! encode → hand-off to the link writer → explanation to the GCS → snapshot to the recorder.
+//!
+//! Everything the tick touches is allocated in [`ControlLoop::new`]: the network input,
+//! the explanation, the outgoing frame, the sentence, the recorder's snapshot pool. The
+//! tick takes the newest depth frame and vehicle snapshot without waiting, holds no lock
+//! across its work, does no I/O of its own (no logging either: its events go to the
+//! recorder thread, which logs them) and allocates nothing — `tests/zero_alloc.rs` proves
+//! it with a counting allocator over 10 000 ticks.
+//!
+//! A setpoint is computed fresh in each tick from that tick's inputs and handed to the
+//! writer once; nothing ever re-sends it. If the loop stalls, setpoints stop and the
+//! autopilot's own offboard-loss failsafe takes over.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+
+use mavlink::dialects::common::MavCmd;
+use xnav_policy::preprocess::depth_to_input;
+use xnav_policy::{state_features, DepthImage, Explanation, Policy, StateVec, DEPTH_LEN};
+
+use crate::config::{Config, FailsafeAction, GoalConfig, GoalFrame};
+use crate::depth::{Watchdog, WatchdogEvent, WatchdogHandle};
+use crate::encode::{Encoder, OutFrame};
+use crate::gcs::Gcs;
+use crate::handshake::Handshake;
+use crate::hw::{Clock, DepthSource, FlightLink};
+use crate::link::VehicleSnapshot;
+use crate::recording::RecorderTx;
+use crate::safety::{
+    compose_sentence, Rule, SafetyConfig, SafetyInput, Setpoint, Supervisor, Verdict, SENTENCE_CAP,
+};
+use crate::sdnotify::LoopHeartbeat;
+use crate::ticker::{TickInfo, Ticker};
+
+/// How often a land/return request is repeated until the autopilot leaves our mode (µs).
+const FAILSAFE_REPEAT_US: u64 = 1_000_000;
+
+/// The loop's settings, taken from the [`Config`] at start-up.
+#[derive(Clone, Debug)]
+pub struct LoopSettings {
+    /// Tick rate (Hz).
+    pub rate_hz: f32,
+    /// The goal.
+    pub goal: GoalConfig,
+    /// Store the network input every this many ticks (0 = never).
+    pub input_decimation: u32,
+    /// Frame watchdog timeout (µs).
+    pub watchdog_us: u64,
+    /// Overruns are logged at most this often (µs).
+    pub overrun_log_interval_us: u64,
+    /// The supervisor's rules.
+    pub safety: SafetyConfig,
+}
+
+impl LoopSettings {
+    /// From the daemon configuration.
+    pub fn from_config(cfg: &Config) -> Self {
+        Self {
+            rate_hz: cfg.control.rate_hz,
+            goal: cfg.goal.clone(),
+            input_decimation: if cfg.recorder.enabled {
+                cfg.recorder.input_decimation
+            } else {
+                0
+            },
+            watchdog_us: cfg.depth.watchdog_ms as u64 * 1000,
+            overrun_log_interval_us: (cfg.control.overrun_log_interval_s as f64 * 1e6) as u64,
+            safety: SafetyConfig::from_config(cfg),
+        }
+    }
+}
+
+/// Tick durations in 10 µs buckets up to 40.95 ms (the last bucket holds everything above):
+/// percentiles without storing samples or allocating per tick.
+#[derive(Clone, Debug)]
+pub struct TickHistogram {
+    buckets: Box<[u32; Self::BUCKETS]>,
+    count: u64,
+    max_us: u32,
+}
+
+impl TickHistogram {
+    const BUCKETS: usize = 4096;
+    const WIDTH_US: u32 = 10;
+
+    /// An empty histogram.
+    pub fn new() -> Self {
+        Self {
+            buckets: Box::new([0; Self::BUCKETS]),
+            count: 0,
+            max_us: 0,
+        }
+    }
+
+    /// Add one tick duration.
+    pub fn record(&mut self, us: u32) {
+        let i = ((us / Self::WIDTH_US) as usize).min(Self::BUCKETS - 1);
+        self.buckets[i] = self.buckets[i].saturating_add(1);
+        self.count += 1;
+        self.max_us = self.max_us.max(us);
+    }
+
+    /// Ticks recorded.
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+
+    /// Longest tick (µs).
+    pub fn max_us(&self) -> u32 {
+        self.max_us
+    }
+
+    /// The `p`-th percentile (0..=100) as the upper edge of its bucket (µs); 0 if empty.
+    pub fn percentile_us(&self, p: f64) -> u32 {
+        if self.count == 0 {
+            return 0;
+        }
+        let want = ((p / 100.0) * self.count as f64).ceil().max(1.0) as u64;
+        let mut seen = 0u64;
+        for (i, &n) in self.buckets.iter().enumerate() {
+            seen += n as u64;
+            if seen >= want {
+                if i == Self::BUCKETS - 1 {
+                    return self.max_us;
+                }
+                return ((i as u32 + 1) * Self::WIDTH_US).min(self.max_us.max(Self::WIDTH_US));
+            }
+        }
+        self.max_us
+    }
+}
+
+impl Default for TickHistogram {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// Counters the loop publishes for other threads (health report, shutdown summary).
+#[derive(Debug, Default)]
+pub struct LoopCounters {
+    /// Ticks run.
+    pub ticks: AtomicU64,
+    /// Ticks whose work took longer than the period.
+    pub overruns: AtomicU64,
+    /// Deadlines skipped because a tick ran past the next one.
+    pub missed_deadlines: AtomicU64,
+    /// Setpoints handed to the link.
+    pub setpoints_sent: AtomicU64,
+    /// Setpoints the link refused (queue full).
+    pub setpoints_refused: AtomicU64,
+    /// Depth frames rejected (bad size or scale, or no valid pixel at all).
+    pub frames_rejected: AtomicU64,
+    /// Ticks the supervisor overrode (anything but nominal).
+    pub overrides: AtomicU64,
+}
+
+/// Where home and the goal are, fixed when navigation starts.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Anchor {
+    /// Position NED where navigation started (the geofence's centre).
+    pub home_ned: [f32; 3],
+    /// The goal NED.
+    pub goal_ned: [f32; 3],
+}
+
+/// The goal NED for a vehicle at `pos` with heading `yaw` (used at anchoring).
+pub fn goal_from(goal: &GoalConfig, pos: [f32; 3], yaw: f32) -> [f32; 3] {
+    let p = goal.position;
+    match goal.frame {
+        GoalFrame::Ned => p,
+        GoalFrame::StartNed => [pos[0] + p[0], pos[1] + p[1], pos[2] + p[2]],
+        GoalFrame::StartBody => {
+            let (s, c) = yaw.sin_cos();
+            [
+                pos[0] + p[0] * c - p[1] * s,
+                pos[1] + p[0] * s + p[1] * c,
+                pos[2] - p[2],
+            ]
+        }
+    }
+}
+
+/// What one tick did (for tests and the zero-allocation proof).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TickOutcome {
+    /// A setpoint was handed to the link (and accepted).
+    pub sent: bool,
+    /// The setpoint (body NED), whether or not it was sent.
+    pub setpoint: Setpoint,
+    /// The supervisor's verdict.
+    pub verdict: Verdict,
+    /// The handshake state after this tick.
+    pub mode: &'static str,
+    /// The tick's work time (µs).
+    pub tick_us: u32,
+}
+
+/// The control loop with everything it owns.
+pub struct ControlLoop<C: Clock, D: DepthSource, L: FlightLink> {
+    settings: LoopSettings,
+    clock: C,
+    depth: D,
+    link: L,
+    policy: Policy,
+    encoder: Encoder,
+    handshake: Handshake,
+    gcs: Gcs,
+    supervisor: Supervisor,
+    watchdog: Watchdog,
+    recorder: Option<RecorderTx>,
+    heartbeat: Option<Arc<LoopHeartbeat>>,
+    counters: Arc<LoopCounters>,
+    hist: TickHistogram,
+
+    period_us: u64,
+    start_us: u64,
+    depth_max_m: f32,
+    input: Box<DepthImage>,
+    input_received_us: Option<u64>,
+    input_frame_id: u32,
+    depth_min_m: f32,
+    depth_mean: f32,
+    state: StateVec,
+    expl: Box<Explanation>,
+    sentence: heapless::String<SENTENCE_CAP>,
+    frame: OutFrame,
+    anchor: Option<Anchor>,
+    tick: u64,
+
+    prev_mode: &'static str,
+    prev_rule: Rule,
+    prev_connected: bool,
+    prev_heartbeat: bool,
+    failsafe_sent_us: Option<u64>,
+    overruns_logged: u64,
+    last_overrun_log_us: Option<u64>,
+    frames_rejected_logged: u64,
+}
+
+impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
+    /// Assemble the loop; allocates everything the ticks will use.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        settings: LoopSettings,
+        clock: C,
+        depth: D,
+        link: L,
+        policy: Policy,
+        encoder: Encoder,
+        handshake: Handshake,
+        gcs: Gcs,
+        recorder: Option<RecorderTx>,
+    ) -> Self {
+        let now = clock.now_us();
+        let period_us = (1e6 / settings.rate_hz as f64).round().max(1.0) as u64;
+        let depth_max_m = policy.meta().depth_max_m;
+        Self {
+            supervisor: Supervisor::new(settings.safety),
+            watchdog: Watchdog::new(settings.watchdog_us, now),
+            settings,
+            clock,
+            depth,
+            link,
+            policy,
+            encoder,
+            handshake,
+            gcs,
+            recorder,
+            heartbeat: None,
+            counters: Arc::new(LoopCounters::default()),
+            hist: TickHistogram::new(),
+            period_us,
+            start_us: now,
+            depth_max_m,
+            input: Box::new([0.0; DEPTH_LEN]),
+            input_received_us: None,
+            input_frame_id: 0,
+            depth_min_m: f32::INFINITY,
+            depth_mean: 0.0,
+            state: [0.0; 6],
+            expl: Explanation::new(),
+            sentence: heapless::String::new(),
+            frame: OutFrame::new(),
+            anchor: None,
+            tick: 0,
+            prev_mode: "",
+            prev_rule: Rule::Nominal,
+            prev_connected: false,
+            prev_heartbeat: false,
+            failsafe_sent_us: None,
+            overruns_logged: 0,
+            last_overrun_log_us: None,
+            frames_rejected_logged: 0,
+        }
+    }
+
+    /// Beat `hb` after every tick (systemd watchdog: see [`crate::sdnotify`]).
+    pub fn set_heartbeat(&mut self, hb: Arc<LoopHeartbeat>) {
+        self.heartbeat = Some(hb);
+    }
+
+    /// The counters other threads may read.
+    pub fn counters(&self) -> Arc<LoopCounters> {
+        self.counters.clone()
+    }
+
+    /// The frame watchdog's shared verdict (for a backend that restarts its device).
+    pub fn watchdog(&self) -> WatchdogHandle {
+        self.watchdog.handle()
+    }
+
+    /// Publish the frame watchdog's verdict through `h` (the one given to the backend).
+    pub fn set_watchdog_handle(&mut self, h: WatchdogHandle) {
+        self.watchdog.set_handle(h);
+    }
+
+    /// Tick durations so far.
+    pub fn histogram(&self) -> &TickHistogram {
+        &self.hist
+    }
+
+    /// The anchor, once navigation started.
+    pub fn anchor(&self) -> Option<Anchor> {
+        self.anchor
+    }
+
+    /// The last tick's explanation.
+    pub fn explanation(&self) -> &Explanation {
+        &self.expl
+    }
+
+    /// The last tick's sentence (with the supervisor's clause).
+    pub fn sentence(&self) -> &str {
+        &self.sentence
+    }
+
+    /// The depth source (tests reach their fake camera).
+    pub fn depth(&self) -> &D {
+        &self.depth
+    }
+
+    /// The link (tests inspect their fake).
+    pub fn link(&self) -> &L {
+        &self.link
+    }
+
+    /// The clock.
+    pub fn clock(&self) -> &C {
+        &self.clock
+    }
+
+    /// The period (µs).
+    pub fn period_us(&self) -> u64 {
+        self.period_us
+    }
+
+    /// Run ticks on absolute deadlines until `stop` is set; returns the loop (for its
+    /// statistics). After it returns no setpoint is sent any more.
+    pub fn run(mut self, stop: &AtomicBool) -> Self {
+        let mut ticker = Ticker::new(self.clock.now_us(), self.period_us);
+        while !stop.load(Ordering::Relaxed) {
+            let info = ticker.wait(&self.clock);
+            if stop.load(Ordering::Relaxed) {
+                break;
+            }
+            self.tick(&info);
+        }
+        self
+    }
+
+    fn event(&mut self, now: u64, name: &'static str, detail: core::fmt::Arguments<'_>) {
+        let t = now.saturating_sub(self.start_us);
+        if let Some(r) = self.recorder.as_mut() {
+            r.event(t, name, detail);
+        }
+    }
+
+    /// One tick at the time `info` released it. Public so tests and the zero-allocation
+    /// proof can drive the loop with a mock clock.
+    pub fn tick(&mut self, info: &TickInfo) -> TickOutcome {
+        let t0 = self.clock.now_us();
+        let now = info.now_us;
+        let snap: VehicleSnapshot = self.link.snapshot();
+
+        // --- depth: the newest frame, preprocessed once when it is new ---
+        let status = {
+            let frame = self.depth.latest();
+            let status = self.watchdog.observe(now, frame);
+            if status.new_frame {
+                if let Some(f) = frame {
+                    match depth_to_input(&f.as_frame(), self.depth_max_m, &mut self.input) {
+                        // A frame without a single return is a covered or failed sensor,
+                        // not open space (the ground is always in view): not flown on.
+                        Ok(d) if d.is_finite() => {
+                            self.depth_min_m = d;
+                            self.input_received_us = Some(f.received_us);
+                            self.input_frame_id = f.frame_id;
+                            self.depth_mean = self.input.iter().sum::<f32>() / DEPTH_LEN as f32;
+                        }
+                        _ => {
+                            self.counters
+                                .frames_rejected
+                                .fetch_add(1, Ordering::Relaxed);
+                        }
+                    }
+                }
+            }
+            status
+        };
+        let src = self.depth.name();
+        match status.event {
+            Some(WatchdogEvent::FirstFrame) => {
+                self.event(now, "camera_first_frame", format_args!("{src}"))
+            }
+            Some(WatchdogEvent::Stalled { since_ms }) => self.event(
+                now,
+                "camera_stalled",
+                format_args!("{src}: no new frame for {since_ms} ms"),
+            ),
+            Some(WatchdogEvent::Resumed { after_ms }) => self.event(
+                now,
+                "camera_resumed",
+                format_args!("{src}: frames back after {after_ms} ms"),
+            ),
+            None => {}
+        }
+        let rejected = self.counters.frames_rejected.load(Ordering::Relaxed);
+        if rejected != self.frames_rejected_logged
+            && (self.frames_rejected_logged == 0 || rejected.is_power_of_two())
+        {
+            self.frames_rejected_logged = rejected;
+            self.event(
+                now,
+                "frame_rejected",
+                format_args!("{rejected} depth frames rejected (bad size/scale or no valid pixel)"),
+            );
+        }
+        let depth_age_us = self.input_received_us.map(|t| now.saturating_sub(t));
+
+        // --- telemetry, handshake, anchor ---
+        let tel = snap.telemetry;
+        let telemetry_age_us = snap.telemetry_us.map(|t| now.saturating_sub(t));
+        let telemetry_fresh = telemetry_age_us
+            .is_some_and(|a| a <= self.settings.safety.telemetry_stale_us)
+            && tel.pos_ned.iter().all(|v| v.is_finite())
+            && tel.yaw.is_finite();
+        let at_goal = match self.anchor {
+            Some(a) if telemetry_fresh => {
+                let dn = a.goal_ned[0] - tel.pos_ned[0];
+                let de = a.goal_ned[1] - tel.pos_ned[1];
+                (dn * dn + de * de).sqrt() <= self.settings.goal.tolerance_m
+            }
+            _ => false,
+        };
+        let step = self.handshake.step(now, &snap, at_goal);
+        if step.may_navigate && self.anchor.is_none() && telemetry_fresh {
+            let a = Anchor {
+                home_ned: tel.pos_ned,
+                goal_ned: goal_from(&self.settings.goal, tel.pos_ned, tel.yaw),
+            };
+            self.anchor = Some(a);
+            self.event(
+                now,
+                "navigation_start",
+                format_args!(
+                    "home N{:.1} E{:.1} D{:.1}, goal N{:.1} E{:.1} D{:.1}",
+                    a.home_ned[0],
+                    a.home_ned[1],
+                    a.home_ned[2],
+                    a.goal_ned[0],
+                    a.goal_ned[1],
+                    a.goal_ned[2]
+                ),
+            );
+        }
+        // Before anchoring the goal moves with the vehicle (the policy still runs and
+        // explains, so its output can be watched before it flies).
+        let goal_ned = match self.anchor {
+            Some(a) => a.goal_ned,
+            None => goal_from(&self.settings.goal, tel.pos_ned, tel.yaw),
+        };
+
+        // --- policy and explanation ---
+        self.state = state_features(&tel, goal_ned, &self.policy.meta().state_scale);
+        self.policy
+            .explain(&self.input, &self.state, &mut self.expl);
+        let command = self.policy.to_physical(&self.expl.action);
+        let explanation_finite = self.expl.head_features.iter().all(|v| v.is_finite())
+            && self.expl.head_shap.iter().flatten().all(|v| v.is_finite());
+
+        // --- safety ---
+        let (setpoint, verdict) = self.supervisor.check(&SafetyInput {
+            now_us: now,
+            depth_age_us,
+            telemetry_age_us,
+            telemetry: &tel,
+            home_ned: self.anchor.map(|a| a.home_ned),
+            action: &self.expl.action,
+            command,
+            state: &self.state,
+            explanation_finite,
+            depth_min_m: self.depth_min_m,
+        });
+        if verdict.rule != Rule::Nominal {
+            self.counters.overrides.fetch_add(1, Ordering::Relaxed);
+        }
+
+        // --- setpoint: fresh, encoded into our buffer, handed over once ---
+        let time_boot_ms = self.encoder.time_boot_ms();
+        let out = if step.may_navigate {
+            Some(setpoint)
+        } else if step.stream_zero {
+            Some(Setpoint::HOLD)
+        } else {
+            None
+        };
+        let mut sent = false;
+        if let Some(sp) = out {
+            self.encoder.setpoint_body(
+                sp.vx_fwd,
+                0.0,
+                sp.vz_down,
+                sp.yaw_rate,
+                time_boot_ms,
+                &mut self.frame,
+            );
+            sent = self.link.try_send(&self.frame);
+            if sent {
+                self.counters.setpoints_sent.fetch_add(1, Ordering::Relaxed);
+            } else {
+                self.counters
+                    .setpoints_refused
+                    .fetch_add(1, Ordering::Relaxed);
+            }
+        }
+        if let Some(cmd) = step.command {
+            self.encoder
+                .command_long(cmd.command, cmd.params, 0, &mut self.frame);
+            let ok = self.link.try_send(&self.frame);
+            self.event(
+                now,
+                "command",
+                format_args!(
+                    "{} ({})",
+                    cmd.what,
+                    if ok { "sent" } else { "link queue full" }
+                ),
+            );
+        }
+        // Escalation to land/return: ask the autopilot (repeated at 1 Hz) while we still
+        // hold its mode; once it switches, the handshake stops all commanding.
+        if let Some(action @ (FailsafeAction::Land | FailsafeAction::Return)) = verdict.escalated {
+            let due = self
+                .failsafe_sent_us
+                .is_none_or(|t| now.saturating_sub(t) >= FAILSAFE_REPEAT_US);
+            if due && self.handshake.in_control() {
+                self.failsafe_sent_us = Some(now);
+                let (cmd, what) = match action {
+                    FailsafeAction::Land => (MavCmd::MAV_CMD_NAV_LAND, "land"),
+                    _ => (MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH, "return to launch"),
+                };
+                self.encoder.command_long(cmd, [0.0; 7], 0, &mut self.frame);
+                let ok = self.link.try_send(&self.frame);
+                self.event(
+                    now,
+                    "failsafe",
+                    format_args!(
+                        "{what} requested after {:.1} s of forced hold ({})",
+                        verdict.hold_ms / 1000.0,
+                        if ok { "sent" } else { "link queue full" }
+                    ),
+                );
+            }
+        }
+
+        // --- explanation to the GCS ---
+        compose_sentence(&verdict, &self.expl.text, &mut self.sentence);
+        {
+            let link = &self.link;
+            self.gcs.tick(
+                now,
+                &self.sentence,
+                &self.expl.head_shap,
+                &mut self.encoder,
+                |f| link.try_send(f),
+            );
+        }
+
+        // --- transitions worth an event ---
+        if step.state != self.prev_mode {
+            let prev = self.prev_mode;
+            self.prev_mode = step.state;
+            let name = if step.state == "pilot_override" {
+                "pilot_override"
+            } else {
+                "mode"
+            };
+            self.event(now, name, format_args!("{prev} -> {}", step.state));
+        }
+        if verdict.rule != self.prev_rule {
+            let prev = self.prev_rule;
+            self.prev_rule = verdict.rule;
+            let mut clause = heapless::String::<160>::new();
+            let _ = verdict.describe(&mut clause);
+            self.event(
+                now,
+                "safety",
+                format_args!("{} -> {}: {}", prev.name(), verdict.rule.name(), clause),
+            );
+        }
+        if snap.connected != self.prev_connected {
+            self.prev_connected = snap.connected;
+            let name = if snap.connected {
+                "link_up"
+            } else {
+                "link_lost"
+            };
+            self.event(
+                now,
+                name,
+                format_args!("reconnects {}", snap.counters.reconnects),
+            );
+        }
+        let hb = snap
+            .heartbeat
+            .is_some_and(|h| now.saturating_sub(h.stamp_us) <= 3_000_000);
+        if hb != self.prev_heartbeat {
+            self.prev_heartbeat = hb;
+            let name = if hb {
+                "autopilot_seen"
+            } else {
+                "autopilot_lost"
+            };
+            self.event(
+                now,
+                name,
+                format_args!("heartbeat {}", if hb { "fresh" } else { "older than 3 s" }),
+            );
+        }
+
+        // --- timing ---
+        let tick_us = self.clock.now_us().saturating_sub(t0).min(u32::MAX as u64) as u32;
+        let overrun = tick_us as u64 > self.period_us;
+        self.hist.record(tick_us);
+        self.counters.ticks.fetch_add(1, Ordering::Relaxed);
+        if info.missed > 0 {
+            self.counters
+                .missed_deadlines
+                .fetch_add(info.missed, Ordering::Relaxed);
+        }
+        if overrun {
+            self.counters.overruns.fetch_add(1, Ordering::Relaxed);
+        }
+        let overruns = self.counters.overruns.load(Ordering::Relaxed)
+            + self.counters.missed_deadlines.load(Ordering::Relaxed);
+        if overruns != self.overruns_logged
+            && self
+                .last_overrun_log_us
+                .is_none_or(|t| now.saturating_sub(t) >= self.settings.overrun_log_interval_us)
+        {
+            self.overruns_logged = overruns;
+            self.last_overrun_log_us = Some(now);
+            let over = self.counters.overruns.load(Ordering::Relaxed);
+            let missed = self.counters.missed_deadlines.load(Ordering::Relaxed);
+            let period = self.period_us;
+            let late = info.late_us();
+            self.event(
+                now,
+                "overrun",
+                format_args!(
+                    "{over} ticks over the {period} us period and {missed} deadlines skipped so far (this tick {tick_us} us, released {late} us late)"
+                ),
+            );
+        }
+
+        // --- record ---
+        let dec = self.settings.input_decimation as u64;
+        let with_input = dec > 0 && self.tick % dec == 0;
+        let tick_no = self.tick;
+        let t_rel = now.saturating_sub(self.start_us);
+        let ms = |a: Option<u64>| a.map_or(f32::INFINITY, |us| us as f32 / 1000.0);
+        let anchor_goal = self.anchor.map_or([f32::NAN; 3], |a| a.goal_ned);
+        if let Some(rec) = self.recorder.as_mut() {
+            let (input, expl, sentence, state) =
+                (&self.input, &self.expl, &self.sentence, &self.state);
+            let (frame_id, depth_min_m, depth_mean) =
+                (self.input_frame_id, self.depth_min_m, self.depth_mean);
+            rec.push_tick(|s| {
+                s.tick = tick_no;
+                s.t_us = t_rel;
+                s.frame_id = frame_id;
+                s.frame_age_ms = ms(depth_age_us);
+                s.telemetry_age_ms = ms(telemetry_age_us);
+                s.pos_ned = tel.pos_ned;
+                s.vel_ned = tel.vel_ned;
+                s.yaw = tel.yaw;
+                s.goal_ned = anchor_goal;
+                s.state = *state;
+                s.depth_min_m = depth_min_m;
+                s.depth_mean = depth_mean;
+                s.has_input = with_input;
+                if with_input {
+                    s.depth_input.copy_from_slice(&input[..]);
+                }
+                s.action = expl.action;
+                s.reference_action = expl.reference_action;
+                s.head_features = expl.head_features;
+                s.head_shap = expl.head_shap;
+                s.shap_cam = expl.shap_cam;
+                s.text.clear();
+                let _ = s.text.push_str(sentence);
+                s.command = out.unwrap_or(Setpoint::HOLD).as_array();
+                s.sent = sent;
+                s.safety = verdict.rule.name();
+                s.mode = step.state;
+                s.tick_us = tick_us;
+                s.overrun = overrun;
+            });
+        }
+        if let Some(hb) = &self.heartbeat {
+            hb.beat();
+        }
+        self.tick += 1;
+        TickOutcome {
+            sent,
+            setpoint: out.unwrap_or(Setpoint::HOLD),
+            verdict,
+            mode: step.state,
+            tick_us,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn goal_in_the_start_body_frame_follows_the_heading() {
+        let g = GoalConfig {
+            frame: GoalFrame::StartBody,
+            position: [70.0, 0.0, 2.0],
+            tolerance_m: 2.0,
+        };
+        let east = goal_from(&g, [1.0, 2.0, -3.0], std::f32::consts::FRAC_PI_2);
+        assert!((east[0] - 1.0).abs() < 1e-4 && (east[1] - 72.0).abs() < 1e-4);
+        assert_eq!(east[2], -5.0, "2 m up is 2 m less down");
+        let g = GoalConfig {
+            frame: GoalFrame::StartBody,
+            position: [0.0, 10.0, 0.0],
+            tolerance_m: 2.0,
+        };
+        let right_of_north = goal_from(&g, [0.0; 3], 0.0);
+        assert!((right_of_north[1] - 10.0).abs() < 1e-5);
+        let g = GoalConfig {
+            frame: GoalFrame::StartNed,
+            position: [5.0, -5.0, 1.0],
+            tolerance_m: 2.0,
+        };
+        assert_eq!(goal_from(&g, [1.0, 1.0, -2.0], 1.0), [6.0, -4.0, -1.0]);
+        let g = GoalConfig {
+            frame: GoalFrame::Ned,
+            position: [5.0, -5.0, 1.0],
+            tolerance_m: 2.0,
+        };
+        assert_eq!(goal_from(&g, [1.0, 1.0, -2.0], 1.0), [5.0, -5.0, 1.0]);
+    }
+
+    #[test]
+    fn histogram_percentiles() {
+        let mut h = TickHistogram::new();
+        assert_eq!(h.percentile_us(50.0), 0);
+        for us in 1..=1000u32 {
+            h.record(us);
+        }
+        assert_eq!(h.count(), 1000);
+        let p50 = h.percentile_us(50.0);
+        assert!((500..=510).contains(&p50), "{p50}");
+        let p99 = h.percentile_us(99.0);
+        assert!((990..=1000).contains(&p99), "{p99}");
+        h.record(1_000_000);
+        assert_eq!(h.max_us(), 1_000_000);
+        assert_eq!(h.percentile_us(100.0), 1_000_000);
+    }
+}

@@ -1,0 +1,335 @@
+//! Depth sources behind [`crate::hw::DepthSource`], and the frame watchdog every source gets.
+//!
+//! Each backend runs its I/O on a producer thread of its own that fills a
+//! [`crate::slots::triple_buffer`] of preallocated [`FrameBuf`]s; the loop reads the
+//! newest frame in place through [`SlotSource`], which never blocks or allocates.
+//! Backends: [`sim`] (the harness's UDP camera stream), [`replay`] (a flight log's
+//! recorded inputs) and [`realsense`] (its device part behind the `realsense` feature),
+//! which polls [`WatchdogHandle::stalled`] to restart a silent camera: `main.rs` gives
+//! it the same handle as the control loop's watchdog.
+//!
+//! The [`Watchdog`] is what decides that a camera is gone: it sees every frame the loop
+//! takes, reports a stall once no new frame came for its timeout (librealsense's
+//! disconnect callback does not always fire) and the resume when frames come back, and
+//! shares that verdict with the backend through a [`WatchdogHandle`] so the backend can
+//! restart its device.
+
+pub mod realsense;
+pub mod replay;
+pub mod sim;
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+
+use crate::hw::{DepthSource, FrameBuf};
+use crate::slots::{triple_buffer, TripleConsumer, TripleProducer};
+
+/// Counters a producer thread keeps (read by anyone, e.g. the recorder's health events).
+#[derive(Debug, Default)]
+pub struct SourceStats {
+    /// Complete frames published.
+    pub frames: AtomicU64,
+    /// Datagrams/records rejected as malformed.
+    pub rejected: AtomicU64,
+    /// Frames abandoned incomplete.
+    pub incomplete: AtomicU64,
+    /// Frames larger than the frame buffer (dropped).
+    pub oversized: AtomicU64,
+    /// Device or socket errors.
+    pub errors: AtomicU64,
+}
+
+/// The loop's side of a producer-thread backend: the newest frame from a triple buffer.
+pub struct SlotSource {
+    name: &'static str,
+    rx: TripleConsumer<FrameBuf>,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+    stats: Arc<SourceStats>,
+}
+
+/// What a backend's producer thread gets: where to put frames, when to stop, what to count.
+pub struct Producer {
+    /// Fill `tx.back_mut()`, then `tx.publish()`.
+    pub tx: TripleProducer<FrameBuf>,
+    /// Set when the source is dropped: the thread must return soon after (poll it at
+    /// least every 100 ms).
+    pub stop: Arc<AtomicBool>,
+    /// Counters.
+    pub stats: Arc<SourceStats>,
+}
+
+impl SlotSource {
+    /// Allocate the three frame buffers and start `run` on a thread named `xnav-<name>`.
+    pub fn spawn(
+        name: &'static str,
+        run: impl FnOnce(Producer) + Send + 'static,
+    ) -> std::io::Result<SlotSource> {
+        let (tx, rx) = triple_buffer(FrameBuf::new);
+        let stop = Arc::new(AtomicBool::new(false));
+        let stats = Arc::new(SourceStats::default());
+        let p = Producer {
+            tx,
+            stop: stop.clone(),
+            stats: stats.clone(),
+        };
+        let thread = std::thread::Builder::new()
+            .name(format!("xnav-{name}"))
+            .spawn(move || run(p))?;
+        Ok(SlotSource {
+            name,
+            rx,
+            stop,
+            thread: Some(thread),
+            stats,
+        })
+    }
+
+    /// The producer's counters.
+    pub fn stats(&self) -> &Arc<SourceStats> {
+        &self.stats
+    }
+}
+
+impl DepthSource for SlotSource {
+    fn latest(&mut self) -> Option<&FrameBuf> {
+        self.rx.latest()
+    }
+
+    fn name(&self) -> &'static str {
+        self.name
+    }
+}
+
+impl Drop for SlotSource {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// What the watchdog saw this tick.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WatchdogEvent {
+    /// The first frame ever.
+    FirstFrame,
+    /// No new frame for the timeout: the camera counts as stalled (ms since the last one).
+    Stalled {
+        /// Time since the last new frame (ms).
+        since_ms: u64,
+    },
+    /// Frames are back after a stall.
+    Resumed {
+        /// How long the stall lasted (ms).
+        after_ms: u64,
+    },
+}
+
+#[derive(Debug, Default)]
+struct WatchdogShared {
+    stalled: AtomicBool,
+    last_frame_us: AtomicU64,
+    stalls: AtomicU64,
+}
+
+/// The watchdog's verdict, shared with a backend (to restart its device) and the health
+/// report. Cheap to clone.
+#[derive(Clone, Debug, Default)]
+pub struct WatchdogHandle(Arc<WatchdogShared>);
+
+impl WatchdogHandle {
+    /// Whether the camera is stalled now.
+    pub fn stalled(&self) -> bool {
+        self.0.stalled.load(Ordering::Relaxed)
+    }
+
+    /// When the last new frame was seen (daemon clock, µs; 0 = never).
+    pub fn last_frame_us(&self) -> u64 {
+        self.0.last_frame_us.load(Ordering::Relaxed)
+    }
+
+    /// Stalls since start.
+    pub fn stalls(&self) -> u64 {
+        self.0.stalls.load(Ordering::Relaxed)
+    }
+}
+
+/// Freshness of the depth stream, as the loop sees it.
+#[derive(Debug)]
+pub struct Watchdog {
+    timeout_us: u64,
+    last: Option<(u32, u64)>,
+    stalled: bool,
+    started_us: u64,
+    shared: WatchdogHandle,
+}
+
+/// [`Watchdog::observe`]'s answer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FrameStatus {
+    /// This is a frame the loop has not seen before.
+    pub new_frame: bool,
+    /// Age of the newest frame (µs); `None` if there never was one.
+    pub age_us: Option<u64>,
+    /// A state change worth logging and recording.
+    pub event: Option<WatchdogEvent>,
+}
+
+impl Watchdog {
+    /// A watchdog that calls the camera stalled after `timeout_us` without a new frame
+    /// (counted from `now_us` before the first frame).
+    pub fn new(timeout_us: u64, now_us: u64) -> Self {
+        Self {
+            timeout_us,
+            last: None,
+            stalled: false,
+            started_us: now_us,
+            shared: WatchdogHandle::default(),
+        }
+    }
+
+    /// The shared verdict, for the backend and the health report.
+    pub fn handle(&self) -> WatchdogHandle {
+        self.shared.clone()
+    }
+
+    /// Publish the verdict through `handle` (made before the backend was started).
+    pub fn set_handle(&mut self, handle: WatchdogHandle) {
+        self.shared = handle;
+    }
+
+    /// Look at the newest frame (as returned by [`DepthSource::latest`]) at `now_us`.
+    pub fn observe(&mut self, now_us: u64, frame: Option<&FrameBuf>) -> FrameStatus {
+        let key = frame.map(|f| (f.frame_id, f.received_us));
+        let new_frame = key.is_some() && key != self.last;
+        let mut event = None;
+        if new_frame {
+            let first = self.last.is_none();
+            let prev_us = self.last.map(|l| l.1).unwrap_or(self.started_us);
+            self.last = key;
+            let t = key.map(|k| k.1).unwrap_or(now_us);
+            self.shared.0.last_frame_us.store(t, Ordering::Relaxed);
+            if self.stalled {
+                self.stalled = false;
+                self.shared.0.stalled.store(false, Ordering::Relaxed);
+                event = Some(WatchdogEvent::Resumed {
+                    after_ms: t.saturating_sub(prev_us) / 1000,
+                });
+            } else if first {
+                event = Some(WatchdogEvent::FirstFrame);
+            }
+        }
+        let last_us = self.last.map(|l| l.1).unwrap_or(self.started_us);
+        let since = now_us.saturating_sub(last_us);
+        if !self.stalled && since > self.timeout_us {
+            self.stalled = true;
+            self.shared.0.stalled.store(true, Ordering::Relaxed);
+            self.shared.0.stalls.fetch_add(1, Ordering::Relaxed);
+            event = Some(WatchdogEvent::Stalled {
+                since_ms: since / 1000,
+            });
+        }
+        FrameStatus {
+            new_frame,
+            age_us: self.last.map(|l| now_us.saturating_sub(l.1)),
+            event,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(id: u32, t: u64) -> FrameBuf {
+        let mut f = FrameBuf::new();
+        f.frame_id = id;
+        f.received_us = t;
+        f
+    }
+
+    #[test]
+    fn watchdog_reports_first_stall_and_resume_once_each() {
+        let mut w = Watchdog::new(1_000_000, 0);
+        let h = w.handle();
+        let s = w.observe(10_000, None);
+        assert_eq!(
+            s,
+            FrameStatus {
+                new_frame: false,
+                age_us: None,
+                event: None
+            }
+        );
+        let f1 = frame(1, 20_000);
+        let s = w.observe(25_000, Some(&f1));
+        assert!(s.new_frame);
+        assert_eq!(s.age_us, Some(5_000));
+        assert_eq!(s.event, Some(WatchdogEvent::FirstFrame));
+        // Same frame again: not new, ages.
+        let s = w.observe(525_000, Some(&f1));
+        assert!(!s.new_frame);
+        assert_eq!(s.age_us, Some(505_000));
+        assert_eq!(s.event, None);
+        let s = w.observe(1_020_001, Some(&f1));
+        assert_eq!(s.event, Some(WatchdogEvent::Stalled { since_ms: 1000 }));
+        assert!(h.stalled());
+        assert_eq!(w.observe(1_500_000, Some(&f1)).event, None, "reported once");
+        let f2 = frame(2, 2_020_000);
+        let s = w.observe(2_021_000, Some(&f2));
+        assert_eq!(s.event, Some(WatchdogEvent::Resumed { after_ms: 2000 }));
+        assert!(!h.stalled());
+        assert_eq!(h.stalls(), 1);
+        assert_eq!(h.last_frame_us(), 2_020_000);
+    }
+
+    #[test]
+    fn watchdog_stalls_when_no_frame_ever_comes() {
+        let mut w = Watchdog::new(500_000, 1_000);
+        assert_eq!(w.observe(400_000, None).event, None);
+        assert_eq!(
+            w.observe(501_001, None).event,
+            Some(WatchdogEvent::Stalled { since_ms: 500 })
+        );
+    }
+
+    #[test]
+    fn a_restarted_source_with_the_same_id_counts_as_new() {
+        // A camera that restarts its frame counter still gives new frames: the receive
+        // time tells them apart.
+        let mut w = Watchdog::new(1_000_000, 0);
+        w.observe(10, Some(&frame(5, 10)));
+        assert!(w.observe(20, Some(&frame(5, 20))).new_frame);
+    }
+
+    #[test]
+    fn slot_source_delivers_the_producers_frames_and_stops_its_thread() {
+        let mut src = SlotSource::spawn("test", |mut p| {
+            let b = p.tx.back_mut();
+            b.frame_id = 42;
+            b.width = 2;
+            b.height = 1;
+            b.pixels[..2].copy_from_slice(&[1000, 2000]);
+            p.tx.publish();
+            while !p.stop.load(Ordering::SeqCst) {
+                std::thread::sleep(std::time::Duration::from_millis(1));
+            }
+        })
+        .unwrap();
+        let t0 = std::time::Instant::now();
+        loop {
+            if let Some(f) = src.latest() {
+                assert_eq!(f.frame_id, 42);
+                assert_eq!(f.as_frame().data, &[1000, 2000]);
+                break;
+            }
+            assert!(t0.elapsed().as_secs() < 5, "no frame");
+            std::thread::yield_now();
+        }
+        assert_eq!(src.name(), "test");
+        drop(src); // joins the thread: the test would hang if stop were ignored
+    }
+}
