@@ -1,0 +1,544 @@
+//! MAVLink 2 encoding into caller-owned buffers: no heap allocation, ever.
+//!
+//! The control loop encodes a setpoint every tick, so encoding must not allocate, lock or
+//! block. [`Encoder`] writes the MAVLink 2 framing itself (STX, header, the crate's
+//! `MessageData::ser` for the payload with its trailing-zero truncation, CRC-16/MCRF4XX
+//! with the message's CRC_EXTRA, and optionally the 13-byte signature) straight into an
+//! [`OutFrame`], a fixed 280-byte array: the largest MAVLink 2 frame.
+//!
+//! Sequence numbers and signing timestamps must be one monotonic stream per link. When
+//! frames go out through [`crate::link::LinkTx`], the link's writer task re-stamps every
+//! frame with [`Encoder::finalize`] (its own sequence number, CRC, signature) right before
+//! writing, so any number of producers (the loop, the GCS explainer, the heartbeat) share
+//! one sequence and one signing clock without sharing state.
+
+use mavlink::dialects::common::{
+    MavAutopilot, MavCmd, MavFrame, MavMessage, MavModeFlag, MavSeverity, MavState, MavType,
+    PositionTargetTypemask, COMMAND_LONG_DATA, DEBUG_FLOAT_ARRAY_DATA, HEARTBEAT_DATA,
+    NAMED_VALUE_FLOAT_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA, STATUSTEXT_DATA,
+};
+use mavlink::{MAVLinkV2MessageRaw, MavlinkVersion, Message, MessageData};
+
+/// Largest MAVLink 2 frame: 10 header + 255 payload + 2 CRC + 13 signature bytes.
+pub const MAX_FRAME_LEN: usize = 280;
+/// MAVLink 2 start-of-frame marker.
+pub const STX_V2: u8 = 0xFD;
+/// MAVLink 1 start-of-frame marker.
+pub const STX_V1: u8 = 0xFE;
+/// MAVLink 2 header length including the STX byte.
+pub const V2_HEADER_LEN: usize = 10;
+/// MAVLink 2 signature length (link id, 48-bit timestamp, 48-bit signature).
+pub const SIGNATURE_LEN: usize = 13;
+/// Incompatibility flag: the frame carries a signature.
+pub const IFLAG_SIGNED: u8 = 0x01;
+
+/// `type_mask` for a velocity + yaw-rate setpoint: ignore position (bits 0-2),
+/// acceleration (bits 6-8) and yaw (bit 10); use vx, vy, vz and yaw rate.
+pub const TYPE_MASK_VELOCITY_YAW_RATE: u16 = 0x05C7;
+/// `MAV_COMP_ID_ONBOARD_COMPUTER`: the component id a companion computer uses.
+pub const COMP_ID_ONBOARD_COMPUTER: u8 = 191;
+/// `MAV_FRAME_BODY_NED` (8): x forward, y right, z down, relative to the vehicle heading.
+pub const FRAME_BODY_NED: u8 = 8;
+/// STATUSTEXT text field length.
+pub const STATUSTEXT_LEN: usize = 50;
+/// NAMED_VALUE_FLOAT / DEBUG_FLOAT_ARRAY name field length.
+pub const NAME_LEN: usize = 10;
+/// DEBUG_FLOAT_ARRAY data field length.
+pub const DEBUG_ARRAY_LEN: usize = 58;
+
+/// One encoded frame, ready to be written to the wire: a fixed buffer plus its length.
+///
+/// `Copy` and allocation-free so it can be built on the loop's stack and copied into the
+/// link's preallocated queue.
+#[derive(Clone, Copy)]
+pub struct OutFrame {
+    buf: [u8; MAX_FRAME_LEN],
+    len: u16,
+}
+
+impl Default for OutFrame {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl core::fmt::Debug for OutFrame {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("OutFrame")
+            .field("msg_id", &self.msg_id())
+            .field("len", &self.len)
+            .finish()
+    }
+}
+
+impl OutFrame {
+    /// An empty frame (length 0); the encoder fills it.
+    pub const fn new() -> Self {
+        Self {
+            buf: [0; MAX_FRAME_LEN],
+            len: 0,
+        }
+    }
+
+    /// The encoded bytes, exactly what goes on the wire.
+    pub fn as_bytes(&self) -> &[u8] {
+        &self.buf[..self.len as usize]
+    }
+
+    /// Encoded length in bytes (0 when nothing was encoded).
+    pub fn len(&self) -> usize {
+        self.len as usize
+    }
+
+    /// True when nothing has been encoded into this frame.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Copy raw bytes in (e.g. a captured frame in a test). Returns `false`, leaving the
+    /// frame empty, if `bytes` is longer than a MAVLink frame can be.
+    pub fn set_bytes(&mut self, bytes: &[u8]) -> bool {
+        if bytes.len() > MAX_FRAME_LEN {
+            self.len = 0;
+            return false;
+        }
+        self.buf[..bytes.len()].copy_from_slice(bytes);
+        self.len = bytes.len() as u16;
+        true
+    }
+
+    /// Message id of a MAVLink 2 frame, `None` if this is not a (complete) MAVLink 2 header.
+    pub fn msg_id(&self) -> Option<u32> {
+        if self.len() < V2_HEADER_LEN || self.buf[0] != STX_V2 {
+            return None;
+        }
+        Some(u32::from_le_bytes([
+            self.buf[7],
+            self.buf[8],
+            self.buf[9],
+            0,
+        ]))
+    }
+
+    /// Sequence number of a MAVLink 2 frame.
+    pub fn sequence(&self) -> Option<u8> {
+        (self.len() >= V2_HEADER_LEN && self.buf[0] == STX_V2).then_some(self.buf[4])
+    }
+
+    /// True if the frame carries a MAVLink 2 signature.
+    pub fn is_signed(&self) -> bool {
+        self.len() >= V2_HEADER_LEN && self.buf[0] == STX_V2 && self.buf[2] & IFLAG_SIGNED != 0
+    }
+}
+
+/// A MAVLink 2 signing key and this end's signing stream state.
+///
+/// Timestamps are in the MAVLink signing unit (10 µs since 2015-01-01 UTC), taken from the
+/// wall clock and forced strictly increasing, as the signing spec requires.
+#[derive(Clone)]
+pub struct SigningKey {
+    key: [u8; 32],
+    link_id: u8,
+    last_timestamp: u64,
+    wall_clock: bool,
+}
+
+impl core::fmt::Debug for SigningKey {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        // Never print the secret.
+        f.debug_struct("SigningKey")
+            .field("link_id", &self.link_id)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Seconds from the unix epoch to 2015-01-01 00:00:00 UTC (the signing epoch).
+const SIGNING_EPOCH_UNIX_S: u64 = 1_420_070_400;
+
+/// The current wall-clock time in MAVLink signing units (10 µs since 2015-01-01); 0 if the
+/// clock is before 2015 (an unset RTC), so timestamps then just count up from 0.
+pub fn signing_timestamp_now() -> u64 {
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_micros() as u64)
+        .unwrap_or(0);
+    now.saturating_sub(SIGNING_EPOCH_UNIX_S * 1_000_000) / 10
+}
+
+impl SigningKey {
+    /// A signing state for `key`, stamping outgoing frames with `link_id`.
+    pub fn new(key: [u8; 32], link_id: u8) -> Self {
+        Self {
+            key,
+            link_id,
+            last_timestamp: 0,
+            wall_clock: true,
+        }
+    }
+
+    /// A signing state whose timestamps ignore the wall clock: the first frame carries
+    /// `first_timestamp`, each next one one more. For reproducible byte streams (parity
+    /// tests, the harness); in flight use [`SigningKey::new`].
+    pub fn with_counter(key: [u8; 32], link_id: u8, first_timestamp: u64) -> Self {
+        Self {
+            key,
+            link_id,
+            last_timestamp: first_timestamp.saturating_sub(1),
+            wall_clock: false,
+        }
+    }
+
+    /// The 32-byte secret (to verify incoming frames with the same key).
+    pub fn secret(&self) -> &[u8; 32] {
+        &self.key
+    }
+
+    /// The link id written into outgoing signatures.
+    pub fn link_id(&self) -> u8 {
+        self.link_id
+    }
+
+    /// Next timestamp: the wall clock, but always at least one more than the last one.
+    fn next_timestamp(&mut self) -> u64 {
+        let clock = if self.wall_clock {
+            signing_timestamp_now()
+        } else {
+            0
+        };
+        let ts = clock.max(self.last_timestamp + 1) & 0xFFFF_FFFF_FFFF;
+        self.last_timestamp = ts;
+        ts
+    }
+
+    /// Force the next timestamp to be at least `ts + 1` (tests, and a peer clock ahead of ours).
+    pub fn advance_to(&mut self, ts: u64) {
+        self.last_timestamp = self.last_timestamp.max(ts);
+    }
+}
+
+/// The 6-byte `sha256_48` signature of a MAVLink 2 frame: SHA-256 over the key and every
+/// frame byte up to and including the 7-byte link id + timestamp, truncated to 6 bytes.
+///
+/// `frame` must be a complete signed frame (header, payload, CRC and 13 signature bytes);
+/// the last 6 bytes (the signature itself) are not hashed.
+pub fn compute_signature(key: &[u8; 32], frame: &[u8]) -> Option<[u8; 6]> {
+    if frame.len() < V2_HEADER_LEN + 2 + SIGNATURE_LEN || frame.len() > MAX_FRAME_LEN {
+        return None;
+    }
+    // The crate's own sha256_48, on its raw-frame type: no allocation, stack only.
+    let mut raw = MAVLinkV2MessageRaw::new();
+    raw.as_mut_slice()[..frame.len()].copy_from_slice(frame);
+    let payload_len = frame[1] as usize;
+    if frame.len() != V2_HEADER_LEN + payload_len + 2 + SIGNATURE_LEN {
+        return None;
+    }
+    let mut sig = [0u8; 6];
+    raw.calculate_signature(key, &mut sig);
+    Some(sig)
+}
+
+/// CRC-16/MCRF4XX (the MAVLink "X.25" checksum) over `data`, then the CRC_EXTRA byte.
+pub fn mavlink_crc(data: &[u8], extra: u8) -> u16 {
+    mavlink::calculate_crc(data, extra)
+}
+
+/// Encodes the messages xnavd sends, as one MAVLink system/component.
+///
+/// Owns the sequence number, the system and component ids, and (optionally) the MAVLink 2
+/// signing state. Every method writes a complete MAVLink 2 frame into the caller's
+/// [`OutFrame`] and never allocates.
+#[derive(Clone, Debug)]
+pub struct Encoder {
+    system_id: u8,
+    component_id: u8,
+    target: (u8, u8),
+    sequence: u8,
+    signing: Option<SigningKey>,
+    boot: std::time::Instant,
+}
+
+impl Encoder {
+    /// An encoder sending as `system_id`/`component_id` to the autopilot at
+    /// `target` (system id, component id), signing when `signing` is set.
+    pub fn new(
+        system_id: u8,
+        component_id: u8,
+        target: (u8, u8),
+        signing: Option<SigningKey>,
+    ) -> Self {
+        Self {
+            system_id,
+            component_id,
+            target,
+            sequence: 0,
+            signing,
+            boot: std::time::Instant::now(),
+        }
+    }
+
+    /// Our system id.
+    pub fn system_id(&self) -> u8 {
+        self.system_id
+    }
+
+    /// Our component id.
+    pub fn component_id(&self) -> u8 {
+        self.component_id
+    }
+
+    /// The autopilot (system id, component id) commands and setpoints are addressed to.
+    pub fn target(&self) -> (u8, u8) {
+        self.target
+    }
+
+    /// The sequence number the next frame will carry.
+    pub fn next_sequence(&self) -> u8 {
+        self.sequence
+    }
+
+    /// Set the sequence number of the next frame (to resume a stream, or in tests).
+    pub fn set_sequence(&mut self, seq: u8) {
+        self.sequence = seq;
+    }
+
+    /// True if this encoder signs its frames.
+    pub fn is_signing(&self) -> bool {
+        self.signing.is_some()
+    }
+
+    /// Milliseconds since this encoder was made: a `time_boot_ms` for our own messages.
+    pub fn time_boot_ms(&self) -> u32 {
+        self.boot.elapsed().as_millis() as u32
+    }
+
+    /// Frame `data` (any message of the common dialect) into `out`.
+    pub fn encode<D: MessageData>(&mut self, data: &D, out: &mut OutFrame) {
+        let payload_len = data.ser(
+            MavlinkVersion::V2,
+            &mut out.buf[V2_HEADER_LEN..V2_HEADER_LEN + 255],
+        );
+        let id = D::ID.to_le_bytes();
+        out.buf[..V2_HEADER_LEN].copy_from_slice(&[
+            STX_V2,
+            payload_len as u8,
+            0,
+            0,
+            self.sequence,
+            self.system_id,
+            self.component_id,
+            id[0],
+            id[1],
+            id[2],
+        ]);
+        out.len = (V2_HEADER_LEN + payload_len + 2) as u16;
+        self.sequence = self.sequence.wrapping_add(1);
+        self.seal(out, D::EXTRA_CRC);
+    }
+
+    /// Re-stamp a frame made by another encoder as ours: our sequence number, a fresh CRC,
+    /// and our signature if we sign (an existing signature is replaced, or removed if we
+    /// do not sign). Returns `false` and leaves the frame untouched if it is not a
+    /// well-formed MAVLink 2 frame of a message in the common dialect.
+    pub fn finalize(&mut self, frame: &mut OutFrame) -> bool {
+        let len = frame.len();
+        if len < V2_HEADER_LEN + 2 || frame.buf[0] != STX_V2 {
+            return false;
+        }
+        let payload_len = frame.buf[1] as usize;
+        let signed = frame.buf[2] & IFLAG_SIGNED != 0;
+        let expected = V2_HEADER_LEN + payload_len + 2 + if signed { SIGNATURE_LEN } else { 0 };
+        if len != expected || frame.buf[2] & !IFLAG_SIGNED != 0 {
+            return false;
+        }
+        let Some(msg_id) = frame.msg_id() else {
+            return false;
+        };
+        let extra = MavMessage::extra_crc(msg_id);
+        if extra == 0 && MavMessage::default_message_from_id(msg_id).is_none() {
+            return false;
+        }
+        frame.buf[4] = self.sequence;
+        frame.buf[5] = self.system_id;
+        frame.buf[6] = self.component_id;
+        frame.buf[2] = 0;
+        frame.len = (V2_HEADER_LEN + payload_len + 2) as u16;
+        self.sequence = self.sequence.wrapping_add(1);
+        self.seal(frame, extra);
+        true
+    }
+
+    /// Set the signed flag if signing, write the CRC and the signature.
+    fn seal(&mut self, out: &mut OutFrame, extra_crc: u8) {
+        let payload_len = out.buf[1] as usize;
+        let crc_at = V2_HEADER_LEN + payload_len;
+        if self.signing.is_some() {
+            out.buf[2] |= IFLAG_SIGNED;
+        }
+        let crc = mavlink_crc(&out.buf[1..crc_at], extra_crc);
+        out.buf[crc_at..crc_at + 2].copy_from_slice(&crc.to_le_bytes());
+        out.len = (crc_at + 2) as u16;
+        if let Some(signing) = self.signing.as_mut() {
+            let sig_at = crc_at + 2;
+            let ts = signing.next_timestamp().to_le_bytes();
+            out.buf[sig_at] = signing.link_id;
+            out.buf[sig_at + 1..sig_at + 7].copy_from_slice(&ts[..6]);
+            let total = sig_at + SIGNATURE_LEN;
+            out.len = total as u16;
+            // The frame is complete except the signature bytes, which are not hashed.
+            if let Some(sig) = compute_signature(&signing.key, &out.buf[..total]) {
+                out.buf[sig_at + 7..total].copy_from_slice(&sig);
+            }
+        }
+    }
+
+    /// SET_POSITION_TARGET_LOCAL_NED: a body-frame velocity + yaw-rate setpoint
+    /// (`type_mask` 0x05C7, `MAV_FRAME_BODY_NED`), addressed to the autopilot.
+    ///
+    /// `vx_fwd` forward, `vy_right` right, `vz_down` down (m/s), `yaw_rate` rad/s positive
+    /// clockwise seen from above. Non-finite inputs are the caller's bug: the safety
+    /// supervisor guarantees finite values; here they are encoded as 0 so a NaN can never
+    /// reach the vehicle.
+    pub fn setpoint_body(
+        &mut self,
+        vx_fwd: f32,
+        vy_right: f32,
+        vz_down: f32,
+        yaw_rate: f32,
+        time_boot_ms: u32,
+        out: &mut OutFrame,
+    ) {
+        let finite = |v: f32| if v.is_finite() { v } else { 0.0 };
+        // MAVLink marks MAV_FRAME_BODY_NED as superseded by BODY_FRD (12), but frame 8 is the
+        // one both PX4 offboard and ArduPilot GUIDED take for body-frame velocity.
+        #[allow(deprecated)]
+        let frame = MavFrame::MAV_FRAME_BODY_NED;
+        let data = SET_POSITION_TARGET_LOCAL_NED_DATA {
+            time_boot_ms,
+            target_system: self.target.0,
+            target_component: self.target.1,
+            coordinate_frame: frame,
+            type_mask: PositionTargetTypemask::from_bits_retain(TYPE_MASK_VELOCITY_YAW_RATE),
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            vx: finite(vx_fwd),
+            vy: finite(vy_right),
+            vz: finite(vz_down),
+            afx: 0.0,
+            afy: 0.0,
+            afz: 0.0,
+            yaw: 0.0,
+            yaw_rate: finite(yaw_rate),
+        };
+        self.encode(&data, out);
+    }
+
+    /// COMMAND_LONG `command` with `params` (param1..param7) to the autopilot.
+    pub fn command_long(
+        &mut self,
+        command: MavCmd,
+        params: [f32; 7],
+        confirmation: u8,
+        out: &mut OutFrame,
+    ) {
+        let data = COMMAND_LONG_DATA {
+            param1: params[0],
+            param2: params[1],
+            param3: params[2],
+            param4: params[3],
+            param5: params[4],
+            param6: params[5],
+            param7: params[6],
+            command,
+            target_system: self.target.0,
+            target_component: self.target.1,
+            confirmation,
+        };
+        self.encode(&data, out);
+    }
+
+    /// Our own HEARTBEAT: `MAV_TYPE_ONBOARD_CONTROLLER`, `MAV_AUTOPILOT_INVALID`, no mode,
+    /// with `system_status` saying whether we are active (commanding) or standing by.
+    pub fn heartbeat(&mut self, system_status: MavState, out: &mut OutFrame) {
+        let data = HEARTBEAT_DATA {
+            custom_mode: 0,
+            mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+            base_mode: MavModeFlag::empty(),
+            system_status,
+            mavlink_version: 3,
+        };
+        self.encode(&data, out);
+    }
+
+    /// One STATUSTEXT chunk: up to 50 bytes of `text` (longer input is cut at 50 bytes; use
+    /// [`crate::gcs`] for chunking), with the MAVLink 2 `id`/`chunk_seq` extension fields
+    /// (`id` 0 = a single, complete message).
+    pub fn statustext(
+        &mut self,
+        severity: MavSeverity,
+        text: &[u8],
+        id: u16,
+        chunk_seq: u8,
+        out: &mut OutFrame,
+    ) {
+        let mut buf = [0u8; STATUSTEXT_LEN];
+        let n = text.len().min(STATUSTEXT_LEN);
+        buf[..n].copy_from_slice(&text[..n]);
+        let data = STATUSTEXT_DATA {
+            severity,
+            text: buf.into(),
+            id,
+            chunk_seq,
+        };
+        self.encode(&data, out);
+    }
+
+    /// NAMED_VALUE_FLOAT `name` = `value` (name cut at 10 bytes).
+    pub fn named_value_float(
+        &mut self,
+        name: &str,
+        value: f32,
+        time_boot_ms: u32,
+        out: &mut OutFrame,
+    ) {
+        let data = NAMED_VALUE_FLOAT_DATA {
+            time_boot_ms,
+            value,
+            name: name_field(name).into(),
+        };
+        self.encode(&data, out);
+    }
+
+    /// DEBUG_FLOAT_ARRAY `name`/`array_id` with up to 58 values (the rest zero).
+    pub fn debug_float_array(
+        &mut self,
+        name: &str,
+        array_id: u16,
+        values: &[f32],
+        time_usec: u64,
+        out: &mut OutFrame,
+    ) {
+        let mut data = [0f32; DEBUG_ARRAY_LEN];
+        let n = values.len().min(DEBUG_ARRAY_LEN);
+        data[..n].copy_from_slice(&values[..n]);
+        let msg = DEBUG_FLOAT_ARRAY_DATA {
+            time_usec,
+            array_id,
+            name: name_field(name).into(),
+            data,
+        };
+        self.encode(&msg, out);
+    }
+}
+
+/// A NUL-padded 10-byte name field (cut at 10 bytes, on a char boundary).
+fn name_field(name: &str) -> [u8; NAME_LEN] {
+    let mut n = name.len().min(NAME_LEN);
+    while !name.is_char_boundary(n) {
+        n -= 1;
+    }
+    let mut out = [0u8; NAME_LEN];
+    out[..n].copy_from_slice(&name.as_bytes()[..n]);
+    out
+}

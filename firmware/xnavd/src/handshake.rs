@@ -1,0 +1,523 @@
+//! Taking and giving back control of the vehicle (PX4 OFFBOARD, ArduPilot GUIDED).
+//!
+//! Pure logic, no I/O and no clock of its own: the loop calls [`Handshake::step`] once per
+//! tick with the time, the newest [`VehicleSnapshot`] and whether the goal is reached, and
+//! does what the returned [`Step`] says — send the policy's setpoint, a zero-velocity
+//! setpoint, or nothing, plus at most one command.
+//!
+//! The sequence: wait for the autopilot's heartbeat (and, by default, for it to be armed)
+//! → stream zero-velocity setpoints for `prestream_s` (PX4 refuses OFFBOARD without a
+//! setpoint stream) → request the mode with `MAV_CMD_DO_SET_MODE` (or wait for the pilot
+//! to select it) → confirm from the HEARTBEAT's `custom_mode`, never from the ACK alone →
+//! navigate → at the goal hold position with zero setpoints, or hand over to the
+//! autopilot's LOITER/LAND.
+//!
+//! Rules that protect the pilot: the moment the heartbeat shows another mode while we are
+//! in control, [`Step`] says "send nothing" in that same tick and the machine stays in
+//! `pilot_override` for good — it never asks for the mode again. If the autopilot's
+//! heartbeat is lost, nothing is sent until it returns; if it returns in another mode,
+//! control is considered lost for good too.
+
+use mavlink::dialects::common::MavCmd;
+use serde::{Deserialize, Serialize};
+
+use crate::link::{HeartbeatInfo, VehicleSnapshot};
+
+/// `MAV_AUTOPILOT_PX4`.
+pub const AUTOPILOT_PX4: u8 = 12;
+/// `MAV_AUTOPILOT_ARDUPILOTMEGA`.
+pub const AUTOPILOT_ARDUPILOT: u8 = 3;
+/// `MAV_MODE_FLAG_CUSTOM_MODE_ENABLED`.
+const CUSTOM_MODE_ENABLED: u8 = 1;
+/// `MAV_MODE_FLAG_SAFETY_ARMED`.
+const SAFETY_ARMED: u8 = 128;
+
+/// PX4 main modes (byte 2 of `custom_mode`) and AUTO sub modes (byte 3).
+const PX4_MAIN_AUTO: u32 = 4;
+const PX4_MAIN_OFFBOARD: u32 = 6;
+const PX4_AUTO_LOITER: u32 = 3;
+const PX4_AUTO_LAND: u32 = 6;
+/// ArduCopter flight modes.
+const APM_GUIDED: u32 = 4;
+const APM_LOITER: u32 = 5;
+const APM_LAND: u32 = 9;
+
+/// Which autopilot firmware; decides the mode numbers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Flavour {
+    /// From the heartbeat's `autopilot` field (12 = PX4, 3 = ArduPilot); anything else is
+    /// refused.
+    Auto,
+    /// PX4: OFFBOARD (main mode 6).
+    Px4,
+    /// ArduPilot (Copter): GUIDED (mode 4).
+    Ardupilot,
+}
+
+/// How the vehicle gets into our mode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Engage {
+    /// Ask for it with `MAV_CMD_DO_SET_MODE` after the pre-stream.
+    Request,
+    /// Stream zero setpoints and wait for the pilot to switch the mode on the radio/GCS.
+    WaitForPilot,
+}
+
+/// What to do once the goal is reached.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AtGoal {
+    /// Stay in our mode and stream zero-velocity setpoints.
+    Hold,
+    /// Hand over to the autopilot's position hold (PX4 AUTO.LOITER, ArduPilot LOITER).
+    Loiter,
+    /// Hand over to the autopilot's LAND mode.
+    Land,
+}
+
+/// The `[handshake]` section of the configuration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HandshakeConfig {
+    /// Autopilot firmware: `auto`, `px4` or `ardupilot`.
+    pub flavour: Flavour,
+    /// `request` the mode, or `wait_for_pilot` to select it.
+    pub engage: Engage,
+    /// Zero-velocity setpoints streamed before the mode request (s, at least 1).
+    pub prestream_s: f32,
+    /// Time to wait for the heartbeat to confirm a mode request before repeating it (s).
+    pub mode_retry_s: f32,
+    /// Mode requests sent before giving up and waiting for the pilot instead.
+    pub mode_attempts: u32,
+    /// The autopilot counts as lost after this long without a heartbeat (s).
+    pub heartbeat_timeout_s: f32,
+    /// Only take control of an armed vehicle (the pilot arms and takes off).
+    pub require_armed: bool,
+    /// At the goal: `hold`, `loiter` or `land`.
+    pub at_goal: AtGoal,
+}
+
+impl Default for HandshakeConfig {
+    fn default() -> Self {
+        Self {
+            flavour: Flavour::Auto,
+            engage: Engage::Request,
+            prestream_s: 1.0,
+            mode_retry_s: 1.0,
+            mode_attempts: 3,
+            heartbeat_timeout_s: 3.0,
+            require_armed: true,
+            at_goal: AtGoal::Hold,
+        }
+    }
+}
+
+impl HandshakeConfig {
+    /// Check every field; errors name it (`handshake.prestream_s: ...`).
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let range = |name: &str, v: f32, lo: f32, hi: f32| -> anyhow::Result<()> {
+            if !(v.is_finite() && v >= lo && v <= hi) {
+                anyhow::bail!("handshake.{name}: {v} is outside {lo}..{hi}");
+            }
+            Ok(())
+        };
+        range("prestream_s", self.prestream_s, 1.0, 30.0)?;
+        range("mode_retry_s", self.mode_retry_s, 0.2, 10.0)?;
+        range("heartbeat_timeout_s", self.heartbeat_timeout_s, 1.5, 30.0)?;
+        if !(1..=20).contains(&self.mode_attempts) {
+            anyhow::bail!(
+                "handshake.mode_attempts: {} is outside 1..20",
+                self.mode_attempts
+            );
+        }
+        Ok(())
+    }
+}
+
+/// A command the loop must send (COMMAND_LONG to the autopilot).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct HandshakeCommand {
+    /// The command (always `MAV_CMD_DO_SET_MODE` today).
+    pub command: MavCmd,
+    /// param1..param7.
+    pub params: [f32; 7],
+    /// What it asks for, for logs and the flight record.
+    pub what: &'static str,
+}
+
+/// What to do this tick.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Step {
+    /// Send the policy's (safety-checked) setpoint.
+    pub may_navigate: bool,
+    /// Send a zero-velocity setpoint (only when `may_navigate` is false). When both are
+    /// false, send no setpoint at all.
+    pub stream_zero: bool,
+    /// Send this command too.
+    pub command: Option<HandshakeCommand>,
+    /// The state after this step, e.g. `"navigate"` (stable names, for logs and records).
+    pub state: &'static str,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum State {
+    WaitAutopilot,
+    Prestream { since_us: u64 },
+    Requesting { last_us: u64, tries: u32 },
+    WaitPilot,
+    Navigate,
+    GoalHold,
+    GoalHandover { last_us: u64, tries: u32 },
+    Done,
+    PilotOverride,
+    LinkLost { resume: Resume },
+    ControlLost,
+    Disarmed,
+    Refused,
+}
+
+/// Where to go back to if the heartbeat returns in our mode.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Resume {
+    /// We did not have control: start over.
+    Restart,
+    Navigate,
+    GoalHold,
+}
+
+/// The mode numbers of one autopilot firmware.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Kind {
+    Px4,
+    Ardupilot,
+}
+
+impl Kind {
+    fn in_control_mode(self, hb: &HeartbeatInfo) -> bool {
+        if hb.base_mode & CUSTOM_MODE_ENABLED == 0 {
+            return false;
+        }
+        match self {
+            Kind::Px4 => (hb.custom_mode >> 16) & 0xff == PX4_MAIN_OFFBOARD,
+            Kind::Ardupilot => hb.custom_mode == APM_GUIDED,
+        }
+    }
+
+    fn in_goal_mode(self, hb: &HeartbeatInfo, goal: AtGoal) -> bool {
+        if hb.base_mode & CUSTOM_MODE_ENABLED == 0 {
+            return false;
+        }
+        let main = (hb.custom_mode >> 16) & 0xff;
+        let sub = (hb.custom_mode >> 24) & 0xff;
+        match (self, goal) {
+            (_, AtGoal::Hold) => false,
+            (Kind::Px4, AtGoal::Loiter) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_LOITER,
+            (Kind::Px4, AtGoal::Land) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_LAND,
+            (Kind::Ardupilot, AtGoal::Loiter) => hb.custom_mode == APM_LOITER,
+            (Kind::Ardupilot, AtGoal::Land) => hb.custom_mode == APM_LAND,
+        }
+    }
+
+    fn set_mode(main: u32, sub: u32, what: &'static str) -> HandshakeCommand {
+        HandshakeCommand {
+            command: MavCmd::MAV_CMD_DO_SET_MODE,
+            params: [
+                f32::from(CUSTOM_MODE_ENABLED),
+                main as f32,
+                sub as f32,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+            ],
+            what,
+        }
+    }
+
+    fn request_control(self) -> HandshakeCommand {
+        match self {
+            Kind::Px4 => Self::set_mode(PX4_MAIN_OFFBOARD, 0, "set mode OFFBOARD"),
+            Kind::Ardupilot => Self::set_mode(APM_GUIDED, 0, "set mode GUIDED"),
+        }
+    }
+
+    fn request_goal(self, goal: AtGoal) -> Option<HandshakeCommand> {
+        Some(match (self, goal) {
+            (_, AtGoal::Hold) => return None,
+            (Kind::Px4, AtGoal::Loiter) => {
+                Self::set_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER, "set mode AUTO.LOITER")
+            }
+            (Kind::Px4, AtGoal::Land) => {
+                Self::set_mode(PX4_MAIN_AUTO, PX4_AUTO_LAND, "set mode AUTO.LAND")
+            }
+            (Kind::Ardupilot, AtGoal::Loiter) => Self::set_mode(APM_LOITER, 0, "set mode LOITER"),
+            (Kind::Ardupilot, AtGoal::Land) => Self::set_mode(APM_LAND, 0, "set mode LAND"),
+        })
+    }
+}
+
+/// The handshake state machine (see the module docs).
+#[derive(Clone, Debug)]
+pub struct Handshake {
+    cfg: HandshakeConfig,
+    state: State,
+    kind: Option<Kind>,
+}
+
+impl Handshake {
+    /// A machine waiting for the autopilot.
+    pub fn new(cfg: &HandshakeConfig) -> Self {
+        Self {
+            cfg: cfg.clone(),
+            state: State::WaitAutopilot,
+            kind: None,
+        }
+    }
+
+    /// The current state's name.
+    pub fn state(&self) -> &'static str {
+        self.state_name(None)
+    }
+
+    /// True while the vehicle is in our mode by our hand (navigating or holding).
+    pub fn in_control(&self) -> bool {
+        matches!(
+            self.state,
+            State::Navigate | State::GoalHold | State::GoalHandover { .. }
+        )
+    }
+
+    /// The resolved firmware, once the autopilot has been heard.
+    pub fn flavour(&self) -> Option<Flavour> {
+        self.kind.map(|k| match k {
+            Kind::Px4 => Flavour::Px4,
+            Kind::Ardupilot => Flavour::Ardupilot,
+        })
+    }
+
+    fn state_name(&self, snap: Option<&VehicleSnapshot>) -> &'static str {
+        match self.state {
+            State::WaitAutopilot => {
+                let armed = snap
+                    .and_then(|s| s.heartbeat)
+                    .map(|h| h.base_mode & SAFETY_ARMED != 0);
+                if self.kind.is_some() && armed == Some(false) && self.cfg.require_armed {
+                    "wait_armed"
+                } else {
+                    "wait_autopilot"
+                }
+            }
+            State::Prestream { .. } => "prestream",
+            State::Requesting { .. } => "request_mode",
+            State::WaitPilot => "wait_pilot",
+            State::Navigate => "navigate",
+            State::GoalHold => "goal_hold",
+            State::GoalHandover { .. } => "goal_handover",
+            State::Done => "done",
+            State::PilotOverride => "pilot_override",
+            State::LinkLost { .. } => "link_lost",
+            State::ControlLost => "control_lost",
+            State::Disarmed => "disarmed",
+            State::Refused => "unsupported_autopilot",
+        }
+    }
+
+    fn resolve(&self, hb: &HeartbeatInfo) -> Option<Kind> {
+        match (self.cfg.flavour, hb.autopilot) {
+            (Flavour::Auto, AUTOPILOT_PX4) | (Flavour::Px4, _) => Some(Kind::Px4),
+            (Flavour::Auto, AUTOPILOT_ARDUPILOT) | (Flavour::Ardupilot, _) => Some(Kind::Ardupilot),
+            (Flavour::Auto, _) => None,
+        }
+        .filter(|k| match (k, hb.autopilot) {
+            // A configured flavour that contradicts the heartbeat is a wiring or config
+            // mistake: better to refuse than to send the wrong mode numbers.
+            (Kind::Px4, AUTOPILOT_ARDUPILOT) | (Kind::Ardupilot, AUTOPILOT_PX4) => false,
+            _ => true,
+        })
+    }
+
+    /// Advance one tick at `now_us` (the snapshot's time base, [`crate::link::mono_us`]).
+    pub fn step(&mut self, now_us: u64, snap: &VehicleSnapshot, at_goal: bool) -> Step {
+        let timeout_us = (self.cfg.heartbeat_timeout_s as f64 * 1e6) as u64;
+        let hb = snap
+            .heartbeat
+            .filter(|h| now_us.saturating_sub(h.stamp_us) <= timeout_us);
+        let mut command = None;
+        let mut may_navigate = false;
+        let mut stream_zero = false;
+
+        // Heartbeat loss first: whatever we were doing, stop sending.
+        if hb.is_none() {
+            let resume = match self.state {
+                State::Navigate => Some(Resume::Navigate),
+                State::GoalHold | State::GoalHandover { .. } => Some(Resume::GoalHold),
+                State::Prestream { .. } | State::Requesting { .. } | State::WaitPilot => {
+                    Some(Resume::Restart)
+                }
+                _ => None,
+            };
+            if let Some(resume) = resume {
+                self.state = State::LinkLost { resume };
+            }
+        }
+
+        if let Some(hb) = hb {
+            // Re-evaluated until the state settles (at most a few hops), so that e.g. a
+            // pilot switching away is acted on in the very tick it is seen.
+            for _ in 0..4 {
+                let before = self.state;
+                self.transition(now_us, &hb, at_goal, &mut command);
+                if self.state == before {
+                    break;
+                }
+            }
+            match self.state {
+                State::Navigate => may_navigate = true,
+                State::Prestream { .. }
+                | State::Requesting { .. }
+                | State::WaitPilot
+                | State::GoalHold
+                | State::GoalHandover { .. } => stream_zero = true,
+                _ => {}
+            }
+        }
+
+        Step {
+            may_navigate,
+            stream_zero,
+            command,
+            state: self.state_name(Some(snap)),
+        }
+    }
+
+    fn transition(
+        &mut self,
+        now_us: u64,
+        hb: &HeartbeatInfo,
+        at_goal: bool,
+        command: &mut Option<HandshakeCommand>,
+    ) {
+        let retry_us = (self.cfg.mode_retry_s as f64 * 1e6) as u64;
+        let armed = hb.base_mode & SAFETY_ARMED != 0;
+        let Some(kind) = self.kind.or_else(|| self.resolve(hb)) else {
+            if self.state == State::WaitAutopilot {
+                self.state = State::Refused;
+            }
+            return;
+        };
+        let ours = kind.in_control_mode(hb);
+        // Disarmed while we were flying it: it landed or was killed. Never take over again.
+        if self.in_control() && !armed && self.cfg.require_armed {
+            self.state = State::Disarmed;
+            return;
+        }
+        match self.state {
+            State::WaitAutopilot => {
+                self.kind = Some(kind);
+                if armed || !self.cfg.require_armed {
+                    self.state = State::Prestream { since_us: now_us };
+                }
+            }
+            State::Prestream { since_us } => {
+                if self.cfg.require_armed && !armed {
+                    self.state = State::WaitAutopilot;
+                } else if now_us.saturating_sub(since_us) as f64
+                    >= self.cfg.prestream_s as f64 * 1e6
+                {
+                    if ours {
+                        self.state = State::Navigate;
+                    } else if self.cfg.engage == Engage::Request {
+                        *command = Some(kind.request_control());
+                        self.state = State::Requesting {
+                            last_us: now_us,
+                            tries: 1,
+                        };
+                    } else {
+                        self.state = State::WaitPilot;
+                    }
+                }
+            }
+            State::Requesting { last_us, tries } => {
+                if ours {
+                    self.state = State::Navigate;
+                } else if self.cfg.require_armed && !armed {
+                    self.state = State::WaitAutopilot;
+                } else if now_us.saturating_sub(last_us) >= retry_us {
+                    if tries < self.cfg.mode_attempts {
+                        *command = Some(kind.request_control());
+                        self.state = State::Requesting {
+                            last_us: now_us,
+                            tries: tries + 1,
+                        };
+                    } else {
+                        // The autopilot will not switch on request: leave it to the pilot.
+                        self.state = State::WaitPilot;
+                    }
+                }
+            }
+            State::WaitPilot => {
+                if ours {
+                    self.state = State::Navigate;
+                } else if self.cfg.require_armed && !armed {
+                    self.state = State::WaitAutopilot;
+                }
+            }
+            State::Navigate => {
+                if !ours {
+                    self.state = State::PilotOverride;
+                } else if at_goal {
+                    match kind.request_goal(self.cfg.at_goal) {
+                        None => self.state = State::GoalHold,
+                        Some(c) => {
+                            *command = Some(c);
+                            self.state = State::GoalHandover {
+                                last_us: now_us,
+                                tries: 1,
+                            };
+                        }
+                    }
+                }
+            }
+            State::GoalHold => {
+                if !ours {
+                    self.state = State::PilotOverride;
+                }
+            }
+            State::GoalHandover { last_us, tries } => {
+                if kind.in_goal_mode(hb, self.cfg.at_goal) {
+                    self.state = State::Done;
+                } else if !ours {
+                    self.state = State::PilotOverride;
+                } else if now_us.saturating_sub(last_us) >= retry_us {
+                    if tries < self.cfg.mode_attempts {
+                        *command = kind.request_goal(self.cfg.at_goal);
+                        self.state = State::GoalHandover {
+                            last_us: now_us,
+                            tries: tries + 1,
+                        };
+                    } else {
+                        // Not honoured: keep the vehicle still ourselves.
+                        self.state = State::GoalHold;
+                    }
+                }
+            }
+            State::LinkLost { resume } => {
+                self.state = match resume {
+                    Resume::Restart => State::WaitAutopilot,
+                    Resume::Navigate if ours => State::Navigate,
+                    Resume::GoalHold if ours => State::GoalHold,
+                    // Back in another mode (the pilot, or the autopilot's own failsafe):
+                    // that is the pilot's vehicle now.
+                    _ => State::ControlLost,
+                };
+            }
+            State::Done
+            | State::PilotOverride
+            | State::ControlLost
+            | State::Disarmed
+            | State::Refused => {}
+        }
+    }
+}

@@ -1,0 +1,324 @@
+//! The link task: connect, read and write until the link goes away, reconnect.
+
+use std::net::SocketAddr;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+
+use mavlink::dialects::common::MavState;
+use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
+use tokio::net::{TcpStream, UdpSocket};
+
+use super::{mono_us, Address, LinkConfig, RxState, Shared};
+use crate::encode::{Encoder, OutFrame, SigningKey};
+
+/// A write that takes longer than this means the link is stuck (serial flow control,
+/// a TCP peer that stopped reading): drop the connection and reconnect.
+const WRITE_TIMEOUT: Duration = Duration::from_secs(1);
+/// Read buffer: a few frames per wakeup.
+const READ_BUF: usize = 2048;
+/// Log a summary of dropped frames at most this often.
+const DROP_LOG_EVERY_US: u64 = 10_000_000;
+
+trait Stream: AsyncRead + AsyncWrite + Unpin + Send {}
+impl<T: AsyncRead + AsyncWrite + Unpin + Send> Stream for T {}
+
+enum Conn {
+    /// Serial or TCP: a byte stream.
+    Stream(Box<dyn Stream>),
+    /// UDP: whole frames per datagram. `peer` is where we send; `fixed` for udpout.
+    Udp {
+        sock: UdpSocket,
+        peer: Option<SocketAddr>,
+        fixed: bool,
+    },
+}
+
+/// Why `serve` returned.
+enum End {
+    /// Every handle was dropped: stop for good.
+    Closed,
+    /// The link went away.
+    Lost(String),
+}
+
+pub(super) struct LinkTask {
+    address: Address,
+    autopilot: (u8, u8),
+    ids: (u8, u8),
+    heartbeat: Duration,
+    reconnect: Duration,
+    signing: Option<SigningKey>,
+}
+
+impl LinkTask {
+    pub(super) fn new(cfg: &LinkConfig, address: Address, signing: Option<SigningKey>) -> Self {
+        Self {
+            address,
+            autopilot: cfg.autopilot(),
+            ids: (cfg.system_id, cfg.component_id),
+            heartbeat: Duration::from_secs_f32(1.0 / cfg.heartbeat_hz),
+            reconnect: Duration::from_secs_f32(cfg.reconnect_s),
+            signing,
+        }
+    }
+
+    pub(super) async fn run(self, shared: Arc<Shared>) {
+        let mut rx = RxState::new(self.autopilot, self.signing.as_ref().map(|k| *k.secret()));
+        // The one encoder that stamps everything we write: one sequence, one signing clock.
+        let mut enc = Encoder::new(self.ids.0, self.ids.1, self.autopilot, self.signing.clone());
+        let mut ever_connected = false;
+        let mut failures: u64 = 0;
+        loop {
+            if shared.closed.load(Ordering::SeqCst) {
+                return;
+            }
+            match self.connect().await {
+                Ok(conn) => {
+                    if ever_connected {
+                        rx.snapshot_mut().counters.reconnects += 1;
+                    }
+                    ever_connected = true;
+                    failures = 0;
+                    tracing::info!(address = %self.address, "MAVLink link up");
+                    rx.snapshot_mut().connected = true;
+                    // Anything queued while we were down is stale: never send it late.
+                    let stale = drain(&shared);
+                    rx.snapshot_mut().counters.tx_failed += stale;
+                    shared.snapshot.write(rx.snapshot());
+                    let end = self.serve(conn, &mut rx, &mut enc, &shared).await;
+                    rx.snapshot_mut().connected = false;
+                    rx.reset_stream();
+                    shared.snapshot.write(rx.snapshot());
+                    match end {
+                        End::Closed => return,
+                        End::Lost(why) => tracing::warn!(
+                            address = %self.address,
+                            "MAVLink link lost: {why}; reconnecting every {:?}",
+                            self.reconnect
+                        ),
+                    }
+                }
+                Err(e) => {
+                    // Say it once, then every 30 attempts: an absent autopilot is normal
+                    // at boot and should not flood the journal.
+                    if failures % 30 == 0 {
+                        tracing::warn!(address = %self.address, "MAVLink link not available: {e}");
+                    }
+                    failures += 1;
+                }
+            }
+            let stale = drain(&shared);
+            if stale > 0 {
+                rx.snapshot_mut().counters.tx_failed += stale;
+                shared.snapshot.write(rx.snapshot());
+            }
+            tokio::select! {
+                _ = tokio::time::sleep(self.reconnect) => {}
+                _ = shared.closed_wake.notified() => {}
+            }
+        }
+    }
+
+    async fn connect(&self) -> std::io::Result<Conn> {
+        match &self.address {
+            Address::Serial { path, baud } => {
+                use tokio_serial::SerialPortBuilderExt;
+                let port = tokio_serial::new(path.to_string_lossy(), *baud)
+                    .data_bits(tokio_serial::DataBits::Eight)
+                    .parity(tokio_serial::Parity::None)
+                    .stop_bits(tokio_serial::StopBits::One)
+                    .flow_control(tokio_serial::FlowControl::None)
+                    .open_native_async()
+                    .map_err(std::io::Error::other)?;
+                Ok(Conn::Stream(Box::new(port)))
+            }
+            Address::TcpOut(hostport) => {
+                let s = tokio::time::timeout(Duration::from_secs(5), TcpStream::connect(hostport))
+                    .await
+                    .map_err(|_| std::io::Error::other("connect timed out"))??;
+                s.set_nodelay(true)?;
+                Ok(Conn::Stream(Box::new(s)))
+            }
+            Address::UdpIn(addr) => Ok(Conn::Udp {
+                sock: UdpSocket::bind(addr).await?,
+                peer: None,
+                fixed: false,
+            }),
+            Address::UdpOut(hostport) => {
+                let peer = tokio::net::lookup_host(hostport.as_str())
+                    .await?
+                    .next()
+                    .ok_or_else(|| std::io::Error::other(format!("{hostport}: no address")))?;
+                let bind: SocketAddr = if peer.is_ipv4() {
+                    "0.0.0.0:0".parse().expect("literal")
+                } else {
+                    "[::]:0".parse().expect("literal")
+                };
+                Ok(Conn::Udp {
+                    sock: UdpSocket::bind(bind).await?,
+                    peer: Some(peer),
+                    fixed: true,
+                })
+            }
+        }
+    }
+
+    async fn serve(
+        &self,
+        mut conn: Conn,
+        rx: &mut RxState,
+        enc: &mut Encoder,
+        shared: &Shared,
+    ) -> End {
+        let mut buf = [0u8; READ_BUF];
+        let mut hb = tokio::time::interval(self.heartbeat);
+        hb.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut last_drop_log = (0u64, 0u64);
+        loop {
+            if shared.closed.load(Ordering::SeqCst) {
+                return End::Closed;
+            }
+            enum Ev {
+                Read(std::io::Result<(usize, Option<SocketAddr>)>),
+                Write,
+                Heartbeat,
+                Closed,
+            }
+            let ev = match &mut conn {
+                Conn::Stream(s) => tokio::select! {
+                    r = s.read(&mut buf) => Ev::Read(r.map(|n| (n, None))),
+                    _ = shared.wake.notified() => Ev::Write,
+                    _ = hb.tick() => Ev::Heartbeat,
+                    _ = shared.closed_wake.notified() => Ev::Closed,
+                },
+                Conn::Udp { sock, .. } => tokio::select! {
+                    r = sock.recv_from(&mut buf) => Ev::Read(r.map(|(n, a)| (n, Some(a)))),
+                    _ = shared.wake.notified() => Ev::Write,
+                    _ = hb.tick() => Ev::Heartbeat,
+                    _ = shared.closed_wake.notified() => Ev::Closed,
+                },
+            };
+            match ev {
+                Ev::Closed => return End::Closed,
+                Ev::Read(Err(e)) => {
+                    if let Conn::Udp { .. } = conn {
+                        // UDP has no connection to lose; e.g. an ICMP error. Keep going.
+                        tracing::debug!("udp receive error: {e}");
+                        tokio::time::sleep(Duration::from_millis(10)).await;
+                        continue;
+                    }
+                    return End::Lost(format!("read error: {e}"));
+                }
+                Ev::Read(Ok((0, None))) => return End::Lost("closed by the other end".into()),
+                Ev::Read(Ok((n, src))) => {
+                    let now = mono_us();
+                    let accepted = rx.feed(&buf[..n], now);
+                    if let Some(src) = src {
+                        // Datagrams carry whole frames: never join two.
+                        rx.reset_stream();
+                        if let Conn::Udp { peer, fixed, .. } = &mut conn {
+                            if !*fixed && accepted > 0 && *peer != Some(src) {
+                                tracing::info!("autopilot at {src}");
+                                *peer = Some(src);
+                            }
+                        }
+                    }
+                    if rx.take_new_statustext() {
+                        if let Some(t) = rx.snapshot().statustext {
+                            tracing::info!(severity = t.severity, "autopilot: {}", t.as_str());
+                        }
+                    }
+                    let c = rx.snapshot().counters;
+                    let drops = c.drop_unsigned + c.drop_bad_signature + c.drop_replayed;
+                    if drops != last_drop_log.1
+                        && now.saturating_sub(last_drop_log.0) > DROP_LOG_EVERY_US
+                    {
+                        tracing::warn!(
+                            unsigned = c.drop_unsigned,
+                            bad_signature = c.drop_bad_signature,
+                            replayed = c.drop_replayed,
+                            "dropping frames that fail MAVLink 2 signing"
+                        );
+                        last_drop_log = (now, drops);
+                    }
+                    shared.snapshot.write(rx.snapshot());
+                }
+                Ev::Heartbeat => {
+                    let mut f = OutFrame::new();
+                    enc.heartbeat(MavState::MAV_STATE_ACTIVE, &mut f);
+                    if let Err(why) = write_frame(&mut conn, &f, rx).await {
+                        return End::Lost(why);
+                    }
+                    shared.snapshot.write(rx.snapshot());
+                }
+                Ev::Write => {
+                    while let Some(mut f) = pop(shared) {
+                        if !enc.finalize(&mut f) {
+                            rx.snapshot_mut().counters.tx_failed += 1;
+                            continue;
+                        }
+                        if let Err(why) = write_frame(&mut conn, &f, rx).await {
+                            return End::Lost(why);
+                        }
+                    }
+                    shared.snapshot.write(rx.snapshot());
+                }
+            }
+        }
+    }
+}
+
+fn pop(shared: &Shared) -> Option<OutFrame> {
+    let mut q = shared
+        .queue
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    q.pop_front()
+}
+
+/// Throw away everything queued; returns how many frames.
+fn drain(shared: &Shared) -> u64 {
+    let mut n = 0;
+    while pop(shared).is_some() {
+        n += 1;
+    }
+    n
+}
+
+/// Write one frame; `Err` means the connection is gone. Counts into `rx`'s snapshot.
+async fn write_frame(conn: &mut Conn, f: &OutFrame, rx: &mut RxState) -> Result<(), String> {
+    let c = &mut rx.snapshot_mut().counters;
+    match conn {
+        Conn::Stream(s) => {
+            match tokio::time::timeout(WRITE_TIMEOUT, s.write_all(f.as_bytes())).await {
+                Ok(Ok(())) => {
+                    c.tx_frames += 1;
+                    Ok(())
+                }
+                Ok(Err(e)) => {
+                    c.tx_failed += 1;
+                    Err(format!("write error: {e}"))
+                }
+                Err(_) => {
+                    c.tx_failed += 1;
+                    Err(format!("write stuck for {WRITE_TIMEOUT:?}"))
+                }
+            }
+        }
+        Conn::Udp { sock, peer, .. } => {
+            match peer {
+                Some(p) => match sock.send_to(f.as_bytes(), *p).await {
+                    Ok(_) => c.tx_frames += 1,
+                    Err(e) => {
+                        tracing::debug!("udp send to {p}: {e}");
+                        c.tx_failed += 1;
+                    }
+                },
+                // udpin before the autopilot has spoken: nowhere to send yet.
+                None => c.tx_failed += 1,
+            }
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,460 @@
+//! The MAVLink link to the autopilot: one tokio task per link that reads, filters,
+//! verifies and decodes the autopilot's frames into a [`VehicleSnapshot`], and writes
+//! our frames (setpoints, commands, GCS text, our own 1 Hz HEARTBEAT).
+//!
+//! The control loop touches it only through two allocation-free, non-blocking handles:
+//! [`LinkRx::snapshot`] (a `Copy` of the newest vehicle state) and [`LinkTx::try_send`]
+//! (copies a frame into a bounded, preallocated queue; a full queue drops and counts).
+//!
+//! Addresses (see [`Address`]): `serial:/dev/ttyTHS1:921600`, `udpin:0.0.0.0:14540`,
+//! `udpout:127.0.0.1:14550`, `tcpout:host:5760`. When the link goes away (serial device
+//! unplugged, TCP closed) the task reconnects every `reconnect_s`; on UDP, peer silence
+//! only makes the snapshot's stamps grow old.
+//!
+//! Only frames from the configured autopilot system/component are used. With MAVLink 2
+//! signing configured, every outgoing frame is signed and unsigned or wrongly signed
+//! incoming frames are dropped and counted.
+
+mod address;
+pub mod frame;
+mod io;
+mod rx;
+mod slot;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::Instant;
+
+use anyhow::Context as _;
+use serde::{Deserialize, Serialize};
+use xnav_policy::Telemetry;
+
+pub use address::Address;
+pub use rx::{heading_rate, RxState, Verdict};
+
+use crate::encode::{Encoder, OutFrame, SigningKey, COMP_ID_ONBOARD_COMPUTER};
+
+/// Frames the writer queue holds; the loop sends ~2 per tick at 60 Hz, so this is
+/// several ticks of slack before anything is dropped.
+pub const TX_QUEUE_LEN: usize = 32;
+
+/// Microseconds on the process-wide monotonic clock: the time base of every stamp in a
+/// [`VehicleSnapshot`] (its epoch is the first call in the process).
+pub fn mono_us() -> u64 {
+    static EPOCH: OnceLock<Instant> = OnceLock::new();
+    EPOCH.get_or_init(Instant::now).elapsed().as_micros() as u64
+}
+
+/// The `[link]` section of the daemon's configuration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LinkConfig {
+    /// Where the autopilot is: `serial:/dev/ttyTHS1:921600` (Jetson TELEM2),
+    /// `udpin:0.0.0.0:14540` (PX4 SITL's offboard port), `udpout:127.0.0.1:14550`, or
+    /// `tcpout:127.0.0.1:5760` (ArduPilot SITL).
+    pub address: String,
+    /// Our MAVLink system id. A companion shares its vehicle's id, so the default is the
+    /// autopilot's usual 1.
+    pub system_id: u8,
+    /// Our component id: 191 = `MAV_COMP_ID_ONBOARD_COMPUTER`.
+    pub component_id: u8,
+    /// System id of the autopilot we listen to and command (default 1).
+    pub autopilot_system_id: u8,
+    /// Component id of the autopilot (default 1 = `MAV_COMP_ID_AUTOPILOT1`).
+    pub autopilot_component_id: u8,
+    /// Rate of our own HEARTBEAT (Hz); MAVLink expects 1.
+    pub heartbeat_hz: f32,
+    /// Seconds between reconnect attempts after the link went away.
+    pub reconnect_s: f32,
+    /// MAVLink 2 message signing; absent = off.
+    pub signing: Option<SigningConfig>,
+}
+
+impl Default for LinkConfig {
+    fn default() -> Self {
+        Self {
+            address: "udpin:0.0.0.0:14540".to_string(),
+            system_id: 1,
+            component_id: COMP_ID_ONBOARD_COMPUTER,
+            autopilot_system_id: 1,
+            autopilot_component_id: 1,
+            heartbeat_hz: 1.0,
+            reconnect_s: 1.0,
+            signing: None,
+        }
+    }
+}
+
+/// MAVLink 2 signing: when present, all outgoing frames are signed and incoming frames
+/// that are unsigned, wrongly signed or replayed are dropped (and counted).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SigningConfig {
+    /// The shared secret: a file holding exactly 32 raw bytes, or 64 hexadecimal
+    /// characters (surrounding whitespace ignored) — the same key the autopilot has
+    /// (PX4/ArduPilot `SETUP_SIGNING`). Keep it readable by the daemon's user only.
+    pub key_file: PathBuf,
+    /// The link id written into our signatures (0..255); one per physical link.
+    #[serde(default)]
+    pub link_id: u8,
+}
+
+impl LinkConfig {
+    /// Check every field; errors name the field (`link.address: ...`).
+    pub fn validate(&self) -> anyhow::Result<()> {
+        self.parsed_address()?;
+        for (name, v) in [
+            ("system_id", self.system_id),
+            ("component_id", self.component_id),
+            ("autopilot_system_id", self.autopilot_system_id),
+            ("autopilot_component_id", self.autopilot_component_id),
+        ] {
+            if v == 0 {
+                anyhow::bail!("link.{name}: 0 is the broadcast id, use 1..255");
+            }
+        }
+        if !(self.heartbeat_hz.is_finite() && (0.2..=10.0).contains(&self.heartbeat_hz)) {
+            anyhow::bail!(
+                "link.heartbeat_hz: {} is outside 0.2..10 (MAVLink expects 1)",
+                self.heartbeat_hz
+            );
+        }
+        if !(self.reconnect_s.is_finite() && (0.05..=60.0).contains(&self.reconnect_s)) {
+            anyhow::bail!("link.reconnect_s: {} is outside 0.05..60", self.reconnect_s);
+        }
+        if let Some(s) = &self.signing {
+            load_key(&s.key_file).context("link.signing.key_file")?;
+        }
+        Ok(())
+    }
+
+    /// The parsed address.
+    pub fn parsed_address(&self) -> anyhow::Result<Address> {
+        self.address
+            .parse::<Address>()
+            .map_err(|e| anyhow::anyhow!("link.address: {e}"))
+    }
+
+    /// The signing key, loaded from the key file, if signing is configured.
+    pub fn signing_key(&self) -> anyhow::Result<Option<SigningKey>> {
+        match &self.signing {
+            None => Ok(None),
+            Some(s) => {
+                let key = load_key(&s.key_file).context("link.signing.key_file")?;
+                Ok(Some(SigningKey::new(key, s.link_id)))
+            }
+        }
+    }
+
+    /// The autopilot's (system id, component id).
+    pub fn autopilot(&self) -> (u8, u8) {
+        (self.autopilot_system_id, self.autopilot_component_id)
+    }
+}
+
+/// Read a 32-byte signing key: 32 raw bytes, or 64 hex characters.
+pub fn load_key(path: &Path) -> anyhow::Result<[u8; 32]> {
+    let bytes =
+        std::fs::read(path).with_context(|| format!("cannot read key file {}", path.display()))?;
+    parse_key(&bytes).with_context(|| format!("key file {}", path.display()))
+}
+
+/// Parse key file contents: 32 raw bytes, or 64 hex characters (whitespace around ignored).
+pub fn parse_key(bytes: &[u8]) -> anyhow::Result<[u8; 32]> {
+    let trimmed = bytes.trim_ascii();
+    if trimmed.len() == 64 && trimmed.iter().all(u8::is_ascii_hexdigit) {
+        let mut key = [0u8; 32];
+        for (i, pair) in trimmed.chunks(2).enumerate() {
+            let hex = std::str::from_utf8(pair).unwrap_or("00");
+            key[i] = u8::from_str_radix(hex, 16).unwrap_or(0);
+        }
+        return Ok(key);
+    }
+    if bytes.len() == 32 {
+        let mut key = [0u8; 32];
+        key.copy_from_slice(bytes);
+        return Ok(key);
+    }
+    anyhow::bail!(
+        "expected 32 raw bytes or 64 hex characters, found {} bytes",
+        bytes.len()
+    )
+}
+
+/// The autopilot's last HEARTBEAT.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct HeartbeatInfo {
+    /// Autopilot-specific mode (PX4: main mode in byte 2, sub mode in byte 3;
+    /// ArduPilot: the flight mode number).
+    pub custom_mode: u32,
+    /// `MAV_MODE_FLAG` bits (128 = armed, 1 = custom mode enabled).
+    pub base_mode: u8,
+    /// `MAV_AUTOPILOT` (12 = PX4, 3 = ArduPilot).
+    pub autopilot: u8,
+    /// `MAV_TYPE` of the vehicle.
+    pub mav_type: u8,
+    /// `MAV_STATE`.
+    pub system_status: u8,
+    /// When it arrived ([`mono_us`]).
+    pub stamp_us: u64,
+    /// Heartbeats received so far (tells a fresh one from the same one seen again).
+    pub count: u32,
+}
+
+impl HeartbeatInfo {
+    /// `MAV_MODE_FLAG_SAFETY_ARMED` is set.
+    pub fn armed(&self) -> bool {
+        self.base_mode & 0x80 != 0
+    }
+}
+
+/// The autopilot's last EXTENDED_SYS_STATE.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ExtendedState {
+    /// `MAV_LANDED_STATE` (0 undefined, 1 on ground, 2 in air, 3 taking off, 4 landing).
+    pub landed_state: u8,
+    /// `MAV_VTOL_STATE`.
+    pub vtol_state: u8,
+    /// When it arrived ([`mono_us`]).
+    pub stamp_us: u64,
+}
+
+/// The last COMMAND_ACK addressed to anyone, from the autopilot.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct CommandAck {
+    /// `MAV_CMD` acknowledged.
+    pub command: u16,
+    /// `MAV_RESULT` (0 accepted).
+    pub result: u8,
+    /// Who it is for.
+    pub target: (u8, u8),
+    /// When it arrived ([`mono_us`]).
+    pub stamp_us: u64,
+    /// ACKs received so far.
+    pub count: u32,
+}
+
+/// The autopilot's last STATUSTEXT chunk.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct StatusText {
+    /// `MAV_SEVERITY` (0 emergency .. 7 debug).
+    pub severity: u8,
+    /// Text bytes (`len` of them are used).
+    pub text: [u8; 50],
+    /// Used length.
+    pub len: u8,
+    /// When it arrived ([`mono_us`]).
+    pub stamp_us: u64,
+}
+
+impl StatusText {
+    /// The text, lossily (invalid UTF-8 gives an empty string).
+    pub fn as_str(&self) -> &str {
+        std::str::from_utf8(&self.text[..self.len as usize]).unwrap_or("")
+    }
+}
+
+/// What the link has seen and thrown away.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct LinkCounters {
+    /// Bytes received.
+    pub rx_bytes: u64,
+    /// Frames with a good CRC (from anyone).
+    pub rx_frames: u64,
+    /// Frames from the autopilot that passed every check and were used.
+    pub rx_accepted: u64,
+    /// Candidates dropped for a bad CRC or impossible header.
+    pub drop_bad_crc: u64,
+    /// Candidates with a message id the dialect does not know.
+    pub drop_unknown_msg: u64,
+    /// Frames from another system/component than the configured autopilot.
+    pub drop_foreign: u64,
+    /// Unsigned frames while signing is on.
+    pub drop_unsigned: u64,
+    /// Frames with a wrong signature while signing is on.
+    pub drop_bad_signature: u64,
+    /// Correctly signed frames with an old timestamp (replay).
+    pub drop_replayed: u64,
+    /// Frames whose payload the dialect refused (e.g. an unknown enum value).
+    pub drop_parse: u64,
+    /// Bytes skipped looking for a frame start.
+    pub skipped_bytes: u64,
+    /// Frames written.
+    pub tx_frames: u64,
+    /// Frames dropped because the writer queue was full.
+    pub tx_dropped_full: u64,
+    /// Frames dropped because they could not be written (no UDP peer yet, write error).
+    pub tx_failed: u64,
+    /// Times the link was re-established after it went away.
+    pub reconnects: u64,
+}
+
+/// Everything the loop needs from the autopilot, copied out in one piece.
+///
+/// Stamps are [`mono_us`] microseconds; `None` means "never received".
+#[derive(Clone, Copy, Debug, Default)]
+pub struct VehicleSnapshot {
+    /// Position/velocity from LOCAL_POSITION_NED and yaw/yaw rate from ATTITUDE.
+    pub telemetry: Telemetry,
+    /// Stamp of the older of the two telemetry parts, so staleness checks are
+    /// conservative; `None` until both have arrived.
+    pub telemetry_us: Option<u64>,
+    /// When LOCAL_POSITION_NED last arrived.
+    pub position_us: Option<u64>,
+    /// When ATTITUDE last arrived.
+    pub attitude_us: Option<u64>,
+    /// The autopilot's `time_boot_ms` from its last LOCAL_POSITION_NED.
+    pub autopilot_time_boot_ms: u32,
+    /// Last HEARTBEAT.
+    pub heartbeat: Option<HeartbeatInfo>,
+    /// Last EXTENDED_SYS_STATE.
+    pub extended: Option<ExtendedState>,
+    /// Last COMMAND_ACK.
+    pub ack: Option<CommandAck>,
+    /// Last STATUSTEXT.
+    pub statustext: Option<StatusText>,
+    /// Last frame of any kind accepted from the autopilot.
+    pub last_rx_us: Option<u64>,
+    /// The transport is open (serial/TCP connected, UDP socket bound).
+    pub connected: bool,
+    /// Counters.
+    pub counters: LinkCounters,
+}
+
+/// State shared between the handles and the link task.
+struct Shared {
+    snapshot: slot::LatestSlot<VehicleSnapshot>,
+    queue: Mutex<heapless::Deque<OutFrame, TX_QUEUE_LEN>>,
+    wake: tokio::sync::Notify,
+    tx_dropped_full: AtomicU64,
+    closed: std::sync::atomic::AtomicBool,
+    closed_wake: tokio::sync::Notify,
+}
+
+/// Ends the link task when the last handle is gone.
+struct Guard(Arc<Shared>);
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        self.0.closed.store(true, Ordering::SeqCst);
+        self.0.closed_wake.notify_one();
+    }
+}
+
+/// Receiving handle: the newest vehicle state.
+#[derive(Clone)]
+pub struct LinkRx {
+    shared: Arc<Shared>,
+    _guard: Arc<Guard>,
+}
+
+impl LinkRx {
+    /// A copy of the newest vehicle state. Never blocks on I/O and never allocates.
+    pub fn snapshot(&self) -> VehicleSnapshot {
+        let mut s = self.shared.snapshot.read();
+        s.counters.tx_dropped_full = self.shared.tx_dropped_full.load(Ordering::Relaxed);
+        s
+    }
+}
+
+/// Sending handle: queue frames for the writer.
+#[derive(Clone)]
+pub struct LinkTx {
+    shared: Arc<Shared>,
+    _guard: Arc<Guard>,
+    ids: (u8, u8),
+    target: (u8, u8),
+}
+
+impl LinkTx {
+    /// Queue `frame` for writing. Never blocks: if the queue is full (or momentarily
+    /// contended) the frame is dropped, counted, and `false` returned.
+    ///
+    /// The writer re-stamps the frame (sequence number, CRC, signature) before writing.
+    pub fn try_send(&self, frame: &OutFrame) -> bool {
+        if frame.is_empty() {
+            return false;
+        }
+        // Both sides hold this lock only to copy one frame; spin briefly rather than park.
+        for _ in 0..64 {
+            if let Ok(mut q) = self.shared.queue.try_lock() {
+                let ok = q.push_back(*frame).is_ok();
+                drop(q);
+                if ok {
+                    self.shared.wake.notify_one();
+                } else {
+                    self.shared.tx_dropped_full.fetch_add(1, Ordering::Relaxed);
+                }
+                return ok;
+            }
+            std::hint::spin_loop();
+        }
+        self.shared.tx_dropped_full.fetch_add(1, Ordering::Relaxed);
+        false
+    }
+
+    /// An encoder with our ids addressed to the autopilot, for frames sent through
+    /// [`LinkTx::try_send`] (its sequence numbers and any signing are replaced by the
+    /// writer's, so it never signs itself).
+    pub fn encoder(&self) -> Encoder {
+        Encoder::new(self.ids.0, self.ids.1, self.target, None)
+    }
+
+    /// The autopilot's (system id, component id).
+    pub fn target(&self) -> (u8, u8) {
+        self.target
+    }
+}
+
+/// Start the link task on `rt`. Fails only on a bad configuration (address, key file);
+/// an absent device or peer is retried in the background.
+pub fn spawn(cfg: &LinkConfig, rt: &tokio::runtime::Handle) -> anyhow::Result<(LinkRx, LinkTx)> {
+    cfg.validate()?;
+    let address = cfg.parsed_address()?;
+    let signing = cfg.signing_key()?;
+    if let Some(s) = &cfg.signing {
+        warn_if_key_readable(&s.key_file);
+    }
+    mono_us();
+    let shared = Arc::new(Shared {
+        snapshot: slot::LatestSlot::new(VehicleSnapshot::default()),
+        queue: Mutex::new(heapless::Deque::new()),
+        wake: tokio::sync::Notify::new(),
+        tx_dropped_full: AtomicU64::new(0),
+        closed: std::sync::atomic::AtomicBool::new(false),
+        closed_wake: tokio::sync::Notify::new(),
+    });
+    let guard = Arc::new(Guard(shared.clone()));
+    let task = io::LinkTask::new(cfg, address, signing);
+    rt.spawn(task.run(shared.clone()));
+    Ok((
+        LinkRx {
+            shared: shared.clone(),
+            _guard: guard.clone(),
+        },
+        LinkTx {
+            shared,
+            _guard: guard,
+            ids: (cfg.system_id, cfg.component_id),
+            target: cfg.autopilot(),
+        },
+    ))
+}
+
+fn warn_if_key_readable(path: &Path) {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        if let Ok(m) = std::fs::metadata(path) {
+            if m.permissions().mode() & 0o077 != 0 {
+                tracing::warn!(
+                    "signing key {} is readable by group/others; chmod 600 it",
+                    path.display()
+                );
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = path;
+}

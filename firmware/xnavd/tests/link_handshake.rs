@@ -1,0 +1,370 @@
+//! The handshake state machine, per autopilot flavour: engage, confirm from the heartbeat
+//! (not the ACK), pilot override, heartbeat loss, goal behaviours, refusals.
+
+use mavlink::dialects::common::MavCmd;
+use xnavd::handshake::{AtGoal, Engage, Flavour, Handshake, HandshakeConfig, Step};
+use xnavd::link::{CommandAck, HeartbeatInfo, VehicleSnapshot};
+
+const TICK: u64 = 16_667; // 60 Hz, µs
+const PX4: u8 = 12;
+const APM: u8 = 3;
+
+fn px4_mode(main: u32, sub: u32) -> u32 {
+    (main << 16) | (sub << 24)
+}
+
+/// A test vehicle: a heartbeat that the test edits, re-stamped every second.
+struct Vehicle {
+    hb: HeartbeatInfo,
+    snap: VehicleSnapshot,
+    alive: bool,
+}
+
+impl Vehicle {
+    fn new(autopilot: u8, custom_mode: u32, armed: bool) -> Self {
+        let hb = HeartbeatInfo {
+            custom_mode,
+            base_mode: 1 | if armed { 128 } else { 0 },
+            autopilot,
+            mav_type: 2,
+            system_status: 4,
+            stamp_us: 0,
+            count: 0,
+        };
+        Self {
+            hb,
+            snap: VehicleSnapshot::default(),
+            alive: true,
+        }
+    }
+
+    /// The snapshot at `now`: a fresh heartbeat each whole second while alive.
+    fn at(&mut self, now: u64) -> &VehicleSnapshot {
+        if self.alive
+            && (self.snap.heartbeat.is_none() || now / 1_000_000 != self.hb.stamp_us / 1_000_000)
+        {
+            self.hb.stamp_us = now;
+            self.hb.count += 1;
+            self.snap.heartbeat = Some(self.hb);
+        }
+        &self.snap
+    }
+
+    /// Change the mode and deliver that heartbeat at once.
+    fn switch(&mut self, custom_mode: u32, now: u64) {
+        self.hb.custom_mode = custom_mode;
+        self.hb.stamp_us = now;
+        self.hb.count += 1;
+        self.snap.heartbeat = Some(self.hb);
+    }
+}
+
+struct Run {
+    hs: Handshake,
+    now: u64,
+    commands: Vec<(u64, MavCmd, [f32; 7])>,
+}
+
+impl Run {
+    fn new(cfg: HandshakeConfig) -> Self {
+        cfg.validate().expect("valid config");
+        Self {
+            hs: Handshake::new(&cfg),
+            now: 5_000_000,
+            commands: Vec::new(),
+        }
+    }
+
+    fn tick(&mut self, v: &mut Vehicle, at_goal: bool) -> Step {
+        self.now += TICK;
+        let s = self.hs.step(self.now, v.at(self.now), at_goal);
+        assert!(!(s.may_navigate && s.stream_zero), "both set: {s:?}");
+        if let Some(c) = s.command {
+            self.commands.push((self.now, c.command, c.params));
+        }
+        s
+    }
+
+    /// Tick until the state is `state` (panics after `max_s` seconds).
+    fn until(&mut self, v: &mut Vehicle, state: &str, max_s: f64) -> Step {
+        let end = self.now + (max_s * 1e6) as u64;
+        while self.now < end {
+            let s = self.tick(v, false);
+            if s.state == state {
+                return s;
+            }
+        }
+        panic!("never reached {state}; in {}", self.hs.state());
+    }
+}
+
+fn px4() -> HandshakeConfig {
+    HandshakeConfig {
+        flavour: Flavour::Px4,
+        ..HandshakeConfig::default()
+    }
+}
+
+#[test]
+fn px4_full_sequence_confirmed_by_heartbeat_not_ack() {
+    let mut v = Vehicle::new(PX4, px4_mode(3, 0), true); // POSCTL
+    let mut r = Run::new(px4());
+    let s = r.tick(&mut v, false);
+    assert_eq!(s.state, "prestream");
+    assert!(s.stream_zero && !s.may_navigate && s.command.is_none());
+    let t_start = r.now;
+    let s = r.until(&mut v, "request_mode", 2.0);
+    // At least one second of zero setpoints before the request.
+    assert!(
+        r.now - t_start >= 1_000_000,
+        "pre-stream {} µs",
+        r.now - t_start
+    );
+    let c = s.command.expect("mode request");
+    assert_eq!(c.command, MavCmd::MAV_CMD_DO_SET_MODE);
+    assert_eq!(c.params[..2], [1.0, 6.0]);
+    assert!(s.stream_zero);
+    // An ACK alone does not count.
+    v.snap.ack = Some(CommandAck {
+        command: 176,
+        result: 0,
+        target: (1, 191),
+        stamp_us: r.now,
+        count: 1,
+    });
+    for _ in 0..10 {
+        let s = r.tick(&mut v, false);
+        assert_eq!(s.state, "request_mode");
+        assert!(!s.may_navigate);
+    }
+    // The heartbeat says OFFBOARD: navigate in that same tick.
+    v.switch(px4_mode(6, 0), r.now + 1);
+    let s = r.tick(&mut v, false);
+    assert_eq!(s.state, "navigate");
+    assert!(s.may_navigate && !s.stream_zero);
+    assert!(r.hs.in_control());
+    assert_eq!(r.commands.len(), 1);
+}
+
+#[test]
+fn px4_mode_request_is_retried_then_left_to_the_pilot() {
+    let mut v = Vehicle::new(PX4, px4_mode(3, 0), true);
+    let mut r = Run::new(px4());
+    r.until(&mut v, "wait_pilot", 10.0);
+    assert_eq!(r.commands.len(), 3, "mode_attempts = 3");
+    // retries about one second apart
+    assert!(r.commands[1].0 - r.commands[0].0 >= 1_000_000);
+    // Streaming zero continues while waiting for the pilot, no more requests.
+    for _ in 0..200 {
+        let s = r.tick(&mut v, false);
+        assert!(s.stream_zero && s.command.is_none());
+    }
+    v.switch(px4_mode(6, 0), r.now + 1);
+    assert!(r.tick(&mut v, false).may_navigate);
+}
+
+#[test]
+fn pilot_override_stops_commanding_in_the_same_tick_and_forever() {
+    for (autopilot, ours, theirs, flavour) in [
+        (PX4, px4_mode(6, 0), px4_mode(3, 0), Flavour::Px4),
+        (APM, 4, 5, Flavour::Ardupilot),
+    ] {
+        let mut v = Vehicle::new(autopilot, ours, true);
+        let mut r = Run::new(HandshakeConfig {
+            flavour,
+            ..HandshakeConfig::default()
+        });
+        // Already in our mode after the pre-stream (e.g. the pilot switched first).
+        r.until(&mut v, "navigate", 3.0);
+        assert!(r.commands.is_empty());
+        for _ in 0..30 {
+            assert!(r.tick(&mut v, false).may_navigate);
+        }
+        // The pilot takes over: the heartbeat arrives, this very tick sends nothing.
+        v.switch(theirs, r.now + 1);
+        let s = r.tick(&mut v, false);
+        assert_eq!(s.state, "pilot_override");
+        assert!(!s.may_navigate && !s.stream_zero && s.command.is_none());
+        // Even if the pilot switches back, we never ask, and never resume by ourselves.
+        for i in 0..600 {
+            if i == 300 {
+                v.switch(ours, r.now + 1);
+            }
+            let s = r.tick(&mut v, false);
+            assert!(!s.may_navigate && !s.stream_zero && s.command.is_none());
+            assert_eq!(s.state, "pilot_override");
+        }
+        assert!(r.commands.is_empty(), "never re-requested");
+    }
+}
+
+#[test]
+fn ardupilot_requests_guided_and_lands_at_goal() {
+    let mut v = Vehicle::new(APM, 5, true); // LOITER
+    let mut r = Run::new(HandshakeConfig {
+        flavour: Flavour::Auto,
+        at_goal: AtGoal::Land,
+        ..HandshakeConfig::default()
+    });
+    let s = r.until(&mut v, "request_mode", 2.0);
+    assert_eq!(s.command.expect("guided").params[..2], [1.0, 4.0]);
+    assert_eq!(r.hs.flavour(), Some(Flavour::Ardupilot));
+    v.switch(4, r.now + 1);
+    assert!(r.tick(&mut v, false).may_navigate);
+    // At the goal: request LAND, hold still until the autopilot has switched.
+    let s = r.tick(&mut v, true);
+    assert_eq!(s.state, "goal_handover");
+    assert!(s.stream_zero && !s.may_navigate);
+    assert_eq!(s.command.expect("land").params[..2], [1.0, 9.0]);
+    v.switch(9, r.now + 1);
+    let s = r.tick(&mut v, true);
+    assert_eq!(s.state, "done");
+    assert!(!s.may_navigate && !s.stream_zero);
+}
+
+#[test]
+fn px4_loiter_and_hold_at_goal() {
+    let mut v = Vehicle::new(PX4, px4_mode(6, 0), true);
+    let mut r = Run::new(HandshakeConfig {
+        at_goal: AtGoal::Loiter,
+        ..px4()
+    });
+    r.until(&mut v, "navigate", 3.0);
+    let s = r.tick(&mut v, true);
+    assert_eq!(s.command.expect("loiter").params[..3], [1.0, 4.0, 3.0]);
+    v.switch(px4_mode(4, 3), r.now + 1);
+    assert_eq!(r.tick(&mut v, true).state, "done");
+
+    let mut v = Vehicle::new(PX4, px4_mode(6, 0), true);
+    let mut r = Run::new(px4()); // hold
+    r.until(&mut v, "navigate", 3.0);
+    let s = r.tick(&mut v, true);
+    assert_eq!(s.state, "goal_hold");
+    assert!(s.stream_zero && s.command.is_none());
+    // goal reached latches: leaving the 2 m circle does not resume navigation
+    assert_eq!(r.tick(&mut v, false).state, "goal_hold");
+    // a pilot override is still honoured while holding
+    v.switch(px4_mode(2, 0), r.now + 1);
+    let s = r.tick(&mut v, false);
+    assert_eq!(s.state, "pilot_override");
+    assert!(!s.stream_zero);
+}
+
+#[test]
+fn heartbeat_loss_stops_then_resumes_only_in_our_mode() {
+    let mut v = Vehicle::new(PX4, px4_mode(6, 0), true);
+    let mut r = Run::new(px4());
+    r.until(&mut v, "navigate", 3.0);
+    v.alive = false;
+    let lost_at = v.hb.stamp_us;
+    let s = r.until(&mut v, "link_lost", 5.0);
+    assert!(!s.may_navigate && !s.stream_zero);
+    // lost after the configured 3 s, not before
+    assert!(r.now - lost_at > 3_000_000 && r.now - lost_at < 3_100_000);
+    for _ in 0..100 {
+        assert_eq!(r.tick(&mut v, false).state, "link_lost");
+    }
+    // back in OFFBOARD: resume
+    v.alive = true;
+    v.switch(px4_mode(6, 0), r.now + 1);
+    assert!(r.tick(&mut v, false).may_navigate);
+
+    // back in another mode (the autopilot's failsafe or the pilot): never again
+    v.alive = false;
+    r.until(&mut v, "link_lost", 5.0);
+    v.alive = true;
+    v.switch(px4_mode(4, 3), r.now + 1);
+    let s = r.tick(&mut v, false);
+    assert_eq!(s.state, "control_lost");
+    for _ in 0..200 {
+        let s = r.tick(&mut v, false);
+        assert!(!s.may_navigate && !s.stream_zero && s.command.is_none());
+    }
+}
+
+#[test]
+fn heartbeat_loss_before_control_restarts_the_prestream() {
+    let mut v = Vehicle::new(PX4, px4_mode(3, 0), true);
+    let mut r = Run::new(px4());
+    r.tick(&mut v, false);
+    v.alive = false;
+    r.until(&mut v, "link_lost", 5.0);
+    v.alive = true;
+    v.switch(px4_mode(3, 0), r.now + 1);
+    assert_eq!(r.tick(&mut v, false).state, "prestream");
+}
+
+#[test]
+fn waits_for_arming_and_stops_on_disarm() {
+    let mut v = Vehicle::new(PX4, px4_mode(6, 0), false);
+    let mut r = Run::new(px4());
+    for _ in 0..120 {
+        let s = r.tick(&mut v, false);
+        assert_eq!(s.state, "wait_armed");
+        assert!(!s.stream_zero && !s.may_navigate);
+    }
+    v.hb.base_mode |= 128;
+    r.until(&mut v, "navigate", 3.0);
+    v.hb.base_mode &= !128;
+    v.switch(px4_mode(6, 0), r.now + 1);
+    let s = r.tick(&mut v, false);
+    assert_eq!(s.state, "disarmed");
+    assert!(!s.may_navigate && !s.stream_zero);
+}
+
+#[test]
+fn wait_for_pilot_never_requests() {
+    let mut v = Vehicle::new(APM, 5, true);
+    let mut r = Run::new(HandshakeConfig {
+        flavour: Flavour::Ardupilot,
+        engage: Engage::WaitForPilot,
+        ..HandshakeConfig::default()
+    });
+    r.until(&mut v, "wait_pilot", 3.0);
+    for _ in 0..600 {
+        assert!(r.tick(&mut v, false).stream_zero);
+    }
+    assert!(r.commands.is_empty());
+    v.switch(4, r.now + 1);
+    assert!(r.tick(&mut v, false).may_navigate);
+}
+
+#[test]
+fn unknown_or_contradicting_autopilots_are_refused() {
+    let mut v = Vehicle::new(8, 0, true); // MAV_AUTOPILOT_INVALID
+    let mut r = Run::new(HandshakeConfig::default());
+    assert_eq!(r.tick(&mut v, false).state, "unsupported_autopilot");
+    let mut v = Vehicle::new(APM, 4, true);
+    let mut r = Run::new(px4());
+    for _ in 0..200 {
+        let s = r.tick(&mut v, false);
+        assert_eq!(s.state, "unsupported_autopilot");
+        assert!(!s.stream_zero && !s.may_navigate && s.command.is_none());
+    }
+}
+
+#[test]
+fn nothing_is_sent_before_the_autopilot_is_heard() {
+    let mut r = Run::new(px4());
+    let snap = VehicleSnapshot::default();
+    for i in 0..100 {
+        let s = r.hs.step(i * TICK, &snap, false);
+        assert_eq!(s.state, "wait_autopilot");
+        assert!(!s.may_navigate && !s.stream_zero && s.command.is_none());
+    }
+}
+
+#[test]
+fn config_validation_names_the_field() {
+    let bad = HandshakeConfig {
+        prestream_s: 0.5,
+        ..HandshakeConfig::default()
+    };
+    let e = bad.validate().expect_err("0.5 s pre-stream").to_string();
+    assert!(e.contains("handshake.prestream_s"), "{e}");
+    let e: Result<HandshakeConfig, _> = toml::from_str("flavor = \"px4\"");
+    assert!(e.expect_err("misspelt").to_string().contains("flavor"));
+    let ok: HandshakeConfig =
+        toml::from_str("flavour = \"ardupilot\"\nat_goal = \"land\"").expect("ok");
+    assert_eq!((ok.flavour, ok.at_goal), (Flavour::Ardupilot, AtGoal::Land));
+}

@@ -1,0 +1,494 @@
+//! The link over real transports, against a fake autopilot made with the mavlink crate:
+//! UDP (udpout and udpin), TCP with reconnect, a pty serial pair that vanishes and comes
+//! back, signing end to end with a wrongly signed peer ignored, the non-blocking queue.
+
+mod link_common;
+
+use std::io::{Read, Write};
+use std::net::{TcpListener, UdpSocket};
+use std::time::{Duration, Instant};
+
+use link_common::*;
+use mavlink::dialects::common::MavMessage;
+use xnavd::encode::OutFrame;
+use xnavd::link::{self, LinkConfig, LinkRx, LinkTx, SigningConfig, VehicleSnapshot};
+
+/// Counts allocations of the current thread only (the runtime's threads allocate freely).
+struct Counting;
+thread_local! {
+    static ALLOCS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+}
+unsafe impl std::alloc::GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: std::alloc::Layout) -> *mut u8 {
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+        unsafe { std::alloc::System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: std::alloc::Layout) {
+        unsafe { std::alloc::System.dealloc(p, l) }
+    }
+}
+#[global_allocator]
+static A: Counting = Counting;
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .expect("runtime")
+}
+
+fn cfg(address: String) -> LinkConfig {
+    LinkConfig {
+        address,
+        reconnect_s: 0.1,
+        ..LinkConfig::default()
+    }
+}
+
+/// Poll the snapshot until `pred` holds.
+fn wait_for(
+    rx: &LinkRx,
+    what: &str,
+    secs: f64,
+    pred: impl Fn(&VehicleSnapshot) -> bool,
+) -> VehicleSnapshot {
+    let end = Instant::now() + Duration::from_secs_f64(secs);
+    loop {
+        let s = rx.snapshot();
+        if pred(&s) {
+            return s;
+        }
+        assert!(Instant::now() < end, "timed out waiting for {what}: {s:#?}");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// Receive datagrams for `secs`, decoded with the crate's reader.
+fn udp_collect(
+    sock: &UdpSocket,
+    secs: f64,
+) -> Vec<(mavlink::MavHeader, MavMessage, std::net::SocketAddr)> {
+    sock.set_read_timeout(Some(Duration::from_millis(20)))
+        .expect("timeout");
+    let end = Instant::now() + Duration::from_secs_f64(secs);
+    let mut out = Vec::new();
+    let mut buf = [0u8; 2048];
+    while Instant::now() < end {
+        if let Ok((n, from)) = sock.recv_from(&mut buf) {
+            out.extend(read_all(&buf[..n]).into_iter().map(|(h, m)| (h, m, from)));
+        }
+    }
+    out
+}
+
+fn send_setpoint(tx: &LinkTx, vx: f32) -> bool {
+    let mut enc = tx.encoder();
+    let mut f = OutFrame::new();
+    enc.setpoint_body(vx, 0.0, 0.0, 0.0, 0, &mut f);
+    tx.try_send(&f)
+}
+
+#[test]
+fn udpout_round_trip_heartbeat_telemetry_setpoints() {
+    let rt = runtime();
+    let fc = UdpSocket::bind("127.0.0.1:0").expect("bind");
+    let (rx, tx) = link::spawn(
+        &cfg(format!("udpout:{}", fc.local_addr().expect("addr"))),
+        rt.handle(),
+    )
+    .expect("spawn");
+
+    // Our heartbeat arrives at 1 Hz as an onboard controller, component 191.
+    let got = udp_collect(&fc, 2.3);
+    let hbs: Vec<_> = got
+        .iter()
+        .filter_map(|(h, m, from)| match m {
+            MavMessage::HEARTBEAT(d) => Some((h, d, from)),
+            _ => None,
+        })
+        .collect();
+    assert!(
+        (2..=4).contains(&hbs.len()),
+        "{} heartbeats in 2.3 s",
+        hbs.len()
+    );
+    let (h, d, daemon) = hbs[0];
+    assert_eq!((h.system_id, h.component_id), (1, 191));
+    assert_eq!(d.mavtype as u8, 18, "MAV_TYPE_ONBOARD_CONTROLLER");
+    assert_eq!(d.autopilot as u8, 8, "MAV_AUTOPILOT_INVALID");
+    let daemon = *daemon;
+
+    // The autopilot talks back.
+    let mut seq = 0u8;
+    let mut send = |m: &MavMessage| {
+        fc.send_to(&frame(m, 1, 1, seq), daemon).expect("send");
+        seq = seq.wrapping_add(1);
+    };
+    send(&hb_px4(6, 0, true));
+    send(&attitude(1.25, 0.5));
+    send(&position([3.0, 4.0, -5.0], [1.0, 0.0, 0.0]));
+    let s = wait_for(&rx, "telemetry", 2.0, |s| {
+        s.telemetry_us.is_some() && s.heartbeat.is_some()
+    });
+    assert_eq!(s.telemetry.pos_ned, [3.0, 4.0, -5.0]);
+    assert_eq!(s.telemetry.yaw, 1.25);
+    assert_eq!(s.telemetry.yaw_rate, 0.5);
+    assert_eq!(s.heartbeat.expect("hb").custom_mode >> 16, 6);
+    assert!(s.connected);
+
+    // Setpoints go out, re-sequenced as one stream with the heartbeats.
+    for i in 0..50 {
+        assert!(send_setpoint(&tx, i as f32 * 0.1));
+    }
+    let got = udp_collect(&fc, 0.5);
+    let sps: Vec<_> = got
+        .iter()
+        .filter_map(|(h, m, _)| match m {
+            MavMessage::SET_POSITION_TARGET_LOCAL_NED(d) => Some((h.sequence, d.vx)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(sps.len(), 50);
+    for (i, w) in sps.windows(2).enumerate() {
+        assert_eq!(w[1].0, w[0].0.wrapping_add(1), "sequence at {i}");
+        assert!(w[1].1 > w[0].1, "order kept");
+    }
+    assert_eq!(rx.snapshot().counters.tx_dropped_full, 0);
+}
+
+#[test]
+fn udpin_learns_the_autopilot_and_measures_latency() {
+    let rt = runtime();
+    let port = {
+        let s = UdpSocket::bind("127.0.0.1:0").expect("bind");
+        s.local_addr().expect("addr").port()
+    };
+    let (rx, tx) =
+        link::spawn(&cfg(format!("udpin:127.0.0.1:{port}")), rt.handle()).expect("spawn");
+    std::thread::sleep(Duration::from_millis(100));
+    // Before the autopilot has spoken there is nowhere to send: counted, not queued.
+    assert!(send_setpoint(&tx, 1.0));
+    wait_for(&rx, "tx_failed", 1.0, |s| s.counters.tx_failed >= 1);
+
+    let fc = UdpSocket::bind("127.0.0.1:0").expect("bind");
+    // A foreign system first: not the autopilot, must not become the peer.
+    fc.send_to(&frame(&hb_px4(6, 0, true), 7, 1, 0), ("127.0.0.1", port))
+        .expect("send");
+    fc.send_to(&frame(&hb_px4(6, 0, true), 1, 1, 0), ("127.0.0.1", port))
+        .expect("send");
+    wait_for(&rx, "heartbeat", 2.0, |s| s.heartbeat.is_some());
+    assert_eq!(rx.snapshot().counters.drop_foreign, 1);
+
+    // try_send -> datagram at the autopilot, over loopback.
+    fc.set_read_timeout(Some(Duration::from_millis(500)))
+        .expect("timeout");
+    let mut lat = Vec::new();
+    let mut buf = [0u8; 600];
+    for i in 0..500 {
+        let t0 = Instant::now();
+        assert!(send_setpoint(&tx, i as f32));
+        loop {
+            let (n, _) = fc.recv_from(&mut buf).expect("setpoint arrives");
+            let msgs = read_all(&buf[..n]);
+            if msgs
+                .iter()
+                .any(|(_, m)| matches!(m, MavMessage::SET_POSITION_TARGET_LOCAL_NED(d) if d.vx == i as f32))
+            {
+                break;
+            }
+        }
+        lat.push(t0.elapsed().as_micros() as u64);
+    }
+    lat.sort_unstable();
+    let p50 = lat[lat.len() / 2];
+    let p99 = lat[lat.len() * 99 / 100];
+    eprintln!("try_send -> autopilot socket over loopback: p50 {p50} µs, p99 {p99} µs");
+    assert!(p99 < 50_000, "p99 {p99} µs");
+}
+
+fn key_file(dir: &tempfile::TempDir, key: &[u8; 32], hex: bool) -> std::path::PathBuf {
+    let p = dir.path().join(if hex { "key.hex" } else { "key.bin" });
+    if hex {
+        let s: String = key.iter().map(|b| format!("{b:02x}")).collect();
+        std::fs::write(&p, format!("{s}\n")).expect("write");
+    } else {
+        std::fs::write(&p, key).expect("write");
+    }
+    p
+}
+
+#[test]
+fn signing_end_to_end_and_a_wrongly_signed_peer_is_ignored() {
+    let rt = runtime();
+    let dir = tempfile::tempdir().expect("tmp");
+    let key = test_key();
+    for hex in [false, true] {
+        let fc = UdpSocket::bind("127.0.0.1:0").expect("bind");
+        let mut c = cfg(format!("udpout:{}", fc.local_addr().expect("addr")));
+        c.signing = Some(SigningConfig {
+            key_file: key_file(&dir, &key, hex),
+            link_id: 2,
+        });
+        let (rx, tx) = link::spawn(&c, rt.handle()).expect("spawn");
+        // Everything we send is signed with the key (the crate verifies it).
+        let got = udp_collect(&fc, 1.2);
+        let (_, _, daemon) = got.first().expect("a heartbeat");
+        let daemon = *daemon;
+        assert!(send_setpoint(&tx, 2.0));
+        let mut raw = Vec::new();
+        fc.set_read_timeout(Some(Duration::from_millis(500)))
+            .expect("t");
+        let mut buf = [0u8; 600];
+        let (n, _) = fc.recv_from(&mut buf).expect("setpoint");
+        raw.extend_from_slice(&buf[..n]);
+        let good = signer(key, 0);
+        assert_eq!(read_all_signed(&raw, &good).len(), 1, "signed with our key");
+        assert!(read_all_signed(&raw, &signer([0x55; 32], 0)).is_empty());
+
+        // The autopilot signs with the key: accepted. An impostor: ignored.
+        let fc_sign = signer(key, 1);
+        let impostor = signer([0x66; 32], 1);
+        fc.send_to(
+            &frame_signed(&hb_px4(6, 0, true), 1, 1, 0, &fc_sign),
+            daemon,
+        )
+        .expect("send");
+        wait_for(&rx, "signed heartbeat", 2.0, |s| s.heartbeat.is_some());
+        fc.send_to(
+            &frame_signed(&hb_px4(3, 0, true), 1, 1, 1, &impostor),
+            daemon,
+        )
+        .expect("send");
+        fc.send_to(&frame(&hb_px4(2, 0, true), 1, 1, 2), daemon)
+            .expect("send");
+        let s = wait_for(&rx, "drops", 2.0, |s| {
+            s.counters.drop_bad_signature >= 1 && s.counters.drop_unsigned >= 1
+        });
+        assert_eq!(
+            s.heartbeat.expect("hb").custom_mode >> 16,
+            6,
+            "impostors changed nothing"
+        );
+        assert_eq!(s.heartbeat.expect("hb").count, 1);
+    }
+}
+
+#[test]
+fn bad_configs_are_refused_with_the_field_named() {
+    let rt = runtime();
+    for (addr, what) in [
+        ("udp:1.2.3.4:5", "unknown scheme"),
+        ("serial:/dev/ttyS0", "baud"),
+        ("serial:/dev/ttyS0:fast", "baud"),
+        ("udpin:localhost", "ip:port"),
+        ("tcpout:host:0", "port"),
+        ("", "no scheme"),
+    ] {
+        let e = link::spawn(&cfg(addr.to_string()), rt.handle())
+            .err()
+            .unwrap_or_else(|| panic!("{addr} accepted"))
+            .to_string();
+        assert!(
+            e.contains("link.address") && e.contains(what),
+            "{addr}: {e}"
+        );
+    }
+    let dir = tempfile::tempdir().expect("tmp");
+    let short = dir.path().join("short.key");
+    std::fs::write(&short, [1u8; 31]).expect("write");
+    let mut c = cfg("udpin:0.0.0.0:0".into());
+    c.signing = Some(SigningConfig {
+        key_file: short,
+        link_id: 0,
+    });
+    let e = format!(
+        "{:#}",
+        link::spawn(&c, rt.handle()).err().expect("short key")
+    );
+    assert!(
+        e.contains("link.signing.key_file") && e.contains("32 raw bytes"),
+        "{e}"
+    );
+    c.signing = Some(SigningConfig {
+        key_file: dir.path().join("missing"),
+        link_id: 0,
+    });
+    assert!(link::spawn(&c, rt.handle()).is_err());
+    let mut c = cfg("udpin:0.0.0.0:0".into());
+    c.autopilot_system_id = 0;
+    let e = link::spawn(&c, rt.handle())
+        .err()
+        .expect("sysid 0")
+        .to_string();
+    assert!(e.contains("link.autopilot_system_id"), "{e}");
+    let e: Result<LinkConfig, _> = toml::from_str("adress = \"udpin:0.0.0.0:14540\"");
+    assert!(e.expect_err("typo").to_string().contains("adress"));
+}
+
+#[test]
+fn tcp_reconnects_after_the_peer_closes() {
+    let rt = runtime();
+    let listener = TcpListener::bind("127.0.0.1:0").expect("bind");
+    let (rx, _tx) = link::spawn(
+        &cfg(format!("tcpout:{}", listener.local_addr().expect("a"))),
+        rt.handle(),
+    )
+    .expect("spawn");
+    for round in 0..3u8 {
+        let (mut s, _) = listener.accept().expect("link connects");
+        s.write_all(&frame(&hb_apm(4, true), 1, 1, round))
+            .expect("write");
+        let snap = wait_for(&rx, "heartbeat", 2.0, |s| {
+            s.connected && s.heartbeat.is_some_and(|h| h.count == u32::from(round) + 1)
+        });
+        assert_eq!(snap.counters.reconnects, u64::from(round));
+        // We receive its heartbeat over the stream too.
+        s.set_read_timeout(Some(Duration::from_millis(1500)))
+            .expect("t");
+        let mut buf = [0u8; 256];
+        let n = s.read(&mut buf).expect("our heartbeat");
+        assert!(read_all(&buf[..n])
+            .iter()
+            .any(|(_, m)| matches!(m, MavMessage::HEARTBEAT(_))));
+        drop(s);
+        wait_for(&rx, "disconnect", 2.0, |s| {
+            !s.connected || s.counters.reconnects > u64::from(round)
+        });
+    }
+}
+
+/// A pty pair: the master end plays the autopilot's UART; `path` is the slave device.
+struct Pty {
+    master: std::fs::File,
+    path: std::path::PathBuf,
+    _slave: std::os::fd::OwnedFd,
+}
+
+fn pty() -> Pty {
+    let r = nix::pty::openpty(None, None).expect("openpty");
+    let path = nix::unistd::ttyname(&r.slave).expect("ttyname");
+    // Raw master: no echo, no line discipline games with our binary stream.
+    let mut t = nix::sys::termios::tcgetattr(&r.slave).expect("tcgetattr");
+    nix::sys::termios::cfmakeraw(&mut t);
+    nix::sys::termios::tcsetattr(&r.slave, nix::sys::termios::SetArg::TCSANOW, &t).expect("raw");
+    let flags = nix::fcntl::fcntl(&r.master, nix::fcntl::FcntlArg::F_GETFL).expect("getfl");
+    let flags = nix::fcntl::OFlag::from_bits_retain(flags) | nix::fcntl::OFlag::O_NONBLOCK;
+    nix::fcntl::fcntl(&r.master, nix::fcntl::FcntlArg::F_SETFL(flags)).expect("nonblock");
+    Pty {
+        master: std::fs::File::from(r.master),
+        path,
+        _slave: r.slave,
+    }
+}
+
+fn pty_read(p: &mut Pty, secs: f64) -> Vec<u8> {
+    let end = Instant::now() + Duration::from_secs_f64(secs);
+    let mut out = Vec::new();
+    let mut buf = [0u8; 1024];
+    while Instant::now() < end {
+        match p.master.read(&mut buf) {
+            Ok(n) if n > 0 => out.extend_from_slice(&buf[..n]),
+            _ => std::thread::sleep(Duration::from_millis(5)),
+        }
+    }
+    out
+}
+
+#[test]
+fn pty_serial_round_trip_and_device_coming_back() {
+    let rt = runtime();
+    let dir = tempfile::tempdir().expect("tmp");
+    // A stable name, like a udev symlink (/dev/ttyTHS1 or /dev/serial/by-id/...).
+    let link_path = dir.path().join("ttyFC");
+    let mut p = pty();
+    std::os::unix::fs::symlink(&p.path, &link_path).expect("symlink");
+    let (rx, tx) = link::spawn(
+        &cfg(format!("serial:{}:921600", link_path.display())),
+        rt.handle(),
+    )
+    .expect("spawn");
+    wait_for(&rx, "serial open", 3.0, |s| s.connected);
+
+    // Autopilot -> daemon, in awkward pieces.
+    let mut bytes = frame(&hb_px4(6, 0, true), 1, 1, 0);
+    bytes.extend(frame(&attitude(-0.5, 0.0), 1, 1, 1));
+    bytes.extend(frame(&position([1.0, 1.0, -2.0], [0.0; 3]), 1, 1, 2));
+    for chunk in bytes.chunks(7) {
+        p.master.write_all(chunk).expect("write");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let s = wait_for(&rx, "telemetry over serial", 2.0, |s| {
+        s.telemetry_us.is_some()
+    });
+    assert_eq!(s.telemetry.yaw, -0.5);
+
+    // Daemon -> autopilot.
+    assert!(send_setpoint(&tx, 1.5));
+    let got = read_all(&pty_read(&mut p, 1.2));
+    assert!(got
+        .iter()
+        .any(|(_, m)| matches!(m, MavMessage::SET_POSITION_TARGET_LOCAL_NED(d) if d.vx == 1.5)));
+    assert!(got
+        .iter()
+        .any(|(_, m)| matches!(m, MavMessage::HEARTBEAT(_))));
+
+    // The device vanishes (USB unplugged): the link notices and keeps retrying.
+    drop(p);
+    std::fs::remove_file(&link_path).expect("rm");
+    wait_for(&rx, "link down", 3.0, |s| !s.connected);
+    std::thread::sleep(Duration::from_millis(300));
+    // ...and comes back under the same name.
+    let mut p = pty();
+    std::os::unix::fs::symlink(&p.path, &link_path).expect("symlink");
+    let s = wait_for(&rx, "reconnected", 3.0, |s| {
+        s.connected && s.counters.reconnects == 1
+    });
+    assert!(s.connected);
+    p.master
+        .write_all(&frame(&hb_px4(3, 0, true), 1, 1, 3))
+        .expect("write");
+    wait_for(&rx, "new heartbeat", 2.0, |s| {
+        s.heartbeat.is_some_and(|h| h.count == 2)
+    });
+    assert!(send_setpoint(&tx, 2.5));
+    let got = read_all(&pty_read(&mut p, 0.5));
+    assert!(got
+        .iter()
+        .any(|(_, m)| matches!(m, MavMessage::SET_POSITION_TARGET_LOCAL_NED(d) if d.vx == 2.5)));
+}
+
+#[test]
+fn try_send_never_blocks_and_counts_drops() {
+    let rt = runtime();
+    let fc = UdpSocket::bind("127.0.0.1:0").expect("bind");
+    let (rx, tx) = link::spawn(
+        &cfg(format!("udpout:{}", fc.local_addr().expect("a"))),
+        rt.handle(),
+    )
+    .expect("spawn");
+    let mut f = OutFrame::new();
+    tx.encoder().setpoint_body(1.0, 0.0, 0.0, 0.0, 0, &mut f);
+    let mut refused = 0u64;
+    let _ = rx.snapshot();
+    let before = ALLOCS.with(|c| c.get());
+    let t = Instant::now();
+    let n = 20_000;
+    for _ in 0..n {
+        if !tx.try_send(&f) {
+            refused += 1;
+        }
+        std::hint::black_box(rx.snapshot());
+    }
+    let per = t.elapsed().as_nanos() as f64 / f64::from(n);
+    assert_eq!(
+        ALLOCS.with(|c| c.get()) - before,
+        0,
+        "try_send/snapshot allocate nothing"
+    );
+    eprintln!("try_send + snapshot: {per:.0} ns per pair, {refused} of {n} refused (queue full)");
+    assert!(per < 20_000.0);
+    assert_eq!(rx.snapshot().counters.tx_dropped_full, refused);
+    // An empty frame is refused, not sent.
+    assert!(!tx.try_send(&OutFrame::new()));
+}

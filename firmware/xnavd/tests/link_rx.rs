@@ -1,0 +1,392 @@
+//! The receive side without sockets: pymavlink-made autopilot frames decode to the right
+//! snapshot; corrupted, truncated and foreign input is survived and counted; signing
+//! on/off/wrong key/replay.
+
+mod link_common;
+
+use link_common::*;
+use xnavd::link::frame::FrameParser;
+use xnavd::link::{RxState, Verdict};
+
+fn hex(s: &str) -> Vec<u8> {
+    (0..s.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(&s[i..i + 2], 16).expect("hex"))
+        .collect()
+}
+
+fn vectors() -> serde_json::Value {
+    serde_json::from_str(include_str!("vectors/pymavlink_vectors.json")).expect("vectors")
+}
+
+fn num(v: &serde_json::Value) -> f64 {
+    v.as_f64().expect("number")
+}
+
+/// Check the snapshot against one incoming vector's fields.
+fn check_decoded(rx: &RxState, msg: &str, fields: &serde_json::Value) {
+    let s = rx.snapshot();
+    match msg {
+        "HEARTBEAT" => {
+            let h = s.heartbeat.expect("heartbeat decoded");
+            assert_eq!(
+                u64::from(h.custom_mode),
+                fields["custom_mode"].as_u64().expect("cm")
+            );
+            assert_eq!(
+                u64::from(h.base_mode),
+                fields["base_mode"].as_u64().expect("bm")
+            );
+            assert_eq!(
+                u64::from(h.autopilot),
+                fields["autopilot"].as_u64().expect("ap")
+            );
+            assert_eq!(
+                u64::from(h.mav_type),
+                fields["type"].as_u64().expect("type")
+            );
+            assert_eq!(
+                u64::from(h.system_status),
+                fields["system_status"].as_u64().expect("st")
+            );
+        }
+        "ATTITUDE" => {
+            assert_eq!(f64::from(s.telemetry.yaw), num(&fields["yaw"]));
+            // Heading rate from body rates: (q sin(roll) + r cos(roll)) / cos(pitch).
+            let (roll, pitch) = (num(&fields["roll"]), num(&fields["pitch"]));
+            let (q, r) = (num(&fields["pitchspeed"]), num(&fields["yawspeed"]));
+            let want = (q * roll.sin() + r * roll.cos()) / pitch.cos();
+            assert!((f64::from(s.telemetry.yaw_rate) - want).abs() < 1e-5);
+            assert!(s.attitude_us.is_some());
+        }
+        "LOCAL_POSITION_NED" => {
+            let t = s.telemetry;
+            let p = [num(&fields["x"]), num(&fields["y"]), num(&fields["z"])];
+            let v = [num(&fields["vx"]), num(&fields["vy"]), num(&fields["vz"])];
+            for i in 0..3 {
+                assert_eq!(f64::from(t.pos_ned[i]), p[i]);
+                assert_eq!(f64::from(t.vel_ned[i]), v[i]);
+            }
+            assert_eq!(
+                u64::from(s.autopilot_time_boot_ms),
+                fields["time_boot_ms"].as_u64().expect("t")
+            );
+        }
+        "EXTENDED_SYS_STATE" => {
+            let e = s.extended.expect("extended state");
+            assert_eq!(
+                u64::from(e.landed_state),
+                fields["landed_state"].as_u64().expect("ls")
+            );
+        }
+        "COMMAND_ACK" => {
+            let a = s.ack.expect("ack");
+            assert_eq!(
+                u64::from(a.command),
+                fields["command"].as_u64().expect("cmd")
+            );
+            assert_eq!(u64::from(a.result), fields["result"].as_u64().expect("res"));
+        }
+        "STATUSTEXT" => {
+            let t = s.statustext.expect("statustext");
+            assert_eq!(t.as_str(), fields["text"].as_str().expect("text"));
+            assert_eq!(
+                u64::from(t.severity),
+                fields["severity"].as_u64().expect("sev")
+            );
+        }
+        m => panic!("unexpected vector {m}"),
+    }
+}
+
+#[test]
+fn pymavlink_autopilot_frames_decode_v1_v2_and_signed() {
+    let doc = vectors();
+    let mut plain = RxState::new((1, 1), None);
+    let mut signed = RxState::new((1, 1), Some(test_key()));
+    let mut n = 0;
+    for v in doc["incoming"].as_array().expect("incoming") {
+        let bytes = hex(v["hex"].as_str().expect("hex"));
+        let msg = v["msg"].as_str().expect("msg");
+        let is_signed = v["signed"].as_bool().unwrap_or(false);
+        assert_eq!(
+            plain.feed(&bytes, 1000),
+            1,
+            "{msg} v{} accepted",
+            v["version"]
+        );
+        check_decoded(&plain, msg, &v["fields"]);
+        if is_signed {
+            assert_eq!(signed.feed(&bytes, 1000), 1, "signed {msg} verifies");
+            check_decoded(&signed, msg, &v["fields"]);
+        } else {
+            assert_eq!(signed.feed(&bytes, 1000), 0);
+            assert_eq!(signed.last_verdict(), Some(Verdict::Unsigned));
+        }
+        n += 1;
+    }
+    assert_eq!(n, 18);
+    let c = signed.snapshot().counters;
+    assert_eq!(c.rx_accepted, 4);
+    assert_eq!(c.drop_unsigned, 14);
+}
+
+#[test]
+fn telemetry_stamp_is_the_older_part() {
+    let mut rx = RxState::new((1, 1), None);
+    rx.feed(&frame(&position([1.0, 2.0, -3.0], [0.0; 3]), 1, 1, 0), 100);
+    assert_eq!(rx.snapshot().telemetry_us, None, "needs both parts");
+    rx.feed(&frame(&attitude(0.5, 0.1), 1, 1, 1), 250);
+    assert_eq!(rx.snapshot().telemetry_us, Some(100));
+    rx.feed(&frame(&position([1.0, 2.0, -3.0], [0.0; 3]), 1, 1, 2), 400);
+    assert_eq!(rx.snapshot().telemetry_us, Some(250));
+    assert_eq!(rx.snapshot().last_rx_us, Some(400));
+}
+
+#[test]
+fn only_the_configured_autopilot_is_listened_to() {
+    let mut rx = RxState::new((1, 1), None);
+    // Another vehicle, a camera component on our vehicle, a GCS.
+    for (sys, comp) in [(2, 1), (1, 100), (255, 190)] {
+        assert_eq!(rx.feed(&frame(&hb_px4(6, 0, true), sys, comp, 0), 0), 0);
+        assert_eq!(rx.last_verdict(), Some(Verdict::Foreign));
+    }
+    assert!(rx.snapshot().heartbeat.is_none());
+    assert_eq!(rx.snapshot().counters.drop_foreign, 3);
+    assert_eq!(rx.feed(&frame(&hb_px4(6, 0, true), 1, 1, 0), 0), 1);
+}
+
+#[test]
+fn non_finite_telemetry_is_refused() {
+    let mut rx = RxState::new((1, 1), None);
+    rx.feed(
+        &frame(&position([f32::NAN, 0.0, 0.0], [0.0; 3]), 1, 1, 0),
+        0,
+    );
+    assert_eq!(rx.last_verdict(), Some(Verdict::Parse));
+    assert!(rx.snapshot().position_us.is_none());
+    rx.feed(&frame(&attitude(f32::INFINITY, 0.0), 1, 1, 1), 0);
+    assert!(rx.snapshot().attitude_us.is_none());
+    assert_eq!(rx.snapshot().counters.drop_parse, 2);
+}
+
+/// A stream of good frames with damage between and inside them.
+#[test]
+fn corrupted_truncated_and_garbage_input_is_survived() {
+    let mut rng = Rng(0x5eed_1234_abcd_0001);
+    let mut stream = Vec::new();
+    let mut intact = 0u64;
+    let mut damaged = 0u64;
+    for i in 0..2000u32 {
+        let msg = match i % 4 {
+            0 => hb_px4(6, 0, true),
+            1 => attitude(i as f32 * 0.001, 0.1),
+            2 => position([i as f32, 0.0, -5.0], [1.0, 0.0, 0.0]),
+            _ => hb_apm(4, true),
+        };
+        let mut f = if i % 7 == 0 {
+            frame_v1(&msg, 1, 1, i as u8)
+        } else {
+            frame(&msg, 1, 1, i as u8)
+        };
+        match rng.below(10) {
+            // flip one bit somewhere in the frame
+            0 => {
+                let at = rng.below(f.len() as u64) as usize;
+                f[at] ^= 1 << rng.below(8);
+                damaged += 1;
+            }
+            // cut it short
+            1 => {
+                let keep = rng.below(f.len() as u64) as usize;
+                f.truncate(keep);
+                damaged += 1;
+            }
+            _ => intact += 1,
+        }
+        stream.extend_from_slice(&f);
+        // garbage between frames, start markers included
+        if rng.below(3) == 0 {
+            for _ in 0..rng.below(40) {
+                let b = match rng.below(8) {
+                    0 => 0xFD,
+                    1 => 0xFE,
+                    _ => rng.next() as u8,
+                };
+                stream.push(b);
+            }
+        }
+    }
+    // Feed in random chunk sizes, as a serial port would deliver it.
+    let mut rx = RxState::new((1, 1), None);
+    let mut pos = 0;
+    let mut accepted = 0u64;
+    while pos < stream.len() {
+        let n = (1 + rng.below(300) as usize).min(stream.len() - pos);
+        accepted += rx.feed(&stream[pos..pos + n], 0) as u64;
+        pos += n;
+    }
+    let c = rx.snapshot().counters;
+    // Every intact frame is recovered (a bit flip in the header can at worst make one
+    // damaged frame look like another valid one with probability ~1/65536 per candidate).
+    assert!(accepted >= intact, "accepted {accepted} < intact {intact}");
+    assert!(accepted <= intact + damaged);
+    assert!(c.drop_bad_crc > 0 && c.skipped_bytes > 0);
+    assert_eq!(c.rx_bytes, stream.len() as u64);
+    eprintln!("intact {intact} damaged {damaged} accepted {accepted} counters {c:?}");
+}
+
+#[test]
+fn pure_noise_never_panics_and_yields_nothing_plausible() {
+    let mut rng = Rng(42);
+    let mut p = FrameParser::new();
+    let mut frames = 0;
+    for _ in 0..200 {
+        let chunk: Vec<u8> = (0..1 + rng.below(2000)).map(|_| rng.next() as u8).collect();
+        p.push(&chunk, |_| frames += 1);
+    }
+    // 16-bit CRC: random data rarely passes; never a flood.
+    assert!(frames < 5, "{frames} frames out of noise");
+    // Pathological inputs: only markers, max-length headers, empty pushes.
+    p.push(&[0xFD; 5000], |_| frames += 1);
+    p.push(&[0xFE; 5000], |_| frames += 1);
+    p.push(&[0xFD, 0xFF, 0x01, 0, 0, 0, 0, 0, 0, 0], |_| frames += 1);
+    p.push(&[], |_| frames += 1);
+    assert!(p.pending() < 300);
+}
+
+#[test]
+fn a_frame_hidden_in_a_truncated_one_is_found() {
+    let good = frame(&hb_px4(6, 0, true), 1, 1, 9);
+    let mut bad = frame(&attitude(1.0, 0.0), 1, 1, 8);
+    bad.truncate(bad.len() - 5);
+    let mut stream = bad.clone();
+    stream.extend_from_slice(&good);
+    let mut rx = RxState::new((1, 1), None);
+    assert_eq!(rx.feed(&stream, 0), 1);
+    assert!(rx.snapshot().heartbeat.is_some());
+}
+
+#[test]
+fn unknown_message_ids_are_skipped_and_counted() {
+    let good = frame(&hb_px4(6, 0, true), 1, 1, 0);
+    let mut unknown = good.clone();
+    unknown[7] = 0x37; // message id 0xDEAD37: not in the dialect
+    unknown[8] = 0xAD;
+    unknown[9] = 0xDE;
+    let mut stream = unknown;
+    stream.extend_from_slice(&good);
+    let mut rx = RxState::new((1, 1), None);
+    assert_eq!(rx.feed(&stream, 0), 1);
+    assert_eq!(rx.snapshot().counters.drop_unknown_msg, 1);
+}
+
+#[test]
+fn signing_on_requires_valid_fresh_signatures() {
+    let key = test_key();
+    let fc = signer(key, 1);
+    let mut rx = RxState::new((1, 1), Some(key));
+
+    // correctly signed: accepted
+    let good = frame_signed(&hb_px4(6, 0, true), 1, 1, 0, &fc);
+    assert_eq!(rx.feed(&good, 0), 1);
+    // the same frame again: replay
+    assert_eq!(rx.feed(&good, 0), 0);
+    assert_eq!(rx.last_verdict(), Some(Verdict::Replayed));
+    // unsigned: dropped
+    assert_eq!(rx.feed(&frame(&attitude(0.1, 0.0), 1, 1, 1), 0), 0);
+    assert_eq!(rx.last_verdict(), Some(Verdict::Unsigned));
+    // signed with another key: dropped
+    let wrong = signer([0xAA; 32], 1);
+    assert_eq!(
+        rx.feed(&frame_signed(&attitude(0.2, 0.0), 1, 1, 2, &wrong), 0),
+        0
+    );
+    assert_eq!(rx.last_verdict(), Some(Verdict::BadSignature));
+    // a flipped signature byte (the CRC does not cover it, so only the signature check can)
+    let mut tampered = frame_signed(&attitude(0.3, 0.0), 1, 1, 3, &fc);
+    let n = tampered.len();
+    tampered[n - 1] ^= 0x01;
+    assert_eq!(rx.feed(&tampered, 0), 0);
+    assert_eq!(rx.last_verdict(), Some(Verdict::BadSignature));
+    // and the stream continues to work
+    assert_eq!(
+        rx.feed(&frame_signed(&attitude(0.4, 0.0), 1, 1, 4, &fc), 0),
+        1
+    );
+    let c = rx.snapshot().counters;
+    assert_eq!(
+        (
+            c.rx_accepted,
+            c.drop_replayed,
+            c.drop_unsigned,
+            c.drop_bad_signature
+        ),
+        (2, 1, 1, 2)
+    );
+    assert_eq!(rx.snapshot().telemetry.yaw, 0.4);
+}
+
+#[test]
+fn a_new_signing_stream_far_in_the_past_is_refused() {
+    // A stream whose first timestamp is over a minute behind our clock is a replay of an
+    // old capture (MAVLink signing spec).
+    let key = test_key();
+    let mut enc = xnavd::encode::Encoder::new(
+        1,
+        1,
+        (1, 191),
+        Some(xnavd::encode::SigningKey::with_counter(key, 4, 1_000)),
+    );
+    let mut f = xnavd::encode::OutFrame::new();
+    enc.heartbeat(
+        mavlink::dialects::common::MavState::MAV_STATE_ACTIVE,
+        &mut f,
+    );
+    let mut rx = RxState::new((1, 1), Some(key));
+    assert_eq!(rx.feed(f.as_bytes(), 0), 0);
+    assert_eq!(rx.last_verdict(), Some(Verdict::Replayed));
+}
+
+#[test]
+fn signing_off_accepts_signed_and_unsigned() {
+    let fc = signer(test_key(), 1);
+    let mut rx = RxState::new((1, 1), None);
+    assert_eq!(
+        rx.feed(&frame_signed(&hb_px4(6, 0, true), 1, 1, 0, &fc), 0),
+        1
+    );
+    assert_eq!(rx.feed(&frame(&hb_px4(6, 0, true), 1, 1, 1), 0), 1);
+}
+
+#[test]
+fn parse_throughput_is_reported() {
+    let mut one = Vec::new();
+    for i in 0..100u32 {
+        one.extend_from_slice(&frame(&attitude(i as f32, 0.0), 1, 1, i as u8));
+        one.extend_from_slice(&frame(
+            &position([i as f32, 0.0, 0.0], [0.0; 3]),
+            1,
+            1,
+            i as u8,
+        ));
+    }
+    let mut rx = RxState::new((1, 1), None);
+    let reps = 200;
+    let t = std::time::Instant::now();
+    let mut n = 0;
+    for _ in 0..reps {
+        for chunk in one.chunks(512) {
+            n += rx.feed(chunk, 0);
+        }
+    }
+    let dt = t.elapsed().as_secs_f64();
+    assert_eq!(n, 200 * reps);
+    let fps = n as f64 / dt;
+    eprintln!(
+        "parsed {n} frames in {dt:.3} s: {fps:.0} frames/s, {:.1} MB/s",
+        (one.len() * reps) as f64 / dt / 1e6
+    );
+    // 921600 baud is ~2600 such frames/s: the parser must be far faster.
+    assert!(fps > 20_000.0, "{fps} frames/s");
+}
