@@ -187,9 +187,9 @@ fn shap_debug_float_array_carries_all_42() {
     let d = &arrays[0];
     assert_eq!(d.name.to_str().expect("name"), "xnav_shap");
     assert_eq!(d.array_id, 1);
-    for a in 0..3 {
-        for k in 0..14 {
-            assert_eq!(d.data[a * 14 + k], s[a][k]);
+    for (a, row) in s.iter().enumerate() {
+        for (k, v) in row.iter().enumerate() {
+            assert_eq!(d.data[a * 14 + k], *v);
         }
     }
 }

@@ -140,6 +140,7 @@ fn udpout_round_trip_heartbeat_telemetry_setpoints() {
     // Setpoints go out, re-sequenced as one stream with the heartbeats.
     for i in 0..50 {
         assert!(send_setpoint(&tx, i as f32 * 0.1));
+        std::thread::sleep(Duration::from_millis(2));
     }
     let got = udp_collect(&fc, 0.5);
     let sps: Vec<_> = got

@@ -227,10 +227,10 @@ fn corrupted_truncated_and_garbage_input_is_survived() {
         pos += n;
     }
     let c = rx.snapshot().counters;
-    // Every intact frame is recovered (a bit flip in the header can at worst make one
-    // damaged frame look like another valid one with probability ~1/65536 per candidate).
-    assert!(accepted >= intact, "accepted {accepted} < intact {intact}");
-    assert!(accepted <= intact + damaged);
+    // Every intact frame is recovered, the last ones too (nothing waits behind a truncated
+    // frame), and no damaged one gets through (16-bit CRC: ~1/65536 per candidate).
+    assert_eq!(accepted, intact, "damaged {damaged}");
+    assert!(rx.pending_bytes() < 300);
     assert!(c.drop_bad_crc > 0 && c.skipped_bytes > 0);
     assert_eq!(c.rx_bytes, stream.len() as u64);
     eprintln!("intact {intact} damaged {damaged} accepted {accepted} counters {c:?}");
@@ -265,6 +265,23 @@ fn a_frame_hidden_in_a_truncated_one_is_found() {
     let mut rx = RxState::new((1, 1), None);
     assert_eq!(rx.feed(&stream, 0), 1);
     assert!(rx.snapshot().heartbeat.is_some());
+}
+
+#[test]
+fn a_truncated_frame_does_not_hold_back_the_next_one() {
+    // A frame whose length byte was hit claims 255 bytes: the good frame right behind it
+    // is delivered at once, not after 255 more bytes have arrived.
+    let mut bad = frame(&attitude(1.0, 0.0), 1, 1, 8);
+    bad[1] = 255;
+    let good = frame(&hb_px4(6, 0, true), 1, 1, 9);
+    let mut rx = RxState::new((1, 1), None);
+    assert_eq!(rx.feed(&bad, 0), 0);
+    assert_eq!(
+        rx.feed(&good, 0),
+        1,
+        "delivered with the bytes that complete it"
+    );
+    assert_eq!(rx.pending_bytes(), 0);
 }
 
 #[test]

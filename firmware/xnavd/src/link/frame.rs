@@ -4,8 +4,10 @@
 //! send garbage. [`FrameParser`] looks for a start marker, checks the header, waits for
 //! the whole frame, and verifies the CRC (with the message's CRC_EXTRA from the common
 //! dialect). A candidate that fails any check is abandoned one byte past its marker, so a
-//! real frame that starts inside a corrupted one is still found. It never panics, never
-//! allocates after [`FrameParser::new`], and counts what it skips.
+//! real frame that starts inside a corrupted one is still found; a candidate still waiting
+//! for bytes is abandoned as soon as a complete valid frame is seen to start inside it
+//! (frames never overlap), so a truncated frame does not hold back the ones after it. It
+//! never panics, never allocates after [`FrameParser::new`], and counts what it skips.
 
 use mavlink::dialects::common::MavMessage;
 use mavlink::Message;
@@ -138,8 +140,21 @@ impl FrameParser {
             };
             self.counters.skipped_bytes += pos as u64;
             self.start += pos;
-            match self.candidate() {
-                Candidate::Incomplete => return,
+            match self.candidate(self.start) {
+                Candidate::Incomplete => {
+                    // A truncated frame (or a marker byte in garbage) claims more bytes
+                    // than have arrived. Real frames never overlap, so if a complete, valid
+                    // frame starts later in what we hold, the candidate is bogus: skip to
+                    // that frame now instead of holding everything behind it back.
+                    match self.later_good_frame() {
+                        Some(at) => {
+                            self.counters.bad_crc += 1;
+                            self.counters.skipped_bytes += (at - self.start - 1) as u64;
+                            self.start = at;
+                        }
+                        None => return,
+                    }
+                }
                 Candidate::Bad => {
                     self.counters.bad_crc += 1;
                     self.start += 1;
@@ -158,9 +173,26 @@ impl FrameParser {
         }
     }
 
-    /// Judge the candidate at `self.start` (which holds a marker byte).
-    fn candidate(&self) -> Candidate {
-        let b = &self.buf[self.start..self.end];
+    /// Position of the first marker after `self.start` where a complete frame with a good
+    /// CRC begins, if any.
+    fn later_good_frame(&self) -> Option<usize> {
+        let mut at = self.start + 1;
+        while at < self.end {
+            let rel = self.buf[at..self.end]
+                .iter()
+                .position(|&b| b == STX_V2 || b == STX_V1)?;
+            at += rel;
+            if let Candidate::Good(_) = self.candidate(at) {
+                return Some(at);
+            }
+            at += 1;
+        }
+        None
+    }
+
+    /// Judge the candidate at `at` (which holds a marker byte).
+    fn candidate(&self, at: usize) -> Candidate {
+        let b = &self.buf[at..self.end];
         let v2 = b[0] == STX_V2;
         let header = if v2 { V2_HEADER_LEN } else { V1_HEADER_LEN };
         if b.len() < 2 {

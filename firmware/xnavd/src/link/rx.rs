@@ -95,6 +95,11 @@ impl RxState {
         std::mem::take(&mut self.inner.new_statustext)
     }
 
+    /// Bytes held waiting for the rest of a frame.
+    pub fn pending_bytes(&self) -> usize {
+        self.parser.pending()
+    }
+
     /// Drop any partial frame (datagram ends, reconnects).
     pub fn reset_stream(&mut self) {
         self.parser.reset();

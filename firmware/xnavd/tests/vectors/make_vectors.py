@@ -22,7 +22,9 @@ from pymavlink.dialects.v20 import common as v2
 
 KEY = bytes(range(1, 33))  # test key: 0x01..0x20
 LINK_ID = 7
-TS0 = 281_000_000_000  # signing timestamp of the first signed frame (10 us units)
+# Signing timestamp of the first signed frame (10 us units since 2015): 2^47, i.e. 2059, so
+# the receiver's "new stream more than a minute in the past" replay check passes until then.
+TS0 = 1 << 47
 
 
 class Sink:
