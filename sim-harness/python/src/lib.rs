@@ -1,0 +1,141 @@
+//! `xnav_gym.xnav_gym_native`: the harness's lockstep [`sim_harness::episode::Env`] for Python.
+//!
+//! Observations cross as little-endian f32 bytes (the Python side views them with
+//! `numpy.frombuffer`, no copy per element, no numpy C API needed); the observation is
+//! made by the firmware's own preprocessing, so training sees what the daemon feeds the net.
+#![allow(unsafe_op_in_unsafe_fn)]
+
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::{PyBytes, PyDict};
+use sim_harness::episode::{Env, EpisodeConfig, Obs};
+
+fn obs_bytes<'py>(py: Python<'py>, obs: &Obs) -> (Bound<'py, PyBytes>, Vec<f32>) {
+    let mut bytes = Vec::with_capacity(obs.depth.len() * 4);
+    for v in obs.depth.iter() {
+        bytes.extend_from_slice(&v.to_le_bytes());
+    }
+    (PyBytes::new(py, &bytes), obs.state.to_vec())
+}
+
+/// The lockstep environment: `reset(seed)`, `step(action)`.
+#[pyclass(unsendable)]
+struct NativeEnv {
+    env: Env,
+}
+
+#[pymethods]
+impl NativeEnv {
+    /// `config_json`: an `EpisodeConfig` as JSON (missing fields take the paper's defaults).
+    #[new]
+    fn new(config_json: &str) -> PyResult<Self> {
+        let cfg: EpisodeConfig = serde_json::from_str(config_json)
+            .map_err(|e| PyValueError::new_err(format!("episode config: {e}")))?;
+        let env = Env::new(cfg).map_err(PyValueError::new_err)?;
+        Ok(Self { env })
+    }
+
+    /// The effective configuration as JSON.
+    fn config_json(&self) -> PyResult<String> {
+        serde_json::to_string(self.env.config()).map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+
+    /// Start the episode of `seed`: returns (depth bytes, state list).
+    fn reset<'py>(
+        &mut self,
+        py: Python<'py>,
+        seed: u64,
+    ) -> PyResult<(Bound<'py, PyBytes>, Vec<f32>)> {
+        let obs = self.env.reset(seed).map_err(PyRuntimeError::new_err)?;
+        Ok(obs_bytes(py, &obs))
+    }
+
+    /// One control step with `action` in tanh units: (depth, state, reward, terminated, truncated, info).
+    #[allow(clippy::type_complexity)]
+    fn step<'py>(
+        &mut self,
+        py: Python<'py>,
+        action: [f32; 3],
+    ) -> PyResult<(
+        Bound<'py, PyBytes>,
+        Vec<f32>,
+        f32,
+        bool,
+        bool,
+        Bound<'py, PyDict>,
+    )> {
+        let t = self
+            .env
+            .step(action)
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        let (d, s) = obs_bytes(py, &t.obs);
+        let info = PyDict::new(py);
+        info.set_item("step", t.info.step)?;
+        info.set_item("time_s", t.info.time_s)?;
+        info.set_item("outcome", t.info.outcome.map(|o| o.as_str()))?;
+        info.set_item("goal_distance_m", t.info.goal_distance_m)?;
+        info.set_item("nearest_obstacle_m", t.info.nearest_obstacle_m)?;
+        info.set_item("depth_min_m", t.info.depth_min_m)?;
+        info.set_item("command", t.info.command.to_vec())?;
+        info.set_item("action_rejected", t.info.action_rejected)?;
+        Ok((d, s, t.reward, t.terminated, t.truncated, info))
+    }
+
+    /// The DeepSHAP reference depth (flight height, no obstacle), network units, as bytes.
+    fn reference_depth<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyBytes>> {
+        let d = self
+            .env
+            .reference_depth()
+            .map_err(PyRuntimeError::new_err)?;
+        let mut bytes = Vec::with_capacity(d.len() * 4);
+        for v in d.iter() {
+            bytes.extend_from_slice(&v.to_le_bytes());
+        }
+        Ok(PyBytes::new(py, &bytes))
+    }
+
+    /// Position NED and yaw of the vehicle, and the goal NED (for plots and experts).
+    fn pose(&self) -> PyResult<(Vec<f32>, f32, Vec<f32>)> {
+        let sim = self
+            .env
+            .sim()
+            .ok_or_else(|| PyRuntimeError::new_err("env: call reset() first"))?;
+        let s = sim.state();
+        let t = s.telemetry();
+        let g = sim.world().goal();
+        Ok((t.pos_ned.to_vec(), t.yaw, vec![g.x, g.y, g.z]))
+    }
+
+    /// Privileged ranging for demonstration experts: distance (m, capped at `max_m`) to the
+    /// first obstacle along horizontal rays at yaw offsets `offsets_rad` from the heading,
+    /// from the vehicle position shifted `dz_m` down (NED), via rapier's own ray cast.
+    fn lidar(&self, offsets_rad: Vec<f32>, dz_m: f32, max_m: f32) -> PyResult<Vec<f32>> {
+        let sim = self
+            .env
+            .sim()
+            .ok_or_else(|| PyRuntimeError::new_err("env: call reset() first"))?;
+        let t = sim.state().telemetry();
+        let o = rapier3d::glamx::Vec3::new(t.pos_ned[0], t.pos_ned[1], t.pos_ned[2] + dz_m);
+        Ok(offsets_rad
+            .iter()
+            .map(|a| {
+                let y = t.yaw + a;
+                let d = rapier3d::glamx::Vec3::new(y.cos(), y.sin(), 0.0);
+                sim.physics().cast_ray(o, d, max_m).unwrap_or(max_m)
+            })
+            .collect())
+    }
+
+    /// Episode metrics as JSON.
+    fn metrics_json(&self) -> PyResult<String> {
+        serde_json::to_string(&self.env.metrics())
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+}
+
+/// The native module.
+#[pymodule]
+fn xnav_gym_native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<NativeEnv>()?;
+    Ok(())
+}
