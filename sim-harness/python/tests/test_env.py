@@ -1,0 +1,54 @@
+"""Smoke test of the Gymnasium env over sim-harness (CI runs it after `maturin develop`)."""
+import numpy as np
+import gymnasium as gym
+from gymnasium.utils.env_checker import check_env
+
+import xnav_gym
+
+
+def test_passes_gymnasium_checker():
+    env = xnav_gym.XnavEnv()
+    check_env(env, skip_render_check=True)
+
+
+def test_same_seed_same_episode_bit_for_bit():
+    runs = []
+    for _ in range(2):
+        env = xnav_gym.XnavEnv()
+        obs, _ = env.reset(seed=42)
+        trace = [obs["depth"].tobytes(), obs["state"].tobytes()]
+        for k in range(30):
+            obs, r, term, trunc, info = env.step(np.array([0.3, 0.0, 0.2 * np.sin(k)], dtype=np.float32))
+            trace += [obs["depth"].tobytes(), obs["state"].tobytes(), np.float32(r).tobytes()]
+            if term or trunc:
+                break
+        runs.append(trace)
+    assert runs[0] == runs[1]
+
+
+def test_observation_is_network_input():
+    env = xnav_gym.XnavEnv()
+    obs, _ = env.reset(seed=3)
+    assert obs["depth"].shape == (1, 80, 100) and obs["depth"].dtype == np.float32
+    assert obs["state"].shape == (6,)
+    assert 0.0 <= obs["depth"].min() and obs["depth"].max() <= 1.0
+    assert np.all((0.0 <= obs["state"]) & (obs["state"] <= 1.0))
+    ref = env.reference_depth()
+    # a level camera at flight height with no obstacle: sky (0) on top, ground nearer below
+    assert ref[0].max() == 0.0 and ref[-1].min() > ref[55].max() >= 0.0
+
+
+def test_bad_action_does_not_crash():
+    env = xnav_gym.XnavEnv()
+    env.reset(seed=5)
+    obs, r, term, trunc, info = env.step(np.array([np.nan, 0.0, 0.0], dtype=np.float32))
+    assert np.isfinite(r)
+
+
+def test_bad_config_is_a_clear_error():
+    try:
+        xnav_gym.XnavEnv(config={"no_such_field": 1})
+    except ValueError as e:
+        assert "no_such_field" in str(e)
+    else:
+        raise AssertionError("unknown config field accepted")
