@@ -8,8 +8,12 @@
 #![warn(missing_docs)]
 
 pub mod features;
+mod kernels;
 pub mod model;
+mod onnx;
 pub mod preprocess;
+pub mod text;
+pub mod tract_ref;
 
 pub use features::{state_features, Telemetry};
 pub use model::{ActionSpec, ModelError, ModelMeta, StateScale};
@@ -82,7 +86,8 @@ pub struct PixelExplanation {
 }
 
 mod engine;
-pub use engine::Policy;
+pub use engine::{check_input, upsample_cam, InputError, Kernels, Policy};
+pub use onnx::sidecar_paths;
 
 impl Explanation {
     /// A zeroed explanation on the heap, to be filled in place every tick.

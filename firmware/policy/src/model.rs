@@ -66,3 +66,114 @@ pub enum ModelError {
     #[error("{0}")]
     Invalid(String),
 }
+
+/// Output order the firmware interprets: forward speed, vertical speed (up), yaw rate.
+pub const ACTION_NAMES: [&str; crate::ACTIONS] = ["v_xy", "v_z", "yaw_rate"];
+
+/// The metadata format this firmware understands.
+pub const META_FORMAT: &str = "xnav-actor/1";
+
+/// The `metadata_props` key holding the metadata document.
+pub const META_KEY: &str = "xnav";
+
+impl ModelMeta {
+    /// Parse and validate a metadata document; `source` names where it came from in errors.
+    pub fn from_json(text: &str, source: &str) -> Result<ModelMeta, ModelError> {
+        let meta: ModelMeta = serde_json::from_str(text)
+            .map_err(|e| ModelError::Invalid(format!("{source}: invalid xnav metadata: {e}")))?;
+        meta.validate()
+            .map_err(|e| ModelError::Invalid(format!("{source}: invalid xnav metadata: {e}")))?;
+        Ok(meta)
+    }
+
+    /// Check every field the firmware relies on; the message names the first bad field.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.format != META_FORMAT {
+            return Err(format!(
+                "format is {:?}, this firmware reads {META_FORMAT:?}",
+                self.format
+            ));
+        }
+        if self.actions.len() != crate::ACTIONS {
+            return Err(format!(
+                "{} actions, the actor has {}",
+                self.actions.len(),
+                crate::ACTIONS
+            ));
+        }
+        for (i, (a, want)) in self.actions.iter().zip(ACTION_NAMES).enumerate() {
+            if a.name != want {
+                return Err(format!(
+                    "actions[{i}].name is {:?}, expected {want:?}",
+                    a.name
+                ));
+            }
+            if !(a.low.is_finite() && a.high.is_finite() && a.low < a.high) {
+                return Err(format!(
+                    "actions[{i}] ({}) range {}..{} is not a finite increasing range",
+                    a.name, a.low, a.high
+                ));
+            }
+            if !(a.text_delta.is_finite() && a.text_delta >= 0.0 && a.text_delta < 2.0) {
+                return Err(format!(
+                    "actions[{i}] ({}) text_delta {} is not in 0..2 (tanh units)",
+                    a.name, a.text_delta
+                ));
+            }
+        }
+        if !(self.depth_max_m.is_finite() && self.depth_max_m > 0.0) {
+            return Err(format!(
+                "depth_max_m {} is not a positive distance",
+                self.depth_max_m
+            ));
+        }
+        let s = &self.state_scale;
+        for (name, v) in [
+            ("d_xy_max", s.d_xy_max),
+            ("d_z_span", s.d_z_span),
+            ("d_z_clip", s.d_z_clip),
+            ("v_xy_max", s.v_xy_max),
+            ("v_z_max", s.v_z_max),
+            ("yaw_rate_max", s.yaw_rate_max),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("state_scale.{name} {v} is not a positive number"));
+            }
+        }
+        if self.reference_depth.len() != crate::DEPTH_LEN {
+            return Err(format!(
+                "reference_depth has {} values, expected {} (80x100)",
+                self.reference_depth.len(),
+                crate::DEPTH_LEN
+            ));
+        }
+        if let Some(i) = self
+            .reference_depth
+            .iter()
+            .position(|v| !(v.is_finite() && (0.0..=1.0).contains(v)))
+        {
+            return Err(format!(
+                "reference_depth[{i}] = {} is not in 0..1",
+                self.reference_depth[i]
+            ));
+        }
+        if self.reference_state.len() != crate::STATE_LEN {
+            return Err(format!(
+                "reference_state has {} values, expected {}",
+                self.reference_state.len(),
+                crate::STATE_LEN
+            ));
+        }
+        if let Some(i) = self
+            .reference_state
+            .iter()
+            .position(|v| !(v.is_finite() && (0.0..=1.0).contains(v)))
+        {
+            return Err(format!(
+                "reference_state[{i}] = {} is not in 0..1",
+                self.reference_state[i]
+            ));
+        }
+        Ok(())
+    }
+}

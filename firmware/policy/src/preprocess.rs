@@ -3,7 +3,7 @@
 //! The harness builds its training observations with this same function, so the policy
 //! is trained on exactly what the daemon feeds it.
 
-use crate::DepthImage;
+use crate::{DepthImage, DEPTH_H, DEPTH_W};
 
 /// A borrowed z16 depth frame as cameras deliver it.
 #[derive(Clone, Copy, Debug)]
@@ -23,6 +23,8 @@ pub struct DepthFrame<'a> {
 pub enum PreprocessError {
     /// `data.len() != width * height`, or a zero dimension.
     BadSize,
+    /// `depth_scale_m` or `max_m` is not a positive finite number.
+    BadScale,
 }
 
 /// Area-average `frame` onto the 80x100 grid into `out`: no return (0) counts as far,
@@ -33,5 +35,149 @@ pub fn depth_to_input(
     max_m: f32,
     out: &mut DepthImage,
 ) -> Result<f32, PreprocessError> {
-    todo!("policy engine: preprocess {frame:?} {max_m} {}", out.len())
+    let (w, h) = (frame.width, frame.height);
+    if w == 0 || h == 0 || w.checked_mul(h) != Some(frame.data.len()) {
+        return Err(PreprocessError::BadSize);
+    }
+    let scale = frame.depth_scale_m;
+    if !(scale.is_finite() && scale > 0.0 && max_m.is_finite() && max_m > 0.0) {
+        return Err(PreprocessError::BadScale);
+    }
+    let nearest_m = frame
+        .data
+        .iter()
+        .filter(|&&v| v != 0)
+        .min()
+        .map_or(f32::INFINITY, |&v| v as f32 * scale);
+    // Metres of one raw sample, no return (0) as far, clipped to max_m.
+    let depth_m = |raw: u16| -> f64 {
+        if raw == 0 {
+            max_m as f64
+        } else {
+            (raw as f64 * scale as f64).min(max_m as f64)
+        }
+    };
+    // Exact area weights: output cell (oy, ox) covers source rows
+    // [oy h/80, (oy+1) h/80) and columns [ox w/100, (ox+1) w/100), fractional at the edges.
+    let sy = h as f64 / DEPTH_H as f64;
+    let sx = w as f64 / DEPTH_W as f64;
+    let mut row_acc = [0.0f64; DEPTH_W];
+    for (oy, out_row) in out.chunks_exact_mut(DEPTH_W).enumerate() {
+        row_acc.fill(0.0);
+        let (y0, y1) = (oy as f64 * sy, (oy + 1) as f64 * sy);
+        let mut y = y0.floor() as usize;
+        while (y as f64) < y1 && y < h {
+            let wy = (y1.min(y as f64 + 1.0) - y0.max(y as f64)).max(0.0);
+            let src = &frame.data[y * w..(y + 1) * w];
+            for (ox, acc) in row_acc.iter_mut().enumerate() {
+                let (x0, x1) = (ox as f64 * sx, (ox + 1) as f64 * sx);
+                let mut x = x0.floor() as usize;
+                let mut s = 0.0;
+                while (x as f64) < x1 && x < w {
+                    let wx = (x1.min(x as f64 + 1.0) - x0.max(x as f64)).max(0.0);
+                    s += wx * depth_m(src[x]);
+                    x += 1;
+                }
+                *acc += wy * s;
+            }
+            y += 1;
+        }
+        let area = sy * sx;
+        for (o, acc) in out_row.iter_mut().zip(&row_acc) {
+            let d = acc / area;
+            *o = (1.0 - d / max_m as f64).clamp(0.0, 1.0) as f32;
+        }
+    }
+    Ok(nearest_m)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{DEPTH_H, DEPTH_LEN, DEPTH_W};
+
+    fn frame(w: usize, h: usize, data: &[u16]) -> DepthFrame<'_> {
+        DepthFrame {
+            width: w,
+            height: h,
+            data,
+            depth_scale_m: 0.001,
+        }
+    }
+
+    #[test]
+    fn native_resolution_maps_pixel_by_pixel() {
+        let mut data = vec![0u16; DEPTH_LEN];
+        data[0] = 5000; // 5 m -> 0.5
+        data[1] = 20000; // beyond 10 m -> far = 0
+        data[DEPTH_LEN - 1] = 1000; // 1 m -> 0.9
+        let mut out = [0.5f32; DEPTH_LEN];
+        let near = depth_to_input(&frame(DEPTH_W, DEPTH_H, &data), 10.0, &mut out).unwrap();
+        assert!((near - 1.0).abs() < 1e-6);
+        assert!((out[0] - 0.5).abs() < 1e-6);
+        assert_eq!(out[1], 0.0);
+        assert_eq!(out[2], 0.0, "no return counts as far");
+        assert!((out[DEPTH_LEN - 1] - 0.9).abs() < 1e-6);
+    }
+
+    #[test]
+    fn d435_848x480_area_average_is_exact_on_a_constant_and_on_halves() {
+        let (w, h) = (848, 480);
+        let mut data = vec![2000u16; w * h];
+        let mut out = [0.0f32; DEPTH_LEN];
+        depth_to_input(&frame(w, h, &data), 10.0, &mut out).unwrap();
+        assert!(out.iter().all(|v| (v - 0.8).abs() < 1e-6));
+        // Left half at 2 m, right half no return: output columns 0..50 are 0.8, 50.. are 0.
+        for row in data.chunks_exact_mut(w) {
+            row[w / 2..].fill(0);
+        }
+        depth_to_input(&frame(w, h, &data), 10.0, &mut out).unwrap();
+        for row in out.chunks_exact(DEPTH_W) {
+            assert!(
+                row[..50].iter().all(|v| (v - 0.8).abs() < 1e-5),
+                "{:?}",
+                &row[45..55]
+            );
+            assert!(row[50..].iter().all(|v| v.abs() < 1e-5));
+        }
+    }
+
+    #[test]
+    fn a_fractional_source_pixel_is_split_by_area() {
+        // 3 columns onto 100: each output column covers 0.03 of a source pixel.
+        let (w, h) = (3, 80);
+        let mut data = vec![0u16; w * h];
+        for row in data.chunks_exact_mut(w) {
+            row[0] = 4000;
+        }
+        let mut out = [0.0f32; DEPTH_LEN];
+        let near = depth_to_input(&frame(w, h, &data), 10.0, &mut out).unwrap();
+        assert!((near - 4.0).abs() < 1e-6);
+        // Column 33 covers [0.99, 1.02): 1/3 of it at 4 m (0.6), 2/3 far (0).
+        assert!((out[0] - 0.6).abs() < 1e-5);
+        assert!((out[33] - 0.2).abs() < 1e-4, "{}", out[33]);
+        assert!(out[34].abs() < 1e-6);
+    }
+
+    #[test]
+    fn bad_frames_are_refused_without_touching_the_output() {
+        let mut out = [0.25f32; DEPTH_LEN];
+        assert_eq!(
+            depth_to_input(&frame(10, 10, &[0; 99]), 10.0, &mut out),
+            Err(PreprocessError::BadSize)
+        );
+        assert_eq!(
+            depth_to_input(&frame(0, 0, &[]), 10.0, &mut out),
+            Err(PreprocessError::BadSize)
+        );
+        assert_eq!(
+            depth_to_input(&frame(1, 1, &[5]), f32::NAN, &mut out),
+            Err(PreprocessError::BadScale)
+        );
+        assert!(out.iter().all(|v| *v == 0.25));
+        let empty = vec![0u16; 64 * 48];
+        let near = depth_to_input(&frame(64, 48, &empty), 10.0, &mut out).unwrap();
+        assert!(near.is_infinite());
+        assert!(out.iter().all(|v| *v == 0.0));
+    }
 }

@@ -1,0 +1,101 @@
+//! Zero heap churn, proven: a counting global allocator around ≥10 000 explained ticks
+//! (forward + head DeepSHAP + SHAP-CAM + text) and around pixel-level DeepSHAP.
+
+mod common;
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+use common::*;
+use xnav_policy::{Explanation, PixelExplanation, Policy};
+
+struct Counting;
+static COUNTING: AtomicBool = AtomicBool::new(false);
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+static BYTES: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+            BYTES.fetch_add(l.size(), Ordering::Relaxed);
+        }
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+            BYTES.fetch_add(n, Ordering::Relaxed);
+        }
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// Count allocations made by `f` on this thread's work (the test binary runs one test
+/// at a time here: both scenarios are in one test function).
+fn count(f: impl FnOnce()) -> (usize, usize) {
+    ALLOCS.store(0, Ordering::SeqCst);
+    BYTES.store(0, Ordering::SeqCst);
+    COUNTING.store(true, Ordering::SeqCst);
+    f();
+    COUNTING.store(false, Ordering::SeqCst);
+    (ALLOCS.load(Ordering::SeqCst), BYTES.load(Ordering::SeqCst))
+}
+
+#[test]
+fn explained_ticks_and_pixel_deepshap_allocate_nothing() {
+    let f = fixture(31);
+    let mut p = Policy::load(&f.legacy).unwrap();
+    let mut e = Explanation::new();
+    let mut px = PixelExplanation::new();
+    let mut r = rng(1);
+    // A few different inputs, alternated so every tick runs the whole forward pass.
+    let inputs: Vec<_> = (0..4)
+        .map(|_| (scene(&mut r), random_state(&mut r)))
+        .collect();
+    for (d, s) in &inputs {
+        p.explain(d, s, &mut e); // warm-up
+        p.explain_pixels(d, s, &mut px);
+    }
+    let ticks = 10_000;
+    let mut texts = 0usize;
+    let (n, bytes) = count(|| {
+        for i in 0..ticks {
+            let (d, s) = &inputs[i % inputs.len()];
+            p.explain(d, s, &mut e);
+            texts += e.text.len();
+        }
+    });
+    assert!(texts > 0);
+    assert_eq!(
+        (n, bytes),
+        (0, 0),
+        "{ticks} explained ticks: {n} allocations, {bytes} bytes"
+    );
+    let (n, bytes) = count(|| {
+        for i in 0..200 {
+            let (d, s) = &inputs[i % inputs.len()];
+            p.explain_pixels(d, s, &mut px);
+        }
+    });
+    assert_eq!(
+        (n, bytes),
+        (0, 0),
+        "pixel-level: {n} allocations, {bytes} bytes"
+    );
+    let (n, _) = count(|| {
+        let (d, s) = &inputs[0];
+        p.set_reference(d, s);
+        p.forward(d, s);
+    });
+    assert_eq!(n, 0, "set_reference + forward allocated");
+    // The counter works: an allocation is seen.
+    let (n, _) = count(|| drop(std::hint::black_box(vec![1u8; 16])));
+    assert!(n >= 1);
+}

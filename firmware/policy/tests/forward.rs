@@ -1,0 +1,195 @@
+//! Forward pass against tract's execution of the same file, and DeepSHAP's local
+//! accuracy, on fixtures built in the test (no Python needed).
+
+mod common;
+
+use common::*;
+use xnav_policy::{
+    tract_ref::TractActor, Explanation, Kernels, PixelExplanation, Policy, ACTIONS, CNN_FEATURES,
+    DEPTH_LEN, STATE_LEN,
+};
+
+fn check_tract(path: &std::path::Path, kernels: Kernels, seed: u64) {
+    let mut p = Policy::load(path).unwrap();
+    p.set_kernels(kernels);
+    let mut t = TractActor::load(path).unwrap();
+    let mut r = rng(seed);
+    let mut worst = 0.0f32;
+    for i in 0..40 {
+        // Realistic scenes, and uniform noise for the corners of the input space.
+        let d = if i % 4 == 3 {
+            let mut d = Box::new([0.0f32; DEPTH_LEN]);
+            d.iter_mut()
+                .for_each(|v| *v = rand::Rng::gen_range(&mut r, 0.0..1.0));
+            d
+        } else {
+            scene(&mut r)
+        };
+        let s = random_state(&mut r);
+        let ours = p.forward(&d, &s);
+        let theirs = t.run(&d, &s).unwrap();
+        for a in 0..ACTIONS {
+            worst = worst.max((ours[a] - theirs[a]).abs());
+        }
+    }
+    assert!(worst <= 1e-5, "{kernels:?}: max |ours - tract| = {worst:e}");
+}
+
+#[test]
+fn forward_equals_tract_legacy_portable_kernels() {
+    check_tract(&fixture(11).legacy, Kernels::Portable, 1);
+}
+
+#[test]
+fn forward_equals_tract_dynamo_best_kernels() {
+    check_tract(&fixture(12).dynamo, Kernels::best(), 2);
+}
+
+#[test]
+fn forward_equals_tract_on_the_shipped_models() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
+    check_tract(&root.join("test-actor.onnx"), Kernels::best(), 3);
+    check_tract(&root.join("test-actor-dynamo.onnx"), Kernels::Portable, 4);
+}
+
+fn rel_err(sum: f64, want: f64) -> f64 {
+    (sum - want).abs() / want.abs().max(1e-12)
+}
+
+#[test]
+fn head_and_pixel_attributions_sum_to_the_output_difference() {
+    let f = fixture(21);
+    for kernels in [Kernels::Portable, Kernels::best()] {
+        let mut p = Policy::load(&f.legacy).unwrap();
+        p.set_kernels(kernels);
+        let mut e = Explanation::new();
+        let mut px = PixelExplanation::new();
+        let mut r = rng(5);
+        let (mut worst_head, mut worst_pix) = (0.0f64, 0.0f64);
+        for _ in 0..12 {
+            let d = scene(&mut r);
+            let s = random_state(&mut r);
+            p.explain(&d, &s, &mut e);
+            p.explain_pixels(&d, &s, &mut px);
+            for a in 0..ACTIONS {
+                let delta = e.action[a] as f64 - e.reference_action[a] as f64;
+                if delta.abs() < 1e-4 {
+                    continue; // relative error of a near-zero difference says nothing
+                }
+                let head: f64 = e.head_shap[a].iter().map(|v| *v as f64).sum();
+                worst_head = worst_head.max(rel_err(head, delta));
+                let pix: f64 = px.depth_shap[a].iter().map(|v| *v as f64).sum::<f64>()
+                    + px.state_shap[a].iter().map(|v| *v as f64).sum::<f64>();
+                worst_pix = worst_pix.max(rel_err(pix, delta));
+                // Pixel-level state attributions are the head-level ones.
+                for i in 0..STATE_LEN {
+                    assert_eq!(px.state_shap[a][i], e.head_shap[a][CNN_FEATURES + i]);
+                }
+                // The depth attributions carry exactly what the CNN features carry.
+                let cnn: f64 = e.head_shap[a][..CNN_FEATURES]
+                    .iter()
+                    .map(|v| *v as f64)
+                    .sum();
+                let dsum: f64 = px.depth_shap[a].iter().map(|v| *v as f64).sum();
+                assert!(
+                    (cnn - dsum).abs() <= 1e-5 * delta.abs().max(cnn.abs()),
+                    "{cnn} vs {dsum}"
+                );
+            }
+        }
+        assert!(
+            worst_head <= 1e-6,
+            "{kernels:?}: head local accuracy {worst_head:e}"
+        );
+        // Pixel level runs in f32 through 3 conv layers: rounding, not method, limits it.
+        assert!(
+            worst_pix <= 1e-4,
+            "{kernels:?}: pixel local accuracy {worst_pix:e}"
+        );
+    }
+}
+
+#[test]
+fn the_reference_explains_to_zero_and_set_reference_moves_it() {
+    let f = fixture(22);
+    let mut p = Policy::load(&f.legacy).unwrap();
+    let (rd, rs) = p.reference();
+    let (rd, rs) = (Box::new(*rd), *rs);
+    let mut e = Explanation::new();
+    let mut px = PixelExplanation::new();
+    p.explain(&rd, &rs, &mut e);
+    assert_eq!(e.action, e.reference_action);
+    assert!(e.head_shap.iter().flatten().all(|v| *v == 0.0));
+    p.explain_pixels(&rd, &rs, &mut px);
+    assert!(px.depth_shap.iter().flatten().all(|v| *v == 0.0));
+    assert!(
+        e.text.contains("keep speed")
+            && e.text.contains("hold altitude")
+            && e.text.contains("hold heading"),
+        "{}",
+        e.text
+    );
+    // Another reference: the old reference input now has attributions.
+    let mut r = rng(9);
+    let d2 = scene(&mut r);
+    let s2 = random_state(&mut r);
+    p.set_reference(&d2, &s2);
+    p.explain(&rd, &rs, &mut e);
+    assert_ne!(e.action, e.reference_action);
+    let y = p.forward(&d2, &s2);
+    assert_eq!(y, e.reference_action);
+}
+
+#[test]
+fn text_names_the_band_and_the_driver() {
+    let f = fixture(23);
+    let mut p = Policy::load(&f.legacy).unwrap();
+    let mut e = Explanation::new();
+    let mut r = rng(10);
+    let mut seen_driver = false;
+    for _ in 0..20 {
+        let d = scene(&mut r);
+        let s = random_state(&mut r);
+        p.explain(&d, &s, &mut e);
+        let t = e.text.as_str();
+        assert!(t.ends_with('.') && t.len() <= xnav_policy::TEXT_CAP, "{t}");
+        let clauses: Vec<&str> = t.trim_end_matches('.').split("; ").collect();
+        assert_eq!(clauses.len(), 3, "{t}");
+        for (a, c) in clauses.iter().enumerate() {
+            let band = xnav_policy::text::band(
+                e.action[a],
+                e.reference_action[a],
+                p.meta().actions[a].text_delta,
+            );
+            let word = xnav_policy::text::BAND_WORDS[a][band];
+            assert!(
+                c.to_lowercase().starts_with(word),
+                "clause {a} {c:?} vs {word:?}"
+            );
+            if band != 1 {
+                // The named main driver is the feature pushing hardest in that direction.
+                let sign = if band == 2 { 1.0 } else { -1.0 };
+                let (k, v) = e.head_shap[a]
+                    .iter()
+                    .enumerate()
+                    .map(|(k, v)| (k, v * sign))
+                    .fold((0, f32::MIN), |b, x| if x.1 > b.1 { x } else { b });
+                if v > 0.0 {
+                    assert!(c.contains(", mainly because of "), "{c}");
+                    seen_driver = true;
+                    if k >= CNN_FEATURES {
+                        let words = xnav_policy::text::STATE_WORDS[k - CNN_FEATURES];
+                        let first = c.split(", mainly because of ").nth(1).unwrap();
+                        assert!(
+                            first.starts_with(words),
+                            "{c:?} should start with {words:?}"
+                        );
+                    } else {
+                        assert!(c.contains("of the image"), "{c}");
+                    }
+                }
+            }
+        }
+    }
+    assert!(seen_driver);
+}

@@ -1,0 +1,149 @@
+//! Golden vectors from the real `shap` library (`shap.DeepExplainer` on the PyTorch actor,
+//! float64), made by `models/tools/make_golden.py`: our head- and pixel-level DeepSHAP must
+//! agree to 1e-5 relative (max |ours - shap| / max |shap|), for both exporters' files.
+
+use std::path::{Path, PathBuf};
+
+use serde_json::Value;
+use xnav_policy::{
+    Explanation, Kernels, PixelExplanation, Policy, ACTIONS, DEPTH_LEN, HEAD_INPUTS, STATE_LEN,
+};
+
+const TOL: f64 = 1e-5;
+
+fn models() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models")
+}
+
+fn data(v: &Value) -> Vec<f64> {
+    v["data"]
+        .as_array()
+        .expect("tensor data")
+        .iter()
+        .map(|x| x.as_f64().expect("number"))
+        .collect()
+}
+
+fn plain(v: &Value) -> Vec<f64> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
+/// max |a - b| / max |b| (or max |a| when b is all zero, which must then be ~0).
+fn rel(ours: &[f64], want: &[f64]) -> f64 {
+    assert_eq!(ours.len(), want.len());
+    let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let diff = ours
+        .iter()
+        .zip(want)
+        .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+    if scale == 0.0 {
+        diff / 1e-3
+    } else {
+        diff / scale
+    }
+}
+
+fn golden(model: &str, kernels: Kernels) {
+    let path = models().join("golden/test-actor.json");
+    let doc: Value = serde_json::from_str(&std::fs::read_to_string(&path).expect("golden file"))
+        .expect("golden json");
+    let mut p = Policy::load(&models().join(model)).expect("model");
+    p.set_kernels(kernels);
+    let rd = data(&doc["reference"]["depth"]);
+    let rs = data(&doc["reference"]["state"]);
+    let mut depth = Box::new([0.0f32; DEPTH_LEN]);
+    let mut state = [0.0f32; STATE_LEN];
+    for (d, v) in depth.iter_mut().zip(&rd) {
+        *d = *v as f32;
+    }
+    for (d, v) in state.iter_mut().zip(&rs) {
+        *d = *v as f32;
+    }
+    // The golden reference is the model's own.
+    assert_eq!(p.reference().0.as_slice(), depth.as_slice());
+    p.set_reference(&depth, &state);
+    let mut e = Explanation::new();
+    let mut px = PixelExplanation::new();
+    let cases = doc["cases"].as_array().expect("cases");
+    assert!(cases.len() >= 4);
+    let mut worst = [0.0f64; 4];
+    for c in cases {
+        let name = c["name"].as_str().unwrap_or("?");
+        for (d, v) in depth.iter_mut().zip(&data(&c["depth"])) {
+            *d = *v as f32;
+        }
+        for (d, v) in state.iter_mut().zip(&data(&c["state"])) {
+            *d = *v as f32;
+        }
+        p.explain(&depth, &state, &mut e);
+        p.explain_pixels(&depth, &state, &mut px);
+        let action = plain(&c["action"]);
+        for a in 0..ACTIONS {
+            assert!(
+                (e.action[a] as f64 - action[a]).abs() < 1e-5,
+                "{name}: action {a}"
+            );
+        }
+        let hf = plain(&c["head_features"]);
+        for i in 0..HEAD_INPUTS {
+            assert!(
+                (e.head_features[i] as f64 - hf[i]).abs() < 1e-5,
+                "{name}: head feature {i}"
+            );
+        }
+        let head: Vec<f64> = e.head_shap.iter().flatten().map(|v| *v as f64).collect();
+        let dep: Vec<f64> = px.depth_shap.iter().flatten().map(|v| *v as f64).collect();
+        let st: Vec<f64> = px.state_shap.iter().flatten().map(|v| *v as f64).collect();
+        let errs = [
+            rel(&head, &data(&c["head_shap"])),
+            rel(&dep, &data(&c["depth_shap"])),
+            rel(&st, &data(&c["state_shap"])),
+            0.0,
+        ];
+        for (w, v) in worst.iter_mut().zip(errs) {
+            *w = w.max(v);
+        }
+        eprintln!(
+            "{model} {kernels:?} {name}: head {:.2e} depth {:.2e} state {:.2e}",
+            errs[0], errs[1], errs[2]
+        );
+        assert!(
+            errs[0] <= TOL,
+            "{model} {name}: head_shap off by {:e} relative",
+            errs[0]
+        );
+        assert!(
+            errs[1] <= TOL,
+            "{model} {name}: depth_shap off by {:e} relative",
+            errs[1]
+        );
+        assert!(
+            errs[2] <= TOL,
+            "{model} {name}: state_shap off by {:e} relative",
+            errs[2]
+        );
+    }
+    eprintln!(
+        "{model} {kernels:?} worst: head {:.2e} depth {:.2e} state {:.2e}",
+        worst[0], worst[1], worst[2]
+    );
+}
+
+#[test]
+fn legacy_export_matches_shap_portable_kernels() {
+    golden("test-actor.onnx", Kernels::Portable);
+}
+
+#[test]
+fn legacy_export_matches_shap_best_kernels() {
+    golden("test-actor.onnx", Kernels::best());
+}
+
+#[test]
+fn dynamo_export_matches_shap() {
+    golden("test-actor-dynamo.onnx", Kernels::best());
+}

@@ -1,0 +1,271 @@
+//! Model loading: both exporter shapes load; everything else is refused with a message
+//! that names the problem.
+
+mod common;
+
+use common::*;
+use prost::Message;
+use tract_onnx::pb::ModelProto;
+use xnav_policy::Policy;
+
+fn refused(path: &std::path::Path) -> String {
+    match Policy::load(path) {
+        Ok(_) => panic!("{} loaded but should be refused", path.display()),
+        Err(e) => e.to_string(),
+    }
+}
+
+fn with(m: &ModelProto, f: impl FnOnce(&mut ModelProto)) -> ModelProto {
+    let mut m = m.clone();
+    f(&mut m);
+    m
+}
+
+fn base() -> (tempfile::TempDir, ModelProto, Raw) {
+    let dir = tempfile::tempdir().unwrap();
+    let raw = random_weights(7);
+    let m = actor_model(&raw, Style::Legacy, Some(&meta_json(&ground_depth())));
+    (dir, m, raw)
+}
+
+#[test]
+fn legacy_and_dynamo_shapes_load_and_agree_bit_for_bit() {
+    let f = fixture(1);
+    let mut a = Policy::load(&f.legacy).unwrap();
+    let mut b = Policy::load(&f.dynamo).unwrap();
+    let mut r = rng(2);
+    for _ in 0..5 {
+        let d = scene(&mut r);
+        let s = random_state(&mut r);
+        let (ya, yb) = (a.forward(&d, &s), b.forward(&d, &s));
+        assert_eq!(ya.map(f32::to_bits), yb.map(f32::to_bits));
+    }
+    assert_eq!(a.meta().actions[2].name, "yaw_rate");
+}
+
+#[test]
+fn the_shipped_models_load() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
+    for f in ["test-actor.onnx", "test-actor-dynamo.onnx"] {
+        let p = Policy::load(&root.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        assert_eq!(p.meta().format, "xnav-actor/1");
+    }
+}
+
+#[test]
+fn a_missing_file_is_named() {
+    let e = refused(std::path::Path::new("/nonexistent/model.onnx"));
+    assert!(
+        e.contains("/nonexistent/model.onnx") && e.contains("not found"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_file_that_is_not_onnx_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("junk.onnx");
+    std::fs::write(&p, b"this is not a protobuf \xff\xff\xff\xff").unwrap();
+    let e = refused(&p);
+    assert!(e.contains("not an ONNX model"), "{e}");
+    std::fs::write(&p, b"").unwrap();
+    let e = refused(&p);
+    assert!(e.contains("not an ONNX model"), "{e}");
+}
+
+#[test]
+fn another_graph_shape_is_refused() {
+    let (dir, m, _) = base();
+    // An extra ReLU after the first pool.
+    let extra = with(&m, |m| {
+        let g = m.graph.as_mut().unwrap();
+        let i = g.node.iter().position(|n| n.name == "conv1").unwrap();
+        g.node[i].input[0] = "p0b".into();
+        g.node
+            .push(node("Relu", "extra", &["p0"], &["p0b"], vec![]));
+    });
+    let e = refused(&write_model(dir.path(), "extra.onnx", &extra));
+    assert!(e.contains("other graph shape"), "{e}");
+    // Average instead of max pooling.
+    let avg = with(&m, |m| {
+        let g = m.graph.as_mut().unwrap();
+        g.node
+            .iter_mut()
+            .find(|n| n.name == "pool1")
+            .unwrap()
+            .op_type = "AveragePool".into();
+    });
+    let e = refused(&write_model(dir.path(), "avg.onnx", &avg));
+    assert!(
+        e.contains("other graph shape") && e.contains("AveragePool"),
+        "{e}"
+    );
+    // Sigmoid instead of tanh at the output.
+    let sig = with(&m, |m| {
+        let g = m.graph.as_mut().unwrap();
+        g.node
+            .iter_mut()
+            .find(|n| n.name == "act2")
+            .unwrap()
+            .op_type = "Sigmoid".into();
+    });
+    let e = refused(&write_model(dir.path(), "sig.onnx", &sig));
+    assert!(e.contains("Sigmoid"), "{e}");
+    // Floor-mode last pool (20x25 -> 10x12).
+    let floor = with(&m, |m| {
+        let g = m.graph.as_mut().unwrap();
+        let n = g.node.iter_mut().find(|n| n.name == "pool2").unwrap();
+        n.attribute.retain(|a| a.name != "ceil_mode");
+    });
+    let e = refused(&write_model(dir.path(), "floor.onnx", &floor));
+    assert!(e.contains("ceil_mode"), "{e}");
+    // Concat in the wrong order.
+    let swapped = with(&m, |m| {
+        let g = m.graph.as_mut().unwrap();
+        let n = g.node.iter_mut().find(|n| n.name == "cat").unwrap();
+        n.input.swap(0, 1);
+    });
+    let e = refused(&write_model(dir.path(), "swapped.onnx", &swapped));
+    assert!(e.contains("Concat"), "{e}");
+}
+
+#[test]
+fn other_tensor_shapes_are_refused() {
+    let (dir, m, mut raw) = base();
+    // 16 channels in conv1.
+    let wide = with(&m, |m| {
+        let g = m.graph.as_mut().unwrap();
+        let t = g
+            .initializer
+            .iter_mut()
+            .find(|t| t.name == "conv0.weight")
+            .unwrap();
+        *t = ftensor("conv0.weight", &[16, 1, 3, 3], &[0.1; 144]);
+    });
+    let e = refused(&write_model(dir.path(), "wide.onnx", &wide));
+    assert!(
+        e.contains("other tensor shapes") && e.contains("[16, 1, 3, 3]"),
+        "{e}"
+    );
+    // A head of 128 units.
+    raw.fc[0] = (vec![0.0; 128 * 14], vec![0.0; 128]);
+    let big = actor_model(&raw, Style::Legacy, Some(&meta_json(&ground_depth())));
+    let e = refused(&write_model(dir.path(), "big.onnx", &big));
+    assert!(e.contains("other tensor shapes"), "{e}");
+    // A 64x64 depth input.
+    let small = with(&m, |m| {
+        let g = m.graph.as_mut().unwrap();
+        let v = &mut g.input[0];
+        let tract_onnx::pb::type_proto::Value::TensorType(t) =
+            v.r#type.as_mut().unwrap().value.as_mut().unwrap();
+        t.shape.as_mut().unwrap().dim[2].value =
+            Some(tract_onnx::pb::tensor_shape_proto::dimension::Value::DimValue(64));
+    });
+    let e = refused(&write_model(dir.path(), "small.onnx", &small));
+    assert!(
+        e.contains("depth input") && e.contains("[1,1,64,100]"),
+        "{e}"
+    );
+}
+
+#[test]
+fn non_finite_weights_are_refused() {
+    for (bad, name) in [(f32::NAN, "NaN"), (f32::INFINITY, "inf")] {
+        let (dir, _, mut raw) = base();
+        raw.fc[1].0[17] = bad;
+        let m = actor_model(&raw, Style::Dynamo, Some(&meta_json(&ground_depth())));
+        let e = refused(&write_model(dir.path(), &format!("{name}.onnx"), &m));
+        assert!(
+            e.contains("non-finite weight") && e.contains("fc1.weight") || e.contains("non-finite"),
+            "{e}"
+        );
+    }
+}
+
+#[test]
+fn metadata_missing_invalid_or_in_a_sidecar() {
+    let (dir, m, raw) = base();
+    let bare = actor_model(&raw, Style::Legacy, None);
+    let p = write_model(dir.path(), "bare.onnx", &bare);
+    let e = refused(&p);
+    assert!(
+        e.contains("no xnav metadata") && e.contains("bare.xnav.json"),
+        "{e}"
+    );
+    // Sidecar next to it: loads.
+    std::fs::write(
+        dir.path().join("bare.xnav.json"),
+        meta_json(&ground_depth()),
+    )
+    .unwrap();
+    let p1 = Policy::load(&p).unwrap();
+    // Sidecar named after the whole file name also works.
+    let p2_path = write_model(dir.path(), "bare2.onnx", &bare);
+    std::fs::write(
+        dir.path().join("bare2.onnx.xnav.json"),
+        meta_json(&ground_depth()),
+    )
+    .unwrap();
+    let p2 = Policy::load(&p2_path).unwrap();
+    assert_eq!(p1.meta(), p2.meta());
+    // An invalid sidecar is named.
+    std::fs::write(dir.path().join("bare.xnav.json"), "{\"format\": 3}").unwrap();
+    let e = refused(&p);
+    assert!(
+        e.contains("bare.xnav.json") && e.contains("invalid xnav metadata"),
+        "{e}"
+    );
+    // Invalid embedded documents.
+    let good = meta_json(&ground_depth());
+    for (bad, want) in [
+        (good.replace("xnav-actor/1", "xnav-actor/2"), "format"),
+        (good.replace("\"v_z\"", "\"v_up\""), "actions[1].name"),
+        (
+            good.replace("\"depth_max_m\":10.0", "\"depth_max_m\":-1.0"),
+            "depth_max_m",
+        ),
+        (
+            good.replace("\"reference_depth\":[0.0,", "\"reference_depth\":["),
+            "reference_depth",
+        ),
+        (
+            good.replace("\"reference_state\":[1.0,", "\"reference_state\":[7.0,"),
+            "reference_state[0]",
+        ),
+        (
+            good.replace("\"format\"", "\"unknown\":1,\"format\""),
+            "unknown field",
+        ),
+        ("not json".to_string(), "invalid xnav metadata"),
+    ] {
+        let mm = with(&m, |m| m.metadata_props[0].value = bad.clone());
+        let e = refused(&write_model(dir.path(), "badmeta.onnx", &mm));
+        assert!(
+            e.contains(want) && e.contains("metadata"),
+            "want {want:?} in {e}"
+        );
+    }
+}
+
+#[test]
+fn weights_as_constant_nodes_and_matmul_add_are_read_correctly() {
+    // The dynamo-style fixture stores weights as Constant nodes and fc1 as MatMul+Add with
+    // a transposed weight: if either were misread the outputs would differ from legacy.
+    let f = fixture(3);
+    let bytes = std::fs::read(&f.dynamo).unwrap();
+    let m = ModelProto::decode(bytes.as_slice()).unwrap();
+    let ops: Vec<&str> = m
+        .graph
+        .as_ref()
+        .unwrap()
+        .node
+        .iter()
+        .map(|n| n.op_type.as_str())
+        .collect();
+    assert!(ops.contains(&"Constant") && ops.contains(&"MatMul") && ops.contains(&"ReduceMean"));
+    let mut a = Policy::load(&f.legacy).unwrap();
+    let mut b = Policy::load(&f.dynamo).unwrap();
+    let d = scene(&mut rng(4));
+    let s = [0.3, 0.2, 0.9, 0.1, 0.5, 0.7];
+    assert_eq!(a.forward(&d, &s), b.forward(&d, &s));
+}
