@@ -121,9 +121,10 @@ pub const DEBUG_ARRAY_ID: u16 = 1;
 pub struct Gcs {
     cfg: GcsConfig,
     severity: MavSeverity,
-    /// The last sentence sent, or waiting to be sent.
+    /// The newest sentence seen.
     text: heapless::Vec<u8, MAX_TEXT>,
-    text_pending: bool,
+    /// The last sentence sent: a sentence goes out only if it differs from this one.
+    sent: heapless::Vec<u8, MAX_TEXT>,
     last_text_us: Option<u64>,
     statustext_id: u16,
     next_shap_us: u64,
@@ -154,7 +155,7 @@ impl Gcs {
             cfg: cfg.clone(),
             severity: severity(cfg.statustext_severity),
             text: heapless::Vec::new(),
-            text_pending: false,
+            sent: heapless::Vec::new(),
             last_text_us: None,
             statustext_id: 0,
             next_shap_us: 0,
@@ -203,14 +204,15 @@ impl Gcs {
                 self.text.clear();
                 // Cannot fail: `bytes` is at most the capacity.
                 let _ = self.text.extend_from_slice(bytes);
-                self.text_pending = !bytes.is_empty();
             }
+            // A sentence that flickered and came back before it could be sent is not news.
+            let pending = !self.text.is_empty() && self.text != self.sent;
             let interval_us = (self.cfg.statustext_min_interval_s as f64 * 1e6) as u64;
             let due = self
                 .last_text_us
                 .is_none_or(|t| now_us.saturating_sub(t) >= interval_us);
-            if self.text_pending && due {
-                self.text_pending = false;
+            if pending && due {
+                self.sent = self.text.clone();
                 self.last_text_us = Some(now_us);
                 let n = self.text.len();
                 if n <= STATUSTEXT_LEN {

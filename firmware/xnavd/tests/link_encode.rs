@@ -278,21 +278,25 @@ fn encoding_allocates_nothing() {
 
 #[test]
 fn encode_timing_is_reported() {
-    // Not a benchmark harness: a sanity bound and a number for the report.
+    // Not a benchmark harness: a sanity bound and a number for the report. The best of
+    // 20 batches, so a loaded CI machine's preemptions do not masquerade as encode time.
     for (name, signing) in [
         ("unsigned", None),
         ("signed", Some(SigningKey::new(test_key(), 1))),
     ] {
         let mut enc = Encoder::new(1, 191, (1, 1), signing);
         let mut f = OutFrame::new();
-        let n = 100_000u32;
-        let t = std::time::Instant::now();
-        for i in 0..n {
-            enc.setpoint_body(1.0, 0.5, -0.2, 0.1, i, &mut f);
-            std::hint::black_box(&f);
+        let n = 5_000u32;
+        let mut best = f64::MAX;
+        for _ in 0..20 {
+            let t = std::time::Instant::now();
+            for i in 0..n {
+                enc.setpoint_body(1.0, 0.5, -0.2, 0.1, i, &mut f);
+                std::hint::black_box(&f);
+            }
+            best = best.min(t.elapsed().as_nanos() as f64 / f64::from(n));
         }
-        let ns = t.elapsed().as_nanos() as f64 / f64::from(n);
-        eprintln!("setpoint_body {name}: {ns:.0} ns/frame");
-        assert!(ns < 100_000.0, "{name} encode takes {ns} ns");
+        eprintln!("setpoint_body {name}: {best:.0} ns/frame (best of 20 x {n})");
+        assert!(best < 100_000.0, "{name} encode takes {best} ns");
     }
 }

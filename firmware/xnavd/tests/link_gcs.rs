@@ -100,6 +100,26 @@ fn statustext_only_on_change_and_rate_limited() {
 }
 
 #[test]
+fn a_sentence_that_flickers_back_is_not_resent() {
+    let cfg = GcsConfig {
+        shap: ShapOutput::Off,
+        ..GcsConfig::default()
+    };
+    // "keep speed" is sent; "slow down" appears for 10 ticks inside the 1 s interval and
+    // goes away again: the GCS already shows "keep speed", so nothing more is sent.
+    let frames = run(&cfg, 300, |i| {
+        if (10..20).contains(&i) {
+            "slow down"
+        } else {
+            "keep speed"
+        }
+        .to_string()
+    });
+    let t = texts(&frames);
+    assert_eq!(t.len(), 1, "{t:?}");
+}
+
+#[test]
 fn long_sentences_are_chunked_with_id_and_chunk_seq() {
     let cfg = GcsConfig {
         shap: ShapOutput::Off,

@@ -380,29 +380,34 @@ fn signing_off_accepts_signed_and_unsigned() {
 fn parse_throughput_is_reported() {
     let mut one = Vec::new();
     for i in 0..100u32 {
-        one.extend_from_slice(&frame(&attitude(i as f32, 0.0), 1, 1, i as u8));
+        // Full-length payloads (nonzero last fields, so no MAVLink 2 truncation): 40 bytes.
+        one.extend_from_slice(&frame(&attitude(i as f32, 0.1), 1, 1, i as u8));
         one.extend_from_slice(&frame(
-            &position([i as f32, 0.0, 0.0], [0.0; 3]),
+            &position([i as f32, 1.0, -5.0], [1.0, 0.5, -0.1]),
             1,
             1,
             i as u8,
         ));
     }
     let mut rx = RxState::new((1, 1), None);
-    let reps = 200;
-    let t = std::time::Instant::now();
-    let mut n = 0;
-    for _ in 0..reps {
-        for chunk in one.chunks(512) {
-            n += rx.feed(chunk, 0);
+    // Best of 20 batches (a loaded machine preempts; that is not parse time).
+    let mut best = f64::MAX;
+    for _ in 0..20 {
+        let t = std::time::Instant::now();
+        let mut n = 0;
+        for _ in 0..20 {
+            for chunk in one.chunks(512) {
+                n += rx.feed(chunk, 0);
+            }
         }
+        assert_eq!(n, 200 * 20);
+        best = best.min(t.elapsed().as_secs_f64() / n as f64);
     }
-    let dt = t.elapsed().as_secs_f64();
-    assert_eq!(n, 200 * reps);
-    let fps = n as f64 / dt;
+    let fps = 1.0 / best;
     eprintln!(
-        "parsed {n} frames in {dt:.3} s: {fps:.0} frames/s, {:.1} MB/s",
-        (one.len() * reps) as f64 / dt / 1e6
+        "parsed (scan + CRC + filter + decode): {fps:.0} frames/s, {:.0} ns/frame, {:.1} MB/s",
+        best * 1e9,
+        one.len() as f64 / 200.0 * fps / 1e6
     );
     // 921600 baud is ~2600 such frames/s: the parser must be far faster.
     assert!(fps > 20_000.0, "{fps} frames/s");

@@ -93,7 +93,10 @@ impl Default for LinkConfig {
 pub struct SigningConfig {
     /// The shared secret: a file holding exactly 32 raw bytes, or 64 hexadecimal
     /// characters (surrounding whitespace ignored) — the same key the autopilot has
-    /// (PX4/ArduPilot `SETUP_SIGNING`). Keep it readable by the daemon's user only.
+    /// (PX4/ArduPilot `SETUP_SIGNING`). Make one with `head -c 32 /dev/urandom > key`; a
+    /// key set up with MAVProxy's `signing setup PASSPHRASE` is SHA-256 of the passphrase:
+    /// `printf %s PASSPHRASE | sha256sum | cut -c1-64 > key`. Keep it readable by the
+    /// daemon's user only (a warning is logged otherwise).
     pub key_file: PathBuf,
     /// The link id written into our signatures (0..255); one per physical link.
     #[serde(default)]
