@@ -1,7 +1,21 @@
 //! The onboard daemon's library: everything `xnavd` is, testable without a vehicle.
+//!
+//! Logic ([`safety`], [`ticker`], [`control`]'s tick, [`handshake`], [`encode`], [`gcs`])
+//! is written against the small traits in [`hw`] and plain data; the I/O lives beside it
+//! ([`link`] on tokio, [`depth`] producer threads, the [`recording`] thread) and meets the
+//! 60 Hz loop only through the preallocated, lock-free hand-overs in [`slots`].
 #![warn(missing_docs)]
 
+pub mod config;
+pub mod control;
+pub mod depth;
 pub mod encode;
 pub mod gcs;
 pub mod handshake;
+pub mod hw;
 pub mod link;
+pub mod recording;
+pub mod safety;
+pub mod sdnotify;
+pub mod slots;
+pub mod ticker;

@@ -1,5 +1,344 @@
 //! `xnavd`: the onboard navigation daemon.
-fn main() {
-    eprintln!("xnavd: not built yet");
-    std::process::exit(2);
+//!
+//! ```text
+//! xnavd --config FILE         fly (until SIGTERM/SIGINT)
+//! xnavd --check-config FILE   validate the file and the model it names, print a summary
+//! ```
+//!
+//! Exit codes: 0 clean shutdown / config OK; 1 start-up or run-time failure (model,
+//! camera, link, recorder, loop thread); 2 bad command line or bad config file.
+//!
+//! Threads: the control loop on its own thread (`xnav-loop`), the MAVLink link on a small
+//! tokio runtime, the camera's producer thread, the recorder thread, and systemd's
+//! watchdog feeder when run under systemd. Logs go to stderr through `tracing` (no colours
+//! unless stderr is a terminal, no timestamps under journald, which adds its own);
+//! `RUST_LOG` filters them (default `info`).
+
+use std::io::IsTerminal as _;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context as _;
+use clap::Parser;
+use xnav_policy::Policy;
+use xnav_proto::record::LogMeta;
+use xnav_proto::recorder::WriterOptions;
+
+use xnavd::config::{Config, DepthKind};
+use xnavd::control::{ControlLoop, LoopSettings};
+use xnavd::depth::{self, SlotSource, WatchdogHandle};
+use xnavd::gcs::Gcs;
+use xnavd::handshake::Handshake;
+use xnavd::hw::{Clock, MavLink, MonotonicClock};
+use xnavd::recording::{Recorder, RecorderOptions};
+use xnavd::sdnotify::{spawn_watchdog_feeder, LoopHeartbeat, Notifier};
+
+/// The onboard navigation daemon: explained 60 Hz velocity control from depth images.
+#[derive(Parser, Debug)]
+#[command(name = "xnavd", version, about)]
+#[command(group(clap::ArgGroup::new("mode").required(true).args(["config", "check_config"])))]
+struct Args {
+    /// Run with this configuration file.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Check this configuration file (and load its model), print a summary, and exit.
+    #[arg(long, value_name = "FILE")]
+    check_config: Option<PathBuf>,
+}
+
+/// Failures sorted by exit code.
+enum Failure {
+    /// Exit 2: the configuration file is wrong.
+    Config(anyhow::Error),
+    /// Exit 1: anything else.
+    Run(anyhow::Error),
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    init_tracing();
+    let result = match (&args.check_config, &args.config) {
+        (Some(path), _) => check_config(path),
+        (None, Some(path)) => run(path),
+        (None, None) => unreachable!("clap requires one of the two"),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(Failure::Config(e)) => {
+            eprintln!("xnavd: {e:#}");
+            ExitCode::from(2)
+        }
+        Err(Failure::Run(e)) => {
+            tracing::error!("{e:#}");
+            eprintln!("xnavd: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn init_tracing() {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_target(false);
+    // journald stamps every line itself.
+    if std::env::var_os("JOURNAL_STREAM").is_some() {
+        builder.without_time().init();
+    } else {
+        builder.init();
+    }
+}
+
+fn load_config(path: &Path) -> Result<Config, Failure> {
+    Config::load(path).map_err(Failure::Config)
+}
+
+fn load_policy(cfg: &Config) -> anyhow::Result<Policy> {
+    Policy::load(&cfg.model).map_err(|e| anyhow::anyhow!("model: {}: {e}", cfg.model.display()))
+}
+
+fn check_config(path: &Path) -> Result<(), Failure> {
+    let cfg = load_config(path)?;
+    // A model that will not load is a bad config too: it names the file to fix.
+    let policy = load_policy(&cfg).map_err(Failure::Config)?;
+    println!("{}: OK", path.display());
+    println!("{}", cfg.summary());
+    let m = policy.meta();
+    println!(
+        "model ok:  {} actions [{}], depth_max {} m",
+        m.format,
+        m.actions
+            .iter()
+            .map(|a| format!("{} {}..{} {}", a.name, a.low, a.high, a.unit))
+            .collect::<Vec<_>>()
+            .join(", "),
+        m.depth_max_m
+    );
+    Ok(())
+}
+
+fn open_depth(
+    cfg: &Config,
+    depth_max_m: f32,
+    clock: Arc<dyn Clock>,
+    watchdog: WatchdogHandle,
+) -> anyhow::Result<SlotSource> {
+    match cfg.depth.source {
+        DepthKind::Sim => depth::sim::spawn(&cfg.depth.sim.bind, clock),
+        DepthKind::Replay => depth::replay::spawn(
+            &cfg.depth.replay.path,
+            depth_max_m,
+            cfg.depth.replay.speed,
+            cfg.depth.replay.repeat,
+            clock,
+        ),
+        DepthKind::Realsense => open_realsense(cfg, clock, watchdog),
+    }
+}
+
+#[cfg(feature = "realsense")]
+fn open_realsense(
+    cfg: &Config,
+    clock: Arc<dyn Clock>,
+    watchdog: WatchdogHandle,
+) -> anyhow::Result<SlotSource> {
+    depth::realsense::spawn(
+        &cfg.depth.realsense,
+        Duration::from_millis(cfg.depth.watchdog_ms as u64),
+        watchdog,
+        clock,
+    )
+    .map_err(|e| anyhow::anyhow!("depth.realsense: {e}"))
+}
+
+#[cfg(not(feature = "realsense"))]
+fn open_realsense(
+    _cfg: &Config,
+    _clock: Arc<dyn Clock>,
+    _watchdog: WatchdogHandle,
+) -> anyhow::Result<SlotSource> {
+    anyhow::bail!("depth.source: \"realsense\" needs xnavd built with `--features realsense`")
+}
+
+fn unix_us() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_micros() as u64)
+        .unwrap_or(0)
+}
+
+fn run(path: &Path) -> Result<(), Failure> {
+    let cfg = load_config(path)?;
+    tracing::info!(
+        "xnavd {} starting with {}",
+        env!("CARGO_PKG_VERSION"),
+        path.display()
+    );
+    for line in cfg.summary().lines() {
+        tracing::info!("  {line}");
+    }
+    let policy = load_policy(&cfg).map_err(Failure::Run)?;
+    tracing::info!("model loaded: {}", cfg.model.display());
+
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .thread_name("xnav-io")
+        .enable_all()
+        .build()
+        .context("starting the I/O runtime")
+        .map_err(Failure::Run)?;
+
+    let clock = MonotonicClock;
+    let (rx, tx) = xnavd::link::spawn(&cfg.link, rt.handle()).map_err(Failure::Run)?;
+    let encoder = tx.encoder();
+    let watchdog = WatchdogHandle::default();
+    let depth = open_depth(
+        &cfg,
+        policy.meta().depth_max_m,
+        Arc::new(clock),
+        watchdog.clone(),
+    )
+    .map_err(Failure::Run)?;
+
+    let start_unix_us = unix_us();
+    let (recorder, rec_tx) = if cfg.recorder.enabled {
+        let meta = LogMeta {
+            writer: "xnavd".into(),
+            version: env!("CARGO_PKG_VERSION").to_string(),
+            model_path: cfg.model.display().to_string(),
+            model_meta: serde_json::to_value(policy.meta()).unwrap_or_default(),
+            rate_hz: cfg.control.rate_hz,
+            input_decimation: cfg.recorder.input_decimation,
+            start_unix_us,
+            world: None,
+        };
+        let opts = RecorderOptions {
+            dir: cfg.recorder.dir.clone(),
+            prefix: format!("xnavd-{}", start_unix_us / 1_000_000),
+            queue_len: cfg.recorder.queue_len as usize,
+            writer: WriterOptions {
+                max_file_bytes: cfg.recorder.max_file_mb as u64 * 1024 * 1024,
+                sync_interval: Some(Duration::from_secs_f32(cfg.recorder.sync_interval_s)),
+            },
+        };
+        let (r, t) = Recorder::start(opts, meta).map_err(Failure::Run)?;
+        tracing::info!("flight log: {}", r.path().display());
+        (r, t)
+    } else {
+        Recorder::events_only().map_err(Failure::Run)?
+    };
+
+    let mut control = ControlLoop::new(
+        LoopSettings::from_config(&cfg),
+        clock,
+        depth,
+        MavLink { rx, tx },
+        policy,
+        encoder,
+        Handshake::new(&cfg.handshake),
+        Gcs::new(&cfg.gcs),
+        Some(rec_tx),
+    );
+
+    // systemd: ready once the loop runs; the watchdog is fed only while it ticks.
+    let notifier = Arc::new(Notifier::from_env().unwrap_or_else(|e| {
+        tracing::warn!("systemd notification socket unusable: {e}");
+        Notifier::inactive()
+    }));
+    control.set_watchdog_handle(watchdog);
+    let heartbeat = Arc::new(LoopHeartbeat::new());
+    control.set_heartbeat(heartbeat.clone());
+    let feeder = spawn_watchdog_feeder(notifier.clone(), heartbeat)
+        .context("starting the systemd watchdog feeder")
+        .map_err(Failure::Run)?;
+    let counters = control.counters();
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let stop_loop = stop.clone();
+    let loop_thread = std::thread::Builder::new()
+        .name("xnav-loop".into())
+        .spawn(move || control.run(&stop_loop))
+        .context("starting the control-loop thread")
+        .map_err(Failure::Run)?;
+    let _ = notifier.ready("control loop running");
+    tracing::info!("control loop running at {} Hz", cfg.control.rate_hz);
+
+    // Wait for a signal, or for the loop thread to end on its own (a bug: it never should).
+    let signal = rt.block_on(async {
+        use tokio::signal::unix::{signal, SignalKind};
+        let (mut term, mut int) = match (
+            signal(SignalKind::terminate()),
+            signal(SignalKind::interrupt()),
+        ) {
+            (Ok(t), Ok(i)) => (t, i),
+            _ => return Err(anyhow::anyhow!("cannot install signal handlers")),
+        };
+        let mut check = tokio::time::interval(Duration::from_millis(200));
+        loop {
+            tokio::select! {
+                _ = term.recv() => return Ok("SIGTERM"),
+                _ = int.recv() => return Ok("SIGINT"),
+                _ = check.tick() => {
+                    if loop_thread.is_finished() {
+                        return Ok("loop ended");
+                    }
+                }
+            }
+        }
+    });
+    let why = signal.map_err(Failure::Run)?;
+    tracing::info!(
+        "{why}: stopping; no more setpoints (the autopilot's offboard-loss failsafe takes over)"
+    );
+    let _ = notifier.stopping();
+    stop.store(true, Ordering::SeqCst);
+    let joined = loop_thread.join();
+    drop(feeder);
+    let control = match joined {
+        Ok(c) => c,
+        Err(_) => {
+            return Err(Failure::Run(anyhow::anyhow!(
+                "the control-loop thread panicked"
+            )))
+        }
+    };
+    let h = control.histogram();
+    tracing::info!(
+        "{} ticks: p50 {} us, p99 {} us, max {} us; {} overruns, {} deadlines skipped; {} setpoints sent, {} refused; {} overrides",
+        h.count(),
+        h.percentile_us(50.0),
+        h.percentile_us(99.0),
+        h.max_us(),
+        counters.overruns.load(Ordering::Relaxed),
+        counters.missed_deadlines.load(Ordering::Relaxed),
+        counters.setpoints_sent.load(Ordering::Relaxed),
+        counters.setpoints_refused.load(Ordering::Relaxed),
+        counters.overrides.load(Ordering::Relaxed),
+    );
+    // The loop (and with it the link handles, the camera and the recorder's queue) goes
+    // first; then the recorder drains and closes the log.
+    drop(control);
+    let rs = recorder.stats().clone();
+    let ws = recorder.finish();
+    tracing::info!(
+        "flight log closed: {} records, {} bytes, {} files, {} ticks dropped, {} write errors",
+        ws.records_written,
+        ws.bytes_written,
+        ws.files_created,
+        rs.ticks_dropped.load(Ordering::Relaxed),
+        rs.records_failed.load(Ordering::Relaxed),
+    );
+    rt.shutdown_timeout(Duration::from_millis(500));
+    if why == "loop ended" {
+        return Err(Failure::Run(anyhow::anyhow!(
+            "the control loop ended unexpectedly"
+        )));
+    }
+    Ok(())
 }

@@ -1,0 +1,324 @@
+//! The control loop against a fake camera and a fake PX4: what goes on the wire for the
+//! handshake, nominal flight, every safety rule, pilot override and shutdown.
+
+mod common;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use common::*;
+use xnav_policy::Telemetry;
+use xnavd::config::{Config, FailsafeAction};
+use xnavd::control::{ControlLoop, TickOutcome};
+use xnavd::hw::{Clock, MockClock, MonotonicClock};
+use xnavd::safety::Rule;
+use xnavd::ticker::Ticker;
+
+type Loop = ControlLoop<MockClock, FakeCamera<MockClock>, FakeLink>;
+
+struct Rig {
+    lp: Loop,
+    clock: MockClock,
+    ticker: Ticker,
+    k: u64,
+    tel_age_us: u64,
+    tel: fn(u64) -> Telemetry,
+}
+
+impl Rig {
+    fn new(cfg: &Config) -> Self {
+        let clock = MockClock::at(1_000_000);
+        let lp = build_loop(cfg, clock.clone(), None);
+        let ticker = Ticker::new(clock.now_us(), lp.period_us());
+        let r = Rig {
+            lp,
+            clock,
+            ticker,
+            k: 0,
+            tel_age_us: 10_000,
+            tel: hover,
+        };
+        r.lp.link().update(1_000_000, hover(0), PX4_POSCTL, 10_000);
+        r
+    }
+
+    fn tick(&mut self) -> TickOutcome {
+        let info = self.ticker.wait(&self.clock);
+        let link = self.lp.link();
+        link.update(
+            info.now_us,
+            (self.tel)(self.k),
+            link.mode(),
+            self.tel_age_us,
+        );
+        self.k += 1;
+        self.lp.tick(&info)
+    }
+
+    fn ticks(&mut self, n: usize) -> TickOutcome {
+        let mut last = None;
+        for _ in 0..n {
+            last = Some(self.tick());
+        }
+        last.unwrap()
+    }
+
+    /// Run until navigating (prestream 1 s, mode request, confirmation).
+    fn navigating(cfg: &Config) -> Self {
+        let mut r = Rig::new(cfg);
+        for _ in 0..200 {
+            if r.tick().mode == "navigate" {
+                return r;
+            }
+        }
+        panic!("never reached navigate: {}", r.tick().mode);
+    }
+
+    fn stall(&self) -> Arc<AtomicBool> {
+        self.lp.depth().stalled.clone()
+    }
+}
+
+#[test]
+fn handshake_streams_zero_then_requests_offboard_then_navigates() {
+    let cfg = Config::default();
+    let mut r = Rig::new(&cfg);
+    let first = r.tick();
+    assert_eq!(first.mode, "prestream");
+    assert!(first.sent);
+    assert_eq!(r.lp.link().last_setpoint.get().unwrap().vx, 0.0);
+    // At least 1 s of zero setpoints before the request.
+    let mut n = 1;
+    while r.lp.link().commands.get() == 0 {
+        let o = r.tick();
+        assert!(o.sent);
+        let sp = r.lp.link().last_setpoint.get().unwrap();
+        assert_eq!((sp.vx, sp.vz, sp.yaw_rate), (0.0, 0.0, 0.0));
+        n += 1;
+        assert!(n < 200);
+    }
+    assert!(n >= 60, "only {n} ticks of prestream");
+    assert_eq!(
+        r.lp.link().last_command_id.get(),
+        176,
+        "MAV_CMD_DO_SET_MODE"
+    );
+    let o = r.ticks(2);
+    assert_eq!(o.mode, "navigate");
+    assert!(
+        r.lp.anchor().is_some(),
+        "home and goal fixed at navigation start"
+    );
+}
+
+#[test]
+fn nominal_setpoints_are_body_velocity_within_limits() {
+    let mut cfg = Config::default();
+    cfg.limits.max_v_xy = 1.0;
+    cfg.limits.max_climb = 0.3;
+    cfg.limits.max_descent = 0.2;
+    cfg.limits.max_yaw_rate_deg_s = 20.0;
+    let mut r = Rig::navigating(&cfg);
+    for _ in 0..300 {
+        let o = r.tick();
+        assert!(o.sent);
+        let sp = r.lp.link().last_setpoint.get().unwrap();
+        assert_eq!(sp.type_mask, 0x05C7);
+        assert_eq!(sp.frame, 8, "MAV_FRAME_BODY_NED");
+        assert_eq!(sp.vy, 0.0);
+        assert!((0.0..=1.0).contains(&sp.vx), "{sp:?}");
+        assert!((-0.3..=0.2).contains(&sp.vz), "{sp:?}");
+        assert!(sp.yaw_rate.abs() <= 20f32.to_radians() + 1e-6, "{sp:?}");
+        assert_eq!(
+            [sp.vx, sp.vz, sp.yaw_rate],
+            [o.setpoint.vx_fwd, o.setpoint.vz_down, o.setpoint.yaw_rate],
+            "what the supervisor allowed is what went out"
+        );
+        assert!(matches!(
+            o.verdict.rule,
+            Rule::Nominal | Rule::Clamped | Rule::Clearance
+        ));
+    }
+}
+
+#[test]
+fn a_stalled_camera_holds_within_100_ms_and_resumes() {
+    let mut r = Rig::navigating(&Config::default());
+    r.ticks(10);
+    let stall = r.stall();
+    stall.store(true, Ordering::Relaxed);
+    let mut held_after = None;
+    for i in 1..=30 {
+        let o = r.tick();
+        assert!(
+            o.sent,
+            "the zero stream continues: the autopilot keeps offboard"
+        );
+        if o.verdict.rule == Rule::DepthStale {
+            held_after = Some(i);
+            let sp = r.lp.link().last_setpoint.get().unwrap();
+            assert_eq!((sp.vx, sp.vz, sp.yaw_rate), (0.0, 0.0, 0.0));
+            assert!(
+                r.lp.sentence().starts_with("holding: depth frame stale ("),
+                "{}",
+                r.lp.sentence()
+            );
+            assert!(r.lp.sentence().contains("; policy: "));
+            break;
+        }
+    }
+    // Frames were 5 ms old when they stopped: stale after 100 ms = 6 ticks at 60 Hz.
+    let i = held_after.expect("held");
+    assert!((5..=7).contains(&i), "held after {i} ticks");
+    stall.store(false, Ordering::Relaxed);
+    let o = r.tick();
+    assert_ne!(o.verdict.rule, Rule::DepthStale);
+}
+
+#[test]
+fn stale_telemetry_holds() {
+    let mut r = Rig::navigating(&Config::default());
+    r.tel_age_us = 250_000;
+    let o = r.tick();
+    assert_eq!(o.verdict.rule, Rule::TelemetryStale);
+    assert!(o.sent);
+    assert_eq!(o.setpoint.as_array(), [0.0; 3]);
+    r.tel_age_us = 10_000;
+    assert_ne!(r.tick().verdict.rule, Rule::TelemetryStale);
+}
+
+#[test]
+fn nan_telemetry_holds_and_never_reaches_the_wire() {
+    let mut r = Rig::navigating(&Config::default());
+    r.tel = |k| {
+        let mut t = hover(k);
+        t.vel_ned[0] = f32::NAN;
+        t
+    };
+    for _ in 0..10 {
+        let o = r.tick();
+        assert_eq!(o.verdict.rule, Rule::NonFinite);
+        let sp = r.lp.link().last_setpoint.get().unwrap();
+        assert!([sp.vx, sp.vy, sp.vz, sp.yaw_rate].iter().all(|v| *v == 0.0));
+    }
+}
+
+#[test]
+fn frames_with_no_return_or_a_bad_size_are_not_flown_on() {
+    for fault in [1u32, 2] {
+        let mut r = Rig::navigating(&Config::default());
+        r.ticks(5);
+        r.lp.depth().fault.store(fault, Ordering::Relaxed);
+        let o = r.ticks(8);
+        assert_eq!(o.verdict.rule, Rule::DepthStale, "fault {fault}");
+        assert_eq!(o.setpoint.as_array(), [0.0; 3]);
+        assert!(
+            r.lp.counters().frames_rejected.load(Ordering::Relaxed) >= 8,
+            "fault {fault}"
+        );
+    }
+}
+
+#[test]
+fn pilot_override_stops_setpoints_in_the_same_tick_for_good() {
+    let mut r = Rig::navigating(&Config::default());
+    r.ticks(5);
+    let before = r.lp.link().setpoints.get();
+    let mut s = r.lp.link().snap.get();
+    s.heartbeat.as_mut().unwrap().custom_mode = PX4_POSCTL;
+    r.lp.link().snap.set(s);
+    let o = r.tick();
+    assert!(!o.sent);
+    assert_eq!(o.mode, "pilot_override");
+    assert_eq!(r.lp.link().setpoints.get(), before, "not one more setpoint");
+    // The pilot hands back OFFBOARD: we still do not take it.
+    let mut s = r.lp.link().snap.get();
+    s.heartbeat.as_mut().unwrap().custom_mode = PX4_OFFBOARD;
+    r.lp.link().snap.set(s);
+    r.ticks(120);
+    assert_eq!(r.lp.link().setpoints.get(), before);
+}
+
+#[test]
+fn a_long_stall_escalates_to_land_and_gives_control_away() {
+    let mut cfg = Config::default();
+    cfg.failsafe.action = FailsafeAction::Land;
+    cfg.failsafe.action_after_s = 1.0;
+    let mut r = Rig::navigating(&cfg);
+    r.stall().store(true, Ordering::Relaxed);
+    let cmds = r.lp.link().commands.get();
+    let mut landed = false;
+    for _ in 0..120 {
+        let o = r.tick();
+        if o.verdict.rule == Rule::FailsafeLand {
+            landed = true;
+            break;
+        }
+    }
+    assert!(landed);
+    assert_eq!(r.lp.link().commands.get(), cmds + 1);
+    assert_eq!(r.lp.link().last_command_id.get(), 21, "MAV_CMD_NAV_LAND");
+    assert!(
+        r.lp.sentence().starts_with("landing:"),
+        "{}",
+        r.lp.sentence()
+    );
+    // Fresh frames do not bring the policy back.
+    r.stall().store(false, Ordering::Relaxed);
+    let o = r.ticks(30);
+    assert_eq!(o.verdict.rule, Rule::FailsafeLand);
+    assert_eq!(o.setpoint.as_array(), [0.0; 3]);
+    // The autopilot switching to AUTO.LAND ends our commanding.
+    let mut s = r.lp.link().snap.get();
+    s.heartbeat.as_mut().unwrap().custom_mode = (4 << 16) | (6 << 24);
+    r.lp.link().snap.set(s);
+    assert!(!r.tick().sent);
+}
+
+#[test]
+fn outside_the_geofence_holds() {
+    let mut r = Rig::navigating(&Config::default());
+    r.tel = |k| {
+        let mut t = hover(k);
+        t.pos_ned = [150.0, 0.0, -2.0];
+        t
+    };
+    let o = r.tick();
+    assert_eq!(o.verdict.rule, Rule::Geofence);
+    assert_eq!(o.setpoint.as_array(), [0.0; 3]);
+    assert!(r.lp.sentence().starts_with("holding: outside the geofence"));
+}
+
+#[test]
+fn reaching_the_goal_holds_position() {
+    let mut cfg = Config::default();
+    cfg.goal.position = [1.0, 0.0, 0.0];
+    cfg.goal.tolerance_m = 2.0;
+    let mut r = Rig::navigating(&cfg);
+    let o = r.tick();
+    assert_eq!(o.mode, "goal_hold");
+    assert!(o.sent);
+    assert_eq!(r.lp.link().last_setpoint.get().unwrap().vx, 0.0);
+}
+
+#[test]
+fn stopping_the_loop_stops_the_setpoints() {
+    // Real clock, the loop on its own thread, as the daemon runs it.
+    let cfg = Config::default();
+    let clock = MonotonicClock;
+    let lp = build_loop(&cfg, clock, None);
+    lp.link().update(clock.now_us(), hover(0), PX4_OFFBOARD, 0);
+    // FakeLink is not Sync; keep it on the loop thread: refresh the snapshot from a wrapper.
+    let stop = Arc::new(AtomicBool::new(false));
+    let s2 = stop.clone();
+    let t = std::thread::spawn(move || {
+        let lp = lp.run(&s2);
+        lp.link().setpoints.get()
+    });
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    stop.store(true, Ordering::SeqCst);
+    let sent = t.join().unwrap();
+    // ~18 ticks in 300 ms: the zero stream of the prestream went out, then nothing more
+    // can (the loop returned and gave the link back).
+    assert!(sent >= 10, "{sent}");
+}
