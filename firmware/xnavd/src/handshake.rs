@@ -5,8 +5,8 @@
 //! does what the returned [`Step`] says — send the policy's setpoint, a zero-velocity
 //! setpoint, or nothing, plus at most one command.
 //!
-//! The sequence: wait for the autopilot's heartbeat (and, by default, for it to be armed)
-//! → stream zero-velocity setpoints for `prestream_s` (PX4 refuses OFFBOARD without a
+//! The sequence: wait for the autopilot's heartbeat (and, by default, for it to be armed
+//! and in the air) → stream zero-velocity setpoints for `prestream_s` (PX4 refuses OFFBOARD without a
 //! setpoint stream) → request the mode with `MAV_CMD_DO_SET_MODE` (or wait for the pilot
 //! to select it) → confirm from the HEARTBEAT's `custom_mode`, never from the ACK alone →
 //! navigate → at the goal hold position with zero setpoints, or hand over to the
@@ -31,6 +31,8 @@ pub const AUTOPILOT_ARDUPILOT: u8 = 3;
 const CUSTOM_MODE_ENABLED: u8 = 1;
 /// `MAV_MODE_FLAG_SAFETY_ARMED`.
 const SAFETY_ARMED: u8 = 128;
+/// `MAV_LANDED_STATE_IN_AIR`.
+const LANDED_STATE_IN_AIR: u8 = 2;
 
 /// PX4 main modes (byte 2 of `custom_mode`) and AUTO sub modes (byte 3).
 const PX4_MAIN_AUTO: u32 = 4;
@@ -95,6 +97,10 @@ pub struct HandshakeConfig {
     pub heartbeat_timeout_s: f32,
     /// Only take control of an armed vehicle (the pilot arms and takes off).
     pub require_armed: bool,
+    /// Only take control of a vehicle in the air, when the autopilot reports its landed
+    /// state (EXTENDED_SYS_STATE `MAV_LANDED_STATE_IN_AIR`; the last report counts); an
+    /// autopilot that never reports one cannot be checked and is not blocked.
+    pub require_airborne: bool,
     /// At the goal: `hold`, `loiter` or `land`.
     pub at_goal: AtGoal,
 }
@@ -109,6 +115,7 @@ impl Default for HandshakeConfig {
             mode_attempts: 3,
             heartbeat_timeout_s: 3.0,
             require_armed: true,
+            require_airborne: true,
             at_goal: AtGoal::Hold,
         }
     }
@@ -305,6 +312,11 @@ impl Handshake {
                     .map(|h| h.base_mode & SAFETY_ARMED != 0);
                 if self.kind.is_some() && armed == Some(false) && self.cfg.require_armed {
                     "wait_armed"
+                } else if self.kind.is_some()
+                    && self.cfg.require_airborne
+                    && self.airborne(snap) == Some(false)
+                {
+                    "wait_airborne"
                 } else {
                     "wait_autopilot"
                 }
@@ -322,6 +334,12 @@ impl Handshake {
             State::Disarmed => "disarmed",
             State::Refused => "unsupported_autopilot",
         }
+    }
+
+    /// In the air? `None` if the autopilot has never said. The last report stands however
+    /// old it is: a vehicle last seen on the ground is not assumed to have taken off.
+    fn airborne(&self, snap: Option<&VehicleSnapshot>) -> Option<bool> {
+        Some(snap?.extended?.landed_state == LANDED_STATE_IN_AIR)
     }
 
     fn resolve(&self, hb: &HeartbeatInfo) -> Option<Kind> {
@@ -366,9 +384,10 @@ impl Handshake {
         if let Some(hb) = hb {
             // Re-evaluated until the state settles (at most a few hops), so that e.g. a
             // pilot switching away is acted on in the very tick it is seen.
+            let grounded = self.cfg.require_airborne && self.airborne(Some(snap)) == Some(false);
             for _ in 0..4 {
                 let before = self.state;
-                self.transition(now_us, &hb, at_goal, &mut command);
+                self.transition(now_us, &hb, grounded, at_goal, &mut command);
                 if self.state == before {
                     break;
                 }
@@ -396,11 +415,14 @@ impl Handshake {
         &mut self,
         now_us: u64,
         hb: &HeartbeatInfo,
+        grounded: bool,
         at_goal: bool,
         command: &mut Option<HandshakeCommand>,
     ) {
         let retry_us = (self.cfg.mode_retry_s as f64 * 1e6) as u64;
         let armed = hb.base_mode & SAFETY_ARMED != 0;
+        // May we start (or keep) engaging: armed and airborne as configured.
+        let ready = (armed || !self.cfg.require_armed) && !grounded;
         let Some(kind) = self.kind.or_else(|| self.resolve(hb)) else {
             if self.state == State::WaitAutopilot {
                 self.state = State::Refused;
@@ -416,12 +438,12 @@ impl Handshake {
         match self.state {
             State::WaitAutopilot => {
                 self.kind = Some(kind);
-                if armed || !self.cfg.require_armed {
+                if ready {
                     self.state = State::Prestream { since_us: now_us };
                 }
             }
             State::Prestream { since_us } => {
-                if self.cfg.require_armed && !armed {
+                if !ready {
                     self.state = State::WaitAutopilot;
                 } else if now_us.saturating_sub(since_us) as f64
                     >= self.cfg.prestream_s as f64 * 1e6
@@ -442,7 +464,7 @@ impl Handshake {
             State::Requesting { last_us, tries } => {
                 if ours {
                     self.state = State::Navigate;
-                } else if self.cfg.require_armed && !armed {
+                } else if !ready {
                     self.state = State::WaitAutopilot;
                 } else if now_us.saturating_sub(last_us) >= retry_us {
                     if tries < self.cfg.mode_attempts {
@@ -460,7 +482,7 @@ impl Handshake {
             State::WaitPilot => {
                 if ours {
                     self.state = State::Navigate;
-                } else if self.cfg.require_armed && !armed {
+                } else if !ready {
                     self.state = State::WaitAutopilot;
                 }
             }

@@ -3,7 +3,7 @@
 
 use mavlink::dialects::common::MavCmd;
 use xnavd::handshake::{AtGoal, Engage, Flavour, Handshake, HandshakeConfig, Step};
-use xnavd::link::{CommandAck, HeartbeatInfo, VehicleSnapshot};
+use xnavd::link::{CommandAck, ExtendedState, HeartbeatInfo, VehicleSnapshot};
 
 const TICK: u64 = 16_667; // 60 Hz, µs
 const PX4: u8 = 12;
@@ -310,6 +310,46 @@ fn waits_for_arming_and_stops_on_disarm() {
     let s = r.tick(&mut v, false);
     assert_eq!(s.state, "disarmed");
     assert!(!s.may_navigate && !s.stream_zero);
+}
+
+#[test]
+fn waits_until_airborne_when_the_landed_state_is_reported() {
+    let mut v = Vehicle::new(PX4, px4_mode(3, 0), true);
+    let mut r = Run::new(px4());
+    let ground = |now| ExtendedState {
+        landed_state: 1, // ON_GROUND
+        vtol_state: 0,
+        stamp_us: now,
+    };
+    for _ in 0..120 {
+        v.snap.extended = Some(ground(r.now));
+        let s = r.tick(&mut v, false);
+        assert_eq!(s.state, "wait_airborne");
+        assert!(!s.stream_zero && !s.may_navigate && s.command.is_none());
+    }
+    // Taking off: in the air now.
+    v.snap.extended = Some(ExtendedState {
+        landed_state: 2,
+        ..ground(r.now)
+    });
+    assert_eq!(r.tick(&mut v, false).state, "prestream");
+    // Back on the ground before the request: stop streaming, wait again.
+    v.snap.extended = Some(ground(r.now));
+    assert_eq!(r.tick(&mut v, false).state, "wait_airborne");
+    // The last report stands, however old: still on the ground as far as we know.
+    v.snap.extended = Some(ground(r.now - 4_000_000));
+    assert_eq!(r.tick(&mut v, false).state, "wait_airborne");
+    // An autopilot that never reports a landed state is not blocked.
+    v.snap.extended = None;
+    assert_eq!(r.tick(&mut v, false).state, "prestream");
+    // And the check can be switched off.
+    let mut v = Vehicle::new(PX4, px4_mode(3, 0), true);
+    let mut r = Run::new(HandshakeConfig {
+        require_airborne: false,
+        ..px4()
+    });
+    v.snap.extended = Some(ground(r.now));
+    assert_eq!(r.tick(&mut v, false).state, "prestream");
 }
 
 #[test]
