@@ -10,7 +10,8 @@
 //! setpoint stream) → request the mode with `MAV_CMD_DO_SET_MODE` (or wait for the pilot
 //! to select it) → confirm from the HEARTBEAT's `custom_mode`, never from the ACK alone →
 //! navigate → at the goal hold position with zero setpoints, or hand over to the
-//! autopilot's LOITER/LAND.
+//! autopilot's LOITER/LAND ([`Handshake::hand_over`] does the same for a failsafe
+//! LAND/RTL).
 //!
 //! Rules that protect the pilot: the moment the heartbeat shows another mode while we are
 //! in control, [`Step`] says "send nothing" in that same tick and the machine stays in
@@ -38,10 +39,12 @@ const LANDED_STATE_IN_AIR: u8 = 2;
 const PX4_MAIN_AUTO: u32 = 4;
 const PX4_MAIN_OFFBOARD: u32 = 6;
 const PX4_AUTO_LOITER: u32 = 3;
+const PX4_AUTO_RTL: u32 = 5;
 const PX4_AUTO_LAND: u32 = 6;
 /// ArduCopter flight modes.
 const APM_GUIDED: u32 = 4;
 const APM_LOITER: u32 = 5;
+const APM_RTL: u32 = 6;
 const APM_LAND: u32 = 9;
 
 /// Which autopilot firmware; decides the mode numbers.
@@ -77,6 +80,29 @@ pub enum AtGoal {
     Loiter,
     /// Hand over to the autopilot's LAND mode.
     Land,
+}
+
+/// An autopilot mode to hand the vehicle over to (at the goal, or as a failsafe).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Handover {
+    /// Position hold (PX4 AUTO.LOITER, ArduPilot LOITER).
+    Loiter,
+    /// Land where it is (PX4 AUTO.LAND, ArduPilot LAND).
+    Land,
+    /// Return to launch (PX4 AUTO.RTL, ArduPilot RTL).
+    Return,
+}
+
+impl AtGoal {
+    /// The mode this goal behaviour hands over to (`None` for hold: we keep control).
+    pub fn handover(self) -> Option<Handover> {
+        match self {
+            AtGoal::Hold => None,
+            AtGoal::Loiter => Some(Handover::Loiter),
+            AtGoal::Land => Some(Handover::Land),
+        }
+    }
 }
 
 /// The `[handshake]` section of the configuration.
@@ -171,15 +197,28 @@ pub struct Step {
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum State {
     WaitAutopilot,
-    Prestream { since_us: u64 },
-    Requesting { last_us: u64, tries: u32 },
+    Prestream {
+        since_us: u64,
+    },
+    Requesting {
+        last_us: u64,
+        tries: u32,
+    },
     WaitPilot,
     Navigate,
     GoalHold,
-    GoalHandover { last_us: u64, tries: u32 },
+    /// Asked the autopilot to take over in `to`; holding still until it has.
+    Handover {
+        to: Handover,
+        last_us: u64,
+        tries: u32,
+        at_goal: bool,
+    },
     Done,
     PilotOverride,
-    LinkLost { resume: Resume },
+    LinkLost {
+        resume: Resume,
+    },
     ControlLost,
     Disarmed,
     Refused,
@@ -212,18 +251,19 @@ impl Kind {
         }
     }
 
-    fn in_goal_mode(self, hb: &HeartbeatInfo, goal: AtGoal) -> bool {
+    fn in_handover_mode(self, hb: &HeartbeatInfo, to: Handover) -> bool {
         if hb.base_mode & CUSTOM_MODE_ENABLED == 0 {
             return false;
         }
         let main = (hb.custom_mode >> 16) & 0xff;
         let sub = (hb.custom_mode >> 24) & 0xff;
-        match (self, goal) {
-            (_, AtGoal::Hold) => false,
-            (Kind::Px4, AtGoal::Loiter) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_LOITER,
-            (Kind::Px4, AtGoal::Land) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_LAND,
-            (Kind::Ardupilot, AtGoal::Loiter) => hb.custom_mode == APM_LOITER,
-            (Kind::Ardupilot, AtGoal::Land) => hb.custom_mode == APM_LAND,
+        match (self, to) {
+            (Kind::Px4, Handover::Loiter) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_LOITER,
+            (Kind::Px4, Handover::Land) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_LAND,
+            (Kind::Px4, Handover::Return) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_RTL,
+            (Kind::Ardupilot, Handover::Loiter) => hb.custom_mode == APM_LOITER,
+            (Kind::Ardupilot, Handover::Land) => hb.custom_mode == APM_LAND,
+            (Kind::Ardupilot, Handover::Return) => hb.custom_mode == APM_RTL,
         }
     }
 
@@ -250,18 +290,21 @@ impl Kind {
         }
     }
 
-    fn request_goal(self, goal: AtGoal) -> Option<HandshakeCommand> {
-        Some(match (self, goal) {
-            (_, AtGoal::Hold) => return None,
-            (Kind::Px4, AtGoal::Loiter) => {
+    fn request_handover(self, to: Handover) -> HandshakeCommand {
+        match (self, to) {
+            (Kind::Px4, Handover::Loiter) => {
                 Self::set_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER, "set mode AUTO.LOITER")
             }
-            (Kind::Px4, AtGoal::Land) => {
+            (Kind::Px4, Handover::Land) => {
                 Self::set_mode(PX4_MAIN_AUTO, PX4_AUTO_LAND, "set mode AUTO.LAND")
             }
-            (Kind::Ardupilot, AtGoal::Loiter) => Self::set_mode(APM_LOITER, 0, "set mode LOITER"),
-            (Kind::Ardupilot, AtGoal::Land) => Self::set_mode(APM_LAND, 0, "set mode LAND"),
-        })
+            (Kind::Px4, Handover::Return) => {
+                Self::set_mode(PX4_MAIN_AUTO, PX4_AUTO_RTL, "set mode AUTO.RTL")
+            }
+            (Kind::Ardupilot, Handover::Loiter) => Self::set_mode(APM_LOITER, 0, "set mode LOITER"),
+            (Kind::Ardupilot, Handover::Land) => Self::set_mode(APM_LAND, 0, "set mode LAND"),
+            (Kind::Ardupilot, Handover::Return) => Self::set_mode(APM_RTL, 0, "set mode RTL"),
+        }
     }
 }
 
@@ -292,8 +335,30 @@ impl Handshake {
     pub fn in_control(&self) -> bool {
         matches!(
             self.state,
-            State::Navigate | State::GoalHold | State::GoalHandover { .. }
+            State::Navigate | State::GoalHold | State::Handover { .. }
         )
+    }
+
+    /// Hand the vehicle to the autopilot in mode `to` (a safety failsafe: land or return
+    /// after a long forced hold). Only while we are in control; returns the command to
+    /// send now (repeated by [`Handshake::step`] until the heartbeat confirms, zero
+    /// setpoints meanwhile), and from then on the mode change reads as `done`, not as a
+    /// pilot override. `None` (nothing to send) if we are not in control or already
+    /// handing over.
+    pub fn hand_over(&mut self, now_us: u64, to: Handover) -> Option<HandshakeCommand> {
+        let kind = self.kind?;
+        match self.state {
+            State::Navigate | State::GoalHold => {
+                self.state = State::Handover {
+                    to,
+                    last_us: now_us,
+                    tries: 1,
+                    at_goal: false,
+                };
+                Some(kind.request_handover(to))
+            }
+            _ => None,
+        }
     }
 
     /// The resolved firmware, once the autopilot has been heard.
@@ -326,7 +391,8 @@ impl Handshake {
             State::WaitPilot => "wait_pilot",
             State::Navigate => "navigate",
             State::GoalHold => "goal_hold",
-            State::GoalHandover { .. } => "goal_handover",
+            State::Handover { at_goal: true, .. } => "goal_handover",
+            State::Handover { at_goal: false, .. } => "handover",
             State::Done => "done",
             State::PilotOverride => "pilot_override",
             State::LinkLost { .. } => "link_lost",
@@ -370,7 +436,7 @@ impl Handshake {
         if hb.is_none() {
             let resume = match self.state {
                 State::Navigate => Some(Resume::Navigate),
-                State::GoalHold | State::GoalHandover { .. } => Some(Resume::GoalHold),
+                State::GoalHold | State::Handover { .. } => Some(Resume::GoalHold),
                 State::Prestream { .. } | State::Requesting { .. } | State::WaitPilot => {
                     Some(Resume::Restart)
                 }
@@ -398,7 +464,7 @@ impl Handshake {
                 | State::Requesting { .. }
                 | State::WaitPilot
                 | State::GoalHold
-                | State::GoalHandover { .. } => stream_zero = true,
+                | State::Handover { .. } => stream_zero = true,
                 _ => {}
             }
         }
@@ -490,13 +556,15 @@ impl Handshake {
                 if !ours {
                     self.state = State::PilotOverride;
                 } else if at_goal {
-                    match kind.request_goal(self.cfg.at_goal) {
+                    match self.cfg.at_goal.handover() {
                         None => self.state = State::GoalHold,
-                        Some(c) => {
-                            *command = Some(c);
-                            self.state = State::GoalHandover {
+                        Some(to) => {
+                            *command = Some(kind.request_handover(to));
+                            self.state = State::Handover {
+                                to,
                                 last_us: now_us,
                                 tries: 1,
+                                at_goal: true,
                             };
                         }
                     }
@@ -507,17 +575,24 @@ impl Handshake {
                     self.state = State::PilotOverride;
                 }
             }
-            State::GoalHandover { last_us, tries } => {
-                if kind.in_goal_mode(hb, self.cfg.at_goal) {
+            State::Handover {
+                to,
+                last_us,
+                tries,
+                at_goal,
+            } => {
+                if kind.in_handover_mode(hb, to) {
                     self.state = State::Done;
                 } else if !ours {
                     self.state = State::PilotOverride;
                 } else if now_us.saturating_sub(last_us) >= retry_us {
                     if tries < self.cfg.mode_attempts {
-                        *command = kind.request_goal(self.cfg.at_goal);
-                        self.state = State::GoalHandover {
+                        *command = Some(kind.request_handover(to));
+                        self.state = State::Handover {
+                            to,
                             last_us: now_us,
                             tries: tries + 1,
+                            at_goal,
                         };
                     } else {
                         // Not honoured: keep the vehicle still ourselves.

@@ -2,7 +2,7 @@
 //! (not the ACK), pilot override, heartbeat loss, goal behaviours, refusals.
 
 use mavlink::dialects::common::MavCmd;
-use xnavd::handshake::{AtGoal, Engage, Flavour, Handshake, HandshakeConfig, Step};
+use xnavd::handshake::{AtGoal, Engage, Flavour, Handover, Handshake, HandshakeConfig, Step};
 use xnavd::link::{CommandAck, ExtendedState, HeartbeatInfo, VehicleSnapshot};
 
 const TICK: u64 = 16_667; // 60 Hz, µs
@@ -248,6 +248,50 @@ fn px4_loiter_and_hold_at_goal() {
     let s = r.tick(&mut v, false);
     assert_eq!(s.state, "pilot_override");
     assert!(!s.stream_zero);
+}
+
+#[test]
+fn failsafe_handover_reads_as_done_not_as_a_pilot_override() {
+    for (autopilot, ours, to, want_params, confirmed) in [
+        (
+            PX4,
+            px4_mode(6, 0),
+            Handover::Land,
+            [1.0, 4.0, 6.0],
+            px4_mode(4, 6),
+        ),
+        (
+            PX4,
+            px4_mode(6, 0),
+            Handover::Return,
+            [1.0, 4.0, 5.0],
+            px4_mode(4, 5),
+        ),
+        (APM, 4, Handover::Return, [1.0, 6.0, 0.0], 6),
+        (APM, 4, Handover::Land, [1.0, 9.0, 0.0], 9),
+    ] {
+        let mut v = Vehicle::new(autopilot, ours, true);
+        let mut r = Run::new(HandshakeConfig::default());
+        // Not in control yet: nothing to hand over.
+        assert!(r.hs.hand_over(r.now, to).is_none());
+        r.until(&mut v, "navigate", 3.0);
+        let c = r.hs.hand_over(r.now, to).expect("in control");
+        assert_eq!(c.params[..3], want_params);
+        assert!(r.hs.hand_over(r.now, to).is_none(), "already handing over");
+        // Zero setpoints until the autopilot confirms; the request is repeated.
+        let mut repeats = 0;
+        for _ in 0..70 {
+            let s = r.tick(&mut v, false);
+            assert_eq!(s.state, "handover");
+            assert!(s.stream_zero && !s.may_navigate);
+            repeats += usize::from(s.command.is_some());
+        }
+        assert_eq!(repeats, 1, "repeated after mode_retry_s");
+        v.switch(confirmed, r.now + 1);
+        let s = r.tick(&mut v, false);
+        assert_eq!(s.state, "done");
+        assert!(!s.stream_zero && !s.may_navigate);
+    }
 }
 
 #[test]
