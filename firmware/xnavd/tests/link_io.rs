@@ -209,6 +209,43 @@ fn udpin_learns_the_autopilot_and_measures_latency() {
     assert!(p99 < 250_000, "p99 {p99} µs");
 }
 
+#[test]
+fn telemetry_reaches_the_snapshot_fast() {
+    let rt = runtime();
+    let fc = UdpSocket::bind("127.0.0.1:0").expect("bind");
+    let (rx, _tx) = link::spawn(
+        &cfg(format!("udpout:{}", fc.local_addr().expect("addr"))),
+        rt.handle(),
+    )
+    .expect("spawn");
+    let got = udp_collect(&fc, 1.1);
+    let daemon = got.first().expect("our heartbeat").2;
+    // Datagram sent by the autopilot -> visible in LinkRx::snapshot(), polled.
+    let mut lat = Vec::new();
+    for i in 0..300u32 {
+        let yaw = i as f32 * 1e-3;
+        let bytes = frame(&attitude(yaw, 0.0), 1, 1, i as u8);
+        let t0 = Instant::now();
+        fc.send_to(&bytes, daemon).expect("send");
+        loop {
+            if rx.snapshot().telemetry.yaw == yaw {
+                break;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(2),
+                "attitude {i} never arrived"
+            );
+            std::hint::spin_loop();
+        }
+        lat.push(t0.elapsed().as_micros() as u64);
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    lat.sort_unstable();
+    let (p50, p99) = (lat[lat.len() / 2], lat[lat.len() * 99 / 100]);
+    eprintln!("autopilot datagram -> snapshot over loopback: p50 {p50} µs, p99 {p99} µs");
+    assert!(p99 < 250_000, "p99 {p99} µs");
+}
+
 fn key_file(dir: &tempfile::TempDir, key: &[u8; 32], hex: bool) -> std::path::PathBuf {
     let p = dir.path().join(if hex { "key.hex" } else { "key.bin" });
     if hex {
