@@ -19,9 +19,15 @@
 //! then frames, back to back until the end of the file:
 //!   u32 LE  len      payload length in bytes, 1 ..= MAX_FRAME_BYTES
 //!   u32 LE  crc      CRC-32 (IEEE 802.3, as zlib) over the 4 `len` bytes, then the payload
-//!   [u8; len]        payload: one `Record` as CBOR (RFC 8949), serde's encoding:
-//!                    a map with "kind" ("meta" | "tick" | "event" | "episode") and the fields
+//!   [u8; len]        payload: one `Record`:
+//!                      u8 kind: 1 = Meta, 2 = Tick, 3 = Event, 4 = Episode
+//!                      then the variant's struct (`LogMeta`, `TickRecord`, `EventRecord`,
+//!                      `EpisodeRecord`) as CBOR (RFC 8949), serde's encoding: a map from
+//!                      field name to value, floats in the shortest exact width
 //! ```
+//!
+//! (The kind byte, rather than serde's `"kind"` tag inside the map, lets the reader decode
+//! the struct directly; through the tag it buffers every value first and reads ~5x slower.)
 //!
 //! Why CBOR and not JSON: the schema holds non-finite floats (`depth_min_m` is infinity
 //! when the frame has no return; NaN is what the safety supervisor must see and record),
@@ -465,11 +471,52 @@ fn write_counted(f: &mut dyn LogFile, mut buf: &[u8], pos: &mut u64) -> io::Resu
     Ok(())
 }
 
+/// Payload kind byte of [`Record::Meta`].
+pub const KIND_META: u8 = 1;
+/// Payload kind byte of [`Record::Tick`].
+pub const KIND_TICK: u8 = 2;
+/// Payload kind byte of [`Record::Event`].
+pub const KIND_EVENT: u8 = 3;
+/// Payload kind byte of [`Record::Episode`].
+pub const KIND_EPISODE: u8 = 4;
+
+/// Decode one frame payload (kind byte + CBOR); None if it is not a known record.
+pub fn decode_payload(payload: &[u8]) -> Option<Record> {
+    let (&kind, body) = payload.split_first()?;
+    match kind {
+        KIND_META => ciborium::from_reader(body).ok().map(Record::Meta),
+        KIND_TICK => ciborium::from_reader(body)
+            .ok()
+            .map(|t| Record::Tick(Box::new(t))),
+        KIND_EVENT => ciborium::from_reader(body).ok().map(Record::Event),
+        KIND_EPISODE => ciborium::from_reader(body).ok().map(Record::Episode),
+        _ => None,
+    }
+}
+
 /// Encode `record` as one frame into `out` (cleared first).
 pub fn encode_frame(record: &Record, out: &mut Vec<u8>) -> io::Result<()> {
     out.clear();
     out.extend_from_slice(&[0u8; FRAME_HEADER_BYTES]);
-    ciborium::into_writer(record, &mut *out).map_err(|e| {
+    let r = match record {
+        Record::Meta(m) => {
+            out.push(KIND_META);
+            ciborium::into_writer(m, &mut *out)
+        }
+        Record::Tick(t) => {
+            out.push(KIND_TICK);
+            ciborium::into_writer(&**t, &mut *out)
+        }
+        Record::Event(e) => {
+            out.push(KIND_EVENT);
+            ciborium::into_writer(e, &mut *out)
+        }
+        Record::Episode(e) => {
+            out.push(KIND_EPISODE);
+            ciborium::into_writer(e, &mut *out)
+        }
+    };
+    r.map_err(|e| {
         io::Error::new(
             io::ErrorKind::InvalidData,
             format!("cannot encode record: {e}"),
@@ -798,8 +845,8 @@ impl LogReader {
             }
             cur.offset += (FRAME_HEADER_BYTES + len as usize) as u64;
             let first = std::mem::replace(&mut cur.first, false);
-            match ciborium::from_reader::<Record, _>(&self.payload[..]) {
-                Ok(rec) => {
+            match decode_payload(&self.payload) {
+                Some(rec) => {
                     if let Record::Meta(_) = rec {
                         if first && self.last_meta.as_ref() == Some(&rec) {
                             // The rotation repeat of the Meta in force.
@@ -809,7 +856,7 @@ impl LogReader {
                     }
                     return Ok(Some(rec));
                 }
-                Err(_) => {
+                None => {
                     self.damage(&path, offset, DamageKind::Undecodable);
                     continue;
                 }

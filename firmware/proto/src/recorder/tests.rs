@@ -388,11 +388,17 @@ fn undecodable_but_intact_frame_is_skipped() {
     drop(write_all(dir.path(), "u", no_sync(), &recs[..2]));
     // Append an intact frame whose payload is not a Record, then the rest.
     let mut b = fs::read(&p).unwrap();
-    let junk = b"\xa1\x64kind\x67unknown"; // {"kind": "unknown"}
-    let lb = (junk.len() as u32).to_le_bytes();
-    b.extend_from_slice(&lb);
-    b.extend_from_slice(&frame_crc(lb, junk).to_le_bytes());
-    b.extend_from_slice(junk);
+    // An unknown kind, and a known kind whose CBOR is not that struct.
+    let junks: [&[u8]; 2] = [
+        b"\x09\xa1\x64kind\x67unknown",
+        b"\x02\xa1\x64tick\x67unknown",
+    ];
+    for junk in junks {
+        let lb = (junk.len() as u32).to_le_bytes();
+        b.extend_from_slice(&lb);
+        b.extend_from_slice(&frame_crc(lb, junk).to_le_bytes());
+        b.extend_from_slice(junk);
+    }
     let mut fr = Vec::new();
     for r in &recs[2..] {
         encode_frame(r, &mut fr).unwrap();
@@ -401,7 +407,7 @@ fn undecodable_but_intact_frame_is_skipped() {
     fs::write(&p, &b).unwrap();
     let log = read_log(&p).unwrap();
     assert_eq!(log.records, recs);
-    assert_eq!(log.undecodable, 1);
+    assert_eq!(log.undecodable, 2);
     assert!(!log.truncated);
 }
 

@@ -1,0 +1,336 @@
+//! Reading a flight log for the report: the records sorted into ticks, episodes and
+//! events, every tick checked for the shapes the figures rely on, and the choice of the
+//! episode and tick to draw.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use xnav_policy::{ModelMeta, ACTIONS, CAM_LEN, DEPTH_LEN, HEAD_INPUTS, STATE_LEN};
+use xnav_proto::record::{EpisodeRecord, EventRecord, LogMeta, Record, TickRecord};
+use xnav_proto::recorder::{self, Damage};
+
+/// Physical meaning of one action, from the model metadata (or the paper's defaults).
+#[derive(Clone, Debug)]
+pub struct ActionInfo {
+    /// `v_xy`, `v_z`, `yaw_rate`.
+    pub name: String,
+    /// Unit of the physical value.
+    pub unit: String,
+    /// Physical value at tanh -1.
+    pub low: f32,
+    /// Physical value at tanh +1.
+    pub high: f32,
+}
+
+impl ActionInfo {
+    /// Tanh units to physical units.
+    pub fn physical(&self, t: f32) -> f32 {
+        self.low + (t + 1.0) * 0.5 * (self.high - self.low)
+    }
+
+    /// Axis label, e.g. `v_xy cmd (m/s)`.
+    pub fn label(&self) -> String {
+        format!("{} cmd ({})", self.name, self.unit)
+    }
+}
+
+/// The paper's action ranges, used when the log carries no usable model metadata.
+fn default_actions() -> [ActionInfo; ACTIONS] {
+    let a = |name: &str, unit: &str, low, high| ActionInfo {
+        name: name.into(),
+        unit: unit.into(),
+        low,
+        high,
+    };
+    [
+        a("v_xy", "m/s", 0.0, 4.0),
+        a("v_z", "m/s", -1.0, 1.0),
+        a("yaw_rate", "rad/s", -1.0472, 1.0472),
+    ]
+}
+
+/// The paper's reference state (network units).
+pub const DEFAULT_REFERENCE_STATE: [f32; STATE_LEN] = [1.0, 0.5, 0.5, 0.0, 0.5, 0.5];
+
+/// A log read and sorted for drawing.
+pub struct LogData {
+    /// The first Meta record, if any.
+    pub meta: Option<LogMeta>,
+    /// The model metadata inside it, if it parses.
+    pub model_meta: Option<ModelMeta>,
+    /// Action ranges and names (model metadata, else the paper's).
+    pub actions: [ActionInfo; ACTIONS],
+    /// Reference state (model metadata, else the paper's).
+    pub reference_state: [f32; STATE_LEN],
+    /// Every tick with the expected shapes, in log order.
+    pub ticks: Vec<TickRecord>,
+    /// Episode outcomes.
+    pub episodes: Vec<EpisodeRecord>,
+    /// The world of each episode: that of the Meta record in force at its first tick.
+    pub worlds: Vec<(u32, serde_json::Value)>,
+    /// Events.
+    pub events: Vec<EventRecord>,
+    /// Files read.
+    pub files: Vec<std::path::PathBuf>,
+    /// The log ended early somewhere (torn tail, damaged frame).
+    pub truncated: bool,
+    /// Frames with bad length or CRC.
+    pub bad_frames: u64,
+    /// Intact frames that did not decode.
+    pub undecodable: u64,
+    /// Where the damage is.
+    pub damage: Vec<Damage>,
+    /// Ticks left out because a field had the wrong shape (with the first reason).
+    pub malformed_ticks: u64,
+    /// Why the first malformed tick was left out.
+    pub malformed_reason: Option<String>,
+}
+
+/// Why a tick cannot be drawn, or None when all its shapes are right.
+fn check_tick(t: &TickRecord) -> Option<String> {
+    if t.head_features.len() != HEAD_INPUTS {
+        return Some(format!(
+            "tick {}: head_features has {} values, expected {HEAD_INPUTS}",
+            t.tick,
+            t.head_features.len()
+        ));
+    }
+    if t.head_shap.len() != ACTIONS || t.head_shap.iter().any(|r| r.len() != HEAD_INPUTS) {
+        return Some(format!(
+            "tick {}: head_shap is not {ACTIONS} x {HEAD_INPUTS}",
+            t.tick
+        ));
+    }
+    if t.shap_cam.len() != ACTIONS || t.shap_cam.iter().any(|r| r.len() != CAM_LEN) {
+        return Some(format!(
+            "tick {}: shap_cam is not {ACTIONS} x {CAM_LEN}",
+            t.tick
+        ));
+    }
+    if let Some(d) = &t.depth_input {
+        if d.len() != DEPTH_LEN {
+            return Some(format!(
+                "tick {}: depth_input has {} values, expected {DEPTH_LEN}",
+                t.tick,
+                d.len()
+            ));
+        }
+    }
+    None
+}
+
+impl LogData {
+    /// Read the log at `path` (a file or a directory of rotated files).
+    pub fn load(path: &Path) -> Result<LogData> {
+        let log =
+            recorder::read_log(path).with_context(|| format!("cannot read flight log {}", path.display()))?;
+        let mut d = LogData {
+            meta: None,
+            model_meta: None,
+            actions: default_actions(),
+            reference_state: DEFAULT_REFERENCE_STATE,
+            ticks: Vec::new(),
+            episodes: Vec::new(),
+            worlds: Vec::new(),
+            events: Vec::new(),
+            files: log.files,
+            truncated: log.truncated,
+            bad_frames: log.bad_frames,
+            undecodable: log.undecodable,
+            damage: log.damage,
+            malformed_ticks: 0,
+            malformed_reason: None,
+        };
+        let mut world: Option<serde_json::Value> = None;
+        for r in log.records {
+            match r {
+                Record::Meta(m) => {
+                    world = m.world.clone();
+                    if d.meta.is_none() {
+                        d.meta = Some(m);
+                    }
+                }
+                Record::Tick(t) => match check_tick(&t) {
+                    None => {
+                        if let Some(w) = &world {
+                            if !d.worlds.iter().any(|(e, _)| *e == t.episode) {
+                                d.worlds.push((t.episode, w.clone()));
+                            }
+                        }
+                        d.ticks.push(*t)
+                    }
+                    Some(why) => {
+                        d.malformed_ticks += 1;
+                        d.malformed_reason.get_or_insert(why);
+                    }
+                },
+                Record::Event(e) => d.events.push(e),
+                Record::Episode(e) => d.episodes.push(e),
+            }
+        }
+        if let Some(m) = &d.meta {
+            if let Ok(mm) = serde_json::from_value::<ModelMeta>(m.model_meta.clone()) {
+                if mm.validate().is_ok() {
+                    for (a, spec) in d.actions.iter_mut().zip(&mm.actions) {
+                        a.name = spec.name.clone();
+                        a.unit = spec.unit.clone();
+                        a.low = spec.low;
+                        a.high = spec.high;
+                    }
+                    if mm.reference_state.len() == STATE_LEN {
+                        d.reference_state.copy_from_slice(&mm.reference_state);
+                    }
+                    d.model_meta = Some(mm);
+                }
+            }
+        }
+        if d.ticks.is_empty() {
+            let mut why = format!(
+                "flight log {} holds no drawable tick ({} file(s)",
+                path.display(),
+                d.files.len()
+            );
+            if d.truncated {
+                why.push_str(", ends early: damaged or torn");
+            }
+            if let Some(r) = &d.malformed_reason {
+                why.push_str(&format!(", {} malformed tick(s), first: {r}", d.malformed_ticks));
+            }
+            why.push(')');
+            bail!(why);
+        }
+        Ok(d)
+    }
+
+    /// Episode indices present, in first-seen order.
+    pub fn episode_ids(&self) -> Vec<u32> {
+        let mut ids: Vec<u32> = Vec::new();
+        for t in &self.ticks {
+            if !ids.contains(&t.episode) {
+                ids.push(t.episode);
+            }
+        }
+        ids
+    }
+
+    /// The ticks of one episode, in order.
+    pub fn episode_ticks(&self, episode: u32) -> Vec<&TickRecord> {
+        self.ticks.iter().filter(|t| t.episode == episode).collect()
+    }
+
+    /// The world the episode was flown in, when the log came from the harness.
+    pub fn world(&self, episode: u32) -> Option<&serde_json::Value> {
+        self.worlds.iter().find(|(e, _)| *e == episode).map(|(_, w)| w)
+    }
+
+    /// The outcome record of an episode, if the log has one.
+    pub fn episode_record(&self, episode: u32) -> Option<&EpisodeRecord> {
+        self.episodes.iter().find(|e| e.episode == episode)
+    }
+}
+
+/// What to draw in the local figures.
+pub struct Selection {
+    /// The episode of the strip, traces and trajectory.
+    pub episode: u32,
+    /// Index into `LogData::ticks` of the tick of the per-tick figures.
+    pub tick_index: usize,
+    /// Index into `LogData::ticks` of the tick whose depth image is shown with it (the
+    /// tick itself when it carries one, else the nearest one of its episode that does).
+    pub depth_index: Option<usize>,
+    /// How the tick was chosen, for the page.
+    pub why: String,
+}
+
+/// Pick the episode (given, the one of the given tick, or the first) and the tick
+/// (given, or the one of that episode with the nearest obstacle among those with a depth
+/// image: the moment the explanation matters most).
+pub fn select(d: &LogData, tick: Option<u64>, episode: Option<u32>) -> Result<Selection> {
+    let ids = d.episode_ids();
+    if let Some(e) = episode {
+        if !ids.contains(&e) {
+            bail!("episode {e} is not in the log (episodes: {})", list(&ids));
+        }
+    }
+    let (tick_index, why) = match tick {
+        Some(n) => {
+            let idx = d
+                .ticks
+                .iter()
+                .position(|t| t.tick == n && episode.is_none_or(|e| t.episode == e));
+            let Some(idx) = idx else {
+                let ticks: Vec<&TickRecord> = match episode {
+                    Some(e) => d.episode_ticks(e),
+                    None => d.ticks.iter().collect(),
+                };
+                let lo = ticks.iter().map(|t| t.tick).min().unwrap_or(0);
+                let hi = ticks.iter().map(|t| t.tick).max().unwrap_or(0);
+                let scope = episode.map_or(String::new(), |e| format!(" of episode {e}"));
+                bail!("tick {n} is not in the log{scope} (ticks {lo}..={hi})");
+            };
+            (idx, format!("tick {n} as asked (--tick)"))
+        }
+        None => {
+            let e = episode.unwrap_or(ids[0]);
+            let in_ep = |t: &&(usize, &TickRecord)| t.1.episode == e;
+            let cands: Vec<(usize, &TickRecord)> = d.ticks.iter().enumerate().collect();
+            let with_depth = cands
+                .iter()
+                .filter(in_ep)
+                .filter(|(_, t)| t.depth_input.is_some())
+                .min_by(|a, b| nearest_key(a.1).total_cmp(&nearest_key(b.1)));
+            match with_depth {
+                Some(&(i, t)) => (
+                    i,
+                    format!(
+                        "tick {} chosen: nearest obstacle ({:.2} m) among ticks with a depth image",
+                        t.tick, t.depth_min_m
+                    ),
+                ),
+                None => {
+                    let &(i, t) = cands
+                        .iter()
+                        .filter(in_ep)
+                        .min_by(|a, b| nearest_key(a.1).total_cmp(&nearest_key(b.1)))
+                        .expect("every episode id comes from a tick");
+                    (
+                        i,
+                        format!("tick {} chosen: nearest obstacle ({:.2} m)", t.tick, t.depth_min_m),
+                    )
+                }
+            }
+        }
+    };
+    let t = &d.ticks[tick_index];
+    let episode = t.episode;
+    let depth_index = if t.depth_input.is_some() {
+        Some(tick_index)
+    } else {
+        d.ticks
+            .iter()
+            .enumerate()
+            .filter(|(_, o)| o.episode == episode && o.depth_input.is_some())
+            .min_by_key(|(_, o)| o.tick.abs_diff(t.tick))
+            .map(|(i, _)| i)
+    };
+    Ok(Selection {
+        episode,
+        tick_index,
+        depth_index,
+        why,
+    })
+}
+
+/// Sort key for "nearest obstacle": non-finite (no return) sorts last.
+fn nearest_key(t: &TickRecord) -> f32 {
+    if t.depth_min_m.is_finite() {
+        t.depth_min_m
+    } else {
+        f32::MAX
+    }
+}
+
+fn list(ids: &[u32]) -> String {
+    let v: Vec<String> = ids.iter().map(|i| i.to_string()).collect();
+    v.join(", ")
+}

@@ -1,0 +1,220 @@
+//! The report page: one self-contained `index.html` (no scripts, no external files but
+//! the PNGs beside it) with the log's provenance, its damage if any, the episodes, and
+//! every figure with its caption.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use xnav_policy::{ACTIONS, HEAD_INPUTS, HEAD_INPUT_NAMES};
+
+use super::data::{LogData, Selection};
+use super::{global, FigureOut};
+
+/// Escape text for HTML.
+pub fn esc(s: &str) -> String {
+    let mut o = String::with_capacity(s.len());
+    for c in s.chars() {
+        match c {
+            '&' => o.push_str("&amp;"),
+            '<' => o.push_str("&lt;"),
+            '>' => o.push_str("&gt;"),
+            '"' => o.push_str("&quot;"),
+            '\'' => o.push_str("&#39;"),
+            c => o.push(c),
+        }
+    }
+    o
+}
+
+const STYLE: &str = "body{font-family:sans-serif;max-width:1700px;margin:1em auto;padding:0 1em;color:#222}\
+h1{font-size:1.6em}h2{font-size:1.25em;margin-top:1.6em;border-bottom:1px solid #ccc}\
+table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:.2em .6em;text-align:left}\
+th{background:#f3f3f3}img{max-width:100%;border:1px solid #ddd}.note{background:#fff4e5;border-left:4px solid #f0a020;padding:.5em 1em}\
+.skip{background:#f6f6f6;border-left:4px solid #999;padding:.5em 1em}figcaption{color:#444;margin:.4em 0 1em}code{background:#f3f3f3;padding:0 .2em}";
+
+/// The whole page.
+pub fn page(d: &LogData, sel: &Selection, log: &Path, figs: &[FigureOut]) -> String {
+    let mut h = String::new();
+    let _ = write!(
+        h,
+        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">\
+<title>xnav report: {}</title><style>{STYLE}</style></head><body>\n",
+        esc(&log.display().to_string())
+    );
+    let _ = writeln!(
+        h,
+        "<h1>xnav flight report</h1><p>Log <code>{}</code>: {} drawable ticks in {} episode(s), {} file(s).</p>",
+        esc(&log.display().to_string()),
+        d.ticks.len(),
+        d.episode_ids().len(),
+        d.files.len()
+    );
+
+    // Damage first: a reviewer must see it before trusting the figures.
+    if d.truncated || d.bad_frames > 0 || d.undecodable > 0 || d.malformed_ticks > 0 {
+        h.push_str("<div class=\"note\"><b>This log is incomplete.</b><ul>");
+        for dm in &d.damage {
+            let _ = write!(
+                h,
+                "<li><code>{}</code> at byte {}: {}</li>",
+                esc(&dm.path.display().to_string()),
+                dm.offset,
+                match dm.kind {
+                    xnav_proto::recorder::DamageKind::Torn =>
+                        "the file ends inside a record (writer stopped mid-write); reading of this file ends here",
+                    xnav_proto::recorder::DamageKind::BadLength =>
+                        "damaged record length; reading of this file ends here",
+                    xnav_proto::recorder::DamageKind::BadCrc =>
+                        "damaged record (CRC mismatch); reading of this file ends here",
+                    xnav_proto::recorder::DamageKind::Undecodable =>
+                        "an intact record this build cannot decode (skipped)",
+                }
+            );
+        }
+        if d.malformed_ticks > 0 {
+            let _ = write!(
+                h,
+                "<li>{} tick(s) left out with wrong field sizes; first: {}</li>",
+                d.malformed_ticks,
+                esc(d.malformed_reason.as_deref().unwrap_or(""))
+            );
+        }
+        h.push_str("</ul></div>\n");
+    }
+
+    // Provenance.
+    h.push_str("<h2>Log</h2><table>");
+    let row = |h: &mut String, k: &str, v: String| {
+        let _ = write!(h, "<tr><th>{}</th><td>{}</td></tr>", esc(k), esc(&v));
+    };
+    match &d.meta {
+        Some(m) => {
+            row(&mut h, "writer", format!("{} {}", m.writer, m.version));
+            row(&mut h, "model", m.model_path.clone());
+            row(&mut h, "control rate", format!("{} Hz", m.rate_hz));
+            row(
+                &mut h,
+                "depth input stored",
+                match m.input_decimation {
+                    0 => "never".into(),
+                    1 => "every tick".into(),
+                    n => format!("every {n} ticks"),
+                },
+            );
+            row(&mut h, "start (Unix µs)", m.start_unix_us.to_string());
+            if let Some(p) = d.model_meta.as_ref().map(|mm| &mm.provenance) {
+                if !p.is_empty() {
+                    row(
+                        &mut h,
+                        "model provenance",
+                        serde_json::to_string(p).unwrap_or_default(),
+                    );
+                }
+            }
+        }
+        None => row(
+            &mut h,
+            "meta",
+            "no Meta record: action ranges are the paper's defaults".into(),
+        ),
+    }
+    let acts: Vec<String> = d
+        .actions
+        .iter()
+        .map(|a| format!("{} {}..{} {}", a.name, a.low, a.high, a.unit))
+        .collect();
+    row(&mut h, "actions", acts.join(", "));
+    let files: Vec<String> = d.files.iter().map(|f| f.display().to_string()).collect();
+    row(&mut h, "files", files.join(", "));
+    h.push_str("</table>\n");
+
+    // Episodes.
+    if !d.episodes.is_empty() {
+        h.push_str("<h2>Episodes</h2><table><tr><th>episode</th><th>seed</th><th>outcome</th><th>time (s)</th><th>path (m)</th><th>closest obstacle (m)</th><th>smoothness</th></tr>");
+        for e in &d.episodes {
+            let _ = write!(
+                h,
+                "<tr><td>{}</td><td>{}</td><td>{}</td><td>{:.1}</td><td>{:.1}</td><td>{:.2}</td><td>{:.3}</td></tr>",
+                e.episode,
+                e.seed,
+                esc(&e.outcome),
+                e.time_s,
+                e.path_m,
+                e.min_obstacle_m,
+                e.smoothness
+            );
+        }
+        h.push_str("</table>\n");
+    }
+
+    let _ = writeln!(
+        h,
+        "<p>Local figures: episode {}, {}.</p>",
+        sel.episode,
+        esc(&sel.why)
+    );
+
+    for f in figs {
+        let _ = write!(h, "<h2>{}</h2>", esc(&f.title));
+        match &f.file {
+            Some(file) => {
+                let _ = write!(
+                    h,
+                    "<figure><a href=\"{0}\"><img src=\"{0}\" alt=\"{1}\"></a><figcaption>{2}</figcaption></figure>\n",
+                    esc(file),
+                    esc(&f.title),
+                    esc(&f.caption)
+                );
+            }
+            None => {
+                let _ = write!(
+                    h,
+                    "<div class=\"skip\">{}</div>\n",
+                    esc(&format!(
+                        "Not drawn: {}",
+                        f.skipped.as_deref().unwrap_or("unknown reason")
+                    ))
+                );
+            }
+        }
+    }
+
+    // The numbers behind the summary plot, for reading and diffing.
+    let mean = global::mean_abs_shap(&d.ticks);
+    h.push_str("<h2>Mean |SHAP| per head input and action</h2><table><tr><th>input</th>");
+    for a in &d.actions {
+        let _ = write!(h, "<th>{}</th>", esc(&a.name));
+    }
+    h.push_str("</tr>");
+    for i in 0..HEAD_INPUTS {
+        let _ = write!(h, "<tr><td>{}</td>", HEAD_INPUT_NAMES[i]);
+        for m in mean.iter().take(ACTIONS) {
+            let _ = write!(h, "<td>{:.5}</td>", m[i]);
+        }
+        h.push_str("</tr>");
+    }
+    h.push_str("</table>\n");
+
+    if !d.events.is_empty() {
+        h.push_str("<h2>Events</h2><table><tr><th>t (s)</th><th>event</th><th>detail</th></tr>");
+        for e in d.events.iter().take(200) {
+            let _ = write!(
+                h,
+                "<tr><td>{:.3}</td><td>{}</td><td>{}</td></tr>",
+                e.t_us as f64 * 1e-6,
+                esc(&e.name),
+                esc(&e.detail)
+            );
+        }
+        if d.events.len() > 200 {
+            let _ = write!(
+                h,
+                "<tr><td colspan=\"3\">... {} more</td></tr>",
+                d.events.len() - 200
+            );
+        }
+        h.push_str("</table>\n");
+    }
+    h.push_str("</body></html>\n");
+    h
+}

@@ -1,0 +1,355 @@
+//! `xnav report LOG --out DIR [--tick N] [--episode E] [--model M]`: the paper's figures
+//! (section V) drawn from a flight log, as PNG files plus one `index.html` tying them
+//! together, for the operator after a flight and the designer improving the network.
+//!
+//! Figures: the explanation of one tick (depth, three SHAP-CAM overlays, the sentence,
+//! head SHAP bars), the episode strip of SHAP-CAM maps, the state and action traces, the
+//! last-conv activation maps, the global summary and dependence plots over every tick
+//! of the log, and the top-down trajectory coloured by the dominant reason.
+//!
+//! A damaged log is drawn as far as it reads (the page says where it ends); a figure
+//! that cannot be drawn is listed with the reason instead of stopping the report.
+//! stdout gets one JSON document naming what was written.
+
+mod data;
+mod draw;
+mod global;
+mod html;
+mod local;
+mod traces;
+mod trajectory;
+
+#[cfg(test)]
+mod tests;
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
+use xnav_policy::{Explanation, Policy, DEPTH_LEN, STATE_LEN};
+use xnav_proto::record::TickRecord;
+
+use data::{LogData, Selection};
+
+/// Command-line arguments of `xnav report`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Flight log: one .xnlog file, or a directory of rotated log files.
+    pub log: PathBuf,
+    /// Directory for index.html and the PNG figures (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Tick (its `tick` counter) of the per-tick figures. Default: the tick of the episode
+    /// with the nearest obstacle among those with a stored depth image.
+    #[arg(long)]
+    pub tick: Option<u64>,
+    /// Episode of the strip, traces and trajectory. Default: that of --tick, or the first.
+    #[arg(long)]
+    pub episode: Option<u32>,
+    /// Model to re-run for the activation maps. Default: the log's `model_path`.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+}
+
+/// One figure on the page: written, or why not.
+#[derive(Clone, Debug, Serialize)]
+pub struct FigureOut {
+    /// Short id (`tick`, `strip`, `traces`, `activations`, `summary`, `dependence`, `trajectory`).
+    pub id: &'static str,
+    /// The paper's figure it stands for.
+    pub title: String,
+    /// PNG file name in the output directory, when written.
+    pub file: Option<String>,
+    /// What the figure shows (caption), or why it is missing.
+    pub caption: String,
+    /// Set when the figure could not be made.
+    pub skipped: Option<String>,
+}
+
+/// What `xnav report` prints on stdout.
+#[derive(Debug, Serialize)]
+pub struct Summary {
+    /// The output directory.
+    pub out: PathBuf,
+    /// The page.
+    pub index: PathBuf,
+    /// Every figure, written or skipped.
+    pub figures: Vec<FigureOut>,
+    /// Drawable ticks in the log.
+    pub ticks: usize,
+    /// Episodes in the log.
+    pub episodes: usize,
+    /// Tick of the per-tick figures.
+    pub tick: u64,
+    /// Episode of the local figures.
+    pub episode: u32,
+    /// The log ended early somewhere.
+    pub truncated: bool,
+}
+
+/// The 8 last-conv maps of a tick by re-running the model, or why they are not available.
+fn activation_maps(
+    model: Option<&Path>,
+    t: &TickRecord,
+) -> std::result::Result<(local::ActivationMaps, String), String> {
+    let Some(model) = model else {
+        return Err("no model: the log names none (LogMeta.model_path) and --model was not given".into());
+    };
+    let Some(d) = t.depth_input.as_deref() else {
+        return Err("the tick has no stored depth image to re-run the model on".into());
+    };
+    if !model.exists() {
+        return Err(format!(
+            "model {} not found (give it with --model)",
+            model.display()
+        ));
+    }
+    let mut policy = Policy::load(model).map_err(|e| format!("cannot load the model: {e}"))?;
+    let mut depth = Box::new([0.0f32; DEPTH_LEN]);
+    depth.copy_from_slice(d);
+    let mut state = [0.0f32; STATE_LEN];
+    state.copy_from_slice(&t.state);
+    let mut ex = Explanation::new();
+    policy.explain(&depth, &state, &mut ex);
+    let diff = ex
+        .action
+        .iter()
+        .zip(&t.action)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    let check = if diff == 0.0 {
+        "the model re-run on the recorded input reproduces the recorded action bit for bit".to_string()
+    } else {
+        format!("the model re-run on the recorded input differs from the recorded action by up to {diff:.3e} (another model, or other kernels?)")
+    };
+    Err(format!(
+        "xnav_policy::Policy does not expose the last conv layer's activations in this build, so the maps cannot be drawn ({check})"
+    ))
+}
+
+/// Run one figure, turning an error or a panic inside the drawing library into a reason.
+fn attempt(f: impl FnOnce() -> Result<()>) -> Option<String> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
+        Ok(Ok(())) => None,
+        Ok(Err(e)) => Some(format!("{e:#}")),
+        Err(_) => Some("internal error in the drawing library (panic)".into()),
+    }
+}
+
+/// Write the report; see the module doc.
+pub fn run(args: Args) -> Result<()> {
+    let summary = render(&args)?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    let failed: Vec<String> = summary
+        .figures
+        .iter()
+        .filter(|f| f.file.is_none() && f.id != "activations")
+        .filter_map(|f| f.skipped.as_ref().map(|s| format!("{}: {s}", f.id)))
+        .collect();
+    if !failed.is_empty() {
+        bail!(
+            "report written to {} without {} figure(s): {}",
+            summary.index.display(),
+            failed.len(),
+            failed.join("; ")
+        );
+    }
+    Ok(())
+}
+
+/// Read the log, draw every figure, write the page; returns what was written.
+pub fn render(args: &Args) -> Result<Summary> {
+    draw::init_font()?;
+    let d = LogData::load(&args.log)?;
+    let sel: Selection = data::select(&d, args.tick, args.episode)?;
+    fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create output directory {}", args.out.display()))?;
+    let out = |name: &str| args.out.join(name);
+    let t = &d.ticks[sel.tick_index];
+    let depth_t = sel.depth_index.map(|i| &d.ticks[i]);
+    let ep_ticks = d.episode_ticks(sel.episode);
+    let mut figs: Vec<FigureOut> = Vec::new();
+    let mut push = |id: &'static str, title: &str, file: &str, caption: String, r: Option<String>| {
+        figs.push(FigureOut {
+            id,
+            title: title.into(),
+            file: r.is_none().then(|| file.to_string()),
+            caption,
+            skipped: r,
+        });
+    };
+
+    // (1) One tick.
+    let r = attempt(|| local::tick_figure(&out("tick.png"), t, depth_t, &d.actions));
+    push(
+        "tick",
+        "Explanation of one tick (paper Fig. 6)",
+        "tick.png",
+        format!(
+            "Tick {} of episode {} ({}). Top: the depth input (near = bright) and the SHAP-CAM map of each action over it (red: pushes the action up, blue: down; white/clear: no effect; each map has its own symmetric scale). Middle: the sentence sent to the ground station. Bottom: DeepSHAP of the 14 head inputs per action; each row sums to action - reference action.",
+            t.tick, t.episode, sel.why
+        ),
+        r,
+    );
+
+    // (2) Strip.
+    let mut strip_n = 0;
+    let r = attempt(|| {
+        strip_n = local::strip_figure(&out("strip.png"), &ep_ticks, &d.actions)?;
+        Ok(())
+    });
+    push(
+        "strip",
+        "Depth and SHAP-CAM over the episode (paper Fig. 9)",
+        "strip.png",
+        format!(
+            "Episode {}: the depth input (first row) and the SHAP-CAM map of each action (rows 2-4) at {strip_n} evenly spaced ticks with a stored depth image. One colour scale per row, so a row compares over time.",
+            sel.episode
+        ),
+        r,
+    );
+
+    // (3) Traces.
+    let r = attempt(|| {
+        traces::traces_figure(&out("traces.png"), &ep_ticks, &d.actions, &d.reference_state)
+    });
+    push(
+        "traces",
+        "State features and actions over the episode (paper Figs. 10-11)",
+        "traces.png",
+        format!(
+            "Episode {}, {} ticks: the six state features (network units) and the three actions (physical units) in blue, their reference values in orange, the setpoint actually sent after the safety supervisor in green; red bands mark ticks where the supervisor overrode the policy.",
+            sel.episode,
+            ep_ticks.len()
+        ),
+        r,
+    );
+
+    // (4) Activation maps.
+    let model_path = args.model.clone().or_else(|| {
+        d.meta
+            .as_ref()
+            .filter(|m| !m.model_path.is_empty())
+            .map(|m| resolve_model(&args.log, &m.model_path))
+    });
+    let act_t = depth_t.unwrap_or(t);
+    match activation_maps(model_path.as_deref(), act_t) {
+        Ok((maps, check)) => {
+            let r = attempt(|| {
+                local::activation_figure(&out("activations.png"), act_t, &maps, &d.actions)
+            });
+            push(
+                "activations",
+                "Last conv layer activation maps (paper Fig. 7)",
+                "activations.png",
+                format!(
+                    "Tick {}: the eight 20x25 maps of the last conv layer (after ReLU, one colour scale), each with its CNN feature (the map's pooled mean) and that feature's SHAP value per action; {check}.",
+                    act_t.tick
+                ),
+                r,
+            );
+        }
+        Err(why) => push(
+            "activations",
+            "Last conv layer activation maps (paper Fig. 7)",
+            "activations.png",
+            format!("Not drawn: {why}."),
+            Some(why),
+        ),
+    }
+
+    // (5) Global.
+    let n_eps = d.episode_ids().len();
+    let r = attempt(|| global::summary_figure(&out("summary.png"), &d.ticks, &d.actions, n_eps));
+    push(
+        "summary",
+        "Global explanation: SHAP summary (paper Fig. 12)",
+        "summary.png",
+        format!(
+            "All {} ticks of {} episode(s). For each action the 14 head inputs are sorted by mean |SHAP| (in brackets); each dot is one tick at its SHAP value, coloured by the input's value (blue low, red high, 5-95 % range of the log).",
+            d.ticks.len(),
+            n_eps
+        ),
+        r,
+    );
+    let r = attempt(|| global::dependence_figure(&out("dependence.png"), &d.ticks, &d.actions));
+    push(
+        "dependence",
+        "Global explanation: dependence plots (paper Fig. 13)",
+        "dependence.png",
+        format!(
+            "All {} ticks: each state feature's value (x, network units: 0.5 is zero for the signed ones) against its SHAP value (y) for each action.",
+            d.ticks.len()
+        ),
+        r,
+    );
+
+    // (6) Trajectory.
+    let world = d.world(sel.episode);
+    let outcome = d.episode_record(sel.episode).map(|e| e.outcome.clone());
+    let mut counts = [0usize; trajectory::REASONS];
+    let r = attempt(|| {
+        counts = trajectory::trajectory_figure(
+            &out("trajectory.png"),
+            &ep_ticks,
+            world,
+            outcome.as_deref(),
+        )?;
+        Ok(())
+    });
+    let dominant: Vec<String> = (0..trajectory::REASONS)
+        .filter(|&k| counts[k] > 0)
+        .map(|k| format!("{}: {} ticks", trajectory::reason_name(k), counts[k]))
+        .collect();
+    push(
+        "trajectory",
+        "Trajectory seen from above, by dominant reason",
+        "trajectory.png",
+        format!(
+            "Episode {}: the path (north up, east right), each segment coloured by the input with the largest |SHAP| summed over the three actions (the 8 CNN features pooled as the depth image): {}. {}",
+            sel.episode,
+            dominant.join(", "),
+            if world.is_some() {
+                "Grey: obstacle footprints from the log's world description."
+            } else {
+                "The log carries no world description (not from the harness), so no obstacles are drawn."
+            }
+        ),
+        r,
+    );
+
+    let index = out("index.html");
+    let page = html::page(&d, &sel, &args.log, &figs);
+    fs::write(&index, page).with_context(|| format!("cannot write {}", index.display()))?;
+    Ok(Summary {
+        out: args.out.clone(),
+        index,
+        figures: figs,
+        ticks: d.ticks.len(),
+        episodes: n_eps,
+        tick: t.tick,
+        episode: sel.episode,
+        truncated: d.truncated,
+    })
+}
+
+/// The log's model path, taken as given when it exists, else relative to the log's
+/// directory (logs are often copied off the vehicle together with the model).
+fn resolve_model(log: &Path, model: &str) -> PathBuf {
+    let p = PathBuf::from(model);
+    if p.is_absolute() || p.exists() {
+        return p;
+    }
+    let dir = if log.is_dir() {
+        log.to_path_buf()
+    } else {
+        log.parent().map(Path::to_path_buf).unwrap_or_default()
+    };
+    let beside = dir.join(&p);
+    if beside.exists() {
+        beside
+    } else {
+        p
+    }
+}
