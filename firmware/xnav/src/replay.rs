@@ -114,7 +114,7 @@ fn json_f32(v: f32) -> serde_json::Value {
 }
 
 /// The policy's own sentence inside a recorded one.
-fn policy_part<'a>(t: &'a TickRecord) -> &'a str {
+fn policy_part(t: &TickRecord) -> &str {
     if t.safety == "nominal" || t.safety.is_empty() {
         return &t.text;
     }
@@ -311,6 +311,83 @@ mod tests {
         t.safety = "depth_stale".into();
         t.text = "holding: depth frame stale (230 ms); policy: speed up".into();
         assert_eq!(policy_part(&t), "speed up");
+    }
+
+    fn test_model() -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models/test-actor.onnx")
+    }
+
+    /// A log written the way xnavd writes it: ticks explained by the policy, one of them
+    /// overridden by the supervisor, one without input.
+    fn write_log(dir: &std::path::Path, tamper: bool) {
+        use xnav_proto::record::LogMeta;
+        use xnav_proto::recorder::{Writer, WriterOptions};
+        let mut policy = Policy::load(&test_model()).unwrap();
+        let mut w = Writer::create(dir, "t", WriterOptions::default()).unwrap();
+        w.write(&Record::Meta(LogMeta {
+            writer: "xnavd".into(),
+            version: format!("0.1.0 (kernels {:?})", policy.kernels()),
+            model_path: test_model().display().to_string(),
+            model_meta: serde_json::to_value(policy.meta()).unwrap(),
+            rate_hz: 60.0,
+            input_decimation: 1,
+            start_unix_us: 0,
+            world: None,
+        }))
+        .unwrap();
+        let mut expl = Explanation::new();
+        for k in 0..6u64 {
+            let depth: Box<DepthImage> = Box::new(std::array::from_fn(|i| {
+                ((i as u64 * 7 + k * 13) % 100) as f32 / 100.0
+            }));
+            let state: StateVec = std::array::from_fn(|i| ((i as u64 + k) % 10) as f32 / 10.0);
+            policy.explain(&depth, &state, &mut expl);
+            let mut t = TickRecord {
+                tick: k,
+                state,
+                depth_input: (k != 3).then(|| depth.to_vec()),
+                action: expl.action,
+                reference_action: expl.reference_action,
+                head_features: expl.head_features.to_vec(),
+                head_shap: expl.head_shap.iter().map(|r| r.to_vec()).collect(),
+                shap_cam: expl.shap_cam.iter().map(|r| r.to_vec()).collect(),
+                text: expl.text.to_string(),
+                safety: "nominal".into(),
+                ..Default::default()
+            };
+            if k == 2 {
+                t.safety = "depth_stale".into();
+                t.text = format!(
+                    "holding: depth frame stale (230 ms){POLICY_MARKER}{}",
+                    expl.text
+                );
+            }
+            if tamper && k == 4 {
+                t.head_shap[1][5] = f32::from_bits(t.head_shap[1][5].to_bits() ^ 1);
+            }
+            w.write(&Record::Tick(Box::new(t))).unwrap();
+        }
+        w.finish().unwrap();
+    }
+
+    #[test]
+    fn a_log_replays_bit_for_bit_and_a_flipped_bit_is_found() {
+        let dir = tempfile::tempdir().unwrap();
+        write_log(dir.path(), false);
+        run(Args {
+            log: dir.path().to_path_buf(),
+            model: None,
+        })
+        .expect("replays bit for bit");
+
+        let dir = tempfile::tempdir().unwrap();
+        write_log(dir.path(), true);
+        let e = run(Args {
+            log: dir.path().to_path_buf(),
+            model: Some(test_model()),
+        })
+        .expect_err("one bit flipped");
+        assert!(e.to_string().contains("1 of 5"), "{e}");
     }
 
     #[test]

@@ -184,7 +184,11 @@ fn run(path: &Path) -> Result<(), Failure> {
         tracing::info!("  {line}");
     }
     let policy = load_policy(&cfg).map_err(Failure::Run)?;
-    tracing::info!("model loaded: {}", cfg.model.display());
+    let kernels = policy.kernels();
+    tracing::info!(
+        "model loaded: {} ({kernels:?} kernels)",
+        cfg.model.display()
+    );
 
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
@@ -210,7 +214,8 @@ fn run(path: &Path) -> Result<(), Failure> {
     let (recorder, rec_tx) = if cfg.recorder.enabled {
         let meta = LogMeta {
             writer: "xnavd".into(),
-            version: env!("CARGO_PKG_VERSION").to_string(),
+            // `xnav replay` reads the kernels from here to re-run bit for bit.
+            version: format!("{} (kernels {kernels:?})", env!("CARGO_PKG_VERSION")),
             model_path: cfg.model.display().to_string(),
             model_meta: serde_json::to_value(policy.meta()).unwrap_or_default(),
             rate_hz: cfg.control.rate_hz,

@@ -56,6 +56,18 @@ static A: Counting = Counting;
 
 #[test]
 fn ten_thousand_full_ticks_allocate_nothing() {
+    // The counter sees an allocation on this thread (else the proof below proves nothing).
+    COUNTING.with(|c| c.set(true));
+    let probe = std::hint::black_box(vec![1u8; 16]);
+    COUNTING.with(|c| c.set(false));
+    assert!(
+        ALLOCS.load(Ordering::Relaxed) >= 1,
+        "the counting allocator counts"
+    );
+    drop(probe);
+    ALLOCS.store(0, Ordering::Relaxed);
+    BYTES.store(0, Ordering::Relaxed);
+
     let mut cfg = Config::default();
     cfg.recorder.input_decimation = 6;
     let dir = tempfile::tempdir().unwrap();
