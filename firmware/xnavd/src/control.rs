@@ -286,7 +286,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             frame: OutFrame::new(),
             anchor: None,
             tick: 0,
-            prev_mode: "",
+            prev_mode: "start",
             prev_rule: Rule::Nominal,
             prev_connected: false,
             prev_heartbeat: false,
