@@ -28,7 +28,7 @@ fn tick(i: u64, with_input: bool) -> Record {
         depth_mean: 0.22,
         depth_input: with_input.then(|| {
             (0..8000)
-                .map(|k| (((k as f32) * 0.013 + f * 0.001).sin() * 0.5 + 0.5))
+                .map(|k| ((k as f32) * 0.013 + f * 0.001).sin() * 0.5 + 0.5)
                 .collect()
         }),
         action: [0.41, -0.03, 0.12],

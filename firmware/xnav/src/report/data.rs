@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use xnav_policy::{ModelMeta, ACTIONS, CAM_LEN, DEPTH_LEN, HEAD_INPUTS, STATE_LEN};
+use xnav_policy::{ModelMeta, ACTIONS, CAM_LEN, CNN_FEATURES, DEPTH_LEN, HEAD_INPUTS, STATE_LEN};
 use xnav_proto::record::{EpisodeRecord, EventRecord, LogMeta, Record, TickRecord};
 use xnav_proto::recorder::{self, Damage};
 
@@ -45,7 +45,12 @@ fn default_actions() -> [ActionInfo; ACTIONS] {
     [
         a("v_xy", "m/s", 0.0, 4.0),
         a("v_z", "m/s", -1.0, 1.0),
-        a("yaw_rate", "rad/s", -1.0472, 1.0472),
+        a(
+            "yaw_rate",
+            "rad/s",
+            -std::f32::consts::FRAC_PI_3,
+            std::f32::consts::FRAC_PI_3,
+        ),
     ]
 }
 
@@ -122,8 +127,8 @@ fn check_tick(t: &TickRecord) -> Option<String> {
 impl LogData {
     /// Read the log at `path` (a file or a directory of rotated files).
     pub fn load(path: &Path) -> Result<LogData> {
-        let log =
-            recorder::read_log(path).with_context(|| format!("cannot read flight log {}", path.display()))?;
+        let log = recorder::read_log(path)
+            .with_context(|| format!("cannot read flight log {}", path.display()))?;
         let mut d = LogData {
             meta: None,
             model_meta: None,
@@ -194,7 +199,10 @@ impl LogData {
                 why.push_str(", ends early: damaged or torn");
             }
             if let Some(r) = &d.malformed_reason {
-                why.push_str(&format!(", {} malformed tick(s), first: {r}", d.malformed_ticks));
+                why.push_str(&format!(
+                    ", {} malformed tick(s), first: {r}",
+                    d.malformed_ticks
+                ));
             }
             why.push(')');
             bail!(why);
@@ -220,7 +228,10 @@ impl LogData {
 
     /// The world the episode was flown in, when the log came from the harness.
     pub fn world(&self, episode: u32) -> Option<&serde_json::Value> {
-        self.worlds.iter().find(|(e, _)| *e == episode).map(|(_, w)| w)
+        self.worlds
+            .iter()
+            .find(|(e, _)| *e == episode)
+            .map(|(_, w)| w)
     }
 
     /// The outcome record of an episode, if the log has one.
@@ -242,9 +253,9 @@ pub struct Selection {
     pub why: String,
 }
 
-/// Pick the episode (given, the one of the given tick, or the first) and the tick
-/// (given, or the one of that episode with the nearest obstacle among those with a depth
-/// image: the moment the explanation matters most).
+/// Pick the episode (given, the one of the given tick, or the first) and the tick (given,
+/// or the one of that episode where the depth image drove the command most, among ticks
+/// with a stored depth image and, when there are any, at least 1 m from any obstacle).
 pub fn select(d: &LogData, tick: Option<u64>, episode: Option<u32>) -> Result<Selection> {
     let ids = d.episode_ids();
     if let Some(e) = episode {
@@ -272,33 +283,44 @@ pub fn select(d: &LogData, tick: Option<u64>, episode: Option<u32>) -> Result<Se
         }
         None => {
             let e = episode.unwrap_or(ids[0]);
-            let in_ep = |t: &&(usize, &TickRecord)| t.1.episode == e;
-            let cands: Vec<(usize, &TickRecord)> = d.ticks.iter().enumerate().collect();
-            let with_depth = cands
+            let in_ep: Vec<usize> = (0..d.ticks.len())
+                .filter(|&i| d.ticks[i].episode == e)
+                .collect();
+            let with_depth: Vec<usize> = in_ep
                 .iter()
-                .filter(in_ep)
-                .filter(|(_, t)| t.depth_input.is_some())
-                .min_by(|a, b| nearest_key(a.1).total_cmp(&nearest_key(b.1)));
-            match with_depth {
-                Some(&(i, t)) => (
-                    i,
-                    format!(
-                        "tick {} chosen: nearest obstacle ({:.2} m) among ticks with a depth image",
-                        t.tick, t.depth_min_m
-                    ),
+                .copied()
+                .filter(|&i| d.ticks[i].depth_input.is_some())
+                .collect();
+            let pool = if with_depth.is_empty() {
+                in_ep
+            } else {
+                with_depth
+            };
+            // Outside the crash distance when possible: inside an obstacle the image is
+            // one grey wall and explains little.
+            let clear: Vec<usize> = pool
+                .iter()
+                .copied()
+                .filter(|&i| d.ticks[i].depth_min_m.is_nan() || d.ticks[i].depth_min_m >= CLEAR_M)
+                .collect();
+            let pool = if clear.is_empty() { pool } else { clear };
+            let &i = pool
+                .iter()
+                .max_by(|&&a, &&b| {
+                    image_attribution(&d.ticks[a]).total_cmp(&image_attribution(&d.ticks[b]))
+                })
+                .expect("every episode id comes from a tick");
+            let t = &d.ticks[i];
+            (
+                i,
+                format!(
+                    "tick {} chosen: where the depth image drove the command most (|SHAP| of the CNN features {}, nearest obstacle {} m){}",
+                    t.tick,
+                    super::draw::fmt_num(image_attribution(t)),
+                    super::draw::fmt_num(t.depth_min_m),
+                    if t.depth_input.is_some() { "" } else { "; no tick of this episode has a stored depth image" }
                 ),
-                None => {
-                    let &(i, t) = cands
-                        .iter()
-                        .filter(in_ep)
-                        .min_by(|a, b| nearest_key(a.1).total_cmp(&nearest_key(b.1)))
-                        .expect("every episode id comes from a tick");
-                    (
-                        i,
-                        format!("tick {} chosen: nearest obstacle ({:.2} m)", t.tick, t.depth_min_m),
-                    )
-                }
-            }
+            )
         }
     };
     let t = &d.ticks[tick_index];
@@ -321,13 +343,18 @@ pub fn select(d: &LogData, tick: Option<u64>, episode: Option<u32>) -> Result<Se
     })
 }
 
-/// Sort key for "nearest obstacle": non-finite (no return) sorts last.
-fn nearest_key(t: &TickRecord) -> f32 {
-    if t.depth_min_m.is_finite() {
-        t.depth_min_m
-    } else {
-        f32::MAX
-    }
+/// Nearest depth (m) under which the default tick is not taken (the paper's crash distance).
+const CLEAR_M: f32 = 1.0;
+
+/// How much the depth image drove the command: sum of |SHAP| of the 8 CNN features over
+/// the three actions (non-finite values count 0).
+pub fn image_attribution(t: &TickRecord) -> f32 {
+    t.head_shap
+        .iter()
+        .flat_map(|r| r[..CNN_FEATURES].iter())
+        .filter(|v| v.is_finite())
+        .map(|v| v.abs())
+        .sum()
 }
 
 fn list(ids: &[u32]) -> String {

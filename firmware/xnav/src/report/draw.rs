@@ -38,7 +38,11 @@ pub fn font(size: u32) -> TextStyle<'static> {
 
 /// Linear interpolation between colour stops at evenly spaced positions, `t` in 0..1.
 fn ramp(stops: &[(u8, u8, u8)], t: f32) -> RGBColor {
-    let t = if t.is_finite() { t.clamp(0.0, 1.0) } else { 0.0 };
+    let t = if t.is_finite() {
+        t.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     let n = stops.len() - 1;
     let x = t * n as f32;
     let i = (x.floor() as usize).min(n - 1);
@@ -89,7 +93,11 @@ pub fn feature_value(t: f32) -> RGBColor {
 
 /// Depth in network units (near = 1) as grey: nearer is brighter.
 pub fn depth_gray(v: f32) -> RGBColor {
-    let g = if v.is_finite() { v.clamp(0.0, 1.0) } else { 0.0 };
+    let g = if v.is_finite() {
+        v.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     let g = (25.0 + 230.0 * g).round() as u8;
     RGBColor(g, g, g)
 }
@@ -149,7 +157,7 @@ pub fn blit(area: &Area, px: &[RGBColor], w: usize, h: usize) -> Result<(i32, i3
             let x1 = ox + ((x + 1) as f64 * s) as i32;
             if x1 > x0 && y1 > y0 {
                 area.draw(&Rectangle::new(
-                    [(x0, y0), (x1 - 1, y1 - 1)],
+                    [(x0, y0), (x1, y1)],
                     px[y * w + x].filled(),
                 ))
                 .map_err(de)?;
@@ -172,6 +180,39 @@ pub fn colorbar(
     hi: f32,
     label: &str,
 ) -> Result<()> {
+    colorbar_text(
+        area,
+        map,
+        &fmt_num(hi),
+        &fmt_num(lo),
+        lo < 0.0 && hi > 0.0,
+        lo,
+        hi,
+        label,
+    )
+}
+
+/// A vertical colour bar with words at its ends (`high` / `low`).
+pub fn colorbar_words(
+    area: &Area,
+    map: impl Fn(f32) -> RGBColor,
+    top: &str,
+    bottom: &str,
+) -> Result<()> {
+    colorbar_text(area, map, top, bottom, false, 0.0, 1.0, "")
+}
+
+#[allow(clippy::too_many_arguments)]
+fn colorbar_text(
+    area: &Area,
+    map: impl Fn(f32) -> RGBColor,
+    top_text: &str,
+    bottom_text: &str,
+    zero: bool,
+    lo: f32,
+    hi: f32,
+    label: &str,
+) -> Result<()> {
     let (aw, ah) = area.dim_in_pixel();
     let (bx, bw) = (4i32, 14i32.min(aw as i32 / 3).max(4));
     let (top, bot) = (14i32, ah as i32 - 14);
@@ -188,9 +229,9 @@ pub fn colorbar(
         .map_err(de)?;
     let f = font(11);
     let tx = bx + bw + 3;
-    area.draw_text(&fmt_num(hi), &f, (tx, top - 5)).map_err(de)?;
-    area.draw_text(&fmt_num(lo), &f, (tx, bot - 7)).map_err(de)?;
-    if lo < 0.0 && hi > 0.0 {
+    area.draw_text(top_text, &f, (tx, top - 5)).map_err(de)?;
+    area.draw_text(bottom_text, &f, (tx, bot - 7)).map_err(de)?;
+    if zero {
         let zy = top + ((hi / (hi - lo)) * n as f32) as i32;
         area.draw_text("0", &f, (tx, zy - 6)).map_err(de)?;
     }
@@ -203,7 +244,8 @@ pub fn colorbar(
 /// Short number for labels: 3 significant digits, scientific when tiny or huge.
 pub fn fmt_num(v: f32) -> String {
     let a = v.abs();
-    if v == 0.0 {
+    if a < 1e-7 {
+        // Also the float noise of axis ticks (-5.55e-17).
         "0".into()
     } else if !(1e-3..1e4).contains(&a) {
         format!("{v:.2e}")

@@ -61,7 +61,11 @@ fn swarm_offsets(xs: &[f32], lo: f32, hi: f32, half_height: f32) -> Vec<f32> {
     order.sort_by(|&a, &b| xs[a].total_cmp(&xs[b]));
     for &i in &order {
         let b = (((xs[i] - lo) / span) * (BINS - 1) as f32).round();
-        let b = if b.is_finite() { b.clamp(0.0, (BINS - 1) as f32) as usize } else { 0 };
+        let b = if b.is_finite() {
+            b.clamp(0.0, (BINS - 1) as f32) as usize
+        } else {
+            0
+        };
         k_of[i] = counts[b];
         counts[b] += 1;
     }
@@ -69,7 +73,7 @@ fn swarm_offsets(xs: &[f32], lo: f32, hi: f32, half_height: f32) -> Vec<f32> {
     k_of.iter()
         .map(|&k| {
             let side = if k % 2 == 0 { 1.0 } else { -1.0 };
-            side * ((k + 1) / 2) as f32 * (2.0 * half_height / max_c).min(0.06)
+            side * k.div_ceil(2) as f32 * (2.0 * half_height / max_c).min(0.06)
         })
         .collect()
 }
@@ -109,15 +113,15 @@ pub fn summary_figure(
     for (a, area) in panels.iter().enumerate() {
         let mut order: Vec<usize> = (0..HEAD_INPUTS).collect();
         order.sort_by(|&x, &y| mean[a][y].total_cmp(&mean[a][x]));
-        let lim = draw::abs_max(ticks.iter().map(|t| &t.head_shap[a]).flat_map(|r| r.iter()))
-            * 1.05;
+        let lim =
+            draw::abs_max(ticks.iter().map(|t| &t.head_shap[a]).flat_map(|r| r.iter())) * 1.05;
         // Row r (0 = top) holds input order[r]; plotters' y grows upwards.
         let labels: Vec<String> = order
             .iter()
             .map(|&i| format!("{} ({})", HEAD_INPUT_NAMES[i], draw::fmt_num(mean[a][i])))
             .collect();
         let mut chart = ChartBuilder::on(&area.margin(4, 14, 4, 4))
-            .caption(format!("{}", actions[a].label()), font(17))
+            .caption(actions[a].label(), font(17))
             .x_label_area_size(40)
             .y_label_area_size(120)
             .build_cartesian_2d(-lim..lim, -0.6f32..(HEAD_INPUTS as f32 - 0.4))
@@ -172,13 +176,9 @@ pub fn summary_figure(
         }
     }
     let bar = bar.margin(120, 220, 10, 0);
-    draw::colorbar(&bar, draw::feature_value, 0.0, 1.0, "")?;
+    draw::colorbar_words(&bar, draw::feature_value, "high", "low")?;
     bar.draw_text("feature", &font(12), (0, -34)).map_err(de)?;
     bar.draw_text("value", &font(12), (0, -20)).map_err(de)?;
-    let (_, bh) = bar.dim_in_pixel();
-    bar.draw_text("(high", &font(11), (22, 2)).map_err(de)?;
-    bar.draw_text(" = 1)", &font(11), (22, 14)).map_err(de)?;
-    bar.draw_text("(low = 0)", &font(11), (0, bh as i32 + 2)).map_err(de)?;
     root.present().map_err(de)?;
     Ok(())
 }

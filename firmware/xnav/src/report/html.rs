@@ -158,18 +158,18 @@ pub fn page(d: &LogData, sel: &Selection, log: &Path, figs: &[FigureOut]) -> Str
         let _ = write!(h, "<h2>{}</h2>", esc(&f.title));
         match &f.file {
             Some(file) => {
-                let _ = write!(
+                let _ = writeln!(
                     h,
-                    "<figure><a href=\"{0}\"><img src=\"{0}\" alt=\"{1}\"></a><figcaption>{2}</figcaption></figure>\n",
+                    "<figure><a href=\"{0}\"><img src=\"{0}\" alt=\"{1}\"></a><figcaption>{2}</figcaption></figure>",
                     esc(file),
                     esc(&f.title),
                     esc(&f.caption)
                 );
             }
             None => {
-                let _ = write!(
+                let _ = writeln!(
                     h,
-                    "<div class=\"skip\">{}</div>\n",
+                    "<div class=\"skip\">{}</div>",
                     esc(&format!(
                         "Not drawn: {}",
                         f.skipped.as_deref().unwrap_or("unknown reason")

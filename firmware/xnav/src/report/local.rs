@@ -130,11 +130,21 @@ pub fn tick_figure(
         let lim = draw::abs_max(&up);
         let px = draw::overlay(depth, &up, lim);
         draw::blit(&img.margin(4, 4, 8, 4), &px, DEPTH_W, DEPTH_H)?;
-        draw::colorbar(&bar.margin(60, 60, 0, 0), draw::diverging_unit, -lim, lim, "")?;
+        draw::colorbar(
+            &bar.margin(60, 60, 0, 0),
+            draw::diverging_unit,
+            -lim,
+            lim,
+            "",
+        )?;
     }
     // The sentence.
     sentence
-        .draw_text("Explanation:", &font(16).color(&RGBColor(90, 90, 90)), (16, 6))
+        .draw_text(
+            "Explanation:",
+            &font(16).color(&RGBColor(90, 90, 90)),
+            (16, 6),
+        )
         .map_err(de)?;
     wrapped(&sentence, &t.text, 24, 110, (16, 30))?;
 
@@ -342,7 +352,8 @@ pub fn activation_figure(
     let (left, right) = body.split_horizontally(330);
     if let Some(d) = t.depth_input.as_deref() {
         let (top, img) = left.split_vertically(26);
-        top.draw_text("depth input", &font(15), (6, 4)).map_err(de)?;
+        top.draw_text("depth input", &font(15), (6, 4))
+            .map_err(de)?;
         let px: Vec<RGBColor> = d.iter().map(|&v| draw::depth_gray(v)).collect();
         draw::blit(&img.margin(0, 300, 4, 4), &px, DEPTH_W, DEPTH_H)?;
     }
@@ -357,7 +368,11 @@ pub fn activation_figure(
     for (k, cell) in cells.iter().enumerate() {
         let (top, img) = cell.split_vertically(44);
         top.draw_text(
-            &format!("{} = {}", HEAD_INPUT_NAMES[k], draw::fmt_num(t.head_features[k])),
+            &format!(
+                "{} = {}",
+                HEAD_INPUT_NAMES[k],
+                draw::fmt_num(t.head_features[k])
+            ),
             &font(14),
             (4, 2),
         )

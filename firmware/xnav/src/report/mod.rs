@@ -41,7 +41,7 @@ pub struct Args {
     #[arg(long)]
     pub out: PathBuf,
     /// Tick (its `tick` counter) of the per-tick figures. Default: the tick of the episode
-    /// with the nearest obstacle among those with a stored depth image.
+    /// where the depth image drove the command most (stored image, >= 1 m from obstacles).
     #[arg(long)]
     pub tick: Option<u64>,
     /// Episode of the strip, traces and trajectory. Default: that of --tick, or the first.
@@ -94,7 +94,9 @@ fn activation_maps(
     t: &TickRecord,
 ) -> std::result::Result<(local::ActivationMaps, String), String> {
     let Some(model) = model else {
-        return Err("no model: the log names none (LogMeta.model_path) and --model was not given".into());
+        return Err(
+            "no model: the log names none (LogMeta.model_path) and --model was not given".into(),
+        );
     };
     let Some(d) = t.depth_input.as_deref() else {
         return Err("the tick has no stored depth image to re-run the model on".into());
@@ -119,7 +121,8 @@ fn activation_maps(
         .map(|(a, b)| (a - b).abs())
         .fold(0.0f32, f32::max);
     let check = if diff == 0.0 {
-        "the model re-run on the recorded input reproduces the recorded action bit for bit".to_string()
+        "the model re-run on the recorded input reproduces the recorded action bit for bit"
+            .to_string()
     } else {
         format!("the model re-run on the recorded input differs from the recorded action by up to {diff:.3e} (another model, or other kernels?)")
     };
@@ -170,15 +173,16 @@ pub fn render(args: &Args) -> Result<Summary> {
     let depth_t = sel.depth_index.map(|i| &d.ticks[i]);
     let ep_ticks = d.episode_ticks(sel.episode);
     let mut figs: Vec<FigureOut> = Vec::new();
-    let mut push = |id: &'static str, title: &str, file: &str, caption: String, r: Option<String>| {
-        figs.push(FigureOut {
-            id,
-            title: title.into(),
-            file: r.is_none().then(|| file.to_string()),
-            caption,
-            skipped: r,
-        });
-    };
+    let mut push =
+        |id: &'static str, title: &str, file: &str, caption: String, r: Option<String>| {
+            figs.push(FigureOut {
+                id,
+                title: title.into(),
+                file: r.is_none().then(|| file.to_string()),
+                caption,
+                skipped: r,
+            });
+        };
 
     // (1) One tick.
     let r = attempt(|| local::tick_figure(&out("tick.png"), t, depth_t, &d.actions));
@@ -212,7 +216,12 @@ pub fn render(args: &Args) -> Result<Summary> {
 
     // (3) Traces.
     let r = attempt(|| {
-        traces::traces_figure(&out("traces.png"), &ep_ticks, &d.actions, &d.reference_state)
+        traces::traces_figure(
+            &out("traces.png"),
+            &ep_ticks,
+            &d.actions,
+            &d.reference_state,
+        )
     });
     push(
         "traces",

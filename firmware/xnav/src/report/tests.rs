@@ -101,7 +101,10 @@ fn simulate(ticks: u64, episodes: u32, decimation: u32, with_world: bool) -> Vec
         let mut yaw = 0.15 * ep as f32;
         let (mut v, mut vz, mut r) = (0.0f32, 0.0f32, 0.0f32);
         let mut path = 0.0f32;
+        let mut outcome = "timeout";
+        let mut flown = 0u64;
         for i in 0..ticks {
+            flown += 1;
             let depth = render_depth(pos, yaw);
             let tel = Telemetry {
                 pos_ned: pos,
@@ -113,7 +116,11 @@ fn simulate(ticks: u64, episodes: u32, decimation: u32, with_world: bool) -> Vec
             policy.explain(&depth, &state, &mut ex);
             let phys = policy.to_physical(&ex.action);
             let near = depth.iter().copied().fold(0.0f32, f32::max);
-            let safety = if i % 37 == 20 { "depth_stale" } else { "nominal" };
+            let safety = if i % 37 == 20 {
+                "depth_stale"
+            } else {
+                "nominal"
+            };
             let cmd = if safety == "nominal" {
                 [phys[0], -phys[1], phys[2]]
             } else {
@@ -131,10 +138,13 @@ fn simulate(ticks: u64, episodes: u32, decimation: u32, with_world: bool) -> Vec
                 yaw,
                 goal_ned: goal,
                 state,
-                depth_min_m: if near > 0.0 { (1.0 - near) * 10.0 } else { f32::INFINITY },
+                depth_min_m: if near > 0.0 {
+                    (1.0 - near) * 10.0
+                } else {
+                    f32::INFINITY
+                },
                 depth_mean: depth.iter().sum::<f32>() / DEPTH_LEN as f32,
-                depth_input: (decimation > 0 && i % decimation as u64 == 0)
-                    .then(|| depth.to_vec()),
+                depth_input: (decimation > 0 && i % decimation as u64 == 0).then(|| depth.to_vec()),
                 action: ex.action,
                 reference_action: ex.reference_action,
                 head_features: ex.head_features.to_vec(),
@@ -148,6 +158,16 @@ fn simulate(ticks: u64, episodes: u32, decimation: u32, with_world: bool) -> Vec
                 tick_us: 900,
                 overrun: false,
             })));
+            let crashed = SPHERES.iter().any(|&(n, e, z, rad)| {
+                let d = [pos[0] - n, pos[1] - e, pos[2] - z];
+                (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() < rad + 0.5
+            }) || pos[2] > -0.3;
+            let dist_goal = ((goal[0] - pos[0]).powi(2) + (goal[1] - pos[1]).powi(2)).sqrt();
+            if crashed || dist_goal < 2.0 {
+                outcome = if crashed { "crash" } else { "success" };
+                k += 1;
+                break;
+            }
             // Point-mass kinematics, 10 Hz.
             let dt = 0.1;
             v = cmd[0];
@@ -163,13 +183,13 @@ fn simulate(ticks: u64, episodes: u32, decimation: u32, with_world: bool) -> Vec
         recs.push(Record::Event(EventRecord {
             t_us: k * 100_000,
             name: "episode_end".into(),
-            detail: format!("episode {ep} <timeout>"),
+            detail: format!("episode {ep} <{outcome}>"),
         }));
         recs.push(Record::Episode(EpisodeRecord {
             episode: ep,
             seed: 7 + ep as u64,
-            outcome: "timeout".into(),
-            time_s: ticks as f32 * 0.1,
+            outcome: outcome.into(),
+            time_s: flown as f32 * 0.1,
             path_m: path,
             min_obstacle_m: 1.7,
             smoothness: 0.05,
@@ -228,7 +248,7 @@ fn report_from_a_recorded_flight_has_every_figure_decodable_and_not_blank() {
     );
     let out = dir.path().join("report");
     let s = render(&args(&log, &out)).unwrap();
-    assert_eq!(s.ticks, 120);
+    assert_eq!(s.ticks, ticks_of(&recs).len());
     assert_eq!(s.episodes, 2);
     assert!(!s.truncated);
     let html = std::fs::read_to_string(&s.index).unwrap();
@@ -240,7 +260,10 @@ fn report_from_a_recorded_flight_has_every_figure_decodable_and_not_blank() {
                 let (w, h, var) = png_stats(&p);
                 assert!(w >= 600 && h >= 500, "{file}: {w}x{h}");
                 assert!(var > 200.0, "{file} looks blank (luma variance {var:.1})");
-                assert!(html.contains(&format!("src=\"{file}\"")), "page lacks {file}");
+                assert!(
+                    html.contains(&format!("src=\"{file}\"")),
+                    "page lacks {file}"
+                );
                 drawn += 1;
             }
             None => {
@@ -251,46 +274,85 @@ fn report_from_a_recorded_flight_has_every_figure_decodable_and_not_blank() {
         }
     }
     assert!(drawn >= 6, "{drawn} figures drawn");
-    for id in ["tick", "strip", "traces", "summary", "dependence", "trajectory"] {
-        assert!(s.figures.iter().any(|f| f.id == id && f.file.is_some()), "{id}");
+    for id in [
+        "tick",
+        "strip",
+        "traces",
+        "summary",
+        "dependence",
+        "trajectory",
+    ] {
+        assert!(
+            s.figures.iter().any(|f| f.id == id && f.file.is_some()),
+            "{id}"
+        );
     }
-    // The chosen tick is the closest approach among ticks with a depth image.
+    // The chosen tick: largest image attribution among ticks with a depth image, clear
+    // of obstacles.
     let tick = s.tick;
-    let chosen = recs
-        .iter()
-        .filter_map(|r| match r {
-            Record::Tick(t) if t.depth_input.is_some() && t.episode == s.episode => Some(t),
-            _ => None,
-        })
-        .min_by(|a, b| a.depth_min_m.total_cmp(&b.depth_min_m))
+    let chosen = ticks_of(&recs)
+        .into_iter()
+        .filter(|t| t.depth_input.is_some() && t.episode == s.episode && t.depth_min_m >= 1.0)
+        .max_by(|a, b| data::image_attribution(a).total_cmp(&data::image_attribution(b)))
         .unwrap();
     assert_eq!(tick, chosen.tick);
     assert!(html.contains(&html::esc(&chosen.text)) || html.contains(&format!("Tick {tick}")));
-    assert!(html.contains("timeout"), "episode table");
+    let Some(Record::Episode(e0)) = recs.iter().find(|r| matches!(r, Record::Episode(_))) else {
+        panic!("no episode record")
+    };
+    assert!(
+        html.contains(&format!("<td>{}</td>", e0.outcome)),
+        "episode table"
+    );
+}
+
+fn ticks_of(recs: &[Record]) -> Vec<&TickRecord> {
+    recs.iter()
+        .filter_map(|r| match r {
+            Record::Tick(t) => Some(&**t),
+            _ => None,
+        })
+        .collect()
 }
 
 #[test]
 fn tick_and_episode_choice_and_their_errors() {
     let dir = tempfile::tempdir().unwrap();
-    let log = write_log(dir.path(), &simulate(12, 2, 3, false));
+    let recs = simulate(12, 2, 3, false);
+    let ticks = ticks_of(&recs);
+    let log = write_log(dir.path(), &recs);
     let out = dir.path().join("r");
     let mut a = args(&log, &out);
-    a.tick = Some(17);
+    // A tick of episode 1 without a depth image (decimation 3): the nearest one is shown.
+    let t1 = ticks
+        .iter()
+        .find(|t| t.episode == 1 && t.depth_input.is_none())
+        .expect("episode 1 has a tick without depth");
+    a.tick = Some(t1.tick);
     let s = render(&a).unwrap();
-    assert_eq!((s.tick, s.episode), (17, 1));
+    assert_eq!((s.tick, s.episode), (t1.tick, 1));
     let html = std::fs::read_to_string(&s.index).unwrap();
-    assert!(html.contains("no world description"), "trajectory without world is explained");
-    // Tick 17 has no depth image (decimation 3, episode starts at 12): the nearest one is used.
-    assert!(html.contains("tick 17 as asked"));
+    assert!(
+        html.contains("no world description"),
+        "trajectory without world is explained"
+    );
+    assert!(html.contains(&format!("tick {} as asked", t1.tick)));
     a.tick = Some(999);
     let e = render(&a).unwrap_err().to_string();
-    assert!(e.contains("tick 999 is not in the log") && e.contains("0..=23"), "{e}");
+    let last = ticks.last().unwrap().tick;
+    assert!(
+        e.contains("tick 999 is not in the log") && e.contains(&format!("0..={last}")),
+        "{e}"
+    );
     a.tick = None;
     a.episode = Some(5);
     let e = render(&a).unwrap_err().to_string();
-    assert!(e.contains("episode 5 is not in the log") && e.contains("0, 1"), "{e}");
+    assert!(
+        e.contains("episode 5 is not in the log") && e.contains("0, 1"),
+        "{e}"
+    );
     a.episode = Some(1);
-    a.tick = Some(3);
+    a.tick = Some(ticks[0].tick);
     let e = render(&a).unwrap_err().to_string();
     assert!(e.contains("of episode 1"), "{e}");
 }
@@ -302,7 +364,10 @@ fn bad_logs_give_clear_errors_or_a_partial_report() {
     // Missing.
     let e = render(&args(&dir.path().join("nope.xnlog"), &out)).unwrap_err();
     let msg = format!("{e:#}");
-    assert!(msg.contains("nope.xnlog") && msg.contains("cannot read flight log"), "{msg}");
+    assert!(
+        msg.contains("nope.xnlog") && msg.contains("cannot read flight log"),
+        "{msg}"
+    );
     // Not a log.
     let junk = dir.path().join("junk.xnlog");
     std::fs::write(&junk, b"hello, I am not a flight log at all").unwrap();
@@ -317,9 +382,13 @@ fn bad_logs_give_clear_errors_or_a_partial_report() {
     let zero = dir.path().join("zero.xnlog");
     std::fs::write(&zero, b"").unwrap();
     let msg = format!("{:#}", render(&args(&zero, &out)).unwrap_err());
-    assert!(msg.contains("no drawable tick") && msg.contains("ends early"), "{msg}");
+    assert!(
+        msg.contains("no drawable tick") && msg.contains("ends early"),
+        "{msg}"
+    );
     // Truncated in the middle of a record: a partial report that says so.
     let recs = simulate(20, 1, 2, true);
+    let n_ticks = ticks_of(&recs).len();
     let one = write_log(&dir.path().join("t"), &recs);
     let file = xnav_proto::recorder::log_files(&one).unwrap()[0].clone();
     let len = std::fs::metadata(&file).unwrap().len();
@@ -327,7 +396,7 @@ fn bad_logs_give_clear_errors_or_a_partial_report() {
     f.set_len(len * 2 / 3).unwrap();
     let s = render(&args(&file, &out)).unwrap();
     assert!(s.truncated);
-    assert!(s.ticks > 0 && s.ticks < 20, "{}", s.ticks);
+    assert!(s.ticks > 0 && s.ticks < n_ticks, "{} of {n_ticks}", s.ticks);
     let html = std::fs::read_to_string(&s.index).unwrap();
     assert!(html.contains("This log is incomplete"));
     assert!(html.contains("ends inside a record"));
@@ -338,9 +407,12 @@ fn bad_logs_give_clear_errors_or_a_partial_report() {
     }
     let m = write_log(&dir.path().join("m"), &recs);
     let s = render(&args(&m, &out)).unwrap();
-    assert_eq!(s.ticks, 5);
+    assert_eq!(s.ticks, ticks_of(&recs).len() - 1);
     let html = std::fs::read_to_string(&s.index).unwrap();
-    assert!(html.contains("1 tick(s) left out"), "malformed tick reported");
+    assert!(
+        html.contains("1 tick(s) left out"),
+        "malformed tick reported"
+    );
 }
 
 #[test]
@@ -355,10 +427,23 @@ fn logs_without_depth_images_or_meta_still_draw() {
     assert!(html.contains("paper&#39;s defaults") || html.contains("paper's defaults"));
     let act = s.figures.iter().find(|f| f.id == "activations").unwrap();
     assert!(act.file.is_none());
-    assert!(act.skipped.as_deref().unwrap().contains("no model"), "{act:?}");
-    for id in ["tick", "strip", "traces", "summary", "dependence", "trajectory"] {
+    assert!(
+        act.skipped.as_deref().unwrap().contains("no model"),
+        "{act:?}"
+    );
+    for id in [
+        "tick",
+        "strip",
+        "traces",
+        "summary",
+        "dependence",
+        "trajectory",
+    ] {
         let f = s.figures.iter().find(|f| f.id == id).unwrap();
-        let file = f.file.as_ref().unwrap_or_else(|| panic!("{id}: {:?}", f.skipped));
+        let file = f
+            .file
+            .as_ref()
+            .unwrap_or_else(|| panic!("{id}: {:?}", f.skipped));
         assert!(png_stats(&out.join(file)).2 > 100.0, "{id}");
     }
 }
@@ -375,7 +460,11 @@ fn activation_figure_draws_eight_maps() {
             *v = (((i % 25) as f32 * 0.3 + k as f32).sin()).max(0.0);
         }
     }
-    let p = dir.path().join("act.png");
+    // XNAV_REPORT_TEST_OUT=DIR keeps the picture for a look.
+    let keep = std::env::var_os("XNAV_REPORT_TEST_OUT").map(PathBuf::from);
+    let p = keep
+        .unwrap_or_else(|| dir.path().to_path_buf())
+        .join("act.png");
     let d = default_actions_for_test();
     local::activation_figure(&p, t, &maps, &d).unwrap();
     assert!(png_stats(&p).2 > 200.0);
@@ -391,7 +480,12 @@ fn default_actions_for_test() -> [data::ActionInfo; 3] {
     [
         a("v_xy", "m/s", 0.0, 4.0),
         a("v_z", "m/s", -1.0, 1.0),
-        a("yaw_rate", "rad/s", -1.0472, 1.0472),
+        a(
+            "yaw_rate",
+            "rad/s",
+            -std::f32::consts::FRAC_PI_3,
+            std::f32::consts::FRAC_PI_3,
+        ),
     ]
 }
 

@@ -71,8 +71,7 @@ fn panel(
 ) -> Result<()> {
     let t_max = series.last().map_or(1.0, |p| p.0).max(1e-3);
     let (mut lo, mut hi) = fixed.unwrap_or((f32::MAX, f32::MIN));
-    if let Some((a, b)) = draw::min_max(series.iter().chain(reference).chain(sent).map(|p| &p.1))
-    {
+    if let Some((a, b)) = draw::min_max(series.iter().chain(reference).chain(sent).map(|p| &p.1)) {
         lo = lo.min(a);
         hi = hi.max(b);
     }
@@ -102,7 +101,10 @@ fn panel(
         .map_err(de)?;
     chart
         .draw_series(overrides.iter().map(|&(a, b)| {
-            Rectangle::new([(a, lo), (b.max(a + 1e-3), hi)], RGBColor(255, 200, 200).filled())
+            Rectangle::new(
+                [(a, lo), (b.max(a + 1e-3), hi)],
+                RGBColor(255, 200, 200).filled(),
+            )
         }))
         .map_err(de)?;
     chart
@@ -113,16 +115,6 @@ fn panel(
         .map_err(de)?
         .label("reference")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], REFERENCE.stroke_width(2)));
-    if !sent.is_empty() {
-        chart
-            .draw_series(
-                sent.iter()
-                    .map(|&(t, v)| Circle::new((t, v), 1, SENT.filled())),
-            )
-            .map_err(de)?
-            .label("sent (after safety)")
-            .legend(|(x, y)| Circle::new((x + 8, y), 3, SENT.filled()));
-    }
     chart
         .draw_series(LineSeries::new(
             series.iter().map(|&(t, v)| (t, v)),
@@ -131,6 +123,17 @@ fn panel(
         .map_err(de)?
         .label("value")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], VALUE.stroke_width(2)));
+    // Drawn last: where it equals the policy's action it dots the blue line.
+    if !sent.is_empty() {
+        chart
+            .draw_series(
+                sent.iter()
+                    .map(|&(t, v)| Circle::new((t, v), 2, SENT.filled())),
+            )
+            .map_err(de)?
+            .label("sent (after safety)")
+            .legend(|(x, y)| Circle::new((x + 8, y), 3, SENT.filled()));
+    }
     chart
         .configure_series_labels()
         .background_style(WHITE.mix(0.8))
@@ -173,7 +176,10 @@ pub fn traces_figure(
             .filter(|t| finite(t.state[i]))
             .map(|t| (time(t), t.state[i]))
             .collect();
-        let r: Vec<(f64, f32)> = ticks.iter().map(|t| (time(t), reference_state[i])).collect();
+        let r: Vec<(f64, f32)> = ticks
+            .iter()
+            .map(|t| (time(t), reference_state[i]))
+            .collect();
         let name = HEAD_INPUT_NAMES[8 + i];
         panel(
             &cells[i],

@@ -42,7 +42,11 @@ pub fn dominant_reason(t: &TickRecord) -> usize {
     for a in 0..ACTIONS {
         for (i, v) in t.head_shap[a].iter().enumerate() {
             if v.is_finite() {
-                let r = if i < CNN_FEATURES { 0 } else { i - CNN_FEATURES + 1 };
+                let r = if i < CNN_FEATURES {
+                    0
+                } else {
+                    i - CNN_FEATURES + 1
+                };
                 score[r] += v.abs();
             }
         }
@@ -219,7 +223,11 @@ pub fn trajectory_figure(
             format!(
                 "Episode {episode} seen from above{}{}",
                 outcome.map_or(String::new(), |o| format!(" ({o})")),
-                if world.is_none() { ", no world in the log" } else { "" }
+                if world.is_none() {
+                    ", no world in the log"
+                } else {
+                    ""
+                }
             ),
             font(20),
         )
@@ -294,17 +302,30 @@ pub fn trajectory_figure(
             })
             .collect();
         chart
-            .draw_series(std::iter::once(PathElement::new(ring, BLACK.stroke_width(2))))
+            .draw_series(std::iter::once(PathElement::new(
+                ring,
+                BLACK.stroke_width(2),
+            )))
             .map_err(de)?;
         chart
-            .draw_series(std::iter::once(Cross::new((e, n), 8, BLACK.stroke_width(3))))
+            .draw_series(std::iter::once(Cross::new(
+                (e, n),
+                8,
+                BLACK.stroke_width(3),
+            )))
             .map_err(de)?;
     }
     // Legend.
     let f = font(15);
-    legend.draw_text("dominant reason", &font(17), (6, 80)).map_err(de)?;
-    legend.draw_text("(largest |SHAP|,", &font(13), (6, 102)).map_err(de)?;
-    legend.draw_text("summed over actions)", &font(13), (6, 118)).map_err(de)?;
+    legend
+        .draw_text("dominant reason", &font(17), (6, 80))
+        .map_err(de)?;
+    legend
+        .draw_text("(largest |SHAP|,", &font(13), (6, 102))
+        .map_err(de)?;
+    legend
+        .draw_text("summed over actions)", &font(13), (6, 118))
+        .map_err(de)?;
     let mut y = 150;
     for r in 0..REASONS {
         legend
@@ -318,17 +339,26 @@ pub fn trajectory_figure(
     }
     y += 16;
     legend
-        .draw(&TriangleMarker::new((20, y + 6), 8, RGBColor(0, 120, 0).filled()))
+        .draw(&TriangleMarker::new(
+            (20, y + 6),
+            8,
+            RGBColor(0, 120, 0).filled(),
+        ))
         .map_err(de)?;
     legend.draw_text("start", &f, (42, y - 2)).map_err(de)?;
     y += 26;
     legend
         .draw(&Cross::new((20, y + 6), 7, BLACK.stroke_width(3)))
         .map_err(de)?;
-    legend.draw_text("goal (2 m circle)", &f, (42, y - 2)).map_err(de)?;
+    legend
+        .draw_text("goal (2 m circle)", &f, (42, y - 2))
+        .map_err(de)?;
     y += 26;
     legend
-        .draw(&Rectangle::new([(8, y), (34, y + 12)], RGBColor(150, 150, 150).mix(0.6).filled()))
+        .draw(&Rectangle::new(
+            [(8, y), (34, y + 12)],
+            RGBColor(150, 150, 150).mix(0.6).filled(),
+        ))
         .map_err(de)?;
     legend
         .draw_text(&format!("obstacles ({drawn_obstacles})"), &f, (42, y - 2))
