@@ -14,3 +14,15 @@ if [ -s "$AARCH64_PATH_FILE" ]; then
 fi
 echo "test: deploy checks done at $SECONDS s; cargo test --workspace follows"
 cargo test --workspace
+
+# The training env (issue 5): build the pyo3 module into a throw-away venv (no torch) and
+# run its Gymnasium smoke tests. Debug profile: reuses the test build's dependencies.
+echo "test: python env smoke test at $SECONDS s"
+PYENV_DIR="$(realpath -m "${CARGO_TARGET_DIR:-target}/ci-pyenv")"
+if [ ! -x "$PYENV_DIR/bin/python" ]; then
+    python3 -m venv "$PYENV_DIR"
+    "$PYENV_DIR/bin/pip" install --quiet --disable-pip-version-check "maturin>=1.5,<2" "gymnasium>=1.0" numpy pytest
+fi
+(cd sim-harness/python && VIRTUAL_ENV="$PYENV_DIR" PATH="$PYENV_DIR/bin:$PATH" \
+    maturin develop --quiet && "$PYENV_DIR/bin/python" -m pytest -q tests)
+echo "test: all done at $SECONDS s"

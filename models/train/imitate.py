@@ -60,8 +60,9 @@ class Expert:
         rng = np.minimum(r0, r1)
         # corridor ahead: clearance needed grows toward the nose (1.5 m half-width)
         lateral = np.abs(np.sin(self.OFFSETS)) * rng
-        blocking = (lateral < 1.6) & (np.abs(self.OFFSETS) < np.radians(41))
+        blocking = (lateral < 1.3) & (np.abs(self.OFFSETS) < np.radians(21))
         d_ahead = float(rng[blocking].min()) if blocking.any() else 20.0
+        d_side = float(rng.min())
         xi = (float(state[2]) - 0.5) * 2.0 * math.pi
         dz = (float(state[1]) - 0.5) * 10.0
 
@@ -79,6 +80,8 @@ class Expert:
             gain = float(np.clip((7.0 - d_ahead) / 3.0, 0.6, 1.0))
             r = turn * YAW_MAX * gain
             v = max(v, 0.5) if d_ahead > 2.5 else 0.0
+        if d_side < 1.6:
+            v = min(v, 0.5)
         elif d_ahead < 10.0:
             r *= 0.3  # just cleared: pass the obstacle before turning back to the goal
         vz = float(np.clip(-0.8 * dz, -1.0, 1.0))
