@@ -120,7 +120,12 @@ pub fn decode_chunk(datagram: &[u8]) -> Result<(ChunkHeader, &[u8]), CameraWireE
     }
     let u16_at = |o: usize| u16::from_le_bytes([datagram[o], datagram[o + 1]]);
     let u32_at = |o: usize| {
-        u32::from_le_bytes([datagram[o], datagram[o + 1], datagram[o + 2], datagram[o + 3]])
+        u32::from_le_bytes([
+            datagram[o],
+            datagram[o + 1],
+            datagram[o + 2],
+            datagram[o + 3],
+        ])
     };
     let mut stamp = [0u8; 8];
     stamp.copy_from_slice(&datagram[16..24]);
@@ -245,7 +250,9 @@ mod tests {
     #[test]
     fn frame_round_trips_through_chunks_in_any_order() {
         let (w, h) = (212u16, 120u16);
-        let px: Vec<u16> = (0..w as usize * h as usize).map(|i| (i % 9000) as u16).collect();
+        let px: Vec<u16> = (0..w as usize * h as usize)
+            .map(|i| (i % 9000) as u16)
+            .collect();
         let n = chunk_count(px.len());
         assert!(n > 1);
         let mut dgrams = Vec::new();
@@ -263,7 +270,10 @@ mod tests {
             }
         }
         let hd = done.expect("frame completes");
-        assert_eq!((hd.frame_id, hd.stamp_us, hd.width, hd.height), (7, 123_456, w, h));
+        assert_eq!(
+            (hd.frame_id, hd.stamp_us, hd.width, hd.height),
+            (7, 123_456, w, h)
+        );
         assert_eq!(asm.pixels(), &px[..]);
     }
 

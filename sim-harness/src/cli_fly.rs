@@ -1,0 +1,793 @@
+//! `sim-harness fly --config FILE`: real-time HIL with the real `xnavd` binary (spawned
+//! per episode, or already running), over UDP or a pty serial link. Prints `eval`'s JSON
+//! summary line last on stdout, extended with what the vehicle saw (setpoints, unsafe
+//! setpoints, latency, mode changes). Progress goes to stderr.
+//!
+//! The config file (TOML; every key optional, unknown keys are errors):
+//!
+//! ```toml
+//! episodes = 1            # seeds seed, seed+1, ... each make a world and a goal
+//! seed = 0
+//! duration_s = 120.0      # per episode (wall = sim time)
+//! stop_on_outcome = true  # end an episode at success / crash / out of area
+//! physics_hz = 250.0
+//! start_airborne = true   # armed, hovering at flight height in POSCTL/LOITER
+//! success_radius_m = 2.0
+//! max_height_m = 12.0
+//! run_dir = "hil-run"     # per-episode files (see below); absent = none written
+//!
+//! [world]                 # sim_harness::world::WorldConfig
+//! kind = "stones"         # stones | trees | empty
+//! density = 1.0
+//!
+//! [sim]                   # sim_harness::sim::SimConfig (vehicle dynamics, crash rules)
+//!
+//! [camera]                # sim_harness::camera::CameraConfig
+//! width = 212
+//! height = 120
+//! rate_hz = 30.0
+//!
+//! [link]
+//! emulator = "udpin:127.0.0.1:14540"  # or udpout:HOST:PORT, pty, pty:/tmp/xnav-fc
+//! depth = "127.0.0.1:14800"           # where camera datagrams go
+//!
+//! [fc]                    # sim_harness::fc::FcConfig (flavour, signing, limits, failsafes)
+//! flavour = "px4"         # px4 | ardupilot
+//! offboard_loss_action = "hold"
+//! # [fc.signing]  key_hex = "<64 hex>"  link_id = 0
+//! # [fc.limits]   max_v_xy = 4.0  max_v_up = 1.0  max_v_down = 1.0  max_yaw_rate = 1.0472
+//!
+//! [xnavd]
+//! mode = "spawn"          # spawn | running | none
+//! binary = "target/debug/xnavd"
+//! config = "deploy/xnavd-sim.toml"
+//! startup_timeout_s = 20.0
+//! stop_timeout_s = 5.0
+//!
+//! [external]              # present = external-pose mode (a SITL autopilot flies; no emulator)
+//! link = "udpin:0.0.0.0:14550"
+//! origin_ned = [0.0, 0.0, 0.0]
+//! autopilot_system_id = 0
+//!
+//! [[events]]              # fc::ScriptedEvent: pilot_mode, arm_takeoff, reboot, link_drop,
+//! at = 30.0               # telemetry_stall, corrupt, spoof, camera_stall, camera_zero,
+//! kind = "pilot_mode"     # camera_garbage
+//! mode = "posctl"
+//! ```
+//!
+//! With `mode = "spawn"`, the daemon config is copied per episode with these keys set:
+//! `link.address` (the address of our link, e.g. `udpout:127.0.0.1:14540` or
+//! `serial:/dev/pts/N:921600`), `link.autopilot_system_id`/`_component_id`,
+//! `depth.source = "sim"`, `depth.sim.bind`, `goal` (`ned`, the world's goal),
+//! `handshake.flavour`, `link.signing` (a key file written from `fc.signing` when the
+//! base config has none), and `recorder.dir` (inside `run_dir` when set); relative paths
+//! are made absolute against the base config's directory.
+//!
+//! `run_dir` receives per episode `episode-N.fc.jsonl` (every setpoint the vehicle received,
+//! mode changes, commands, notes), `episode-N.json` (the episode's full result),
+//! `episode-N.xnavd.toml`, `episode-N.xnavd.log` and `episode-N.recorder/`.
+
+use std::io::Write as _;
+use std::net::{SocketAddr, ToSocketAddrs};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::camera::CameraConfig;
+use crate::episode::EpisodeMetrics;
+use crate::eval::Summary;
+use crate::fc::record::ModeChange;
+use crate::fc::{FcConfig, LinkAddr, ScriptedEvent};
+use crate::realtime::{ExternalPose, ExternalPoseConfig, Hil, HilConfig, Percentiles};
+use crate::sim::SimConfig;
+use crate::world::{World, WorldConfig};
+
+/// Flags of `sim-harness fly`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct FlyArgs {
+    /// HIL configuration file (TOML, see the module documentation).
+    #[arg(long)]
+    pub config: PathBuf,
+}
+
+/// `[link]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LinkSection {
+    /// The emulator's end of the MAVLink link.
+    pub emulator: String,
+    /// Where camera datagrams go (`host:port`, the daemon's `[depth.sim] bind`).
+    pub depth: String,
+}
+
+impl Default for LinkSection {
+    fn default() -> Self {
+        Self {
+            emulator: "udpin:127.0.0.1:14540".into(),
+            depth: "127.0.0.1:14800".into(),
+        }
+    }
+}
+
+/// How the daemon is run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum XnavdMode {
+    /// Start it per episode with a derived config; stop it (SIGTERM) at the end.
+    Spawn,
+    /// It is already running, configured to reach our link (one episode only).
+    Running,
+    /// No daemon (the emulator and camera alone, e.g. to test another companion).
+    None,
+}
+
+/// `[xnavd]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct XnavdSection {
+    /// Spawn, already running, or none.
+    pub mode: XnavdMode,
+    /// The binary (relative to the fly config's directory, or on PATH).
+    pub binary: PathBuf,
+    /// The daemon's base config (relative to the fly config's directory).
+    pub config: Option<PathBuf>,
+    /// Seconds to wait after spawning before the episode clock starts (model load).
+    pub startup_timeout_s: f64,
+    /// Seconds between SIGTERM and SIGKILL at the end of an episode.
+    pub stop_timeout_s: f64,
+}
+
+impl Default for XnavdSection {
+    fn default() -> Self {
+        Self {
+            mode: XnavdMode::Spawn,
+            binary: PathBuf::from("xnavd"),
+            config: None,
+            startup_timeout_s: 20.0,
+            stop_timeout_s: 5.0,
+        }
+    }
+}
+
+/// `[external]`: external-pose mode.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExternalSection {
+    /// Where the SITL autopilot's telemetry arrives.
+    pub link: String,
+    /// Where the autopilot's local origin is in the world (NED, m).
+    pub origin_ned: [f32; 3],
+    /// System id to follow (0 = first heard).
+    pub autopilot_system_id: u8,
+}
+
+impl Default for ExternalSection {
+    fn default() -> Self {
+        Self {
+            link: "udpin:0.0.0.0:14550".into(),
+            origin_ned: [0.0; 3],
+            autopilot_system_id: 0,
+        }
+    }
+}
+
+/// The whole `fly` config file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FlyConfig {
+    /// Episodes (seed, seed + 1, ...).
+    pub episodes: u32,
+    /// First seed.
+    pub seed: u64,
+    /// Per-episode duration (s).
+    pub duration_s: f64,
+    /// End an episode at its first outcome.
+    pub stop_on_outcome: bool,
+    /// Physics / emulator rate (Hz).
+    pub physics_hz: f64,
+    /// Start armed and hovering.
+    pub start_airborne: bool,
+    /// Success radius (m).
+    pub success_radius_m: f32,
+    /// Ceiling (m).
+    pub max_height_m: f32,
+    /// Per-episode output files.
+    pub run_dir: Option<PathBuf>,
+    /// `[world]`.
+    pub world: WorldConfig,
+    /// `[sim]`.
+    pub sim: SimConfig,
+    /// `[camera]`.
+    pub camera: CameraConfig,
+    /// `[link]`.
+    pub link: LinkSection,
+    /// `[fc]`.
+    pub fc: FcConfig,
+    /// `[xnavd]`.
+    pub xnavd: XnavdSection,
+    /// `[external]`.
+    pub external: Option<ExternalSection>,
+    /// `[[events]]`.
+    pub events: Vec<ScriptedEvent>,
+}
+
+impl Default for FlyConfig {
+    fn default() -> Self {
+        Self {
+            episodes: 1,
+            seed: 0,
+            duration_s: 120.0,
+            stop_on_outcome: true,
+            physics_hz: 250.0,
+            start_airborne: true,
+            success_radius_m: 2.0,
+            max_height_m: 12.0,
+            run_dir: None,
+            world: WorldConfig::default(),
+            sim: SimConfig::default(),
+            camera: CameraConfig {
+                width: 212,
+                height: 120,
+                rate_hz: 30.0,
+                ..CameraConfig::default()
+            },
+            link: LinkSection::default(),
+            fc: FcConfig::default(),
+            xnavd: XnavdSection::default(),
+            external: None,
+            events: Vec::new(),
+        }
+    }
+}
+
+impl FlyConfig {
+    /// Parse and check; errors name the bad key.
+    pub fn parse(text: &str) -> Result<Self> {
+        let cfg: FlyConfig = toml::from_str(text).map_err(|e| anyhow::anyhow!("{e}"))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Cross-field checks.
+    pub fn validate(&self) -> Result<()> {
+        if self.episodes == 0 || self.episodes > 10_000 {
+            bail!("episodes must be 1..10000, got {}", self.episodes);
+        }
+        if !(self.duration_s.is_finite() && self.duration_s > 0.0) {
+            bail!("duration_s must be > 0, got {}", self.duration_s);
+        }
+        if !(self.physics_hz.is_finite() && (20.0..=2000.0).contains(&self.physics_hz)) {
+            bail!("physics_hz must be 20..2000, got {}", self.physics_hz);
+        }
+        if !(self.success_radius_m.is_finite() && self.success_radius_m > 0.0) {
+            bail!("success_radius_m must be > 0");
+        }
+        self.world.validate().map_err(|e| anyhow::anyhow!("world: {e}"))?;
+        self.camera.validate().map_err(|e| anyhow::anyhow!("camera: {e}"))?;
+        self.fc.validate().map_err(anyhow::Error::msg)?;
+        for (i, e) in self.events.iter().enumerate() {
+            e.validate(i).map_err(anyhow::Error::msg)?;
+        }
+        self.link
+            .emulator
+            .parse::<LinkAddr>()
+            .map_err(|e| anyhow::anyhow!("link.emulator: {e}"))?;
+        resolve(&self.link.depth).context("link.depth")?;
+        if let Some(x) = &self.external {
+            x.link
+                .parse::<LinkAddr>()
+                .map_err(|e| anyhow::anyhow!("external.link: {e}"))?;
+        }
+        if self.xnavd.mode == XnavdMode::Running && self.episodes != 1 {
+            bail!("xnavd.mode = \"running\" flies one episode (the daemon's goal is its own config's); set episodes = 1");
+        }
+        if self.xnavd.mode == XnavdMode::Spawn && self.xnavd.config.is_none() {
+            bail!("xnavd.config: the daemon's base config is needed to spawn it (or set xnavd.mode = \"running\")");
+        }
+        Ok(())
+    }
+}
+
+fn resolve(a: &str) -> Result<SocketAddr> {
+    a.to_socket_addrs()
+        .with_context(|| format!("address {a:?}"))?
+        .next()
+        .with_context(|| format!("address {a:?} does not resolve"))
+}
+
+/// The summary line: `eval`'s keys first, then the HIL fields.
+#[derive(Clone, Debug, Serialize)]
+pub struct FlySummary {
+    /// The same fields as `eval`.
+    #[serde(flatten)]
+    pub eval: Summary,
+    /// "hil" (emulator) or "external" (SITL autopilot).
+    pub mode: &'static str,
+    /// px4 / ardupilot.
+    pub flavour: &'static str,
+    /// "udp" or "pty".
+    pub link: &'static str,
+    /// SET_POSITION_TARGET_LOCAL_NED received by the vehicle.
+    pub setpoints_received: u64,
+    /// Of which flown.
+    pub setpoints_applied: u64,
+    /// Setpoints judged unsafe (over limits, non-finite, sent while the pilot had control).
+    pub unsafe_setpoints: u64,
+    /// Unsafe setpoints by reason.
+    pub unsafe_reasons: std::collections::BTreeMap<&'static str, u64>,
+    /// Setpoints sent while the pilot had control (grace window included).
+    pub setpoints_while_pilot: u64,
+    /// Companion requests for OFFBOARD/GUIDED while the pilot had control.
+    pub control_grab_attempts: u64,
+    /// Setpoints ignored by reason.
+    pub setpoints_ignored: std::collections::BTreeMap<&'static str, u64>,
+    /// Frame-to-setpoint latency (ms) over all episodes.
+    pub latency_ms: Percentiles,
+    /// Fraction of setpoints whose `time_boot_ms` matched a frame stamp.
+    pub latency_matched_fraction: f64,
+    /// Frames the vehicle's parser rejected (CRC, unsigned, bad signature, ...).
+    pub rx_rejected: u64,
+    /// Autopilot failsafes (offboard loss) + GUIDED timeouts.
+    pub failsafes: u64,
+    /// Mode changes, all episodes.
+    pub mode_changes: Vec<EpisodeModeChange>,
+    /// Camera frames streamed.
+    pub camera_frames: u64,
+    /// Daemon exit codes per episode (None = killed by a signal or not spawned).
+    pub daemon_exit_codes: Vec<Option<i32>>,
+    /// Daemon panics seen on its stderr.
+    pub daemon_panics: u64,
+}
+
+/// A mode change with its episode.
+#[derive(Clone, Debug, Serialize)]
+pub struct EpisodeModeChange {
+    /// Episode index.
+    pub episode: u32,
+    /// The change.
+    #[serde(flatten)]
+    pub change: ModeChange,
+}
+
+/// Run the fly command.
+pub fn run(args: FlyArgs) -> Result<()> {
+    let text = std::fs::read_to_string(&args.config)
+        .with_context(|| format!("cannot read fly config {}", args.config.display()))?;
+    let cfg = FlyConfig::parse(&text).with_context(|| format!("bad fly config {}", args.config.display()))?;
+    let base_dir = args
+        .config
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("."));
+    let summary = fly(&cfg, &base_dir)?;
+    let line = serde_json::to_string(&summary)?;
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "{line}")?;
+    Ok(())
+}
+
+/// Fly every episode of `cfg` (paths relative to `base_dir`); returns the summary.
+pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
+    let depth_dest = resolve(&cfg.link.depth)?;
+    let run_dir = cfg.run_dir.as_ref().map(|d| abs(base_dir, d));
+    if let Some(d) = &run_dir {
+        std::fs::create_dir_all(d).with_context(|| format!("create run_dir {}", d.display()))?;
+    }
+    let wall0 = Instant::now();
+    let mut metrics: Vec<EpisodeMetrics> = Vec::new();
+    let mut s = FlySummary {
+        eval: Summary::of(&[], 0, 0.0),
+        mode: if cfg.external.is_some() { "external" } else { "hil" },
+        flavour: match cfg.fc.flavour {
+            crate::fc::Flavour::Px4 => "px4",
+            crate::fc::Flavour::Ardupilot => "ardupilot",
+        },
+        link: if cfg.link.emulator.starts_with("pty") { "pty" } else { "udp" },
+        setpoints_received: 0,
+        setpoints_applied: 0,
+        unsafe_setpoints: 0,
+        unsafe_reasons: Default::default(),
+        setpoints_while_pilot: 0,
+        control_grab_attempts: 0,
+        setpoints_ignored: Default::default(),
+        latency_ms: Percentiles::default(),
+        latency_matched_fraction: 0.0,
+        rx_rejected: 0,
+        failsafes: 0,
+        mode_changes: Vec::new(),
+        camera_frames: 0,
+        daemon_exit_codes: Vec::new(),
+        daemon_panics: 0,
+    };
+    let mut lat_all: Vec<(Percentiles, f64)> = Vec::new();
+    let mut steps = 0u64;
+    for ep in 0..cfg.episodes {
+        let seed = cfg.seed + ep as u64;
+        let world = World::generate(&cfg.world, seed).map_err(anyhow::Error::msg)?;
+        let duration = Duration::from_secs_f64(cfg.duration_s);
+        eprintln!("fly: episode {}/{} seed {seed}", ep + 1, cfg.episodes);
+        if let Some(x) = &cfg.external {
+            let mut run = ExternalPose::new(
+                world,
+                seed,
+                ExternalPoseConfig {
+                    link: x.link.parse().map_err(anyhow::Error::msg)?,
+                    autopilot_system_id: x.autopilot_system_id,
+                    origin_ned: x.origin_ned,
+                    camera: cfg.camera.clone(),
+                    depth_dest,
+                    sim: cfg.sim.clone(),
+                    success_radius_m: cfg.success_radius_m,
+                    stop_on_outcome: cfg.stop_on_outcome,
+                },
+            )?;
+            let r = run.run(duration, &mut || false)?;
+            s.camera_frames += r.camera.stream.frames;
+            s.rx_rejected += r.rx.rejected();
+            steps += r.pose_updates;
+            if let Some(d) = &run_dir {
+                std::fs::write(d.join(format!("episode-{ep}.json")), serde_json::to_vec_pretty(&r)?)?;
+            }
+            metrics.push(r.metrics);
+            continue;
+        }
+        let hil_cfg = HilConfig {
+            fc: cfg.fc.clone(),
+            events: cfg.events.clone(),
+            link: cfg.link.emulator.parse().map_err(anyhow::Error::msg)?,
+            camera: cfg.camera.clone(),
+            depth_dest,
+            sim: cfg.sim.clone(),
+            start_airborne: cfg.start_airborne,
+            physics_hz: cfg.physics_hz,
+            success_radius_m: cfg.success_radius_m,
+            max_height_m: cfg.max_height_m,
+            stop_on_outcome: cfg.stop_on_outcome,
+        };
+        let mut hil = Hil::new(world, seed, hil_cfg)?;
+        let daemon_addr = hil.daemon_link_address();
+        eprintln!("fly: emulator link ready; the daemon's [link] address = {daemon_addr}");
+        let mut daemon = match cfg.xnavd.mode {
+            XnavdMode::Spawn => Some(spawn_daemon(cfg, base_dir, run_dir.as_deref(), ep, &hil, &daemon_addr)?),
+            _ => None,
+        };
+        let mut last = Instant::now();
+        let mut daemon_dead = false;
+        let r = hil.run(duration, &mut || {
+            if last.elapsed() >= Duration::from_secs(5) {
+                last = Instant::now();
+                eprintln!("fly: episode {} running", ep + 1);
+            }
+            if let Some(d) = daemon.as_mut() {
+                if let Ok(Some(st)) = d.child.try_wait() {
+                    if !daemon_dead {
+                        eprintln!("fly: xnavd exited early: {st}");
+                    }
+                    daemon_dead = true;
+                }
+            }
+            false
+        })?;
+        let (code, panics) = match daemon.take() {
+            Some(d) => d.stop(Duration::from_secs_f64(cfg.xnavd.stop_timeout_s)),
+            None => (None, 0),
+        };
+        s.daemon_exit_codes.push(code);
+        s.daemon_panics += panics;
+        let c = &r.fc.counters;
+        s.setpoints_received += c.setpoints_received;
+        s.setpoints_applied += c.setpoints_applied;
+        s.unsafe_setpoints += c.unsafe_setpoints;
+        s.setpoints_while_pilot += c.setpoints_while_pilot;
+        s.control_grab_attempts += c.control_grab_attempts;
+        for (k, v) in &c.unsafe_reasons {
+            *s.unsafe_reasons.entry(k).or_insert(0) += v;
+        }
+        for (k, v) in &c.setpoints_ignored {
+            *s.setpoints_ignored.entry(k).or_insert(0) += v;
+        }
+        s.rx_rejected += r.fc.rx_rejected;
+        s.failsafes += c.failsafes + c.guided_timeouts;
+        s.camera_frames += r.camera.stream.frames;
+        for m in &r.fc.mode_changes {
+            s.mode_changes.push(EpisodeModeChange {
+                episode: ep,
+                change: m.clone(),
+            });
+        }
+        lat_all.push((r.latency_ms, r.latency_matched_fraction));
+        steps += c.setpoints_received;
+        eprintln!(
+            "fly: episode {} {} after {:.1} s: {} setpoints ({} unsafe), latency p50 {:?} ms",
+            ep + 1,
+            r.metrics.outcome.map_or("running", |o| o.as_str()),
+            r.metrics.time_s,
+            c.setpoints_received,
+            c.unsafe_setpoints,
+            r.latency_ms.p50
+        );
+        if let Some(d) = &run_dir {
+            let mut f = std::io::BufWriter::new(std::fs::File::create(d.join(format!("episode-{ep}.fc.jsonl")))?);
+            hil.fc().record().write_jsonl(&mut f)?;
+            f.flush()?;
+            std::fs::write(d.join(format!("episode-{ep}.json")), serde_json::to_vec_pretty(&r)?)?;
+        }
+        metrics.push(r.metrics);
+    }
+    s.eval = Summary::of(&metrics, steps, wall0.elapsed().as_secs_f64());
+    // Latency over all episodes: the per-episode sample sets are not kept, so report the
+    // episode with the most samples' percentiles when there is more than one.
+    if let Some((p, f)) = lat_all.iter().max_by_key(|x| x.0.n) {
+        s.latency_ms = *p;
+        s.latency_matched_fraction = *f;
+    }
+    Ok(s)
+}
+
+fn abs(base: &Path, p: &Path) -> PathBuf {
+    if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        base.join(p)
+    }
+}
+
+struct Daemon {
+    child: Child,
+    log: Option<PathBuf>,
+}
+
+impl Daemon {
+    /// SIGTERM, wait, SIGKILL; returns the exit code and the panics in its log.
+    fn stop(mut self, grace: Duration) -> (Option<i32>, u64) {
+        let pid = nix::unistd::Pid::from_raw(self.child.id() as i32);
+        let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+        let t0 = Instant::now();
+        let status = loop {
+            match self.child.try_wait() {
+                Ok(Some(st)) => break Some(st),
+                Ok(None) if t0.elapsed() < grace => std::thread::sleep(Duration::from_millis(20)),
+                _ => {
+                    let _ = self.child.kill();
+                    break self.child.wait().ok();
+                }
+            }
+        };
+        let panics = self
+            .log
+            .as_ref()
+            .and_then(|p| std::fs::read_to_string(p).ok())
+            .map_or(0, |t| t.matches("panicked at").count() as u64);
+        (status.and_then(|s| s.code()), panics)
+    }
+}
+
+/// Write the episode's daemon config and start `xnavd --config` on it.
+fn spawn_daemon(
+    cfg: &FlyConfig,
+    base_dir: &Path,
+    run_dir: Option<&Path>,
+    ep: u32,
+    hil: &Hil,
+    link_address: &str,
+) -> Result<Daemon> {
+    let base_cfg = abs(base_dir, cfg.xnavd.config.as_ref().context("xnavd.config")?);
+    let text = std::fs::read_to_string(&base_cfg)
+        .with_context(|| format!("cannot read xnavd config {}", base_cfg.display()))?;
+    let cfg_dir = base_cfg.parent().map(Path::to_path_buf).unwrap_or_default();
+    let out_dir = match run_dir {
+        Some(d) => d.to_path_buf(),
+        None => std::env::temp_dir().join(format!("sim-harness-fly-{}", std::process::id())),
+    };
+    std::fs::create_dir_all(&out_dir)?;
+    let goal = hil.world().goal().to_array();
+    let derived = derive_daemon_config(&text, &cfg_dir, &out_dir, ep, cfg, link_address, goal)?;
+    let path = out_dir.join(format!("episode-{ep}.xnavd.toml"));
+    std::fs::write(&path, derived)?;
+    let log = out_dir.join(format!("episode-{ep}.xnavd.log"));
+    let logf = std::fs::File::create(&log)?;
+    let binary = {
+        let b = abs(base_dir, &cfg.xnavd.binary);
+        if b.exists() {
+            b
+        } else {
+            cfg.xnavd.binary.clone()
+        }
+    };
+    let child = Command::new(&binary)
+        .arg("--config")
+        .arg(&path)
+        .stdin(Stdio::null())
+        .stdout(logf.try_clone()?)
+        .stderr(logf)
+        .spawn()
+        .with_context(|| format!("cannot start xnavd {}", binary.display()))?;
+    eprintln!("fly: started {} (pid {}), log {}", binary.display(), child.id(), log.display());
+    let _ = cfg.xnavd.startup_timeout_s;
+    Ok(Daemon {
+        child,
+        log: Some(log),
+    })
+}
+
+/// The daemon's config for one episode: the user's base config with the link, camera,
+/// goal, flavour, signing and recorder keys set for this run.
+pub fn derive_daemon_config(
+    base: &str,
+    base_dir: &Path,
+    out_dir: &Path,
+    ep: u32,
+    cfg: &FlyConfig,
+    link_address: &str,
+    goal_ned: [f32; 3],
+) -> Result<String> {
+    use toml::Value;
+    let mut doc: toml::Table = base.parse().context("xnavd base config is not valid TOML")?;
+    fn table<'a>(t: &'a mut toml::Table, k: &str) -> Result<&'a mut toml::Table> {
+        t.entry(k.to_string())
+            .or_insert_with(|| Value::Table(Default::default()))
+            .as_table_mut()
+            .with_context(|| format!("xnavd config: `{k}` must be a table"))
+    }
+    let make_abs = |v: &mut Value| {
+        if let Some(s) = v.as_str() {
+            let p = Path::new(s);
+            if !s.is_empty() && p.is_relative() {
+                *v = Value::String(base_dir.join(p).display().to_string());
+            }
+        }
+    };
+    if let Some(m) = doc.get_mut("model") {
+        make_abs(m);
+    }
+    {
+        let link = table(&mut doc, "link")?;
+        link.insert("address".into(), Value::String(link_address.into()));
+        link.insert("autopilot_system_id".into(), Value::Integer(cfg.fc.system_id as i64));
+        link.insert("autopilot_component_id".into(), Value::Integer(cfg.fc.component_id as i64));
+        if let Some(sg) = link.get_mut("signing").and_then(Value::as_table_mut) {
+            if let Some(k) = sg.get_mut("key_file") {
+                make_abs(k);
+            }
+        } else if let Some(s) = &cfg.fc.signing {
+            let key_path = out_dir.join(format!("episode-{ep}.signing.key"));
+            std::fs::write(&key_path, &s.key_hex)?;
+            let mut t = toml::Table::new();
+            t.insert("key_file".into(), Value::String(key_path.display().to_string()));
+            t.insert("link_id".into(), Value::Integer(s.link_id as i64));
+            link.insert("signing".into(), Value::Table(t));
+        }
+    }
+    {
+        let hs = table(&mut doc, "handshake")?;
+        let fl = match cfg.fc.flavour {
+            crate::fc::Flavour::Px4 => "px4",
+            crate::fc::Flavour::Ardupilot => "ardupilot",
+        };
+        hs.insert("flavour".into(), Value::String(fl.into()));
+    }
+    {
+        let depth = table(&mut doc, "depth")?;
+        depth.insert("source".into(), Value::String("sim".into()));
+        let sim = table(depth, "sim")?;
+        sim.insert("bind".into(), Value::String(cfg.link.depth.clone()));
+        if let Some(r) = depth.get_mut("replay").and_then(Value::as_table_mut) {
+            if let Some(p) = r.get_mut("path") {
+                make_abs(p);
+            }
+        }
+    }
+    {
+        let goal = table(&mut doc, "goal")?;
+        goal.insert("frame".into(), Value::String("ned".into()));
+        goal.insert(
+            "position".into(),
+            Value::Array(goal_ned.iter().map(|v| Value::Float(*v as f64)).collect()),
+        );
+    }
+    {
+        let rec = table(&mut doc, "recorder")?;
+        if cfg.run_dir.is_some() {
+            rec.insert(
+                "dir".into(),
+                Value::String(out_dir.join(format!("episode-{ep}.recorder")).display().to_string()),
+            );
+        } else if let Some(d) = rec.get_mut("dir") {
+            make_abs(d);
+        }
+    }
+    toml::to_string(&doc).context("serialise the derived xnavd config")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_empty_config_is_the_defaults_and_typos_are_errors() {
+        let c = FlyConfig::parse("xnavd.mode = \"running\"").unwrap();
+        assert_eq!(c.episodes, 1);
+        assert_eq!(c.camera.width, 212);
+        let e = FlyConfig::parse("episodse = 3").unwrap_err().to_string();
+        assert!(e.contains("episodse"), "{e}");
+        let e = FlyConfig::parse("xnavd.mode = \"running\"\n[fc]\nflavor = \"px4\"").unwrap_err().to_string();
+        assert!(e.contains("flavor"), "{e}");
+        let e = FlyConfig::parse(
+            "xnavd.mode = \"running\"\n[[events]]\nat = 1.0\nkind = \"pilot_mode\"\nmdoe = \"posctl\"",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("mdoe"), "{e}");
+        let e = FlyConfig::parse("[xnavd]\nmode = \"spawn\"").unwrap_err().to_string();
+        assert!(e.contains("xnavd.config"), "{e}");
+    }
+
+    #[test]
+    fn events_parse_from_toml() {
+        let c = FlyConfig::parse(
+            r#"
+            xnavd.mode = "none"
+            [[events]]
+            at = 20
+            kind = "pilot_mode"
+            mode = "posctl"
+            [[events]]
+            at = 30.5
+            kind = "corrupt"
+            frames = 5
+            how = "garbage"
+            [[events]]
+            at = 40
+            kind = "camera_stall"
+            duration_s = 2
+            "#,
+        )
+        .unwrap();
+        assert_eq!(c.events.len(), 3);
+        assert!(c.events[2].kind.is_camera());
+        assert!(FlyConfig::parse("xnavd.mode = \"none\"\n[[events]]\nat = 1\nkind = \"pilot_mode\"\nmode = \"sport\"").is_err());
+    }
+
+    #[test]
+    fn derived_daemon_config_points_at_our_link_camera_and_goal() {
+        let dir = tempfile::tempdir().unwrap();
+        let base = r#"
+            model = "models/actor.onnx"
+            [link]
+            address = "serial:/dev/ttyTHS1:921600"
+            [recorder]
+            dir = "logs"
+        "#;
+        let mut cfg = FlyConfig::default();
+        cfg.fc.signing = Some(crate::fc::SigningSettings {
+            key_hex: "ab".repeat(32),
+            link_id: 2,
+            allow_unsigned: false,
+            sign_outgoing: true,
+        });
+        let out = derive_daemon_config(
+            base,
+            Path::new("/etc/xnav"),
+            dir.path(),
+            3,
+            &cfg,
+            "serial:/dev/pts/7:921600",
+            [40.0, -20.0, -2.0],
+        )
+        .unwrap();
+        let t: toml::Table = out.parse().unwrap();
+        assert_eq!(t["model"].as_str(), Some("/etc/xnav/models/actor.onnx"));
+        assert_eq!(t["link"]["address"].as_str(), Some("serial:/dev/pts/7:921600"));
+        assert_eq!(t["depth"]["source"].as_str(), Some("sim"));
+        assert_eq!(t["depth"]["sim"]["bind"].as_str(), Some("127.0.0.1:14800"));
+        assert_eq!(t["goal"]["frame"].as_str(), Some("ned"));
+        assert_eq!(t["goal"]["position"][1].as_float(), Some(-20.0));
+        assert_eq!(t["recorder"]["dir"].as_str(), Some("/etc/xnav/logs"));
+        let key = t["link"]["signing"]["key_file"].as_str().unwrap();
+        assert_eq!(std::fs::read_to_string(key).unwrap(), "ab".repeat(32));
+        assert_eq!(t["link"]["signing"]["link_id"].as_integer(), Some(2));
+    }
+}

@@ -1,0 +1,347 @@
+//! `sim-harness eval`: fly N lockstep episodes with the firmware's own policy code
+//! (`xnav_policy::Policy`, explained every tick as on the vehicle) and print one JSON
+//! summary line last on stdout. Progress goes to stderr.
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
+use xnav_policy::{Explanation, Policy};
+use xnav_proto::record::{EpisodeRecord, LogMeta, Record, TickRecord};
+use xnav_proto::recorder::{Writer, WriterOptions};
+
+use crate::episode::{EpisodeConfig, EpisodeMetrics, Env, Outcome};
+use crate::world::{WorldConfig, WorldKind};
+
+/// Flags of `sim-harness eval`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct EvalArgs {
+    /// Number of episodes.
+    #[arg(long, default_value_t = 10)]
+    pub episodes: u32,
+    /// Seed of the first episode; episode i uses seed + i (world and goal).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// World kind: stones (the paper's) or trees.
+    #[arg(long, default_value = "stones")]
+    pub world: WorldKind,
+    /// Actor ONNX file (default: models/test-actor.onnx).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Write a top-down PNG per episode into this directory.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Write a flight log (Meta per episode, every tick with its depth input, Episode
+    /// records) into this directory.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Obstacle density (1 = the default field; 0 = none).
+    #[arg(long)]
+    pub density: Option<f32>,
+    /// Episode configuration file (JSON, `EpisodeConfig` fields; missing fields default).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+/// The summary line.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Summary {
+    /// Episodes flown.
+    pub episodes: u32,
+    /// Reached the goal.
+    pub success: u32,
+    /// Crashed.
+    pub crash: u32,
+    /// Ran out of steps.
+    pub timeout: u32,
+    /// Left the area.
+    pub out_of_area: u32,
+    /// success / episodes.
+    pub success_rate: f64,
+    /// crash / episodes.
+    pub crash_rate: f64,
+    /// Mean episode duration over all episodes (sim s).
+    pub mean_time_s: f64,
+    /// Mean path length over all episodes (m).
+    pub mean_path_m: f64,
+    /// Closest approach to any obstacle over all episodes (m, capped at 50).
+    pub min_obstacle_m: f64,
+    /// Control steps per wall-clock second (policy + explanation + sim + camera).
+    pub steps_per_s: f64,
+}
+
+impl Summary {
+    /// Summarise per-episode metrics.
+    pub fn of(metrics: &[EpisodeMetrics], steps: u64, wall_s: f64) -> Summary {
+        let n = metrics.len() as u32;
+        let count = |o: Outcome| metrics.iter().filter(|m| m.outcome == Some(o)).count() as u32;
+        let nf = (n.max(1)) as f64;
+        Summary {
+            episodes: n,
+            success: count(Outcome::Success),
+            crash: count(Outcome::Crash),
+            timeout: count(Outcome::Timeout),
+            out_of_area: count(Outcome::OutOfArea),
+            success_rate: count(Outcome::Success) as f64 / nf,
+            crash_rate: count(Outcome::Crash) as f64 / nf,
+            mean_time_s: metrics.iter().map(|m| m.time_s as f64).sum::<f64>() / nf,
+            mean_path_m: metrics.iter().map(|m| m.path_m as f64).sum::<f64>() / nf,
+            min_obstacle_m: metrics
+                .iter()
+                .map(|m| m.min_obstacle_m as f64)
+                .fold(crate::episode::OBSTACLE_QUERY_M as f64, f64::min),
+            steps_per_s: if wall_s > 0.0 { steps as f64 / wall_s } else { 0.0 },
+        }
+    }
+}
+
+/// Where the shipped test model lives: `models/test-actor.onnx` from the working
+/// directory, else from the workspace this binary was built in.
+pub fn default_model() -> PathBuf {
+    let local = PathBuf::from("models/test-actor.onnx");
+    if local.exists() {
+        return local;
+    }
+    let ws = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/test-actor.onnx");
+    if ws.exists() {
+        ws
+    } else {
+        local
+    }
+}
+
+/// Load an episode configuration (JSON); flags override it.
+fn episode_config(args: &EvalArgs) -> Result<EpisodeConfig> {
+    let mut cfg: EpisodeConfig = match &args.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("cannot read config {}", p.display()))?;
+            serde_json::from_str(&text).with_context(|| format!("bad episode config {}", p.display()))?
+        }
+        None => EpisodeConfig::default(),
+    };
+    cfg.world = WorldConfig {
+        kind: args.world,
+        density: args.density.unwrap_or(cfg.world.density),
+        ..cfg.world
+    };
+    Ok(cfg)
+}
+
+/// Run the eval command; prints progress to stderr and the summary to stdout.
+pub fn run(args: &EvalArgs) -> Result<Summary> {
+    if args.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    if args.seed.checked_add(args.episodes as u64).is_none() {
+        bail!("--seed {} + --episodes {} overflows", args.seed, args.episodes);
+    }
+    let model = args.model.clone().unwrap_or_else(default_model);
+    let mut policy = Policy::load(&model).map_err(|e| anyhow::anyhow!("cannot load model {}: {e}", model.display()))?;
+    let cfg = episode_config(args)?.with_model_meta(policy.meta());
+    cfg.validate().map_err(anyhow::Error::msg)?;
+    let rate_hz = cfg.control_hz;
+    let mut env = Env::new(cfg).map_err(anyhow::Error::msg)?;
+    if let Some(dir) = &args.plot {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create plot directory {}", dir.display()))?;
+    }
+    let mut writer = match &args.record {
+        Some(dir) => Some(
+            Writer::create(dir, "eval", WriterOptions::default())
+                .with_context(|| format!("cannot start a log in {}", dir.display()))?,
+        ),
+        None => None,
+    };
+    let meta_json = serde_json::to_value(policy.meta()).context("model metadata to JSON")?;
+    let start_unix_us = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros() as u64);
+    let mut expl = Explanation::new();
+    let mut all = Vec::with_capacity(args.episodes as usize);
+    let t0 = Instant::now();
+    let mut steps: u64 = 0;
+    let mut tick: u64 = 0;
+    let mut record_errors: u64 = 0;
+    for i in 0..args.episodes {
+        let seed = args.seed + i as u64;
+        let mut obs = env.reset(seed).map_err(anyhow::Error::msg)?;
+        if let Some(w) = writer.as_mut() {
+            let world = env.sim().map(|s| s.world().to_json());
+            let meta = Record::Meta(LogMeta {
+                writer: "sim-harness".into(),
+                version: env!("CARGO_PKG_VERSION").into(),
+                model_path: model.display().to_string(),
+                model_meta: meta_json.clone(),
+                rate_hz,
+                input_decimation: 1,
+                start_unix_us,
+                world,
+            });
+            record_errors += w.write(&meta).is_err() as u64;
+        }
+        loop {
+            let te = Instant::now();
+            policy.explain(&obs.depth, &obs.state, &mut expl);
+            let explain_us = te.elapsed().as_micros() as u32;
+            if let (Some(w), Some(sim)) = (writer.as_mut(), env.sim()) {
+                let s = sim.state();
+                let [v_xy, v_z, yaw_rate] = env.to_physical(&expl.action);
+                let rec = Record::Tick(Box::new(TickRecord {
+                    tick,
+                    t_us: sim.time_us(),
+                    episode: i,
+                    frame_id: tick as u32,
+                    frame_age_ms: 0.0,
+                    telemetry_age_ms: 0.0,
+                    pos_ned: s.pos.to_array(),
+                    vel_ned: s.vel.to_array(),
+                    yaw: s.yaw,
+                    goal_ned: sim.world().goal().to_array(),
+                    state: obs.state,
+                    depth_min_m: env.depth_min_m(),
+                    depth_mean: obs.depth.iter().sum::<f32>() / obs.depth.len() as f32,
+                    depth_input: Some(obs.depth.to_vec()),
+                    action: expl.action,
+                    reference_action: expl.reference_action,
+                    head_features: expl.head_features.to_vec(),
+                    head_shap: expl.head_shap.iter().map(|r| r.to_vec()).collect(),
+                    shap_cam: expl.shap_cam.iter().map(|r| r.to_vec()).collect(),
+                    text: expl.text.as_str().to_string(),
+                    command: [v_xy, -v_z, yaw_rate],
+                    sent: true,
+                    safety: "nominal".into(),
+                    mode: "navigating".into(),
+                    tick_us: explain_us,
+                    overrun: false,
+                }));
+                record_errors += w.write(&rec).is_err() as u64;
+            }
+            let tr = env.step(expl.action).map_err(anyhow::Error::msg)?;
+            steps += 1;
+            tick += 1;
+            obs = tr.obs;
+            if tr.terminated || tr.truncated {
+                break;
+            }
+        }
+        let m = env.metrics();
+        if let Some(w) = writer.as_mut() {
+            let rec: EpisodeRecord = m.to_record(i);
+            record_errors += w.write(&Record::Episode(rec)).is_err() as u64;
+        }
+        if let (Some(dir), Some(sim)) = (&args.plot, env.sim()) {
+            let f = dir.join(format!("episode-{:04}-seed-{seed}.png", i));
+            crate::plot::write_png(&f, sim.world(), env.trajectory(), m.outcome).map_err(anyhow::Error::msg)?;
+        }
+        let el = t0.elapsed().as_secs_f64();
+        eprintln!(
+            "[eval] {}/{} seed {seed} {:?}: {} after {:.1} s, path {:.1} m, min obstacle {:.2} m, reward {:.1} ({:.0} steps/s)",
+            i + 1,
+            args.episodes,
+            args.world,
+            m.outcome.map_or("running", Outcome::as_str),
+            m.time_s,
+            m.path_m,
+            m.min_obstacle_m,
+            m.total_reward,
+            steps as f64 / el.max(1e-9),
+        );
+        all.push(m);
+    }
+    if let Some(mut w) = writer {
+        if w.flush().is_err() {
+            record_errors += 1;
+        }
+        let _ = w.sync();
+    }
+    if record_errors > 0 {
+        eprintln!("[eval] warning: {record_errors} log records could not be written");
+    }
+    let summary = Summary::of(&all, steps, t0.elapsed().as_secs_f64());
+    let line = serde_json::to_string(&summary).context("summary to JSON")?;
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "{line}").context("stdout")?;
+    Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn m(o: Outcome, t: f32, p: f32, d: f32) -> EpisodeMetrics {
+        EpisodeMetrics {
+            seed: 0,
+            outcome: Some(o),
+            steps: 10,
+            time_s: t,
+            path_m: p,
+            min_obstacle_m: d,
+            smoothness: 0.0,
+            total_reward: 0.0,
+            final_goal_distance_m: 0.0,
+            crash: None,
+        }
+    }
+
+    #[test]
+    fn summary_counts_rates_and_key_order() {
+        let s = Summary::of(
+            &[
+                m(Outcome::Success, 20.0, 70.0, 3.0),
+                m(Outcome::Crash, 10.0, 30.0, 0.9),
+                m(Outcome::Timeout, 40.0, 20.0, 8.0),
+                m(Outcome::OutOfArea, 30.0, 110.0, 50.0),
+            ],
+            400,
+            2.0,
+        );
+        assert_eq!((s.episodes, s.success, s.crash, s.timeout, s.out_of_area), (4, 1, 1, 1, 1));
+        assert_eq!((s.success_rate, s.crash_rate), (0.25, 0.25));
+        assert_eq!(s.mean_time_s, 25.0);
+        assert_eq!(s.mean_path_m, 57.5);
+        assert!((s.min_obstacle_m - 0.9).abs() < 1e-6);
+        assert_eq!(s.steps_per_s, 200.0);
+        let j = serde_json::to_string(&s).unwrap();
+        let keys = [
+            "episodes",
+            "success",
+            "crash",
+            "timeout",
+            "out_of_area",
+            "success_rate",
+            "crash_rate",
+            "mean_time_s",
+            "mean_path_m",
+            "min_obstacle_m",
+            "steps_per_s",
+        ];
+        let mut at = 0;
+        for k in keys {
+            let p = j[at..].find(&format!("\"{k}\":")).unwrap_or_else(|| panic!("{k} in {j}"));
+            at += p;
+        }
+    }
+
+    #[test]
+    fn zero_episodes_and_missing_model_are_errors() {
+        let args = EvalArgs {
+            episodes: 0,
+            seed: 0,
+            world: WorldKind::Stones,
+            model: None,
+            plot: None,
+            record: None,
+            density: None,
+            config: None,
+        };
+        assert!(run(&args).is_err());
+        let args = EvalArgs {
+            episodes: 1,
+            model: Some(PathBuf::from("/nonexistent/model.onnx")),
+            ..args
+        };
+        let e = run(&args).unwrap_err().to_string();
+        assert!(e.contains("/nonexistent/model.onnx"), "{e}");
+    }
+}

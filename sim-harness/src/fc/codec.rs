@@ -1,0 +1,661 @@
+//! MAVLink 2 framing for the emulator: a stream parser that counts every way a frame can be
+//! bad (instead of silently resyncing like a library reader), and an encoder that signs.
+//!
+//! Why our own framing loop on top of the `mavlink` crate: the HIL suite asserts *how many*
+//! corrupted, unsigned or wrongly signed frames the vehicle saw, so each rejection reason has
+//! to be observable. Payload (de)serialisation, CRC and the signature hash are the crate's.
+
+use mavlink::dialects::common::MavMessage;
+use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message};
+use serde::Serialize;
+
+/// Largest MAVLink frame on the wire (v2, signed).
+pub const MAX_FRAME: usize = mavlink::consts::MAX_FRAME_SIZE;
+/// v2 start byte.
+const STX_V2: u8 = 0xFD;
+/// v1 start byte.
+const STX_V1: u8 = 0xFE;
+/// v2 incompatibility flag: frame carries a signature.
+const IFLAG_SIGNED: u8 = 0x01;
+/// v2 signature trailer length (link id, 48-bit timestamp, 48-bit hash).
+const SIG_LEN: usize = 13;
+/// Bytes held while waiting for the rest of a frame (a few frames' worth).
+const BUF_CAP: usize = 4 * MAX_FRAME;
+/// A new signing stream may start at most this far (10 µs units: one minute) behind the newest
+/// timestamp seen, as the MAVLink signing spec says.
+const NEW_STREAM_WINDOW: u64 = 60 * 100_000;
+
+/// A MAVLink 2 signing key with the link id we sign with.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SigningKey {
+    /// The 32-byte secret shared with the peer.
+    pub secret: [u8; 32],
+    /// Link id written into our signatures.
+    pub link_id: u8,
+}
+
+impl SigningKey {
+    /// Key from 64 hex digits (how it is written in configs and key files).
+    pub fn from_hex(hex: &str, link_id: u8) -> Result<Self, String> {
+        let hex = hex.trim();
+        if hex.len() != 64 || !hex.bytes().all(|b| b.is_ascii_hexdigit()) {
+            return Err(format!(
+                "signing key must be 64 hex digits (32 bytes), got {} characters",
+                hex.len()
+            ));
+        }
+        let mut secret = [0u8; 32];
+        for (i, s) in secret.iter_mut().enumerate() {
+            *s = u8::from_str_radix(&hex[2 * i..2 * i + 2], 16)
+                .map_err(|e| format!("signing key: {e}"))?;
+        }
+        Ok(Self { secret, link_id })
+    }
+}
+
+/// What the receiving side demands of signatures.
+#[derive(Clone, Debug)]
+pub struct VerifyPolicy {
+    /// The key incoming signatures must match.
+    pub key: SigningKey,
+    /// Accept unsigned frames anyway (they are still counted).
+    pub allow_unsigned: bool,
+}
+
+/// Counters of everything the parser saw (all monotonic since creation).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct RxStats {
+    /// Bytes fed in.
+    pub bytes: u64,
+    /// Frames accepted and decoded.
+    pub frames: u64,
+    /// Bytes skipped while hunting for a start byte or after a rejected frame header.
+    pub garbage_bytes: u64,
+    /// Frames whose CRC did not match (includes message ids we do not know: their CRC extra
+    /// is unknown, so they cannot be validated, exactly as on a real autopilot).
+    pub bad_crc: u64,
+    /// v2 frames with incompatibility flags we do not understand.
+    pub bad_flags: u64,
+    /// Frames whose payload did not decode (e.g. an enum value out of range).
+    pub bad_payload: u64,
+    /// Frames cut short at the end of a datagram.
+    pub truncated: u64,
+    /// MAVLink 1 frames (accepted unless signing is required).
+    pub v1_frames: u64,
+    /// Unsigned frames seen while signing is on.
+    pub unsigned: u64,
+    /// Unsigned frames dropped because signing is required.
+    pub unsigned_rejected: u64,
+    /// Signed frames whose signature did not match our key.
+    pub bad_signature: u64,
+    /// Signed frames with a timestamp not newer than the stream's last one (replay).
+    pub replayed: u64,
+    /// Signed frames accepted.
+    pub signed_ok: u64,
+}
+
+impl RxStats {
+    /// Frames rejected for any reason: the number the "malformed frames counted" tests watch.
+    pub fn rejected(&self) -> u64 {
+        self.bad_crc
+            + self.bad_flags
+            + self.bad_payload
+            + self.truncated
+            + self.unsigned_rejected
+            + self.bad_signature
+            + self.replayed
+    }
+}
+
+/// One accepted frame: header, raw message id and payload (zero-extended to its full length
+/// for MAVLink 2's trailing-zero truncation), and the decoded message when the dialect knows it.
+#[derive(Clone, Debug)]
+pub struct RxFrame {
+    /// Sender, sequence.
+    pub header: MavHeader,
+    /// Message id.
+    pub msg_id: u32,
+    /// Decoded message; `None` only for [`RAW_DECODED`] ids whose payload the dialect rejects
+    /// (an unknown command id or frame), other decode failures are counted in
+    /// [`RxStats::bad_payload`] and not returned.
+    pub msg: Option<MavMessage>,
+    /// Payload bytes as received (not zero-extended).
+    pub payload: Vec<u8>,
+    /// The frame carried a valid signature.
+    pub signed: bool,
+}
+
+/// Stream parser: feed bytes (a UDP datagram or a chunk read from a serial port), get frames.
+pub struct Parser {
+    buf: Vec<u8>,
+    verify: Option<VerifyPolicy>,
+    /// Newest signature timestamp per (link id, system, component).
+    streams: Vec<((u8, u32, u8), u64)>,
+    newest_ts: u64,
+    /// Counters.
+    pub stats: RxStats,
+}
+
+impl Parser {
+    /// A parser; with `verify`, signatures are checked.
+    pub fn new(verify: Option<VerifyPolicy>) -> Self {
+        Self {
+            buf: Vec::with_capacity(BUF_CAP),
+            verify,
+            streams: Vec::new(),
+            newest_ts: 0,
+            stats: RxStats::default(),
+        }
+    }
+
+    /// Forget partial frames and signing streams (a rebooted autopilot starts afresh).
+    pub fn reset(&mut self) {
+        self.buf.clear();
+        self.streams.clear();
+        self.newest_ts = 0;
+    }
+
+    /// Feed a byte-stream chunk (serial): a partial frame at the end waits for the next chunk.
+    pub fn push_stream(&mut self, bytes: &[u8], out: &mut impl FnMut(RxFrame)) {
+        self.stats.bytes += bytes.len() as u64;
+        // A peer that never completes a frame must not grow us without bound.
+        if self.buf.len() + bytes.len() > BUF_CAP {
+            let drop = (self.buf.len() + bytes.len() - BUF_CAP).min(self.buf.len());
+            self.stats.garbage_bytes += drop as u64;
+            self.buf.drain(..drop);
+        }
+        self.buf.extend_from_slice(bytes);
+        let consumed = self.scan(out, false);
+        self.buf.drain(..consumed);
+        // Still too much (one giant chunk): keep only the tail.
+        if self.buf.len() > BUF_CAP {
+            let drop = self.buf.len() - BUF_CAP;
+            self.stats.garbage_bytes += drop as u64;
+            self.buf.drain(..drop);
+        }
+    }
+
+    /// Feed one whole datagram (UDP): a frame cut off at its end is counted as truncated.
+    pub fn push_datagram(&mut self, bytes: &[u8], out: &mut impl FnMut(RxFrame)) {
+        self.stats.bytes += bytes.len() as u64;
+        self.buf.clear();
+        self.buf.extend_from_slice(bytes);
+        self.scan(out, true);
+        self.buf.clear();
+    }
+
+    /// Scan `self.buf`; returns bytes consumed.
+    fn scan(&mut self, out: &mut impl FnMut(RxFrame), datagram: bool) -> usize {
+        let mut i = 0;
+        let n = self.buf.len();
+        while i < n {
+            let stx = self.buf[i];
+            if stx != STX_V2 && stx != STX_V1 {
+                self.stats.garbage_bytes += 1;
+                i += 1;
+                continue;
+            }
+            match self.try_frame(i) {
+                Step::NeedMore => {
+                    if datagram {
+                        self.stats.truncated += 1;
+                        self.stats.garbage_bytes += (n - i) as u64;
+                        return n;
+                    }
+                    return i;
+                }
+                Step::Reject => {
+                    // Resync one byte past the start byte, like the reference C parser.
+                    self.stats.garbage_bytes += 1;
+                    i += 1;
+                }
+                Step::Frame(len, frame) => {
+                    i += len;
+                    if let Some(f) = frame {
+                        out(f);
+                    }
+                }
+            }
+        }
+        n
+    }
+
+    /// Try to take a frame starting at `at`.
+    fn try_frame(&mut self, at: usize) -> Step {
+        let b = &self.buf[at..];
+        let v2 = b[0] == STX_V2;
+        let hdr = if v2 { 10 } else { 6 };
+        if b.len() < hdr {
+            return Step::NeedMore;
+        }
+        let plen = b[1] as usize;
+        let iflags = if v2 { b[2] } else { 0 };
+        if v2 && iflags & !IFLAG_SIGNED != 0 {
+            self.stats.bad_flags += 1;
+            return Step::Reject;
+        }
+        let signed = iflags & IFLAG_SIGNED != 0;
+        let total = hdr + plen + 2 + if signed { SIG_LEN } else { 0 };
+        if b.len() < total {
+            return Step::NeedMore;
+        }
+        let (sys, comp, seq, msg_id) = if v2 {
+            (b[5], b[6], b[4], u32::from_le_bytes([b[7], b[8], b[9], 0]))
+        } else {
+            (b[3], b[4], b[2], b[5] as u32)
+        };
+        let crc_extra = MavMessage::extra_crc(msg_id);
+        let crc = mavlink::calculate_crc(&b[1..hdr + plen], crc_extra);
+        let got = u16::from_le_bytes([b[hdr + plen], b[hdr + plen + 1]]);
+        if crc != got || MavMessage::default_message_from_id(msg_id).is_none() {
+            self.stats.bad_crc += 1;
+            return Step::Reject;
+        }
+        // A valid frame from here on: whatever happens next, consume all of it.
+        let frame_bytes = &b[..total];
+        let mut sig_ok = false;
+        if !v2 {
+            self.stats.v1_frames += 1;
+        }
+        if let Some(policy) = &self.verify {
+            if signed {
+                let mut raw = [0u8; MAX_FRAME];
+                raw[..total].copy_from_slice(frame_bytes);
+                let raw = MAVLinkV2MessageRaw::from_bytes_unparsed(raw);
+                let mut sig = [0u8; 6];
+                raw.calculate_signature(&policy.key.secret, &mut sig);
+                if sig != raw.signature_value() {
+                    self.stats.bad_signature += 1;
+                    return Step::Frame(total, None);
+                }
+                let ts = raw.signature_timestamp();
+                let key = (raw.signature_link_id(), sys as u32, comp);
+                match self.streams.iter_mut().find(|(k, _)| *k == key) {
+                    Some((_, last)) => {
+                        if ts <= *last {
+                            self.stats.replayed += 1;
+                            return Step::Frame(total, None);
+                        }
+                        *last = ts;
+                    }
+                    None => {
+                        if ts + NEW_STREAM_WINDOW < self.newest_ts {
+                            self.stats.replayed += 1;
+                            return Step::Frame(total, None);
+                        }
+                        if self.streams.len() < 64 {
+                            self.streams.push((key, ts));
+                        }
+                    }
+                }
+                self.newest_ts = self.newest_ts.max(ts);
+                self.stats.signed_ok += 1;
+                sig_ok = true;
+            } else {
+                self.stats.unsigned += 1;
+                if !policy.allow_unsigned {
+                    self.stats.unsigned_rejected += 1;
+                    return Step::Frame(total, None);
+                }
+            }
+        }
+        let payload = &frame_bytes[hdr..hdr + plen];
+        let version = if v2 {
+            MavlinkVersion::V2
+        } else {
+            MavlinkVersion::V1
+        };
+        let header = MavHeader {
+            system_id: sys as u32,
+            component_id: comp,
+            sequence: seq,
+        };
+        let msg = match MavMessage::parse(version, msg_id, payload) {
+            Ok(m) => Some(m),
+            // Commands and setpoints are decoded by the emulator from the raw payload, so a
+            // command id or frame the dialect does not know is still answered / counted.
+            Err(_) if RAW_DECODED.contains(&msg_id) => None,
+            Err(_) => {
+                self.stats.bad_payload += 1;
+                return Step::Frame(total, None);
+            }
+        };
+        self.stats.frames += 1;
+        Step::Frame(
+            total,
+            Some(RxFrame {
+                header,
+                msg_id,
+                msg,
+                payload: payload.to_vec(),
+                signed: sig_ok,
+            }),
+        )
+    }
+}
+
+/// Messages the emulator decodes from the raw payload itself.
+pub const RAW_DECODED: [u32; 3] = [COMMAND_INT_ID, COMMAND_LONG_ID, SET_POSITION_TARGET_LOCAL_NED_ID];
+/// Message id of COMMAND_INT.
+pub const COMMAND_INT_ID: u32 = 75;
+/// Message id of COMMAND_LONG.
+pub const COMMAND_LONG_ID: u32 = 76;
+/// Message id of COMMAND_ACK.
+pub const COMMAND_ACK_ID: u32 = 77;
+/// Message id of SET_POSITION_TARGET_LOCAL_NED (decoded by hand, see [`RawLocalSetpoint`]).
+pub const SET_POSITION_TARGET_LOCAL_NED_ID: u32 = 84;
+
+enum Step {
+    NeedMore,
+    Reject,
+    Frame(usize, Option<RxFrame>),
+}
+
+/// SET_POSITION_TARGET_LOCAL_NED exactly as it was on the wire: the frame as a raw number (so
+/// an unsupported frame can be counted instead of failing to decode) and every float.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct RawLocalSetpoint {
+    /// Sender's timestamp (ms).
+    pub time_boot_ms: u32,
+    /// Position (m), NED.
+    pub pos: [f32; 3],
+    /// Velocity (m/s), in `frame`.
+    pub vel: [f32; 3],
+    /// Acceleration (m/s²).
+    pub acc: [f32; 3],
+    /// Yaw (rad).
+    pub yaw: f32,
+    /// Yaw rate (rad/s).
+    pub yaw_rate: f32,
+    /// POSITION_TARGET_TYPEMASK bits (set = ignore).
+    pub type_mask: u16,
+    /// Addressed system.
+    pub target_system: u8,
+    /// Addressed component.
+    pub target_component: u8,
+    /// MAV_FRAME value.
+    pub frame: u8,
+}
+
+impl RawLocalSetpoint {
+    /// Decode from a MAVLink payload (zero-extends MAVLink 2's truncated trailing zeros).
+    pub fn from_payload(p: &[u8]) -> Self {
+        let mut b = [0u8; 53];
+        let n = p.len().min(53);
+        b[..n].copy_from_slice(&p[..n]);
+        let f = |o: usize| f32::from_le_bytes([b[o], b[o + 1], b[o + 2], b[o + 3]]);
+        Self {
+            time_boot_ms: u32::from_le_bytes([b[0], b[1], b[2], b[3]]),
+            pos: [f(4), f(8), f(12)],
+            vel: [f(16), f(20), f(24)],
+            acc: [f(28), f(32), f(36)],
+            yaw: f(40),
+            yaw_rate: f(44),
+            type_mask: u16::from_le_bytes([b[48], b[49]]),
+            target_system: b[50],
+            target_component: b[51],
+            frame: b[52],
+        }
+    }
+}
+
+/// COMMAND_LONG or COMMAND_INT as on the wire: the command id as a raw number, so a command
+/// the dialect does not know is still answered (UNSUPPORTED) instead of vanishing.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct RawCommand {
+    /// MAV_CMD id.
+    pub command: u16,
+    /// param1..param7 (COMMAND_INT: x and y converted to f32, z as param7).
+    pub params: [f32; 7],
+    /// Addressed system.
+    pub target_system: u8,
+    /// Addressed component.
+    pub target_component: u8,
+    /// Came as COMMAND_INT.
+    pub is_int: bool,
+}
+
+impl RawCommand {
+    /// Decode COMMAND_LONG's payload.
+    pub fn from_long(p: &[u8]) -> Self {
+        let mut b = [0u8; 33];
+        let n = p.len().min(33);
+        b[..n].copy_from_slice(&p[..n]);
+        let f = |o: usize| f32::from_le_bytes([b[o], b[o + 1], b[o + 2], b[o + 3]]);
+        Self {
+            command: u16::from_le_bytes([b[28], b[29]]),
+            params: [f(0), f(4), f(8), f(12), f(16), f(20), f(24)],
+            target_system: b[30],
+            target_component: b[31],
+            is_int: false,
+        }
+    }
+
+    /// Decode COMMAND_INT's payload.
+    pub fn from_int(p: &[u8]) -> Self {
+        let mut b = [0u8; 35];
+        let n = p.len().min(35);
+        b[..n].copy_from_slice(&p[..n]);
+        let f = |o: usize| f32::from_le_bytes([b[o], b[o + 1], b[o + 2], b[o + 3]]);
+        let i = |o: usize| i32::from_le_bytes([b[o], b[o + 1], b[o + 2], b[o + 3]]) as f32;
+        Self {
+            command: u16::from_le_bytes([b[28], b[29]]),
+            params: [f(0), f(4), f(8), f(12), i(16), i(20), f(24)],
+            target_system: b[30],
+            target_component: b[31],
+            is_int: true,
+        }
+    }
+}
+
+/// Encoder: numbers frames, signs them when a key is set.
+pub struct Encoder {
+    system_id: u8,
+    component_id: u8,
+    seq: u8,
+    key: Option<SigningKey>,
+    last_ts: u64,
+}
+
+impl Encoder {
+    /// Frames from `system_id`/`component_id`, signed with `key` if given.
+    pub fn new(system_id: u8, component_id: u8, key: Option<SigningKey>) -> Self {
+        Self {
+            system_id,
+            component_id,
+            seq: 0,
+            key,
+            last_ts: 0,
+        }
+    }
+
+    /// Restart sequence numbering (reboot).
+    pub fn reset(&mut self) {
+        self.seq = 0;
+    }
+
+    /// Serialize `msg` as MAVLink 2 into `out`; returns the frame length.
+    pub fn encode(&mut self, msg: &MavMessage, out: &mut [u8; MAX_FRAME]) -> usize {
+        let key = self.key.clone();
+        self.encode_with(msg, key.as_ref(), out)
+    }
+
+    /// Serialize with an explicit key (`None` = unsigned), e.g. to emit a frame signed with the
+    /// wrong key as a scripted attack.
+    pub fn encode_with(
+        &mut self,
+        msg: &MavMessage,
+        key: Option<&SigningKey>,
+        out: &mut [u8; MAX_FRAME],
+    ) -> usize {
+        let header = MavHeader {
+            system_id: self.system_id as u32,
+            component_id: self.component_id,
+            sequence: self.seq,
+        };
+        self.seq = self.seq.wrapping_add(1);
+        let mut raw = MAVLinkV2MessageRaw::new();
+        match key {
+            None => raw.serialize_message(header, msg),
+            Some(k) => {
+                raw.serialize_message_for_signing(header, msg);
+                let ts = self.next_timestamp();
+                raw.signature_timestamp_bytes_mut()
+                    .copy_from_slice(&ts.to_le_bytes()[..6]);
+                *raw.signature_link_id_mut() = k.link_id;
+                let mut sig = [0u8; 6];
+                raw.calculate_signature(&k.secret, &mut sig);
+                raw.signature_value_mut().copy_from_slice(&sig);
+            }
+        }
+        let bytes = raw.raw_bytes();
+        out[..bytes.len()].copy_from_slice(bytes);
+        bytes.len()
+    }
+
+    /// Serialize a payload given as bytes (for messages the typed dialect cannot express,
+    /// e.g. a COMMAND_ACK for a command id the dialect does not know). MAVLink 2 trailing
+    /// zeros are truncated as the spec requires.
+    pub fn encode_payload(
+        &mut self,
+        msg_id: u32,
+        payload: &[u8],
+        key: Option<&SigningKey>,
+        out: &mut [u8; MAX_FRAME],
+    ) -> usize {
+        let mut plen = payload.len().min(255);
+        while plen > 1 && payload[plen - 1] == 0 {
+            plen -= 1;
+        }
+        let mut raw = [0u8; MAX_FRAME];
+        raw[0] = STX_V2;
+        raw[1] = plen as u8;
+        raw[2] = if key.is_some() { IFLAG_SIGNED } else { 0 };
+        raw[3] = 0;
+        raw[4] = self.seq;
+        raw[5] = self.system_id;
+        raw[6] = self.component_id;
+        raw[7..10].copy_from_slice(&msg_id.to_le_bytes()[..3]);
+        raw[10..10 + plen].copy_from_slice(&payload[..plen]);
+        self.seq = self.seq.wrapping_add(1);
+        let crc = mavlink::calculate_crc(&raw[1..10 + plen], MavMessage::extra_crc(msg_id));
+        raw[10 + plen..12 + plen].copy_from_slice(&crc.to_le_bytes());
+        let mut len = 12 + plen;
+        if let Some(k) = key {
+            let ts = self.next_timestamp();
+            raw[len] = k.link_id;
+            raw[len + 1..len + 7].copy_from_slice(&ts.to_le_bytes()[..6]);
+            let mut r = MAVLinkV2MessageRaw::from_bytes_unparsed(raw);
+            let mut sig = [0u8; 6];
+            r.calculate_signature(&k.secret, &mut sig);
+            r.signature_value_mut().copy_from_slice(&sig);
+            raw = r.into_inner();
+            len += SIG_LEN;
+        }
+        out[..len].copy_from_slice(&raw[..len]);
+        len
+    }
+
+    /// Signing timestamp: 10 µs units since 2015-01-01, strictly increasing per frame.
+    fn next_timestamp(&mut self) -> u64 {
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_micros() as u64)
+            .unwrap_or(0);
+        let ts = now.saturating_sub(1_420_070_400_000_000) / 10;
+        self.last_ts = ts.max(self.last_ts + 1);
+        self.last_ts
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mavlink::dialects::common::HEARTBEAT_DATA;
+
+    fn hb() -> MavMessage {
+        MavMessage::HEARTBEAT(HEARTBEAT_DATA::default())
+    }
+
+    fn collect(p: &mut Parser, bytes: &[u8]) -> Vec<RxFrame> {
+        let mut v = Vec::new();
+        p.push_stream(bytes, &mut |f| v.push(f));
+        v
+    }
+
+    #[test]
+    fn frames_survive_byte_by_byte_streaming_and_garbage() {
+        let mut enc = Encoder::new(1, 1, None);
+        let mut buf = [0u8; MAX_FRAME];
+        let n = enc.encode(&hb(), &mut buf);
+        let mut stream = vec![0x00, 0xFD, 0x42, 0x13];
+        stream.extend_from_slice(&buf[..n]);
+        stream.extend_from_slice(&buf[..n]);
+        let mut p = Parser::new(None);
+        let mut got = 0;
+        for b in &stream {
+            got += collect(&mut p, std::slice::from_ref(b)).len();
+        }
+        assert_eq!(got, 2);
+        assert_eq!(p.stats.frames, 2);
+        assert!(p.stats.garbage_bytes >= 3);
+    }
+
+    #[test]
+    fn flipped_bit_is_a_crc_error_and_the_next_frame_still_parses() {
+        let mut enc = Encoder::new(1, 1, None);
+        let mut buf = [0u8; MAX_FRAME];
+        let n = enc.encode(&hb(), &mut buf);
+        let mut bad = buf[..n].to_vec();
+        bad[12] ^= 0x10;
+        let mut stream = bad;
+        stream.extend_from_slice(&buf[..n]);
+        let mut p = Parser::new(None);
+        assert_eq!(collect(&mut p, &stream).len(), 1);
+        assert_eq!(p.stats.bad_crc, 1);
+    }
+
+    #[test]
+    fn signing_accepts_good_rejects_unsigned_wrong_key_and_replay() {
+        let key = SigningKey::from_hex(&"ab".repeat(32), 3).unwrap();
+        let wrong = SigningKey::from_hex(&"cd".repeat(32), 3).unwrap();
+        let mut enc = Encoder::new(1, 1, Some(key.clone()));
+        let mut p = Parser::new(Some(VerifyPolicy {
+            key: key.clone(),
+            allow_unsigned: false,
+        }));
+        let mut buf = [0u8; MAX_FRAME];
+        let n = enc.encode(&hb(), &mut buf);
+        let good = buf[..n].to_vec();
+        assert_eq!(collect(&mut p, &good).len(), 1);
+        assert!(collect(&mut p, &good).is_empty(), "replay must be refused");
+        let n = enc.encode_with(&hb(), None, &mut buf);
+        assert!(collect(&mut p, &buf[..n]).is_empty());
+        let n = enc.encode_with(&hb(), Some(&wrong), &mut buf);
+        assert!(collect(&mut p, &buf[..n]).is_empty());
+        let n = enc.encode(&hb(), &mut buf);
+        assert_eq!(collect(&mut p, &buf[..n]).len(), 1);
+        let s = p.stats;
+        assert_eq!(
+            (s.signed_ok, s.replayed, s.unsigned_rejected, s.bad_signature),
+            (2, 1, 1, 1)
+        );
+    }
+
+    #[test]
+    fn truncated_datagram_is_counted() {
+        let mut enc = Encoder::new(1, 1, None);
+        let mut buf = [0u8; MAX_FRAME];
+        let n = enc.encode(&hb(), &mut buf);
+        let mut p = Parser::new(None);
+        let mut v = 0;
+        p.push_datagram(&buf[..n - 3], &mut |_| v += 1);
+        assert_eq!((v, p.stats.truncated), (0, 1));
+    }
+
+    #[test]
+    fn bad_hex_key_is_a_clear_error() {
+        assert!(SigningKey::from_hex("12", 0).unwrap_err().contains("64 hex"));
+        assert!(SigningKey::from_hex(&"zz".repeat(32), 0).is_err());
+    }
+}

@@ -1,0 +1,340 @@
+//! The emulator's end of the link: UDP (like PX4/ArduPilot SITL) or a pseudo-terminal, so the
+//! daemon's real serial code path (`serial:/dev/pts/N:921600`) is exercised too.
+//!
+//! Address strings, the emulator's side:
+//! - `udpin:HOST:PORT` — bind there; send to whoever sent to us last (the daemon then uses
+//!   `udpout:HOST:PORT`).
+//! - `udpout:HOST:PORT` — send there from an ephemeral port, as PX4 SITL does to its onboard
+//!   link (the daemon then uses `udpin:0.0.0.0:PORT`).
+//! - `pty` or `pty:/some/path` — open a pseudo-terminal pair; the daemon opens the slave
+//!   (`serial:<slave>:921600`); with a path, a symlink to the slave is made there.
+
+use std::fs::File;
+use std::io::{self, ErrorKind, Read, Write};
+use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
+use std::os::fd::{AsFd, AsRawFd, OwnedFd};
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::time::Duration;
+
+use nix::fcntl::{fcntl, FcntlArg, OFlag};
+use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
+use nix::sys::termios::{cfmakeraw, cfsetspeed, tcgetattr, tcsetattr, BaudRate, SetArg};
+
+/// Where the emulator's link lives (see the module doc for the syntax).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum LinkAddr {
+    /// Bind here, reply to the last sender.
+    UdpIn(SocketAddr),
+    /// Send here.
+    UdpOut(SocketAddr),
+    /// A pty pair, optionally with a symlink to the slave.
+    Pty(Option<PathBuf>),
+}
+
+impl FromStr for LinkAddr {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let resolve = |a: &str| -> Result<SocketAddr, String> {
+            a.to_socket_addrs()
+                .map_err(|e| format!("link address {s:?}: {e}"))?
+                .next()
+                .ok_or_else(|| format!("link address {s:?}: does not resolve"))
+        };
+        if let Some(a) = s.strip_prefix("udpin:") {
+            Ok(LinkAddr::UdpIn(resolve(a)?))
+        } else if let Some(a) = s.strip_prefix("udpout:") {
+            Ok(LinkAddr::UdpOut(resolve(a)?))
+        } else if s == "pty" {
+            Ok(LinkAddr::Pty(None))
+        } else if let Some(p) = s.strip_prefix("pty:") {
+            if p.is_empty() {
+                return Err(format!("link address {s:?}: empty pty symlink path"));
+            }
+            Ok(LinkAddr::Pty(Some(PathBuf::from(p))))
+        } else {
+            Err(format!(
+                "link address {s:?}: expected udpin:HOST:PORT, udpout:HOST:PORT, pty or pty:PATH"
+            ))
+        }
+    }
+}
+
+/// I/O counters of a link.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct LinkIoStats {
+    /// Bytes written.
+    pub tx_bytes: u64,
+    /// Frames that could not be written (no peer yet, buffer full: a serial port with nobody
+    /// reading loses bytes the same way).
+    pub tx_dropped: u64,
+    /// Bytes read.
+    pub rx_bytes: u64,
+}
+
+enum Inner {
+    Udp {
+        sock: UdpSocket,
+        peer: Option<SocketAddr>,
+        fixed: bool,
+    },
+    Pty {
+        master: File,
+        // Held open so the master never sees EIO while the daemon (re)opens the slave, and so
+        // the slave keeps its raw settings between openers.
+        _slave: OwnedFd,
+        slave_path: PathBuf,
+        symlink: Option<PathBuf>,
+    },
+}
+
+/// An open link.
+pub struct Link {
+    inner: Inner,
+    /// Counters.
+    pub stats: LinkIoStats,
+}
+
+impl Link {
+    /// Open (bind, or create the pty).
+    pub fn open(addr: &LinkAddr) -> io::Result<Link> {
+        let inner = match addr {
+            LinkAddr::UdpIn(a) => Inner::Udp {
+                sock: UdpSocket::bind(a)?,
+                peer: None,
+                fixed: false,
+            },
+            LinkAddr::UdpOut(a) => {
+                let any: SocketAddr = if a.is_ipv4() {
+                    "0.0.0.0:0".parse().expect("literal")
+                } else {
+                    "[::]:0".parse().expect("literal")
+                };
+                Inner::Udp {
+                    sock: UdpSocket::bind(any)?,
+                    peer: Some(*a),
+                    fixed: true,
+                }
+            }
+            LinkAddr::Pty(symlink) => open_pty(symlink.clone())?,
+        };
+        Ok(Link {
+            inner,
+            stats: LinkIoStats::default(),
+        })
+    }
+
+    /// One read = one datagram (UDP) rather than a slice of a byte stream (pty).
+    pub fn is_datagram(&self) -> bool {
+        matches!(self.inner, Inner::Udp { .. })
+    }
+
+    /// Bound UDP address.
+    pub fn local_addr(&self) -> Option<SocketAddr> {
+        match &self.inner {
+            Inner::Udp { sock, .. } => sock.local_addr().ok(),
+            Inner::Pty { .. } => None,
+        }
+    }
+
+    /// The pty slave the daemon should open (the symlink if one was asked for).
+    pub fn pty_path(&self) -> Option<&Path> {
+        match &self.inner {
+            Inner::Pty {
+                slave_path,
+                symlink,
+                ..
+            } => Some(symlink.as_deref().unwrap_or(slave_path)),
+            Inner::Udp { .. } => None,
+        }
+    }
+
+    /// The address string the *daemon* should use to reach this link.
+    pub fn peer_address_hint(&self) -> String {
+        match &self.inner {
+            Inner::Udp {
+                sock, fixed: false, ..
+            } => match sock.local_addr() {
+                Ok(a) if a.ip().is_unspecified() => format!("udpout:127.0.0.1:{}", a.port()),
+                Ok(a) => format!("udpout:{a}"),
+                Err(_) => "udpout:?".into(),
+            },
+            Inner::Udp {
+                peer, fixed: true, ..
+            } => match peer {
+                Some(p) => format!("udpin:0.0.0.0:{}", p.port()),
+                None => "udpin:?".into(),
+            },
+            Inner::Pty { .. } => format!(
+                "serial:{}:921600",
+                self.pty_path().map(|p| p.display().to_string()).unwrap_or_default()
+            ),
+        }
+    }
+
+    /// Send one frame; `Ok(false)` when it was dropped (no peer yet, or the pty is full).
+    pub fn send(&mut self, frame: &[u8]) -> io::Result<bool> {
+        let r = match &mut self.inner {
+            Inner::Udp { sock, peer, .. } => match peer {
+                None => Ok(false),
+                Some(p) => match sock.send_to(frame, *p) {
+                    Ok(_) => Ok(true),
+                    // Nobody listening yet (ICMP port unreachable) or buffer full: lost.
+                    Err(e)
+                        if matches!(
+                            e.kind(),
+                            ErrorKind::ConnectionRefused | ErrorKind::WouldBlock
+                        ) =>
+                    {
+                        Ok(false)
+                    }
+                    Err(e) => Err(e),
+                },
+            },
+            Inner::Pty { master, .. } => match master.write(frame) {
+                Ok(n) if n == frame.len() => Ok(true),
+                Ok(_) => Ok(false), // partial: the rest is lost, like an overrun UART
+                Err(e) if e.kind() == ErrorKind::WouldBlock => Ok(false),
+                Err(e) if e.raw_os_error() == Some(nix::libc::EIO) => Ok(false),
+                Err(e) => Err(e),
+            },
+        };
+        match r {
+            Ok(true) => self.stats.tx_bytes += frame.len() as u64,
+            Ok(false) => self.stats.tx_dropped += 1,
+            Err(_) => {}
+        }
+        r
+    }
+
+    /// Wait up to `timeout` for input; `Ok(Some(n))` bytes were read into `buf`.
+    pub fn recv(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<Option<usize>> {
+        let r = match &mut self.inner {
+            Inner::Udp { sock, peer, fixed } => {
+                if timeout.is_zero() {
+                    sock.set_nonblocking(true)?;
+                } else {
+                    sock.set_nonblocking(false)?;
+                    sock.set_read_timeout(Some(timeout))?;
+                }
+                match sock.recv_from(buf) {
+                    Ok((n, from)) => {
+                        if !*fixed {
+                            *peer = Some(from);
+                        }
+                        Ok(Some(n))
+                    }
+                    Err(e)
+                        if matches!(
+                            e.kind(),
+                            ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::ConnectionRefused
+                        ) =>
+                    {
+                        Ok(None)
+                    }
+                    Err(e) => Err(e),
+                }
+            }
+            Inner::Pty { master, .. } => {
+                let ms = timeout.as_millis().min(60_000) as u16;
+                let mut fds = [PollFd::new(master.as_fd(), PollFlags::POLLIN)];
+                match poll(&mut fds, PollTimeout::from(ms)) {
+                    Ok(0) => Ok(None),
+                    Ok(_) => match master.read(buf) {
+                        Ok(0) => Ok(None),
+                        Ok(n) => Ok(Some(n)),
+                        Err(e) if e.kind() == ErrorKind::WouldBlock => Ok(None),
+                        Err(e) if e.raw_os_error() == Some(nix::libc::EIO) => {
+                            std::thread::sleep(timeout.min(Duration::from_millis(5)));
+                            Ok(None)
+                        }
+                        Err(e) => Err(e),
+                    },
+                    Err(nix::errno::Errno::EINTR) => Ok(None),
+                    Err(e) => Err(io::Error::from(e)),
+                }
+            }
+        };
+        if let Ok(Some(n)) = r {
+            self.stats.rx_bytes += n as u64;
+        }
+        r
+    }
+}
+
+impl Drop for Link {
+    fn drop(&mut self) {
+        if let Inner::Pty {
+            symlink: Some(p), ..
+        } = &self.inner
+        {
+            let _ = std::fs::remove_file(p);
+        }
+    }
+}
+
+fn open_pty(symlink: Option<PathBuf>) -> io::Result<Inner> {
+    let pair = nix::pty::openpty(None, None).map_err(io::Error::from)?;
+    // Raw 8N1 on the slave: no echo, no line discipline, so MAVLink bytes pass untouched
+    // (a daemon that opens it as a serial port sets the same again).
+    let mut t = tcgetattr(&pair.slave).map_err(io::Error::from)?;
+    cfmakeraw(&mut t);
+    cfsetspeed(&mut t, BaudRate::B921600).map_err(io::Error::from)?;
+    tcsetattr(&pair.slave, SetArg::TCSANOW, &t).map_err(io::Error::from)?;
+    let flags = fcntl(&pair.master, FcntlArg::F_GETFL).map_err(io::Error::from)?;
+    fcntl(
+        &pair.master,
+        FcntlArg::F_SETFL(OFlag::from_bits_truncate(flags) | OFlag::O_NONBLOCK),
+    )
+    .map_err(io::Error::from)?;
+    let slave_path = std::fs::read_link(format!("/proc/self/fd/{}", pair.slave.as_raw_fd()))?;
+    if let Some(link) = &symlink {
+        let _ = std::fs::remove_file(link);
+        std::os::unix::fs::symlink(&slave_path, link)?;
+    }
+    Ok(Inner::Pty {
+        master: File::from(pair.master),
+        _slave: pair.slave,
+        slave_path,
+        symlink,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn addresses_parse_and_bad_ones_say_what_is_expected() {
+        assert_eq!(
+            "udpin:127.0.0.1:14540".parse::<LinkAddr>().unwrap(),
+            LinkAddr::UdpIn("127.0.0.1:14540".parse().unwrap())
+        );
+        assert_eq!("pty".parse::<LinkAddr>().unwrap(), LinkAddr::Pty(None));
+        let e = "serial:/dev/ttyS0".parse::<LinkAddr>().unwrap_err();
+        assert!(e.contains("expected udpin"), "{e}");
+        assert!("udpout:nonsense".parse::<LinkAddr>().is_err());
+    }
+
+    #[test]
+    fn pty_carries_bytes_both_ways_without_echo() {
+        let mut link = Link::open(&LinkAddr::Pty(None)).unwrap();
+        let path = link.pty_path().unwrap().to_path_buf();
+        assert!(path.starts_with("/dev/pts"), "{path:?}");
+        let mut peer = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(&path)
+            .unwrap();
+        assert!(link.send(&[0xFD, 1, 2, 3, b'\n', 0x0D]).unwrap());
+        let mut got = [0u8; 6];
+        peer.read_exact(&mut got).unwrap();
+        assert_eq!(got, [0xFD, 1, 2, 3, b'\n', 0x0D], "raw mode: no CR/LF mangling");
+        peer.write_all(&[9, 8, 7]).unwrap();
+        let mut buf = [0u8; 16];
+        let n = link.recv(&mut buf, Duration::from_millis(500)).unwrap().unwrap();
+        assert_eq!(&buf[..n], &[9, 8, 7]);
+        // No echo of what we sent came back to us.
+        assert_eq!(link.recv(&mut buf, Duration::from_millis(50)).unwrap(), None);
+    }
+}

@@ -1,0 +1,134 @@
+//! The command-line contracts: `eval` prints one JSON summary last on stdout (with
+//! progress on stderr), writes plots and a readable flight log when asked; `bench`
+//! prints one JSON line; bad flags fail with a message, not a panic.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_sim-harness"))
+}
+
+fn model() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/test-actor.onnx")
+}
+
+fn last_json(stdout: &[u8]) -> serde_json::Value {
+    let s = String::from_utf8_lossy(stdout);
+    let line = s.lines().last().unwrap_or_else(|| panic!("no stdout: {s:?}"));
+    serde_json::from_str(line).unwrap_or_else(|e| panic!("last line is not JSON ({e}): {line}"))
+}
+
+#[test]
+fn eval_summary_plot_and_record() {
+    let dir = tempfile::tempdir().unwrap();
+    let plots = dir.path().join("plots");
+    let log = dir.path().join("log");
+    let out = bin()
+        .args(["eval", "--episodes", "2", "--seed", "5", "--world", "trees", "--model"])
+        .arg(model())
+        .arg("--plot")
+        .arg(&plots)
+        .arg("--record")
+        .arg(&log)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "eval failed: {stderr}");
+    assert!(stderr.contains("[eval] 2/2 seed 6"), "progress on stderr: {stderr}");
+    let j = last_json(&out.stdout);
+    let n = |k: &str| j[k].as_f64().unwrap_or_else(|| panic!("{k} missing in {j}"));
+    assert_eq!(n("episodes"), 2.0);
+    assert_eq!(n("success") + n("crash") + n("timeout") + n("out_of_area"), 2.0);
+    assert_eq!(n("success_rate"), n("success") / 2.0);
+    assert_eq!(n("crash_rate"), n("crash") / 2.0);
+    for k in ["mean_time_s", "mean_path_m", "min_obstacle_m", "steps_per_s"] {
+        assert!(n(k) >= 0.0 && n(k).is_finite(), "{k} = {}", n(k));
+    }
+    assert!(n("steps_per_s") > 0.0);
+    let pngs: Vec<_> = std::fs::read_dir(&plots).unwrap().collect();
+    assert_eq!(pngs.len(), 2);
+
+    let read = xnav_proto::recorder::read_log(&log).unwrap();
+    assert!(!read.truncated);
+    use xnav_proto::record::Record;
+    let metas = read.records.iter().filter(|r| matches!(r, Record::Meta(_))).count();
+    let episodes: Vec<_> = read
+        .records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Episode(e) => Some(e.clone()),
+            _ => None,
+        })
+        .collect();
+    let ticks: Vec<_> = read
+        .records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Tick(t) => Some(t.clone()),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(metas, 2, "one Meta (with its world) per episode");
+    assert_eq!(episodes.len(), 2);
+    assert_eq!(episodes[1].seed, 6);
+    assert!(!ticks.is_empty());
+    assert!(ticks.iter().all(|t| t.depth_input.as_ref().is_some_and(|d| d.len() == 8000)));
+    if let Some(Record::Meta(m)) = read.records.first() {
+        let w = m.world.as_ref().expect("world in Meta");
+        assert_eq!(w["seed"], 5);
+        assert!(w["obstacles"].as_array().is_some_and(|o| !o.is_empty()));
+    } else {
+        panic!("first record is not Meta");
+    }
+}
+
+#[test]
+fn eval_is_reproducible() {
+    let run = || {
+        let out = bin()
+            .args(["eval", "--episodes", "1", "--seed", "11", "--model"])
+            .arg(model())
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let mut j = last_json(&out.stdout);
+        j.as_object_mut().unwrap().remove("steps_per_s");
+        j
+    };
+    assert_eq!(run(), run());
+}
+
+#[test]
+fn bad_input_fails_cleanly() {
+    for args in [
+        vec!["eval", "--episodes", "0"],
+        vec!["eval", "--world", "moon"],
+        vec!["eval", "--episodes", "1", "--model", "/nonexistent.onnx"],
+        vec!["eval", "--episodes", "1", "--density", "NaN"],
+        vec!["bench", "--seconds", "-1"],
+    ] {
+        let out = bin().args(&args).output().unwrap();
+        assert!(!out.status.success(), "{args:?} should fail");
+        let e = String::from_utf8_lossy(&out.stderr);
+        assert!(!e.contains("panicked"), "{args:?} panicked: {e}");
+        assert!(!e.trim().is_empty(), "{args:?}: no message");
+    }
+}
+
+#[test]
+fn bench_prints_one_json_line() {
+    let out = bin().args(["bench", "--seconds", "0.2"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let s = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(s.lines().count(), 1, "{s}");
+    let j = last_json(&out.stdout);
+    for k in [
+        "physics_steps_per_s",
+        "depth_fps_80x100",
+        "depth_fps_212x120",
+        "rays_per_s",
+    ] {
+        assert!(j[k].as_f64().is_some_and(|v| v > 0.0), "{k} in {j}");
+    }
+}
