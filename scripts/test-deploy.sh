@@ -147,11 +147,13 @@ else
                     -e 's#^source = "realsense"#source = "sim"#' \
                     deploy/xnavd.example.toml >"$TMP/sim.toml"
                 sed 's/^rate_hz = /rate_hzz = /' "$TMP/sim.toml" >"$TMP/bad.toml"
+                sed -e "s#^model = .*#model = \"$ROOT/models/test-actor.onnx\"#" \
+                    deploy/xnavd.example.toml >"$TMP/shipped.toml"
                 good_out="$("${QEMU[@]}" "$BIN" --check-config "$TMP/sim.toml" 2>&1)"
                 good_rc=$?
                 bad_out="$("${QEMU[@]}" "$BIN" --check-config "$TMP/bad.toml" 2>&1)"
                 bad_rc=$?
-                shipped_out="$("${QEMU[@]}" "$BIN" --check-config deploy/xnavd.example.toml 2>&1)"
+                shipped_out="$("${QEMU[@]}" "$BIN" --check-config "$TMP/shipped.toml" 2>&1)"
                 shipped_rc=$?
                 if [ $good_rc -ne 0 ]; then
                     bad "qemu: --check-config on the example (sim source): rc $good_rc: $(head -c 400 <<<"$good_out")"
