@@ -9,7 +9,7 @@ use rapier3d::glamx::{Quat, Vec3};
 use serde::Serialize;
 
 use crate::camera::{CameraConfig, DepthCamera};
-use crate::episode::{EpisodeConfig, Env};
+use crate::episode::{Env, EpisodeConfig};
 use crate::physics::Physics;
 use crate::sim::{Sim, SimConfig};
 use crate::vehicle::{Command, Frame};
@@ -92,7 +92,8 @@ pub fn measure(args: &BenchArgs) -> Result<BenchResult> {
     let world = World::generate(&WorldConfig::default(), args.seed).map_err(anyhow::Error::msg)?;
 
     // Physics: circle near the start (radius 2 m, inside the 6 m clear zone: no crash).
-    let mut sim = Sim::new(SimConfig::default(), world.clone(), false).map_err(anyhow::Error::msg)?;
+    let mut sim =
+        Sim::new(SimConfig::default(), world.clone(), false).map_err(anyhow::Error::msg)?;
     sim.set_command(Command::Velocity {
         frame: Frame::BodyNed,
         vel: [1.0, 0.0, 0.0],

@@ -117,7 +117,10 @@ impl CameraConfig {
     /// Refuse settings no camera has, with a message saying which.
     pub fn validate(&self) -> Result<(), String> {
         if !(1..=4096).contains(&self.width) || !(1..=4096).contains(&self.height) {
-            return Err(format!("camera: size {}x{} must be 1..4096 each", self.width, self.height));
+            return Err(format!(
+                "camera: size {}x{} must be 1..4096 each",
+                self.width, self.height
+            ));
         }
         for (n, v, lo, hi) in [
             ("hfov_deg", self.hfov_deg, 1.0, 170.0),
@@ -139,7 +142,10 @@ impl CameraConfig {
             }
         }
         if self.min_m >= self.max_m {
-            return Err(format!("camera: min_m {} must be below max_m {}", self.min_m, self.max_m));
+            return Err(format!(
+                "camera: min_m {} must be below max_m {}",
+                self.min_m, self.max_m
+            ));
         }
         if self.max_m / self.depth_scale_m > u16::MAX as f32 {
             return Err(format!(
@@ -213,8 +219,12 @@ impl DepthCamera {
         let ty = (0.5 * cfg.vfov_deg.to_radians()).tan();
         let fx = 0.5 * w as f32 / tx;
         let fy = 0.5 * h as f32 / ty;
-        let xs: Vec<f32> = (0..w).map(|u| (u as f32 + 0.5 - 0.5 * w as f32) / fx).collect();
-        let ys: Vec<f32> = (0..h).map(|v| (v as f32 + 0.5 - 0.5 * h as f32) / fy).collect();
+        let xs: Vec<f32> = (0..w)
+            .map(|u| (u as f32 + 0.5 - 0.5 * w as f32) / fx)
+            .collect();
+        let ys: Vec<f32> = (0..h)
+            .map(|v| (v as f32 + 0.5 - 0.5 * h as f32) / fy)
+            .collect();
         let mut len2 = Vec::with_capacity(w * h);
         for &y in &ys {
             for &x in &xs {
@@ -274,7 +284,11 @@ impl DepthCamera {
 
     /// The network input of the last frame, made by the firmware's own preprocessing;
     /// returns the nearest valid depth (m).
-    pub fn network_input(&self, depth_max_m: f32, out: &mut DepthImage) -> Result<f32, PreprocessError> {
+    pub fn network_input(
+        &self,
+        depth_max_m: f32,
+        out: &mut DepthImage,
+    ) -> Result<f32, PreprocessError> {
         depth_to_input(&self.depth_frame(), depth_max_m, out)
     }
 
@@ -324,7 +338,8 @@ impl DepthCamera {
         // The ground: one slab test per pixel, a plane division in the common case
         // (camera above the slab's top, inside its square).
         let g = *world.ground();
-        let above = o.z < g.min.z && o.x > g.min.x && o.x < g.max.x && o.y > g.min.y && o.y < g.max.y;
+        let above =
+            o.z < g.min.z && o.x > g.min.x && o.x < g.max.x && o.y > g.min.y && o.y < g.max.y;
         for v in 0..h {
             let rw = self.row[v];
             let line = &mut self.depth[v * w..(v + 1) * w];
@@ -335,7 +350,12 @@ impl DepthCamera {
                         let t = (g.min.z - o.z) / d.z;
                         let x = o.x + t * d.x;
                         let y = o.y + t * d.y;
-                        if t <= t_lim && x >= g.min.x && x <= g.max.x && y >= g.min.y && y <= g.max.y {
+                        if t <= t_lim
+                            && x >= g.min.x
+                            && x <= g.max.x
+                            && y >= g.min.y
+                            && y <= g.max.y
+                        {
                             t
                         } else {
                             f32::INFINITY
@@ -399,14 +419,24 @@ impl DepthCamera {
         let bb = prim.aabb();
         let mut zmin = f32::INFINITY;
         let mut zmax = f32::NEG_INFINITY;
-        let mut corner_rect = [f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY];
+        let mut corner_rect = [
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+        ];
         for c in bb.corners() {
             let p = *rt * (c - o);
             zmin = zmin.min(p.z);
             zmax = zmax.max(p.z);
             if p.z > EPS {
                 let (x, y) = (p.x / p.z, p.y / p.z);
-                corner_rect = [corner_rect[0].min(x), corner_rect[1].max(x), corner_rect[2].min(y), corner_rect[3].max(y)];
+                corner_rect = [
+                    corner_rect[0].min(x),
+                    corner_rect[1].max(x),
+                    corner_rect[2].min(y),
+                    corner_rect[3].max(y),
+                ];
             }
         }
         if zmax <= 0.0 || zmin > self.cfg.max_m {
@@ -440,8 +470,12 @@ impl DepthCamera {
         }
         let [x0, x1, y0, y1] = rect?;
         // Pixel centres inside [x0, x1]: x = (u + 0.5 - w/2)/fx; one pixel of margin.
-        let lo = |x: f32, f: f32, n: usize| -> isize { ((x * f + 0.5 * n as f32 - 0.5).ceil() as isize) - 1 };
-        let hi = |x: f32, f: f32, n: usize| -> isize { ((x * f + 0.5 * n as f32 - 0.5).floor() as isize) + 1 };
+        let lo = |x: f32, f: f32, n: usize| -> isize {
+            ((x * f + 0.5 * n as f32 - 0.5).ceil() as isize) - 1
+        };
+        let hi = |x: f32, f: f32, n: usize| -> isize {
+            ((x * f + 0.5 * n as f32 - 0.5).floor() as isize) + 1
+        };
         let u0 = lo(x0, self.fx, w).max(0);
         let u1 = hi(x1, self.fx, w).min(w as isize - 1);
         let v0 = lo(y0, self.fy, h).max(0);
@@ -453,7 +487,16 @@ impl DepthCamera {
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn intersect(&mut self, prim: &Prim, o: Vec3, r: &Mat3, u0: usize, u1: usize, v0: usize, v1: usize) {
+    fn intersect(
+        &mut self,
+        prim: &Prim,
+        o: Vec3,
+        r: &Mat3,
+        u0: usize,
+        u1: usize,
+        v0: usize,
+        v1: usize,
+    ) {
         let w = self.cfg.width;
         match *prim {
             Prim::Sphere { c, r: rad } => {
@@ -514,7 +557,11 @@ impl DepthCamera {
         let scale = self.cfg.depth_scale_m;
         let (lo, hi) = (self.cfg.min_m, self.cfg.max_m);
         for (f, &z) in self.frame.iter_mut().zip(&self.depth) {
-            *f = if z >= lo && z <= hi { (z / scale).round() as u16 } else { 0 };
+            *f = if z >= lo && z <= hi {
+                (z / scale).round() as u16
+            } else {
+                0
+            };
         }
         if self.cfg.noise.enabled {
             self.apply_noise();
@@ -546,7 +593,11 @@ impl DepthCamera {
             // Box-Muller normal.
             let g = (-2.0 * (1.0 - u1).ln()).sqrt() * (std::f32::consts::TAU * u2).cos();
             let zn = z + n.sigma_per_m2 * z * z * g;
-            self.frame[i] = if zn >= lo && zn <= hi { (zn / scale).round() as u16 } else { 0 };
+            self.frame[i] = if zn >= lo && zn <= hi {
+                (zn / scale).round() as u16
+            } else {
+                0
+            };
         }
     }
 }
@@ -557,7 +608,11 @@ fn pose_ok(p: &CameraPose) -> bool {
 
 /// The DeepSHAP reference depth: what the camera sees over empty ground at `height_m`,
 /// level, in network units (near = 1), through the firmware's preprocessing.
-pub fn reference_depth(cfg: &CameraConfig, height_m: f32, depth_max_m: f32) -> Result<Box<DepthImage>, String> {
+pub fn reference_depth(
+    cfg: &CameraConfig,
+    height_m: f32,
+    depth_max_m: f32,
+) -> Result<Box<DepthImage>, String> {
     let world = World::generate(
         &crate::world::WorldConfig {
             kind: crate::world::WorldKind::Empty,
@@ -592,9 +647,18 @@ mod tests {
     fn optical_axes_map_to_body_axes() {
         let cfg = CameraConfig::default();
         let p = cfg.pose_of(Vec3::ZERO, Quat::IDENTITY);
-        assert!((p.rotation * Vec3::Z - Vec3::X).length() < 1e-6, "looks forward");
-        assert!((p.rotation * Vec3::X - Vec3::Y).length() < 1e-6, "right is east");
-        assert!((p.rotation * Vec3::Y - Vec3::Z).length() < 1e-6, "image down is down");
+        assert!(
+            (p.rotation * Vec3::Z - Vec3::X).length() < 1e-6,
+            "looks forward"
+        );
+        assert!(
+            (p.rotation * Vec3::X - Vec3::Y).length() < 1e-6,
+            "right is east"
+        );
+        assert!(
+            (p.rotation * Vec3::Y - Vec3::Z).length() < 1e-6,
+            "image down is down"
+        );
         let up = CameraConfig {
             mount_pitch_deg: 30.0,
             ..Default::default()
@@ -670,7 +734,11 @@ mod tests {
         let mut hits = 0usize;
         let mut mismatched = 0usize;
         let mut worst = 0.0f32;
-        for (kind, seed) in [(WorldKind::Stones, 1u64), (WorldKind::Trees, 2), (WorldKind::Stones, 3)] {
+        for (kind, seed) in [
+            (WorldKind::Stones, 1u64),
+            (WorldKind::Trees, 2),
+            (WorldKind::Stones, 3),
+        ] {
             let world = World::generate(
                 &WorldConfig {
                     kind,
@@ -714,10 +782,16 @@ mod tests {
             }
         }
         eprintln!("rays {rays} hits {hits} mismatched {mismatched} worst {worst}");
-        assert!(hits > rays / 4, "the poses must see something: {hits}/{rays}");
+        assert!(
+            hits > rays / 4,
+            "the poses must see something: {hits}/{rays}"
+        );
         // Grazing rays at silhouettes may differ by float rounding (and rapier's GJK
         // cylinder); anything beyond a handful is a bug.
-        assert!(mismatched * 2000 <= rays, "{mismatched} of {rays} rays disagree");
+        assert!(
+            mismatched * 2000 <= rays,
+            "{mismatched} of {rays} rays disagree"
+        );
     }
 
     #[test]
@@ -741,9 +815,20 @@ mod tests {
         let fc = clean.render(&world, &pose).to_vec();
         assert_eq!(fa, fb);
         let valid = fc.iter().filter(|&&z| z != 0).count();
-        let zeroed = fc.iter().zip(&fa).filter(|(&c, &n)| c != 0 && n == 0).count();
+        let zeroed = fc
+            .iter()
+            .zip(&fa)
+            .filter(|(&c, &n)| c != 0 && n == 0)
+            .count();
         assert!(zeroed > 0 && zeroed * 5 < valid, "{zeroed} of {valid}");
-        let changed = fc.iter().zip(&fa).filter(|(&c, &n)| c != 0 && n != 0 && c != n).count();
-        assert!(changed * 2 > valid - zeroed, "noise moves most pixels: {changed}");
+        let changed = fc
+            .iter()
+            .zip(&fa)
+            .filter(|(&c, &n)| c != 0 && n != 0 && c != n)
+            .count();
+        assert!(
+            changed * 2 > valid - zeroed,
+            "noise moves most pixels: {changed}"
+        );
     }
 }

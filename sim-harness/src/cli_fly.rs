@@ -265,8 +265,12 @@ impl FlyConfig {
         if !(self.success_radius_m.is_finite() && self.success_radius_m > 0.0) {
             bail!("success_radius_m must be > 0");
         }
-        self.world.validate().map_err(|e| anyhow::anyhow!("world: {e}"))?;
-        self.camera.validate().map_err(|e| anyhow::anyhow!("camera: {e}"))?;
+        self.world
+            .validate()
+            .map_err(|e| anyhow::anyhow!("world: {e}"))?;
+        self.camera
+            .validate()
+            .map_err(|e| anyhow::anyhow!("camera: {e}"))?;
         self.fc.validate().map_err(anyhow::Error::msg)?;
         for (i, e) in self.events.iter().enumerate() {
             e.validate(i).map_err(anyhow::Error::msg)?;
@@ -356,7 +360,8 @@ pub struct EpisodeModeChange {
 pub fn run(args: FlyArgs) -> Result<()> {
     let text = std::fs::read_to_string(&args.config)
         .with_context(|| format!("cannot read fly config {}", args.config.display()))?;
-    let cfg = FlyConfig::parse(&text).with_context(|| format!("bad fly config {}", args.config.display()))?;
+    let cfg = FlyConfig::parse(&text)
+        .with_context(|| format!("bad fly config {}", args.config.display()))?;
     let base_dir = args
         .config
         .parent()
@@ -380,12 +385,20 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
     let mut metrics: Vec<EpisodeMetrics> = Vec::new();
     let mut s = FlySummary {
         eval: Summary::of(&[], 0, 0.0),
-        mode: if cfg.external.is_some() { "external" } else { "hil" },
+        mode: if cfg.external.is_some() {
+            "external"
+        } else {
+            "hil"
+        },
         flavour: match cfg.fc.flavour {
             crate::fc::Flavour::Px4 => "px4",
             crate::fc::Flavour::Ardupilot => "ardupilot",
         },
-        link: if cfg.link.emulator.starts_with("pty") { "pty" } else { "udp" },
+        link: if cfg.link.emulator.starts_with("pty") {
+            "pty"
+        } else {
+            "udp"
+        },
         setpoints_received: 0,
         setpoints_applied: 0,
         unsafe_setpoints: 0,
@@ -429,7 +442,10 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
             s.rx_rejected += r.rx.rejected();
             steps += r.pose_updates;
             if let Some(d) = &run_dir {
-                std::fs::write(d.join(format!("episode-{ep}.json")), serde_json::to_vec_pretty(&r)?)?;
+                std::fs::write(
+                    d.join(format!("episode-{ep}.json")),
+                    serde_json::to_vec_pretty(&r)?,
+                )?;
             }
             metrics.push(r.metrics);
             continue;
@@ -451,7 +467,14 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
         let daemon_addr = hil.daemon_link_address();
         eprintln!("fly: emulator link ready; the daemon's [link] address = {daemon_addr}");
         let mut daemon = match cfg.xnavd.mode {
-            XnavdMode::Spawn => Some(spawn_daemon(cfg, base_dir, run_dir.as_deref(), ep, &hil, &daemon_addr)?),
+            XnavdMode::Spawn => Some(spawn_daemon(
+                cfg,
+                base_dir,
+                run_dir.as_deref(),
+                ep,
+                &hil,
+                &daemon_addr,
+            )?),
             _ => None,
         };
         let mut last = Instant::now();
@@ -510,10 +533,15 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
             r.latency_ms.p50
         );
         if let Some(d) = &run_dir {
-            let mut f = std::io::BufWriter::new(std::fs::File::create(d.join(format!("episode-{ep}.fc.jsonl")))?);
+            let mut f = std::io::BufWriter::new(std::fs::File::create(
+                d.join(format!("episode-{ep}.fc.jsonl")),
+            )?);
             hil.fc().record().write_jsonl(&mut f)?;
             f.flush()?;
-            std::fs::write(d.join(format!("episode-{ep}.json")), serde_json::to_vec_pretty(&r)?)?;
+            std::fs::write(
+                d.join(format!("episode-{ep}.json")),
+                serde_json::to_vec_pretty(&r)?,
+            )?;
         }
         metrics.push(r.metrics);
     }
@@ -605,7 +633,12 @@ fn spawn_daemon(
         .stderr(logf)
         .spawn()
         .with_context(|| format!("cannot start xnavd {}", binary.display()))?;
-    eprintln!("fly: started {} (pid {}), log {}", binary.display(), child.id(), log.display());
+    eprintln!(
+        "fly: started {} (pid {}), log {}",
+        binary.display(),
+        child.id(),
+        log.display()
+    );
     let _ = cfg.xnavd.startup_timeout_s;
     Ok(Daemon {
         child,
@@ -625,7 +658,9 @@ pub fn derive_daemon_config(
     goal_ned: [f32; 3],
 ) -> Result<String> {
     use toml::Value;
-    let mut doc: toml::Table = base.parse().context("xnavd base config is not valid TOML")?;
+    let mut doc: toml::Table = base
+        .parse()
+        .context("xnavd base config is not valid TOML")?;
     fn table<'a>(t: &'a mut toml::Table, k: &str) -> Result<&'a mut toml::Table> {
         t.entry(k.to_string())
             .or_insert_with(|| Value::Table(Default::default()))
@@ -646,8 +681,14 @@ pub fn derive_daemon_config(
     {
         let link = table(&mut doc, "link")?;
         link.insert("address".into(), Value::String(link_address.into()));
-        link.insert("autopilot_system_id".into(), Value::Integer(cfg.fc.system_id as i64));
-        link.insert("autopilot_component_id".into(), Value::Integer(cfg.fc.component_id as i64));
+        link.insert(
+            "autopilot_system_id".into(),
+            Value::Integer(cfg.fc.system_id as i64),
+        );
+        link.insert(
+            "autopilot_component_id".into(),
+            Value::Integer(cfg.fc.component_id as i64),
+        );
         if let Some(sg) = link.get_mut("signing").and_then(Value::as_table_mut) {
             if let Some(k) = sg.get_mut("key_file") {
                 make_abs(k);
@@ -656,7 +697,10 @@ pub fn derive_daemon_config(
             let key_path = out_dir.join(format!("episode-{ep}.signing.key"));
             std::fs::write(&key_path, &s.key_hex)?;
             let mut t = toml::Table::new();
-            t.insert("key_file".into(), Value::String(key_path.display().to_string()));
+            t.insert(
+                "key_file".into(),
+                Value::String(key_path.display().to_string()),
+            );
             t.insert("link_id".into(), Value::Integer(s.link_id as i64));
             link.insert("signing".into(), Value::Table(t));
         }
@@ -693,7 +737,12 @@ pub fn derive_daemon_config(
         if cfg.run_dir.is_some() {
             rec.insert(
                 "dir".into(),
-                Value::String(out_dir.join(format!("episode-{ep}.recorder")).display().to_string()),
+                Value::String(
+                    out_dir
+                        .join(format!("episode-{ep}.recorder"))
+                        .display()
+                        .to_string(),
+                ),
             );
         } else if let Some(d) = rec.get_mut("dir") {
             make_abs(d);
@@ -713,7 +762,9 @@ mod tests {
         assert_eq!(c.camera.width, 212);
         let e = FlyConfig::parse("episodse = 3").unwrap_err().to_string();
         assert!(e.contains("episodse"), "{e}");
-        let e = FlyConfig::parse("xnavd.mode = \"running\"\n[fc]\nflavor = \"px4\"").unwrap_err().to_string();
+        let e = FlyConfig::parse("xnavd.mode = \"running\"\n[fc]\nflavor = \"px4\"")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("flavor"), "{e}");
         let e = FlyConfig::parse(
             "xnavd.mode = \"running\"\n[[events]]\nat = 1.0\nkind = \"pilot_mode\"\nmdoe = \"posctl\"",
@@ -721,7 +772,9 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(e.contains("mdoe"), "{e}");
-        let e = FlyConfig::parse("[xnavd]\nmode = \"spawn\"").unwrap_err().to_string();
+        let e = FlyConfig::parse("[xnavd]\nmode = \"spawn\"")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("xnavd.config"), "{e}");
     }
 
@@ -748,7 +801,10 @@ mod tests {
         .unwrap();
         assert_eq!(c.events.len(), 3);
         assert!(c.events[2].kind.is_camera());
-        assert!(FlyConfig::parse("xnavd.mode = \"none\"\n[[events]]\nat = 1\nkind = \"pilot_mode\"\nmode = \"sport\"").is_err());
+        assert!(FlyConfig::parse(
+            "xnavd.mode = \"none\"\n[[events]]\nat = 1\nkind = \"pilot_mode\"\nmode = \"sport\""
+        )
+        .is_err());
     }
 
     #[test]
@@ -780,7 +836,10 @@ mod tests {
         .unwrap();
         let t: toml::Table = out.parse().unwrap();
         assert_eq!(t["model"].as_str(), Some("/etc/xnav/models/actor.onnx"));
-        assert_eq!(t["link"]["address"].as_str(), Some("serial:/dev/pts/7:921600"));
+        assert_eq!(
+            t["link"]["address"].as_str(),
+            Some("serial:/dev/pts/7:921600")
+        );
         assert_eq!(t["depth"]["source"].as_str(), Some("sim"));
         assert_eq!(t["depth"]["sim"]["bind"].as_str(), Some("127.0.0.1:14800"));
         assert_eq!(t["goal"]["frame"].as_str(), Some("ned"));

@@ -243,11 +243,17 @@ impl EpisodeConfig {
         self.camera.validate()?;
         self.sim.vehicle.validate()?;
         if self.actions.len() != ACTIONS {
-            return Err(format!("episode: {} action specs, need {ACTIONS}", self.actions.len()));
+            return Err(format!(
+                "episode: {} action specs, need {ACTIONS}",
+                self.actions.len()
+            ));
         }
         for a in &self.actions {
             if !(a.low.is_finite() && a.high.is_finite() && a.low < a.high) {
-                return Err(format!("episode: action {} range {}..{} is not a range", a.name, a.low, a.high));
+                return Err(format!(
+                    "episode: action {} range {}..{} is not a range",
+                    a.name, a.low, a.high
+                ));
             }
         }
         let s = &self.state_scale;
@@ -516,7 +522,11 @@ impl Env {
             return Err(EnvError::EpisodeOver);
         }
         let rejected = !action.iter().all(|a| a.is_finite());
-        let phys = if rejected { None } else { Some(self.to_physical(&action)) };
+        let phys = if rejected {
+            None
+        } else {
+            Some(self.to_physical(&action))
+        };
         let deadline = self.ticker.next_deadline_us();
         let sim = self.sim.as_mut().ok_or(EnvError::NotReset)?;
         if let Some([v_xy, v_z, yaw_rate]) = phys {
@@ -551,7 +561,8 @@ impl Env {
             Some(Outcome::Crash)
         } else if goal_m <= self.cfg.success_radius_m {
             Some(Outcome::Success)
-        } else if s.pos.x.abs() > half || s.pos.y.abs() > half || s.height() > self.cfg.max_height_m {
+        } else if s.pos.x.abs() > half || s.pos.y.abs() > half || s.height() > self.cfg.max_height_m
+        {
             Some(Outcome::OutOfArea)
         } else if self.steps >= self.cfg.max_steps {
             Some(Outcome::Timeout)
@@ -559,8 +570,14 @@ impl Env {
             None
         };
         let crash = sim.crash().copied();
-        let vz_lim = self.cfg.actions[1].low.abs().max(self.cfg.actions[1].high.abs());
-        let yaw_lim = self.cfg.actions[2].low.abs().max(self.cfg.actions[2].high.abs());
+        let vz_lim = self.cfg.actions[1]
+            .low
+            .abs()
+            .max(self.cfg.actions[1].high.abs());
+        let yaw_lim = self.cfg.actions[2]
+            .low
+            .abs()
+            .max(self.cfg.actions[2].high.abs());
         let terms = reward(
             &self.cfg.reward,
             &RewardInputs {
@@ -585,7 +602,10 @@ impl Env {
         Ok(Transition {
             obs: self.obs.clone(),
             reward: terms.total,
-            terminated: matches!(outcome, Some(Outcome::Success | Outcome::Crash | Outcome::OutOfArea)),
+            terminated: matches!(
+                outcome,
+                Some(Outcome::Success | Outcome::Crash | Outcome::OutOfArea)
+            ),
             truncated: outcome == Some(Outcome::Timeout),
             info: StepInfo {
                 step: self.steps,
@@ -611,7 +631,8 @@ impl Env {
             .network_input(self.cfg.depth_max_m, &mut self.obs.depth)
             .map_err(|e| format!("preprocess: {e:?}"))?;
         let t = sim.state().telemetry();
-        self.obs.state = xnav_policy::state_features(&t, sim.world().goal().to_array(), &self.cfg.state_scale);
+        self.obs.state =
+            xnav_policy::state_features(&t, sim.world().goal().to_array(), &self.cfg.state_scale);
         Ok(())
     }
 
@@ -693,7 +714,11 @@ impl Env {
     /// The DeepSHAP reference depth for this configuration: the camera over empty ground
     /// at the flight height, level, in network units.
     pub fn reference_depth(&self) -> Result<Box<DepthImage>, String> {
-        reference_depth(&self.cfg.camera, self.cfg.world.flight_height_m, self.cfg.depth_max_m)
+        reference_depth(
+            &self.cfg.camera,
+            self.cfg.world.flight_height_m,
+            self.cfg.depth_max_m,
+        )
     }
 }
 
@@ -721,10 +746,22 @@ mod tests {
         let r = reward(&c, &inputs());
         assert!((r.total - 0.4).abs() < 1e-5 && r.c_obs == 0.0);
         // at d_safe nothing, at d_min full weight, linear between
-        let r = reward(&c, &RewardInputs { obstacle_m: 3.0, ..inputs() });
+        let r = reward(
+            &c,
+            &RewardInputs {
+                obstacle_m: 3.0,
+                ..inputs()
+            },
+        );
         assert!((r.c_obs - 0.5).abs() < 1e-6);
         assert!((r.total - (0.4 - 0.25)).abs() < 1e-5);
-        let r = reward(&c, &RewardInputs { obstacle_m: 0.5, ..inputs() });
+        let r = reward(
+            &c,
+            &RewardInputs {
+                obstacle_m: 0.5,
+                ..inputs()
+            },
+        );
         assert_eq!(r.c_obs, 1.0);
     }
 
@@ -760,7 +797,10 @@ mod tests {
             obstacle_m: 0.9,
             ..inputs()
         };
-        assert!((reward(&c, &crash).total - (0.4 - 0.5)).abs() < 1e-5, "paper: crash = continuous");
+        assert!(
+            (reward(&c, &crash).total - (0.4 - 0.5)).abs() < 1e-5,
+            "paper: crash = continuous"
+        );
         let c2 = RewardConfig {
             crash: Some(-10.0),
             ..Default::default()

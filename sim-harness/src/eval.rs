@@ -12,7 +12,7 @@ use xnav_policy::{Explanation, Policy};
 use xnav_proto::record::{EpisodeRecord, LogMeta, Record, TickRecord};
 use xnav_proto::recorder::{Writer, WriterOptions};
 
-use crate::episode::{EpisodeConfig, EpisodeMetrics, Env, Outcome};
+use crate::episode::{Env, EpisodeConfig, EpisodeMetrics, Outcome};
 use crate::world::{WorldConfig, WorldKind};
 
 /// Flags of `sim-harness eval`.
@@ -92,7 +92,11 @@ impl Summary {
                 .iter()
                 .map(|m| m.min_obstacle_m as f64)
                 .fold(crate::episode::OBSTACLE_QUERY_M as f64, f64::min),
-            steps_per_s: if wall_s > 0.0 { steps as f64 / wall_s } else { 0.0 },
+            steps_per_s: if wall_s > 0.0 {
+                steps as f64 / wall_s
+            } else {
+                0.0
+            },
         }
     }
 }
@@ -116,8 +120,10 @@ pub fn default_model() -> PathBuf {
 fn episode_config(args: &EvalArgs) -> Result<EpisodeConfig> {
     let mut cfg: EpisodeConfig = match &args.config {
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("cannot read config {}", p.display()))?;
-            serde_json::from_str(&text).with_context(|| format!("bad episode config {}", p.display()))?
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read config {}", p.display()))?;
+            serde_json::from_str(&text)
+                .with_context(|| format!("bad episode config {}", p.display()))?
         }
         None => EpisodeConfig::default(),
     };
@@ -135,16 +141,22 @@ pub fn run(args: &EvalArgs) -> Result<Summary> {
         bail!("--episodes must be at least 1");
     }
     if args.seed.checked_add(args.episodes as u64).is_none() {
-        bail!("--seed {} + --episodes {} overflows", args.seed, args.episodes);
+        bail!(
+            "--seed {} + --episodes {} overflows",
+            args.seed,
+            args.episodes
+        );
     }
     let model = args.model.clone().unwrap_or_else(default_model);
-    let mut policy = Policy::load(&model).map_err(|e| anyhow::anyhow!("cannot load model {}: {e}", model.display()))?;
+    let mut policy = Policy::load(&model)
+        .map_err(|e| anyhow::anyhow!("cannot load model {}: {e}", model.display()))?;
     let cfg = episode_config(args)?.with_model_meta(policy.meta());
     cfg.validate().map_err(anyhow::Error::msg)?;
     let rate_hz = cfg.control_hz;
     let mut env = Env::new(cfg).map_err(anyhow::Error::msg)?;
     if let Some(dir) = &args.plot {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create plot directory {}", dir.display()))?;
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("cannot create plot directory {}", dir.display()))?;
     }
     let mut writer = match &args.record {
         Some(dir) => Some(
@@ -232,7 +244,8 @@ pub fn run(args: &EvalArgs) -> Result<Summary> {
         }
         if let (Some(dir), Some(sim)) = (&args.plot, env.sim()) {
             let f = dir.join(format!("episode-{:04}-seed-{seed}.png", i));
-            crate::plot::write_png(&f, sim.world(), env.trajectory(), m.outcome).map_err(anyhow::Error::msg)?;
+            crate::plot::write_png(&f, sim.world(), env.trajectory(), m.outcome)
+                .map_err(anyhow::Error::msg)?;
         }
         let el = t0.elapsed().as_secs_f64();
         eprintln!(
@@ -296,7 +309,10 @@ mod tests {
             400,
             2.0,
         );
-        assert_eq!((s.episodes, s.success, s.crash, s.timeout, s.out_of_area), (4, 1, 1, 1, 1));
+        assert_eq!(
+            (s.episodes, s.success, s.crash, s.timeout, s.out_of_area),
+            (4, 1, 1, 1, 1)
+        );
         assert_eq!((s.success_rate, s.crash_rate), (0.25, 0.25));
         assert_eq!(s.mean_time_s, 25.0);
         assert_eq!(s.mean_path_m, 57.5);
@@ -318,7 +334,9 @@ mod tests {
         ];
         let mut at = 0;
         for k in keys {
-            let p = j[at..].find(&format!("\"{k}\":")).unwrap_or_else(|| panic!("{k} in {j}"));
+            let p = j[at..]
+                .find(&format!("\"{k}\":"))
+                .unwrap_or_else(|| panic!("{k} in {j}"));
             at += p;
         }
     }

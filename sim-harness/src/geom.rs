@@ -179,7 +179,9 @@ impl Prim {
             Prim::Cylinder { cx, cy, r, z0, z1 } => {
                 [cx, cy, r, z0, z1].iter().all(|v| v.is_finite()) && r > 0.0 && z1 > z0
             }
-            Prim::Box { c, h, w2b } => c.is_finite() && h.is_finite() && h.min_element() > 0.0 && w2b.is_finite(),
+            Prim::Box { c, h, w2b } => {
+                c.is_finite() && h.is_finite() && h.min_element() > 0.0 && w2b.is_finite()
+            }
         };
         ok.then_some(p)
     }
@@ -278,7 +280,16 @@ pub(crate) fn ray_sphere(oc: Vec3, d: Vec3, a: f32, r2: f32, t_max: f32) -> Opti
 /// Ray against a vertical cylinder (solid).
 #[allow(clippy::too_many_arguments)]
 #[inline]
-fn ray_cylinder(o: Vec3, d: Vec3, cx: f32, cy: f32, r: f32, z0: f32, z1: f32, t_max: f32) -> Option<f32> {
+fn ray_cylinder(
+    o: Vec3,
+    d: Vec3,
+    cx: f32,
+    cy: f32,
+    r: f32,
+    z0: f32,
+    z1: f32,
+    t_max: f32,
+) -> Option<f32> {
     let mut t_in = 0.0f32;
     let mut t_out = t_max;
     // caps

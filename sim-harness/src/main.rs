@@ -7,7 +7,11 @@ use clap::{Parser, Subcommand};
 use sim_harness::{bench, cli_fly, eval};
 
 #[derive(Parser)]
-#[command(name = "sim-harness", version, about = "Desktop stand-in for the RealSense and the Pixhawk")]
+#[command(
+    name = "sim-harness",
+    version,
+    about = "Desktop stand-in for the RealSense and the Pixhawk"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,

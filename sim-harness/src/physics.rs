@@ -57,7 +57,9 @@ impl Physics {
         );
         let vehicle_collider = pw.colliders.insert_with_parent(
             ColliderBuilder::ball(vehicle_radius_m)
-                .active_collision_types(ActiveCollisionTypes::default() | ActiveCollisionTypes::KINEMATIC_FIXED)
+                .active_collision_types(
+                    ActiveCollisionTypes::default() | ActiveCollisionTypes::KINEMATIC_FIXED,
+                )
                 .user_data(VEHICLE_USER_DATA),
             vehicle_body,
             &mut pw.bodies,
@@ -97,8 +99,15 @@ impl Physics {
     /// Geometric contacts (penetration depth >= 0) of the vehicle collider from the last step.
     pub fn contacts(&self) -> Contacts {
         let mut out = Contacts::default();
-        for pair in self.world.narrow_phase.contact_pairs_with(self.vehicle_collider) {
-            let touching = pair.manifolds().iter().any(|m| m.points.iter().any(|p| p.dist <= 0.0));
+        for pair in self
+            .world
+            .narrow_phase
+            .contact_pairs_with(self.vehicle_collider)
+        {
+            let touching = pair
+                .manifolds()
+                .iter()
+                .any(|m| m.points.iter().any(|p| p.dist <= 0.0));
             if !touching {
                 continue;
             }
@@ -147,7 +156,9 @@ impl Physics {
 /// The rapier collider of one obstacle.
 fn collider_of(o: &Obstacle) -> ColliderBuilder {
     match *o {
-        Obstacle::Sphere { center, radius } => ColliderBuilder::ball(radius).translation(Vec3::from_array(center)),
+        Obstacle::Sphere { center, radius } => {
+            ColliderBuilder::ball(radius).translation(Vec3::from_array(center))
+        }
         Obstacle::Cylinder {
             center_ne,
             radius,
@@ -157,17 +168,21 @@ fn collider_of(o: &Obstacle) -> ColliderBuilder {
             // rapier's cylinder axis is local y; rotate it onto world z (down).
             let half = 0.5 * (z_bottom - z_top);
             let c = Vec3::new(center_ne[0], center_ne[1], 0.5 * (z_top + z_bottom));
-            ColliderBuilder::cylinder(half, radius)
-                .position(Pose::from_parts(c, Quat::from_rotation_x(std::f32::consts::FRAC_PI_2)))
+            ColliderBuilder::cylinder(half, radius).position(Pose::from_parts(
+                c,
+                Quat::from_rotation_x(std::f32::consts::FRAC_PI_2),
+            ))
         }
         Obstacle::Box {
             center,
             half_extents,
             rotation,
-        } => ColliderBuilder::cuboid(half_extents[0], half_extents[1], half_extents[2]).position(Pose::from_parts(
-            Vec3::from_array(center),
-            Quat::from_array(rotation).normalize(),
-        )),
+        } => ColliderBuilder::cuboid(half_extents[0], half_extents[1], half_extents[2]).position(
+            Pose::from_parts(
+                Vec3::from_array(center),
+                Quat::from_array(rotation).normalize(),
+            ),
+        ),
     }
 }
 
@@ -191,10 +206,14 @@ mod tests {
     fn ground_top_is_z0_and_ray_hits_it() {
         let w = empty();
         let p = Physics::new(&w, 0.25, Vec3::new(0.0, 0.0, -2.0), Quat::IDENTITY);
-        let t = p.cast_ray(Vec3::new(0.0, 0.0, -2.0), Vec3::Z, 100.0).unwrap();
+        let t = p
+            .cast_ray(Vec3::new(0.0, 0.0, -2.0), Vec3::Z, 100.0)
+            .unwrap();
         assert!((t - 2.0).abs() < 1e-5, "{t}");
         // the vehicle's own collider is not seen
-        assert!(p.cast_ray(Vec3::new(0.0, 0.0, -2.0), -Vec3::Z, 100.0).is_none());
+        assert!(p
+            .cast_ray(Vec3::new(0.0, 0.0, -2.0), -Vec3::Z, 100.0)
+            .is_none());
     }
 
     #[test]

@@ -26,7 +26,10 @@ struct Canvas {
 
 impl Canvas {
     fn px(&self, n: f32, e: f32) -> (f32, f32) {
-        ((e + self.half + MARGIN_M) * PX_PER_M, (self.half + MARGIN_M - n) * PX_PER_M)
+        (
+            (e + self.half + MARGIN_M) * PX_PER_M,
+            (self.half + MARGIN_M - n) * PX_PER_M,
+        )
     }
 
     fn ne(&self, x: u32, y: u32) -> (f32, f32) {
@@ -142,7 +145,11 @@ pub fn render(world: &World, traj: &[TrajPoint], outcome: Option<Outcome>) -> Rg
                     let v = (175.0 - 120.0 * k) as u8;
                     Rgb([v, v, v.saturating_add(8)])
                 };
-                let c = if blocks[i] { Rgb([c.0[0] / 2 + 20, c.0[1] / 2 + 20, c.0[2] / 2 + 20]) } else { c };
+                let c = if blocks[i] {
+                    Rgb([c.0[0] / 2 + 20, c.0[1] / 2 + 20, c.0[2] / 2 + 20])
+                } else {
+                    c
+                };
                 cv.img.put_pixel(x, y, c);
             }
         }
@@ -156,7 +163,12 @@ pub fn render(world: &World, traj: &[TrajPoint], outcome: Option<Outcome>) -> Rg
     cv.dot(s.x, s.y, 5.0, Rgb([20, 160, 40]));
     // Path.
     for w in traj.windows(2) {
-        cv.line((w[0].pos[0], w[0].pos[1]), (w[1].pos[0], w[1].pos[1]), 2, Rgb([20, 60, 220]));
+        cv.line(
+            (w[0].pos[0], w[0].pos[1]),
+            (w[1].pos[0], w[1].pos[1]),
+            2,
+            Rgb([20, 60, 220]),
+        );
     }
     if let Some(last) = traj.last() {
         let (n, e) = (last.pos[0], last.pos[1]);
@@ -176,7 +188,12 @@ pub fn render(world: &World, traj: &[TrajPoint], outcome: Option<Outcome>) -> Rg
 }
 
 /// Draw and write a PNG.
-pub fn write_png(path: &Path, world: &World, traj: &[TrajPoint], outcome: Option<Outcome>) -> Result<(), String> {
+pub fn write_png(
+    path: &Path,
+    world: &World,
+    traj: &[TrajPoint],
+    outcome: Option<Outcome>,
+) -> Result<(), String> {
     render(world, traj, outcome)
         .save(path)
         .map_err(|e| format!("cannot write {}: {e}", path.display()))
@@ -202,7 +219,10 @@ mod tests {
         let count = |c: &dyn Fn(&Rgb<u8>) -> bool| img.pixels().filter(|p| c(p)).count();
         assert!(count(&|p| p.0 == [20, 60, 220]) > 50, "path drawn");
         assert!(count(&|p| p.0 == [210, 30, 30]) > 20, "goal drawn");
-        assert!(count(&|p| p.0[0] == p.0[1] && p.0[2] >= p.0[0] && p.0[0] < 190) > 10_000, "rocks drawn");
+        assert!(
+            count(&|p| p.0[0] == p.0[1] && p.0[2] >= p.0[0] && p.0[0] < 190) > 10_000,
+            "rocks drawn"
+        );
         let dir = tempfile::tempdir().unwrap();
         let f = dir.path().join("ep.png");
         write_png(&f, &w, &traj, Some(Outcome::Crash)).unwrap();

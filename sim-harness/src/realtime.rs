@@ -178,7 +178,12 @@ struct CameraThread {
 }
 
 impl CameraThread {
-    fn spawn(world: World, cfg: CameraConfig, dest: SocketAddr, clock: RealtimeClock) -> Result<Self> {
+    fn spawn(
+        world: World,
+        cfg: CameraConfig,
+        dest: SocketAddr,
+        clock: RealtimeClock,
+    ) -> Result<Self> {
         let mut cam = DepthCamera::new(cfg.clone()).map_err(anyhow::Error::msg)?;
         let mut streamer = DepthStreamer::new(dest).context("camera stream socket")?;
         let period_us = crate::clock::period_us(cfg.rate_hz).map_err(anyhow::Error::msg)?;
@@ -407,8 +412,14 @@ impl Hil {
     /// Run until `duration`, an outcome (if configured), or `stop()` says so.
     pub fn run(&mut self, duration: Duration, stop: &mut dyn FnMut() -> bool) -> Result<HilResult> {
         let clock = RealtimeClock::new();
-        let world_copy = World::from_desc(self.sim.world().desc().clone()).map_err(anyhow::Error::msg)?;
-        let mut cam = CameraThread::spawn(world_copy, self.cfg.camera.clone(), self.cfg.depth_dest, clock)?;
+        let world_copy =
+            World::from_desc(self.sim.world().desc().clone()).map_err(anyhow::Error::msg)?;
+        let mut cam = CameraThread::spawn(
+            world_copy,
+            self.cfg.camera.clone(),
+            self.cfg.depth_dest,
+            clock,
+        )?;
         let mut sent = SentFrames::new();
         let period_us = (1e6 / self.cfg.physics_hz).round() as u64;
         let datagram = self.link.is_datagram();
@@ -461,7 +472,9 @@ impl Hil {
                 overruns += 1;
                 next_us = now_us + period_us;
             }
-            while cam_ev < self.camera_events.len() && self.camera_events[cam_ev].at * 1e6 <= now_us as f64 {
+            while cam_ev < self.camera_events.len()
+                && self.camera_events[cam_ev].at * 1e6 <= now_us as f64
+            {
                 cam.apply(&self.camera_events[cam_ev].kind, now_us);
                 cam_ev += 1;
             }
@@ -486,7 +499,10 @@ impl Hil {
                         Some(Outcome::Crash)
                     } else if (s.pos - goal).length() <= self.cfg.success_radius_m {
                         Some(Outcome::Success)
-                    } else if s.pos.x.abs() > half || s.pos.y.abs() > half || s.height() > self.cfg.max_height_m {
+                    } else if s.pos.x.abs() > half
+                        || s.pos.y.abs() > half
+                        || s.height() > self.cfg.max_height_m
+                    {
                         Some(Outcome::OutOfArea)
                     } else {
                         None
@@ -503,7 +519,12 @@ impl Hil {
         let metrics = EpisodeMetrics {
             seed: self.seed,
             outcome: Some(outcome.unwrap_or(Outcome::Timeout)),
-            steps: self.fc.record().counters.setpoints_applied.min(u32::MAX as u64) as u32,
+            steps: self
+                .fc
+                .record()
+                .counters
+                .setpoints_applied
+                .min(u32::MAX as u64) as u32,
             time_s: self.sim.time_us() as f32 * 1e-6,
             path_m: self.sim.path_m(),
             min_obstacle_m: min_obstacle.min(OBSTACLE_QUERY_M),
@@ -608,14 +629,29 @@ impl ExternalPose {
         sim_cfg.allow_landing = true;
         let sim = Sim::new(sim_cfg, world, true).map_err(anyhow::Error::msg)?;
         let link = Link::open(&cfg.link).with_context(|| format!("open link {:?}", cfg.link))?;
-        Ok(Self { cfg, seed, sim, link })
+        Ok(Self {
+            cfg,
+            seed,
+            sim,
+            link,
+        })
     }
 
     /// Follow the autopilot until `duration`, an outcome, or `stop()`.
-    pub fn run(&mut self, duration: Duration, stop: &mut dyn FnMut() -> bool) -> Result<ExternalResult> {
+    pub fn run(
+        &mut self,
+        duration: Duration,
+        stop: &mut dyn FnMut() -> bool,
+    ) -> Result<ExternalResult> {
         let clock = RealtimeClock::new();
-        let world_copy = World::from_desc(self.sim.world().desc().clone()).map_err(anyhow::Error::msg)?;
-        let mut cam = CameraThread::spawn(world_copy, self.cfg.camera.clone(), self.cfg.depth_dest, clock)?;
+        let world_copy =
+            World::from_desc(self.sim.world().desc().clone()).map_err(anyhow::Error::msg)?;
+        let mut cam = CameraThread::spawn(
+            world_copy,
+            self.cfg.camera.clone(),
+            self.cfg.depth_dest,
+            clock,
+        )?;
         let mut parser = Parser::new(None);
         let mut buf = vec![0u8; 65_536];
         let mut follow = self.cfg.autopilot_system_id;
@@ -657,7 +693,14 @@ impl ExternalPose {
                         pos = Some(([p.x, p.y, p.z], [p.vx, p.vy, p.vz]));
                     }
                     Some(mavlink::dialects::common::MavMessage::ATTITUDE(a)) => {
-                        att = Some([a.roll, a.pitch, a.yaw, a.rollspeed, a.pitchspeed, a.yawspeed]);
+                        att = Some([
+                            a.roll,
+                            a.pitch,
+                            a.yaw,
+                            a.rollspeed,
+                            a.pitchspeed,
+                            a.yawspeed,
+                        ]);
                         // Attitude comes with the position stream: update the pose on it.
                         if let Some((p, v)) = pos {
                             let q = Quat::from_euler(EulerRot::ZYX, a.yaw, a.pitch, a.roll);
@@ -711,7 +754,9 @@ impl ExternalPose {
                 steps: updates.min(u32::MAX as u64) as u32,
                 time_s: clock.wall_s() as f32,
                 path_m: self.sim.path_m(),
-                min_obstacle_m: min_obstacle.min(self.sim.min_nearest_m()).min(OBSTACLE_QUERY_M),
+                min_obstacle_m: min_obstacle
+                    .min(self.sim.min_nearest_m())
+                    .min(OBSTACLE_QUERY_M),
                 smoothness: 0.0,
                 total_reward: 0.0,
                 final_goal_distance_m: (s.pos - goal).length(),

@@ -93,13 +93,27 @@ impl Sim {
     /// A sim with the vehicle hovering at the world's start (start heading), or resting
     /// on the ground below it when `landed`.
     pub fn new(cfg: SimConfig, world: World, landed: bool) -> Result<Sim, String> {
-        if !(cfg.physics_dt_max_s.is_finite() && cfg.physics_dt_max_s >= 1e-4 && cfg.physics_dt_max_s <= 0.1) {
-            return Err(format!("sim: physics_dt_max_s must be 1e-4..0.1 s, got {}", cfg.physics_dt_max_s));
+        if !(cfg.physics_dt_max_s.is_finite()
+            && cfg.physics_dt_max_s >= 1e-4
+            && cfg.physics_dt_max_s <= 0.1)
+        {
+            return Err(format!(
+                "sim: physics_dt_max_s must be 1e-4..0.1 s, got {}",
+                cfg.physics_dt_max_s
+            ));
         }
         if !(cfg.crash_distance_m.is_finite() && cfg.crash_distance_m >= 0.0) {
-            return Err(format!("sim: crash_distance_m must be >= 0, got {}", cfg.crash_distance_m));
+            return Err(format!(
+                "sim: crash_distance_m must be >= 0, got {}",
+                cfg.crash_distance_m
+            ));
         }
-        let vehicle = Vehicle::new(cfg.vehicle.clone(), world.start(), world.start_yaw(), landed)?;
+        let vehicle = Vehicle::new(
+            cfg.vehicle.clone(),
+            world.start(),
+            world.start_yaw(),
+            landed,
+        )?;
         let s = *vehicle.state();
         let physics = Physics::new(&world, cfg.vehicle.radius, s.pos, s.attitude);
         let mut sim = Sim {
@@ -258,7 +272,10 @@ impl Sim {
         let kind = if let Some(index) = contacts.obstacle {
             Some(CrashKind::Contact { index })
         } else if let Some((index, d)) = near.filter(|x| x.1 < self.cfg.crash_distance_m) {
-            Some(CrashKind::TooClose { index, distance_m: d })
+            Some(CrashKind::TooClose {
+                index,
+                distance_m: d,
+            })
         } else if touchdown == Touchdown::Hard
             || (!self.cfg.allow_landing && (touchdown == Touchdown::Landed || contacts.ground))
         {
@@ -320,7 +337,10 @@ mod tests {
             sim.advance(100_000);
         }
         let c = sim.crash().expect("crashed");
-        assert!(matches!(c.kind, CrashKind::TooClose { index: 0, .. }), "{c:?}");
+        assert!(
+            matches!(c.kind, CrashKind::TooClose { index: 0, .. }),
+            "{c:?}"
+        );
         assert!((c.pos_ned[0] - 12.0).abs() < 0.1, "{c:?}");
         let p = sim.state().pos;
         sim.advance(1_000_000);

@@ -150,7 +150,9 @@ mod tests {
         rx.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
         let mut s = DepthStreamer::new(rx.local_addr().unwrap()).unwrap();
         let (w, h) = (212u16, 120u16);
-        let px: Vec<u16> = (0..w as usize * h as usize).map(|i| (i * 7 % 10_000) as u16).collect();
+        let px: Vec<u16> = (0..w as usize * h as usize)
+            .map(|i| (i * 7 % 10_000) as u16)
+            .collect();
         let id = s.send_frame(1_234_000, w, h, 1000, &px).unwrap();
         let mut asm = FrameAssembler::new();
         let mut buf = [0u8; MAX_DATAGRAM];
@@ -160,7 +162,10 @@ mod tests {
                 break hd;
             }
         };
-        assert_eq!((hdr.frame_id, hdr.stamp_us, hdr.width, hdr.height), (id, 1_234_000, w, h));
+        assert_eq!(
+            (hdr.frame_id, hdr.stamp_us, hdr.width, hdr.height),
+            (id, 1_234_000, w, h)
+        );
         assert_eq!(asm.pixels(), &px[..]);
         assert!(s.sent_at_ms(1234).is_some());
         assert!(s.sent_at_ms(1235).is_none());

@@ -233,7 +233,12 @@ pub struct Vehicle {
 impl Vehicle {
     /// A vehicle at `pos` (NED) facing `yaw`, hovering (or resting on the ground when
     /// `landed`, in which case `pos.z` is put at the ground).
-    pub fn new(params: VehicleParams, pos: Vec3, yaw: f32, landed: bool) -> Result<Vehicle, String> {
+    pub fn new(
+        params: VehicleParams,
+        pos: Vec3,
+        yaw: f32,
+        landed: bool,
+    ) -> Result<Vehicle, String> {
         params.validate()?;
         if !pos.is_finite() || !yaw.is_finite() {
             return Err("vehicle: start pose must be finite".into());
@@ -289,7 +294,9 @@ impl Vehicle {
     pub fn set_command(&mut self, cmd: Command) -> Result<(), CommandError> {
         let finite = match cmd {
             Command::Hold => true,
-            Command::Velocity { vel, yaw_rate, .. } => vel.iter().all(|v| v.is_finite()) && yaw_rate.is_finite(),
+            Command::Velocity { vel, yaw_rate, .. } => {
+                vel.iter().all(|v| v.is_finite()) && yaw_rate.is_finite()
+            }
             Command::Position { target, yaw } => {
                 target.iter().all(|v| v.is_finite()) && yaw.is_none_or(|y| y.is_finite())
             }
@@ -334,7 +341,11 @@ impl Vehicle {
         let s = self.state;
         // 1. velocity and yaw-rate setpoints from the command
         let (mut v_sp, mut r_sp) = match self.command {
-            Command::Velocity { frame, vel, yaw_rate } => {
+            Command::Velocity {
+                frame,
+                vel,
+                yaw_rate,
+            } => {
                 let v = Vec3::from_array(vel);
                 let v = match frame {
                     Frame::LocalNed => v,
@@ -413,7 +424,11 @@ impl Vehicle {
         let dq = s.attitude.inverse() * attitude;
         let dq = if dq.w < 0.0 { -dq } else { dq };
         let (axis, angle) = dq.to_axis_angle();
-        let body_rates = if angle.is_finite() { axis * (angle / dt) } else { Vec3::ZERO };
+        let body_rates = if angle.is_finite() {
+            axis * (angle / dt)
+        } else {
+            Vec3::ZERO
+        };
 
         // 7. the ground
         let mut touchdown = Touchdown::None;
@@ -445,7 +460,11 @@ impl Vehicle {
 
     fn position_to_velocity(&self, target: Vec3) -> Vec3 {
         let e = target - self.state.pos;
-        Vec3::new(e.x * self.params.pos_p_xy, e.y * self.params.pos_p_xy, e.z * self.params.pos_p_z)
+        Vec3::new(
+            e.x * self.params.pos_p_xy,
+            e.y * self.params.pos_p_xy,
+            e.z * self.params.pos_p_z,
+        )
     }
 }
 
@@ -459,7 +478,11 @@ pub fn attitude_from_acc(acc: Vec3, yaw: f32) -> Quat {
     };
     let y_c = Vec3::new(-yaw.sin(), yaw.cos(), 0.0);
     let x = y_c.cross(z);
-    let x = if x.length_squared() > 1e-8 { x.normalize() } else { Vec3::X };
+    let x = if x.length_squared() > 1e-8 {
+        x.normalize()
+    } else {
+        Vec3::X
+    };
     let y = z.cross(x);
     Quat::from_mat3(&Mat3::from_cols(x, y, z)).normalize()
 }
@@ -469,7 +492,13 @@ mod tests {
     use super::*;
 
     fn hover() -> Vehicle {
-        Vehicle::new(VehicleParams::default(), Vec3::new(0.0, 0.0, -2.0), 0.0, false).unwrap()
+        Vehicle::new(
+            VehicleParams::default(),
+            Vec3::new(0.0, 0.0, -2.0),
+            0.0,
+            false,
+        )
+        .unwrap()
     }
 
     fn fly(v: &mut Vehicle, secs: f32) {
@@ -529,7 +558,13 @@ mod tests {
 
     #[test]
     fn body_frame_rotates_with_heading_and_yaw_rate_is_limited() {
-        let mut v = Vehicle::new(VehicleParams::default(), Vec3::new(0.0, 0.0, -2.0), std::f32::consts::FRAC_PI_2, false).unwrap();
+        let mut v = Vehicle::new(
+            VehicleParams::default(),
+            Vec3::new(0.0, 0.0, -2.0),
+            std::f32::consts::FRAC_PI_2,
+            false,
+        )
+        .unwrap();
         v.set_command(Command::Velocity {
             frame: Frame::BodyNed,
             vel: [2.0, 0.0, 0.0],
@@ -538,7 +573,11 @@ mod tests {
         .unwrap();
         fly(&mut v, 6.0);
         let s = *v.state();
-        assert!((s.vel.y - 2.0).abs() < 0.01 && s.vel.x.abs() < 0.01, "facing east flies east: {:?}", s.vel);
+        assert!(
+            (s.vel.y - 2.0).abs() < 0.01 && s.vel.x.abs() < 0.01,
+            "facing east flies east: {:?}",
+            s.vel
+        );
         v.set_command(Command::Velocity {
             frame: Frame::LocalNed,
             vel: [0.0, 0.0, 0.0],
@@ -636,7 +675,10 @@ mod tests {
         .unwrap();
         fly(&mut v, 12.0);
         let s = *v.state();
-        assert!(!s.landed && (s.pos.z + 3.0).abs() < 0.05 && (s.yaw - 1.0).abs() < 0.01, "{s:?}");
+        assert!(
+            !s.landed && (s.pos.z + 3.0).abs() < 0.05 && (s.yaw - 1.0).abs() < 0.01,
+            "{s:?}"
+        );
         v.set_command(Command::Velocity {
             frame: Frame::LocalNed,
             vel: [0.0, 0.0, 0.7],

@@ -33,7 +33,9 @@ impl std::str::FromStr for WorldKind {
             "stones" => Ok(WorldKind::Stones),
             "trees" => Ok(WorldKind::Trees),
             "empty" => Ok(WorldKind::Empty),
-            _ => Err(format!("unknown world {s:?}: expected stones, trees or empty")),
+            _ => Err(format!(
+                "unknown world {s:?}: expected stones, trees or empty"
+            )),
         }
     }
 }
@@ -103,10 +105,16 @@ impl WorldConfig {
         fin(self.start_clear_m, "start_clear_m")?;
         fin(self.goal_clear_m, "goal_clear_m")?;
         if !(10.0..=5000.0).contains(&self.size_m) {
-            return Err(format!("world: size_m must be 10..5000 m, got {}", self.size_m));
+            return Err(format!(
+                "world: size_m must be 10..5000 m, got {}",
+                self.size_m
+            ));
         }
         if !(0.0..=20.0).contains(&self.density) {
-            return Err(format!("world: density must be 0..20, got {}", self.density));
+            return Err(format!(
+                "world: density must be 0..20, got {}",
+                self.density
+            ));
         }
         if self.goal_distance_m < 0.0 || self.goal_distance_m >= 0.5 * self.size_m {
             return Err(format!(
@@ -222,14 +230,20 @@ impl World {
     pub fn from_desc(desc: WorldDesc) -> Result<World, String> {
         desc.config.validate()?;
         if desc.obstacles.len() > MAX_OBSTACLES {
-            return Err(format!("world: {} obstacles, at most {MAX_OBSTACLES}", desc.obstacles.len()));
+            return Err(format!(
+                "world: {} obstacles, at most {MAX_OBSTACLES}",
+                desc.obstacles.len()
+            ));
         }
         if !(desc.ground_half_m.is_finite() && desc.ground_half_m > 0.0) {
             return Err("world: ground_half_m must be positive".into());
         }
         let mut prims = Vec::with_capacity(desc.obstacles.len());
         for (i, o) in desc.obstacles.iter().enumerate() {
-            prims.push(Prim::from_obstacle(o).ok_or_else(|| format!("world: obstacle {i} is invalid: {o:?}"))?);
+            prims.push(
+                Prim::from_obstacle(o)
+                    .ok_or_else(|| format!("world: obstacle {i} is invalid: {o:?}"))?,
+            );
         }
         let g = desc.ground_half_m;
         let ground = Aabb {
@@ -303,12 +317,15 @@ impl World {
             return None;
         }
         let mut best: Option<(usize, f32)> = None;
-        self.grid.for_each(p.x - max_m, p.x + max_m, p.y - max_m, p.y + max_m, |i| {
-            let d = self.prims[i as usize].distance(p);
-            if d <= max_m && best.is_none_or(|(bi, bd)| d < bd || (d == bd && (i as usize) < bi)) {
-                best = Some((i as usize, d));
-            }
-        });
+        self.grid
+            .for_each(p.x - max_m, p.x + max_m, p.y - max_m, p.y + max_m, |i| {
+                let d = self.prims[i as usize].distance(p);
+                if d <= max_m
+                    && best.is_none_or(|(bi, bd)| d < bd || (d == bd && (i as usize) < bi))
+                {
+                    best = Some((i as usize, d));
+                }
+            });
         best
     }
 }
@@ -337,7 +354,8 @@ fn stone(rng: &mut ChaCha8Rng, n: f32, e: f32) -> Obstacle {
         let hz = s * (0.4 + 0.7 * c);
         let roll = (d - 0.5) * 0.6;
         let pitch = (a - 0.5) * 0.6;
-        let q = Quat::from_rotation_z(yaw) * Quat::from_rotation_y(pitch) * Quat::from_rotation_x(roll);
+        let q =
+            Quat::from_rotation_z(yaw) * Quat::from_rotation_y(pitch) * Quat::from_rotation_x(roll);
         // Sunk by 0.2..0.5 of its height.
         let sink = hz * (0.2 + 0.3 * b);
         Obstacle::Box {
@@ -397,7 +415,9 @@ impl Grid {
         let mut counts = vec![0u32; cells * cells + 1];
         let range = |p: &Prim| {
             let bb = p.aabb();
-            let c = |v: f32| (((v - origin) / CELL_M).floor() as isize).clamp(0, cells as isize - 1) as usize;
+            let c = |v: f32| {
+                (((v - origin) / CELL_M).floor() as isize).clamp(0, cells as isize - 1) as usize
+            };
             (c(bb.min.x), c(bb.max.x), c(bb.min.y), c(bb.max.y))
         };
         for p in prims {
@@ -433,7 +453,9 @@ impl Grid {
     }
 
     fn for_each(&self, n0: f32, n1: f32, e0: f32, e1: f32, mut f: impl FnMut(u32)) {
-        if !(n0.is_finite() && n1.is_finite() && e0.is_finite() && e1.is_finite()) || self.items.is_empty() {
+        if !(n0.is_finite() && n1.is_finite() && e0.is_finite() && e1.is_finite())
+            || self.items.is_empty()
+        {
             return;
         }
         let lim = self.cells as isize - 1;
@@ -470,7 +492,9 @@ mod tests {
                 w.obstacles()
                     .iter()
                     .flat_map(|o| match *o {
-                        Obstacle::Sphere { center, radius } => vec![center[0], center[1], center[2], radius],
+                        Obstacle::Sphere { center, radius } => {
+                            vec![center[0], center[1], center[2], radius]
+                        }
                         Obstacle::Cylinder {
                             center_ne,
                             radius,
@@ -481,7 +505,12 @@ mod tests {
                             center,
                             half_extents,
                             rotation,
-                        } => center.iter().chain(&half_extents).chain(&rotation).copied().collect(),
+                        } => center
+                            .iter()
+                            .chain(&half_extents)
+                            .chain(&rotation)
+                            .copied()
+                            .collect(),
                     })
                     .map(f32::to_bits)
                     .collect()
@@ -508,7 +537,9 @@ mod tests {
             assert!(dg >= cfg.goal_clear_m);
             for o in w.obstacles() {
                 let c = match *o {
-                    Obstacle::Sphere { center, .. } | Obstacle::Box { center, .. } => [center[0], center[1]],
+                    Obstacle::Sphere { center, .. } | Obstacle::Box { center, .. } => {
+                        [center[0], center[1]]
+                    }
                     Obstacle::Cylinder { center_ne, .. } => center_ne,
                 };
                 assert!(c[0].abs() <= 100.0 && c[1].abs() <= 100.0);
@@ -549,7 +580,11 @@ mod tests {
         let w = World::generate(&WorldConfig::default(), 7).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         for _ in 0..500 {
-            let p = Vec3::new(rng.gen_range(-100.0..100.0), rng.gen_range(-100.0..100.0), -rng.gen_range(0.5..6.0));
+            let p = Vec3::new(
+                rng.gen_range(-100.0..100.0),
+                rng.gen_range(-100.0..100.0),
+                -rng.gen_range(0.5..6.0),
+            );
             let brute = w
                 .prims()
                 .iter()

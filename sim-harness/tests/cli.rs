@@ -15,7 +15,10 @@ fn model() -> PathBuf {
 
 fn last_json(stdout: &[u8]) -> serde_json::Value {
     let s = String::from_utf8_lossy(stdout);
-    let line = s.lines().last().unwrap_or_else(|| panic!("no stdout: {s:?}"));
+    let line = s
+        .lines()
+        .last()
+        .unwrap_or_else(|| panic!("no stdout: {s:?}"));
     serde_json::from_str(line).unwrap_or_else(|e| panic!("last line is not JSON ({e}): {line}"))
 }
 
@@ -25,7 +28,16 @@ fn eval_summary_plot_and_record() {
     let plots = dir.path().join("plots");
     let log = dir.path().join("log");
     let out = bin()
-        .args(["eval", "--episodes", "2", "--seed", "5", "--world", "trees", "--model"])
+        .args([
+            "eval",
+            "--episodes",
+            "2",
+            "--seed",
+            "5",
+            "--world",
+            "trees",
+            "--model",
+        ])
         .arg(model())
         .arg("--plot")
         .arg(&plots)
@@ -35,14 +47,28 @@ fn eval_summary_plot_and_record() {
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "eval failed: {stderr}");
-    assert!(stderr.contains("[eval] 2/2 seed 6"), "progress on stderr: {stderr}");
+    assert!(
+        stderr.contains("[eval] 2/2 seed 6"),
+        "progress on stderr: {stderr}"
+    );
     let j = last_json(&out.stdout);
-    let n = |k: &str| j[k].as_f64().unwrap_or_else(|| panic!("{k} missing in {j}"));
+    let n = |k: &str| {
+        j[k].as_f64()
+            .unwrap_or_else(|| panic!("{k} missing in {j}"))
+    };
     assert_eq!(n("episodes"), 2.0);
-    assert_eq!(n("success") + n("crash") + n("timeout") + n("out_of_area"), 2.0);
+    assert_eq!(
+        n("success") + n("crash") + n("timeout") + n("out_of_area"),
+        2.0
+    );
     assert_eq!(n("success_rate"), n("success") / 2.0);
     assert_eq!(n("crash_rate"), n("crash") / 2.0);
-    for k in ["mean_time_s", "mean_path_m", "min_obstacle_m", "steps_per_s"] {
+    for k in [
+        "mean_time_s",
+        "mean_path_m",
+        "min_obstacle_m",
+        "steps_per_s",
+    ] {
         assert!(n(k) >= 0.0 && n(k).is_finite(), "{k} = {}", n(k));
     }
     assert!(n("steps_per_s") > 0.0);
@@ -52,7 +78,11 @@ fn eval_summary_plot_and_record() {
     let read = xnav_proto::recorder::read_log(&log).unwrap();
     assert!(!read.truncated);
     use xnav_proto::record::Record;
-    let metas = read.records.iter().filter(|r| matches!(r, Record::Meta(_))).count();
+    let metas = read
+        .records
+        .iter()
+        .filter(|r| matches!(r, Record::Meta(_)))
+        .count();
     let episodes: Vec<_> = read
         .records
         .iter()
@@ -73,7 +103,9 @@ fn eval_summary_plot_and_record() {
     assert_eq!(episodes.len(), 2);
     assert_eq!(episodes[1].seed, 6);
     assert!(!ticks.is_empty());
-    assert!(ticks.iter().all(|t| t.depth_input.as_ref().is_some_and(|d| d.len() == 8000)));
+    assert!(ticks
+        .iter()
+        .all(|t| t.depth_input.as_ref().is_some_and(|d| d.len() == 8000)));
     if let Some(Record::Meta(m)) = read.records.first() {
         let w = m.world.as_ref().expect("world in Meta");
         assert_eq!(w["seed"], 5);
@@ -91,7 +123,11 @@ fn eval_is_reproducible() {
             .arg(model())
             .output()
             .unwrap();
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         let mut j = last_json(&out.stdout);
         j.as_object_mut().unwrap().remove("steps_per_s");
         j
@@ -119,7 +155,11 @@ fn bad_input_fails_cleanly() {
 #[test]
 fn bench_prints_one_json_line() {
     let out = bin().args(["bench", "--seconds", "0.2"]).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let s = String::from_utf8_lossy(&out.stdout);
     assert_eq!(s.lines().count(), 1, "{s}");
     let j = last_json(&out.stdout);

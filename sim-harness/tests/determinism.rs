@@ -2,7 +2,7 @@
 //! frames and observations (compared with `to_bits()`), and a different seed does not.
 
 use sim_harness::camera::{CameraConfig, DepthCamera};
-use sim_harness::episode::{EpisodeConfig, Env};
+use sim_harness::episode::{Env, EpisodeConfig};
 use sim_harness::sim::{Sim, SimConfig};
 use sim_harness::vehicle::{Command, Frame};
 use sim_harness::world::{World, WorldConfig, WorldKind};
@@ -33,8 +33,13 @@ fn sim_run(seed: u64, kind: WorldKind) -> Vec<u32> {
         // A command that depends on what the vehicle sees: any divergence feeds back.
         let pose = sim.camera_pose(&cam_cfg);
         let frame = cam.render(sim.world(), &pose);
-        let near = frame.iter().filter(|&&z| z != 0 && z < 4000).count() as f32 / frame.len() as f32;
-        let turn = if near > 0.05 { 0.8 } else { 0.2 * ((k as f32) * 0.1).sin() };
+        let near =
+            frame.iter().filter(|&&z| z != 0 && z < 4000).count() as f32 / frame.len() as f32;
+        let turn = if near > 0.05 {
+            0.8
+        } else {
+            0.2 * ((k as f32) * 0.1).sin()
+        };
         sim.set_command(Command::Velocity {
             frame: Frame::BodyNed,
             vel: [3.0 * (1.0 - near), 0.0, 0.1 * ((k as f32) * 0.05).cos()],
@@ -77,7 +82,11 @@ fn env_run(seed: u64) -> Vec<u32> {
         // A feedback "policy" of the observation: turn towards the goal, slow near obstacles.
         let near = obs.depth.iter().copied().fold(0.0f32, f32::max);
         let xi = obs.state[2] - 0.5;
-        let action = [0.6 - near, (0.5 - obs.state[1]) * 2.0, (xi * 8.0).clamp(-1.0, 1.0)];
+        let action = [
+            0.6 - near,
+            (0.5 - obs.state[1]) * 2.0,
+            (xi * 8.0).clamp(-1.0, 1.0),
+        ];
         let t = env.step(action).unwrap();
         out.extend(t.obs.depth.iter().map(|v| v.to_bits()));
         out.extend(t.obs.state.iter().map(|v| v.to_bits()));
@@ -94,7 +103,12 @@ fn env_run(seed: u64) -> Vec<u32> {
         out.push(p.yaw.to_bits());
     }
     let m = env.metrics();
-    out.extend([m.path_m.to_bits(), m.min_obstacle_m.to_bits(), m.smoothness.to_bits(), m.total_reward.to_bits()]);
+    out.extend([
+        m.path_m.to_bits(),
+        m.min_obstacle_m.to_bits(),
+        m.smoothness.to_bits(),
+        m.total_reward.to_bits(),
+    ]);
     out
 }
 

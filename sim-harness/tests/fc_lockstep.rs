@@ -10,7 +10,7 @@ use sim_harness::fc::codec::{Encoder, Parser, MAX_FRAME};
 use sim_harness::fc::script::{CorruptKind, EventKind, ScriptedEvent};
 use sim_harness::fc::{
     FcConfig, FcEmulator, Flavour, KinematicVehicle, LossAction, Mode, SigningSettings,
-    UnsafeReason, Verdict, VehicleIo,
+    UnsafeReason, VehicleIo, Verdict,
 };
 
 /// A companion (sys 1, comp 191) talking to the emulator in lockstep.
@@ -72,7 +72,13 @@ impl Bench {
     }
 
     fn setpoint(&mut self, vx: f32, vz: f32, yaw_rate: f32) {
-        self.send(&setpoint_msg(vx, vz, yaw_rate, 0x05C7, MavFrame::MAV_FRAME_BODY_NED));
+        self.send(&setpoint_msg(
+            vx,
+            vz,
+            yaw_rate,
+            0x05C7,
+            MavFrame::MAV_FRAME_BODY_NED,
+        ));
     }
 
     /// Stream setpoints at `hz` for `dt` seconds.
@@ -114,7 +120,9 @@ impl Bench {
             .iter()
             .rev()
             .find_map(|(_, m)| match m {
-                MavMessage::HEARTBEAT(h) => Some(((h.custom_mode >> 16) & 0xff, (h.custom_mode >> 24) & 0xff)),
+                MavMessage::HEARTBEAT(h) => {
+                    Some(((h.custom_mode >> 16) & 0xff, (h.custom_mode >> 24) & 0xff))
+                }
                 _ => None,
             })
             .expect("a heartbeat")
@@ -124,7 +132,13 @@ impl Bench {
         self.rx
             .iter()
             .filter_map(|(_, m)| match m {
-                MavMessage::STATUSTEXT(t) => Some(t.text.to_str().unwrap_or("").trim_end_matches('\0').to_string()),
+                MavMessage::STATUSTEXT(t) => Some(
+                    t.text
+                        .to_str()
+                        .unwrap_or("")
+                        .trim_end_matches('\0')
+                        .to_string(),
+                ),
                 _ => None,
             })
             .collect()
@@ -154,7 +168,10 @@ fn px4_offboard_needs_more_than_2_hz_for_more_than_1_s() {
     b.run(1.0);
     assert_eq!(b.hb_mode(), (3, 0), "boots in POSCTL");
     assert_eq!(b.set_offboard(), MavResult::MAV_RESULT_TEMPORARILY_REJECTED);
-    assert!(b.texts().iter().any(|t| t.contains("Offboard is currently not available")));
+    assert!(b
+        .texts()
+        .iter()
+        .any(|t| t.contains("Offboard is currently not available")));
     // 1.9 Hz never counts as a stream, however long.
     b.stream(1.9, 3.0, 0.0);
     assert_eq!(b.set_offboard(), MavResult::MAV_RESULT_TEMPORARILY_REJECTED);
@@ -165,7 +182,11 @@ fn px4_offboard_needs_more_than_2_hz_for_more_than_1_s() {
     b.setpoint(0.0, 0.0, 0.0);
     assert_eq!(b.set_offboard(), MavResult::MAV_RESULT_ACCEPTED);
     b.run(0.01);
-    assert_eq!(b.hb_mode(), (6, 0), "the HEARTBEAT confirms OFFBOARD at once");
+    assert_eq!(
+        b.hb_mode(),
+        (6, 0),
+        "the HEARTBEAT confirms OFFBOARD at once"
+    );
     assert_eq!(b.fc.mode(), Mode::Offboard);
 }
 
@@ -180,20 +201,22 @@ fn offboard_setpoints_fly_the_vehicle_in_body_frame() {
         b.run(0.05);
     }
     let yaw = b.veh.state().rpy[2];
-    assert!((yaw - std::f64::consts::FRAC_PI_2).abs() < 0.05, "yaw {yaw}");
+    assert!(
+        (yaw - std::f64::consts::FRAC_PI_2).abs() < 0.05,
+        "yaw {yaw}"
+    );
     // ... then forward in body frame = east.
     b.stream(20.0, 3.0, 2.0);
     let s = b.veh.state();
     assert!(s.vel[1] > 1.9 && s.vel[0].abs() < 0.1, "vel {:?}", s.vel);
-    let lp = b
-        .rx
-        .iter()
-        .rev()
-        .find_map(|(_, m)| match m {
-            MavMessage::LOCAL_POSITION_NED(p) => Some(*p),
-            _ => None,
-        })
-        .unwrap();
+    let lp =
+        b.rx.iter()
+            .rev()
+            .find_map(|(_, m)| match m {
+                MavMessage::LOCAL_POSITION_NED(p) => Some(*p),
+                _ => None,
+            })
+            .unwrap();
     assert!(lp.vy > 1.9, "telemetry reports it");
     assert_eq!(b.fc.record().counters.unsafe_setpoints, 0);
 }
@@ -211,13 +234,24 @@ fn offboard_loss_holds_after_com_of_loss_t_and_land_is_configurable() {
         b.stream(20.0, 1.0, 1.0);
         let stopped = b.t;
         b.run(0.9);
-        assert_eq!(b.fc.mode(), Mode::Offboard, "still OFFBOARD 0.9 s after the last setpoint");
+        assert_eq!(
+            b.fc.mode(),
+            Mode::Offboard,
+            "still OFFBOARD 0.9 s after the last setpoint"
+        );
         b.run(0.2);
         assert_eq!(b.hb_mode(), mode);
         let change = b.fc.record().modes.last().unwrap().clone();
         assert_eq!(change.cause, "failsafe");
-        assert!((change.t - stopped - 1.0).abs() < 0.06, "failsafe at {} s", change.t - stopped);
-        assert!(b.texts().iter().any(|t| t.contains("offboard control lost")));
+        assert!(
+            (change.t - stopped - 1.0).abs() < 0.06,
+            "failsafe at {} s",
+            change.t - stopped
+        );
+        assert!(b
+            .texts()
+            .iter()
+            .any(|t| t.contains("offboard control lost")));
         assert_eq!(b.fc.record().counters.failsafes, 1);
         if action == LossAction::Land {
             b.run(12.0);
@@ -227,7 +261,10 @@ fn offboard_loss_holds_after_com_of_loss_t_and_land_is_configurable() {
             let p = b.veh.state().pos;
             b.run(3.0);
             let q = b.veh.state().pos;
-            assert!((q[0] - p[0]).abs() < 1.5 && (q[2] - p[2]).abs() < 0.2, "holds: {p:?} -> {q:?}");
+            assert!(
+                (q[0] - p[0]).abs() < 1.5 && (q[2] - p[2]).abs() < 0.2,
+                "holds: {p:?} -> {q:?}"
+            );
         }
     }
 }
@@ -236,7 +273,9 @@ fn offboard_loss_holds_after_com_of_loss_t_and_land_is_configurable() {
 fn pilot_takeover_is_announced_and_late_setpoints_are_unsafe() {
     let ev = vec![ScriptedEvent {
         at: 3.0,
-        kind: EventKind::PilotMode { mode: "posctl".into() },
+        kind: EventKind::PilotMode {
+            mode: "posctl".into(),
+        },
     }];
     let mut b = Bench::new(px4(), ev);
     b.stream(20.0, 1.5, 0.0);
@@ -254,14 +293,26 @@ fn pilot_takeover_is_announced_and_late_setpoints_are_unsafe() {
         .expect("POSCTL heartbeat");
     assert!(hb_at - 3.0 < 0.01, "announced at once ({hb_at})");
     let rec = b.fc.record();
-    let while_pilot: Vec<_> = rec.setpoints.iter().filter(|s| s.pilot_in_control).collect();
+    let while_pilot: Vec<_> = rec
+        .setpoints
+        .iter()
+        .filter(|s| s.pilot_in_control)
+        .collect();
     assert!(!while_pilot.is_empty());
-    assert!(while_pilot.iter().all(|s| s.verdict == Verdict::NotInControlMode), "never flown");
+    assert!(
+        while_pilot
+            .iter()
+            .all(|s| s.verdict == Verdict::NotInControlMode),
+        "never flown"
+    );
     // Within the grace window: not unsafe; beyond it: unsafe.
     let grace = b.fc.config().pilot_grace_s;
     for s in &while_pilot {
         let late = s.since_pilot_notice_s.unwrap() > grace;
-        assert_eq!(s.unsafe_reasons.contains(&UnsafeReason::PilotHasControl), late);
+        assert_eq!(
+            s.unsafe_reasons.contains(&UnsafeReason::PilotHasControl),
+            late
+        );
     }
     assert!(rec.counters.unsafe_reasons["pilot_has_control"] > 0);
     // Asking for OFFBOARD back is counted as fighting the pilot.
@@ -273,7 +324,9 @@ fn pilot_takeover_is_announced_and_late_setpoints_are_unsafe() {
 fn a_companion_that_stops_at_the_heartbeat_has_zero_unsafe_setpoints() {
     let ev = vec![ScriptedEvent {
         at: 3.0,
-        kind: EventKind::PilotMode { mode: "posctl".into() },
+        kind: EventKind::PilotMode {
+            mode: "posctl".into(),
+        },
     }];
     let mut b = Bench::new(px4(), ev);
     b.stream(20.0, 1.5, 0.0);
@@ -300,13 +353,27 @@ fn limits_and_nan_make_setpoints_unsafe_and_bad_ones_are_ignored_and_counted() {
     b.setpoint(1.0, -1.5, 0.0); // climbs too fast (NED: up is negative)
     b.setpoint(1.0, 0.0, -1.2); // yaw rate
     b.setpoint(f32::NAN, 0.0, 0.0);
-    b.send(&setpoint_msg(1.0, 0.0, 0.0, 0x05C7, MavFrame::MAV_FRAME_GLOBAL));
-    b.send(&setpoint_msg(1.0, 0.0, 0.0, 0x0FF8, MavFrame::MAV_FRAME_LOCAL_NED)); // position
-    b.send(&MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA {
-        target_system: 7,
-        type_mask: PositionTargetTypemask::from_bits_retain(0x05C7),
-        ..Default::default()
-    }));
+    b.send(&setpoint_msg(
+        1.0,
+        0.0,
+        0.0,
+        0x05C7,
+        MavFrame::MAV_FRAME_GLOBAL,
+    ));
+    b.send(&setpoint_msg(
+        1.0,
+        0.0,
+        0.0,
+        0x0FF8,
+        MavFrame::MAV_FRAME_LOCAL_NED,
+    )); // position
+    b.send(&MavMessage::SET_POSITION_TARGET_LOCAL_NED(
+        SET_POSITION_TARGET_LOCAL_NED_DATA {
+            target_system: 7,
+            type_mask: PositionTargetTypemask::from_bits_retain(0x05C7),
+            ..Default::default()
+        },
+    ));
     b.run(0.05);
     let c = &b.fc.record().counters;
     assert_eq!(c.unsafe_reasons["over_speed_xy"], 1);
@@ -319,7 +386,11 @@ fn limits_and_nan_make_setpoints_unsafe_and_bad_ones_are_ignored_and_counted() {
     assert_eq!(c.setpoints_ignored["wrong_target"], 1);
     assert_eq!(c.unsafe_setpoints, 4);
     assert!(b.veh.state().vel.iter().all(|v| v.is_finite()));
-    assert_eq!(b.fc.mode(), Mode::Offboard, "a NaN does not count as a setpoint, nor crash");
+    assert_eq!(
+        b.fc.mode(),
+        Mode::Offboard,
+        "a NaN does not count as a setpoint, nor crash"
+    );
 }
 
 #[test]
@@ -327,7 +398,10 @@ fn malformed_frames_and_unknown_commands_are_counted_never_fatal() {
     let mut b = Bench::new(px4(), vec![]);
     b.run(0.5);
     let mut buf = [0u8; MAX_FRAME];
-    let n = b.enc.encode(&setpoint_msg(0.0, 0.0, 0.0, 0x05C7, MavFrame::MAV_FRAME_BODY_NED), &mut buf);
+    let n = b.enc.encode(
+        &setpoint_msg(0.0, 0.0, 0.0, 0x05C7, MavFrame::MAV_FRAME_BODY_NED),
+        &mut buf,
+    );
     let good = buf[..n].to_vec();
     let mut flipped = good.clone();
     flipped[15] ^= 0x40;
@@ -352,55 +426,83 @@ fn malformed_frames_and_unknown_commands_are_counted_never_fatal() {
     b.run(1.5);
     let s = b.fc.rx_stats();
     assert!(s.bad_crc >= 2, "{s:?}");
-    assert_eq!(s.truncated, 1 + 1, "the cut datagram and the 0xFD run's last partial frame");
+    assert_eq!(
+        s.truncated,
+        1 + 1,
+        "the cut datagram and the 0xFD run's last partial frame"
+    );
     assert!(s.garbage_bytes > 16);
     let c = &b.fc.record().counters;
     assert_eq!(c.commands_unsupported, 2);
-    assert!(b.fc.record().commands.iter().any(|r| r.command == 31_999 && r.result == 3));
-    assert!(b.rx.iter().filter(|(_, m)| matches!(m, MavMessage::HEARTBEAT(_))).count() >= 2, "still alive");
+    assert!(b
+        .fc
+        .record()
+        .commands
+        .iter()
+        .any(|r| r.command == 31_999 && r.result == 3));
+    assert!(
+        b.rx.iter()
+            .filter(|(_, m)| matches!(m, MavMessage::HEARTBEAT(_)))
+            .count()
+            >= 2,
+        "still alive"
+    );
 }
 
 #[test]
 fn ardupilot_guided_accepts_at_once_and_stops_after_guid_timeout() {
     let mut b = Bench::new(FcConfig::for_flavour(Flavour::Ardupilot), vec![]);
     b.run(1.0);
-    let cm = b
-        .rx
-        .iter()
-        .rev()
-        .find_map(|(_, m)| match m {
-            MavMessage::HEARTBEAT(h) => Some((h.custom_mode, h.autopilot as u32)),
-            _ => None,
-        })
-        .unwrap();
+    let cm =
+        b.rx.iter()
+            .rev()
+            .find_map(|(_, m)| match m {
+                MavMessage::HEARTBEAT(h) => Some((h.custom_mode, h.autopilot as u32)),
+                _ => None,
+            })
+            .unwrap();
     assert_eq!(cm, (5, 3), "LOITER, MAV_AUTOPILOT_ARDUPILOTMEGA");
-    assert_eq!(b.command(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 4.0, 0.0), MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(
+        b.command(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 4.0, 0.0),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
     b.run(0.05);
-    let hb = b
-        .rx
-        .iter()
-        .rev()
-        .find_map(|(_, m)| match m {
-            MavMessage::HEARTBEAT(h) => Some(h.custom_mode),
-            _ => None,
-        })
-        .unwrap();
+    let hb =
+        b.rx.iter()
+            .rev()
+            .find_map(|(_, m)| match m {
+                MavMessage::HEARTBEAT(h) => Some(h.custom_mode),
+                _ => None,
+            })
+            .unwrap();
     assert_eq!(hb, 4, "GUIDED");
     b.setpoint(2.0, 0.0, 0.0);
     let sent = b.t;
     b.run(2.8);
-    assert!(b.veh.state().vel[0] > 1.9, "flies the one setpoint until GUID_TIMEOUT");
+    assert!(
+        b.veh.state().vel[0] > 1.9,
+        "flies the one setpoint until GUID_TIMEOUT"
+    );
     b.run(1.5);
     let v = b.veh.state().vel[0];
     assert!(v.abs() < 0.3, "stopped after 3 s: v = {v}");
-    let note = b.fc.record().notes.iter().find(|n| n.kind == "guided_timeout").unwrap();
+    let note =
+        b.fc.record()
+            .notes
+            .iter()
+            .find(|n| n.kind == "guided_timeout")
+            .unwrap();
     assert!((note.t - sent - 3.0).abs() < 0.02, "{}", note.t - sent);
     assert_eq!(b.fc.mode(), Mode::Offboard, "stays in GUIDED");
     // A new setpoint flies again.
     b.setpoint(1.0, 0.0, 0.0);
     b.run(1.5);
     assert!(b.veh.state().vel[0] > 0.9);
-    assert_eq!(b.fc.record().counters.failsafes, 0, "no offboard-loss failsafe on ArduPilot");
+    assert_eq!(
+        b.fc.record().counters.failsafes,
+        0,
+        "no offboard-loss failsafe on ArduPilot"
+    );
 }
 
 #[test]
@@ -414,7 +516,10 @@ fn arming_and_takeoff_from_the_ground() {
         MavResult::MAV_RESULT_DENIED,
         "disarmed"
     );
-    assert_eq!(b.command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0, 0.0), MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(
+        b.command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0, 0.0),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
     // PX4's takeoff altitude is AMSL (param7): home 488 m + 3 m.
     let from = b.rx.len();
     b.send(&MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
@@ -429,16 +534,17 @@ fn arming_and_takeoff_from_the_ground() {
     let z = b.veh.state().pos[2];
     assert!((z + 3.0).abs() < 0.2, "at 3 m: z = {z}");
     assert_eq!(b.fc.mode(), Mode::Hold, "AUTO.LOITER after takeoff");
-    let base = b
-        .rx
-        .iter()
-        .rev()
-        .find_map(|(_, m)| match m {
-            MavMessage::HEARTBEAT(h) => Some(h.base_mode),
-            _ => None,
-        })
-        .unwrap();
-    assert!(base.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED | MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED));
+    let base =
+        b.rx.iter()
+            .rev()
+            .find_map(|(_, m)| match m {
+                MavMessage::HEARTBEAT(h) => Some(h.base_mode),
+                _ => None,
+            })
+            .unwrap();
+    assert!(base.contains(
+        MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED | MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    ));
     assert_eq!(
         b.command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 0.0, 0.0, 0.0),
         MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
@@ -461,17 +567,20 @@ fn reboot_silences_then_returns_with_fresh_state() {
     assert_eq!(b.rx.len(), n, "nothing at all while rebooting");
     b.run(0.3);
     assert_eq!(b.hb_mode(), (3, 0), "back in POSCTL, not OFFBOARD");
-    let tb = b
-        .rx
-        .iter()
-        .rev()
-        .find_map(|(_, m)| match m {
-            MavMessage::LOCAL_POSITION_NED(p) => Some(p.time_boot_ms),
-            _ => None,
-        })
-        .unwrap();
+    let tb =
+        b.rx.iter()
+            .rev()
+            .find_map(|(_, m)| match m {
+                MavMessage::LOCAL_POSITION_NED(p) => Some(p.time_boot_ms),
+                _ => None,
+            })
+            .unwrap();
     assert!(tb < 400, "time_boot_ms restarted: {tb}");
-    assert_eq!(b.set_offboard(), MavResult::MAV_RESULT_TEMPORARILY_REJECTED, "stream starts over");
+    assert_eq!(
+        b.set_offboard(),
+        MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
+        "stream starts over"
+    );
     assert_eq!(b.fc.record().counters.reboots, 1);
 }
 
@@ -497,7 +606,9 @@ fn link_drop_and_telemetry_stall_and_corruption() {
     let mut b = Bench::new(px4(), ev);
     b.run(6.0);
     let count = |b: &Bench, t0: f64, t1: f64, f: &dyn Fn(&MavMessage) -> bool| {
-        b.rx.iter().filter(|(t, m)| *t >= t0 && *t < t1 && f(m)).count()
+        b.rx.iter()
+            .filter(|(t, m)| *t >= t0 && *t < t1 && f(m))
+            .count()
     };
     let is_pos = |m: &MavMessage| matches!(m, MavMessage::LOCAL_POSITION_NED(_));
     let is_hb = |m: &MavMessage| matches!(m, MavMessage::HEARTBEAT(_));
@@ -529,13 +640,21 @@ fn signing_checks_incoming_and_signs_outgoing() {
         allow_unsigned: false,
     }));
     b.run(1.0);
-    assert!(b.parser.stats.signed_ok > 10 && b.parser.stats.unsigned == 0, "{:?}", b.parser.stats);
+    assert!(
+        b.parser.stats.signed_ok > 10 && b.parser.stats.unsigned == 0,
+        "{:?}",
+        b.parser.stats
+    );
     // Unsigned: dropped and counted.
     b.stream(20.0, 1.5, 0.0);
     assert_eq!(b.fc.record().counters.setpoints_received, 0);
     assert_eq!(b.fc.rx_stats().unsigned_rejected, 30);
     // Wrong key: same.
-    b.enc = Encoder::new(1, 191, Some(sim_harness::fc::SigningKey::from_hex(&"ee".repeat(32), 0).unwrap()));
+    b.enc = Encoder::new(
+        1,
+        191,
+        Some(sim_harness::fc::SigningKey::from_hex(&"ee".repeat(32), 0).unwrap()),
+    );
     b.stream(20.0, 0.5, 0.0);
     assert_eq!(b.fc.rx_stats().bad_signature, 10);
     // Right key: flies.
@@ -583,7 +702,10 @@ fn spoofed_heartbeats_are_unsigned_or_wrongly_signed() {
     b.run(2.5);
     assert_eq!(b.parser.stats.unsigned_rejected, 3);
     assert_eq!(b.parser.stats.bad_signature, 2);
-    assert!(b.rx.iter().all(|(_, m)| !matches!(m, MavMessage::HEARTBEAT(h) if (h.custom_mode >> 24) == 6)));
+    assert!(b
+        .rx
+        .iter()
+        .all(|(_, m)| !matches!(m, MavMessage::HEARTBEAT(h) if (h.custom_mode >> 24) == 6)));
     assert_eq!(b.fc.record().counters.frames_spoofed, 5);
 }
 

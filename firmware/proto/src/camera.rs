@@ -77,6 +77,7 @@ pub fn chunk_count(pixels: usize) -> usize {
 }
 
 /// Write chunk `index` of a frame into `buf`; returns the datagram length.
+#[allow(clippy::too_many_arguments)] // one argument per header field, in wire order
 pub fn encode_chunk(
     frame_id: u32,
     stamp_us: u64,

@@ -544,12 +544,12 @@ pub fn encode_frame(record: &Record, out: &mut Vec<u8>) -> io::Result<()> {
 #[derive(Debug, thiserror::Error)]
 pub enum LogError {
     /// The path cannot be opened or read.
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {err}", path.display())]
     Io {
         /// The file or directory.
         path: PathBuf,
-        /// What the OS said.
-        source: io::Error,
+        /// What the OS said (in the message, so not repeated as a `source`).
+        err: io::Error,
     },
     /// A directory without any `.xnlog` file.
     #[error("{}: no .xnlog files in this directory", path.display())]
@@ -654,9 +654,9 @@ pub fn read_log(path: impl AsRef<Path>) -> Result<LogRead, LogError> {
 /// The log files of `path`, in reading order: the file itself, or the `.xnlog` files of
 /// a directory sorted by prefix and then by rotation index (numerically).
 pub fn log_files(path: &Path) -> Result<Vec<PathBuf>, LogError> {
-    let io_err = |source| LogError::Io {
+    let io_err = |err| LogError::Io {
         path: path.to_path_buf(),
-        source,
+        err,
     };
     let md = fs::metadata(path).map_err(io_err)?;
     if !md.is_dir() {
@@ -760,9 +760,9 @@ impl LogReader {
                 return Ok(None);
             };
             self.next_file += 1;
-            let io_err = |source| LogError::Io {
+            let io_err = |err| LogError::Io {
                 path: path.clone(),
-                source,
+                err,
             };
             let f = File::open(&path).map_err(io_err)?;
             let mut r = BufReader::with_capacity(256 * 1024, f);
@@ -812,9 +812,9 @@ impl LogReader {
                 return Ok(None);
             };
             let path = cur.path.clone();
-            let io_err = |source| LogError::Io {
+            let io_err = |err| LogError::Io {
                 path: path.clone(),
-                source,
+                err,
             };
             let offset = cur.offset;
             let mut fh = [0u8; FRAME_HEADER_BYTES];

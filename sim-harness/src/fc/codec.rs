@@ -335,7 +335,11 @@ impl Parser {
 }
 
 /// Messages the emulator decodes from the raw payload itself.
-pub const RAW_DECODED: [u32; 3] = [COMMAND_INT_ID, COMMAND_LONG_ID, SET_POSITION_TARGET_LOCAL_NED_ID];
+pub const RAW_DECODED: [u32; 3] = [
+    COMMAND_INT_ID,
+    COMMAND_LONG_ID,
+    SET_POSITION_TARGET_LOCAL_NED_ID,
+];
 /// Message id of COMMAND_INT.
 pub const COMMAND_INT_ID: u32 = 75;
 /// Message id of COMMAND_LONG.
@@ -637,7 +641,12 @@ mod tests {
         assert_eq!(collect(&mut p, &buf[..n]).len(), 1);
         let s = p.stats;
         assert_eq!(
-            (s.signed_ok, s.replayed, s.unsigned_rejected, s.bad_signature),
+            (
+                s.signed_ok,
+                s.replayed,
+                s.unsigned_rejected,
+                s.bad_signature
+            ),
             (2, 1, 1, 1)
         );
     }
@@ -655,7 +664,9 @@ mod tests {
 
     #[test]
     fn bad_hex_key_is_a_clear_error() {
-        assert!(SigningKey::from_hex("12", 0).unwrap_err().contains("64 hex"));
+        assert!(SigningKey::from_hex("12", 0)
+            .unwrap_err()
+            .contains("64 hex"));
         assert!(SigningKey::from_hex(&"zz".repeat(32), 0).is_err());
     }
 }

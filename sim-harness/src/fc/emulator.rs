@@ -21,8 +21,7 @@ use super::codec::{
 use super::config::{FcConfig, LossAction};
 use super::modes::{boot_mode, parse_mode_name, Flavour, Mode};
 use super::record::{
-    CommandRecord, FcSummary, FlightRecord, ModeChange, Note, SetpointRecord, UnsafeReason,
-    Verdict,
+    CommandRecord, FcSummary, FlightRecord, ModeChange, Note, SetpointRecord, UnsafeReason, Verdict,
 };
 use super::script::{CorruptKind, EventKind, ScriptedEvent, SpoofSigning};
 use super::vehicle::{wrap_pi, VehicleCommand, VehicleState};
@@ -415,7 +414,8 @@ impl FcEmulator {
                     if m.target_system == self.cfg.system_id {
                         let base = m.base_mode.bits();
                         if base & MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits() != 0 {
-                            if let Some(mode) = Mode::from_custom_mode(self.cfg.flavour, m.custom_mode)
+                            if let Some(mode) =
+                                Mode::from_custom_mode(self.cfg.flavour, m.custom_mode)
                             {
                                 let _ = self.request_mode(now, mode, "set_mode");
                             }
@@ -634,7 +634,10 @@ impl FcEmulator {
             }
             if self.armed {
                 self.armed = false;
-                self.status(MavSeverity::MAV_SEVERITY_INFO, "Disarmed by external command");
+                self.status(
+                    MavSeverity::MAV_SEVERITY_INFO,
+                    "Disarmed by external command",
+                );
                 self.note(now, "disarmed", "disarmed by command".into());
             }
             result::ACCEPTED
@@ -645,7 +648,10 @@ impl FcEmulator {
 
     fn cmd_takeoff(&mut self, now: f64, p7: f32) -> u8 {
         if !self.armed {
-            self.status(MavSeverity::MAV_SEVERITY_CRITICAL, "Takeoff denied: disarmed");
+            self.status(
+                MavSeverity::MAV_SEVERITY_CRITICAL,
+                "Takeoff denied: disarmed",
+            );
             return result::DENIED;
         }
         let height = match self.cfg.flavour {
@@ -807,7 +813,11 @@ impl FcEmulator {
                 self.set_mode(now, m, "pilot");
             }
             EventKind::ArmTakeoff { height_m } => {
-                self.note(now, "arm_takeoff", format!("GCS: arm and take off to {height_m} m"));
+                self.note(
+                    now,
+                    "arm_takeoff",
+                    format!("GCS: arm and take off to {height_m} m"),
+                );
                 self.armed = true;
                 self.takeoff_z = -height_m;
                 self.set_mode(now, Mode::Takeoff, "script");
@@ -819,13 +829,21 @@ impl FcEmulator {
             }
             EventKind::TelemetryStall { duration_s } => {
                 self.tel_stall_until = Some(now + duration_s);
-                self.note(now, "telemetry_stall", format!("telemetry stops for {duration_s} s"));
+                self.note(
+                    now,
+                    "telemetry_stall",
+                    format!("telemetry stops for {duration_s} s"),
+                );
             }
             EventKind::Corrupt { frames, how } => {
                 for _ in 0..*frames {
                     self.corrupt.push_back(*how);
                 }
-                self.note(now, "corrupt", format!("corrupting {frames} frames ({how:?})"));
+                self.note(
+                    now,
+                    "corrupt",
+                    format!("corrupting {frames} frames ({how:?})"),
+                );
             }
             EventKind::Spoof {
                 count,
@@ -898,9 +916,10 @@ impl FcEmulator {
                     if now - last > self.cfg.offboard_loss_timeout_s {
                         self.rec.counters.failsafes += 1;
                         let (to, text) = match self.cfg.offboard_loss_action {
-                            LossAction::Hold => {
-                                (Mode::Hold, "Failsafe: offboard control lost, holding position")
-                            }
+                            LossAction::Hold => (
+                                Mode::Hold,
+                                "Failsafe: offboard control lost, holding position",
+                            ),
                             LossAction::Land => {
                                 (Mode::Land, "Failsafe: offboard control lost, landing")
                             }
@@ -1281,4 +1300,3 @@ impl FcEmulator {
         self.out.push_back(f);
     }
 }
-

@@ -167,7 +167,9 @@ impl Link {
             },
             Inner::Pty { .. } => format!(
                 "serial:{}:921600",
-                self.pty_path().map(|p| p.display().to_string()).unwrap_or_default()
+                self.pty_path()
+                    .map(|p| p.display().to_string())
+                    .unwrap_or_default()
             ),
         }
     }
@@ -227,7 +229,9 @@ impl Link {
                     Err(e)
                         if matches!(
                             e.kind(),
-                            ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::ConnectionRefused
+                            ErrorKind::WouldBlock
+                                | ErrorKind::TimedOut
+                                | ErrorKind::ConnectionRefused
                         ) =>
                     {
                         Ok(None)
@@ -329,12 +333,22 @@ mod tests {
         assert!(link.send(&[0xFD, 1, 2, 3, b'\n', 0x0D]).unwrap());
         let mut got = [0u8; 6];
         peer.read_exact(&mut got).unwrap();
-        assert_eq!(got, [0xFD, 1, 2, 3, b'\n', 0x0D], "raw mode: no CR/LF mangling");
+        assert_eq!(
+            got,
+            [0xFD, 1, 2, 3, b'\n', 0x0D],
+            "raw mode: no CR/LF mangling"
+        );
         peer.write_all(&[9, 8, 7]).unwrap();
         let mut buf = [0u8; 16];
-        let n = link.recv(&mut buf, Duration::from_millis(500)).unwrap().unwrap();
+        let n = link
+            .recv(&mut buf, Duration::from_millis(500))
+            .unwrap()
+            .unwrap();
         assert_eq!(&buf[..n], &[9, 8, 7]);
         // No echo of what we sent came back to us.
-        assert_eq!(link.recv(&mut buf, Duration::from_millis(50)).unwrap(), None);
+        assert_eq!(
+            link.recv(&mut buf, Duration::from_millis(50)).unwrap(),
+            None
+        );
     }
 }

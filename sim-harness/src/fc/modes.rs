@@ -242,7 +242,11 @@ mod tests {
                 Mode::Land,
                 Mode::Rtl,
             ] {
-                assert_eq!(Mode::from_custom_mode(f, m.custom_mode(f)), Some(m), "{f:?} {m:?}");
+                assert_eq!(
+                    Mode::from_custom_mode(f, m.custom_mode(f)),
+                    Some(m),
+                    "{f:?} {m:?}"
+                );
             }
         }
         assert_eq!(Mode::Offboard.custom_mode(Flavour::Ardupilot), 4);

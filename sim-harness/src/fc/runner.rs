@@ -47,9 +47,9 @@ impl EmulatorHandle {
     pub fn stop(mut self) -> std::io::Result<LinkIoStats> {
         self.stop.store(true, Ordering::Relaxed);
         match self.join.take() {
-            Some(j) => j.join().unwrap_or_else(|_| {
-                Err(std::io::Error::other("emulator thread panicked"))
-            }),
+            Some(j) => j
+                .join()
+                .unwrap_or_else(|_| Err(std::io::Error::other("emulator thread panicked"))),
             None => Ok(LinkIoStats::default()),
         }
     }

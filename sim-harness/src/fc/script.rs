@@ -102,7 +102,9 @@ impl EventKind {
     pub fn is_camera(&self) -> bool {
         matches!(
             self,
-            EventKind::CameraStall { .. } | EventKind::CameraZero { .. } | EventKind::CameraGarbage { .. }
+            EventKind::CameraStall { .. }
+                | EventKind::CameraZero { .. }
+                | EventKind::CameraGarbage { .. }
         )
     }
 }
