@@ -726,14 +726,26 @@ mod tests {
     }
 
     /// The fast caster must agree with rapier's own `cast_ray` on many rays, from many
-    /// poses in both worlds (including tilted, close to obstacles, and low).
+    /// poses in both worlds (tilted, low, close to obstacles). rapier casts balls, cuboids
+    /// and the ground analytically: those rays must agree to 1 mm. It casts cylinders with
+    /// GJK, which is approximate (measured: up to ~1.5 cm off, and it can report a graze of
+    /// a thin trunk that the exact answer misses), so rays whose answer is a cylinder get a
+    /// looser bound, and every ray is also checked against the exact analytic answer (all
+    /// primitives, no culling): that catches any culling or projection bug.
     #[test]
     fn fast_caster_agrees_with_rapier_cast_ray() {
+        use crate::geom::Obstacle;
+        use rapier3d::prelude::{QueryFilter, Ray};
+        let same = |a: f32, b: f32, tol: f32| match (a.is_finite(), b.is_finite()) {
+            (true, true) => (a - b).abs() <= tol,
+            (false, false) => true,
+            _ => false,
+        };
         let mut rng = ChaCha8Rng::seed_from_u64(11);
-        let mut rays = 0usize;
-        let mut hits = 0usize;
-        let mut mismatched = 0usize;
-        let mut worst = 0.0f32;
+        let (mut rays, mut hits) = (0usize, 0usize);
+        let (mut exact_rays, mut exact_off) = (0usize, 0usize);
+        let (mut cyl_rays, mut cyl_off) = (0usize, 0usize);
+        let mut culling_off = 0usize;
         for (kind, seed) in [
             (WorldKind::Stones, 1u64),
             (WorldKind::Trees, 2),
@@ -749,6 +761,8 @@ mod tests {
             )
             .unwrap();
             let phys = Physics::new(&world, 0.25, Vec3::new(0.0, 0.0, -300.0), Quat::IDENTITY);
+            let filter = QueryFilter::default().exclude_collider(phys.vehicle_collider);
+            let qp = phys.world.query_pipeline_with_filter(filter);
             let mut fast = DepthCamera::new(CameraConfig::d435(64, 48)).unwrap();
             let mut slow = DepthCamera::new(CameraConfig::d435(64, 48)).unwrap();
             for _ in 0..12 {
@@ -763,34 +777,74 @@ mod tests {
                 let pose = fast.config().pose_of(pos, att);
                 fast.render(&world, &pose);
                 slow.render_rapier(&phys, &pose);
-                for (a, b) in fast.depth_m().iter().zip(slow.depth_m()) {
-                    rays += 1;
-                    match (a.is_finite(), b.is_finite()) {
-                        (true, true) => {
-                            hits += 1;
-                            let e = (a - b).abs();
-                            worst = worst.max(e);
-                            if e > 2e-3 {
-                                mismatched += 1;
+                for v in 0..48 {
+                    for u in 0..64 {
+                        let i = v * 64 + u;
+                        rays += 1;
+                        let d = pose.rotation * Vec3::new(fast.xs[u], fast.ys[v], 1.0);
+                        let a = fast.depth_m()[i];
+                        let hit = qp.cast_ray(&Ray::new(pose.position, d), 10.0, true);
+                        let b = hit.map_or(f32::INFINITY, |h| h.1);
+                        assert_eq!(
+                            b.to_bits(),
+                            slow.depth_m()[i].to_bits(),
+                            "render_rapier is cast_ray"
+                        );
+                        // exact answer: every primitive and the ground, no culling
+                        let mut exact = world
+                            .ground()
+                            .ray(pose.position, d, 10.0)
+                            .unwrap_or(f32::INFINITY);
+                        let mut exact_cyl = false;
+                        for (p, o) in world.prims().iter().zip(world.obstacles()) {
+                            if let Some(t) = p.ray(pose.position, d, 10.0) {
+                                if t < exact {
+                                    exact = t;
+                                    exact_cyl = matches!(o, Obstacle::Cylinder { .. });
+                                }
                             }
                         }
-                        (false, false) => {}
-                        _ => mismatched += 1,
+                        if !same(a, exact, 1e-4) {
+                            culling_off += 1;
+                        }
+                        hits += a.is_finite() as usize;
+                        let rapier_cyl = hit.is_some_and(|(h, _)| {
+                            phys.world.colliders[h].shape().as_cylinder().is_some()
+                        });
+                        if exact_cyl || rapier_cyl {
+                            cyl_rays += 1;
+                            cyl_off += !same(a, b, 0.02) as usize;
+                        } else {
+                            exact_rays += 1;
+                            exact_off += !same(a, b, 1e-3) as usize;
+                        }
                     }
                 }
-                assert_eq!(fast.frame().len(), slow.frame().len());
             }
         }
-        eprintln!("rays {rays} hits {hits} mismatched {mismatched} worst {worst}");
+        eprintln!(
+            "rays {rays} hits {hits}: vs exact {culling_off} off; vs rapier: analytic shapes {exact_off}/{exact_rays} off, cylinders {cyl_off}/{cyl_rays} off"
+        );
         assert!(
             hits > rays / 4,
             "the poses must see something: {hits}/{rays}"
         );
-        // Grazing rays at silhouettes may differ by float rounding (and rapier's GJK
-        // cylinder); anything beyond a handful is a bug.
         assert!(
-            mismatched * 2000 <= rays,
-            "{mismatched} of {rays} rays disagree"
+            cyl_rays > 500,
+            "the trees world must exercise cylinders: {cyl_rays}"
+        );
+        // Only float rounding at silhouettes may differ.
+        assert!(
+            culling_off * 20_000 <= rays,
+            "{culling_off} of {rays} rays differ from the exact answer"
+        );
+        assert!(
+            exact_off * 10_000 <= exact_rays,
+            "{exact_off} of {exact_rays} rays disagree with rapier"
+        );
+        assert!(
+            cyl_off * 200 <= cyl_rays,
+            "{cyl_off} of {cyl_rays} cylinder rays disagree with rapier"
         );
     }
 

@@ -446,7 +446,11 @@ impl Hil {
             if let Some(n) = self.link.recv(&mut buf, wait).context("link receive")? {
                 let t = clock.wall_s();
                 let at = Instant::now();
+                let before = self.fc.rx_stats().frames;
                 self.fc.receive(t, &buf[..n], datagram);
+                if self.fc.rx_stats().frames > before {
+                    self.link.accept_last_sender();
+                }
                 sent.pull(&cam.sent_rx);
                 let recs = &self.fc.record().setpoints;
                 for r in &recs[seen..] {

@@ -2,6 +2,10 @@
 //! COM_OF_LOSS_T, GUID_TIMEOUT), the unsafe-setpoint judge, and bad input. No sockets, no
 //! sleeping: each test runs in milliseconds and cannot flake on a loaded machine.
 
+// MAV_FRAME_BODY_NED (8) is deprecated in the XML in favour of BODY_FRD, but it is what
+// PX4 and ArduPilot take for velocity setpoints and what the daemon sends.
+#![allow(deprecated)]
+
 use mavlink::dialects::common::{
     MavCmd, MavFrame, MavMessage, MavModeFlag, MavResult, PositionTargetTypemask,
     COMMAND_LONG_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA,
@@ -213,7 +217,7 @@ fn offboard_setpoints_fly_the_vehicle_in_body_frame() {
         b.rx.iter()
             .rev()
             .find_map(|(_, m)| match m {
-                MavMessage::LOCAL_POSITION_NED(p) => Some(*p),
+                MavMessage::LOCAL_POSITION_NED(p) => Some(p.clone()),
                 _ => None,
             })
             .unwrap();
@@ -280,7 +284,7 @@ fn pilot_takeover_is_announced_and_late_setpoints_are_unsafe() {
     let mut b = Bench::new(px4(), ev);
     b.stream(20.0, 1.5, 0.0);
     assert_eq!(b.set_offboard(), MavResult::MAV_RESULT_ACCEPTED);
-    b.stream(20.0, 1.6, 1.0); // past t = 3: the pilot switched
+    b.stream(20.0, 2.0, 1.0); // past t = 3: the pilot switched, and the grace window
     assert_eq!(b.fc.mode(), Mode::Posctl);
     assert!(b.fc.pilot_in_control());
     let hb_at = b

@@ -933,7 +933,6 @@ impl FcEmulator {
                     if let Some(a) = self.active {
                         if !self.guided_stopped && now - a.t > self.cfg.guided_timeout_s {
                             self.guided_stopped = true;
-                            self.hold = Some((s.pos, s.rpy[2]));
                             self.rec.counters.guided_timeouts += 1;
                             self.note(
                                 now,
@@ -997,16 +996,19 @@ impl FcEmulator {
         if !self.armed {
             return VehicleCommand::default();
         }
+        // Hold where a braking vehicle comes to rest (as PX4's and ArduPilot's position
+        // modes do), not where it was when the mode began.
         let hold_target = |me: &mut Self| -> [f64; 3] {
             if me.hold.is_none() {
-                let z = if s.on_ground { s.pos[2] } else { s.pos[2] };
-                me.hold = Some(([s.pos[0], s.pos[1], z], s.rpy[2]));
+                me.hold = Some((stopping_point(s), s.rpy[2]));
             }
             me.hold.map(|h| h.0).unwrap_or(s.pos)
         };
         let (vel, yaw_rate) = match self.mode {
+            // ArduPilot after GUID_TIMEOUT: a zero-velocity target (it brakes and stays).
+            Mode::Offboard if self.guided_stopped => ([0.0; 3], 0.0),
             Mode::Offboard => match self.active {
-                Some(a) if !self.guided_stopped => {
+                Some(a) => {
                     let r = match a.yaw {
                         YawCmd::Rate(r) => r,
                         YawCmd::Angle(y) => {
@@ -1299,4 +1301,14 @@ impl FcEmulator {
         }
         self.out.push_back(f);
     }
+}
+
+/// Where the vehicle stops if it brakes now (2.5 m/s² horizontally, 2 m/s² vertically).
+fn stopping_point(s: &VehicleState) -> [f64; 3] {
+    let brake = |v: f64, a: f64| v * v.abs() / (2.0 * a);
+    [
+        s.pos[0] + brake(s.vel[0], 2.5),
+        s.pos[1] + brake(s.vel[1], 2.5),
+        (s.pos[2] + brake(s.vel[2], 2.0)).min(0.0),
+    ]
 }

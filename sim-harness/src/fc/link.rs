@@ -76,6 +76,7 @@ enum Inner {
     Udp {
         sock: UdpSocket,
         peer: Option<SocketAddr>,
+        last_from: Option<SocketAddr>,
         fixed: bool,
     },
     Pty {
@@ -102,6 +103,7 @@ impl Link {
             LinkAddr::UdpIn(a) => Inner::Udp {
                 sock: UdpSocket::bind(a)?,
                 peer: None,
+                last_from: None,
                 fixed: false,
             },
             LinkAddr::UdpOut(a) => {
@@ -113,6 +115,7 @@ impl Link {
                 Inner::Udp {
                     sock: UdpSocket::bind(any)?,
                     peer: Some(*a),
+                    last_from: None,
                     fixed: true,
                 }
             }
@@ -174,6 +177,23 @@ impl Link {
         }
     }
 
+    /// `udpin`: make the sender of the last datagram our peer. Call it only when that
+    /// datagram held a frame the autopilot accepted, so garbage, unsigned or wrongly signed
+    /// senders cannot redirect our telemetry to themselves.
+    pub fn accept_last_sender(&mut self) {
+        if let Inner::Udp {
+            peer,
+            last_from,
+            fixed: false,
+            ..
+        } = &mut self.inner
+        {
+            if last_from.is_some() {
+                *peer = *last_from;
+            }
+        }
+    }
+
     /// Send one frame; `Ok(false)` when it was dropped (no peer yet, or the pty is full).
     pub fn send(&mut self, frame: &[u8]) -> io::Result<bool> {
         let r = match &mut self.inner {
@@ -212,7 +232,9 @@ impl Link {
     /// Wait up to `timeout` for input; `Ok(Some(n))` bytes were read into `buf`.
     pub fn recv(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<Option<usize>> {
         let r = match &mut self.inner {
-            Inner::Udp { sock, peer, fixed } => {
+            Inner::Udp {
+                sock, last_from, ..
+            } => {
                 if timeout.is_zero() {
                     sock.set_nonblocking(true)?;
                 } else {
@@ -221,9 +243,7 @@ impl Link {
                 }
                 match sock.recv_from(buf) {
                     Ok((n, from)) => {
-                        if !*fixed {
-                            *peer = Some(from);
-                        }
+                        *last_from = Some(from);
                         Ok(Some(n))
                     }
                     Err(e)

@@ -92,7 +92,11 @@ pub fn spawn(
                 if let Some(n) = link.recv(&mut buf, wait)? {
                     let t = t0.elapsed().as_secs_f64();
                     let mut fc = fc2.lock().unwrap_or_else(|p| p.into_inner());
+                    let before = fc.rx_stats().frames;
                     fc.receive(t, &buf[..n], datagram);
+                    if fc.rx_stats().frames > before {
+                        link.accept_last_sender();
+                    }
                     fc.drain_outgoing(|f| {
                         let _ = link.send(f);
                     });
