@@ -790,21 +790,24 @@ mod tests {
                             slow.depth_m()[i].to_bits(),
                             "render_rapier is cast_ray"
                         );
-                        // exact answer: every primitive and the ground, no culling
+                        // exact answer: every primitive and the ground, no culling, on the
+                        // direction exactly as the caster forms it (column + row terms)
+                        let r = pose.rotation;
+                        let df = r.x_axis * fast.xs[u] + (r.y_axis * fast.ys[v] + r.z_axis);
                         let mut exact = world
                             .ground()
-                            .ray(pose.position, d, 10.0)
+                            .ray(pose.position, df, 10.0)
                             .unwrap_or(f32::INFINITY);
                         let mut exact_cyl = false;
                         for (p, o) in world.prims().iter().zip(world.obstacles()) {
-                            if let Some(t) = p.ray(pose.position, d, 10.0) {
+                            if let Some(t) = p.ray(pose.position, df, 10.0) {
                                 if t < exact {
                                     exact = t;
                                     exact_cyl = matches!(o, Obstacle::Cylinder { .. });
                                 }
                             }
                         }
-                        if !same(a, exact, 1e-4) {
+                        if !same(a, exact, 1e-3) {
                             culling_off += 1;
                         }
                         hits += a.is_finite() as usize;

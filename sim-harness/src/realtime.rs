@@ -571,7 +571,7 @@ fn command_smoothness(sp: &[crate::fc::SetpointRecord]) -> f32 {
         let (a, b) = (w[0], w[1]);
         sum += ((a.vel[0] - b.vel[0]).abs() as f64 / 4.0
             + (a.vel[2] - b.vel[2]).abs() as f64 / 1.0
-            + (a.yaw_rate - b.yaw_rate).abs() as f64 / 1.0472)
+            + (a.yaw_rate - b.yaw_rate).abs() as f64 / std::f64::consts::FRAC_PI_3)
             / 3.0;
     }
     (sum / (applied.len() - 1) as f64) as f32

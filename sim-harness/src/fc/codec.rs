@@ -349,6 +349,9 @@ pub const COMMAND_ACK_ID: u32 = 77;
 /// Message id of SET_POSITION_TARGET_LOCAL_NED (decoded by hand, see [`RawLocalSetpoint`]).
 pub const SET_POSITION_TARGET_LOCAL_NED_ID: u32 = 84;
 
+// A short-lived return value, moved once per frame: boxing the frame would cost an
+// allocation per frame for nothing.
+#[allow(clippy::large_enum_variant)]
 enum Step {
     NeedMore,
     Reject,

@@ -61,7 +61,7 @@ impl Default for SetpointLimits {
             max_v_xy: 4.0,
             max_v_up: 1.0,
             max_v_down: 1.0,
-            max_yaw_rate: 1.0472,
+            max_yaw_rate: std::f64::consts::FRAC_PI_3, // 60 deg/s
             tolerance: 1e-3,
         }
     }

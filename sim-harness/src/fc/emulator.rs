@@ -404,22 +404,19 @@ impl FcEmulator {
                 self.handle_command(now, &c, &f);
             }
             _ => match f.msg {
-                Some(MavMessage::HEARTBEAT(hb)) => {
-                    if hb.mavtype as u32 == MAV_TYPE_ONBOARD_CONTROLLER {
-                        self.rec.counters.companion_heartbeats += 1;
-                        self.companion = Some((f.header.system_id as u8, f.header.component_id));
-                    }
+                Some(MavMessage::HEARTBEAT(hb))
+                    if hb.mavtype as u32 == MAV_TYPE_ONBOARD_CONTROLLER =>
+                {
+                    self.rec.counters.companion_heartbeats += 1;
+                    self.companion = Some((f.header.system_id as u8, f.header.component_id));
                 }
-                Some(MavMessage::SET_MODE(m)) => {
-                    if m.target_system == self.cfg.system_id {
-                        let base = m.base_mode.bits();
-                        if base & MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits() != 0 {
-                            if let Some(mode) =
-                                Mode::from_custom_mode(self.cfg.flavour, m.custom_mode)
-                            {
-                                let _ = self.request_mode(now, mode, "set_mode");
-                            }
-                        }
+                Some(MavMessage::SET_MODE(m))
+                    if m.target_system == self.cfg.system_id
+                        && m.base_mode
+                            .contains(MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) =>
+                {
+                    if let Some(mode) = Mode::from_custom_mode(self.cfg.flavour, m.custom_mode) {
+                        let _ = self.request_mode(now, mode, "set_mode");
                     }
                 }
                 Some(MavMessage::STATUSTEXT(t)) => {
@@ -943,25 +940,19 @@ impl FcEmulator {
                     }
                 }
             },
-            Mode::Takeoff => {
-                if (s.pos[2] - self.takeoff_z).abs() < 0.15 {
-                    match self.cfg.flavour {
-                        Flavour::Px4 => self.set_mode(now, Mode::Hold, "takeoff_done"),
-                        Flavour::Ardupilot => {
-                            self.mode = Mode::Offboard;
-                            self.active = None;
-                            self.hold = Some(([s.pos[0], s.pos[1], self.takeoff_z], s.rpy[2]));
-                            self.note(now, "takeoff_done", "takeoff complete".into());
-                        }
-                    }
+            Mode::Takeoff if (s.pos[2] - self.takeoff_z).abs() < 0.15 => match self.cfg.flavour {
+                Flavour::Px4 => self.set_mode(now, Mode::Hold, "takeoff_done"),
+                Flavour::Ardupilot => {
+                    self.mode = Mode::Offboard;
+                    self.active = None;
+                    self.hold = Some(([s.pos[0], s.pos[1], self.takeoff_z], s.rpy[2]));
+                    self.note(now, "takeoff_done", "takeoff complete".into());
                 }
-            }
-            Mode::Land => {
-                if self.armed && s.on_ground {
-                    self.armed = false;
-                    self.status(MavSeverity::MAV_SEVERITY_INFO, "Landing detected, disarmed");
-                    self.note(now, "landed", "landed and disarmed".into());
-                }
+            },
+            Mode::Land if self.armed && s.on_ground => {
+                self.armed = false;
+                self.status(MavSeverity::MAV_SEVERITY_INFO, "Landing detected, disarmed");
+                self.note(now, "landed", "landed and disarmed".into());
             }
             Mode::Rtl => {
                 if self.rtl == RtlPhase::Return && s.pos[0].hypot(s.pos[1]) < 0.5 {
