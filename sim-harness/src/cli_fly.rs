@@ -134,7 +134,8 @@ pub struct XnavdSection {
     pub binary: PathBuf,
     /// The daemon's base config (relative to the fly config's directory).
     pub config: Option<PathBuf>,
-    /// Seconds to wait after spawning before the episode clock starts (model load).
+    /// The episode (its duration and its scripted events) starts at the daemon's first
+    /// HEARTBEAT; give up after this many seconds without one.
     pub startup_timeout_s: f64,
     /// Seconds between SIGTERM and SIGKILL at the end of an episode.
     pub stop_timeout_s: f64,
@@ -344,6 +345,8 @@ pub struct FlySummary {
     pub daemon_exit_codes: Vec<Option<i32>>,
     /// Daemon panics seen on its stderr.
     pub daemon_panics: u64,
+    /// Episodes in which the daemon never sent a HEARTBEAT (within `startup_timeout_s`).
+    pub episodes_without_daemon: u32,
 }
 
 /// A mode change with its episode.
@@ -414,6 +417,7 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
         camera_frames: 0,
         daemon_exit_codes: Vec::new(),
         daemon_panics: 0,
+        episodes_without_daemon: 0,
     };
     let mut lat_all: Vec<(Percentiles, f64)> = Vec::new();
     let mut steps = 0u64;
@@ -462,6 +466,10 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
             success_radius_m: cfg.success_radius_m,
             max_height_m: cfg.max_height_m,
             stop_on_outcome: cfg.stop_on_outcome,
+            wait_for_companion_s: match cfg.xnavd.mode {
+                XnavdMode::None => None,
+                _ => Some(cfg.xnavd.startup_timeout_s),
+            },
         };
         let mut hil = Hil::new(world, seed, hil_cfg)?;
         let daemon_addr = hil.daemon_link_address();
@@ -499,6 +507,14 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
             None => (None, 0),
         };
         s.daemon_exit_codes.push(code);
+        if cfg.xnavd.mode != XnavdMode::None && r.companion_seen_at_s.is_none() {
+            s.episodes_without_daemon += 1;
+            eprintln!(
+                "fly: episode {}: no HEARTBEAT from the daemon within {} s (see its log)",
+                ep + 1,
+                cfg.xnavd.startup_timeout_s
+            );
+        }
         s.daemon_panics += panics;
         let c = &r.fc.counters;
         s.setpoints_received += c.setpoints_received;
@@ -639,7 +655,6 @@ fn spawn_daemon(
         child.id(),
         log.display()
     );
-    let _ = cfg.xnavd.startup_timeout_s;
     Ok(Daemon {
         child,
         log: Some(log),

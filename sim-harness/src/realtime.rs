@@ -338,6 +338,9 @@ pub struct HilConfig {
     pub max_height_m: f32,
     /// End the run at the first outcome (success, crash, out of area).
     pub stop_on_outcome: bool,
+    /// Start the episode (its duration and its script) at the companion's first HEARTBEAT,
+    /// waiting at most this long for it (s); `None` = start at once.
+    pub wait_for_companion_s: Option<f64>,
 }
 
 /// The result of one HIL run.
@@ -359,6 +362,8 @@ pub struct HilResult {
     pub link: LinkIoStats,
     /// Main-loop deadlines missed.
     pub loop_overruns: u64,
+    /// When the companion's first HEARTBEAT arrived (s from start; None = never).
+    pub companion_seen_at_s: Option<f64>,
     /// Wall time (s).
     pub wall_s: f64,
 }
@@ -382,8 +387,9 @@ impl Hil {
         let mut sim_cfg = cfg.sim.clone();
         sim_cfg.allow_landing = true; // the emulator lands and takes off
         let sim = Sim::new(sim_cfg, world, !cfg.start_airborne).map_err(anyhow::Error::msg)?;
-        let (camera_events, fc_events): (Vec<_>, Vec<_>) =
+        let (mut camera_events, fc_events): (Vec<ScriptedEvent>, Vec<_>) =
             cfg.events.iter().cloned().partition(|e| e.kind.is_camera());
+        camera_events.sort_by(|a, b| a.at.total_cmp(&b.at));
         let mut fc = FcEmulator::new(cfg.fc.clone(), fc_events).map_err(anyhow::Error::msg)?;
         if cfg.start_airborne {
             fc.start_airborne();
@@ -432,12 +438,28 @@ impl Hil {
         let mut cam_ev = 0usize;
         let mut outcome: Option<Outcome> = None;
         let mut min_obstacle = OBSTACLE_QUERY_M;
-        let end_us = duration.as_micros() as u64;
+        let mut end_us = duration.as_micros() as u64;
+        let wait_us = self.cfg.wait_for_companion_s.map(|s| (s * 1e6) as u64);
+        if let Some(w) = wait_us {
+            end_us = w; // until the companion shows up
+        }
+        let mut companion_at: Option<u64> = None;
         let goal = self.sim.world().goal();
         let half = self.sim.world().half_size();
         let mut last_check = Instant::now();
         loop {
             let now_us = clock.wall_us();
+            if companion_at.is_none() && self.fc.record().counters.companion_heartbeats > 0 {
+                companion_at = Some(now_us);
+                if wait_us.is_some() {
+                    end_us = now_us + duration.as_micros() as u64;
+                    let dt = now_us as f64 * 1e-6;
+                    self.fc.delay_script(dt);
+                    for e in &mut self.camera_events[cam_ev..] {
+                        e.at += dt;
+                    }
+                }
+            }
             if now_us >= end_us {
                 break;
             }
@@ -529,7 +551,10 @@ impl Hil {
                 .counters
                 .setpoints_applied
                 .min(u32::MAX as u64) as u32,
-            time_s: self.sim.time_us() as f32 * 1e-6,
+            // The episode's own time: from the companion's arrival when waiting for it.
+            time_s: (self.sim.time_us() - companion_at.filter(|_| wait_us.is_some()).unwrap_or(0))
+                as f32
+                * 1e-6,
             path_m: self.sim.path_m(),
             min_obstacle_m: min_obstacle.min(OBSTACLE_QUERY_M),
             smoothness: command_smoothness(&self.fc.record().setpoints),
@@ -546,6 +571,7 @@ impl Hil {
             camera,
             link: self.link.stats,
             loop_overruns: overruns,
+            companion_seen_at_s: companion_at.map(|t| t as f64 * 1e-6),
             wall_s,
         })
     }

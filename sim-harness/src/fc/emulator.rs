@@ -256,6 +256,14 @@ impl FcEmulator {
         })
     }
 
+    /// Push every scripted event not yet applied `dt` seconds later (a HIL run starts its
+    /// script when the companion first shows up, not when the emulator booted).
+    pub fn delay_script(&mut self, dt: f64) {
+        for e in &mut self.script[self.next_event..] {
+            e.at += dt;
+        }
+    }
+
     /// Start armed and hovering in the pilot's position mode (a HIL run begins after the
     /// pilot took off, as on a real flight).
     pub fn start_airborne(&mut self) {
