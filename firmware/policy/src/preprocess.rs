@@ -50,11 +50,12 @@ pub fn depth_to_input(
         .min()
         .map_or(f32::INFINITY, |&v| v as f32 * scale);
     // Metres of one raw sample, no return (0) as far, clipped to max_m.
+    // Nearness of one raw sample (1 - d/max_m): no return (0) is far, i.e. exactly 0.
     let depth_m = |raw: u16| -> f64 {
         if raw == 0 {
-            max_m as f64
+            0.0
         } else {
-            (raw as f64 * scale as f64).min(max_m as f64)
+            1.0 - (raw as f64 * scale as f64).min(max_m as f64) / max_m as f64
         }
     };
     // Exact area weights: output cell (oy, ox) covers source rows
@@ -84,8 +85,7 @@ pub fn depth_to_input(
         }
         let area = sy * sx;
         for (o, acc) in out_row.iter_mut().zip(&row_acc) {
-            let d = acc / area;
-            *o = (1.0 - d / max_m as f64).clamp(0.0, 1.0) as f32;
+            *o = (acc / area).clamp(0.0, 1.0) as f32;
         }
     }
     Ok(nearest_m)

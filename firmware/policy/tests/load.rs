@@ -148,8 +148,12 @@ fn other_tensor_shapes_are_refused() {
         "{e}"
     );
     // A head of 128 units.
-    raw.fc[0] = (vec![0.0; 128 * 14], vec![0.0; 128]);
-    let big = actor_model(&raw, Style::Legacy, Some(&meta_json(&ground_depth())));
+    raw.fc[0].1 = vec![0.0; 128];
+    let big = with(&actor_model(&raw, Style::Legacy, Some(&meta_json(&ground_depth()))), |m| {
+        let g = m.graph.as_mut().unwrap();
+        let t = g.initializer.iter_mut().find(|t| t.name == "fc0.weight").unwrap();
+        *t = ftensor("fc0.weight", &[128, 14], &[0.0; 128 * 14]);
+    });
     let e = refused(&write_model(dir.path(), "big.onnx", &big));
     assert!(e.contains("other tensor shapes"), "{e}");
     // A 64x64 depth input.
