@@ -351,8 +351,9 @@ pub struct HilResult {
     pub metrics: EpisodeMetrics,
     /// The autopilot's side: setpoints, unsafe ones, modes, rejected frames.
     pub fc: FcSummary,
-    /// Frame-to-setpoint latency (ms), for setpoints whose `time_boot_ms` is the stamp (ms)
-    /// of a frame we sent.
+    /// Frame-to-setpoint latency (ms: setpoint arrival minus the frame leaving the harness),
+    /// measured when the companion writes the stamp (ms) of the frame a setpoint was made
+    /// from into its `time_boot_ms`; empty unless at least half the setpoints match.
     pub latency_ms: Percentiles,
     /// Fraction of applied-or-ignored setpoints that could be matched to a frame.
     pub latency_matched_fraction: f64,
@@ -563,11 +564,20 @@ impl Hil {
             crash: self.sim.crash().copied(),
         };
         let considered = self.fc.record().setpoints.len().max(1);
+        let matched_fraction = matched as f64 / considered as f64;
+        // A companion that does not echo frame stamps still matches one now and then by
+        // coincidence (its own clock passes through our stamp values): below half the
+        // setpoints matched, the numbers would be noise, so none are reported.
+        let latency_ms = if matched_fraction >= 0.5 {
+            Percentiles::of(&latencies)
+        } else {
+            Percentiles::default()
+        };
         Ok(HilResult {
             metrics,
             fc: self.fc.summary(),
-            latency_ms: Percentiles::of(&latencies),
-            latency_matched_fraction: matched as f64 / considered as f64,
+            latency_ms,
+            latency_matched_fraction: matched_fraction,
             camera,
             link: self.link.stats,
             loop_overruns: overruns,
