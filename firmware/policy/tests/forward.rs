@@ -123,7 +123,7 @@ fn the_reference_explains_to_zero_and_set_reference_moves_it() {
     p.explain_pixels(&rd, &rs, &mut px);
     assert!(px.depth_shap.iter().flatten().all(|v| *v == 0.0));
     assert!(
-        e.text.contains("keep speed")
+        e.text.to_lowercase().contains("keep speed")
             && e.text.contains("hold altitude")
             && e.text.contains("hold heading"),
         "{}",

@@ -131,7 +131,7 @@ fn another_graph_shape_is_refused() {
 
 #[test]
 fn other_tensor_shapes_are_refused() {
-    let (dir, m, mut raw) = base();
+    let (dir, m, _raw) = base();
     // 16 channels in conv1.
     let wide = with(&m, |m| {
         let g = m.graph.as_mut().unwrap();
@@ -148,10 +148,13 @@ fn other_tensor_shapes_are_refused() {
         "{e}"
     );
     // A head of 128 units.
-    raw.fc[0].1 = vec![0.0; 128];
-    let big = with(&actor_model(&raw, Style::Legacy, Some(&meta_json(&ground_depth()))), |m| {
+    let big = with(&m, |m| {
         let g = m.graph.as_mut().unwrap();
-        let t = g.initializer.iter_mut().find(|t| t.name == "fc0.weight").unwrap();
+        let t = g
+            .initializer
+            .iter_mut()
+            .find(|t| t.name == "fc0.weight")
+            .unwrap();
         *t = ftensor("fc0.weight", &[128, 14], &[0.0; 128 * 14]);
     });
     let e = refused(&write_model(dir.path(), "big.onnx", &big));
