@@ -188,7 +188,7 @@ fn bad_input_exits_nonzero_with_one_line_naming_the_problem() {
     );
     run(
         "state7.json",
-        &json!({"depth": c["depth"], "state": {"shape": [7], "data": [0.5; 7]}}),
+        &json!({"depth": c["depth"], "state": {"shape": [7], "data": [0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5]}}),
         "state has shape [7]",
     );
     run(
