@@ -81,9 +81,10 @@ enum Inner {
     },
     Pty {
         master: File,
+        last_nxcl: std::time::Instant,
         // Held open so the master never sees EIO while the daemon (re)opens the slave, and so
-        // the slave keeps its raw settings between openers.
-        _slave: OwnedFd,
+        // the slave keeps its raw settings between openers (see also `release_exclusive`).
+        slave: OwnedFd,
         slave_path: PathBuf,
         symlink: Option<PathBuf>,
     },
@@ -259,7 +260,16 @@ impl Link {
                     Err(e) => Err(e),
                 }
             }
-            Inner::Pty { master, .. } => {
+            Inner::Pty {
+                master,
+                slave,
+                last_nxcl,
+                ..
+            } => {
+                if last_nxcl.elapsed() >= Duration::from_secs(1) {
+                    *last_nxcl = std::time::Instant::now();
+                    release_exclusive(slave);
+                }
                 let ms = timeout.as_millis().min(60_000) as u16;
                 let mut fds = [PollFd::new(master.as_fd(), PollFlags::POLLIN)];
                 match poll(&mut fds, PollTimeout::from(ms)) {
@@ -297,6 +307,24 @@ impl Drop for Link {
     }
 }
 
+mod ioctl {
+    //! The one ioctl nix has no safe wrapper for.
+    nix::ioctl_none_bad!(
+        /// TIOCNXCL: clear a tty's exclusive-open flag.
+        tiocnxcl,
+        nix::libc::TIOCNXCL
+    );
+}
+
+/// Clear TIOCEXCL on the slave. A serial-port library opens the slave exclusively and
+/// clears that on close; a daemon killed with SIGKILL cannot, and because we hold the slave
+/// open the flag would outlive it, so its restart (as a non-root user) would get EBUSY.
+fn release_exclusive(slave: &OwnedFd) {
+    // SAFETY: TIOCNXCL takes no argument and only clears a flag of the tty behind `slave`,
+    // a descriptor we own and keep open for the lifetime of the link.
+    let _ = unsafe { ioctl::tiocnxcl(slave.as_raw_fd()) };
+}
+
 fn open_pty(symlink: Option<PathBuf>) -> io::Result<Inner> {
     let pair = nix::pty::openpty(None, None).map_err(io::Error::from)?;
     // Raw 8N1 on the slave: no echo, no line discipline, so MAVLink bytes pass untouched
@@ -317,8 +345,9 @@ fn open_pty(symlink: Option<PathBuf>) -> io::Result<Inner> {
         std::os::unix::fs::symlink(&slave_path, link)?;
     }
     Ok(Inner::Pty {
+        last_nxcl: std::time::Instant::now(),
         master: File::from(pair.master),
-        _slave: pair.slave,
+        slave: pair.slave,
         slave_path,
         symlink,
     })
