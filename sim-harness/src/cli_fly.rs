@@ -794,6 +794,21 @@ mod tests {
     }
 
     #[test]
+    fn the_shipped_examples_parse() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fly-examples");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "toml") {
+                let text = std::fs::read_to_string(&p).unwrap();
+                FlyConfig::parse(&text).unwrap_or_else(|e| panic!("{}: {e:#}", p.display()));
+                n += 1;
+            }
+        }
+        assert!(n >= 4, "{n} examples");
+    }
+
+    #[test]
     fn events_parse_from_toml() {
         let c = FlyConfig::parse(
             r#"

@@ -773,10 +773,13 @@ impl ExternalPose {
             if updates > 0 && outcome.is_none() {
                 let s = *self.sim.state();
                 min_obstacle = min_obstacle.min(self.sim.nearest_m());
+                let half = self.sim.world().half_size();
                 outcome = if self.sim.crash().is_some() {
                     Some(Outcome::Crash)
                 } else if (s.pos - goal).length() <= self.cfg.success_radius_m {
                     Some(Outcome::Success)
+                } else if s.pos.x.abs() > half || s.pos.y.abs() > half {
+                    Some(Outcome::OutOfArea)
                 } else {
                     None
                 };
