@@ -13,6 +13,7 @@ use xnav_proto::record::{EpisodeRecord, LogMeta, Record, TickRecord};
 use xnav_proto::recorder::{Writer, WriterOptions};
 
 use crate::episode::{Env, EpisodeConfig, EpisodeMetrics, Outcome};
+use crate::sim::CrashKind;
 use crate::world::{WorldConfig, WorldKind};
 
 /// Flags of `sim-harness eval`.
@@ -248,12 +249,21 @@ pub fn run(args: &EvalArgs) -> Result<Summary> {
                 .map_err(anyhow::Error::msg)?;
         }
         let el = t0.elapsed().as_secs_f64();
+        let what = match (m.outcome, m.crash.map(|c| c.kind)) {
+            (Some(Outcome::Crash), Some(CrashKind::Ground)) => "crash (ground)".to_string(),
+            (Some(Outcome::Crash), Some(CrashKind::Contact { index })) => {
+                format!("crash (contact with obstacle {index})")
+            }
+            (Some(Outcome::Crash), Some(CrashKind::TooClose { index, distance_m })) => {
+                format!("crash ({distance_m:.2} m from obstacle {index})")
+            }
+            (o, _) => o.map_or("running", Outcome::as_str).to_string(),
+        };
         eprintln!(
-            "[eval] {}/{} seed {seed} {:?}: {} after {:.1} s, path {:.1} m, min obstacle {:.2} m, reward {:.1} ({:.0} steps/s)",
+            "[eval] {}/{} seed {seed} {}: {what} after {:.1} s, path {:.1} m, min obstacle {:.2} m, reward {:.1} ({:.0} steps/s)",
             i + 1,
             args.episodes,
-            args.world,
-            m.outcome.map_or("running", Outcome::as_str),
+            args.world.as_str(),
             m.time_s,
             m.path_m,
             m.min_obstacle_m,

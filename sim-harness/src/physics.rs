@@ -41,8 +41,10 @@ pub struct Physics {
 impl Physics {
     /// Mirror `world` into rapier with the vehicle (a ball of `vehicle_radius_m`) at `pose`.
     pub fn new(world: &World, vehicle_radius_m: f32, position: Vec3, attitude: Quat) -> Physics {
-        let mut pw = PhysicsWorld::default();
-        pw.gravity = Vec3::new(0.0, 0.0, 9.81);
+        let mut pw = PhysicsWorld {
+            gravity: Vec3::new(0.0, 0.0, 9.81),
+            ..Default::default()
+        };
         let g = world.desc().ground_half_m;
         let ground = pw.colliders.insert(
             ColliderBuilder::cuboid(g, g, 0.5 * GROUND_THICKNESS_M)

@@ -695,8 +695,10 @@ mod tests {
         assert_eq!(td, Touchdown::Landed);
         assert!(v.state().landed);
         // a fast descent is a crash
-        let mut p = VehicleParams::default();
-        p.vel_down_max = 5.0;
+        let p = VehicleParams {
+            vel_down_max: 5.0,
+            ..Default::default()
+        };
         let mut v = Vehicle::new(p, Vec3::new(0.0, 0.0, -6.0), 0.0, false).unwrap();
         v.set_command(Command::Velocity {
             frame: Frame::LocalNed,

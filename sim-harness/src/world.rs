@@ -26,6 +26,17 @@ pub enum WorldKind {
     Empty,
 }
 
+impl WorldKind {
+    /// The name used on the command line and in JSON.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            WorldKind::Stones => "stones",
+            WorldKind::Trees => "trees",
+            WorldKind::Empty => "empty",
+        }
+    }
+}
+
 impl std::str::FromStr for WorldKind {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
