@@ -869,4 +869,177 @@ mod tests {
         let p = env.to_physical(&[5.0, -7.0, 0.0]);
         assert_eq!((p[0], p[1]), (4.0, -1.0));
     }
+
+    use crate::geom::Obstacle;
+    use crate::world::{WorldDesc, WorldKind};
+
+    /// An empty world, start heading north, goal where asked, obstacles as given.
+    fn world(goal: [f32; 3], obstacles: Vec<Obstacle>) -> World {
+        let cfg = WorldConfig {
+            kind: WorldKind::Empty,
+            random_start_yaw: false,
+            ..Default::default()
+        };
+        let d: WorldDesc = World::generate(&cfg, 0).unwrap().desc().clone();
+        World::from_desc(WorldDesc {
+            goal_ned: goal,
+            obstacles,
+            ..d
+        })
+        .unwrap()
+    }
+
+    /// Run `policy` until the episode ends; returns the last transition and the step count.
+    fn run(env: &mut Env, w: World, mut policy: impl FnMut(&Obs) -> [f32; 3]) -> (Transition, u32) {
+        let mut obs = env.reset_with_world(w, 0).unwrap();
+        for n in 1..=10_000u32 {
+            let t = env.step(policy(&obs)).unwrap();
+            if t.terminated || t.truncated {
+                return (t, n);
+            }
+            obs = t.obs;
+        }
+        panic!("episode never ended");
+    }
+
+    /// Steer by the angle-to-goal feature, full speed when roughly aligned.
+    fn to_goal(o: &Obs) -> [f32; 3] {
+        let xi = (o.state[2] - 0.5) * std::f32::consts::TAU;
+        let turn = (xi * 3.0).clamp(-1.0, 1.0);
+        let fwd = if xi.abs() < 0.3 { 1.0 } else { -1.0 };
+        [fwd, (0.5 - o.state[1]) * 4.0, turn]
+    }
+
+    #[test]
+    fn flying_to_the_goal_is_a_success_worth_ten() {
+        let mut env = Env::new(EpisodeConfig::default()).unwrap();
+        // goal behind-right: the vehicle must turn first
+        let (t, n) = run(&mut env, world([-40.0, 57.1, -2.0], vec![]), to_goal);
+        assert_eq!(t.info.outcome, Some(Outcome::Success));
+        assert!(t.terminated && !t.truncated);
+        assert_eq!(t.reward, 10.0);
+        assert!(t.info.goal_distance_m <= 2.0);
+        assert!((150..400).contains(&n), "{n} steps");
+        let m = env.metrics();
+        assert_eq!(m.outcome, Some(Outcome::Success));
+        assert!(m.path_m > 68.0 && m.path_m < 85.0, "{}", m.path_m);
+        assert!((m.time_s - n as f32 * 0.1).abs() < 1e-3);
+        assert_eq!(m.min_obstacle_m, OBSTACLE_QUERY_M, "no obstacles: capped");
+        assert!(
+            m.total_reward > 10.0 + 40.0,
+            "progress rewards add up: {}",
+            m.total_reward
+        );
+        assert_eq!(env.trajectory().len() as u32, n + 1);
+        assert_eq!(env.step([0.0; 3]).unwrap_err(), EnvError::EpisodeOver);
+    }
+
+    #[test]
+    fn hovering_times_out_at_400_steps() {
+        let mut env = Env::new(EpisodeConfig::default()).unwrap();
+        let (t, n) = run(&mut env, world([0.0, 70.0, -2.0], vec![]), |_| {
+            [-1.0, 0.0, 0.0]
+        });
+        assert_eq!(n, 400);
+        assert_eq!(t.info.outcome, Some(Outcome::Timeout));
+        assert!(t.truncated && !t.terminated);
+        assert!((t.info.time_s - 40.0).abs() < 1e-4);
+        assert_eq!(env.metrics().smoothness, 0.0);
+    }
+
+    #[test]
+    fn leaving_the_square_or_climbing_too_high_is_out_of_area() {
+        let mut env = Env::new(EpisodeConfig::default()).unwrap();
+        let (t, _) = run(&mut env, world([0.0, -70.0, -2.0], vec![]), |_| {
+            [1.0, 0.0, 0.0]
+        });
+        assert_eq!(t.info.outcome, Some(Outcome::OutOfArea));
+        assert!(env.sim().unwrap().state().pos.x > 100.0);
+        let (t, _) = run(&mut env, world([0.0, -70.0, -2.0], vec![]), |_| {
+            [-1.0, 1.0, 0.0]
+        });
+        assert_eq!(t.info.outcome, Some(Outcome::OutOfArea));
+        assert!(env.sim().unwrap().state().height() > 12.0);
+    }
+
+    #[test]
+    fn a_rock_ahead_is_a_crash_with_the_paper_reward() {
+        let mut env = Env::new(EpisodeConfig::default()).unwrap();
+        let rock = Obstacle::Sphere {
+            center: [20.0, 0.0, -2.0],
+            radius: 2.0,
+        };
+        let (t, _) = run(&mut env, world([70.0, 0.0, -2.0], vec![rock]), |_| {
+            [1.0, 0.0, 0.0]
+        });
+        assert_eq!(t.info.outcome, Some(Outcome::Crash));
+        assert!(t.terminated);
+        assert!(t.info.crash.is_some());
+        // paper: the crash step gets the continuous part, here with C_obs = 1
+        assert_eq!(t.info.reward.c_obs, 1.0);
+        assert!(t.reward > -1.0 && t.reward < 0.0, "{}", t.reward);
+        assert!(env.metrics().min_obstacle_m < 1.0);
+        // the camera saw it coming: near pixels in the centre of the last input
+        assert!(
+            t.obs.depth[40 * 100 + 50] > 0.85,
+            "{}",
+            t.obs.depth[40 * 100 + 50]
+        );
+    }
+
+    #[test]
+    fn nan_actions_are_ignored_not_fatal() {
+        let mut env = Env::new(EpisodeConfig::default()).unwrap();
+        env.reset_with_world(world([0.0, 70.0, -2.0], vec![]), 0)
+            .unwrap();
+        let t = env.step([1.0, 0.0, 0.0]).unwrap();
+        assert!(!t.info.action_rejected);
+        let t = env.step([f32::NAN, 0.0, f32::INFINITY]).unwrap();
+        assert!(t.info.action_rejected);
+        assert_eq!(t.info.command, [4.0, 0.0, 0.0], "previous command kept");
+        assert!(t.reward.is_finite() && t.obs.state.iter().all(|v| v.is_finite()));
+        assert_eq!(
+            env.sim().unwrap().vehicle().rejected(),
+            0,
+            "never reached the vehicle"
+        );
+    }
+
+    #[test]
+    fn observation_is_the_firmware_preprocessing_of_the_frame() {
+        let mut env = Env::new(EpisodeConfig::default()).unwrap();
+        let obs = env.reset(5).unwrap();
+        let mut again = Box::new([0.0f32; DEPTH_LEN]);
+        let f = env.camera().depth_frame();
+        xnav_policy::preprocess::depth_to_input(&f, 10.0, &mut again).unwrap();
+        assert_eq!(obs.depth, again);
+        let sim = env.sim().unwrap();
+        let st = xnav_policy::state_features(
+            &sim.state().telemetry(),
+            sim.world().goal().to_array(),
+            &paper_state_scale(),
+        );
+        assert_eq!(obs.state, st);
+        // at the start: 70 m away (d_xy feature 1), at goal height (0.5), at rest
+        assert!((obs.state[0] - 1.0).abs() < 1e-6 && (obs.state[1] - 0.5).abs() < 1e-6);
+        assert!((obs.state[3]).abs() < 1e-6 && (obs.state[4] - 0.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn reference_depth_is_the_view_over_empty_ground_at_flight_height() {
+        let mut env = Env::new(EpisodeConfig::default()).unwrap();
+        let r = env.reference_depth().unwrap();
+        let obs = env
+            .reset_with_world(world([0.0, 70.0, -2.0], vec![]), 0)
+            .unwrap();
+        let worst = r
+            .iter()
+            .zip(obs.depth.iter())
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(worst < 1e-3, "{worst}");
+        // sky above the horizon, ground below, nearer (larger) towards the bottom
+        assert!(r[..40 * 100].iter().all(|&v| v == 0.0));
+        assert!(r[79 * 100 + 50] > r[60 * 100 + 50] && r[60 * 100 + 50] > 0.0);
+    }
 }
