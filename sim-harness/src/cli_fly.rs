@@ -329,9 +329,14 @@ pub struct FlySummary {
     pub control_grab_attempts: u64,
     /// Setpoints ignored by reason.
     pub setpoints_ignored: std::collections::BTreeMap<&'static str, u64>,
-    /// Frame-to-setpoint latency (ms) over all episodes.
+    /// Frame-to-setpoint latency (ms) over all episodes: a setpoint's arrival at the vehicle
+    /// minus the departure from the harness of the depth frame it was computed from.
     pub latency_ms: Percentiles,
-    /// Fraction of setpoints whose `time_boot_ms` matched a frame stamp.
+    /// How the frame behind each setpoint was known: `frame_stamp` (the companion echoes the
+    /// frame's stamp in `time_boot_ms`), `flight_log` (ticks of the daemon's flight log,
+    /// matched to setpoints), or `none`.
+    pub latency_source: &'static str,
+    /// Fraction of setpoints matched to a frame.
     pub latency_matched_fraction: f64,
     /// Frames the vehicle's parser rejected (CRC, unsigned, bad signature, ...).
     pub rx_rejected: u64,
@@ -410,6 +415,7 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
         control_grab_attempts: 0,
         setpoints_ignored: Default::default(),
         latency_ms: Percentiles::default(),
+        latency_source: "none",
         latency_matched_fraction: 0.0,
         rx_rejected: 0,
         failsafes: 0,
@@ -419,7 +425,9 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
         daemon_panics: 0,
         episodes_without_daemon: 0,
     };
-    let mut lat_all: Vec<(Percentiles, f64)> = Vec::new();
+    let mut lat_stamp: Vec<f64> = Vec::new();
+    let mut lat_log: Vec<f64> = Vec::new();
+    let (mut sp_total, mut sp_stamp, mut sp_log) = (0usize, 0usize, 0usize);
     let mut steps = 0u64;
     for ep in 0..cfg.episodes {
         let seed = cfg.seed + ep as u64;
@@ -537,7 +545,16 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
                 change: m.clone(),
             });
         }
-        lat_all.push((r.latency_ms, r.latency_matched_fraction));
+        let n_sp = hil.fc().record().setpoints.len();
+        sp_total += n_sp;
+        if !r.latency_samples_ms.is_empty() {
+            sp_stamp += r.latency_samples_ms.len();
+            lat_stamp.extend_from_slice(&r.latency_samples_ms);
+        } else if let Some(d) = &run_dir {
+            let (l, _) = flight_log_latency(&d.join(format!("episode-{ep}.recorder")), &hil, &r);
+            sp_log += l.len();
+            lat_log.extend(l);
+        }
         steps += c.setpoints_received;
         eprintln!(
             "fly: episode {} {} after {:.1} s: {} setpoints ({} unsafe), latency p50 {:?} ms",
@@ -562,13 +579,40 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
         metrics.push(r.metrics);
     }
     s.eval = Summary::of(&metrics, steps, wall0.elapsed().as_secs_f64());
-    // Latency over all episodes: the per-episode sample sets are not kept, so report the
-    // episode with the most samples' percentiles when there is more than one.
-    if let Some((p, f)) = lat_all.iter().max_by_key(|x| x.0.n) {
-        s.latency_ms = *p;
-        s.latency_matched_fraction = *f;
+    let total = sp_total.max(1) as f64;
+    if !lat_stamp.is_empty() {
+        s.latency_ms = Percentiles::of(&lat_stamp);
+        s.latency_source = "frame_stamp";
+        s.latency_matched_fraction = sp_stamp as f64 / total;
+    } else if !lat_log.is_empty() {
+        s.latency_ms = Percentiles::of(&lat_log);
+        s.latency_source = "flight_log";
+        s.latency_matched_fraction = sp_log as f64 / total;
     }
     Ok(s)
+}
+
+/// Latency samples of one episode from the daemon's flight log (empty if there is none).
+fn flight_log_latency(dir: &Path, hil: &Hil, r: &crate::realtime::HilResult) -> (Vec<f64>, f64) {
+    let Ok(log) = xnav_proto::recorder::read_log(dir) else {
+        return (Vec::new(), 0.0);
+    };
+    let ticks: Vec<(u64, u32)> = log
+        .records
+        .iter()
+        .filter_map(|rec| match rec {
+            xnav_proto::record::Record::Tick(t) if t.sent => Some((t.t_us, t.frame_id)),
+            _ => None,
+        })
+        .collect();
+    let setpoints: Vec<(f64, u32)> = hil
+        .fc()
+        .record()
+        .setpoints
+        .iter()
+        .map(|s| (s.t, s.time_boot_ms))
+        .collect();
+    crate::realtime::latency_from_flight_log(&ticks, &setpoints, &r.frames_sent)
 }
 
 fn abs(base: &Path, p: &Path) -> PathBuf {

@@ -69,6 +69,11 @@ impl RealtimeClock {
         self.start.elapsed().as_secs_f64()
     }
 
+    /// Seconds since start at `at` (0 for instants before the start).
+    pub fn secs_of(&self, at: Instant) -> f64 {
+        at.saturating_duration_since(self.start).as_secs_f64()
+    }
+
     /// The instant sim time `t_us` corresponds to.
     pub fn instant_of(&self, t_us: u64) -> Instant {
         self.start + Duration::from_micros(t_us)
@@ -173,7 +178,7 @@ pub struct CameraReport {
 
 struct CameraThread {
     shared: Arc<CameraShared>,
-    sent_rx: mpsc::Receiver<(u32, Instant)>,
+    sent_rx: mpsc::Receiver<(u32, u32, Instant)>,
     handle: Option<JoinHandle<CameraReport>>,
 }
 
@@ -235,8 +240,8 @@ impl CameraThread {
                         cam.render(&world, &pose)
                     };
                     render_ms.push(t0.elapsed().as_secs_f64() * 1e3);
-                    if streamer.send_frame(stamp_us, w, h, scale_um, frame).is_ok() {
-                        let _ = tx.send(((stamp_us / 1000) as u32, Instant::now()));
+                    if let Ok(id) = streamer.send_frame(stamp_us, w, h, scale_um, frame) {
+                        let _ = tx.send((id, (stamp_us / 1000) as u32, Instant::now()));
                     }
                 }
                 rep.stream = streamer.stats;
@@ -286,28 +291,88 @@ impl Drop for CameraThread {
     }
 }
 
-/// Remembers when recent frames left, to turn setpoint stamps into latencies.
+/// Remembers when frames left: recent ones by stamp (to turn echoed stamps into latencies),
+/// all of them by id (for [`latency_from_flight_log`]).
 struct SentFrames {
     ring: std::collections::VecDeque<(u32, Instant)>,
+    by_id: Vec<(u32, f64)>,
 }
 
 impl SentFrames {
     fn new() -> Self {
         Self {
             ring: std::collections::VecDeque::with_capacity(1024),
+            by_id: Vec::new(),
         }
     }
-    fn pull(&mut self, rx: &mpsc::Receiver<(u32, Instant)>) {
-        while let Ok(x) = rx.try_recv() {
+    fn pull(&mut self, rx: &mpsc::Receiver<(u32, u32, Instant)>, clock: &RealtimeClock) {
+        while let Ok((id, ms, at)) = rx.try_recv() {
             if self.ring.len() == 1024 {
                 self.ring.pop_front();
             }
-            self.ring.push_back(x);
+            self.ring.push_back((ms, at));
+            if self.by_id.len() < 10_000_000 {
+                self.by_id.push((id, clock.secs_of(at)));
+            }
         }
     }
     fn find(&self, ms: u32) -> Option<Instant> {
         self.ring.iter().rev().find(|x| x.0 == ms).map(|x| x.1)
     }
+}
+
+/// Frame-to-setpoint latency without the companion's help, from its flight log.
+///
+/// `ticks`: the log's ticks that sent a setpoint, in order: (daemon time µs, id of the
+/// depth frame used). `setpoints`: what the vehicle received, in order: (arrival s on our
+/// clock, the setpoint's `time_boot_ms`). `frames`: (frame id, departure s on our clock).
+///
+/// The daemon stamps setpoints with its own clock, a constant offset from its tick clock;
+/// the offset is the median difference over the first setpoints paired in order (before
+/// any fault could lose one), and every setpoint is then matched to the tick within 3 ms
+/// of it. Latency = arrival - departure of that tick's frame. Returns the latencies (ms)
+/// and the fraction of setpoints matched.
+pub fn latency_from_flight_log(
+    ticks: &[(u64, u32)],
+    setpoints: &[(f64, u32)],
+    frames: &[(u32, f64)],
+) -> (Vec<f64>, f64) {
+    if ticks.is_empty() || setpoints.is_empty() {
+        return (Vec::new(), 0.0);
+    }
+    let n = ticks.len().min(setpoints.len()).min(200);
+    let mut d: Vec<f64> = (0..n)
+        .map(|i| setpoints[i].1 as f64 - ticks[i].0 as f64 / 1000.0)
+        .collect();
+    d.sort_by(f64::total_cmp);
+    let c = d[n / 2];
+    let departure: std::collections::HashMap<u32, f64> = frames.iter().copied().collect();
+    let mut lat = Vec::new();
+    for &(arrival, tbm) in setpoints {
+        let want_us = (tbm as f64 - c) * 1000.0;
+        let i = ticks.partition_point(|t| (t.0 as f64) < want_us);
+        let best = [i.checked_sub(1), Some(i)]
+            .into_iter()
+            .flatten()
+            .filter(|&k| k < ticks.len())
+            .min_by(|&a, &b| {
+                (ticks[a].0 as f64 - want_us)
+                    .abs()
+                    .total_cmp(&(ticks[b].0 as f64 - want_us).abs())
+            });
+        let Some(k) = best else { continue };
+        if (ticks[k].0 as f64 - want_us).abs() > 3000.0 {
+            continue;
+        }
+        if let Some(dep) = departure.get(&ticks[k].1) {
+            let l = (arrival - dep) * 1e3;
+            if (0.0..2000.0).contains(&l) {
+                lat.push(l);
+            }
+        }
+    }
+    let f = lat.len() as f64 / setpoints.len() as f64;
+    (lat, f)
 }
 
 // ------------------------------------------------------------------------- HIL driver
@@ -357,8 +422,15 @@ pub struct HilResult {
     pub latency_ms: Percentiles,
     /// Fraction of applied-or-ignored setpoints that could be matched to a frame.
     pub latency_matched_fraction: f64,
+    /// The latency samples behind `latency_ms` (ms).
+    #[serde(skip)]
+    pub latency_samples_ms: Vec<f64>,
     /// Camera counters.
     pub camera: CameraReport,
+    /// Every frame streamed: (frame id, departure in s on the run's clock), for
+    /// [`latency_from_flight_log`].
+    #[serde(skip)]
+    pub frames_sent: Vec<(u32, f64)>,
     /// Link counters.
     pub link: LinkIoStats,
     /// Main-loop deadlines missed.
@@ -474,7 +546,7 @@ impl Hil {
                 if self.fc.rx_stats().frames > before {
                     self.link.accept_last_sender();
                 }
-                sent.pull(&cam.sent_rx);
+                sent.pull(&cam.sent_rx, &clock);
                 let recs = &self.fc.record().setpoints;
                 for r in &recs[seen..] {
                     if let Some(s) = sent.find(r.time_boot_ms) {
@@ -541,6 +613,7 @@ impl Hil {
             }
         }
         let camera = cam.finish();
+        sent.pull(&cam.sent_rx, &clock);
         let wall_s = clock.wall_s();
         let s = *self.sim.state();
         let metrics = EpisodeMetrics {
@@ -568,17 +641,18 @@ impl Hil {
         // A companion that does not echo frame stamps still matches one now and then by
         // coincidence (its own clock passes through our stamp values): below half the
         // setpoints matched, the numbers would be noise, so none are reported.
-        let latency_ms = if matched_fraction >= 0.5 {
-            Percentiles::of(&latencies)
-        } else {
-            Percentiles::default()
-        };
+        if matched_fraction < 0.5 {
+            latencies.clear();
+        }
+        let latency_ms = Percentiles::of(&latencies);
         Ok(HilResult {
             metrics,
             fc: self.fc.summary(),
             latency_ms,
             latency_matched_fraction: matched_fraction,
+            latency_samples_ms: latencies,
             camera,
+            frames_sent: sent.by_id,
             link: self.link.stats,
             loop_overruns: overruns,
             companion_seen_at_s: companion_at.map(|t| t as f64 * 1e-6),
@@ -811,5 +885,47 @@ impl ExternalPose {
             max_pose_gap_ms: max_gap,
             wall_s: clock.wall_s(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flight_log_latency_matches_ticks_to_setpoints_despite_offset_and_loss() {
+        // Daemon ticks at 60 Hz from t = 1 s of its clock, each using frame k / 2; its
+        // setpoints carry time_boot_ms = tick time + 1234 ms (another clock).
+        let ticks: Vec<(u64, u32)> = (0..600)
+            .map(|k| (1_000_000 + k * 16_667, k as u32 / 2))
+            .collect();
+        // Frame j left our harness at 0.5 + j / 30 s; the setpoint of tick k arrives 7 ms
+        // after the frame's departure + 2 ms per ... i.e. exactly 12 ms after departure.
+        let frames: Vec<(u32, f64)> = (0..300).map(|j| (j, 0.5 + j as f64 / 30.0)).collect();
+        let mut setpoints: Vec<(f64, u32)> = ticks
+            .iter()
+            .map(|&(t_us, fid)| (frames[fid as usize].1 + 0.012, (t_us / 1000 + 1234) as u32))
+            .collect();
+        setpoints.drain(300..320); // lost on the link
+        let (lat, f) = latency_from_flight_log(&ticks, &setpoints, &frames);
+        assert!((f - 1.0).abs() < 1e-9, "all matched: {f}");
+        let p = Percentiles::of(&lat);
+        assert!(
+            (p.p50.unwrap() - 12.0).abs() < 1e-6 && (p.max.unwrap() - 12.0).abs() < 1e-6,
+            "{p:?}"
+        );
+        // Nothing to match: nothing reported.
+        assert_eq!(latency_from_flight_log(&[], &setpoints, &frames).0.len(), 0);
+    }
+
+    #[test]
+    fn percentiles_of_a_known_sample() {
+        let v: Vec<f64> = (1..=100).map(f64::from).collect();
+        let p = Percentiles::of(&v);
+        assert_eq!(
+            (p.n, p.p50, p.p99, p.max),
+            (100, Some(51.0), Some(99.0), Some(100.0))
+        );
+        assert_eq!(Percentiles::of(&[]).p50, None);
     }
 }
