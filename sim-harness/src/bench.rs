@@ -35,6 +35,10 @@ pub struct BenchResult {
     pub depth_fps_80x100: f64,
     /// Depth frames per second at 212 x 120, fast caster.
     pub depth_fps_212x120: f64,
+    /// Depth frames per second at 424 x 240, fast caster.
+    pub depth_fps_424x240: f64,
+    /// Depth frames per second at 848 x 480 (the D435's full size), fast caster.
+    pub depth_fps_848x480: f64,
     /// Rays per second of the fast caster (100 x 80 frames).
     pub rays_per_s: f64,
     /// Rays per second of rapier's own `cast_ray` on the same frames, for comparison.
@@ -107,6 +111,8 @@ pub fn measure(args: &BenchArgs) -> Result<BenchResult> {
 
     let depth_fps_80x100 = fps(&world, CameraConfig::d435(100, 80), s, args.seed)?;
     let depth_fps_212x120 = fps(&world, CameraConfig::d435(212, 120), s, args.seed)?;
+    let depth_fps_424x240 = fps(&world, CameraConfig::d435(424, 240), s, args.seed)?;
+    let depth_fps_848x480 = fps(&world, CameraConfig::d435(848, 480), s, args.seed)?;
 
     // rapier's cast_ray on the same 100 x 80 frames.
     let phys = Physics::new(&world, 0.25, Vec3::new(0.0, 0.0, -500.0), Quat::IDENTITY);
@@ -137,6 +143,8 @@ pub fn measure(args: &BenchArgs) -> Result<BenchResult> {
         physics_steps_per_s,
         depth_fps_80x100,
         depth_fps_212x120,
+        depth_fps_424x240,
+        depth_fps_848x480,
         rays_per_s: depth_fps_80x100 * 8000.0,
         rapier_rays_per_s: rapier_fps * 8000.0,
         env_steps_per_s,
