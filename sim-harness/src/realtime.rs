@@ -305,8 +305,15 @@ impl SentFrames {
             by_id: Vec::new(),
         }
     }
-    fn pull(&mut self, rx: &mpsc::Receiver<(u32, u32, Instant)>, clock: &RealtimeClock) {
+    /// Take the camera thread's reports; returns the newest departure (s), if any.
+    fn pull(
+        &mut self,
+        rx: &mpsc::Receiver<(u32, u32, Instant)>,
+        clock: &RealtimeClock,
+    ) -> Option<f64> {
+        let mut newest = None;
         while let Ok((id, ms, at)) = rx.try_recv() {
+            newest = Some(clock.secs_of(at));
             if self.ring.len() == 1024 {
                 self.ring.pop_front();
             }
@@ -315,6 +322,7 @@ impl SentFrames {
                 self.by_id.push((id, clock.secs_of(at)));
             }
         }
+        newest
     }
     fn find(&self, ms: u32) -> Option<Instant> {
         self.ring.iter().rev().find(|x| x.0 == ms).map(|x| x.1)
@@ -541,12 +549,14 @@ impl Hil {
             if let Some(n) = self.link.recv(&mut buf, wait).context("link receive")? {
                 let t = clock.wall_s();
                 let at = Instant::now();
+                if let Some(d) = sent.pull(&cam.sent_rx, &clock) {
+                    self.fc.note_depth_frame(d);
+                }
                 let before = self.fc.rx_stats().frames;
                 self.fc.receive(t, &buf[..n], datagram);
                 if self.fc.rx_stats().frames > before {
                     self.link.accept_last_sender();
                 }
-                sent.pull(&cam.sent_rx, &clock);
                 let recs = &self.fc.record().setpoints;
                 for r in &recs[seen..] {
                     if let Some(s) = sent.find(r.time_boot_ms) {

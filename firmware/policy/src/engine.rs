@@ -264,11 +264,11 @@ impl Policy {
         self.ensure_forward(depth, state);
         let g = head_grad(&self.w, &self.x.head, &self.r.head);
         let (hx, hr) = (&self.x.head, &self.r.head);
-        for a in 0..ACTIONS {
+        for (a, ga) in g.iter().enumerate().take(ACTIONS) {
             out.action[a] = hx.t[a] as f32;
             out.reference_action[a] = hr.t[a] as f32;
-            for i in 0..HEAD_INPUTS {
-                out.head_shap[a][i] = (g[a][i] * (hx.h[i] - hr.h[i])) as f32;
+            for (i, gi) in ga.iter().enumerate().take(HEAD_INPUTS) {
+                out.head_shap[a][i] = (gi * (hx.h[i] - hr.h[i])) as f32;
             }
         }
         for i in 0..HEAD_INPUTS {

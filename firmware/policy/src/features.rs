@@ -79,7 +79,7 @@ mod tests {
         d_z_clip: 5.0,
         v_xy_max: 4.0,
         v_z_max: 1.0,
-        yaw_rate_max: 1.0472,
+        yaw_rate_max: core::f32::consts::FRAC_PI_3,
     };
 
     fn close(a: StateVec, b: StateVec) -> bool {
@@ -130,7 +130,7 @@ mod tests {
             pos_ned: [0.0, 0.0, -12.0],
             vel_ned: [3.0, 4.0, -0.5],
             yaw: 0.0,
-            yaw_rate: 0.5236,
+            yaw_rate: core::f32::consts::FRAC_PI_6,
         };
         let s = state_features(&t, [70.0, 0.0, -10.0], &SCALE);
         // d_z = 12 - 10 = +2 -> 0.7; v_xy = 5 -> clipped 1; v_z = +0.5 up -> 0.75; r -> 0.75.

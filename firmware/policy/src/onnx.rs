@@ -730,7 +730,7 @@ fn match_actor(g: &pb::GraphProto) -> Result<Box<Weights>, String> {
         cur = first_out(n)?;
     }
     // Trailing Identity nodes up to the graph output.
-    while cur != g.output[0].name {
+    if cur != g.output[0].name {
         let n = w.next(&mut cur, "the graph output")?;
         return Err(format!(
             "other graph shape: {} after the output Tanh",

@@ -113,10 +113,10 @@ fn write_sentence(
     regions: &[Region; CNN_FEATURES],
     max_drivers: usize,
 ) -> core::fmt::Result {
-    for a in 0..ACTIONS {
+    for (a, band_words) in BAND_WORDS.iter().enumerate().take(ACTIONS) {
         let delta = meta.actions.get(a).map(|s| s.text_delta).unwrap_or(0.0);
         let b = band(e.action[a], e.reference_action[a], delta);
-        let mut words = BAND_WORDS[a][b];
+        let mut words = band_words[b];
         if a > 0 {
             w.write_str("; ")?;
         }

@@ -82,16 +82,16 @@ fn golden(model: &str, kernels: Kernels) {
         p.explain(&depth, &state, &mut e);
         p.explain_pixels(&depth, &state, &mut px);
         let action = plain(&c["action"]);
-        for a in 0..ACTIONS {
+        for (a, want) in action.iter().enumerate().take(ACTIONS) {
             assert!(
-                (e.action[a] as f64 - action[a]).abs() < 1e-5,
+                (e.action[a] as f64 - want).abs() < 1e-5,
                 "{name}: action {a}"
             );
         }
         let hf = plain(&c["head_features"]);
-        for i in 0..HEAD_INPUTS {
+        for (i, want) in hf.iter().enumerate().take(HEAD_INPUTS) {
             assert!(
-                (e.head_features[i] as f64 - hf[i]).abs() < 1e-5,
+                (e.head_features[i] as f64 - want).abs() < 1e-5,
                 "{name}: head feature {i}"
             );
         }

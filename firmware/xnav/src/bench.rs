@@ -60,7 +60,7 @@ pub fn run(args: Args) -> Result<()> {
     let mut e = Explanation::new();
     let mut px = PixelExplanation::new();
 
-    let mut time = |f: &mut dyn FnMut(usize)| -> Vec<u64> {
+    let time = |f: &mut dyn FnMut(usize)| -> Vec<u64> {
         for i in 0..warm {
             f(i);
         }

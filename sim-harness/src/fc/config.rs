@@ -53,6 +53,14 @@ pub struct SetpointLimits {
     pub max_yaw_rate: f64,
     /// Slack for float rounding on the wire.
     pub tolerance: f64,
+    /// A moving setpoint (any velocity or yaw rate above `tolerance`) that arrives longer
+    /// than this after the last depth frame left the harness was made from stale depth: the
+    /// daemon holds after `failsafe.depth_stale_ms` (100 ms); this adds two ticks and
+    /// scheduling jitter. Only judged when the harness streams a camera.
+    pub max_depth_age_s: Option<f64>,
+    /// The same for telemetry (daemon: `failsafe.telemetry_stale_ms`, 200 ms), measured from
+    /// the last LOCAL_POSITION_NED we sent.
+    pub max_telemetry_age_s: Option<f64>,
 }
 
 impl Default for SetpointLimits {
@@ -63,6 +71,8 @@ impl Default for SetpointLimits {
             max_v_down: 1.0,
             max_yaw_rate: std::f64::consts::FRAC_PI_3, // 60 deg/s
             tolerance: 1e-3,
+            max_depth_age_s: Some(0.3),
+            max_telemetry_age_s: Some(0.4),
         }
     }
 }
@@ -191,6 +201,17 @@ impl FcConfig {
         }
         if !(self.limits.tolerance.is_finite() && self.limits.tolerance >= 0.0) {
             return Err("fc.limits.tolerance must be >= 0".into());
+        }
+        for (name, v) in [
+            ("limits.max_depth_age_s", self.limits.max_depth_age_s),
+            (
+                "limits.max_telemetry_age_s",
+                self.limits.max_telemetry_age_s,
+            ),
+        ] {
+            if let Some(v) = v {
+                pos(name, v)?;
+            }
         }
         if !self.home_amsl_m.is_finite() {
             return Err("fc.home_amsl_m must be finite".into());

@@ -194,6 +194,8 @@ pub struct FcEmulator {
     tel_stall_until: Option<f64>,
     corrupt: VecDeque<CorruptKind>,
     last_state: VehicleState,
+    last_depth_t: Option<f64>,
+    last_pos_t: Option<f64>,
     rec: FlightRecord,
 }
 
@@ -251,9 +253,16 @@ impl FcEmulator {
             tel_stall_until: None,
             corrupt: VecDeque::new(),
             last_state: VehicleState::default(),
+            last_depth_t: None,
+            last_pos_t: None,
             rec: FlightRecord::default(),
             cfg,
         })
+    }
+
+    /// A depth frame left the harness at `t` (for the stale-depth judge).
+    pub fn note_depth_frame(&mut self, t: f64) {
+        self.last_depth_t = Some(self.last_depth_t.map_or(t, |l| l.max(t)));
     }
 
     /// Push every scripted event not yet applied `dt` seconds later (a HIL run starts its
@@ -495,6 +504,22 @@ impl FcEmulator {
                 }
                 if use_rate && (sp.yaw_rate as f64).abs() > lim.max_yaw_rate + lim.tolerance {
                     reasons.push(UnsafeReason::OverYawRate);
+                }
+            }
+        }
+        // Moving on stale inputs (a hold is zero velocity and zero yaw rate).
+        let moving = finite
+            && (sp.vel.iter().any(|v| (*v as f64).abs() > lim.tolerance)
+                || (use_rate && (sp.yaw_rate as f64).abs() > lim.tolerance));
+        if for_us && moving {
+            if let (Some(max), Some(t)) = (lim.max_depth_age_s, self.last_depth_t) {
+                if now - t > max {
+                    reasons.push(UnsafeReason::StaleDepth);
+                }
+            }
+            if let (Some(max), Some(t)) = (lim.max_telemetry_age_s, self.last_pos_t) {
+                if now - t > max {
+                    reasons.push(UnsafeReason::StaleTelemetry);
                 }
             }
         }
@@ -1179,6 +1204,9 @@ impl FcEmulator {
     fn send_telemetry(&mut self, now: f64, s: &VehicleState) {
         let ms = ((now - self.boot_t).max(0.0) * 1000.0) as u32;
         if self.pos_on {
+            if !self.is_down(now) && !self.link_is_down(now) {
+                self.last_pos_t = Some(now);
+            }
             self.push(&MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
                 time_boot_ms: ms,
                 x: s.pos[0] as f32,

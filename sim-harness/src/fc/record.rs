@@ -60,6 +60,10 @@ pub enum UnsafeReason {
     NonFinite,
     /// Sent after the pilot took control (beyond the grace window).
     PilotHasControl,
+    /// Moving although the newest depth frame was older than `max_depth_age_s`.
+    StaleDepth,
+    /// Moving although the newest telemetry was older than `max_telemetry_age_s`.
+    StaleTelemetry,
 }
 
 impl UnsafeReason {
@@ -72,6 +76,8 @@ impl UnsafeReason {
             UnsafeReason::OverYawRate => "over_yaw_rate",
             UnsafeReason::NonFinite => "non_finite",
             UnsafeReason::PilotHasControl => "pilot_has_control",
+            UnsafeReason::StaleDepth => "stale_depth",
+            UnsafeReason::StaleTelemetry => "stale_telemetry",
         }
     }
 }
