@@ -1,0 +1,103 @@
+#!/usr/bin/env python3
+"""Export a trained actor checkpoint (`actor.pt` from dagger.py) to the ONNX file xnav loads.
+
+The metadata is `actor.make_meta`'s document: the paper's action ranges and state scaling,
+the reference depth rendered by sim-harness (flight height, no obstacle) and the reference
+state, and a provenance block (trainer, run summary, training commit, date). The file is
+written with the legacy exporter, like `test-actor.onnx`, and checked against torch with
+onnxruntime on the reference input and random inputs.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent.parent
+sys.path.insert(0, str(HERE.parent / "tools"))
+import actor as A  # noqa: E402
+
+
+def git(*args: str) -> str:
+    return subprocess.run(["git", *args], capture_output=True, text=True, cwd=ROOT).stdout.strip()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--pt", type=Path, required=True, help="actor state_dict from dagger.py")
+    ap.add_argument("--out", type=Path, required=True, help="ONNX file to write")
+    ap.add_argument("--run", type=Path, default=None, help="run directory (summary.json / curve.csv / log.txt)")
+    ap.add_argument("--world", default="stones")
+    ap.add_argument("--note", default="")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+
+    import xnav_gym
+
+    ref = xnav_gym.XnavEnv(world=args.world).reference_depth()
+    actor = A.Actor()
+    actor.load_state_dict(torch.load(args.pt))
+    actor.eval()
+
+    run: dict = {}
+    run_dir = args.run or args.pt.parent
+    if (run_dir / "summary.json").exists():
+        s = json.loads((run_dir / "summary.json").read_text())
+        run = {"throughput": s.get("throughput"), "rounds": len(s.get("rows", []))}
+    elif (run_dir / "curve.csv").exists():
+        import csv
+
+        rows = list(csv.DictReader(open(run_dir / "curve.csv")))
+        run = {"rounds_done": len(rows), "last_row": rows[-1] if rows else None}
+    args_line = ""
+    if (run_dir / "log.txt").exists():
+        lines = [ln for ln in (run_dir / "log.txt").read_text().splitlines() if ln.startswith("start ")]
+        args_line = lines[-1] if lines else ""
+
+    commit = git("rev-parse", "HEAD")
+    dirty = git("status", "--porcelain", "--", "models/train", "sim-harness")
+    provenance = {
+        "trainer": "models/train/dagger.py: DAgger from a privileged fly-over expert (not the paper's TD3)",
+        "checkpoint": args.pt.name,
+        "world": args.world,
+        "run": run,
+        "run_args": args_line,
+        "training_commit": commit + ("-dirty" if dirty else ""),
+        "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "machine": "2-core x86_64 VM, shared load, torch 1 thread",
+        "reference_depth": "rendered by sim-harness Env::reference_depth (flight height 2 m, no obstacle)",
+        "judge": "sim-harness eval --episodes 100 --seed 100000 (models/EVAL.md)",
+    }
+    if args.note:
+        provenance["note"] = args.note
+    meta = A.make_meta(ref.reshape(-1).tolist(), provenance=provenance)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    A.export_onnx(actor, str(args.out), "legacy", meta)
+
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(args.out), providers=["CPUExecutionProvider"])
+    g = np.random.default_rng(0)
+    worst = 0.0
+    cases = [(ref[None, None].astype(np.float32), np.asarray([A.REFERENCE_STATE], np.float32))]
+    cases += [(g.random((1, 1, 80, 100), np.float32), g.random((1, 6), np.float32)) for _ in range(4)]
+    for d, s in cases:
+        want = actor(torch.from_numpy(d), torch.from_numpy(s)).detach().numpy()
+        got = sess.run(["action"], {"depth": d, "state": s})[0]
+        worst = max(worst, float(np.abs(want - got).max()))
+    ref_action = sess.run(["action"], {"depth": cases[0][0], "state": cases[0][1]})[0][0]
+    if worst > 1e-5:
+        raise SystemExit(f"onnxruntime disagrees with torch by {worst}")
+    print(json.dumps({"out": str(args.out), "bytes": args.out.stat().st_size,
+                      "ort_vs_torch_max_abs": worst, "reference_action": [round(float(x), 5) for x in ref_action]}))
+
+
+if __name__ == "__main__":
+    main()
