@@ -259,6 +259,21 @@ impl Policy {
         }
     }
 
+    /// The last conv layer's activation maps (after ReLU, before its pool) of the input
+    /// last run through [`Policy::forward`] or [`Policy::explain`], channel by channel: the
+    /// maps SHAP-CAM weights, for drawing them (the paper's Fig. 7). `None` before any run.
+    pub fn last_conv_maps(&self, out: &mut [[f32; CAM_LEN]; CNN_FEATURES]) -> Option<()> {
+        if !self.x_valid {
+            return None;
+        }
+        for (i, z) in self.x.z3.iter().enumerate() {
+            for (k, map) in out.iter_mut().enumerate() {
+                map[i] = z[k].max(0.0);
+            }
+        }
+        Some(())
+    }
+
     /// Forward + head DeepSHAP + SHAP-CAM + sentence, into `out`; no allocation.
     pub fn explain(&mut self, depth: &DepthImage, state: &StateVec, out: &mut Explanation) {
         self.ensure_forward(depth, state);

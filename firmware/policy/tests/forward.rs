@@ -193,3 +193,46 @@ fn text_names_the_band_and_the_driver() {
     }
     assert!(seen_driver);
 }
+
+/// The maps the report draws (Fig. 7) are the ones the network pools: max-pool 2x2 (ceil)
+/// then the average of each map gives the CNN features the head sees.
+#[test]
+fn last_conv_maps_pool_to_the_head_features() {
+    use xnav_policy::{CAM_H, CAM_LEN, CAM_W};
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
+    let mut p = Policy::load(&root.join("test-actor.onnx")).unwrap();
+    let mut maps = [[0.0f32; CAM_LEN]; CNN_FEATURES];
+    assert!(
+        p.last_conv_maps(&mut maps).is_none(),
+        "no maps before a run"
+    );
+    let mut r = rng(7);
+    let d = scene(&mut r);
+    let s = random_state(&mut r);
+    let mut e = Explanation::new();
+    p.explain(&d, &s, &mut e);
+    p.last_conv_maps(&mut maps).unwrap();
+    let (ph, pw) = (CAM_H.div_ceil(2), CAM_W.div_ceil(2));
+    for (k, map) in maps.iter().enumerate() {
+        assert!(map.iter().all(|v| *v >= 0.0), "map {k} is after ReLU");
+        let mut sum = 0.0f64;
+        for py in 0..ph {
+            for px in 0..pw {
+                let mut m = 0.0f32;
+                for y in 2 * py..(2 * py + 2).min(CAM_H) {
+                    for x in 2 * px..(2 * px + 2).min(CAM_W) {
+                        m = m.max(map[y * CAM_W + x]);
+                    }
+                }
+                sum += m as f64;
+            }
+        }
+        let mean = sum / (ph * pw) as f64;
+        let want = e.head_features[k] as f64;
+        assert!(
+            (mean - want).abs() <= 1e-5 * want.abs().max(1.0),
+            "feature {k}: pooled map {mean} vs head feature {want}"
+        );
+    }
+    assert!(maps.iter().flatten().any(|v| *v > 0.0), "maps all zero");
+}

@@ -72,8 +72,9 @@ fn main() -> ExitCode {
             ExitCode::from(2)
         }
         Err(Failure::Run(e)) => {
+            // One message, through tracing (stderr, and journald's error priority under
+            // systemd); the same text on stderr again would only repeat it.
             tracing::error!("{e:#}");
-            eprintln!("xnavd: {e:#}");
             ExitCode::from(1)
         }
     }
@@ -107,11 +108,11 @@ fn check_config(path: &Path) -> Result<(), Failure> {
     let cfg = load_config(path)?;
     // A model that will not load is a bad config too: it names the file to fix.
     let policy = load_policy(&cfg).map_err(Failure::Config)?;
-    println!("{}: OK", path.display());
-    println!("{}", cfg.summary());
     let m = policy.meta();
-    println!(
-        "model ok:  {} actions [{}], depth_max {} m",
+    let report = format!(
+        "{}: OK\n{}\nmodel ok:  {} actions [{}], depth_max {} m\n",
+        path.display(),
+        cfg.summary(),
         m.format,
         m.actions
             .iter()
@@ -120,6 +121,9 @@ fn check_config(path: &Path) -> Result<(), Failure> {
             .join(", "),
         m.depth_max_m
     );
+    // A closed stdout (`| head`) is not a config error: write without panicking.
+    use std::io::Write as _;
+    let _ = std::io::stdout().lock().write_all(report.as_bytes());
     Ok(())
 }
 
@@ -166,6 +170,9 @@ fn open_realsense(
     anyhow::bail!("depth.source: \"realsense\" needs xnavd built with `--features realsense`")
 }
 
+/// `SIGXFSZ` (file size limit exceeded): 25 on Linux x86_64 and aarch64.
+const SIGXFSZ: i32 = 25;
+
 fn unix_us() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -196,6 +203,16 @@ fn run(path: &Path) -> Result<(), Failure> {
         .enable_all()
         .build()
         .context("starting the I/O runtime")
+        .map_err(Failure::Run)?;
+
+    // A file-size limit (systemd's LimitFSIZE=, `ulimit -f`) must cost flight-log records,
+    // not the flight: without a handler, SIGXFSZ kills the process at the first write past
+    // the limit. With one installed, the write fails with EFBIG and the recorder counts it.
+    let _xfsz = rt
+        .block_on(async {
+            tokio::signal::unix::signal(tokio::signal::unix::SignalKind::from_raw(SIGXFSZ))
+        })
+        .context("installing the SIGXFSZ handler")
         .map_err(Failure::Run)?;
 
     let clock = MonotonicClock;
@@ -325,6 +342,23 @@ fn run(path: &Path) -> Result<(), Failure> {
         counters.setpoints_sent.load(Ordering::Relaxed),
         counters.setpoints_refused.load(Ordering::Relaxed),
         counters.overrides.load(Ordering::Relaxed),
+    );
+    let lc = control.link().rx.snapshot().counters;
+    tracing::info!(
+        "link: {} frames received, {} accepted; dropped {} bad CRC, {} unsigned, {} bad signature, {} replayed, {} from other systems, {} unknown, {} unparsable; {} bytes skipped; {} sent, {} send failures, {} reconnects",
+        lc.rx_frames,
+        lc.rx_accepted,
+        lc.drop_bad_crc,
+        lc.drop_unsigned,
+        lc.drop_bad_signature,
+        lc.drop_replayed,
+        lc.drop_foreign,
+        lc.drop_unknown_msg,
+        lc.drop_parse,
+        lc.skipped_bytes,
+        lc.tx_frames,
+        lc.tx_dropped_full + lc.tx_failed,
+        lc.reconnects,
     );
     // The loop (and with it the link handles, the camera and the recorder's queue) goes
     // first; then the recorder drains and closes the log.

@@ -126,9 +126,11 @@ fn activation_maps(
     } else {
         format!("the model re-run on the recorded input differs from the recorded action by up to {diff:.3e} (another model, or other kernels?)")
     };
-    Err(format!(
-        "xnav_policy::Policy does not expose the last conv layer's activations in this build, so the maps cannot be drawn ({check})"
-    ))
+    let mut maps = [[0.0f32; xnav_policy::CAM_LEN]; xnav_policy::CNN_FEATURES];
+    policy
+        .last_conv_maps(&mut maps)
+        .ok_or("the model produced no activations")?;
+    Ok((maps, check))
 }
 
 /// Run one figure, turning an error or a panic inside the drawing library into a reason.

@@ -266,16 +266,13 @@ fn report_from_a_recorded_flight_has_every_figure_decodable_and_not_blank() {
                 );
                 drawn += 1;
             }
-            None => {
-                // Only the activation maps may be missing, and the page must say why.
-                assert_eq!(f.id, "activations", "{} not drawn: {:?}", f.id, f.skipped);
-                assert!(html.contains("Not drawn"));
-            }
+            None => panic!("{} not drawn: {:?}", f.id, f.skipped),
         }
     }
-    assert!(drawn >= 6, "{drawn} figures drawn");
+    assert!(drawn >= 7, "{drawn} figures drawn");
     for id in [
         "tick",
+        "activations",
         "strip",
         "traces",
         "summary",
