@@ -29,25 +29,19 @@ def git(*args: str) -> str:
     return subprocess.run(["git", *args], capture_output=True, text=True, cwd=ROOT).stdout.strip()
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--pt", type=Path, required=True, help="actor state_dict from dagger.py")
-    ap.add_argument("--out", type=Path, required=True, help="ONNX file to write")
-    ap.add_argument("--run", type=Path, default=None, help="run directory (summary.json / curve.csv / log.txt)")
-    ap.add_argument("--world", default="stones")
-    ap.add_argument("--note", default="")
-    args = ap.parse_args()
+def export(pt: Path, out: Path, world: str = "stones", run_dir: Path | None = None,
+           extra: dict | None = None) -> dict:
+    """Write `out` from checkpoint `pt`; returns size, onnxruntime check and reference action."""
     torch.set_num_threads(1)
-
     import xnav_gym
 
-    ref = xnav_gym.XnavEnv(world=args.world).reference_depth()
+    ref = xnav_gym.XnavEnv(world=world).reference_depth()
     actor = A.Actor()
-    actor.load_state_dict(torch.load(args.pt))
+    actor.load_state_dict(torch.load(pt))
     actor.eval()
 
     run: dict = {}
-    run_dir = args.run or args.pt.parent
+    run_dir = run_dir or pt.parent
     if (run_dir / "summary.json").exists():
         s = json.loads((run_dir / "summary.json").read_text())
         run = {"throughput": s.get("throughput"), "rounds": len(s.get("rows", []))}
@@ -65,8 +59,8 @@ def main() -> None:
     dirty = git("status", "--porcelain", "--", "models/train", "sim-harness")
     provenance = {
         "trainer": "models/train/dagger.py: DAgger from a privileged fly-over expert (not the paper's TD3)",
-        "checkpoint": args.pt.name,
-        "world": args.world,
+        "checkpoint": pt.name,
+        "world": world,
         "run": run,
         "run_args": args_line,
         "training_commit": commit + ("-dirty" if dirty else ""),
@@ -75,15 +69,14 @@ def main() -> None:
         "reference_depth": "rendered by sim-harness Env::reference_depth (flight height 2 m, no obstacle)",
         "judge": "sim-harness eval --episodes 100 --seed 100000 (models/EVAL.md)",
     }
-    if args.note:
-        provenance["note"] = args.note
+    provenance.update(extra or {})
     meta = A.make_meta(ref.reshape(-1).tolist(), provenance=provenance)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    A.export_onnx(actor, str(args.out), "legacy", meta)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    A.export_onnx(actor, str(out), "legacy", meta)
 
     import onnxruntime as ort
 
-    sess = ort.InferenceSession(str(args.out), providers=["CPUExecutionProvider"])
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     g = np.random.default_rng(0)
     worst = 0.0
     cases = [(ref[None, None].astype(np.float32), np.asarray([A.REFERENCE_STATE], np.float32))]
@@ -95,8 +88,20 @@ def main() -> None:
     ref_action = sess.run(["action"], {"depth": cases[0][0], "state": cases[0][1]})[0][0]
     if worst > 1e-5:
         raise SystemExit(f"onnxruntime disagrees with torch by {worst}")
-    print(json.dumps({"out": str(args.out), "bytes": args.out.stat().st_size,
-                      "ort_vs_torch_max_abs": worst, "reference_action": [round(float(x), 5) for x in ref_action]}))
+    return {"out": str(out), "bytes": out.stat().st_size, "ort_vs_torch_max_abs": worst,
+            "reference_action": [round(float(x), 5) for x in ref_action]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--pt", type=Path, required=True, help="actor state_dict from dagger.py")
+    ap.add_argument("--out", type=Path, required=True, help="ONNX file to write")
+    ap.add_argument("--run", type=Path, default=None, help="run directory (summary.json / curve.csv / log.txt)")
+    ap.add_argument("--world", default="stones")
+    ap.add_argument("--note", default="")
+    args = ap.parse_args()
+    extra = {"note": args.note} if args.note else {}
+    print(json.dumps(export(args.pt, args.out, args.world, args.run, extra)))
 
 
 if __name__ == "__main__":
