@@ -276,6 +276,11 @@ def main() -> None:
         actor.load_state_dict(torch.load(args.init))
     actor = actor.to(memory_format=torch.channels_last)
     log(f"start {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} args {vars(args)}")
+    root = HERE.parent.parent
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=root).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain", "--", "models/train", "models/tools", "sim-harness"],
+                           capture_output=True, text=True, cwd=root).stdout.strip()
+    log(f"commit {head}{'-dirty' if dirty else ''}")
 
     t_start = time.time()
     rows = []
@@ -333,25 +338,11 @@ def main() -> None:
     log("throughput " + json.dumps(throughput))
     (args.out / "summary.json").write_text(json.dumps({"rows": rows, "throughput": throughput}, indent=2))
     if args.export:
-        actor = A.Actor()
-        actor.load_state_dict(torch.load(args.out / "actor.pt"))
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=HERE).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "models/train"], capture_output=True,
-                               text=True, cwd=HERE.parent.parent).stdout.strip()
-        meta = A.make_meta(ref.reshape(-1).tolist(), provenance={
-            "trainer": "models/train/dagger.py (DAgger from a privileged fly-over expert; not the paper's TD3)",
-            "world": args.world, "seed": args.seed, "rounds": args.rounds, "episodes_per_round": args.episodes,
-            "fit_steps_per_round": args.fit_steps, "batch": args.batch, "lr": args.lr,
-            "best_round": best[1], "env_steps": env_steps, "grad_steps": grad_steps,
-            "training_commit": commit + ("-dirty" if dirty else ""),
-            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "wall_s": round(wall, 1),
-            "machine": "2-core x86_64 VM, shared load, torch 1 thread",
-            "reference_depth": "rendered by sim-harness (Env::reference_depth): flight height, no obstacle",
-            "validation": rows[best[1]],
-        })
-        A.export_onnx(actor, str(args.export), "legacy", meta)
-        log(f"exported {args.export}")
+        import export_actor
+
+        info = export_actor.export(args.out / "actor.pt", args.export, args.world, args.out,
+                                   {"selected_round": best[1], "selection": "Python validation (dagger.py)"})
+        log(f"exported {json.dumps(info)}")
 
 
 if __name__ == "__main__":

@@ -30,8 +30,12 @@ def git(*args: str) -> str:
 
 
 def export(pt: Path, out: Path, world: str = "stones", run_dir: Path | None = None,
-           extra: dict | None = None) -> dict:
-    """Write `out` from checkpoint `pt`; returns size, onnxruntime check and reference action."""
+           extra: dict | None = None, training_commit: str | None = None) -> dict:
+    """Write `out` from checkpoint `pt`; returns size, onnxruntime check and reference action.
+
+    `training_commit`: the commit holding the training code as it ran; default the one
+    dagger.py logged at its start (`commit ...` line of the run's log.txt), else unknown.
+    """
     torch.set_num_threads(1)
     import xnav_gym
 
@@ -51,19 +55,25 @@ def export(pt: Path, out: Path, world: str = "stones", run_dir: Path | None = No
         rows = list(csv.DictReader(open(run_dir / "curve.csv")))
         run = {"rounds_done": len(rows), "last_row": rows[-1] if rows else None}
     args_line = ""
+    logged_commit = None
     if (run_dir / "log.txt").exists():
-        lines = [ln for ln in (run_dir / "log.txt").read_text().splitlines() if ln.startswith("start ")]
-        args_line = lines[-1] if lines else ""
+        lines = (run_dir / "log.txt").read_text().splitlines()
+        starts = [ln for ln in lines if ln.startswith("start ")]
+        args_line = starts[-1] if starts else ""
+        commits = [ln.split(" ", 1)[1] for ln in lines if ln.startswith("commit ")]
+        logged_commit = commits[-1] if commits else None
 
     commit = git("rev-parse", "HEAD")
     dirty = git("status", "--porcelain", "--", "models/train", "sim-harness")
+    export_commit = commit + ("-dirty" if dirty else "")
     provenance = {
         "trainer": "models/train/dagger.py: DAgger from a privileged fly-over expert (not the paper's TD3)",
         "checkpoint": pt.name,
         "world": world,
         "run": run,
         "run_args": args_line,
-        "training_commit": commit + ("-dirty" if dirty else ""),
+        "training_commit": training_commit or logged_commit or "unknown",
+        "export_commit": export_commit,
         "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "machine": "2-core x86_64 VM, shared load, torch 1 thread",
         "reference_depth": "rendered by sim-harness Env::reference_depth (flight height 2 m, no obstacle)",
@@ -99,9 +109,10 @@ def main() -> None:
     ap.add_argument("--run", type=Path, default=None, help="run directory (summary.json / curve.csv / log.txt)")
     ap.add_argument("--world", default="stones")
     ap.add_argument("--note", default="")
+    ap.add_argument("--training-commit", default=None, help="override the commit logged by dagger.py")
     args = ap.parse_args()
     extra = {"note": args.note} if args.note else {}
-    print(json.dumps(export(args.pt, args.out, args.world, args.run, extra)))
+    print(json.dumps(export(args.pt, args.out, args.world, args.run, extra, args.training_commit)))
 
 
 if __name__ == "__main__":

@@ -81,6 +81,8 @@ def main() -> None:
     ap.add_argument("--val-episodes", type=int, default=100)
     ap.add_argument("--out", type=Path, default=ROOT / "models" / "xnav-actor.onnx")
     ap.add_argument("--curve", type=Path, default=HERE / "curve.png")
+    ap.add_argument("--training-commit", default=None, help="override the commit logged by dagger.py")
+    ap.add_argument("--note", default="")
     args = ap.parse_args()
 
     rows = list(csv.DictReader(open(args.run / "curve.csv")))
@@ -101,7 +103,10 @@ def main() -> None:
     sel = {"selected_round": k, "selection": f"sim-harness eval --episodes {args.val_episodes} --seed "
            f"{args.val_seed} --world {args.world} (validation seeds, not the reported eval seeds)",
            "selection_result": {key: best[key] for key in best if key.startswith("rust_")}}
-    info = export_actor.export(args.run / f"actor_r{k}.pt", args.out, args.world, args.run, sel)
+    if args.note:
+        sel["note"] = args.note
+    info = export_actor.export(args.run / f"actor_r{k}.pt", args.out, args.world, args.run, sel,
+                               args.training_commit)
     with open(args.run / "selection.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
