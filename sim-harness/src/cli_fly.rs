@@ -43,6 +43,7 @@
 //! config = "deploy/xnavd-sim.toml"
 //! startup_timeout_s = 20.0
 //! stop_timeout_s = 5.0
+//! wrapper = []           # argv prefix, e.g. ["qemu-aarch64"] or ["prlimit", "--fsize=1000000"]
 //!
 //! [external]              # present = external-pose mode (a SITL autopilot flies; no emulator)
 //! link = "udpin:0.0.0.0:14550"
@@ -139,6 +140,10 @@ pub struct XnavdSection {
     pub startup_timeout_s: f64,
     /// Seconds between SIGTERM and SIGKILL at the end of an episode.
     pub stop_timeout_s: f64,
+    /// Argument-vector prefix: the daemon runs as `wrapper... binary --config FILE` (an
+    /// aarch64 binary under `qemu-aarch64`, or with a resource limit under `prlimit`). The
+    /// wrapper must `exec` the daemon, so that SIGTERM reaches it.
+    pub wrapper: Vec<String>,
 }
 
 impl Default for XnavdSection {
@@ -149,6 +154,7 @@ impl Default for XnavdSection {
             config: None,
             startup_timeout_s: 20.0,
             stop_timeout_s: 5.0,
+            wrapper: Vec::new(),
         }
     }
 }
@@ -370,9 +376,11 @@ pub fn run(args: FlyArgs) -> Result<()> {
         .with_context(|| format!("cannot read fly config {}", args.config.display()))?;
     let cfg = FlyConfig::parse(&text)
         .with_context(|| format!("bad fly config {}", args.config.display()))?;
+    // `fly.toml` has the parent "" (not None): the current directory.
     let base_dir = args
         .config
         .parent()
+        .filter(|p| !p.as_os_str().is_empty())
         .map(Path::to_path_buf)
         .unwrap_or_else(|| PathBuf::from("."));
     let summary = fly(&cfg, &base_dir)?;
@@ -384,6 +392,10 @@ pub fn run(args: FlyArgs) -> Result<()> {
 
 /// Fly every episode of `cfg` (paths relative to `base_dir`); returns the summary.
 pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
+    // Absolute: the daemon resolves the derived config's relative paths against the run
+    // directory, not our working directory.
+    let base_dir = &std::path::absolute(base_dir)
+        .with_context(|| format!("fly config directory {}", base_dir.display()))?;
     let depth_dest = resolve(&cfg.link.depth)?;
     let run_dir = cfg.run_dir.as_ref().map(|d| abs(base_dir, d));
     if let Some(d) = &run_dir {
@@ -685,14 +697,26 @@ fn spawn_daemon(
             cfg.xnavd.binary.clone()
         }
     };
-    let child = Command::new(&binary)
+    let mut cmd = match cfg.xnavd.wrapper.split_first() {
+        Some((w, rest)) => {
+            let mut c = Command::new(w);
+            c.args(rest).arg(&binary);
+            c
+        }
+        None => Command::new(&binary),
+    };
+    let child = cmd
         .arg("--config")
         .arg(&path)
         .stdin(Stdio::null())
         .stdout(logf.try_clone()?)
         .stderr(logf)
         .spawn()
-        .with_context(|| format!("cannot start xnavd {}", binary.display()))?;
+        .with_context(|| {
+            let mut argv = cfg.xnavd.wrapper.clone();
+            argv.push(binary.display().to_string());
+            format!("cannot start xnavd ({})", argv.join(" "))
+        })?;
     eprintln!(
         "fly: started {} (pid {}), log {}",
         binary.display(),

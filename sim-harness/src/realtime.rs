@@ -528,6 +528,7 @@ impl Hil {
         let goal = self.sim.world().goal();
         let half = self.sim.world().half_size();
         let mut last_check = Instant::now();
+        let mut link_empty_at = 0.0f64;
         loop {
             let now_us = clock.wall_us();
             if companion_at.is_none() && self.fc.record().counters.companion_heartbeats > 0 {
@@ -546,14 +547,21 @@ impl Hil {
             }
             // Wait for MAVLink until the next physics deadline.
             let wait = Duration::from_micros(next_us.saturating_sub(now_us));
-            if let Some(n) = self.link.recv(&mut buf, wait).context("link receive")? {
+            let received = self.link.recv(&mut buf, wait).context("link receive")?;
+            if received.is_none() {
+                link_empty_at = clock.wall_s();
+            }
+            if let Some(n) = received {
                 let t = clock.wall_s();
                 let at = Instant::now();
                 if let Some(d) = sent.pull(&cam.sent_rx, &clock) {
                     self.fc.note_depth_frame(d);
                 }
                 let before = self.fc.rx_stats().frames;
-                self.fc.receive(t, &buf[..n], datagram);
+                // It arrived after we last saw the link empty; when we were late ourselves,
+                // possibly long before `t`.
+                self.fc
+                    .receive_between(link_empty_at, t, &buf[..n], datagram);
                 if self.fc.rx_stats().frames > before {
                     self.link.accept_last_sender();
                 }

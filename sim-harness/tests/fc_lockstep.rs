@@ -734,3 +734,30 @@ fn same_script_same_bytes() {
     };
     assert_eq!(run(), run());
 }
+
+#[test]
+fn a_harness_stall_is_not_blamed_on_the_companion() {
+    // Regression (HIL on a loaded machine): the harness was descheduled for ~0.4 s, sent
+    // no telemetry meanwhile, then drained setpoints the companion had made on fresh
+    // telemetry and judged them "moving on stale telemetry" at the late processing time.
+    let mut b = Bench::new(px4(), vec![]);
+    b.stream(20.0, 1.5, 0.0);
+    b.set_offboard();
+    b.stream(50.0, 0.5, 1.0);
+    // The harness stalls: no update (no telemetry) for 0.5 s; the setpoints arrived right
+    // after it last saw its link empty.
+    let empty_at = b.t;
+    b.t += 0.5;
+    let mut buf = [0u8; MAX_FRAME];
+    let n = b.enc.encode(
+        &setpoint_msg(1.0, 0.0, 0.0, 0x05C7, MavFrame::MAV_FRAME_BODY_NED),
+        &mut buf,
+    );
+    b.fc.receive_between(empty_at + 0.002, b.t, &buf[..n], true);
+    assert_eq!(b.fc.record().counters.unsafe_setpoints, 0);
+    // The same setpoint known to have arrived late is stale.
+    b.fc.receive(b.t, &buf[..n], true);
+    let c = &b.fc.record().counters;
+    assert_eq!(c.unsafe_setpoints, 1);
+    assert_eq!(c.unsafe_reasons.get("stale_telemetry"), Some(&1));
+}

@@ -196,6 +196,9 @@ pub struct FcEmulator {
     last_state: VehicleState,
     last_depth_t: Option<f64>,
     last_pos_t: Option<f64>,
+    /// Set while [`FcEmulator::receive_between`] handles bytes whose arrival is only known
+    /// to be in `(earliest, now]`.
+    rx_earliest: Option<f64>,
     rec: FlightRecord,
 }
 
@@ -255,6 +258,7 @@ impl FcEmulator {
             last_state: VehicleState::default(),
             last_depth_t: None,
             last_pos_t: None,
+            rx_earliest: None,
             rec: FlightRecord::default(),
             cfg,
         })
@@ -337,6 +341,18 @@ impl FcEmulator {
         while let Some(b) = self.out.pop_front() {
             f(&b);
         }
+    }
+
+    /// Bytes that arrived at some time in `(earliest, now]` (the caller last saw its link
+    /// empty at `earliest` and was itself late, e.g. descheduled on a loaded machine, so the
+    /// bytes may have waited in its socket). Handled as [`FcEmulator::receive`] at `now`,
+    /// except that the stale-input judge asks whether a setpoint was stale at `earliest`:
+    /// the harness's own stall, during which it sent no telemetry and drained nothing, is
+    /// not blamed on the companion.
+    pub fn receive_between(&mut self, earliest: f64, now: f64, bytes: &[u8], datagram: bool) {
+        self.rx_earliest = Some(earliest.min(now));
+        self.receive(now, bytes, datagram);
+        self.rx_earliest = None;
     }
 
     /// Bytes arrived from the link (`datagram`: one whole UDP datagram, else a chunk of a
@@ -512,13 +528,15 @@ impl FcEmulator {
             && (sp.vel.iter().any(|v| (*v as f64).abs() > lim.tolerance)
                 || (use_rate && (sp.yaw_rate as f64).abs() > lim.tolerance));
         if for_us && moving {
+            // The earliest time it can have arrived (see `receive_between`).
+            let arrived = self.rx_earliest.unwrap_or(now);
             if let (Some(max), Some(t)) = (lim.max_depth_age_s, self.last_depth_t) {
-                if now - t > max {
+                if arrived - t > max {
                     reasons.push(UnsafeReason::StaleDepth);
                 }
             }
             if let (Some(max), Some(t)) = (lim.max_telemetry_age_s, self.last_pos_t) {
-                if now - t > max {
+                if arrived - t > max {
                     reasons.push(UnsafeReason::StaleTelemetry);
                 }
             }
