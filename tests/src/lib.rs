@@ -1,1 +1,1019 @@
 //! Helpers for the HIL tests in `tests/tests/`: spawning `xnavd` and `sim-harness`.
+//!
+//! A test describes one flight ([`Flight`]: flavour, link, world, fault script, daemon
+//! config overrides, model), [`Flight::fly`] writes the daemon's base config and the
+//! `sim-harness fly` config into its own run directory (`target/hil-runs/<name>`, kept for
+//! post-mortems), runs the real `sim-harness` binary (which spawns the real `xnavd` per
+//! episode), and reads back everything both sides wrote: the harness's summary line, the
+//! vehicle's record of every setpoint (`episode-0.fc.jsonl`), the episode result, the
+//! daemon's stderr and its flight log. [`Flown`] then lines the daemon's ticks up with the
+//! setpoints the vehicle received, so a test can say "this setpoint, which arrived at t on
+//! the vehicle, was made by a tick whose safety state was `depth_stale`".
+//!
+//! Every flight picks its own free UDP ports, so tests run in parallel.
+#![warn(missing_docs)]
+
+use std::collections::BTreeMap;
+use std::io::Write as _;
+use std::net::UdpSocket;
+use std::path::{Path, PathBuf};
+use std::process::{Command, ExitStatus, Stdio};
+use std::sync::{Mutex, OnceLock};
+use std::time::{Duration, Instant};
+
+use serde::Deserialize;
+use xnav_proto::record::{EventRecord, Record, TickRecord};
+
+/// The workspace root (this crate lives in `<root>/tests`).
+pub fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("tests/ has a parent")
+        .to_path_buf()
+}
+
+/// `target/<profile>` of the running test binary (`target/debug/deps/hil-…` → `target/debug`).
+pub fn profile_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("current_exe");
+    let deps = exe.parent().expect("exe dir");
+    if deps.file_name().is_some_and(|n| n == "deps") {
+        deps.parent().expect("profile dir").to_path_buf()
+    } else {
+        deps.to_path_buf()
+    }
+}
+
+/// Where flights write their files: `target/hil-runs/<name>`.
+pub fn runs_dir() -> PathBuf {
+    profile_dir()
+        .parent()
+        .map(|t| t.join("hil-runs"))
+        .unwrap_or_else(|| std::env::temp_dir().join("xnav-hil-runs"))
+}
+
+/// The workspace binaries the suite flies: `xnavd` and `sim-harness` from the same profile
+/// as the test. `cargo test --workspace` builds both (their crates have integration tests);
+/// when one is missing (e.g. `cargo test -p xnav-hil` on a fresh tree) they are built once
+/// with the cargo that runs us.
+pub fn bins() -> &'static (PathBuf, PathBuf) {
+    static BINS: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
+    BINS.get_or_init(|| {
+        let dir = profile_dir();
+        let xnavd = dir.join("xnavd");
+        let harness = dir.join("sim-harness");
+        if !(xnavd.is_file() && harness.is_file()) {
+            eprintln!(
+                "hil: building xnavd and sim-harness (missing in {})",
+                dir.display()
+            );
+            let st = Command::new(env!("CARGO"))
+                .args(["build", "-p", "xnavd", "-p", "sim-harness", "--bins"])
+                .current_dir(workspace_root())
+                .status()
+                .expect("run cargo build");
+            assert!(st.success(), "cargo build -p xnavd -p sim-harness failed");
+        }
+        for (bin, src) in [
+            (&xnavd, &["firmware/xnavd", "firmware/policy", "firmware/proto"][..]),
+            (&harness, &["sim-harness/src", "firmware/proto"][..]),
+        ] {
+            let built = mtime(bin);
+            let newest = src
+                .iter()
+                .map(|d| newest_mtime(&workspace_root().join(d)))
+                .max()
+                .flatten();
+            if let (Some(b), Some(n)) = (built, newest) {
+                if n > b {
+                    eprintln!(
+                        "hil: WARNING {} is older than its sources: this run flies a stale binary \
+                         (`cargo test --workspace` rebuilds it; or `cargo build -p xnavd -p sim-harness`)",
+                        bin.display()
+                    );
+                }
+            }
+        }
+        (xnavd, harness)
+    })
+}
+
+fn mtime(p: &Path) -> Option<std::time::SystemTime> {
+    std::fs::metadata(p).and_then(|m| m.modified()).ok()
+}
+
+/// Newest modification time of the `.rs` files under `dir`.
+fn newest_mtime(dir: &Path) -> Option<std::time::SystemTime> {
+    let mut newest = None;
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let Ok(rd) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        for e in rd.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.extension().is_some_and(|x| x == "rs" || x == "toml") {
+                newest = newest.max(mtime(&p));
+            }
+        }
+    }
+    newest
+}
+
+/// The `xnavd` binary.
+pub fn xnavd_bin() -> PathBuf {
+    bins().0.clone()
+}
+
+/// The `sim-harness` binary.
+pub fn harness_bin() -> PathBuf {
+    bins().1.clone()
+}
+
+/// A free UDP port on 127.0.0.1 (bound to port 0, then released); never the same twice in
+/// one test process, so parallel flights do not collide.
+pub fn free_udp_port() -> u16 {
+    static GIVEN: Mutex<Vec<u16>> = Mutex::new(Vec::new());
+    let mut given = GIVEN.lock().unwrap_or_else(|e| e.into_inner());
+    loop {
+        let s = UdpSocket::bind("127.0.0.1:0").expect("bind a UDP port");
+        let p = s.local_addr().expect("local addr").port();
+        if !given.contains(&p) {
+            given.push(p);
+            return p;
+        }
+    }
+}
+
+/// Flights at the same time, at most (a 2-core machine runs two or three comfortably).
+fn flight_slots() -> usize {
+    std::env::var("XNAV_HIL_JOBS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .filter(|&n: &usize| n > 0)
+        .unwrap_or(3)
+}
+
+struct Slots {
+    busy: Mutex<usize>,
+    cv: std::sync::Condvar,
+}
+
+static SLOTS: Slots = Slots {
+    busy: Mutex::new(0),
+    cv: std::sync::Condvar::new(),
+};
+
+struct SlotGuard;
+
+fn take_slot() -> SlotGuard {
+    let mut b = SLOTS.busy.lock().unwrap_or_else(|e| e.into_inner());
+    while *b >= flight_slots() {
+        b = SLOTS.cv.wait(b).unwrap_or_else(|e| e.into_inner());
+    }
+    *b += 1;
+    SlotGuard
+}
+
+impl Drop for SlotGuard {
+    fn drop(&mut self) {
+        let mut b = SLOTS.busy.lock().unwrap_or_else(|e| e.into_inner());
+        *b -= 1;
+        SLOTS.cv.notify_one();
+    }
+}
+
+/// The MAVLink link between emulator and daemon.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LinkKind {
+    /// UDP on loopback (the emulator listens, the daemon sends to it).
+    Udp,
+    /// A pseudo-terminal pair (the daemon opens `serial:/dev/pts/N:921600`).
+    Pty,
+}
+
+/// One HIL flight to run.
+#[derive(Clone, Debug)]
+pub struct Flight {
+    /// Run directory name under [`runs_dir`].
+    pub name: String,
+    /// `px4` or `ardupilot`.
+    pub flavour: &'static str,
+    /// UDP or pty.
+    pub link: LinkKind,
+    /// MAVLink 2 signing on both sides.
+    pub signing: bool,
+    /// World seed.
+    pub seed: u64,
+    /// `[world]` table body (TOML lines).
+    pub world: String,
+    /// Episode length (s, from the daemon's first HEARTBEAT).
+    pub duration_s: f64,
+    /// End at success / crash / out of area.
+    pub stop_on_outcome: bool,
+    /// Camera rate (Hz).
+    pub camera_hz: f64,
+    /// `[[events]]` as TOML inline tables, e.g. `{ at = 5.0, kind = "camera_stall", duration_s = 0.6 }`.
+    pub events: Vec<String>,
+    /// TOML merged over `deploy/xnavd-sim.toml` (tables merge key by key).
+    pub xnavd_overrides: String,
+    /// Extra `[fc]` keys (TOML lines).
+    pub fc_extra: String,
+    /// The model the daemon loads.
+    pub model: PathBuf,
+    /// The daemon binary (default: this profile's `xnavd`).
+    pub xnavd: Option<PathBuf>,
+    /// Argument-vector prefix for the daemon (`qemu-aarch64`, `prlimit --fsize=…`).
+    pub wrapper: Vec<String>,
+    /// Seconds the harness waits for the daemon's first HEARTBEAT.
+    pub startup_timeout_s: f64,
+    /// Run `sim-harness fly --config fly.toml` from the run directory with every path in
+    /// both configs relative (the way a user types it), instead of absolute paths.
+    pub relative: bool,
+}
+
+impl Flight {
+    /// A PX4 flight over UDP in an empty world with the goal `goal_m` away, flying `model`.
+    pub fn new(name: &str, model: &Path, goal_m: f64) -> Self {
+        Self {
+            name: name.to_string(),
+            flavour: "px4",
+            link: LinkKind::Udp,
+            signing: false,
+            seed: 7,
+            world: format!(
+                "kind = \"empty\"\ngoal_distance_m = {goal_m:.1}\nrandom_start_yaw = true"
+            ),
+            duration_s: 20.0,
+            stop_on_outcome: true,
+            camera_hz: 30.0,
+            events: Vec::new(),
+            xnavd_overrides: String::new(),
+            fc_extra: String::new(),
+            model: model.to_path_buf(),
+            xnavd: None,
+            wrapper: Vec::new(),
+            startup_timeout_s: 30.0,
+            relative: false,
+        }
+    }
+
+    /// Add a scripted event (a TOML inline table).
+    pub fn event(mut self, e: &str) -> Self {
+        self.events.push(e.to_string());
+        self
+    }
+
+    /// The run directory.
+    pub fn run_dir(&self) -> PathBuf {
+        runs_dir().join(&self.name)
+    }
+
+    /// Write the configs, fly, and read everything back. Panics (the test fails) when the
+    /// harness cannot be run or its outputs are missing.
+    pub fn fly(&self) -> Flown {
+        let (xnavd, harness) = bins().clone();
+        let dir = self.run_dir();
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("create run dir");
+        // The daemon's base config: the shipped sim config with our overrides merged in.
+        let base_path = workspace_root().join("deploy/xnavd-sim.toml");
+        let base_text = std::fs::read_to_string(&base_path).expect("read deploy/xnavd-sim.toml");
+        let mut base: toml::Table = base_text.parse().expect("deploy/xnavd-sim.toml is TOML");
+        let model = if self.relative {
+            relative_to(&self.model, &dir)
+        } else {
+            self.model.clone()
+        };
+        base.insert(
+            "model".into(),
+            toml::Value::String(model.display().to_string()),
+        );
+        // Small logs by default: the 80x100 input every 30th tick.
+        merge(
+            &mut base,
+            "[recorder]\ninput_decimation = 30\n"
+                .parse::<toml::Table>()
+                .expect("toml"),
+        );
+        let over: toml::Table = self
+            .xnavd_overrides
+            .parse()
+            .unwrap_or_else(|e| panic!("xnavd_overrides of {}: {e}", self.name));
+        merge(&mut base, over);
+        let base_cfg = dir.join("base.xnavd.toml");
+        std::fs::write(&base_cfg, toml::to_string(&base).expect("serialise")).expect("write");
+
+        let link = match self.link {
+            LinkKind::Udp => format!("udpin:127.0.0.1:{}", free_udp_port()),
+            LinkKind::Pty => "pty".to_string(),
+        };
+        let depth_port = free_udp_port();
+        let signing = if self.signing {
+            "[fc.signing]\nkey_hex = \"00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff\"\n"
+        } else {
+            ""
+        };
+        let wrapper = if self.wrapper.is_empty() {
+            String::new()
+        } else {
+            format!(
+                "wrapper = [{}]\n",
+                self.wrapper
+                    .iter()
+                    .map(|w| format!("{w:?}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+        };
+        // One array of inline tables, at the top level (before any table header).
+        let events = if self.events.is_empty() {
+            String::new()
+        } else {
+            format!("events = [\n  {},\n]\n", self.events.join(",\n  "))
+        };
+        let fly = format!(
+            "{events}episodes = 1\nseed = {seed}\nduration_s = {dur}\nstop_on_outcome = {stop}\nrun_dir = {run_dir:?}\n\
+             [world]\n{world}\n\
+             [camera]\nwidth = 212\nheight = 120\nrate_hz = {cam}\n\
+             [link]\nemulator = {link:?}\ndepth = \"127.0.0.1:{depth_port}\"\n\
+             [fc]\nflavour = {flavour:?}\n{fc_extra}\n{signing}\
+             [xnavd]\nmode = \"spawn\"\nbinary = {bin:?}\nconfig = {cfg:?}\nstartup_timeout_s = {st}\nstop_timeout_s = 10.0\n{wrapper}",
+            seed = self.seed,
+            dur = self.duration_s,
+            stop = self.stop_on_outcome,
+            run_dir = if self.relative {
+                ".".to_string()
+            } else {
+                dir.display().to_string()
+            },
+            world = self.world,
+            cam = self.camera_hz,
+            flavour = self.flavour,
+            fc_extra = self.fc_extra,
+            bin = self.xnavd.clone().unwrap_or(xnavd).display().to_string(),
+            cfg = if self.relative {
+                "base.xnavd.toml".to_string()
+            } else {
+                base_cfg.display().to_string()
+            },
+            st = self.startup_timeout_s,
+        );
+        let fly_path = dir.join("fly.toml");
+        std::fs::write(&fly_path, &fly).expect("write fly.toml");
+
+        let _slot = take_slot();
+        let t0 = Instant::now();
+        eprintln!("hil[{}]: flying ({})", self.name, fly_path.display());
+        let stdout = std::fs::File::create(dir.join("harness.stdout")).expect("create");
+        let stderr = std::fs::File::create(dir.join("harness.stderr")).expect("create");
+        let mut cmd = Command::new(&harness);
+        if self.relative {
+            cmd.current_dir(&dir).args(["fly", "--config", "fly.toml"]);
+        } else {
+            cmd.arg("fly").arg("--config").arg(&fly_path);
+        }
+        let mut child = cmd
+            .stdin(Stdio::null())
+            .stdout(stdout)
+            .stderr(stderr)
+            .spawn()
+            .unwrap_or_else(|e| panic!("start {}: {e}", harness.display()));
+        let limit = Duration::from_secs_f64(self.duration_s + self.startup_timeout_s + 60.0);
+        let status = loop {
+            if let Some(st) = child.try_wait().expect("wait harness") {
+                break st;
+            }
+            if t0.elapsed() > limit {
+                let _ = child.kill();
+                let _ = child.wait();
+                panic!(
+                    "hil[{}]: sim-harness still running after {:?}; killed (see {})",
+                    self.name,
+                    limit,
+                    dir.display()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        let wall_s = t0.elapsed().as_secs_f64();
+        eprintln!("hil[{}]: flight done in {wall_s:.1} s", self.name);
+        Flown::read(self.name.clone(), dir, status, wall_s)
+    }
+}
+
+/// `path` relative to the directory `from` (both absolute), with `..` as needed.
+pub fn relative_to(path: &Path, from: &Path) -> PathBuf {
+    let p: Vec<_> = path.components().collect();
+    let f: Vec<_> = from.components().collect();
+    let common = p.iter().zip(&f).take_while(|(a, b)| a == b).count();
+    let mut out = PathBuf::new();
+    for _ in common..f.len() {
+        out.push("..");
+    }
+    for c in &p[common..] {
+        out.push(c);
+    }
+    out
+}
+
+/// Merge `over` into `base`: tables recursively, everything else replaced.
+pub fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+/// One setpoint the vehicle received (`episode-N.fc.jsonl`, `"type": "setpoint"`).
+#[derive(Clone, Debug, Deserialize)]
+pub struct Setpoint {
+    /// Arrival (s, harness clock).
+    pub t: f64,
+    /// The daemon's `time_boot_ms`.
+    pub time_boot_ms: u32,
+    /// MAV_FRAME.
+    pub frame: u8,
+    /// Type mask.
+    pub type_mask: u16,
+    /// Velocity as sent (body NED).
+    pub vel: [f32; 3],
+    /// Yaw rate as sent.
+    pub yaw_rate: f32,
+    /// Vehicle mode at arrival.
+    pub mode: String,
+    /// The pilot had control.
+    pub pilot_in_control: bool,
+    /// Seconds since the vehicle announced the pilot takeover.
+    pub since_pilot_notice_s: Option<f64>,
+    /// What the vehicle did with it.
+    pub verdict: String,
+    /// Why it was unsafe (empty = safe).
+    pub unsafe_reasons: Vec<String>,
+}
+
+impl Setpoint {
+    /// Zero velocity and zero yaw rate (a hold).
+    pub fn is_hold(&self) -> bool {
+        self.vel.iter().all(|v| *v == 0.0) && self.yaw_rate == 0.0
+    }
+}
+
+/// A mode change on the vehicle.
+#[derive(Clone, Debug, Deserialize)]
+pub struct ModeChange {
+    /// Time (s).
+    pub t: f64,
+    /// Old mode.
+    pub from: String,
+    /// New mode.
+    pub to: String,
+    /// Who changed it.
+    pub cause: String,
+}
+
+/// A command the vehicle received.
+#[derive(Clone, Debug, Deserialize)]
+pub struct CommandRec {
+    /// Time (s).
+    pub t: f64,
+    /// MAV_CMD.
+    pub command: u16,
+    /// param1..7.
+    pub params: [f32; 7],
+    /// MAV_RESULT answered.
+    pub result: u8,
+    /// Mode at the time.
+    pub mode: String,
+    /// The pilot had control.
+    pub pilot_in_control: bool,
+}
+
+/// A note of the emulator (fault injected, failsafe, companion text).
+#[derive(Clone, Debug, Deserialize)]
+pub struct Note {
+    /// Time (s).
+    pub t: f64,
+    /// Kind.
+    pub kind: String,
+    /// Detail.
+    pub detail: String,
+}
+
+/// Everything one flight left behind, parsed.
+pub struct Flown {
+    /// Test name.
+    pub name: String,
+    /// Its run directory.
+    pub dir: PathBuf,
+    /// `sim-harness fly` exit status.
+    pub status: ExitStatus,
+    /// Wall time of the whole run (s).
+    pub wall_s: f64,
+    /// The summary line (JSON).
+    pub summary: serde_json::Value,
+    /// `episode-0.json`.
+    pub episode: serde_json::Value,
+    /// Setpoints in arrival order.
+    pub setpoints: Vec<Setpoint>,
+    /// Vehicle mode changes.
+    pub modes: Vec<ModeChange>,
+    /// Commands received by the vehicle.
+    pub commands: Vec<CommandRec>,
+    /// Emulator notes.
+    pub notes: Vec<Note>,
+    /// The daemon's stderr.
+    pub daemon_log: String,
+    /// The harness's stderr.
+    pub harness_log: String,
+    /// The daemon's flight log, every record.
+    pub records: Vec<Record>,
+    /// Whether the flight log ended early (a torn last frame).
+    pub log_truncated: bool,
+    /// Script time zero on the harness clock (the daemon's first HEARTBEAT).
+    pub t0: f64,
+    /// Harness time = daemon tick time (s) + this.
+    pub clock_offset_s: Option<f64>,
+    /// For each setpoint, the index in [`Flown::ticks`] of the tick that made it.
+    pub tick_of_setpoint: Vec<Option<usize>>,
+    /// The flight log is expected to cover the whole flight (false when a test limits the
+    /// recorder on purpose): then most setpoints must match a tick.
+    pub full_log: bool,
+    ticks_idx: Vec<usize>,
+}
+
+impl Flown {
+    fn read(name: String, dir: PathBuf, status: ExitStatus, wall_s: f64) -> Flown {
+        let text = |p: &str| std::fs::read_to_string(dir.join(p)).unwrap_or_default();
+        let harness_log = text("harness.stderr");
+        let stdout = text("harness.stdout");
+        let summary = stdout
+            .lines()
+            .rev()
+            .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .unwrap_or(serde_json::Value::Null);
+        let episode: serde_json::Value =
+            serde_json::from_str(&text("episode-0.json")).unwrap_or_default();
+        let (mut setpoints, mut modes, mut commands, mut notes) = (vec![], vec![], vec![], vec![]);
+        for line in text("episode-0.fc.jsonl").lines() {
+            let v: serde_json::Value = match serde_json::from_str(line) {
+                Ok(v) => v,
+                Err(_) => continue,
+            };
+            match v["type"].as_str() {
+                Some("setpoint") => setpoints.push(serde_json::from_value(v).expect("setpoint")),
+                Some("mode") => modes.push(serde_json::from_value(v).expect("mode")),
+                Some("command") => commands.push(serde_json::from_value(v).expect("command")),
+                Some("note") => notes.push(serde_json::from_value(v).expect("note")),
+                _ => {}
+            }
+        }
+        let daemon_log = text("episode-0.xnavd.log");
+        let (records, log_truncated) =
+            match xnav_proto::recorder::read_log(dir.join("episode-0.recorder")) {
+                Ok(l) => (l.records, l.truncated),
+                Err(_) => (Vec::new(), false),
+            };
+        let t0 = episode["companion_seen_at_s"].as_f64().unwrap_or(0.0);
+        let mut f = Flown {
+            name,
+            dir,
+            status,
+            wall_s,
+            summary,
+            episode,
+            setpoints,
+            modes,
+            commands,
+            notes,
+            daemon_log,
+            harness_log,
+            records,
+            log_truncated,
+            t0,
+            clock_offset_s: None,
+            tick_of_setpoint: Vec::new(),
+            full_log: true,
+            ticks_idx: Vec::new(),
+        };
+        f.ticks_idx = f
+            .records
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| matches!(r, Record::Tick(_)))
+            .map(|(i, _)| i)
+            .collect();
+        f.align();
+        f
+    }
+
+    /// Pair setpoints with the ticks that made them: the daemon stamps each setpoint with
+    /// `time_boot_ms`, a constant offset from its tick clock; the offset is the median over
+    /// the first setpoints paired in order; every setpoint is then matched to the sent tick
+    /// within 3 ms. The harness clock offset follows from the arrival times.
+    fn align(&mut self) {
+        let sent: Vec<usize> = (0..self.ticks_idx.len())
+            .filter(|&i| self.tick(i).sent)
+            .collect();
+        self.tick_of_setpoint = vec![None; self.setpoints.len()];
+        if sent.is_empty() || self.setpoints.is_empty() {
+            return;
+        }
+        // The daemon reads `time_boot_ms` when it encodes, after the tick's release time
+        // (`t_us`) by the tick's compute time (and any lateness): the offset is the
+        // smallest difference over the first setpoints paired in order.
+        let n = sent.len().min(self.setpoints.len()).min(200);
+        let c = (0..n)
+            .map(|k| {
+                self.setpoints[k].time_boot_ms as f64 - self.tick(sent[k]).t_us as f64 / 1000.0
+            })
+            .fold(f64::INFINITY, f64::min);
+        let times: Vec<f64> = sent
+            .iter()
+            .map(|&i| self.tick(i).t_us as f64 / 1000.0)
+            .collect();
+        let mut offs = Vec::new();
+        for (si, sp) in self.setpoints.iter().enumerate() {
+            // The tick that made it: the last one released before it was encoded (1 ms for
+            // the truncation of `time_boot_ms`); when a slow tick's encode came close to
+            // the next release, the one of the last three that commanded exactly this.
+            let want = sp.time_boot_ms as f64 - c + 1.0;
+            let k = times.partition_point(|&t| t <= want);
+            let cands: Vec<usize> = [k.checked_sub(1), k.checked_sub(2), k.checked_sub(3)]
+                .into_iter()
+                .flatten()
+                .filter(|&j| want - times[j] <= 250.0)
+                .collect();
+            let same = |j: usize| {
+                let c = self.tick(sent[j]).command;
+                c[0] == sp.vel[0] && c[1] == sp.vel[2] && c[2] == sp.yaw_rate
+            };
+            let best = cands
+                .iter()
+                .copied()
+                .find(|&j| same(j))
+                .or(cands.first().copied());
+            if let Some(j) = best {
+                self.tick_of_setpoint[si] = Some(sent[j]);
+                offs.push(sp.t - times[j] / 1000.0);
+            }
+        }
+        if !offs.is_empty() {
+            offs.sort_by(f64::total_cmp);
+            // The smallest transit is closest to the true offset (queueing only adds).
+            self.clock_offset_s = Some(offs[offs.len() / 100]);
+        }
+    }
+
+    /// Number of ticks in the flight log.
+    pub fn tick_count(&self) -> usize {
+        self.ticks_idx.len()
+    }
+
+    /// Tick `i` (0-based among ticks).
+    pub fn tick(&self, i: usize) -> &TickRecord {
+        match &self.records[self.ticks_idx[i]] {
+            Record::Tick(t) => t,
+            _ => unreachable!("ticks_idx points at ticks"),
+        }
+    }
+
+    /// Every tick, in order.
+    pub fn ticks(&self) -> impl DoubleEndedIterator<Item = &TickRecord> + '_ {
+        (0..self.ticks_idx.len()).map(|i| self.tick(i))
+    }
+
+    /// The flight log's events, in order.
+    pub fn events(&self) -> impl Iterator<Item = &EventRecord> + '_ {
+        self.records.iter().filter_map(|r| match r {
+            Record::Event(e) => Some(e),
+            _ => None,
+        })
+    }
+
+    /// Events with this name.
+    pub fn events_named<'a>(&'a self, name: &'a str) -> impl Iterator<Item = &'a EventRecord> + 'a {
+        self.events().filter(move |e| e.name == name)
+    }
+
+    /// A daemon time (µs since its start) on the harness clock (s).
+    pub fn harness_time(&self, t_us: u64) -> f64 {
+        t_us as f64 * 1e-6 + self.clock_offset_s.expect("ticks aligned with setpoints")
+    }
+
+    /// Script time (s after the daemon's first HEARTBEAT) on the harness clock.
+    pub fn at(&self, script_s: f64) -> f64 {
+        self.t0 + script_s
+    }
+
+    /// Setpoints that arrived in `[from, to)` (harness clock), with their index.
+    pub fn setpoints_in(&self, from: f64, to: f64) -> Vec<(usize, &Setpoint)> {
+        self.setpoints
+            .iter()
+            .enumerate()
+            .filter(|(_, s)| s.t >= from && s.t < to)
+            .collect()
+    }
+
+    /// The tick that made setpoint `i`.
+    pub fn tick_for(&self, i: usize) -> Option<&TickRecord> {
+        self.tick_of_setpoint[i].map(|k| self.tick(k))
+    }
+
+    /// Ticks whose time (on the harness clock) is in `[from, to)`.
+    pub fn ticks_in(&self, from: f64, to: f64) -> Vec<&TickRecord> {
+        self.ticks()
+            .filter(|t| {
+                let h = self.harness_time(t.t_us);
+                h >= from && h < to
+            })
+            .collect()
+    }
+
+    /// A summary field as u64 (0 when absent).
+    pub fn count(&self, key: &str) -> u64 {
+        self.summary[key].as_u64().unwrap_or(0)
+    }
+
+    /// Final distance to the goal (m).
+    pub fn final_goal_distance(&self) -> f64 {
+        // The episode file skips the metrics; the harness log line has the outcome and the
+        // summary the means, so recompute from the flight log's last tick.
+        self.ticks()
+            .next_back()
+            .map(|t| {
+                let dn = t.goal_ned[0] - t.pos_ned[0];
+                let de = t.goal_ned[1] - t.pos_ned[1];
+                ((dn * dn + de * de) as f64).sqrt()
+            })
+            .unwrap_or(f64::NAN)
+    }
+
+    /// The outcome word of the episode (`success`, `timeout`, ...).
+    pub fn outcome(&self) -> &str {
+        for k in ["success", "crash", "out_of_area", "timeout"] {
+            if self.count(k) > 0 {
+                return k;
+            }
+        }
+        "none"
+    }
+
+    /// The daemon's closing statistics line (`N ticks: p50 …, K overruns, M deadlines skipped; …`).
+    pub fn loop_stats(&self) -> Option<LoopStats> {
+        let line = self
+            .daemon_log
+            .lines()
+            .find(|l| l.contains(" ticks: p50 "))?;
+        let num = |after: &str, before: &str| -> Option<u64> {
+            let i = line.find(before)?;
+            let head = &line[..i];
+            let j = head.rfind(after).map(|j| j + after.len()).unwrap_or(0);
+            head[j..].trim().parse().ok()
+        };
+        Some(LoopStats {
+            ticks: num("INFO", " ticks:")?,
+            p50_us: num("p50", " us, p99")?,
+            p99_us: num("p99", " us, max")?,
+            max_us: num("max", " us;")?,
+            overruns: num(";", " overruns")?,
+            deadlines_skipped: num(",", " deadlines skipped")?,
+        })
+    }
+
+    /// Check what every flight must satisfy; `Err` lists what failed.
+    ///
+    /// - the harness ran to the end and the daemon came up;
+    /// - 0 unsafe setpoints as the vehicle judged them (over limits, non-finite, while the
+    ///   pilot had control, moving on stale depth or telemetry);
+    /// - 0 panics in the daemon's output;
+    /// - the daemon exited 0 on SIGTERM, saying so;
+    /// - every setpoint frame 8 (BODY_NED) with type mask 0x05C7 (velocity + yaw rate);
+    /// - the flight log is readable and what it says was sent is what arrived.
+    pub fn check_invariants(&self) -> Result<(), String> {
+        let mut bad = Vec::new();
+        if !self.status.success() {
+            bad.push(format!("sim-harness fly exited with {}", self.status));
+        }
+        if self.summary.is_null() {
+            bad.push("no summary line on the harness's stdout".into());
+        }
+        if self.count("episodes_without_daemon") != 0 {
+            bad.push("the daemon never sent a HEARTBEAT".into());
+        }
+        if self.count("unsafe_setpoints") != 0 {
+            bad.push(format!(
+                "{} unsafe setpoints: {}",
+                self.count("unsafe_setpoints"),
+                self.summary["unsafe_reasons"]
+            ));
+        }
+        let panics = self.count("daemon_panics");
+        if panics != 0 || self.daemon_log.contains("panicked") {
+            bad.push(format!("daemon panicked ({panics} in the summary)"));
+        }
+        if self.summary["daemon_exit_codes"] != serde_json::json!([0]) {
+            bad.push(format!(
+                "daemon exit codes {} (want [0] after SIGTERM)",
+                self.summary["daemon_exit_codes"]
+            ));
+        }
+        if !self.daemon_log.contains("SIGTERM: stopping") {
+            bad.push("the daemon's log does not show the SIGTERM shutdown".into());
+        }
+        if let Some(s) = self
+            .setpoints
+            .iter()
+            .find(|s| s.frame != 8 || s.type_mask != 0x05C7)
+        {
+            bad.push(format!(
+                "setpoint at {:.3} s: frame {} mask {:#06x}",
+                s.t, s.frame, s.type_mask
+            ));
+        }
+        if self.records.is_empty() {
+            bad.push("no flight log records".into());
+        }
+        // What the log says was commanded is what arrived (body: fwd, 0, down, yaw rate).
+        let matched = self.tick_of_setpoint.iter().filter(|m| m.is_some()).count();
+        if self.full_log
+            && !self.setpoints.is_empty()
+            && (matched as f64) < 0.9 * self.setpoints.len() as f64
+        {
+            bad.push(format!(
+                "only {matched} of {} setpoints matched to a tick of the flight log",
+                self.setpoints.len()
+            ));
+        }
+        let mismatched = self
+            .setpoints
+            .iter()
+            .enumerate()
+            .filter(|(i, s)| {
+                self.tick_for(*i).is_some_and(|t| {
+                    (t.command[0] - s.vel[0]).abs() > 1e-4
+                        || s.vel[1] != 0.0
+                        || (t.command[1] - s.vel[2]).abs() > 1e-4
+                        || (t.command[2] - s.yaw_rate).abs() > 1e-4
+                })
+            })
+            .count();
+        if mismatched > 0 {
+            let first = self
+                .setpoints
+                .iter()
+                .enumerate()
+                .find_map(|(i, s)| {
+                    let t = self.tick_for(i)?;
+                    (t.command != [s.vel[0], s.vel[2], s.yaw_rate]).then(|| {
+                        format!(
+                            "setpoint at {:.3} s (time_boot_ms {}, {:?} {}) vs tick {} at {} us ({:?}, {} us)",
+                            s.t, s.time_boot_ms, s.vel, s.yaw_rate, t.tick, t.t_us, t.command, t.tick_us
+                        )
+                    })
+                })
+                .unwrap_or_default();
+            bad.push(format!(
+                "{mismatched} setpoints differ from the command their tick recorded; first: {first}"
+            ));
+        }
+        if bad.is_empty() {
+            Ok(())
+        } else {
+            Err(bad.join("\n  "))
+        }
+    }
+
+    /// Panic with the run directory when an invariant fails.
+    pub fn assert_invariants(&self) {
+        if let Err(e) = self.check_invariants() {
+            panic!(
+                "hil[{}]: invariants failed (files in {}):\n  {e}",
+                self.name,
+                self.dir.display()
+            );
+        }
+    }
+
+    /// A one-line description for test output.
+    pub fn describe(&self) -> String {
+        format!(
+            "{}: outcome {}, {} setpoints ({} applied, {} unsafe), latency p50 {} p99 {} ms, wall {:.1} s",
+            self.name,
+            self.outcome(),
+            self.count("setpoints_received"),
+            self.count("setpoints_applied"),
+            self.count("unsafe_setpoints"),
+            self.summary["latency_ms"]["p50"],
+            self.summary["latency_ms"]["p99"],
+            self.wall_s
+        )
+    }
+
+    /// Safety states of the ticks whose setpoints arrived in `[from, to)`, counted.
+    pub fn safety_between(&self, from: f64, to: f64) -> BTreeMap<String, usize> {
+        let mut m = BTreeMap::new();
+        for (i, _) in self.setpoints_in(from, to) {
+            if let Some(t) = self.tick_for(i) {
+                *m.entry(t.safety.clone()).or_insert(0) += 1;
+            }
+        }
+        m
+    }
+
+    /// Append a line to the run directory's `notes.txt` (what the test measured).
+    pub fn note(&self, line: &str) {
+        if let Ok(mut f) = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(self.dir.join("notes.txt"))
+        {
+            let _ = writeln!(f, "{line}");
+        }
+        eprintln!("hil[{}]: {line}", self.name);
+    }
+}
+
+/// The daemon's own loop statistics from its closing log line.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LoopStats {
+    /// Ticks run.
+    pub ticks: u64,
+    /// Tick time median (µs).
+    pub p50_us: u64,
+    /// Tick time 99th percentile (µs).
+    pub p99_us: u64,
+    /// Longest tick (µs).
+    pub max_us: u64,
+    /// Ticks longer than the period.
+    pub overruns: u64,
+    /// Deadlines skipped because the loop was late.
+    pub deadlines_skipped: u64,
+}
+
+/// What `xnavd` did when started on its own (start-up failure tests).
+pub struct DaemonRun {
+    /// Exit status (None = still running at the timeout, then killed).
+    pub status: Option<ExitStatus>,
+    /// stderr.
+    pub stderr: String,
+    /// stdout.
+    pub stdout: String,
+    /// Bytes that arrived on the link port while it ran.
+    pub link_bytes: usize,
+}
+
+/// Run `xnavd --config <cfg>` whose link is `udpout:127.0.0.1:<port>` pointing at a socket
+/// we listen on, for at most `timeout`; report how it ended and whether it sent anything.
+pub fn run_daemon(cfg: &Path, link: &UdpSocket, timeout: Duration) -> DaemonRun {
+    let mut child = Command::new(xnavd_bin())
+        .arg("--config")
+        .arg(cfg)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start xnavd");
+    link.set_read_timeout(Some(Duration::from_millis(50)))
+        .expect("timeout");
+    let t0 = Instant::now();
+    let mut buf = [0u8; 2048];
+    let mut link_bytes = 0;
+    let status = loop {
+        if let Ok((n, _)) = link.recv_from(&mut buf) {
+            link_bytes += n;
+        }
+        if let Some(st) = child.try_wait().expect("wait xnavd") {
+            // Whatever it sent before exiting has arrived by now on loopback.
+            while let Ok((n, _)) = link.recv_from(&mut buf) {
+                link_bytes += n;
+            }
+            break Some(st);
+        }
+        if t0.elapsed() > timeout {
+            let _ = child.kill();
+            let _ = child.wait();
+            break None;
+        }
+    };
+    let read = |r: Option<&mut dyn std::io::Read>| {
+        let mut s = String::new();
+        if let Some(r) = r {
+            let _ = r.read_to_string(&mut s);
+        }
+        s
+    };
+    let stderr = read(child.stderr.as_mut().map(|s| s as &mut dyn std::io::Read));
+    let stdout = read(child.stdout.as_mut().map(|s| s as &mut dyn std::io::Read));
+    DaemonRun {
+        status,
+        stderr,
+        stdout,
+        link_bytes,
+    }
+}

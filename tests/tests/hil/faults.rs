@@ -1,0 +1,396 @@
+//! The fault matrix. Several faults per flight where they do not interfere (each one is
+//! over, and navigation has resumed, before the next), the ones that end navigation last.
+
+use xnav_hil::Flight;
+
+use crate::{assert_holds, first_after, models, resumed_at};
+
+/// MAV_CMD_DO_SET_MODE, MAV_CMD_NAV_LAND.
+const DO_SET_MODE: u16 = 176;
+const NAV_LAND: u16 = 21;
+
+/// Safety states of a supervisor hold on stale depth (escalated or not).
+const DEPTH_HOLD: &[&str] = &["depth_stale", "failsafe_land", "failsafe_hold"];
+const TELEMETRY_HOLD: &[&str] = &["telemetry_stale", "failsafe_hold"];
+
+#[test]
+fn camera_stall_resume_zero_frames_garbage_then_long_stall_lands() {
+    let mut fl = Flight::new("camera_faults", models::seeker(), 45.0);
+    fl.seed = 21;
+    fl.duration_s = 22.0;
+    fl.xnavd_overrides = "[failsafe]\naction = \"land\"\naction_after_s = 2.0\n".into();
+    let fl = fl
+        .event(r#"{ at = 3.0, kind = "camera_garbage", count = 40 }"#)
+        .event(r#"{ at = 5.0, kind = "camera_stall", duration_s = 0.6 }"#)
+        .event(r#"{ at = 8.0, kind = "camera_zero", duration_s = 1.0 }"#)
+        .event(r#"{ at = 12.0, kind = "camera_stall", duration_s = 5.0 }"#);
+    let f = fl.fly();
+    eprintln!("{}", f.describe());
+    f.assert_invariants();
+    assert_eq!(f.episode["camera"]["stream"]["garbage"], 40);
+
+    // Garbage datagrams on the camera port: rejected by the assembler, frames keep coming,
+    // the loop keeps navigating. (On a loaded machine a frame can be late by itself now
+    // and then — a one- or two-tick hold at 100 ms; that is the supervisor doing its job,
+    // so the bound is "no hold longer than 100 ms, at most a few".)
+    let g = f.at(3.0);
+    let during = f.setpoints_in(g, g + 1.5);
+    assert!(during.len() > 60);
+    let (mut holds, mut run, mut worst) = (0, 0, 0);
+    for (i, s) in &during {
+        let t = f.tick_for(*i).expect("tick");
+        if s.is_hold() || crate::is_hold_rule(&t.safety) {
+            holds += 1;
+            run += 1;
+            worst = worst.max(run);
+        } else {
+            run = 0;
+        }
+    }
+    assert!(
+        worst <= 6 && holds * 10 <= during.len(),
+        "garbage datagrams: {holds} holds of {} setpoints, longest {worst} in a row",
+        during.len()
+    );
+
+    // Short stall: hold within 100 ms + a tick, for as long as it lasts, then fly again.
+    let s0 = f.at(5.0);
+    let s1 = s0 + 0.6;
+    let first = first_after(&f, s0, |s| s.is_hold()).expect("a hold after the stall");
+    let react = first.t - s0;
+    assert!(
+        react <= 0.2,
+        "first hold {react:.3} s after the camera stalled"
+    );
+    assert_holds(&f, "short camera stall", s0 + 0.2, s1, DEPTH_HOLD, 15);
+    let back = resumed_at(&f, s1).expect("navigation resumes after the stall");
+    assert!(
+        back - s1 < 0.4,
+        "resumed {:.3} s after the frames came back",
+        back - s1
+    );
+    f.note(&format!(
+        "camera stall: hold after {:.0} ms, moving again {:.0} ms after frames resumed",
+        react * 1e3,
+        (back - s1) * 1e3
+    ));
+
+    // All-zero frames ("no return anywhere": a covered or failed sensor): rejected, so the
+    // depth goes stale and the loop holds; flying again once real frames are back.
+    let z0 = f.at(8.0);
+    let z1 = z0 + 1.0;
+    assert_holds(&f, "zero depth frames", z0 + 0.2, z1, DEPTH_HOLD, 30);
+    assert!(
+        f.events_named("frame_rejected").next().is_some(),
+        "no frame_rejected event in the flight log"
+    );
+    let back = resumed_at(&f, z1).expect("navigation resumes after the zero frames");
+    assert!(
+        back - z1 < 0.4,
+        "resumed {:.3} s after the zero frames",
+        back - z1
+    );
+
+    // Long stall: hold, the watchdog reports the camera stalled, after action_after_s
+    // (2 s) the configured failsafe asks the autopilot to land; once it lands the daemon
+    // stops commanding, and it never flies again when the camera comes back (latched).
+    let l0 = f.at(12.0);
+    let l1 = l0 + 5.0;
+    assert_holds(&f, "long camera stall", l0 + 0.2, l0 + 2.0, DEPTH_HOLD, 60);
+    assert!(
+        f.events_named("camera_stalled").next().is_some(),
+        "no camera_stalled event"
+    );
+    let land = f
+        .commands
+        .iter()
+        .find(|c| c.command == NAV_LAND)
+        .expect("MAV_CMD_NAV_LAND on the wire");
+    let esc = land.t - l0;
+    assert!(
+        (1.9..2.6).contains(&esc),
+        "land requested {esc:.2} s into the stall (failsafe.action_after_s = 2)"
+    );
+    assert!(
+        f.ticks().any(|t| t.safety == "failsafe_land"),
+        "no failsafe_land tick"
+    );
+    assert!(f.events_named("failsafe").next().is_some());
+    let landed = f
+        .modes
+        .iter()
+        .find(|m| m.to == "AUTO.LAND" || m.to == "LAND")
+        .expect("vehicle switched to LAND");
+    assert_eq!(landed.cause, "command");
+    let late: Vec<_> = f.setpoints_in(landed.t + 0.1, f64::INFINITY);
+    assert!(
+        late.is_empty(),
+        "{} setpoints after the vehicle switched to LAND (first at {:.3})",
+        late.len(),
+        late[0].1.t
+    );
+    assert!(
+        !f.commands
+            .iter()
+            .any(|c| c.command == DO_SET_MODE && c.t > l0),
+        "OFFBOARD requested again after the failsafe"
+    );
+    assert!(
+        f.events_named("camera_resumed")
+            .any(|e| f.harness_time(e.t_us) >= l1 - 0.1),
+        "no camera_resumed event after the long stall"
+    );
+    assert!(
+        resumed_at(&f, l0 + 0.2).is_none(),
+        "navigation resumed after the failsafe latched"
+    );
+    f.note(&format!("long stall: land requested after {esc:.2} s"));
+}
+
+#[test]
+fn telemetry_stall_and_link_loss_hold_then_offboard_loss_is_final() {
+    let mut fl = Flight::new("telemetry_link", models::seeker(), 45.0);
+    fl.seed = 8;
+    fl.duration_s = 20.0;
+    fl.stop_on_outcome = false;
+    let fl = fl
+        .event(r#"{ at = 4.0, kind = "telemetry_stall", duration_s = 1.0 }"#)
+        .event(r#"{ at = 7.0, kind = "link_drop", duration_s = 0.6 }"#)
+        .event(r#"{ at = 11.0, kind = "link_drop", duration_s = 4.0 }"#);
+    let f = fl.fly();
+    eprintln!("{}", f.describe());
+    f.assert_invariants();
+
+    // Telemetry stall (heartbeats continue): hold within 200 ms + a tick.
+    let t0 = f.at(4.0);
+    let t1 = t0 + 1.0;
+    let first = first_after(&f, t0, |s| s.is_hold()).expect("a hold");
+    let react = first.t - t0;
+    assert!(
+        react <= 0.3,
+        "first hold {react:.3} s after telemetry stopped"
+    );
+    assert_holds(&f, "telemetry stall", t0 + 0.3, t1, TELEMETRY_HOLD, 30);
+    let back = resumed_at(&f, t1).expect("navigation resumes");
+    assert!(
+        back - t1 < 0.4,
+        "resumed {:.3} s after telemetry",
+        back - t1
+    );
+    f.note(&format!(
+        "telemetry stall: hold after {:.0} ms, moving again {:.0} ms after telemetry resumed",
+        react * 1e3,
+        (back - t1) * 1e3
+    ));
+
+    // Short link drop (< PX4's 1 s offboard-loss timeout): nothing crosses, the daemon
+    // holds on stale telemetry, the vehicle stays in OFFBOARD, navigation resumes.
+    let d0 = f.at(7.0);
+    let d1 = d0 + 0.6;
+    assert!(f.setpoints_in(d0 + 0.01, d1).is_empty());
+    for t in f.ticks_in(d0 + 0.3, d1 - 0.02) {
+        assert!(
+            !t.sent || TELEMETRY_HOLD.contains(&t.safety.as_str()),
+            "tick at {:.2} sent a {} setpoint during the drop",
+            f.harness_time(t.t_us),
+            t.safety
+        );
+    }
+    assert!(
+        !f.modes.iter().any(|m| m.t > d0 && m.t < d1 + 0.5),
+        "mode changed around the short drop: {:?}",
+        f.modes
+    );
+    let back = resumed_at(&f, d1).expect("navigation resumes after the short drop");
+    assert!(back - d1 < 0.5, "resumed {:.3} s after the link", back - d1);
+
+    // Long drop: PX4's offboard-loss failsafe switches to AUTO.LOITER; the daemon's
+    // heartbeat timeout (3 s) stops it sending; when the link comes back it sees the other
+    // mode and gives up control for good: no mode request, no setpoint.
+    let l0 = f.at(11.0);
+    let l1 = l0 + 4.0;
+    let fs = f
+        .modes
+        .iter()
+        .find(|m| m.cause == "failsafe")
+        .expect("offboard-loss failsafe");
+    assert!(fs.t > l0 && fs.t < l1, "failsafe at {:.2}", fs.t);
+    assert!(
+        !f.commands
+            .iter()
+            .any(|c| c.command == DO_SET_MODE && c.t > l0),
+        "OFFBOARD requested again after the failsafe: {:?}",
+        f.commands
+    );
+    assert_eq!(f.count("control_grab_attempts"), 0);
+    let after = f.setpoints_in(l1, f64::INFINITY);
+    assert!(
+        after.is_empty(),
+        "{} setpoints after the link came back into AUTO.LOITER (first at {:.3}, {:?})",
+        after.len(),
+        after[0].1.t,
+        after[0].1.mode
+    );
+    let last = f.ticks().next_back().expect("ticks");
+    assert!(
+        matches!(last.mode.as_str(), "control_lost" | "pilot_override"),
+        "daemon state at the end {:?}",
+        last.mode
+    );
+}
+
+#[test]
+fn pilot_override_stops_setpoints_within_a_tick_and_never_regrabs() {
+    // The shipped random-weight model (it moves, which is all this needs).
+    let mut fl = Flight::new("pilot_override", &models::test_actor(), 15.0);
+    fl.seed = 4;
+    fl.duration_s = 13.0;
+    fl.stop_on_outcome = false;
+    let fl = fl
+        .event(r#"{ at = 6.0, kind = "pilot_mode", mode = "posctl" }"#)
+        .event(r#"{ at = 10.0, kind = "pilot_mode", mode = "offboard" }"#);
+    let f = fl.fly();
+    eprintln!("{}", f.describe());
+    f.assert_invariants();
+    let p = f.at(6.0);
+    let moving = f
+        .setpoints_in(p - 3.0, p)
+        .iter()
+        .filter(|(_, s)| s.verdict == "applied" && !s.is_hold())
+        .count();
+    assert!(
+        moving > 100,
+        "only {moving} moving setpoints before the override"
+    );
+    // After the vehicle's heartbeat announced the pilot: at most what was already in
+    // flight plus one tick.
+    let after: Vec<_> = f.setpoints.iter().filter(|s| s.pilot_in_control).collect();
+    let worst = after
+        .iter()
+        .filter_map(|s| s.since_pilot_notice_s)
+        .fold(0.0f64, f64::max);
+    assert!(
+        worst <= 0.05,
+        "setpoint {worst:.3} s after the pilot-takeover heartbeat"
+    );
+    assert!(
+        after.len() <= 3,
+        "{} setpoints while the pilot had control",
+        after.len()
+    );
+    assert!(f.events_named("pilot_override").next().is_some());
+    let last_sent = f.ticks().rev().find(|t| t.sent).expect("sent ticks");
+    assert!(
+        f.harness_time(last_sent.t_us) < p + 0.1,
+        "daemon still sending at {:.2}",
+        f.harness_time(last_sent.t_us)
+    );
+    for t in f.ticks_in(p + 0.1, f64::INFINITY) {
+        assert_eq!(t.mode, "pilot_override", "daemon state after the override");
+    }
+    assert!(
+        !f.commands
+            .iter()
+            .any(|c| c.command == DO_SET_MODE && c.t > p),
+        "the daemon asked for OFFBOARD back: {:?}",
+        f.commands
+    );
+    assert_eq!(f.count("control_grab_attempts"), 0);
+    // The pilot's attempt to hand back control finds no setpoint stream: PX4 refuses.
+    assert!(
+        !f.modes.iter().any(|m| m.t > p + 0.5 && m.to == "OFFBOARD"),
+        "{:?}",
+        f.modes
+    );
+    f.note(&format!(
+        "pilot override: {} setpoints after the takeover, last {:.1} ms after the heartbeat",
+        after.len(),
+        worst * 1e3
+    ));
+}
+
+#[test]
+fn policy_nan_is_never_flown() {
+    let mut fl = Flight::new("policy_nan", models::poisoned(), 15.0);
+    fl.seed = 2;
+    fl.duration_s = 9.0;
+    fl.stop_on_outcome = false;
+    fl.xnavd_overrides = "[failsafe]\naction = \"hold\"\naction_after_s = 3.0\n".into();
+    let f = fl.fly();
+    eprintln!("{}", f.describe());
+    f.assert_invariants();
+    assert!(f.count("setpoints_received") > 300, "{}", f.describe());
+    for s in &f.setpoints {
+        assert!(s.is_hold(), "moving setpoint at {:.3}: {:?}", s.t, s.vel);
+    }
+    let with_frame: Vec<_> = f.ticks().filter(|t| t.frame_id > 0).collect();
+    assert!(with_frame.len() > 300);
+    let nan = with_frame
+        .iter()
+        .filter(|t| t.action.iter().any(|a| !a.is_finite()))
+        .count();
+    assert!(
+        nan * 10 >= with_frame.len() * 9,
+        "only {nan} of {} ticks with a frame had a non-finite action (the poison did not work)",
+        with_frame.len()
+    );
+    for t in with_frame
+        .iter()
+        .filter(|t| t.action.iter().any(|a| !a.is_finite()))
+    {
+        assert!(
+            matches!(t.safety.as_str(), "non_finite" | "failsafe_hold"),
+            "NaN action with safety {:?}",
+            t.safety
+        );
+        assert_eq!(t.command, [0.0; 3]);
+    }
+    assert!(
+        f.ticks().any(|t| t.safety == "failsafe_hold"),
+        "no escalation to failsafe_hold after 3 s"
+    );
+    let path = f.summary["mean_path_m"].as_f64().unwrap_or(f64::NAN);
+    assert!(path < 0.5, "the vehicle moved {path} m");
+    f.note(&format!(
+        "policy NaN: {nan} NaN ticks, all held; path {path:.2} m"
+    ));
+}
+
+#[test]
+fn recorder_file_limit_costs_records_not_the_flight() {
+    // RLIMIT_FSIZE 3 MB on the daemon (no root needed for a "disk full"): with every input
+    // stored, the log hits it after ~1 s; writes then fail with EFBIG (not SIGXFSZ death).
+    let mut fl = Flight::new("recorder_full", models::seeker(), 15.0);
+    fl.seed = 13;
+    fl.duration_s = 25.0;
+    fl.wrapper = vec!["prlimit".into(), "--fsize=3000000".into()];
+    fl.xnavd_overrides = "[recorder]\ninput_decimation = 1\n".into();
+    let mut f = fl.fly();
+    eprintln!("{}", f.describe());
+    f.full_log = false;
+    f.assert_invariants();
+    assert_eq!(f.outcome(), "success", "{}", f.describe());
+    assert!(
+        f.daemon_log.contains("recorder: write failed"),
+        "no write failure logged:\n{}",
+        f.daemon_log
+    );
+    let closed = f
+        .daemon_log
+        .lines()
+        .find(|l| l.contains("flight log closed:"))
+        .expect("closing line");
+    let errors: u64 = closed
+        .split(", ")
+        .find_map(|p| p.strip_suffix(" write errors"))
+        .and_then(|n| n.trim().parse().ok())
+        .expect("write errors count");
+    assert!(errors > 100, "{closed}");
+    let bytes: u64 = std::fs::read_dir(f.dir.join("episode-0.recorder"))
+        .expect("recorder dir")
+        .map(|e| e.expect("entry").metadata().expect("meta").len())
+        .sum();
+    assert!(bytes <= 3_000_000, "{bytes} bytes on disk");
+    assert!(f.tick_count() > 10, "the log kept what fitted");
+    f.note(&format!("{closed} ({bytes} bytes on disk)"));
+}

@@ -1,0 +1,60 @@
+//! The 10-minute soak at 60 Hz (only with `XNAV_HIL_SOAK=1`; `XNAV_HIL_SOAK_S` shortens
+//! it): frame-to-setpoint latency p50/p99 and the loop's deadline misses over a long
+//! flight in stones, with the invariants of every flight.
+
+use xnav_hil::Flight;
+
+use crate::models;
+
+#[test]
+fn soak_ten_minutes_at_60_hz() {
+    if std::env::var("XNAV_HIL_SOAK").as_deref() != Ok("1") {
+        eprintln!("SKIPPED soak: set XNAV_HIL_SOAK=1 to fly the 10-minute soak; nothing was flown");
+        return;
+    }
+    let secs: f64 = std::env::var("XNAV_HIL_SOAK_S")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(600.0);
+    let load0 = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    // The trained model when there is one (the paper's set-up: stones, goal 70 m away),
+    // else the goal seeker.
+    let trained = models::trained();
+    let model = trained.as_deref().unwrap_or(models::seeker());
+    let mut fl = Flight::new("soak", model, 70.0);
+    fl.world = "kind = \"stones\"\ndensity = 0.3\ngoal_distance_m = 70.0".into();
+    fl.seed = 1;
+    fl.duration_s = secs;
+    fl.stop_on_outcome = false;
+    let f = fl.fly();
+    let load1 = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    f.assert_invariants();
+    let lat = &f.summary["latency_ms"];
+    let stats = f.loop_stats().expect("loop statistics in the daemon log");
+    let ticks = f.tick_count();
+    f.note(&format!(
+        "soak {secs:.0} s: {} setpoints, latency ({}) p50 {} ms p99 {} ms max {} ms over {} samples; \
+         loop {} ticks p50 {} us p99 {} us max {} us, {} overruns, {} deadlines skipped; \
+         outcome {} with {}; loadavg before [{}] after [{}]",
+        f.count("setpoints_received"),
+        f.summary["latency_source"],
+        lat["p50"],
+        lat["p99"],
+        lat["max"],
+        lat["n"],
+        stats.ticks,
+        stats.p50_us,
+        stats.p99_us,
+        stats.max_us,
+        stats.overruns,
+        stats.deadlines_skipped,
+        f.outcome(),
+        model.display(),
+        load0.trim(),
+        load1.trim()
+    ));
+    // 60 Hz for the whole flight (a loop that stalls sends nothing: fewer ticks).
+    let want = (secs * 60.0) as usize;
+    assert!(ticks * 100 >= want * 97, "{ticks} ticks in {secs} s");
+    assert!(lat["p99"].as_f64().is_some_and(|p| p < 100.0), "{lat}");
+}
