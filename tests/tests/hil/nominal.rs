@@ -317,5 +317,23 @@ fn trained_model_in_stones_reports_its_outcome() {
     fl.duration_s = 30.0;
     let f = fl.fly();
     f.assert_invariants();
-    f.note(&format!("trained model in stones: {}", f.describe()));
+    // What the daemon made of it (informational: this test asserts only the invariants).
+    let top = f
+        .ticks()
+        .map(|t| -t.pos_ned[2])
+        .fold(f32::NEG_INFINITY, f32::max);
+    let rejected = f
+        .events_named("frame_rejected")
+        .last()
+        .map(|e| e.detail.clone())
+        .unwrap_or_default();
+    let last = f
+        .ticks()
+        .next_back()
+        .map(|t| t.safety.clone())
+        .unwrap_or_default();
+    f.note(&format!(
+        "trained model in stones: {}; highest {top:.1} m, last safety state {last}, {rejected}",
+        f.describe()
+    ));
 }

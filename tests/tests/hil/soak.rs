@@ -17,10 +17,10 @@ fn soak_ten_minutes_at_60_hz() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(600.0);
     let load0 = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    // The trained model when there is one (the paper's set-up: stones, goal 70 m away),
-    // else the goal seeker.
-    let trained = models::trained();
-    let model = trained.as_deref().unwrap_or(models::seeker());
+    // The goal seeker (it holds its height, so the ground stays in the camera's range; the
+    // trained fly-over model climbs out of it and the daemon then holds on rejected
+    // all-zero frames, which would make the latency of held ticks meaningless).
+    let model = models::seeker();
     let mut fl = Flight::new("soak", model, 70.0);
     fl.world = "kind = \"stones\"\ndensity = 0.3\ngoal_distance_m = 70.0".into();
     fl.seed = 1;
