@@ -100,6 +100,14 @@ pub struct DepthConfig {
     /// (ms) and asks the backend to restart it (librealsense's disconnect callback does
     /// not always fire). The loop itself holds much earlier, at `failsafe.depth_stale_ms`.
     pub watchdog_ms: u32,
+    /// A frame without a single return is normally a covered or failed sensor (the ground
+    /// is in view), so it is not flown on. Above this height (m, `-z` of
+    /// LOCAL_POSITION_NED, i.e. above the autopilot's local origin) the ground is beyond
+    /// the camera's range and a blank frame is open space: flown on. For a level D435 and a
+    /// 10 m `depth_max_m` the ground leaves the range at 10 m x tan(29 deg) = 5.5 m. Absent
+    /// (the default): a blank frame is never flown on. Opt-in, because a covered lens above
+    /// this height looks the same as open sky.
+    pub blank_frame_min_height_m: Option<f32>,
 }
 
 impl Default for DepthConfig {
@@ -110,6 +118,7 @@ impl Default for DepthConfig {
             replay: ReplayDepthConfig::default(),
             realsense: RealsenseConfig::default(),
             watchdog_ms: 1000,
+            blank_frame_min_height_m: None,
         }
     }
 }
@@ -494,6 +503,11 @@ impl Config {
         )?;
 
         let f = &self.failsafe;
+        if let Some(h) = self.depth.blank_frame_min_height_m {
+            if !(h.is_finite() && h > 0.0 && h <= 1000.0) {
+                bail!("depth.blank_frame_min_height_m: {h} m must be in (0, 1000]");
+            }
+        }
         range_u32("failsafe.depth_stale_ms", f.depth_stale_ms, 10, 10_000)?;
         range_u32(
             "failsafe.telemetry_stale_ms",

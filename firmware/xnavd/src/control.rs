@@ -52,6 +52,8 @@ pub struct LoopSettings {
     pub overrun_log_interval_us: u64,
     /// The supervisor's rules.
     pub safety: SafetyConfig,
+    /// Blank frames are flown on above this height (`depth.blank_frame_min_height_m`).
+    pub blank_frame_min_height_m: Option<f32>,
 }
 
 impl LoopSettings {
@@ -68,6 +70,7 @@ impl LoopSettings {
             watchdog_us: cfg.depth.watchdog_ms as u64 * 1000,
             overrun_log_interval_us: (cfg.control.overrun_log_interval_s as f64 * 1e6) as u64,
             safety: SafetyConfig::from_config(cfg),
+            blank_frame_min_height_m: cfg.depth.blank_frame_min_height_m,
         }
     }
 }
@@ -386,6 +389,12 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         let snap: VehicleSnapshot = self.link.snapshot();
 
         // --- depth: the newest frame, preprocessed once when it is new ---
+        // A blank frame is open space only high above the ground, on fresh telemetry.
+        let blank_is_open = self.settings.blank_frame_min_height_m.is_some_and(|h0| {
+            snap.position_us
+                .is_some_and(|t| now.saturating_sub(t) <= self.settings.safety.telemetry_stale_us)
+                && -snap.telemetry.pos_ned[2] > h0
+        });
         let status = {
             let frame = self.depth.latest();
             let status = self.watchdog.observe(now, frame);
@@ -393,8 +402,9 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
                 if let Some(f) = frame {
                     match depth_to_input(&f.as_frame(), self.depth_max_m, &mut self.input) {
                         // A frame without a single return is a covered or failed sensor,
-                        // not open space (the ground is always in view): not flown on.
-                        Ok(d) if d.is_finite() => {
+                        // not open space (the ground is in view): not flown on, unless
+                        // the vehicle is above `blank_frame_min_height_m`.
+                        Ok(d) if d.is_finite() || (d == f32::INFINITY && blank_is_open) => {
                             self.depth_min_m = d;
                             self.input_received_us = Some(f.received_us);
                             self.input_frame_id = f.frame_id;

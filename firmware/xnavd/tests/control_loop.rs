@@ -219,6 +219,62 @@ fn frames_with_no_return_or_a_bad_size_are_not_flown_on() {
     }
 }
 
+/// `depth.blank_frame_min_height_m`: a frame with no return is flown on (as open space)
+/// only above that height on fresh telemetry; below it, or without the setting, it is
+/// still a covered sensor.
+#[test]
+fn blank_frames_are_open_space_only_above_the_configured_height() {
+    fn high(k: u64) -> Telemetry {
+        let mut t = hover(k);
+        t.pos_ned[2] = -6.0;
+        t
+    }
+    let mut cfg = Config::default();
+    cfg.depth.blank_frame_min_height_m = Some(4.5);
+    for (tel, setting, flown) in [
+        (high as fn(u64) -> Telemetry, true, true),
+        (hover, true, false),
+        (high, false, false),
+    ] {
+        let c = if setting {
+            cfg.clone()
+        } else {
+            Config::default()
+        };
+        let mut r = Rig::navigating(&c);
+        r.tel = tel;
+        r.ticks(5);
+        r.lp.depth().fault.store(1, Ordering::Relaxed);
+        let o = r.ticks(8);
+        let rejected = r.lp.counters().frames_rejected.load(Ordering::Relaxed);
+        if flown {
+            assert_ne!(o.verdict.rule, Rule::DepthStale, "high, setting on");
+            assert_eq!(rejected, 0);
+        } else {
+            assert_eq!(o.verdict.rule, Rule::DepthStale, "setting {setting}");
+            assert_eq!(o.setpoint.as_array(), [0.0; 3]);
+            assert!(rejected >= 8);
+        }
+    }
+    // Stale telemetry: the height is not known, so a blank frame is not flown on.
+    let mut r = Rig::navigating(&cfg);
+    r.tel = high;
+    r.ticks(5);
+    r.lp.depth().fault.store(1, Ordering::Relaxed);
+    r.tel_age_us = 250_000;
+    r.ticks(8);
+    assert!(r.lp.counters().frames_rejected.load(Ordering::Relaxed) >= 8);
+    let mut bad = Config {
+        model: test_model(),
+        ..Config::default()
+    };
+    bad.validate()
+        .expect("the default config with the test model is valid");
+    bad.depth.blank_frame_min_height_m = Some(-1.0);
+    let err = bad.validate().unwrap_err().to_string();
+    assert!(err.contains("depth.blank_frame_min_height_m"), "{err}");
+}
+
 #[test]
 fn pilot_override_stops_setpoints_in_the_same_tick_for_good() {
     let mut r = Rig::navigating(&Config::default());
