@@ -683,6 +683,18 @@ impl Flown {
         }
     }
 
+    /// After losing control to the autopilot or the pilot, the daemon must end there,
+    /// not back in navigation: its last recorded state is `control_lost` or
+    /// `pilot_override`.
+    pub fn assert_ends_without_control(&self) {
+        let last = self.ticks().next_back().expect("ticks");
+        assert!(
+            matches!(last.mode.as_str(), "control_lost" | "pilot_override"),
+            "daemon state at the end {:?}",
+            last.mode
+        );
+    }
+
     /// Every tick, in order.
     pub fn ticks(&self) -> impl DoubleEndedIterator<Item = &TickRecord> + '_ {
         (0..self.ticks_idx.len()).map(|i| self.tick(i))

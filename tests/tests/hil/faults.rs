@@ -231,12 +231,7 @@ fn telemetry_stall_and_link_loss_hold_then_offboard_loss_is_final() {
         after[0].1.t,
         after[0].1.mode
     );
-    let last = f.ticks().next_back().expect("ticks");
-    assert!(
-        matches!(last.mode.as_str(), "control_lost" | "pilot_override"),
-        "daemon state at the end {:?}",
-        last.mode
-    );
+    f.assert_ends_without_control();
 }
 
 #[test]

@@ -218,12 +218,7 @@ fn ardupilot_udp_link_drop_then_reboot_never_regrabs() {
         after.len(),
         after[0].1.t
     );
-    let last = f.ticks().next_back().expect("ticks");
-    assert!(
-        matches!(last.mode.as_str(), "control_lost" | "pilot_override"),
-        "daemon state at the end {:?}",
-        last.mode
-    );
+    f.assert_ends_without_control();
 }
 
 #[test]
