@@ -220,7 +220,96 @@ pub(crate) const MAXPOOL_EPS: f32 = 1e-7;
 /// `a_x - a_r` there (0 where that is under 1e-7). ReLU (`nonlinear_1d`): the secant
 /// `(relu(z_x) - relu(z_r)) / (z_x - z_r)`, or the gradient at `z_x` where
 /// `|z_x - z_r| < 1e-6`.
+///
+/// Branch-free over the 8 channels (one vector per step, like the convolutions): a window
+/// cut by the map's edge (ceil mode) repeats its first column/row, which never wins the
+/// strict "first maximum" and is written before the real element it repeats.
+#[inline(always)]
 pub(crate) fn pool_relu_multipliers(zx: &[V8], zr: &[V8], h: usize, w: usize, k: &mut [V8]) {
+    let oh = h.div_ceil(2);
+    let ow = w.div_ceil(2);
+    assert!(zx.len() >= h * w && zr.len() >= h * w && k.len() >= h * w);
+    for oy in 0..oh {
+        let y0 = 2 * oy;
+        let y1 = if y0 + 1 < h { y0 + 1 } else { y0 };
+        for ox in 0..ow {
+            let x0 = 2 * ox;
+            let x1 = if x0 + 1 < w { x0 + 1 } else { x0 };
+            // Row-major window order, as PyTorch's argmax sees it.
+            let idx = [y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1];
+            let kw = window_multipliers(&idx.map(|i| zx[i]), &idx.map(|i| zr[i]));
+            // Last to first: a repeated element (edge window) is overwritten by the real one.
+            for j in (0..4).rev() {
+                k[idx[j]] = kw[j];
+            }
+        }
+    }
+}
+
+/// Lane-wise `if m { a } else { b }`.
+#[inline(always)]
+fn select(m: &[bool; CNN_FEATURES], a: &V8, b: &V8) -> V8 {
+    std::array::from_fn(|c| if m[c] { a[c] } else { b[c] })
+}
+
+/// [`pool_relu_multipliers`] of one 2x2 window, all 8 channels at once.
+#[inline(always)]
+fn window_multipliers(zx: &[V8; 4], zr: &[V8; 4]) -> [V8; 4] {
+    let ax = zx.map(|v| v.map(relu));
+    let ar = zr.map(|v| v.map(relu));
+    // First argmax as a one-hot mask per channel; window maxima.
+    let mut ohx = [
+        [true; CNN_FEATURES],
+        [false; CNN_FEATURES],
+        [false; CNN_FEATURES],
+        [false; CNN_FEATURES],
+    ];
+    let mut ohr = ohx;
+    let (mut yx, mut yr) = (ax[0], ar[0]);
+    for j in 1..4 {
+        let ux: [bool; CNN_FEATURES] = std::array::from_fn(|c| ax[j][c] > yx[c]);
+        let ur: [bool; CNN_FEATURES] = std::array::from_fn(|c| ar[j][c] > yr[c]);
+        yx = select(&ux, &ax[j], &yx);
+        yr = select(&ur, &ar[j], &yr);
+        for i in 0..j {
+            ohx[i] = std::array::from_fn(|c| ohx[i][c] && !ux[c]);
+            ohr[i] = std::array::from_fn(|c| ohr[i][c] && !ur[c]);
+        }
+        ohx[j] = ux;
+        ohr[j] = ur;
+    }
+    let cross: V8 = std::array::from_fn(|c| yx[c].max(yr[c]));
+    let to_x: V8 = std::array::from_fn(|c| cross[c] - yr[c]);
+    let to_r: V8 = std::array::from_fn(|c| yx[c] - cross[c]);
+    std::array::from_fn(|j| {
+        std::array::from_fn(|c| {
+            // As the scalar rule: the input's argmax gets `0 + to_x`, then the reference's
+            // argmax `+ to_r` (both when they coincide).
+            let nx = if ohx[j][c] { to_x[c] } else { 0.0 };
+            let num = if ohr[j][c] { nx + to_r[c] } else { nx };
+            let (a, b) = (zx[j][c], zr[j][c]);
+            let da = ax[j][c] - ar[j][c];
+            let coef = if da.abs() < MAXPOOL_EPS {
+                0.0
+            } else {
+                num / da
+            };
+            let dz = a - b;
+            let grad = if a > 0.0 { 1.0 } else { 0.0 };
+            let m = if dz.abs() < NONLINEAR_EPS {
+                grad
+            } else {
+                da / dz
+            };
+            coef * m
+        })
+    })
+}
+
+/// The scalar, branchy form of [`pool_relu_multipliers`] (the one first checked against
+/// shap): the vector form must agree with it bit for bit.
+#[cfg(test)]
+fn pool_relu_multipliers_scalar(zx: &[V8], zr: &[V8], h: usize, w: usize, k: &mut [V8]) {
     let oh = h.div_ceil(2);
     let ow = w.div_ceil(2);
     assert!(zx.len() >= h * w && zr.len() >= h * w && k.len() >= h * w);
@@ -297,6 +386,61 @@ pub(crate) fn unpool_scale(g: &[V8], k: &[V8], h: usize, w: usize, out: &mut [V8
             let gv = &grow[x / 2];
             for c in 0..CNN_FEATURES {
                 o[c] = gv[c] * kv[c];
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Values on a coarse grid (ties and zeros are common), plus near-equal pairs around
+    /// the 1e-6 / 1e-7 thresholds: every branch of the scalar rule gets hit.
+    fn maps(n: usize, seed: u64) -> (Vec<V8>, Vec<V8>) {
+        let mut s = seed;
+        let mut next = move || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 33) as u32
+        };
+        let mut zx = vec![Z8; n];
+        let mut zr = vec![Z8; n];
+        for i in 0..n {
+            for c in 0..CNN_FEATURES {
+                let q = |u: u32| (u % 9) as f32 * 0.25 - 1.0;
+                zx[i][c] = q(next());
+                zr[i][c] = match next() % 4 {
+                    0 => zx[i][c],
+                    1 => zx[i][c] + 5e-7 * ((next() % 3) as f32 - 1.0),
+                    _ => q(next()),
+                };
+            }
+        }
+        (zx, zr)
+    }
+
+    #[test]
+    fn vector_multipliers_equal_the_scalar_rule_bit_for_bit() {
+        for (h, w) in [(80, 100), (40, 50), (20, 25), (5, 7), (1, 1), (3, 2)] {
+            for seed in 0..20 {
+                let (zx, zr) = maps(h * w, seed * 31 + h as u64);
+                let mut kv = vec![[f32::NAN; CNN_FEATURES]; h * w];
+                let mut ks = vec![[f32::NAN; CNN_FEATURES]; h * w];
+                pool_relu_multipliers(&zx, &zr, h, w, &mut kv);
+                pool_relu_multipliers_scalar(&zx, &zr, h, w, &mut ks);
+                for i in 0..h * w {
+                    for c in 0..CNN_FEATURES {
+                        assert_eq!(
+                            kv[i][c].to_bits(),
+                            ks[i][c].to_bits(),
+                            "{h}x{w} seed {seed} element {i} channel {c}: {} vs {}",
+                            kv[i][c],
+                            ks[i][c]
+                        );
+                    }
+                }
             }
         }
     }
