@@ -12,13 +12,16 @@
 #
 # Usage: scripts/build-aarch64.sh [cargo args...]       e.g. --features realsense (needs an
 #        aarch64 librealsense2 for pkg-config: on the Jetson itself, or in the Cross.toml image)
-# Env:   XNAV_GLIBC (2.27), XNAV_PROFILE (deploy), CARGO_TARGET_DIR (target)
+# Env:   XNAV_GLIBC (2.27), XNAV_PROFILE (deploy), XNAV_CROSS_TARGET_DIR (target/cross: its
+#        own target dir, so a cross build holds no lock on the host builds' `target/` and can
+#        run beside them; .ci/run starts it in the background while clippy and tests build)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 GLIBC="${XNAV_GLIBC:-2.27}"
 PROFILE="${XNAV_PROFILE:-deploy}"
 TARGET=aarch64-unknown-linux-gnu
+export CARGO_TARGET_DIR="${XNAV_CROSS_TARGET_DIR:-${CARGO_TARGET_DIR:-target}/cross}"
 
 die() { echo "build-aarch64: $*" >&2; exit 2; }
 
@@ -35,7 +38,7 @@ nice -n 10 cargo zigbuild --profile "$PROFILE" -p xnavd --bin xnavd --target "$T
 echo "build-aarch64: built in $(($(date +%s) - start)) s" >&2
 
 # cargo-zigbuild strips the glibc suffix: the output is under the plain target triple.
-BIN="${CARGO_TARGET_DIR:-target}/$TARGET/$PROFILE/xnavd"
+BIN="$CARGO_TARGET_DIR/$TARGET/$PROFILE/xnavd"
 [ -f "$BIN" ] || die "expected binary not found: $BIN"
 scripts/check-glibc.sh "$BIN" "$GLIBC" >&2
 echo "$BIN"

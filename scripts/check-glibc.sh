@@ -15,7 +15,7 @@
 # Usage: scripts/check-glibc.sh BINARY [MAX]      exit 0 ok, 1 too new, 2 cannot check
 set -euo pipefail
 
-usage() { echo "usage: $0 BINARY [MAX_GLIBC_VERSION]   (e.g. $0 target/aarch64-unknown-linux-gnu/deploy/xnavd 2.27)" >&2; exit 2; }
+usage() { echo "usage: $0 BINARY [MAX_GLIBC_VERSION]   (e.g. $0 target/cross/aarch64-unknown-linux-gnu/deploy/xnavd 2.27)" >&2; exit 2; }
 [ $# -ge 1 ] && [ $# -le 2 ] || usage
 BIN="$1"
 MAX="${2:-2.27}"

@@ -503,9 +503,9 @@ fn head_grad(w: &Weights, x: &Head, r: &Head) -> HeadGrad {
 #[inline(always)]
 fn pixels_impl<M: Madd>(p: &mut Policy, g: &HeadGrad, out: &mut PixelExplanation) {
     let (x, r, s, bw) = (&p.x, &p.r, &mut p.pix, &p.bw);
-    kernels::pool_relu_multipliers(&x.z1, &r.z1, DEPTH_H, DEPTH_W, &mut s.k1);
-    kernels::pool_relu_multipliers(&x.z2, &r.z2, H1, W1, &mut s.k2);
-    kernels::pool_relu_multipliers(&x.z3, &r.z3, H2, W2, &mut s.k3);
+    kernels::pool_relu_multipliers::<M>(&x.z1, &r.z1, DEPTH_H, DEPTH_W, &mut s.k1);
+    kernels::pool_relu_multipliers::<M>(&x.z2, &r.z2, H1, W1, &mut s.k2);
+    kernels::pool_relu_multipliers::<M>(&x.z3, &r.z3, H2, W2, &mut s.k3);
     for (a, ga) in g.iter().enumerate() {
         // GAP: every pool3 cell gets g / 130.
         let mut gf = Z8;
@@ -513,11 +513,11 @@ fn pixels_impl<M: Madd>(p: &mut Policy, g: &HeadGrad, out: &mut PixelExplanation
             gf[c] = (ga[c] / GAP_N as f64) as f32;
         }
         s.gp3.fill(gf);
-        kernels::unpool_scale(&s.gp3, &s.k3, H2, W2, &mut s.gz3);
+        kernels::unpool_scale::<M>(&s.gp3, &s.k3, H2, W2, &mut s.gz3);
         kernels::conv8::<M>(&s.gz3, H2, W2, &bw.conv3_t, &Z8, &mut s.gp2);
-        kernels::unpool_scale(&s.gp2, &s.k2, H1, W1, &mut s.gz2);
+        kernels::unpool_scale::<M>(&s.gp2, &s.k2, H1, W1, &mut s.gz2);
         kernels::conv8::<M>(&s.gz2, H1, W1, &bw.conv2_t, &Z8, &mut s.gp1);
-        kernels::unpool_scale(&s.gp1, &s.k1, DEPTH_H, DEPTH_W, &mut s.gz1);
+        kernels::unpool_scale::<M>(&s.gp1, &s.k1, DEPTH_H, DEPTH_W, &mut s.gz1);
         kernels::conv1_t::<M>(&s.gz1, DEPTH_H, DEPTH_W, &bw.conv1_t, &mut s.gd);
         for (((o, gd), dx), dr) in out.depth_shap[a]
             .iter_mut()

@@ -16,6 +16,10 @@ pub(crate) const Z8: V8 = [0.0; CNN_FEATURES];
 /// How `a * b + c` is computed in the kernels.
 pub(crate) trait Madd {
     fn madd(a: f32, b: f32, c: f32) -> f32;
+    /// The backward kernels that LLVM does not vectorize well from the generic loops run
+    /// hand-written AVX2 ([`avx2`]) instead. Only [`Fused`] on x86-64, which the engine
+    /// selects only after detecting AVX2 and FMA.
+    const AVX2: bool = false;
 }
 
 /// Separate multiply and add: exact same results on every target.
@@ -35,6 +39,7 @@ impl Madd for Fused {
     fn madd(a: f32, b: f32, c: f32) -> f32 {
         a.mul_add(b, c)
     }
+    const AVX2: bool = cfg!(target_arch = "x86_64");
 }
 
 /// conv 3x3, 1 -> 8 channels, on a zero-padded `(h+2) x (w+2)` scalar image.
@@ -137,10 +142,19 @@ pub(crate) fn conv8<M: Madd>(
 
 /// Transposed conv 1 <- 8 (the input gradient of conv1): `out[p] = sum_tap,c g[p+tap][c] * wt[tap][c]`
 /// on a zero-padded `(h+2) x (w+2)` gradient map; `wt` is the flipped kernel.
+/// Two output pixels per step share each weight load (as [`conv8`]); the 8 channel lanes are
+/// summed once per pixel at the end. (One pixel per step let LLVM vectorize across pixels
+/// with strided shuffles instead: ~100 instructions per pixel.)
 #[inline(always)]
 pub(crate) fn conv1_t<M: Madd>(g: &[V8], h: usize, w: usize, wt: &[V8; 9], out: &mut [f32]) {
     let wp = w + 2;
     assert!(g.len() >= (h + 2) * wp && out.len() >= h * w);
+    #[cfg(target_arch = "x86_64")]
+    if M::AVX2 {
+        // SAFETY: `M::AVX2` is only true for `Fused`, run only on CPUs with AVX2 and FMA
+        // (`Kernels::best`); the sizes were checked just above.
+        return unsafe { avx2::conv1_t(g, h, w, wt, out) };
+    }
     for y in 0..h {
         let rows = [
             &g[y * wp..(y + 1) * wp],
@@ -148,7 +162,26 @@ pub(crate) fn conv1_t<M: Madd>(g: &[V8], h: usize, w: usize, wt: &[V8; 9], out: 
             &g[(y + 2) * wp..(y + 3) * wp],
         ];
         let orow = &mut out[y * w..(y + 1) * w];
-        for (x, o) in orow.iter_mut().enumerate() {
+        let mut x = 0;
+        while x + 2 <= w {
+            let mut acc0 = Z8;
+            let mut acc1 = Z8;
+            for (ky, row) in rows.iter().enumerate() {
+                let px: &[V8; 4] = row[x..x + 4].try_into().unwrap_or(&[Z8; 4]);
+                for kx in 0..3 {
+                    let wk = &wt[ky * 3 + kx];
+                    let (p0, p1) = (&px[kx], &px[kx + 1]);
+                    for c in 0..CNN_FEATURES {
+                        acc0[c] = M::madd(p0[c], wk[c], acc0[c]);
+                        acc1[c] = M::madd(p1[c], wk[c], acc1[c]);
+                    }
+                }
+            }
+            orow[x] = lane_sum(&acc0);
+            orow[x + 1] = lane_sum(&acc1);
+            x += 2;
+        }
+        if x < w {
             let mut acc = Z8;
             for (ky, row) in rows.iter().enumerate() {
                 let px: &[V8; 3] = row[x..x + 3].try_into().unwrap_or(&[Z8; 3]);
@@ -159,10 +192,16 @@ pub(crate) fn conv1_t<M: Madd>(g: &[V8], h: usize, w: usize, wt: &[V8; 9], out: 
                     }
                 }
             }
-            let s = (acc[0] + acc[4]) + (acc[1] + acc[5]) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
-            *o = s;
+            orow[x] = lane_sum(&acc);
         }
     }
+}
+
+/// The 8 lanes summed pairwise (the same order everywhere, so results do not depend on
+/// which loop computed them).
+#[inline(always)]
+fn lane_sum(a: &V8) -> f32 {
+    (a[0] + a[4]) + (a[1] + a[5]) + ((a[2] + a[6]) + (a[3] + a[7]))
 }
 
 /// Max-pool 2x2 stride 2 (ceil mode) of `relu(z)`: `max(0, max z)` is the same value.
@@ -225,10 +264,21 @@ pub(crate) const MAXPOOL_EPS: f32 = 1e-7;
 /// cut by the map's edge (ceil mode) repeats its first column/row, which never wins the
 /// strict "first maximum" and is written before the real element it repeats.
 #[inline(always)]
-pub(crate) fn pool_relu_multipliers(zx: &[V8], zr: &[V8], h: usize, w: usize, k: &mut [V8]) {
+pub(crate) fn pool_relu_multipliers<M: Madd>(
+    zx: &[V8],
+    zr: &[V8],
+    h: usize,
+    w: usize,
+    k: &mut [V8],
+) {
     let oh = h.div_ceil(2);
     let ow = w.div_ceil(2);
     assert!(zx.len() >= h * w && zr.len() >= h * w && k.len() >= h * w);
+    #[cfg(target_arch = "x86_64")]
+    if M::AVX2 {
+        // SAFETY: as in `conv1_t`: AVX2 detected, sizes checked above.
+        return unsafe { avx2::pool_relu_multipliers(zx, zr, h, w, k) };
+    }
     for oy in 0..oh {
         let y0 = 2 * oy;
         let y1 = if y0 + 1 < h { y0 + 1 } else { y0 };
@@ -237,7 +287,9 @@ pub(crate) fn pool_relu_multipliers(zx: &[V8], zr: &[V8], h: usize, w: usize, k:
             let x1 = if x0 + 1 < w { x0 + 1 } else { x0 };
             // Row-major window order, as PyTorch's argmax sees it.
             let idx = [y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1];
-            let kw = window_multipliers(&idx.map(|i| zx[i]), &idx.map(|i| zr[i]));
+            let wx = [zx[idx[0]], zx[idx[1]], zx[idx[2]], zx[idx[3]]];
+            let wr = [zr[idx[0]], zr[idx[1]], zr[idx[2]], zr[idx[3]]];
+            let kw = window_multipliers(&wx, &wr);
             // Last to first: a repeated element (edge window) is overwritten by the real one.
             for j in (0..4).rev() {
                 k[idx[j]] = kw[j];
@@ -246,47 +298,50 @@ pub(crate) fn pool_relu_multipliers(zx: &[V8], zr: &[V8], h: usize, w: usize, k:
     }
 }
 
-/// Lane-wise `if m { a } else { b }`.
-#[inline(always)]
-fn select(m: &[bool; CNN_FEATURES], a: &V8, b: &V8) -> V8 {
-    std::array::from_fn(|c| if m[c] { a[c] } else { b[c] })
-}
-
-/// [`pool_relu_multipliers`] of one 2x2 window, all 8 channels at once.
+/// [`pool_relu_multipliers`] of one 2x2 window, all 8 channels at once. Plain loops over
+/// the lanes with selects (no closures: those were left as calls, not vectorized).
 #[inline(always)]
 fn window_multipliers(zx: &[V8; 4], zr: &[V8; 4]) -> [V8; 4] {
-    let ax = zx.map(|v| v.map(relu));
-    let ar = zr.map(|v| v.map(relu));
-    // First argmax as a one-hot mask per channel; window maxima.
-    let mut ohx = [
-        [true; CNN_FEATURES],
-        [false; CNN_FEATURES],
-        [false; CNN_FEATURES],
-        [false; CNN_FEATURES],
-    ];
+    let mut ax = [Z8; 4];
+    let mut ar = [Z8; 4];
+    for j in 0..4 {
+        for c in 0..CNN_FEATURES {
+            ax[j][c] = relu(zx[j][c]);
+            ar[j][c] = relu(zr[j][c]);
+        }
+    }
+    // First argmax as a one-hot 0/1 mask per channel; window maxima.
+    let mut ohx = [[1.0f32; CNN_FEATURES], Z8, Z8, Z8];
     let mut ohr = ohx;
     let (mut yx, mut yr) = (ax[0], ar[0]);
     for j in 1..4 {
-        let ux: [bool; CNN_FEATURES] = std::array::from_fn(|c| ax[j][c] > yx[c]);
-        let ur: [bool; CNN_FEATURES] = std::array::from_fn(|c| ar[j][c] > yr[c]);
-        yx = select(&ux, &ax[j], &yx);
-        yr = select(&ur, &ar[j], &yr);
-        for i in 0..j {
-            ohx[i] = std::array::from_fn(|c| ohx[i][c] && !ux[c]);
-            ohr[i] = std::array::from_fn(|c| ohr[i][c] && !ur[c]);
+        for c in 0..CNN_FEATURES {
+            let ux = ax[j][c] > yx[c];
+            let ur = ar[j][c] > yr[c];
+            yx[c] = if ux { ax[j][c] } else { yx[c] };
+            yr[c] = if ur { ar[j][c] } else { yr[c] };
+            for i in 0..j {
+                ohx[i][c] = if ux { 0.0 } else { ohx[i][c] };
+                ohr[i][c] = if ur { 0.0 } else { ohr[i][c] };
+            }
+            ohx[j][c] = if ux { 1.0 } else { 0.0 };
+            ohr[j][c] = if ur { 1.0 } else { 0.0 };
         }
-        ohx[j] = ux;
-        ohr[j] = ur;
     }
-    let cross: V8 = std::array::from_fn(|c| yx[c].max(yr[c]));
-    let to_x: V8 = std::array::from_fn(|c| cross[c] - yr[c]);
-    let to_r: V8 = std::array::from_fn(|c| yx[c] - cross[c]);
-    std::array::from_fn(|j| {
-        std::array::from_fn(|c| {
+    let mut to_x = Z8;
+    let mut to_r = Z8;
+    for c in 0..CNN_FEATURES {
+        let cross = yx[c].max(yr[c]);
+        to_x[c] = cross - yr[c];
+        to_r[c] = yx[c] - cross;
+    }
+    let mut k = [Z8; 4];
+    for j in 0..4 {
+        for c in 0..CNN_FEATURES {
             // As the scalar rule: the input's argmax gets `0 + to_x`, then the reference's
             // argmax `+ to_r` (both when they coincide).
-            let nx = if ohx[j][c] { to_x[c] } else { 0.0 };
-            let num = if ohr[j][c] { nx + to_r[c] } else { nx };
+            let nx = if ohx[j][c] != 0.0 { to_x[c] } else { 0.0 };
+            let num = if ohr[j][c] != 0.0 { nx + to_r[c] } else { nx };
             let (a, b) = (zx[j][c], zr[j][c]);
             let da = ax[j][c] - ar[j][c];
             let coef = if da.abs() < MAXPOOL_EPS {
@@ -301,9 +356,10 @@ fn window_multipliers(zx: &[V8; 4], zr: &[V8; 4]) -> [V8; 4] {
             } else {
                 da / dz
             };
-            coef * m
-        })
-    })
+            k[j][c] = coef * m;
+        }
+    }
+    k
 }
 
 /// The scalar, branchy form of [`pool_relu_multipliers`] (the one first checked against
@@ -372,20 +428,193 @@ fn pool_relu_multipliers_scalar(zx: &[V8], zr: &[V8], h: usize, w: usize, k: &mu
 }
 
 /// `out[interior (y, x)] = g[y/2][x/2] * k[y][x]`: the gradient through a pool and its ReLU,
-/// written into the interior of a zero-padded `(h+2) x (w+2)` map.
+/// written into the interior of a zero-padded `(h+2) x (w+2)` map. One pool cell per step
+/// (its 2 columns), so `g` is loaded once per cell.
 #[inline(always)]
-pub(crate) fn unpool_scale(g: &[V8], k: &[V8], h: usize, w: usize, out: &mut [V8]) {
+pub(crate) fn unpool_scale<M: Madd>(g: &[V8], k: &[V8], h: usize, w: usize, out: &mut [V8]) {
     let ow = w.div_ceil(2);
     let wp = w + 2;
     assert!(k.len() >= h * w && out.len() >= (h + 2) * wp && g.len() >= h.div_ceil(2) * ow);
+    #[cfg(target_arch = "x86_64")]
+    if M::AVX2 {
+        // SAFETY: as in `conv1_t`: AVX2 detected, sizes checked above.
+        return unsafe { avx2::unpool_scale(g, k, h, w, out) };
+    }
     for y in 0..h {
         let grow = &g[(y / 2) * ow..(y / 2 + 1) * ow];
         let krow = &k[y * w..(y + 1) * w];
         let orow = &mut out[(y + 1) * wp + 1..(y + 1) * wp + 1 + w];
-        for (x, (o, kv)) in orow.iter_mut().zip(krow).enumerate() {
-            let gv = &grow[x / 2];
+        for ((o2, k2), gv) in orow.chunks_exact_mut(2).zip(krow.chunks_exact(2)).zip(grow) {
+            for c in 0..CNN_FEATURES {
+                o2[0][c] = gv[c] * k2[0][c];
+                o2[1][c] = gv[c] * k2[1][c];
+            }
+        }
+        if w % 2 == 1 {
+            let (o, kv, gv) = (&mut orow[w - 1], &krow[w - 1], &grow[ow - 1]);
             for c in 0..CNN_FEATURES {
                 o[c] = gv[c] * kv[c];
+            }
+        }
+    }
+}
+
+/// Hand-written AVX2+FMA forms of the backward kernels (the `Fused` instantiation on
+/// x86-64). Same arithmetic as the generic loops: the multipliers bit for bit, the
+/// transposed conv up to the order of its final 8-lane sum.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{MAXPOOL_EPS, NONLINEAR_EPS, V8};
+    use std::arch::x86_64::*;
+
+    /// Load one pixel's 8 channels.
+    #[inline(always)]
+    unsafe fn ld(p: *const V8) -> __m256 {
+        unsafe { _mm256_loadu_ps(p as *const f32) }
+    }
+
+    /// Store one pixel's 8 channels.
+    #[inline(always)]
+    unsafe fn st(p: *mut V8, v: __m256) {
+        unsafe { _mm256_storeu_ps(p as *mut f32, v) }
+    }
+
+    /// Sum of the 8 lanes: `((a0+a4) + (a2+a6)) + ((a1+a5) + (a3+a7))`.
+    #[inline(always)]
+    unsafe fn hsum(v: __m256) -> f32 {
+        unsafe {
+            let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+            let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+            _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps::<1>(s, s)))
+        }
+    }
+
+    /// [`super::conv1_t`]: the 9 flipped taps stay in registers, one accumulator per kernel
+    /// row so the multiply-add chains are short.
+    ///
+    /// # Safety
+    /// AVX2 and FMA present; `g.len() >= (h+2)*(w+2)`, `out.len() >= h*w`.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn conv1_t(g: &[V8], h: usize, w: usize, wt: &[V8; 9], out: &mut [f32]) {
+        unsafe {
+            let wp = w + 2;
+            let wv: [__m256; 9] = std::array::from_fn(|t| ld(&wt[t]));
+            let gp = g.as_ptr();
+            let op = out.as_mut_ptr();
+            for y in 0..h {
+                for x in 0..w {
+                    let q = gp.add(y * wp + x);
+                    let mut a0 = _mm256_mul_ps(ld(q), wv[0]);
+                    let mut a1 = _mm256_mul_ps(ld(q.add(wp)), wv[3]);
+                    let mut a2 = _mm256_mul_ps(ld(q.add(2 * wp)), wv[6]);
+                    a0 = _mm256_fmadd_ps(ld(q.add(1)), wv[1], a0);
+                    a1 = _mm256_fmadd_ps(ld(q.add(wp + 1)), wv[4], a1);
+                    a2 = _mm256_fmadd_ps(ld(q.add(2 * wp + 1)), wv[7], a2);
+                    a0 = _mm256_fmadd_ps(ld(q.add(2)), wv[2], a0);
+                    a1 = _mm256_fmadd_ps(ld(q.add(wp + 2)), wv[5], a1);
+                    a2 = _mm256_fmadd_ps(ld(q.add(2 * wp + 2)), wv[8], a2);
+                    *op.add(y * w + x) = hsum(_mm256_add_ps(_mm256_add_ps(a0, a1), a2));
+                }
+            }
+        }
+    }
+
+    /// [`super::unpool_scale`].
+    ///
+    /// # Safety
+    /// AVX2 present; the sizes [`super::unpool_scale`] asserts.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn unpool_scale(g: &[V8], k: &[V8], h: usize, w: usize, out: &mut [V8]) {
+        unsafe {
+            let ow = w.div_ceil(2);
+            let wp = w + 2;
+            let (gp, kp, op) = (g.as_ptr(), k.as_ptr(), out.as_mut_ptr());
+            for y in 0..h {
+                let grow = gp.add((y / 2) * ow);
+                let krow = kp.add(y * w);
+                let orow = op.add((y + 1) * wp + 1);
+                for ox in 0..w / 2 {
+                    let gv = ld(grow.add(ox));
+                    st(orow.add(2 * ox), _mm256_mul_ps(gv, ld(krow.add(2 * ox))));
+                    st(
+                        orow.add(2 * ox + 1),
+                        _mm256_mul_ps(gv, ld(krow.add(2 * ox + 1))),
+                    );
+                }
+                if w % 2 == 1 {
+                    let gv = ld(grow.add(ow - 1));
+                    st(orow.add(w - 1), _mm256_mul_ps(gv, ld(krow.add(w - 1))));
+                }
+            }
+        }
+    }
+
+    /// [`super::pool_relu_multipliers`], one 2x2 window per step, 8 channels per vector;
+    /// the lane-wise selects of the generic form become blends.
+    ///
+    /// # Safety
+    /// AVX2 present; `zx`, `zr`, `k` hold at least `h*w` pixels.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn pool_relu_multipliers(
+        zx: &[V8],
+        zr: &[V8],
+        h: usize,
+        w: usize,
+        k: &mut [V8],
+    ) {
+        unsafe {
+            let zero = _mm256_setzero_ps();
+            let one = _mm256_set1_ps(1.0);
+            let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
+            let pool_eps = _mm256_set1_ps(MAXPOOL_EPS);
+            let lin_eps = _mm256_set1_ps(NONLINEAR_EPS);
+            let (xp, rp, kp) = (zx.as_ptr(), zr.as_ptr(), k.as_mut_ptr());
+            for oy in 0..h.div_ceil(2) {
+                let y0 = 2 * oy;
+                let y1 = if y0 + 1 < h { y0 + 1 } else { y0 };
+                for ox in 0..w.div_ceil(2) {
+                    let x0 = 2 * ox;
+                    let x1 = if x0 + 1 < w { x0 + 1 } else { x0 };
+                    let idx = [y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1];
+                    let vx = idx.map(|i| ld(xp.add(i)));
+                    let vr = idx.map(|i| ld(rp.add(i)));
+                    let ax = vx.map(|v| _mm256_max_ps(v, zero));
+                    let ar = vr.map(|v| _mm256_max_ps(v, zero));
+                    let all = _mm256_cmp_ps::<_CMP_EQ_OQ>(zero, zero);
+                    let mut ohx = [all, zero, zero, zero];
+                    let mut ohr = ohx;
+                    let (mut yx, mut yr) = (ax[0], ar[0]);
+                    for j in 1..4 {
+                        let ux = _mm256_cmp_ps::<_CMP_GT_OQ>(ax[j], yx);
+                        let ur = _mm256_cmp_ps::<_CMP_GT_OQ>(ar[j], yr);
+                        yx = _mm256_blendv_ps(yx, ax[j], ux);
+                        yr = _mm256_blendv_ps(yr, ar[j], ur);
+                        for i in 0..j {
+                            ohx[i] = _mm256_andnot_ps(ux, ohx[i]);
+                            ohr[i] = _mm256_andnot_ps(ur, ohr[i]);
+                        }
+                        ohx[j] = ux;
+                        ohr[j] = ur;
+                    }
+                    let cross = _mm256_max_ps(yx, yr);
+                    let to_x = _mm256_sub_ps(cross, yr);
+                    let to_r = _mm256_sub_ps(yx, cross);
+                    // Last to first: a repeated element (edge window) ends with the real one's value.
+                    for j in (0..4).rev() {
+                        let nx = _mm256_and_ps(ohx[j], to_x);
+                        let num = _mm256_blendv_ps(nx, _mm256_add_ps(nx, to_r), ohr[j]);
+                        let da = _mm256_sub_ps(ax[j], ar[j]);
+                        let small_da =
+                            _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(da, abs_mask), pool_eps);
+                        let coef = _mm256_blendv_ps(_mm256_div_ps(num, da), zero, small_da);
+                        let dz = _mm256_sub_ps(vx[j], vr[j]);
+                        let small_dz =
+                            _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(dz, abs_mask), lin_eps);
+                        let grad = _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(vx[j], zero), one);
+                        let m = _mm256_blendv_ps(_mm256_div_ps(da, dz), grad, small_dz);
+                        st(kp.add(idx[j]), _mm256_mul_ps(coef, m));
+                    }
+                }
             }
         }
     }
@@ -428,9 +657,18 @@ mod tests {
                 let (zx, zr) = maps(h * w, seed * 31 + h as u64);
                 let mut kv = vec![[f32::NAN; CNN_FEATURES]; h * w];
                 let mut ks = vec![[f32::NAN; CNN_FEATURES]; h * w];
-                pool_relu_multipliers(&zx, &zr, h, w, &mut kv);
                 pool_relu_multipliers_scalar(&zx, &zr, h, w, &mut ks);
+                pool_relu_multipliers::<Plain>(&zx, &zr, h, w, &mut kv);
+                let mut kf = kv.clone();
+                if crate::Kernels::best() == crate::Kernels::Fused {
+                    pool_relu_multipliers::<Fused>(&zx, &zr, h, w, &mut kf);
+                }
                 for i in 0..h * w {
+                    assert_eq!(
+                        kf[i].map(f32::to_bits),
+                        kv[i].map(f32::to_bits),
+                        "fused {h}x{w} seed {seed} element {i}"
+                    );
                     for c in 0..CNN_FEATURES {
                         assert_eq!(
                             kv[i][c].to_bits(),
