@@ -54,6 +54,12 @@ pub(crate) fn conv1<M: Madd>(
 ) {
     let wp = w + 2;
     assert!(inp.len() >= (h + 2) * wp && out.len() >= h * w);
+    #[cfg(target_arch = "x86_64")]
+    if M::AVX2 {
+        // SAFETY: `M::AVX2` is only true for `Fused`, run only on CPUs with AVX2 and FMA
+        // (`Kernels::best`); the sizes were checked just above.
+        return unsafe { avx2::conv1(inp, h, w, wt, bias, out) };
+    }
     for y in 0..h {
         let r0 = &inp[y * wp..(y + 1) * wp];
         let r1 = &inp[(y + 1) * wp..(y + 2) * wp];
@@ -88,6 +94,12 @@ pub(crate) fn conv8<M: Madd>(
 ) {
     let wp = w + 2;
     assert!(inp.len() >= (h + 2) * wp && out.len() >= h * w);
+    #[cfg(target_arch = "x86_64")]
+    if M::AVX2 {
+        // SAFETY: `M::AVX2` is only true for `Fused`, run only on CPUs with AVX2 and FMA
+        // (`Kernels::best`); the sizes were checked just above.
+        return unsafe { avx2::conv8(inp, h, w, wt, bias, out) };
+    }
     for y in 0..h {
         let rows = [
             &inp[y * wp..(y + 1) * wp],
@@ -227,10 +239,21 @@ pub(crate) fn pool_relu(z: &[V8], h: usize, w: usize, out: &mut [V8], ostride: u
             let (a, b, c, d) = (&r0[x0], &r0[x1], &r1[x0], &r1[x1]);
             let mut m = Z8;
             for k in 0..CNN_FEATURES {
-                m[k] = a[k].max(b[k]).max(c[k].max(d[k])).max(0.0);
+                m[k] = max(max(max(a[k], b[k]), max(c[k], d[k])), 0.0);
             }
             *o = m;
         }
+    }
+}
+
+/// `if a > b { a } else { b }`: one `maxps` lane. (`f32::max`'s NaN rule costs a compare and
+/// a blend per lane; the maps hold no NaN: inputs and weights are checked finite.)
+#[inline(always)]
+fn max(a: f32, b: f32) -> f32 {
+    if a > b {
+        a
+    } else {
+        b
     }
 }
 
@@ -464,7 +487,7 @@ pub(crate) fn unpool_scale<M: Madd>(g: &[V8], k: &[V8], h: usize, w: usize, out:
 /// transposed conv up to the order of its final 8-lane sum.
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{MAXPOOL_EPS, NONLINEAR_EPS, V8};
+    use super::{CNN_FEATURES, MAXPOOL_EPS, NONLINEAR_EPS, V8};
     use std::arch::x86_64::*;
 
     /// Load one pixel's 8 channels.
@@ -489,8 +512,162 @@ mod avx2 {
         }
     }
 
+    /// [`super::conv1`], in blocks of up to 8 output pixels as [`conv8`]: each depth value
+    /// is broadcast once per kernel row and used by the (up to) 3 outputs it reaches.
+    ///
+    /// # Safety
+    /// AVX2 and FMA present; `inp.len() >= (h+2)*(w+2)`, `out.len() >= h*w`.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn conv1(
+        inp: &[f32],
+        h: usize,
+        w: usize,
+        wt: &[V8; 9],
+        bias: &V8,
+        out: &mut [V8],
+    ) {
+        unsafe {
+            let wp = w + 2;
+            let (ip, op) = (inp.as_ptr(), out.as_mut_ptr());
+            let b = ld(bias);
+            for y in 0..h {
+                let mut x = 0;
+                while x + 8 <= w {
+                    conv1_block::<8>(ip.add(y * wp + x), wp, wt, b, op.add(y * w + x));
+                    x += 8;
+                }
+                if x + 4 <= w {
+                    conv1_block::<4>(ip.add(y * wp + x), wp, wt, b, op.add(y * w + x));
+                    x += 4;
+                }
+                if x + 2 <= w {
+                    conv1_block::<2>(ip.add(y * wp + x), wp, wt, b, op.add(y * w + x));
+                    x += 2;
+                }
+                if x < w {
+                    conv1_block::<1>(ip.add(y * wp + x), wp, wt, b, op.add(y * w + x));
+                }
+            }
+        }
+    }
+
+    /// `N` consecutive outputs of [`conv1`]; `row` is the top-left input of the first.
+    #[inline(always)]
+    unsafe fn conv1_block<const N: usize>(
+        row: *const f32,
+        wp: usize,
+        wt: &[V8; 9],
+        b: __m256,
+        o: *mut V8,
+    ) {
+        unsafe {
+            let mut acc = [b; N];
+            for ky in 0..3 {
+                let r = row.add(ky * wp);
+                let w0 = ld(&wt[ky * 3]);
+                let w1 = ld(&wt[ky * 3 + 1]);
+                let w2 = ld(&wt[ky * 3 + 2]);
+                for j in 0..N + 2 {
+                    let s = _mm256_broadcast_ss(&*r.add(j));
+                    if j < N {
+                        acc[j] = _mm256_fmadd_ps(s, w0, acc[j]);
+                    }
+                    if j >= 1 && j - 1 < N {
+                        acc[j - 1] = _mm256_fmadd_ps(s, w1, acc[j - 1]);
+                    }
+                    if j >= 2 && j - 2 < N {
+                        acc[j - 2] = _mm256_fmadd_ps(s, w2, acc[j - 2]);
+                    }
+                }
+            }
+            for (j, a) in acc.iter().enumerate() {
+                st(o.add(j), *a);
+            }
+        }
+    }
+
+    /// [`super::conv8`]: blocks of up to 8 output pixels of a row in registers; per kernel
+    /// row and input channel, the 3 weight rows are loaded once and each input value is
+    /// broadcast once and used by the (up to) 3 outputs it reaches. ~1.5 instructions per
+    /// 8-lane multiply-add instead of ~2.3 for 2 pixels per step.
+    ///
+    /// # Safety
+    /// AVX2 and FMA present; `inp.len() >= (h+2)*(w+2)`, `out.len() >= h*w`.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn conv8(
+        inp: &[V8],
+        h: usize,
+        w: usize,
+        wt: &[[V8; CNN_FEATURES]; 9],
+        bias: &V8,
+        out: &mut [V8],
+    ) {
+        unsafe {
+            let wp = w + 2;
+            let (ip, op) = (inp.as_ptr(), out.as_mut_ptr());
+            let b = ld(bias);
+            for y in 0..h {
+                let mut x = 0;
+                while x + 8 <= w {
+                    conv8_block::<8>(ip.add(y * wp + x), wp, wt, b, op.add(y * w + x));
+                    x += 8;
+                }
+                if x + 4 <= w {
+                    conv8_block::<4>(ip.add(y * wp + x), wp, wt, b, op.add(y * w + x));
+                    x += 4;
+                }
+                if x + 2 <= w {
+                    conv8_block::<2>(ip.add(y * wp + x), wp, wt, b, op.add(y * w + x));
+                    x += 2;
+                }
+                if x < w {
+                    conv8_block::<1>(ip.add(y * wp + x), wp, wt, b, op.add(y * w + x));
+                }
+            }
+        }
+    }
+
+    /// `N` consecutive outputs of [`conv8`]; `row` is the top-left input of the first.
+    #[inline(always)]
+    unsafe fn conv8_block<const N: usize>(
+        row: *const V8,
+        wp: usize,
+        wt: &[[V8; CNN_FEATURES]; 9],
+        b: __m256,
+        o: *mut V8,
+    ) {
+        unsafe {
+            let mut acc = [b; N];
+            for ky in 0..3 {
+                let r = row.add(ky * wp) as *const f32;
+                let (t0, t1, t2) = (&wt[ky * 3], &wt[ky * 3 + 1], &wt[ky * 3 + 2]);
+                for ci in 0..CNN_FEATURES {
+                    let w0 = ld(&t0[ci]);
+                    let w1 = ld(&t1[ci]);
+                    let w2 = ld(&t2[ci]);
+                    for j in 0..N + 2 {
+                        let s = _mm256_broadcast_ss(&*r.add(j * CNN_FEATURES + ci));
+                        if j < N {
+                            acc[j] = _mm256_fmadd_ps(s, w0, acc[j]);
+                        }
+                        if j >= 1 && j - 1 < N {
+                            acc[j - 1] = _mm256_fmadd_ps(s, w1, acc[j - 1]);
+                        }
+                        if j >= 2 && j - 2 < N {
+                            acc[j - 2] = _mm256_fmadd_ps(s, w2, acc[j - 2]);
+                        }
+                    }
+                }
+            }
+            for (j, a) in acc.iter().enumerate() {
+                st(o.add(j), *a);
+            }
+        }
+    }
+
     /// [`super::conv1_t`]: the 9 flipped taps stay in registers, one accumulator per kernel
-    /// row so the multiply-add chains are short.
+    /// row so the multiply-add chains are short; 8 pixels' lane sums share one transpose
+    /// (`hadd`) tree.
     ///
     /// # Safety
     /// AVX2 and FMA present; `g.len() >= (h+2)*(w+2)`, `out.len() >= h*w`.
@@ -502,20 +679,54 @@ mod avx2 {
             let gp = g.as_ptr();
             let op = out.as_mut_ptr();
             for y in 0..h {
-                for x in 0..w {
-                    let q = gp.add(y * wp + x);
-                    let mut a0 = _mm256_mul_ps(ld(q), wv[0]);
-                    let mut a1 = _mm256_mul_ps(ld(q.add(wp)), wv[3]);
-                    let mut a2 = _mm256_mul_ps(ld(q.add(2 * wp)), wv[6]);
-                    a0 = _mm256_fmadd_ps(ld(q.add(1)), wv[1], a0);
-                    a1 = _mm256_fmadd_ps(ld(q.add(wp + 1)), wv[4], a1);
-                    a2 = _mm256_fmadd_ps(ld(q.add(2 * wp + 1)), wv[7], a2);
-                    a0 = _mm256_fmadd_ps(ld(q.add(2)), wv[2], a0);
-                    a1 = _mm256_fmadd_ps(ld(q.add(wp + 2)), wv[5], a1);
-                    a2 = _mm256_fmadd_ps(ld(q.add(2 * wp + 2)), wv[8], a2);
-                    *op.add(y * w + x) = hsum(_mm256_add_ps(_mm256_add_ps(a0, a1), a2));
+                let q = gp.add(y * wp);
+                let o = op.add(y * w);
+                let mut x = 0;
+                while x + 8 <= w {
+                    let p = |j: usize| q.add(x + j);
+                    let a = [
+                        conv1_t_pixel(p(0), wp, &wv),
+                        conv1_t_pixel(p(1), wp, &wv),
+                        conv1_t_pixel(p(2), wp, &wv),
+                        conv1_t_pixel(p(3), wp, &wv),
+                        conv1_t_pixel(p(4), wp, &wv),
+                        conv1_t_pixel(p(5), wp, &wv),
+                        conv1_t_pixel(p(6), wp, &wv),
+                        conv1_t_pixel(p(7), wp, &wv),
+                    ];
+                    let t0 = _mm256_hadd_ps(a[0], a[1]);
+                    let t1 = _mm256_hadd_ps(a[2], a[3]);
+                    let t2 = _mm256_hadd_ps(a[4], a[5]);
+                    let t3 = _mm256_hadd_ps(a[6], a[7]);
+                    let u0 = _mm256_hadd_ps(t0, t1);
+                    let u1 = _mm256_hadd_ps(t2, t3);
+                    let lo = _mm256_permute2f128_ps::<0x20>(u0, u1);
+                    let hi = _mm256_permute2f128_ps::<0x31>(u0, u1);
+                    _mm256_storeu_ps(o.add(x), _mm256_add_ps(lo, hi));
+                    x += 8;
+                }
+                while x < w {
+                    *o.add(x) = hsum(conv1_t_pixel(q.add(x), wp, &wv));
+                    x += 1;
                 }
             }
+        }
+    }
+
+    /// One output pixel of [`conv1_t`] (`q`: its top-left input), its 8 lanes before the sum.
+    #[inline(always)]
+    unsafe fn conv1_t_pixel(q: *const V8, wp: usize, wv: &[__m256; 9]) -> __m256 {
+        unsafe {
+            let mut a0 = _mm256_mul_ps(ld(q), wv[0]);
+            let mut a1 = _mm256_mul_ps(ld(q.add(wp)), wv[3]);
+            let mut a2 = _mm256_mul_ps(ld(q.add(2 * wp)), wv[6]);
+            a0 = _mm256_fmadd_ps(ld(q.add(1)), wv[1], a0);
+            a1 = _mm256_fmadd_ps(ld(q.add(wp + 1)), wv[4], a1);
+            a2 = _mm256_fmadd_ps(ld(q.add(2 * wp + 1)), wv[7], a2);
+            a0 = _mm256_fmadd_ps(ld(q.add(2)), wv[2], a0);
+            a1 = _mm256_fmadd_ps(ld(q.add(wp + 2)), wv[5], a1);
+            a2 = _mm256_fmadd_ps(ld(q.add(2 * wp + 2)), wv[8], a2);
+            _mm256_add_ps(_mm256_add_ps(a0, a1), a2)
         }
     }
 
@@ -576,10 +787,16 @@ mod avx2 {
                     let x0 = 2 * ox;
                     let x1 = if x0 + 1 < w { x0 + 1 } else { x0 };
                     let idx = [y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1];
-                    let vx = idx.map(|i| ld(xp.add(i)));
-                    let vr = idx.map(|i| ld(rp.add(i)));
-                    let ax = vx.map(|v| _mm256_max_ps(v, zero));
-                    let ar = vr.map(|v| _mm256_max_ps(v, zero));
+                    let mut vx = [zero; 4];
+                    let mut vr = [zero; 4];
+                    let mut ax = [zero; 4];
+                    let mut ar = [zero; 4];
+                    for j in 0..4 {
+                        vx[j] = ld(xp.add(idx[j]));
+                        vr[j] = ld(rp.add(idx[j]));
+                        ax[j] = _mm256_max_ps(vx[j], zero);
+                        ar[j] = _mm256_max_ps(vr[j], zero);
+                    }
                     let all = _mm256_cmp_ps::<_CMP_EQ_OQ>(zero, zero);
                     let mut ohx = [all, zero, zero, zero];
                     let mut ohr = ohx;
