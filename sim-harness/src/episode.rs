@@ -256,19 +256,9 @@ impl EpisodeConfig {
                 ));
             }
         }
-        let s = &self.state_scale;
-        for (n, v) in [
-            ("d_xy_max", s.d_xy_max),
-            ("d_z_span", s.d_z_span),
-            ("d_z_clip", s.d_z_clip),
-            ("v_xy_max", s.v_xy_max),
-            ("v_z_max", s.v_z_max),
-            ("yaw_rate_max", s.yaw_rate_max),
-        ] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(format!("episode: state_scale.{n} must be > 0, got {v}"));
-            }
-        }
+        self.state_scale
+            .validate()
+            .map_err(|e| format!("episode: {e}"))?;
         for (n, v) in [
             ("success_radius_m", self.success_radius_m),
             ("max_height_m", self.max_height_m),
@@ -725,6 +715,17 @@ impl Env {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_bad_state_scale_is_refused_naming_the_field() {
+        assert_eq!(EpisodeConfig::default().validate(), Ok(()));
+        for bad in [0.0, -1.0, f32::NAN, f32::INFINITY] {
+            let mut c = EpisodeConfig::default();
+            c.state_scale.v_z_max = bad;
+            let e = c.validate().unwrap_err();
+            assert!(e.starts_with("episode: state_scale.v_z_max "), "{bad}: {e}");
+        }
+    }
 
     fn inputs() -> RewardInputs {
         RewardInputs {

@@ -37,6 +37,26 @@ pub struct StateScale {
     pub yaw_rate_max: f32,
 }
 
+impl StateScale {
+    /// Every scale is a divisor of a state feature: it must be a positive finite number.
+    /// One check for every place a scale comes from (model metadata, harness episode files).
+    pub fn validate(&self) -> Result<(), String> {
+        for (name, v) in [
+            ("d_xy_max", self.d_xy_max),
+            ("d_z_span", self.d_z_span),
+            ("d_z_clip", self.d_z_clip),
+            ("v_xy_max", self.v_xy_max),
+            ("v_z_max", self.v_z_max),
+            ("yaw_rate_max", self.yaw_rate_max),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("state_scale.{name} {v} is not a positive number"));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// The metadata document stored as JSON under the ONNX `metadata_props` key `xnav`
 /// (or in a sidecar `<model>.xnav.json`): everything about the model that is not weights.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -127,19 +147,7 @@ impl ModelMeta {
                 self.depth_max_m
             ));
         }
-        let s = &self.state_scale;
-        for (name, v) in [
-            ("d_xy_max", s.d_xy_max),
-            ("d_z_span", s.d_z_span),
-            ("d_z_clip", s.d_z_clip),
-            ("v_xy_max", s.v_xy_max),
-            ("v_z_max", s.v_z_max),
-            ("yaw_rate_max", s.yaw_rate_max),
-        ] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(format!("state_scale.{name} {v} is not a positive number"));
-            }
-        }
+        self.state_scale.validate()?;
         if self.reference_depth.len() != crate::DEPTH_LEN {
             return Err(format!(
                 "reference_depth has {} values, expected {} (80x100)",
