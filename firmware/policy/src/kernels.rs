@@ -19,6 +19,7 @@ pub(crate) trait Madd {
     /// The backward kernels that LLVM does not vectorize well from the generic loops run
     /// hand-written AVX2 ([`avx2`]) instead. Only [`Fused`] on x86-64, which the engine
     /// selects only after detecting AVX2 and FMA.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     const AVX2: bool = false;
 }
 
