@@ -513,6 +513,33 @@ mod avx2 {
         }
     }
 
+    /// One row of `w` outputs in blocks of 8, then 4, 2 and 1: runs `$body` with `$x` the
+    /// block's first column and `$n` its width as a constant (the block kernels' `N`).
+    macro_rules! row_blocks {
+        ($w:expr, |$x:ident, $n:ident| $body:expr) => {{
+            let mut $x = 0;
+            while $x + 8 <= $w {
+                const $n: usize = 8;
+                $body;
+                $x += 8;
+            }
+            if $x + 4 <= $w {
+                const $n: usize = 4;
+                $body;
+                $x += 4;
+            }
+            if $x + 2 <= $w {
+                const $n: usize = 2;
+                $body;
+                $x += 2;
+            }
+            if $x < $w {
+                const $n: usize = 1;
+                $body;
+            }
+        }};
+    }
+
     /// [`super::conv1`], in blocks of up to 8 output pixels as [`conv8`]: each depth value
     /// is broadcast once per kernel row and used by the (up to) 3 outputs it reaches.
     ///
@@ -532,22 +559,13 @@ mod avx2 {
             let (ip, op) = (inp.as_ptr(), out.as_mut_ptr());
             let b = ld(bias);
             for y in 0..h {
-                let mut x = 0;
-                while x + 8 <= w {
-                    conv1_block::<8>(ip.add(y * wp + x), wp, wt, b, op.add(y * w + x));
-                    x += 8;
-                }
-                if x + 4 <= w {
-                    conv1_block::<4>(ip.add(y * wp + x), wp, wt, b, op.add(y * w + x));
-                    x += 4;
-                }
-                if x + 2 <= w {
-                    conv1_block::<2>(ip.add(y * wp + x), wp, wt, b, op.add(y * w + x));
-                    x += 2;
-                }
-                if x < w {
-                    conv1_block::<1>(ip.add(y * wp + x), wp, wt, b, op.add(y * w + x));
-                }
+                row_blocks!(w, |x, N| conv1_block::<N>(
+                    ip.add(y * wp + x),
+                    wp,
+                    wt,
+                    b,
+                    op.add(y * w + x)
+                ));
             }
         }
     }
@@ -608,22 +626,13 @@ mod avx2 {
             let (ip, op) = (inp.as_ptr(), out.as_mut_ptr());
             let b = ld(bias);
             for y in 0..h {
-                let mut x = 0;
-                while x + 8 <= w {
-                    conv8_block::<8>(ip.add(y * wp + x), wp, wt, b, op.add(y * w + x));
-                    x += 8;
-                }
-                if x + 4 <= w {
-                    conv8_block::<4>(ip.add(y * wp + x), wp, wt, b, op.add(y * w + x));
-                    x += 4;
-                }
-                if x + 2 <= w {
-                    conv8_block::<2>(ip.add(y * wp + x), wp, wt, b, op.add(y * w + x));
-                    x += 2;
-                }
-                if x < w {
-                    conv8_block::<1>(ip.add(y * wp + x), wp, wt, b, op.add(y * w + x));
-                }
+                row_blocks!(w, |x, N| conv8_block::<N>(
+                    ip.add(y * wp + x),
+                    wp,
+                    wt,
+                    b,
+                    op.add(y * w + x)
+                ));
             }
         }
     }
