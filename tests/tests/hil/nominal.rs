@@ -169,9 +169,11 @@ fn ardupilot_udp_link_drop_then_reboot_never_regrabs() {
     );
     let held = f.ticks_in(d0 + 0.35, d1 - 0.05);
     assert!(!held.is_empty());
+    // A stale-input hold: telemetry, or depth too when the camera frames are late as well
+    // (seen once in CI on a busy 2-core machine: the depth_stale rule outranks telemetry_stale).
     for t in &held {
         assert!(
-            !t.sent || t.safety == "telemetry_stale",
+            !t.sent || matches!(t.safety.as_str(), "telemetry_stale" | "depth_stale"),
             "tick at {:.2} s sent a {} setpoint during the drop",
             f.harness_time(t.t_us),
             t.safety
