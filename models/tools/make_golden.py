@@ -11,9 +11,12 @@ weights and inputs are the file's float32 values, exactly), and explained by
 ``shap.DeepExplainer``:
 
 * pixel level: ``DeepExplainer(actor64, [ref_depth, ref_state])`` -> ``depth_shap``
-  [3,80,100] and ``state_shap`` [3,6];
+  [A,80,100] and ``state_shap`` [A,6];
 * head level: ``DeepExplainer(actor64.head, ref_head_features)`` on the 14 head inputs
-  (8 CNN GAP features + 6 state) -> ``head_shap`` [3,14];
+  (8 CNN GAP features + 6 state) -> ``head_shap`` [A,14];
+
+A is the model's output count (3: v_xy, v_z, yaw_rate; 2: v_xy, yaw_rate), read from the
+file (its last layer and its ``actions`` metadata, which must agree).
 * also the exact Shapley values over the 14 head inputs (2^14 head evaluations, baseline =
   the reference's head features), the fidelity anchor beyond DeepSHAP's approximation.
 
@@ -24,6 +27,8 @@ row-major order, as torch does), pixel-level state attributions equal to the hea
 ones, torch == onnxruntime.
 
     models/.venv/bin/python models/tools/make_golden.py            # test-actor.onnx
+    models/.venv/bin/python models/tools/make_golden.py --model models/test-actor-2a.onnx \
+        --also-model models/test-actor-2a-dynamo.onnx --out models/golden/test-actor-2a.json
     models/.venv/bin/python models/tools/make_golden.py --model models/foo.onnx --out models/golden/foo.json
 """
 
@@ -107,7 +112,7 @@ def make_cases(rng: np.random.Generator, ref_depth: np.ndarray) -> list[dict]:
 
 
 def ort_actions(path: str, depth: np.ndarray, state: np.ndarray) -> np.ndarray:
-    """onnxruntime outputs [N,3] for depth [N,80,100], state [N,6] (one at a time)."""
+    """onnxruntime outputs [N,A] for depth [N,80,100], state [N,6] (one at a time)."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -121,16 +126,16 @@ def ort_actions(path: str, depth: np.ndarray, state: np.ndarray) -> np.ndarray:
 
 
 def exact_head_shapley(head: torch.nn.Module, x: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """Exact Shapley values [3,14] of the head at ``x`` with baseline ``r`` (2^14 evals)."""
+    """Exact Shapley values [A,14] of the head at ``x`` with baseline ``r`` (2^14 evals)."""
     n = x.shape[0]
     all_idx = np.arange(1 << n)
     masks = ((all_idx[:, None] >> np.arange(n)[None, :]) & 1).astype(bool)  # row m: bit i = input i
     inputs = np.where(masks, x[None, :], r[None, :])
     with torch.no_grad():
-        v = head(torch.from_numpy(inputs)).numpy()  # [2^n, 3], v[mask]
+        v = head(torch.from_numpy(inputs)).numpy()  # [2^n, A], v[mask]
     size = masks.sum(1)
     w = np.array([math.factorial(k) * math.factorial(n - k - 1) / math.factorial(n) for k in range(n)])
-    phi = np.zeros((3, n))
+    phi = np.zeros((v.shape[1], n))
     for i in range(n):
         without = all_idx[(all_idx >> i) & 1 == 0]
         with_i = without | (1 << i)
@@ -157,6 +162,7 @@ def deep_shap(model: A.Actor, ref_d, ref_s, xd, xs, dtype):
     import shap
 
     m = copy.deepcopy(model).to(dtype).eval()
+    n_act = m.actions
     rd = torch.from_numpy(ref_d).to(dtype).reshape(1, 1, 80, 100)
     rs = torch.from_numpy(ref_s).to(dtype).reshape(1, 6)
     td = torch.from_numpy(xd).to(dtype).reshape(-1, 1, 80, 100)
@@ -165,8 +171,8 @@ def deep_shap(model: A.Actor, ref_d, ref_s, xd, xs, dtype):
         warnings.simplefilter("error")  # an unrecognised module would silently pass gradients
         e = shap.DeepExplainer(m, [rd, rs])
         sv = e.shap_values([td, ts], check_additivity=False)
-    depth_shap = np.moveaxis(np.asarray(sv[0]).reshape(-1, 80, 100, 3), -1, 1)  # [N,3,80,100]
-    state_shap = np.moveaxis(np.asarray(sv[1]), -1, 1)  # [N,3,6]
+    depth_shap = np.moveaxis(np.asarray(sv[0]).reshape(-1, 80, 100, n_act), -1, 1)  # [N,A,80,100]
+    state_shap = np.moveaxis(np.asarray(sv[1]), -1, 1)  # [N,A,6]
     with torch.no_grad():
         hx = m.head_features(td, ts)
         hr = m.head_features(rd, rs)
@@ -176,7 +182,12 @@ def deep_shap(model: A.Actor, ref_d, ref_s, xd, xs, dtype):
         warnings.simplefilter("error")
         eh = shap.DeepExplainer(m.head, hr)
         hv = eh.shap_values(hx, check_additivity=False)
-    head_shap = np.moveaxis(np.asarray(hv), -1, 1)  # [N,3,14]
+    head_shap = np.moveaxis(np.asarray(hv), -1, 1)  # [N,A,14]
+    n = td.shape[0]
+    for k, a, want in (("depth", depth_shap, (n, n_act, 80, 100)), ("state", state_shap, (n, n_act, 6)),
+                       ("head", head_shap, (n, n_act, A.HEAD_INPUTS))):
+        if a.shape != want:
+            raise RuntimeError(f"shap {k} attributions have shape {a.shape}, want {want}")
     return {
         "m": m,
         "depth_shap": depth_shap,
@@ -262,6 +273,11 @@ def main() -> int:
     ref_d = np.array(meta["reference_depth"], dtype=np.float32).reshape(80, 100)
     ref_s = np.array(meta["reference_state"], dtype=np.float32)
     model = A.load_actor_from_onnx(args.model)
+    n_act = model.actions
+    if len(meta["actions"]) != n_act:
+        print(f"FAIL: {args.model}: {len(meta['actions'])} metadata actions, {n_act} model outputs", file=sys.stderr)
+        return 1
+    print(f"{os.path.basename(args.model)}: {n_act} actions {[a['name'] for a in meta['actions']]}")
 
     cases = make_cases(np.random.default_rng(args.seed), ref_d)
     xd = np.stack([c["depth"] for c in cases])
@@ -302,10 +318,10 @@ def main() -> int:
             problems.append(f"max-pool argmax differs between float32 and float64 on {name}: {diff}")
 
     # local accuracy, relative to max |f(x) - f(ref)| of each case
-    delta = r64["action"] - r64["reference_action"][None]  # [N,3]
+    delta = r64["action"] - r64["reference_action"][None]  # [N,A]
     scale = np.maximum(np.abs(delta).max(1), 1e-12)  # [N]
     head_sum = r64["head_shap"].sum(2)
-    pix_sum = r64["depth_shap"].reshape(n, 3, -1).sum(2) + r64["state_shap"].sum(2)
+    pix_sum = r64["depth_shap"].reshape(n, n_act, -1).sum(2) + r64["state_shap"].sum(2)
     la_head = np.abs(head_sum - delta).max(1) / scale
     la_pix = np.abs(pix_sum - delta).max(1) / scale
     print("local accuracy (max_a |sum shap - (f(x)-f(ref))| / max_a |f(x)-f(ref)|), float64:")
@@ -326,7 +342,7 @@ def main() -> int:
             problems.append(f"float32 and float64 shap differ on {k} by {worst:.2e}")
     # pixel-level state attributions are the head-level ones (state feeds the head directly)
     e = max(rel(r64["state_shap"][i], r64["head_shap"][i][:, 8:]) for i in range(n))
-    e2 = float(np.abs(r64["depth_shap"].reshape(n, 3, -1).sum(2) - r64["head_shap"][:, :, :8].sum(2)).max())
+    e2 = float(np.abs(r64["depth_shap"].reshape(n, n_act, -1).sum(2) - r64["head_shap"][:, :, :8].sum(2)).max())
     print(f"state_shap vs head_shap[:, 8:]: worst relative {e:.2e}; |sum depth_shap - sum head cnn| {e2:.2e}")
     if e > 1e-9:
         problems.append(f"state_shap disagrees with head_shap by {e:.2e}")
@@ -342,7 +358,7 @@ def main() -> int:
     l2 = [
         np.linalg.norm(r64["head_shap"][i][a] - exact[i][a]) / max(np.linalg.norm(exact[i][a]), 1e-30)
         for i in range(n)
-        for a in range(3)
+        for a in range(n_act)
     ]
     print(f"exact Shapley: local accuracy {la_exact:.2e}; DeepSHAP vs exact relative L2: "
           f"median {np.median(l2):.1%}, max {np.max(l2):.1%}")

@@ -8,7 +8,12 @@ Writes ``models/test-actor.onnx`` (legacy exporter) and ``models/test-actor-dyna
 (dynamo exporter), same weights, same ``xnav`` metadata except ``provenance.exporter``.
 Checks both with onnxruntime against torch and against each other.
 
+With ``--actions 2``: the 2-action actor (the paper's real-flight network: v_xy, yaw_rate;
+height held at ``hold_height_m`` 5 m by a controller), seed 20240612, written to
+``models/test-actor-2a.onnx`` and ``models/test-actor-2a-dynamo.onnx``; same reference input.
+
     models/.venv/bin/python models/tools/make_test_model.py
+    models/.venv/bin/python models/tools/make_test_model.py --actions 2
 """
 
 from __future__ import annotations
@@ -26,13 +31,17 @@ import actor as A  # noqa: E402
 import scenes  # noqa: E402
 
 SEED = 20240611
+#: Default seed of the 2-action test actor (differs from the 3-action one's).
+SEED_2 = 20240612
+#: The height the controller holds for a 2-action model (the paper's real flights).
+HOLD_HEIGHT_M = 5.0
 MODELS_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def build_test_actor(seed: int = SEED) -> A.Actor:
+def build_test_actor(seed: int = SEED, actions: int = A.ACTIONS) -> A.Actor:
     """The test actor: He-initialised weights and small random biases from ``seed``."""
     g = torch.Generator().manual_seed(seed)
-    model = A.Actor()
+    model = A.Actor(actions)
     A.he_init(model, g)
     return model.eval()
 
@@ -43,7 +52,7 @@ def reference_inputs() -> tuple[np.ndarray, np.ndarray]:
 
 
 def ort_run(path: str, depth: np.ndarray, state: np.ndarray) -> np.ndarray:
-    """onnxruntime forward (1 thread) of one input: depth [80,100], state [6] -> [3]."""
+    """onnxruntime forward (1 thread) of one input: depth [80,100], state [6] -> [A]."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -57,23 +66,30 @@ def ort_run(path: str, depth: np.ndarray, state: np.ndarray) -> np.ndarray:
             "state": state.reshape(1, A.STATE_LEN).astype(np.float32),
         },
     )[0]
-    return out.reshape(A.ACTIONS)
+    return out.reshape(-1)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out-dir", default=MODELS_DIR)
-    ap.add_argument("--seed", type=int, default=SEED)
+    ap.add_argument("--actions", type=int, choices=(2, 3), default=3,
+                    help="3: v_xy, v_z, yaw_rate (test-actor*.onnx); 2: v_xy, yaw_rate (test-actor-2a*.onnx)")
+    ap.add_argument("--seed", type=int, default=None, help=f"default {SEED} (3 actions), {SEED_2} (2 actions)")
     args = ap.parse_args()
+    n_act = args.actions
+    if args.seed is None:
+        args.seed = SEED if n_act == 3 else SEED_2
+    stem = "test-actor" if n_act == 3 else "test-actor-2a"
+    meta_kw = {} if n_act == 3 else {"actions": A.ACTION_SPECS_2, "hold_height_m": HOLD_HEIGHT_M}
 
-    model = build_test_actor(args.seed)
+    model = build_test_actor(args.seed, n_act)
     ref_depth, ref_state = reference_inputs()
     n_params = sum(p.numel() for p in model.parameters())
     print(f"actor: {n_params} parameters ({4 * n_params} bytes float32)")
 
     paths = {
-        "legacy": os.path.join(args.out_dir, "test-actor.onnx"),
-        "dynamo": os.path.join(args.out_dir, "test-actor-dynamo.onnx"),
+        "legacy": os.path.join(args.out_dir, f"{stem}.onnx"),
+        "dynamo": os.path.join(args.out_dir, f"{stem}-dynamo.onnx"),
     }
     for exporter, path in paths.items():
         prov = {
@@ -86,7 +102,9 @@ def main() -> int:
             "reference_depth": "synthetic flat ground, level camera 87x58 deg FOV at "
             f"{scenes.REFERENCE_HEIGHT_M} m, z-depth, depth_max {scenes.DEPTH_MAX_M} m, near = 1",
         }
-        meta = A.make_meta(ref_depth.reshape(-1).tolist(), A.REFERENCE_STATE, prov)
+        meta = A.make_meta(ref_depth.reshape(-1).tolist(), A.REFERENCE_STATE, prov, **meta_kw)
+        if [a["name"] for a in meta["actions"]] != (["v_xy", "v_z", "yaw_rate"] if n_act == 3 else ["v_xy", "yaw_rate"]):
+            raise RuntimeError(f"unexpected action names in the metadata: {meta['actions']}")
         A.export_onnx(model, path, exporter, meta)
         print(f"{exporter}: {path} ({os.path.getsize(path)} bytes)")
         print(f"  ops: {A.node_op_types(path)}")
@@ -108,10 +126,19 @@ def main() -> int:
     for depth, state in inputs:
         with torch.no_grad():
             t = model(torch.from_numpy(depth).reshape(1, 1, 80, 100), torch.from_numpy(state).reshape(1, 6))
-        t = t.numpy().reshape(3)
+        t = t.numpy().reshape(n_act)
         o = {k: ort_run(p, depth, state) for k, p in paths.items()}
+        if any(v.shape != (n_act,) for v in o.values()):
+            print(f"FAIL: onnxruntime outputs {[v.shape for v in o.values()]}, want ({n_act},)", file=sys.stderr)
+            return 1
         worst_torch = max(worst_torch, *(float(np.abs(v - t).max()) for v in o.values()))
         worst_pair = max(worst_pair, float(np.abs(o["legacy"] - o["dynamo"]).max()))
+    for exporter, path in paths.items():
+        got = A.read_meta(path)
+        if len(got["actions"]) != n_act or got.get("hold_height_m") != meta_kw.get("hold_height_m"):
+            print(f"FAIL: {exporter} metadata has {len(got['actions'])} actions, "
+                  f"hold_height_m {got.get('hold_height_m')}", file=sys.stderr)
+            return 1
     ref_action = ort_run(paths["legacy"], ref_depth, ref_state)
     print(f"reference action (tanh units): {ref_action.tolist()}")
     print(f"max |onnxruntime - torch| over {len(inputs)} inputs: {worst_torch:.3g}")
