@@ -10,7 +10,10 @@
 //! [`xnav_policy::features::state_features`], with the model's own scaling.
 
 use serde::{Deserialize, Serialize};
-use xnav_policy::{ActionSpec, DepthImage, ModelMeta, StateScale, StateVec, ACTIONS, DEPTH_LEN};
+use xnav_policy::{
+    ActionSet, ActionSpec, Command as PolicyCommand, DepthImage, ModelMeta, StateScale, StateVec,
+    DEPTH_LEN, MAX_ACTIONS,
+};
 
 use crate::camera::{reference_depth, CameraConfig, DepthCamera};
 use crate::clock::Ticker;
@@ -202,8 +205,18 @@ pub struct EpisodeConfig {
     pub max_height_m: f32,
     /// Reward shaping.
     pub reward: RewardConfig,
-    /// Action ranges (from the model metadata; default the paper's).
+    /// Action ranges (from the model metadata; default the paper's): 3 (v_xy, v_z,
+    /// yaw_rate) or 2 (v_xy, yaw_rate, with `hold_height_m`).
     pub actions: Vec<ActionSpec>,
+    /// Height the controller holds for a 2-action model (m above the ground; from the
+    /// model metadata); `None` for 3 actions.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub hold_height_m: Option<f32>,
+    /// Replace the network's depth input (after preprocessing) before it reaches the
+    /// policy: `zeros` (no return anywhere) or `reference` (the model's reference image);
+    /// the proof that a policy's decisions come from its camera. Off by default.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub depth_ablation: Option<DepthAblation>,
     /// State feature scaling (from the model metadata; default the paper's).
     pub state_scale: StateScale,
     /// Depth that maps to 0 in the network input (m; from the model metadata).
@@ -222,16 +235,69 @@ impl Default for EpisodeConfig {
             max_height_m: 12.0,
             reward: RewardConfig::default(),
             actions: paper_actions(),
+            hold_height_m: None,
+            depth_ablation: None,
             state_scale: paper_state_scale(),
             depth_max_m: 10.0,
         }
     }
 }
 
+/// How [`EpisodeConfig::depth_ablation`] replaces the depth input.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DepthAblation {
+    /// All zeros: the camera sees no return anywhere.
+    Zeros,
+    /// The DeepSHAP reference image: empty ground at flight height.
+    Reference,
+}
+
+impl std::str::FromStr for DepthAblation {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "zeros" => Ok(DepthAblation::Zeros),
+            "reference" => Ok(DepthAblation::Reference),
+            _ => Err(format!(
+                "unknown depth ablation {s:?}: expected zeros or reference"
+            )),
+        }
+    }
+}
+
 impl EpisodeConfig {
+    /// The action part of the config as model metadata (validated: 2 or 3 actions with
+    /// the right names, a hold height exactly for 2): the one mapping from actions to
+    /// commands is [`ModelMeta::command`].
+    fn meta_view(&self) -> Result<ModelMeta, String> {
+        let meta = ModelMeta {
+            format: xnav_policy::model::META_FORMAT.into(),
+            actions: self.actions.clone(),
+            depth_max_m: self.depth_max_m,
+            state_scale: self.state_scale,
+            hold_height_m: self.hold_height_m,
+            reference_depth: vec![0.0; DEPTH_LEN],
+            reference_state: vec![0.5; 6],
+            provenance: Default::default(),
+        };
+        meta.validate().map_err(|e| format!("episode: {e}"))?;
+        Ok(meta)
+    }
+
+    /// The action layout: 3 actions, or 2 with the height held.
+    pub fn action_set(&self) -> ActionSet {
+        ActionSet::from_len(self.actions.len()).unwrap_or_default()
+    }
+
     /// Take action ranges, state scaling and depth range from a model's metadata.
     pub fn with_model_meta(mut self, meta: &ModelMeta) -> Self {
         self.actions = meta.actions.clone();
+        self.hold_height_m = meta.hold_height_m;
+        // A height-hold model flies (and its goal sits) at the height it holds.
+        if let Some(h) = meta.hold_height_m {
+            self.world.flight_height_m = h;
+        }
         self.state_scale = meta.state_scale;
         self.depth_max_m = meta.depth_max_m;
         self
@@ -242,12 +308,7 @@ impl EpisodeConfig {
         self.world.validate()?;
         self.camera.validate()?;
         self.sim.vehicle.validate()?;
-        if self.actions.len() != ACTIONS {
-            return Err(format!(
-                "episode: {} action specs, need {ACTIONS}",
-                self.actions.len()
-            ));
-        }
+        self.meta_view()?;
         for a in &self.actions {
             if !(a.low.is_finite() && a.high.is_finite() && a.low < a.high) {
                 return Err(format!(
@@ -410,6 +471,9 @@ pub struct TrajPoint {
 /// The lockstep environment: `reset(seed)`, then `step(action)` until terminated or truncated.
 pub struct Env {
     cfg: EpisodeConfig,
+    /// The action ranges as metadata, for [`ModelMeta::command`].
+    actions: ModelMeta,
+    reference_depth: Option<Box<DepthImage>>,
     camera: DepthCamera,
     sim: Option<Sim>,
     ticker: Ticker,
@@ -418,7 +482,7 @@ pub struct Env {
     seed: u64,
     steps: u32,
     prev_goal_m: f32,
-    prev_action: Option<[f32; ACTIONS]>,
+    prev_action: Option<[f32; MAX_ACTIONS]>,
     smooth_sum: f32,
     smooth_n: u32,
     total_reward: f32,
@@ -432,9 +496,12 @@ impl Env {
     /// An environment for `cfg` (validated here; the camera's buffers are allocated here).
     pub fn new(cfg: EpisodeConfig) -> Result<Env, String> {
         cfg.validate()?;
+        let actions = cfg.meta_view()?;
         let camera = DepthCamera::new(cfg.camera.clone())?;
         let ticker = Ticker::new(cfg.control_hz)?;
         Ok(Env {
+            actions,
+            reference_depth: None,
             camera,
             sim: None,
             ticker,
@@ -491,27 +558,31 @@ impl Env {
         Ok(self.obs.clone())
     }
 
-    /// Physical command for an action in tanh units (clamped to -1..1).
-    pub fn to_physical(&self, action: &[f32; ACTIONS]) -> [f32; ACTIONS] {
-        let mut out = [0.0; ACTIONS];
-        for i in 0..ACTIONS {
-            let a = action[i].clamp(-1.0, 1.0);
-            let s = &self.cfg.actions[i];
-            out[i] = s.low + (a + 1.0) * 0.5 * (s.high - s.low);
-        }
-        out
+    /// Use `depth` (e.g. the model's own reference) as the image of the `reference` depth
+    /// ablation, instead of the harness's render of empty ground.
+    pub fn set_ablation_reference(&mut self, depth: &DepthImage) {
+        self.reference_depth = Some(Box::new(*depth));
     }
 
-    /// Apply `action` (tanh units: forward speed, vertical speed up positive, yaw rate)
-    /// for one control period and observe.
-    pub fn step(&mut self, action: [f32; ACTIONS]) -> Result<Transition, EnvError> {
+    /// Physical command for an action in tanh units (clamped to -1..1): the firmware's
+    /// own mapping ([`ModelMeta::command`]), with the height hold for a 2-action model.
+    pub fn to_physical(&self, action: &[f32; MAX_ACTIONS]) -> PolicyCommand {
+        let h = self.sim.as_ref().map_or(0.0, |s| s.state().height());
+        self.actions.command(action, h)
+    }
+
+    /// Apply `action` (tanh units, the model's outputs in order: forward speed, vertical
+    /// speed up positive, yaw rate; or forward speed, yaw rate for a 2-action model, whose
+    /// third slot is ignored) for one control period and observe.
+    pub fn step(&mut self, action: [f32; MAX_ACTIONS]) -> Result<Transition, EnvError> {
         if self.sim.is_none() {
             return Err(EnvError::NotReset);
         }
         if self.outcome.is_some() {
             return Err(EnvError::EpisodeOver);
         }
-        let rejected = !action.iter().all(|a| a.is_finite());
+        let n_act = self.actions.actions.len();
+        let rejected = !action[..n_act].iter().all(|a| a.is_finite());
         let phys = if rejected {
             None
         } else {
@@ -519,7 +590,12 @@ impl Env {
         };
         let deadline = self.ticker.next_deadline_us();
         let sim = self.sim.as_mut().ok_or(EnvError::NotReset)?;
-        if let Some([v_xy, v_z, yaw_rate]) = phys {
+        if let Some(PolicyCommand {
+            v_xy,
+            v_z_up: v_z,
+            yaw_rate,
+        }) = phys
+        {
             self.command = [v_xy, -v_z, yaw_rate];
             // Finite by construction; a refusal cannot happen here.
             let _ = sim.set_command(Command::Velocity {
@@ -528,12 +604,12 @@ impl Env {
                 yaw_rate,
             });
             if let Some(prev) = self.prev_action {
-                let d: f32 = action
+                let d: f32 = action[..n_act]
                     .iter()
                     .zip(&prev)
                     .map(|(a, b)| (a.clamp(-1.0, 1.0) - b.clamp(-1.0, 1.0)).abs())
                     .sum();
-                self.smooth_sum += d / ACTIONS as f32;
+                self.smooth_sum += d / n_act as f32;
                 self.smooth_n += 1;
             }
             self.prev_action = Some(action);
@@ -560,14 +636,11 @@ impl Env {
             None
         };
         let crash = sim.crash().copied();
-        let vz_lim = self.cfg.actions[1]
-            .low
-            .abs()
-            .max(self.cfg.actions[1].high.abs());
-        let yaw_lim = self.cfg.actions[2]
-            .low
-            .abs()
-            .max(self.cfg.actions[2].high.abs());
+        let lim = |s: &ActionSpec| s.low.abs().max(s.high.abs());
+        let (vz_lim, yaw_lim) = match self.cfg.action_set() {
+            ActionSet::Full => (lim(&self.cfg.actions[1]), lim(&self.cfg.actions[2])),
+            ActionSet::HeightHold => (xnav_policy::HOLD_VZ_MAX, lim(&self.cfg.actions[1])),
+        };
         let terms = reward(
             &self.cfg.reward,
             &RewardInputs {
@@ -620,6 +693,18 @@ impl Env {
             .camera
             .network_input(self.cfg.depth_max_m, &mut self.obs.depth)
             .map_err(|e| format!("preprocess: {e:?}"))?;
+        match self.cfg.depth_ablation {
+            None => {}
+            Some(DepthAblation::Zeros) => self.obs.depth.fill(0.0),
+            Some(DepthAblation::Reference) => {
+                if self.reference_depth.is_none() {
+                    self.reference_depth = Some(self.reference_depth()?);
+                }
+                if let Some(r) = &self.reference_depth {
+                    self.obs.depth.copy_from_slice(&r[..]);
+                }
+            }
+        }
         let t = sim.state().telemetry();
         self.obs.state =
             xnav_policy::state_features(&t, sim.world().goal().to_array(), &self.cfg.state_scale);
@@ -864,15 +949,88 @@ mod tests {
     fn actions_map_through_the_ranges() {
         let env = Env::new(EpisodeConfig::default()).unwrap();
         let p = env.to_physical(&[-1.0, 0.0, 1.0]);
-        assert_eq!(p[0], 0.0);
-        assert_eq!(p[1], 0.0);
-        assert!((p[2] - 60f32.to_radians()).abs() < 1e-6);
+        assert_eq!(p.v_xy, 0.0);
+        assert_eq!(p.v_z_up, 0.0);
+        assert!((p.yaw_rate - 60f32.to_radians()).abs() < 1e-6);
         let p = env.to_physical(&[5.0, -7.0, 0.0]);
-        assert_eq!((p[0], p[1]), (4.0, -1.0));
+        assert_eq!((p.v_xy, p.v_z_up), (4.0, -1.0));
+    }
+
+    fn hold_config(hold_m: f32, start_m: f32) -> EpisodeConfig {
+        let mut a = paper_actions();
+        a.remove(1);
+        let mut c = EpisodeConfig {
+            actions: a,
+            hold_height_m: Some(hold_m),
+            ..Default::default()
+        };
+        c.world.kind = WorldKind::Empty;
+        c.world.flight_height_m = start_m;
+        c
+    }
+
+    #[test]
+    fn a_two_action_model_flies_with_the_height_held() {
+        let mut env = Env::new(hold_config(5.0, 2.0)).unwrap();
+        env.reset(3).unwrap();
+        // Output 1 is the yaw rate of a 2-action model; slot 2 is ignored.
+        let mut last = None;
+        for _ in 0..60 {
+            let t = env.step([0.0, 0.0, f32::NAN]).unwrap();
+            assert!(!t.info.action_rejected, "the unused slot is not checked");
+            last = Some(t);
+        }
+        let t = last.unwrap();
+        let h = env.sim().unwrap().state().height();
+        assert!((h - 5.0).abs() < 0.3, "held height {h}");
+        // Climbing at most at the hold's clamp: 3 m take at least 3 s.
+        assert!(t.info.command[1].abs() <= HOLD_VZ_MAX + 1e-6);
+        assert_eq!(t.info.command[2], 0.0, "yaw 0 = the middle of +-60 deg/s");
+        // A 2-action model's hold height without its action layout is refused, and back.
+        let mut bad = hold_config(5.0, 2.0);
+        bad.hold_height_m = None;
+        assert!(Env::new(bad).err().unwrap().contains("hold_height_m"));
+        let bad = EpisodeConfig {
+            hold_height_m: Some(5.0),
+            ..Default::default()
+        };
+        assert!(Env::new(bad).err().unwrap().contains("hold_height_m"));
+    }
+
+    #[test]
+    fn a_height_hold_model_meta_moves_start_and_goal_to_its_height() {
+        let mut meta = ModelMeta::assumed_for_plain(ActionSet::HeightHold);
+        meta.hold_height_m = Some(5.0);
+        let c = EpisodeConfig::default().with_model_meta(&meta);
+        assert_eq!(c.world.flight_height_m, 5.0);
+        assert_eq!(c.action_set(), ActionSet::HeightHold);
+    }
+
+    #[test]
+    fn depth_ablation_replaces_the_network_input() {
+        let mut c = EpisodeConfig {
+            depth_ablation: Some(DepthAblation::Zeros),
+            ..Default::default()
+        };
+        let mut env = Env::new(c.clone()).unwrap();
+        let o = env.reset(5).unwrap();
+        assert!(o.depth.iter().all(|v| *v == 0.0));
+        c.depth_ablation = Some(DepthAblation::Reference);
+        let mut env = Env::new(c).unwrap();
+        let want = env.reference_depth().unwrap();
+        let o = env.reset(5).unwrap();
+        assert_eq!(&o.depth[..], &want[..]);
+        let t = env.step([0.0; 3]).unwrap();
+        assert_eq!(&t.obs.depth[..], &want[..]);
+        // The nearest depth is still measured on the real frame (metrics, not the input).
+        assert!(t.info.depth_min_m.is_finite());
+        assert_eq!("zeros".parse::<DepthAblation>(), Ok(DepthAblation::Zeros));
+        assert!("blank".parse::<DepthAblation>().is_err());
     }
 
     use crate::geom::Obstacle;
     use crate::world::{WorldDesc, WorldKind};
+    use xnav_policy::HOLD_VZ_MAX;
 
     /// An empty world, start heading north, goal where asked, obstacles as given.
     fn world(goal: [f32; 3], obstacles: Vec<Obstacle>) -> World {

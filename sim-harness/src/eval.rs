@@ -12,7 +12,7 @@ use xnav_policy::{Explanation, Policy};
 use xnav_proto::record::{EpisodeRecord, LogMeta, Record, TickRecord};
 use xnav_proto::recorder::{Writer, WriterOptions};
 
-use crate::episode::{Env, EpisodeConfig, EpisodeMetrics, Outcome};
+use crate::episode::{DepthAblation, Env, EpisodeConfig, EpisodeMetrics, Outcome};
 use crate::sim::CrashKind;
 use crate::world::{WorldConfig, WorldKind};
 
@@ -44,6 +44,14 @@ pub struct EvalArgs {
     /// Episode configuration file (JSON, `EpisodeConfig` fields; missing fields default).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Ceiling (m above the ground): climbing above it fails the episode like leaving the
+    /// area (default: the config's `max_height_m`, 12 m).
+    #[arg(long)]
+    pub ceiling: Option<f32>,
+    /// Replace the network's depth input (after preprocessing) by `zeros` (no return) or
+    /// `reference` (the model's reference image): how much of the result the camera makes.
+    #[arg(long)]
+    pub depth_ablation: Option<DepthAblation>,
 }
 
 /// The summary line.
@@ -71,6 +79,35 @@ pub struct Summary {
     pub min_obstacle_m: f64,
     /// Control steps per wall-clock second (policy + explanation + sim + camera).
     pub steps_per_s: f64,
+    /// Ticks with the nearest depth under [`NEAR_M`] (an obstacle close in view).
+    pub near_ticks: u64,
+    /// Of those, ticks where the 8 CNN features carry at least half of the summed |head
+    /// DeepSHAP| over all actions: the decision there came mostly from the image.
+    pub near_cnn_led_ticks: u64,
+    /// `near_cnn_led_ticks / near_ticks` (0 when there were none).
+    pub near_cnn_led_share: f64,
+}
+
+/// "Near" for [`Summary::near_ticks`]: nearest valid depth under this (m).
+pub const NEAR_M: f32 = 4.0;
+
+/// Share of the summed |head SHAP| (all live actions) that the 8 CNN features carry.
+pub fn cnn_share(e: &Explanation) -> f32 {
+    let mut cnn = 0.0f32;
+    let mut all = 0.0f32;
+    for row in &e.head_shap[..e.set.len()] {
+        for (i, v) in row.iter().enumerate() {
+            all += v.abs();
+            if i < xnav_policy::CNN_FEATURES {
+                cnn += v.abs();
+            }
+        }
+    }
+    if all > 0.0 {
+        cnn / all
+    } else {
+        0.0
+    }
 }
 
 impl Summary {
@@ -98,7 +135,22 @@ impl Summary {
             } else {
                 0.0
             },
+            near_ticks: 0,
+            near_cnn_led_ticks: 0,
+            near_cnn_led_share: 0.0,
         }
+    }
+
+    /// Add the near-obstacle attribution counts.
+    pub fn with_near(mut self, near: u64, led: u64) -> Summary {
+        self.near_ticks = near;
+        self.near_cnn_led_ticks = led;
+        self.near_cnn_led_share = if near > 0 {
+            led as f64 / near as f64
+        } else {
+            0.0
+        };
+        self
     }
 }
 
@@ -133,6 +185,15 @@ fn episode_config(args: &EvalArgs) -> Result<EpisodeConfig> {
         density: args.density.unwrap_or(cfg.world.density),
         ..cfg.world
     };
+    if let Some(c) = args.ceiling {
+        if !(c.is_finite() && c > 0.0) {
+            bail!("--ceiling {c}: expected a height in metres above 0");
+        }
+        cfg.max_height_m = c;
+    }
+    if let Some(a) = args.depth_ablation {
+        cfg.depth_ablation = Some(a);
+    }
     Ok(cfg)
 }
 
@@ -155,6 +216,9 @@ pub fn run(args: &EvalArgs) -> Result<Summary> {
     cfg.validate().map_err(anyhow::Error::msg)?;
     let rate_hz = cfg.control_hz;
     let mut env = Env::new(cfg).map_err(anyhow::Error::msg)?;
+    // The reference ablation shows the network the model's own reference image.
+    env.set_ablation_reference(policy.reference().0);
+    let (mut near, mut near_led) = (0u64, 0u64);
     if let Some(dir) = &args.plot {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("cannot create plot directory {}", dir.display()))?;
@@ -197,9 +261,14 @@ pub fn run(args: &EvalArgs) -> Result<Summary> {
             let te = Instant::now();
             policy.explain(&obs.depth, &obs.state, &mut expl);
             let explain_us = te.elapsed().as_micros() as u32;
+            if env.depth_min_m() < NEAR_M {
+                near += 1;
+                near_led += (cnn_share(&expl) >= 0.5) as u64;
+            }
             if let (Some(w), Some(sim)) = (writer.as_mut(), env.sim()) {
                 let s = sim.state();
-                let [v_xy, v_z, yaw_rate] = env.to_physical(&expl.action);
+                let c = env.to_physical(&expl.action);
+                let n = expl.set.len();
                 let rec = Record::Tick(Box::new(TickRecord {
                     tick,
                     t_us: sim.time_us(),
@@ -215,18 +284,20 @@ pub fn run(args: &EvalArgs) -> Result<Summary> {
                     depth_min_m: env.depth_min_m(),
                     depth_mean: obs.depth.iter().sum::<f32>() / obs.depth.len() as f32,
                     depth_input: Some(obs.depth.to_vec()),
-                    action: expl.action,
-                    reference_action: expl.reference_action,
+                    action: expl.action[..n].to_vec(),
+                    reference_action: expl.reference_action[..n].to_vec(),
                     head_features: expl.head_features.to_vec(),
-                    head_shap: expl.head_shap.iter().map(|r| r.to_vec()).collect(),
-                    shap_cam: expl.shap_cam.iter().map(|r| r.to_vec()).collect(),
+                    head_shap: expl.head_shap[..n].iter().map(|r| r.to_vec()).collect(),
+                    shap_cam: expl.shap_cam[..n].iter().map(|r| r.to_vec()).collect(),
                     text: expl.text.as_str().to_string(),
-                    command: [v_xy, -v_z, yaw_rate],
+                    command: [c.v_xy, -c.v_z_up, c.yaw_rate],
                     sent: true,
                     safety: "nominal".into(),
                     mode: "navigating".into(),
                     tick_us: explain_us,
                     overrun: false,
+                    exact_head_shapley: None,
+                    exact_of_tick: None,
                 }));
                 record_errors += w.write(&rec).is_err() as u64;
             }
@@ -281,7 +352,7 @@ pub fn run(args: &EvalArgs) -> Result<Summary> {
     if record_errors > 0 {
         eprintln!("[eval] warning: {record_errors} log records could not be written");
     }
-    let summary = Summary::of(&all, steps, t0.elapsed().as_secs_f64());
+    let summary = Summary::of(&all, steps, t0.elapsed().as_secs_f64()).with_near(near, near_led);
     let line = serde_json::to_string(&summary).context("summary to JSON")?;
     let mut out = std::io::stdout().lock();
     writeln!(out, "{line}").context("stdout")?;
@@ -362,6 +433,8 @@ mod tests {
             record: None,
             density: None,
             config: None,
+            ceiling: None,
+            depth_ablation: None,
         };
         assert!(run(&args).is_err());
         let args = EvalArgs {

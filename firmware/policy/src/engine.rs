@@ -7,11 +7,11 @@
 use std::path::Path;
 
 use crate::kernels::{self, Madd, V8, Z8};
-use crate::model::{ModelError, ModelMeta};
+use crate::model::{ActionSet, Command, ModelError, ModelMeta};
 use crate::onnx::{Weights, TAPS};
 use crate::{
-    text, DepthImage, Explanation, PixelExplanation, StateVec, ACTIONS, CAM_H, CAM_LEN, CAM_W,
-    CNN_FEATURES, DEPTH_H, DEPTH_LEN, DEPTH_W, HEAD_INPUTS, HIDDEN1, HIDDEN2, STATE_LEN,
+    text, DepthImage, Explanation, PixelExplanation, StateVec, CAM_H, CAM_LEN, CAM_W, CNN_FEATURES,
+    DEPTH_H, DEPTH_LEN, DEPTH_W, HEAD_INPUTS, HIDDEN1, HIDDEN2, MAX_ACTIONS, STATE_LEN,
 };
 
 const C: usize = CNN_FEATURES;
@@ -79,8 +79,8 @@ struct Head {
     h: [f64; HEAD_INPUTS],
     u1: [f64; HIDDEN1],
     u2: [f64; HIDDEN2],
-    o: [f64; ACTIONS],
-    t: [f64; ACTIONS],
+    o: [f64; MAX_ACTIONS],
+    t: [f64; MAX_ACTIONS],
 }
 
 impl Acts {
@@ -99,8 +99,8 @@ impl Acts {
                 h: [0.0; HEAD_INPUTS],
                 u1: [0.0; HIDDEN1],
                 u2: [0.0; HIDDEN2],
-                o: [0.0; ACTIONS],
-                t: [0.0; ACTIONS],
+                o: [0.0; MAX_ACTIONS],
+                t: [0.0; MAX_ACTIONS],
             },
         }
     }
@@ -128,7 +128,7 @@ struct PixelScratch {
 }
 
 /// The head's DeepSHAP gradient `d action / d head input` (Rescale multipliers), f64.
-type HeadGrad = [[f64; HEAD_INPUTS]; ACTIONS];
+type HeadGrad = [[f64; HEAD_INPUTS]; MAX_ACTIONS];
 
 /// The actor, ready to run and explain with no allocation per call.
 pub struct Policy {
@@ -145,10 +145,28 @@ pub struct Policy {
 
 impl Policy {
     /// Load and validate an ONNX actor (legacy or dynamo export) and its metadata;
-    /// runs the reference forward pass once.
+    /// runs the reference forward pass once. A model without `xnav` metadata (embedded or
+    /// sidecar) is refused: flying needs its action ranges and scaling.
     pub fn load(path: &Path) -> Result<Policy, ModelError> {
-        let loaded = crate::onnx::load(path)?;
+        let loaded = crate::onnx::load(path, false)?;
         Ok(Policy::from_parts(loaded.weights, loaded.meta))
+    }
+
+    /// Like [`Policy::load`], but a plain export without `xnav` metadata loads too, with
+    /// [`ModelMeta::assumed_for_plain`]; the note says so (for explaining and benchmarking,
+    /// where the caller supplies the reference).
+    pub fn load_allow_plain(path: &Path) -> Result<(Policy, Option<LoadNote>), ModelError> {
+        let loaded = crate::onnx::load(path, true)?;
+        let note = loaded.plain.then(|| LoadNote {
+            path: path.display().to_string(),
+            set: loaded.weights.set,
+        });
+        Ok((Policy::from_parts(loaded.weights, loaded.meta), note))
+    }
+
+    /// The model's output layout (2 or 3 actions).
+    pub fn action_set(&self) -> ActionSet {
+        self.w.set
     }
 
     fn from_parts(w: Box<Weights>, meta: ModelMeta) -> Policy {
@@ -234,9 +252,30 @@ impl Policy {
     ///
     /// Inputs are not checked here (see [`check_input`]): a non-finite input gives
     /// non-finite outputs, which the safety layer must refuse.
-    pub fn forward(&mut self, depth: &DepthImage, state: &StateVec) -> [f32; ACTIONS] {
+    /// Rows past the model's action count are 0.
+    pub fn forward(&mut self, depth: &DepthImage, state: &StateVec) -> [f32; MAX_ACTIONS] {
         self.ensure_forward(depth, state);
         self.x.head.t.map(|v| v as f32)
+    }
+
+    /// The 14 head inputs of the reference (8 CNN features, 6 state), f32: the "absent"
+    /// values of exact head Shapley.
+    pub fn reference_head_features(&self) -> [f32; HEAD_INPUTS] {
+        self.r.head.h.map(|v| v as f32)
+    }
+
+    /// An exact head Shapley explainer holding a copy of this model's head, to run on
+    /// another thread (allocates its tables here, never when it runs).
+    pub fn exact_head_shapley(&self) -> crate::ExactHeadShapley {
+        crate::ExactHeadShapley::new(
+            &self.w.fc1_w,
+            &self.w.fc1_b,
+            &self.w.fc2_w,
+            &self.w.fc2_b,
+            &self.w.fc3_w,
+            &self.w.fc3_b,
+            self.w.set,
+        )
     }
 
     fn ensure_forward(&mut self, depth: &DepthImage, state: &StateVec) {
@@ -279,7 +318,16 @@ impl Policy {
         self.ensure_forward(depth, state);
         let g = head_grad(&self.w, &self.x.head, &self.r.head);
         let (hx, hr) = (&self.x.head, &self.r.head);
-        for (a, ga) in g.iter().enumerate().take(ACTIONS) {
+        let n = self.w.set.len();
+        out.set = self.w.set;
+        for (a, ga) in g.iter().enumerate() {
+            if a >= n {
+                out.action[a] = 0.0;
+                out.reference_action[a] = 0.0;
+                out.head_shap[a] = [0.0; HEAD_INPUTS];
+                out.shap_cam[a].fill(0.0);
+                continue;
+            }
             out.action[a] = hx.t[a] as f32;
             out.reference_action[a] = hr.t[a] as f32;
             for (i, gi) in ga.iter().enumerate().take(HEAD_INPUTS) {
@@ -290,7 +338,7 @@ impl Policy {
             out.head_features[i] = hx.h[i] as f32;
         }
         // SHAP-CAM: cam_a = sum_k shap[a][k] * relu(z3_k).
-        for a in 0..ACTIONS {
+        for a in 0..n {
             let s: V8 = out.head_shap[a][..C].try_into().unwrap_or(Z8);
             for (cell, z) in out.shap_cam[a].iter_mut().zip(&self.x.z3) {
                 let mut acc = 0.0f32;
@@ -314,7 +362,13 @@ impl Policy {
     ) {
         self.ensure_forward(depth, state);
         let g = head_grad(&self.w, &self.x.head, &self.r.head);
+        out.set = self.w.set;
         for (a, ga) in g.iter().enumerate() {
+            if a >= self.w.set.len() {
+                out.state_shap[a] = [0.0; STATE_LEN];
+                out.depth_shap[a].fill(0.0);
+                continue;
+            }
             for i in 0..STATE_LEN {
                 let d = self.x.head.h[C + i] - self.r.head.h[C + i];
                 out.state_shap[a][i] = (ga[C + i] * d) as f32;
@@ -326,13 +380,44 @@ impl Policy {
         }
     }
 
-    /// Tanh units to physical units (`low + (t+1)/2 (high-low)` per action).
-    pub fn to_physical(&self, action: &[f32; ACTIONS]) -> [f32; ACTIONS] {
-        let mut out = [0.0; ACTIONS];
+    /// Tanh units (clamped to -1..1) to physical units per output, in output order
+    /// (`low + (t+1)/2 (high-low)`); rows past the model's action count are 0.
+    pub fn to_physical(&self, action: &[f32; MAX_ACTIONS]) -> [f32; MAX_ACTIONS] {
+        let mut out = [0.0; MAX_ACTIONS];
         for (i, (a, spec)) in action.iter().zip(&self.meta.actions).enumerate() {
+            let a = a.clamp(-1.0, 1.0);
             out[i] = spec.low + (a + 1.0) * 0.5 * (spec.high - spec.low);
         }
         out
+    }
+
+    /// The vehicle command for `action` ([`ModelMeta::command`]: the height hold supplies
+    /// the vertical speed of a 2-action model from `height_m`).
+    pub fn command(&self, action: &[f32; MAX_ACTIONS], height_m: f32) -> Command {
+        self.meta.command(action, height_m)
+    }
+}
+
+/// What [`Policy::load_allow_plain`] assumed for a model without `xnav` metadata.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct LoadNote {
+    /// The model file.
+    pub path: String,
+    /// The output layout its graph has.
+    pub set: ActionSet,
+}
+
+impl std::fmt::Display for LoadNote {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let ranges = match self.set {
+            ActionSet::Full => "v_xy 0..4 m/s, v_z -1..1 m/s, yaw rate +-60 deg/s",
+            ActionSet::HeightHold => "v_xy 0..1 m/s, yaw rate +-30 deg/s, height held at 5 m",
+        };
+        write!(
+            f,
+            "{}: no xnav metadata (plain export): assuming the paper's input scaling (depth 10 m, d_xy 70 m, d_z 10 m) and action ranges ({ranges}); explain needs --reference",
+            self.path
+        )
     }
 }
 
@@ -441,8 +526,8 @@ fn head_forward(w: &Weights, h: &[f64; HEAD_INPUTS]) -> Head {
         }
         *u = s;
     }
-    let mut o = [0.0f64; ACTIONS];
-    for (j, u) in o.iter_mut().enumerate() {
+    let mut o = [0.0f64; MAX_ACTIONS];
+    for (j, u) in o.iter_mut().enumerate().take(w.set.len()) {
         let mut s = w.fc3_b[j] as f64;
         for (wi, v) in w.fc3_w[j].iter().zip(&u2) {
             s += *wi as f64 * v.max(0.0);
@@ -475,8 +560,8 @@ fn head_grad(w: &Weights, x: &Head, r: &Head) -> HeadGrad {
     let drelu = |v: f64| if v > 0.0 { 1.0 } else { 0.0 };
     let m1: [f64; HIDDEN1] = std::array::from_fn(|j| secant(x.u1[j], r.u1[j], relu, drelu));
     let m2: [f64; HIDDEN2] = std::array::from_fn(|j| secant(x.u2[j], r.u2[j], relu, drelu));
-    let mut g = [[0.0f64; HEAD_INPUTS]; ACTIONS];
-    for (a, ga) in g.iter_mut().enumerate() {
+    let mut g = [[0.0f64; HEAD_INPUTS]; MAX_ACTIONS];
+    for (a, ga) in g.iter_mut().enumerate().take(w.set.len()) {
         let mt = secant(x.o[a], r.o[a], f64::tanh, |v| 1.0 - v.tanh() * v.tanh());
         let mut g2 = [0.0f64; HIDDEN2];
         for k in 0..HIDDEN2 {
@@ -506,7 +591,7 @@ fn pixels_impl<M: Madd>(p: &mut Policy, g: &HeadGrad, out: &mut PixelExplanation
     kernels::pool_relu_multipliers::<M>(&x.z1, &r.z1, DEPTH_H, DEPTH_W, &mut s.k1);
     kernels::pool_relu_multipliers::<M>(&x.z2, &r.z2, H1, W1, &mut s.k2);
     kernels::pool_relu_multipliers::<M>(&x.z3, &r.z3, H2, W2, &mut s.k3);
-    for (a, ga) in g.iter().enumerate() {
+    for (a, ga) in g.iter().enumerate().take(p.w.set.len()) {
         // GAP: every pool3 cell gets g / 130.
         let mut gf = Z8;
         for c in 0..C {

@@ -12,9 +12,10 @@ use std::path::Path;
 use tract_onnx::pb::{self, tensor_proto::DataType, ModelProto, NodeProto, TensorProto};
 use tract_onnx::prelude::Framework;
 
-use crate::model::{ModelError, ModelMeta, META_KEY};
+use crate::model::{ActionSet, ModelError, ModelMeta, META_KEY};
+use crate::MAX_ACTIONS;
 use crate::{
-    ACTIONS, CAM_H, CAM_W, CNN_FEATURES, DEPTH_H, DEPTH_W, HEAD_INPUTS, HIDDEN1, HIDDEN2, STATE_LEN,
+    CAM_H, CAM_W, CNN_FEATURES, DEPTH_H, DEPTH_W, HEAD_INPUTS, HIDDEN1, HIDDEN2, STATE_LEN,
 };
 
 /// 3x3 kernel taps, `ky * 3 + kx`.
@@ -38,22 +39,28 @@ pub(crate) struct Weights {
     pub fc1_b: [f32; HIDDEN1],
     pub fc2_w: [[f32; HIDDEN1]; HIDDEN2],
     pub fc2_b: [f32; HIDDEN2],
-    pub fc3_w: [[f32; HIDDEN2]; ACTIONS],
-    pub fc3_b: [f32; ACTIONS],
+    /// fc3 `[out][in]`: rows past the model's action count stay zero.
+    pub fc3_w: [[f32; HIDDEN2]; MAX_ACTIONS],
+    pub fc3_b: [f32; MAX_ACTIONS],
+    /// The output layout the graph has (2 or 3 outputs).
+    pub set: ActionSet,
 }
 
 /// Everything read from one model file.
 pub(crate) struct Loaded {
     pub weights: Box<Weights>,
     pub meta: ModelMeta,
+    /// No `xnav` document was found: `meta` is [`ModelMeta::assumed_for_plain`].
+    pub plain: bool,
 }
 
 fn err(path: &Path, msg: impl std::fmt::Display) -> ModelError {
     ModelError::Invalid(format!("{}: {msg}", path.display()))
 }
 
-/// Read, match and validate `path` (and its metadata, embedded or in a sidecar).
-pub(crate) fn load(path: &Path) -> Result<Loaded, ModelError> {
+/// Read, match and validate `path` (and its metadata, embedded or in a sidecar). With
+/// `allow_plain`, a file without metadata loads with the assumed paper metadata.
+pub(crate) fn load(path: &Path, allow_plain: bool) -> Result<Loaded, ModelError> {
     if !path.exists() {
         return Err(err(path, "model file not found"));
     }
@@ -74,37 +81,68 @@ pub(crate) fn load(path: &Path) -> Result<Loaded, ModelError> {
         return Err(err(path, "not an ONNX model (empty graph)"));
     }
     let weights = match_actor(graph).map_err(|e| err(path, e))?;
-    let meta = read_meta(path, &proto)?;
-    Ok(Loaded { weights, meta })
+    let (meta, plain) = match read_meta(path, &proto)? {
+        Some(meta) => (meta, false),
+        None if allow_plain => (ModelMeta::assumed_for_plain(weights.set), true),
+        None => {
+            let tried: Vec<String> = sidecar_paths(path)
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect();
+            return Err(err(
+                path,
+                format!(
+                    "no xnav metadata: no metadata_props key {META_KEY:?} and no sidecar ({}); \
+                     write one with `python3 models/tools/write_sidecar.py {} --reference-depth FILE` \
+                     (action ranges, input scaling, DeepSHAP reference)",
+                    tried.join(" or "),
+                    path.display()
+                ),
+            ));
+        }
+    };
+    if meta.actions.len() != weights.set.len() {
+        return Err(err(
+            path,
+            format!(
+                "metadata names {} actions ({}), the graph outputs {} ({})",
+                meta.actions.len(),
+                meta.actions
+                    .iter()
+                    .map(|a| a.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+                weights.set.len(),
+                weights.set.as_str()
+            ),
+        ));
+    }
+    Ok(Loaded {
+        weights,
+        meta,
+        plain,
+    })
 }
 
-/// Embedded `metadata_props["xnav"]` first; else `<stem>.xnav.json` or `<file>.xnav.json`.
-fn read_meta(path: &Path, proto: &ModelProto) -> Result<ModelMeta, ModelError> {
+/// Embedded `metadata_props["xnav"]` first; else `<stem>.xnav.json` or `<file>.xnav.json`;
+/// `None` when there is neither.
+fn read_meta(path: &Path, proto: &ModelProto) -> Result<Option<ModelMeta>, ModelError> {
     if let Some(entry) = proto.metadata_props.iter().find(|e| e.key == META_KEY) {
         return ModelMeta::from_json(
             &entry.value,
             &format!("{}: metadata_props[{META_KEY:?}]", path.display()),
-        );
+        )
+        .map(Some);
     }
     for side in sidecar_paths(path) {
         if side.exists() {
             let text = std::fs::read_to_string(&side).map_err(|e| {
                 ModelError::Invalid(format!("{}: cannot read metadata: {e}", side.display()))
             })?;
-            return ModelMeta::from_json(&text, &side.display().to_string());
+            return ModelMeta::from_json(&text, &side.display().to_string()).map(Some);
         }
     }
-    let tried: Vec<String> = sidecar_paths(path)
-        .iter()
-        .map(|p| p.display().to_string())
-        .collect();
-    Err(err(
-        path,
-        format!(
-            "no xnav metadata: no metadata_props key {META_KEY:?} and no sidecar ({})",
-            tried.join(" or ")
-        ),
-    ))
+    Ok(None)
 }
 
 /// Where a sidecar metadata document may sit next to `model`.
@@ -507,7 +545,22 @@ fn match_actor(g: &pb::GraphProto) -> Result<Box<Weights>, String> {
             g.output.len()
         ));
     }
-    check_io(&g.output[0], &[1, ACTIONS as i64], "output")?;
+    let n_out = value_dims(&g.output[0])
+        .and_then(|d| d.get(1).copied().flatten())
+        .unwrap_or(0);
+    let set = match n_out {
+        2 => ActionSet::HeightHold,
+        3 => ActionSet::Full,
+        // Undeclared width: the 3-action layout, which the last layer's weights must fit.
+        0 => ActionSet::Full,
+        n => {
+            return Err(format!(
+                "output {:?} is {n} wide: the firmware flies 2 actions (v_xy, yaw_rate) or 3 (v_xy, v_z, yaw_rate)",
+                g.output[0].name
+            ))
+        }
+    };
+    check_io(&g.output[0], &[1, set.len() as i64], "output")?;
 
     let mut cur = depth_in.name.clone();
     let mut conv_w: Vec<Vec<f32>> = Vec::new();
@@ -713,7 +766,7 @@ fn match_actor(g: &pb::GraphProto) -> Result<Box<Weights>, String> {
     for (i, (fin, fout)) in [
         (HEAD_INPUTS, HIDDEN1),
         (HIDDEN1, HIDDEN2),
-        (HIDDEN2, ACTIONS),
+        (HIDDEN2, set.len()),
     ]
     .into_iter()
     .enumerate()
@@ -755,8 +808,9 @@ fn match_actor(g: &pb::GraphProto) -> Result<Box<Weights>, String> {
         fc1_b: [0.0; HIDDEN1],
         fc2_w: [[0.0; HIDDEN1]; HIDDEN2],
         fc2_b: [0.0; HIDDEN2],
-        fc3_w: [[0.0; HIDDEN2]; ACTIONS],
-        fc3_b: [0.0; ACTIONS],
+        fc3_w: [[0.0; HIDDEN2]; MAX_ACTIONS],
+        fc3_b: [0.0; MAX_ACTIONS],
+        set,
     });
     // ONNX conv weight is [out][in][ky][kx].
     for co in 0..C {
@@ -779,12 +833,12 @@ fn match_actor(g: &pb::GraphProto) -> Result<Box<Weights>, String> {
     for (o, row) in out.fc2_w.iter_mut().enumerate() {
         row.copy_from_slice(&fc_w[1][o * HIDDEN1..(o + 1) * HIDDEN1]);
     }
-    for (o, row) in out.fc3_w.iter_mut().enumerate() {
+    for (o, row) in out.fc3_w.iter_mut().enumerate().take(set.len()) {
         row.copy_from_slice(&fc_w[2][o * HIDDEN2..(o + 1) * HIDDEN2]);
     }
     out.fc1_b.copy_from_slice(&fc_b[0]);
     out.fc2_b.copy_from_slice(&fc_b[1]);
-    out.fc3_b.copy_from_slice(&fc_b[2]);
+    out.fc3_b[..set.len()].copy_from_slice(&fc_b[2]);
     Ok(out)
 }
 

@@ -4,8 +4,8 @@
 
 use core::fmt::Write;
 
-use crate::model::ModelMeta;
-use crate::{Explanation, ACTIONS, CNN_FEATURES, HEAD_INPUTS};
+use crate::model::{ActionKind, ModelMeta};
+use crate::{Explanation, CNN_FEATURES, HEAD_INPUTS};
 
 /// Where a CNN feature's change from the reference sits in the image.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -34,12 +34,15 @@ impl Region {
     }
 }
 
-/// The words for the three bands of each action: below, within, above the reference.
-pub const BAND_WORDS: [[&str; 3]; ACTIONS] = [
-    ["slow down", "keep speed", "speed up"],
-    ["descend", "hold altitude", "climb"],
-    ["turn left", "hold heading", "turn right"],
-];
+/// The words for the three bands of an action: below, within, above the reference.
+/// A height-hold model has no vertical-speed output, so its sentence has no altitude clause.
+pub fn band_words(kind: ActionKind) -> [&'static str; 3] {
+    match kind {
+        ActionKind::VXy => ["slow down", "keep speed", "speed up"],
+        ActionKind::Vz => ["descend", "hold altitude", "climb"],
+        ActionKind::YawRate => ["turn left", "hold heading", "turn right"],
+    }
+}
 
 /// The six state features in words, head order.
 pub const STATE_WORDS: [&str; 6] = [
@@ -113,7 +116,8 @@ fn write_sentence(
     regions: &[Region; CNN_FEATURES],
     max_drivers: usize,
 ) -> core::fmt::Result {
-    for (a, band_words) in BAND_WORDS.iter().enumerate().take(ACTIONS) {
+    for (a, kind) in e.set.kinds().iter().enumerate() {
+        let band_words = band_words(*kind);
         let delta = meta.actions.get(a).map(|s| s.text_delta).unwrap_or(0.0);
         let b = band(e.action[a], e.reference_action[a], delta);
         let mut words = band_words[b];

@@ -7,7 +7,7 @@ use std::path::Path;
 use tract_onnx::prelude::*;
 
 use crate::model::ModelError;
-use crate::{DepthImage, StateVec, ACTIONS, DEPTH_H, DEPTH_W, STATE_LEN};
+use crate::{DepthImage, StateVec, DEPTH_H, DEPTH_W, MAX_ACTIONS, STATE_LEN};
 
 /// tract's optimised plan of the actor, with a spawned state reused across runs.
 pub struct TractActor {
@@ -58,12 +58,13 @@ impl TractActor {
         Ok(TractActor { state, depth_first })
     }
 
-    /// One forward pass: tanh outputs.
+    /// One forward pass: tanh outputs (2 or 3; rows past the model's count are 0, as
+    /// [`crate::Policy::forward`] returns them).
     pub fn run(
         &mut self,
         depth: &DepthImage,
         state: &StateVec,
-    ) -> Result<[f32; ACTIONS], ModelError> {
+    ) -> Result<[f32; MAX_ACTIONS], ModelError> {
         let e = |x: TractError| ModelError::Invalid(format!("tract run: {x:#}"));
         let d = Tensor::from_shape(&[1, 1, DEPTH_H, DEPTH_W], depth).map_err(e)?;
         let s = Tensor::from_shape(&[1, STATE_LEN], state).map_err(e)?;
@@ -75,12 +76,14 @@ impl TractActor {
         let out = self.state.run(inputs).map_err(e)?;
         let view = out[0].to_plain_array_view::<f32>().map_err(e)?;
         let v: Vec<f32> = view.iter().copied().collect();
-        if v.len() != ACTIONS {
+        if !(2..=MAX_ACTIONS).contains(&v.len()) {
             return Err(ModelError::Invalid(format!(
-                "tract run: {} outputs, expected {ACTIONS}",
+                "tract run: {} outputs, expected 2 or 3",
                 v.len()
             )));
         }
-        Ok([v[0], v[1], v[2]])
+        let mut out = [0.0; MAX_ACTIONS];
+        out[..v.len()].copy_from_slice(&v);
+        Ok(out)
     }
 }

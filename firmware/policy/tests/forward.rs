@@ -5,8 +5,8 @@ mod common;
 
 use common::*;
 use xnav_policy::{
-    tract_ref::TractActor, Explanation, Kernels, PixelExplanation, Policy, ACTIONS, CNN_FEATURES,
-    DEPTH_LEN, STATE_LEN,
+    tract_ref::TractActor, Explanation, Kernels, PixelExplanation, Policy, CNN_FEATURES, DEPTH_LEN,
+    MAX_ACTIONS as ACTIONS, STATE_LEN,
 };
 
 fn check_tract(path: &std::path::Path, kernels: Kernels, seed: u64) {
@@ -161,7 +161,7 @@ fn text_names_the_band_and_the_driver() {
                 e.reference_action[a],
                 p.meta().actions[a].text_delta,
             );
-            let word = xnav_policy::text::BAND_WORDS[a][band];
+            let word = xnav_policy::text::band_words(e.set.kinds()[a])[band];
             assert!(
                 c.to_lowercase().starts_with(word),
                 "clause {a} {c:?} vs {word:?}"

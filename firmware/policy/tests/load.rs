@@ -6,7 +6,7 @@ mod common;
 use common::*;
 use prost::Message;
 use tract_onnx::pb::ModelProto;
-use xnav_policy::Policy;
+use xnav_policy::{ActionSet, Policy};
 
 fn refused(path: &std::path::Path) -> String {
     match Policy::load(path) {
@@ -275,4 +275,109 @@ fn weights_as_constant_nodes_and_matmul_add_are_read_correctly() {
     let d = scene(&mut rng(4));
     let s = [0.3, 0.2, 0.9, 0.1, 0.5, 0.7];
     assert_eq!(a.forward(&d, &s), b.forward(&d, &s));
+}
+
+#[test]
+fn a_plain_export_loads_for_explaining_with_a_note_but_not_for_flying() {
+    let (dir, _m, raw) = base();
+    let bare = actor_model(&raw, Style::Legacy, None);
+    let p = write_model(dir.path(), "plain.onnx", &bare);
+    // Flying refuses it and says how to write the sidecar.
+    let e = refused(&p);
+    assert!(
+        e.contains("write_sidecar.py") && e.contains("plain.onnx"),
+        "{e}"
+    );
+    let (mut policy, note) = Policy::load_allow_plain(&p).unwrap();
+    let note = note.expect("a plain export is noted").to_string();
+    assert!(
+        note.contains("no xnav metadata") && note.contains("--reference"),
+        "{note}"
+    );
+    assert!(!note.contains('\n'), "one line: {note}");
+    assert_eq!(policy.action_set(), ActionSet::Full);
+    assert_eq!(policy.meta().state_scale.d_xy_max, 70.0);
+    // Same weights with metadata: same outputs.
+    let with_meta = actor_model(&raw, Style::Legacy, Some(&meta_json(&ground_depth())));
+    let mut full = Policy::load(&write_model(dir.path(), "full.onnx", &with_meta)).unwrap();
+    let mut r = rng(3);
+    let d = scene(&mut r);
+    let s = random_state(&mut r);
+    assert_eq!(
+        policy.forward(&d, &s).map(f32::to_bits),
+        full.forward(&d, &s).map(f32::to_bits)
+    );
+    // A model with metadata gives no note.
+    let (_, none) = Policy::load_allow_plain(&dir.path().join("full.onnx")).unwrap();
+    assert!(none.is_none());
+}
+
+#[test]
+fn the_shipped_two_action_models_load_with_their_hold_height() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
+    for f in ["test-actor-2a.onnx", "test-actor-2a-dynamo.onnx"] {
+        let p = Policy::load(&root.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        assert_eq!(p.action_set(), ActionSet::HeightHold);
+        assert_eq!(p.meta().hold_height_m, Some(5.0));
+        assert_eq!(p.meta().actions[1].name, "yaw_rate");
+        // The held height, not a network output, gives the vertical speed.
+        let c = p.command(&[0.0, 1.0, 0.0], 4.5);
+        assert_eq!(c.v_z_up, 0.5);
+        assert!((c.yaw_rate - p.meta().actions[1].high).abs() < 1e-6);
+    }
+}
+
+#[test]
+fn an_output_that_is_not_two_or_three_wide_or_disagrees_with_the_metadata_is_refused() {
+    let (dir, m, _raw) = base();
+    // Graph says 3 outputs; metadata says 2 (v_xy, yaw_rate).
+    let two = meta_json(&ground_depth())
+        .replacen(
+            "{\"name\":\"v_z\",\"unit\":\"m/s\",\"low\":-1.0,\"high\":1.0,\"text_delta\":0.1},",
+            "",
+            1,
+        )
+        .replacen(
+            "\"reference_depth\"",
+            "\"hold_height_m\":5.0,\"reference_depth\"",
+            1,
+        );
+    assert!(two.contains("hold_height_m"), "fixture: {two}");
+    let mm = with(&m, |m| m.metadata_props[0].value = two.clone());
+    let e = refused(&write_model(dir.path(), "mismatch.onnx", &mm));
+    assert!(
+        e.contains("metadata names 2 actions") && e.contains("graph outputs 3"),
+        "{e}"
+    );
+    assert!(!e.contains('\n'), "one line: {e}");
+    // A 4-wide output is refused whatever the metadata says.
+    let wide = with(&m, |m| {
+        let g = m.graph.as_mut().unwrap();
+        if let Some(tract_onnx::pb::type_proto::Value::TensorType(t)) =
+            g.output[0].r#type.as_mut().and_then(|t| t.value.as_mut())
+        {
+            if let Some(s) = t.shape.as_mut() {
+                s.dim[1].value =
+                    Some(tract_onnx::pb::tensor_shape_proto::dimension::Value::DimValue(4));
+            }
+        }
+    });
+    let e = refused(&write_model(dir.path(), "wide.onnx", &wide));
+    assert!(e.contains("4 wide") && e.contains("2 actions"), "{e}");
+    // 2 actions without a hold height, and a hold height on a 3-action model.
+    let no_hold = two.replacen("\"hold_height_m\":5.0,", "", 1);
+    let mm = with(&m, |m| m.metadata_props[0].value = no_hold);
+    let e = refused(&write_model(dir.path(), "nohold.onnx", &mm));
+    assert!(e.contains("hold_height_m"), "{e}");
+    let hold3 = meta_json(&ground_depth()).replacen(
+        "\"reference_depth\"",
+        "\"hold_height_m\":5.0,\"reference_depth\"",
+        1,
+    );
+    let mm = with(&m, |m| m.metadata_props[0].value = hold3);
+    let e = refused(&write_model(dir.path(), "hold3.onnx", &mm));
+    assert!(
+        e.contains("hold_height_m") && e.contains("3 actions"),
+        "{e}"
+    );
 }

@@ -31,8 +31,8 @@ fn tick(i: u64, with_input: bool) -> Record {
                 .map(|k| ((k as f32) * 0.013 + f * 0.001).sin() * 0.5 + 0.5)
                 .collect()
         }),
-        action: [0.41, -0.03, 0.12],
-        reference_action: [0.86, -0.03, 0.07],
+        action: vec![0.41, -0.03, 0.12],
+        reference_action: vec![0.86, -0.03, 0.07],
         head_features: (0..14).map(|k| 0.1 + k as f32 * 0.031).collect(),
         head_shap: (0..3)
             .map(|a| {
@@ -55,6 +55,8 @@ fn tick(i: u64, with_input: bool) -> Record {
         mode: "navigating".into(),
         tick_us: 4200,
         overrun: false,
+        exact_head_shapley: None,
+        exact_of_tick: None,
     }))
 }
 

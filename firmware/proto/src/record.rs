@@ -75,10 +75,11 @@ pub struct TickRecord {
     /// The 80x100 network input, row-major, when this tick is on the decimation grid.
     #[serde(default)]
     pub depth_input: Option<Vec<f32>>,
-    /// Network output (tanh units).
-    pub action: [f32; 3],
+    /// Network output (tanh units): 3 values (v_xy, v_z, yaw_rate) or 2 (v_xy, yaw_rate)
+    /// for a height-hold model; the rows of `head_shap` and `shap_cam` follow it.
+    pub action: Vec<f32>,
     /// Network output for the reference input.
-    pub reference_action: [f32; 3],
+    pub reference_action: Vec<f32>,
     /// The 14 head inputs (8 CNN, 6 state).
     pub head_features: Vec<f32>,
     /// Head DeepSHAP, `[action][14]`.
@@ -99,6 +100,14 @@ pub struct TickRecord {
     pub tick_us: u32,
     /// Deadline overrun on this tick.
     pub overrun: bool,
+    /// Exact head Shapley values, `[action][14]`, of the tick named by `exact_of_tick`
+    /// (computed beside the loop, so usually a tick or a few before this one); absent
+    /// when none finished since the last record.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub exact_head_shapley: Option<Vec<Vec<f32>>>,
+    /// The tick whose head inputs `exact_head_shapley` explains.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub exact_of_tick: Option<u64>,
 }
 
 /// An event outside the regular tick stream.

@@ -1,6 +1,7 @@
 //! `xnav bench`: time explained ticks (forward + head DeepSHAP + SHAP-CAM + text), the
-//! plain forward, pixel-level DeepSHAP and tract's forward of the same model, in one run,
-//! one thread, on a fixed input; prints one JSON line of medians (ns).
+//! plain forward, pixel-level DeepSHAP, exact head Shapley (2^14 coalitions) and tract's
+//! forward of the same model, in one run, one thread, on a fixed input; prints one JSON
+//! line of medians (ns).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -8,13 +9,14 @@ use std::time::Instant;
 use anyhow::{bail, Result};
 use xnav_policy::{
     tract_ref::TractActor, DepthImage, Explanation, PixelExplanation, Policy, StateVec, DEPTH_H,
-    DEPTH_LEN, DEPTH_W,
+    DEPTH_LEN, DEPTH_W, HEAD_INPUTS, MAX_ACTIONS,
 };
 
 /// Arguments of `xnav bench`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// The ONNX actor.
+    /// The ONNX actor (a plain export without metadata is timed with the paper's scaling
+    /// assumed).
     #[arg(long)]
     model: PathBuf,
     /// Timed runs of each measurement (after warm-up).
@@ -54,7 +56,10 @@ pub fn run(args: Args) -> Result<()> {
     }
     let n = args.ticks;
     let warm = n.clamp(20, 200);
-    let mut policy = Policy::load(&args.model)?;
+    let (mut policy, note) = Policy::load_allow_plain(&args.model)?;
+    if let Some(note) = &note {
+        eprintln!("xnav: {note}");
+    }
     let mut tract = TractActor::load(&args.model)?;
     let (d, s) = inputs(&policy);
     let mut e = Explanation::new();
@@ -77,6 +82,25 @@ pub fn run(args: Args) -> Result<()> {
         std::hint::black_box(policy.forward(&d[i & 1], &s));
     });
     let pix = time(&mut |i| policy.explain_pixels(&d[i & 1], &s, &mut px));
+    let mut exact = policy.exact_head_shapley();
+    let href = policy.reference_head_features();
+    let mut hx = [[0.0f32; HEAD_INPUTS]; 2];
+    for (h, depth) in hx.iter_mut().zip(&d) {
+        policy.explain(depth, &s, &mut e);
+        *h = e.head_features;
+    }
+    let mut phi = [[0.0f32; HEAD_INPUTS]; MAX_ACTIONS];
+    // 2^14 head passes each: fewer runs keep the bench short.
+    let exact_runs = (n / 20).clamp(5, 200);
+    let exact_ns: Vec<u64> = (0..exact_runs + 3)
+        .map(|i| {
+            let t = Instant::now();
+            exact.explain(&hx[i & 1], &href, &mut phi);
+            std::hint::black_box(&phi);
+            t.elapsed().as_nanos() as u64
+        })
+        .skip(3)
+        .collect();
     let mut tract_err = None;
     let tr = time(&mut |i| {
         if let Err(err) = tract.run(&d[i & 1], &s) {
@@ -94,6 +118,9 @@ pub fn run(args: Args) -> Result<()> {
         "forward_ns_median": stats(fwd).0,
         "pixel_shap_ns_median": stats(pix).0,
         "tract_forward_ns_median": stats(tr).0,
+        "exact_head_ns_median": stats(exact_ns).0,
+        "exact_head_runs": exact_runs,
+        "actions": policy.action_set().len(),
     });
     println!("{line}");
     Ok(())

@@ -10,17 +10,19 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use serde_json::Value;
 use xnav_policy::{
-    DepthImage, Explanation, PixelExplanation, Policy, StateVec, ACTIONS, CAM_H, CAM_W, DEPTH_H,
-    DEPTH_LEN, DEPTH_W, HEAD_INPUTS, STATE_LEN,
+    DepthImage, Explanation, PixelExplanation, Policy, StateVec, CAM_H, CAM_LEN, CAM_W, DEPTH_H,
+    DEPTH_LEN, DEPTH_W, HEAD_INPUTS, MAX_ACTIONS, STATE_LEN,
 };
 
 /// Arguments of `xnav explain`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// The ONNX actor (metadata embedded or in a `.xnav.json` sidecar).
+    /// The ONNX actor (metadata embedded or in a `.xnav.json` sidecar; a plain export
+    /// without metadata loads with the paper's scaling assumed, and then needs
+    /// `--reference`).
     #[arg(long)]
     model: PathBuf,
-    /// Input JSON: `{"depth": T, "state": T}` or `{"cases": [...]}`.
+    /// Input JSON: `{"depth": T, "state": T}` or `{"cases": [...]}`; `-` reads stdin.
     #[arg(long)]
     input: PathBuf,
     /// DeepSHAP reference `{"depth": T, "state": T}` (default: the model's own).
@@ -29,6 +31,10 @@ pub struct Args {
     /// Also print pixel-level attributions (`depth_shap`, `state_shap`).
     #[arg(long)]
     pixels: bool,
+    /// Also print exact head Shapley values over all 2^14 coalitions of the head inputs
+    /// (`exact_head_shapley`, absent inputs at the reference's value).
+    #[arg(long)]
+    exact: bool,
 }
 
 /// A tensor as printed: shape and flat row-major data.
@@ -49,8 +55,8 @@ impl Tensor {
 
 #[derive(Serialize)]
 struct CaseOut {
-    action: [f32; ACTIONS],
-    reference_action: [f32; ACTIONS],
+    action: Vec<f32>,
+    reference_action: Vec<f32>,
     head_features: [f32; HEAD_INPUTS],
     head_shap: Tensor,
     shap_cam: Tensor,
@@ -59,6 +65,8 @@ struct CaseOut {
     depth_shap: Option<Tensor>,
     #[serde(skip_serializing_if = "Option::is_none")]
     state_shap: Option<Tensor>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    exact_head_shapley: Option<Tensor>,
 }
 
 #[derive(Serialize)]
@@ -75,8 +83,15 @@ pub struct Case {
 }
 
 fn read_json(path: &Path, what: &str) -> Result<Value> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read {what} file {}", path.display()))?;
+    let text = if path.as_os_str() == "-" {
+        let mut t = String::new();
+        std::io::Read::read_to_string(&mut std::io::stdin(), &mut t)
+            .with_context(|| format!("cannot read {what} from stdin"))?;
+        t
+    } else {
+        std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {what} file {}", path.display()))?
+    };
     serde_json::from_str(&text)
         .with_context(|| format!("{what} file {} is not valid JSON", path.display()))
 }
@@ -193,12 +208,25 @@ pub fn run(args: Args) -> Result<()> {
         Some(p) => Some(case(&read_json(p, "reference")?, "reference")?),
         None => None,
     };
-    let mut policy = Policy::load(&args.model)?;
+    let (mut policy, note) = Policy::load_allow_plain(&args.model)?;
+    if let Some(note) = &note {
+        eprintln!("xnav: {note}");
+        if reference.is_none() {
+            bail!(
+                "{}: a model without xnav metadata has no reference input: give --reference FILE ({{\"depth\": T, \"state\": T}})",
+                args.model.display()
+            );
+        }
+    }
     if let Some(r) = &reference {
         policy.set_reference(&r.depth, &r.state);
     }
+    let n = policy.action_set().len();
     let mut e = Explanation::new();
     let mut px = PixelExplanation::new();
+    let mut exact = args.exact.then(|| policy.exact_head_shapley());
+    let href = policy.reference_head_features();
+    let mut phi = [[0.0f32; HEAD_INPUTS]; MAX_ACTIONS];
     let mut results = Vec::with_capacity(cases.len());
     for c in &cases {
         policy.explain(&c.depth, &c.state, &mut e);
@@ -206,32 +234,39 @@ pub fn run(args: Args) -> Result<()> {
             policy.explain_pixels(&c.depth, &c.state, &mut px);
             (
                 Some(Tensor::new(
-                    &[ACTIONS, DEPTH_H, DEPTH_W],
-                    px.depth_shap.iter().flatten().copied(),
+                    &[n, DEPTH_H, DEPTH_W],
+                    px.depth_shap[..n].iter().flatten().copied(),
                 )),
                 Some(Tensor::new(
-                    &[ACTIONS, STATE_LEN],
-                    px.state_shap.iter().flatten().copied(),
+                    &[n, STATE_LEN],
+                    px.state_shap[..n].iter().flatten().copied(),
                 )),
             )
         } else {
             (None, None)
         };
+        let exact_head_shapley = exact.as_mut().map(|x| {
+            x.explain(&e.head_features, &href, &mut phi);
+            Tensor::new(&[n, HEAD_INPUTS], phi[..n].iter().flatten().copied())
+        });
         results.push(CaseOut {
-            action: e.action,
-            reference_action: e.reference_action,
+            action: e.action[..n].to_vec(),
+            reference_action: e.reference_action[..n].to_vec(),
             head_features: e.head_features,
             head_shap: Tensor::new(
-                &[ACTIONS, HEAD_INPUTS],
-                e.head_shap.iter().flatten().copied(),
+                &[n, HEAD_INPUTS],
+                e.head_shap[..n].iter().flatten().copied(),
             ),
             shap_cam: Tensor::new(
-                &[ACTIONS, CAM_H, CAM_W],
-                e.shap_cam.iter().flatten().copied(),
+                &[n, CAM_H, CAM_W],
+                e.shap_cam[..n]
+                    .iter()
+                    .flat_map(|r| r[..CAM_LEN].iter().copied()),
             ),
             text: e.text.as_str().to_owned(),
             depth_shap,
             state_shap,
+            exact_head_shapley,
         });
     }
     let out = serde_json::to_string(&Output { results }).context("serialising the output")?;

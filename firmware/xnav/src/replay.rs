@@ -196,16 +196,17 @@ pub fn run(args: Args) -> Result<()> {
         checked += 1;
 
         let flat = |rows: &[Vec<f32>]| rows.iter().flatten().copied().collect::<Vec<f32>>();
-        let got_shap: Vec<f32> = expl.head_shap.iter().flatten().copied().collect();
-        let got_cam: Vec<f32> = expl.shap_cam.iter().flatten().copied().collect();
+        let n = expl.set.len();
+        let got_shap: Vec<f32> = expl.head_shap[..n].iter().flatten().copied().collect();
+        let got_cam: Vec<f32> = expl.shap_cam[..n].iter().flatten().copied().collect();
         let rec_shap = flat(&t.head_shap);
         let rec_cam = flat(&t.shap_cam);
         let pairs: [(&'static str, &[f32], &[f32]); 5] = [
-            ("action", &t.action, &expl.action),
+            ("action", &t.action, &expl.action[..n]),
             (
                 "reference_action",
                 &t.reference_action,
-                &expl.reference_action,
+                &expl.reference_action[..n],
             ),
             ("head_features", &t.head_features, &expl.head_features),
             ("head_shap", &rec_shap, &got_shap),
@@ -346,8 +347,8 @@ mod tests {
                 tick: k,
                 state,
                 depth_input: (k != 3).then(|| depth.to_vec()),
-                action: expl.action,
-                reference_action: expl.reference_action,
+                action: expl.actions().to_vec(),
+                reference_action: expl.reference_action[..expl.set.len()].to_vec(),
                 head_features: expl.head_features.to_vec(),
                 head_shap: expl.head_shap.iter().map(|r| r.to_vec()).collect(),
                 shap_cam: expl.shap_cam.iter().map(|r| r.to_vec()).collect(),

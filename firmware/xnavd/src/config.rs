@@ -195,6 +195,9 @@ pub struct ControlConfig {
     pub rate_hz: f32,
     /// Log a deadline overrun at most once per this many seconds (they are all counted).
     pub overrun_log_interval_s: f32,
+    /// Exact head Shapley values (all 2^14 coalitions) per second, computed on their own
+    /// thread beside the loop and recorded next to DeepSHAP; 0 turns it off.
+    pub exact_head_shapley_hz: f32,
 }
 
 impl Default for ControlConfig {
@@ -202,6 +205,7 @@ impl Default for ControlConfig {
         Self {
             rate_hz: 60.0,
             overrun_log_interval_s: 5.0,
+            exact_head_shapley_hz: 10.0,
         }
     }
 }
@@ -479,6 +483,12 @@ impl Config {
         }
 
         range("control.rate_hz", self.control.rate_hz, 5.0, 500.0)?;
+        range(
+            "control.exact_head_shapley_hz",
+            self.control.exact_head_shapley_hz,
+            0.0,
+            self.control.rate_hz,
+        )?;
         range(
             "control.overrun_log_interval_s",
             self.control.overrun_log_interval_s,

@@ -241,6 +241,10 @@ pub struct ControlLoop<C: Clock, D: DepthSource, L: FlightLink> {
     overruns_logged: u64,
     last_overrun_log_us: Option<u64>,
     frames_rejected_logged: u64,
+    /// Exact head Shapley beside the loop (`control.exact_head_shapley_hz`), if on.
+    exact: Option<crate::exact::ExactLane>,
+    /// The head inputs of the DeepSHAP reference: the "absent" values of exact Shapley.
+    reference_head: [f32; xnav_policy::HEAD_INPUTS],
 }
 
 impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
@@ -297,7 +301,15 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             overruns_logged: 0,
             last_overrun_log_us: None,
             frames_rejected_logged: 0,
+            exact: None,
+            reference_head: [0.0; xnav_policy::HEAD_INPUTS],
         }
+    }
+
+    /// Explain ticks exactly on the worker behind `lane` (see [`crate::exact`]).
+    pub fn set_exact_lane(&mut self, lane: crate::exact::ExactLane) {
+        self.reference_head = self.policy.reference_head_features();
+        self.exact = Some(lane);
     }
 
     /// Beat `hb` after every tick (systemd watchdog: see [`crate::sdnotify`]).
@@ -497,9 +509,14 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         self.state = state_features(&tel, goal_ned, &self.policy.meta().state_scale);
         self.policy
             .explain(&self.input, &self.state, &mut self.expl);
-        let command = self.policy.to_physical(&self.expl.action);
+        // Height above the local origin (the take-off point) for a 2-action model's hold.
+        let c = self.policy.command(&self.expl.action, -tel.pos_ned[2]);
+        let command = [c.v_xy, c.v_z_up, c.yaw_rate];
         let explanation_finite = self.expl.head_features.iter().all(|v| v.is_finite())
             && self.expl.head_shap.iter().flatten().all(|v| v.is_finite());
+        if let Some(lane) = &mut self.exact {
+            lane.post(self.tick, &self.expl.head_features, &self.reference_head);
+        }
 
         // --- safety ---
         let (setpoint, verdict) = self.supervisor.check(&SafetyInput {
@@ -593,6 +610,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             self.gcs.tick(
                 now,
                 &self.sentence,
+                self.expl.set,
                 &self.expl.head_shap,
                 &mut self.encoder,
                 |f| link.try_send(f),
@@ -698,6 +716,11 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
                 (&self.input, &self.expl, &self.sentence, &self.state);
             let (frame_id, depth_min_m, depth_mean) =
                 (self.input_frame_id, self.depth_min_m, self.depth_mean);
+            let exact = self
+                .exact
+                .as_mut()
+                .and_then(|l| l.take())
+                .map(|r| (r.tick, r.values));
             rec.push_tick(|s| {
                 s.tick = tick_no;
                 s.t_us = t_rel;
@@ -716,6 +739,8 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
                     s.depth_input.copy_from_slice(&input[..]);
                 }
                 s.action = expl.action;
+                s.n_actions = expl.set.len();
+                s.exact = exact;
                 s.reference_action = expl.reference_action;
                 s.head_features = expl.head_features;
                 s.head_shap = expl.head_shap;

@@ -15,7 +15,9 @@
 
 use mavlink::dialects::common::MavSeverity;
 use serde::{Deserialize, Serialize};
-use xnav_policy::{ACTIONS, CNN_FEATURES, HEAD_INPUTS, STATE_LEN, TEXT_CAP};
+use xnav_policy::{
+    ActionKind, ActionSet, CNN_FEATURES, HEAD_INPUTS, MAX_ACTIONS, STATE_LEN, TEXT_CAP,
+};
 
 use crate::encode::{Encoder, OutFrame, STATUSTEXT_LEN};
 
@@ -97,10 +99,20 @@ impl GcsConfig {
 const MAX_TEXT: usize = TEXT_CAP;
 /// Values per NAMED_VALUE_FLOAT round: per action, 6 state features + the CNN sum.
 const NAMED_PER_ACTION: usize = STATE_LEN + 1;
-const NAMED_TOTAL: usize = ACTIONS * NAMED_PER_ACTION;
+const NAMED_TOTAL: usize = MAX_ACTIONS * NAMED_PER_ACTION;
 
-/// NAMED_VALUE_FLOAT names, `[action][6 state features, cnn]`.
-pub const NAMED_VALUE_NAMES: [[&str; NAMED_PER_ACTION]; ACTIONS] = [
+/// The row of [`NAMED_VALUE_NAMES`] for an output: a 2-action model sends `sv_*` and
+/// `sy_*` (no `sz_*`: its height is held, not commanded).
+pub fn named_value_row(kind: ActionKind) -> usize {
+    match kind {
+        ActionKind::VXy => 0,
+        ActionKind::Vz => 1,
+        ActionKind::YawRate => 2,
+    }
+}
+
+/// NAMED_VALUE_FLOAT names, `[forward, vertical, yaw][6 state features, cnn]`.
+pub const NAMED_VALUE_NAMES: [[&str; NAMED_PER_ACTION]; MAX_ACTIONS] = [
     [
         "sv_dxy", "sv_dz", "sv_xi", "sv_vxy", "sv_vz", "sv_yr", "sv_cnn",
     ],
@@ -183,11 +195,14 @@ impl Gcs {
         &mut self,
         now_us: u64,
         sentence: &str,
-        head_shap: &[[f32; HEAD_INPUTS]; ACTIONS],
+        set: ActionSet,
+        head_shap: &[[f32; HEAD_INPUTS]; MAX_ACTIONS],
         enc: &mut Encoder,
         mut sink: impl FnMut(&OutFrame) -> bool,
     ) -> usize {
         let mut budget = self.cfg.max_frames_per_tick as usize;
+        let n_act = set.len();
+        let named_total = n_act * NAMED_PER_ACTION;
         let mut produced = 0;
         let mut out = OutFrame::new();
         let mut emit = |this: &mut Self, f: &OutFrame| {
@@ -247,14 +262,14 @@ impl Gcs {
             ShapOutput::DebugFloatArray => {
                 if budget > 0 && now_us >= self.next_shap_us {
                     self.next_shap_us = now_us + period_us;
-                    let mut values = [0f32; ACTIONS * HEAD_INPUTS];
-                    for (a, row) in head_shap.iter().enumerate() {
+                    let mut values = [0f32; MAX_ACTIONS * HEAD_INPUTS];
+                    for (a, row) in head_shap.iter().enumerate().take(n_act) {
                         values[a * HEAD_INPUTS..(a + 1) * HEAD_INPUTS].copy_from_slice(row);
                     }
                     enc.debug_float_array(
                         DEBUG_ARRAY_NAME,
                         DEBUG_ARRAY_ID,
-                        &values,
+                        &values[..n_act * HEAD_INPUTS],
                         now_us,
                         &mut out,
                     );
@@ -263,10 +278,10 @@ impl Gcs {
                 }
             }
             ShapOutput::NamedValueFloat => {
-                if self.round_next >= NAMED_TOTAL && now_us >= self.next_shap_us {
+                if self.round_next >= named_total && now_us >= self.next_shap_us {
                     self.next_shap_us = now_us + period_us;
                     // Freeze this tick's values for the whole round so one round is consistent.
-                    for (a, row) in head_shap.iter().enumerate() {
+                    for (a, row) in head_shap.iter().enumerate().take(n_act) {
                         let base = a * NAMED_PER_ACTION;
                         self.round[base..base + STATE_LEN].copy_from_slice(&row[CNN_FEATURES..]);
                         self.round[base + STATE_LEN] = row[..CNN_FEATURES].iter().sum();
@@ -274,9 +289,10 @@ impl Gcs {
                     self.round_next = 0;
                 }
                 let time_boot_ms = (now_us / 1000) as u32;
-                while budget > 0 && self.round_next < NAMED_TOTAL {
+                while budget > 0 && self.round_next < named_total {
                     let i = self.round_next;
-                    let name = NAMED_VALUE_NAMES[i / NAMED_PER_ACTION][i % NAMED_PER_ACTION];
+                    let row = named_value_row(set.kinds()[i / NAMED_PER_ACTION]);
+                    let name = NAMED_VALUE_NAMES[row][i % NAMED_PER_ACTION];
                     enc.named_value_float(name, self.round[i], time_boot_ms, &mut out);
                     emit(self, &out);
                     produced += 1;

@@ -10,6 +10,7 @@ pub mod config;
 pub mod control;
 pub mod depth;
 pub mod encode;
+pub mod exact;
 pub mod gcs;
 pub mod handshake;
 pub mod hw;

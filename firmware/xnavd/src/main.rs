@@ -256,6 +256,8 @@ fn run(path: &Path) -> Result<(), Failure> {
         Recorder::events_only().map_err(Failure::Run)?
     };
 
+    let exact_explainer =
+        (cfg.control.exact_head_shapley_hz > 0.0).then(|| policy.exact_head_shapley());
     let mut control = ControlLoop::new(
         LoopSettings::from_config(&cfg),
         clock,
@@ -283,6 +285,17 @@ fn run(path: &Path) -> Result<(), Failure> {
 
     let stop = Arc::new(AtomicBool::new(false));
     let stop_loop = stop.clone();
+    let exact_thread = match exact_explainer {
+        Some(ex) => {
+            let (lane, handle) =
+                xnavd::exact::spawn(ex, cfg.control.exact_head_shapley_hz, stop.clone())
+                    .context("starting the exact head Shapley thread")
+                    .map_err(Failure::Run)?;
+            control.set_exact_lane(lane);
+            Some(handle)
+        }
+        None => None,
+    };
     let loop_thread = std::thread::Builder::new()
         .name("xnav-loop".into())
         .spawn(move || control.run(&stop_loop))
@@ -321,6 +334,9 @@ fn run(path: &Path) -> Result<(), Failure> {
     let _ = notifier.stopping();
     stop.store(true, Ordering::SeqCst);
     let joined = loop_thread.join();
+    if let Some(h) = exact_thread {
+        let _ = h.join();
+    }
     drop(feeder);
     let control = match joined {
         Ok(c) => c,

@@ -16,7 +16,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
-use xnav_policy::{ACTIONS, CAM_LEN, DEPTH_LEN, HEAD_INPUTS, STATE_LEN};
+use xnav_policy::{CAM_LEN, DEPTH_LEN, HEAD_INPUTS, MAX_ACTIONS as ACTIONS, STATE_LEN};
 use xnav_proto::record::{EventRecord, LogMeta, Record, TickRecord};
 use xnav_proto::recorder::{Writer, WriterOptions, WriterStats};
 
@@ -62,6 +62,10 @@ pub struct TickSnapshot {
     pub depth_input: [f32; DEPTH_LEN],
     /// Network output (tanh).
     pub action: [f32; ACTIONS],
+    /// Live rows of the action arrays: the model's action count (2 or 3).
+    pub n_actions: usize,
+    /// Exact head Shapley values finished since the last snapshot, and the tick they explain.
+    pub exact: Option<(u64, [[f32; HEAD_INPUTS]; ACTIONS])>,
     /// Reference output.
     pub reference_action: [f32; ACTIONS],
     /// The 14 head inputs.
@@ -105,6 +109,8 @@ impl TickSnapshot {
             has_input: false,
             depth_input: [0.0; DEPTH_LEN],
             action: [0.0; ACTIONS],
+            n_actions: ACTIONS,
+            exact: None,
             reference_action: [0.0; ACTIONS],
             head_features: [0.0; HEAD_INPUTS],
             head_shap: [[0.0; HEAD_INPUTS]; ACTIONS],
@@ -121,6 +127,7 @@ impl TickSnapshot {
 
     /// The schema's record (allocates: recorder thread only).
     pub fn to_record(&self) -> TickRecord {
+        let n = self.n_actions.clamp(1, ACTIONS);
         TickRecord {
             tick: self.tick,
             t_us: self.t_us,
@@ -136,11 +143,11 @@ impl TickSnapshot {
             depth_min_m: self.depth_min_m,
             depth_mean: self.depth_mean,
             depth_input: self.has_input.then(|| self.depth_input.to_vec()),
-            action: self.action,
-            reference_action: self.reference_action,
+            action: self.action[..n].to_vec(),
+            reference_action: self.reference_action[..n].to_vec(),
             head_features: self.head_features.to_vec(),
-            head_shap: self.head_shap.iter().map(|r| r.to_vec()).collect(),
-            shap_cam: self.shap_cam.iter().map(|r| r.to_vec()).collect(),
+            head_shap: self.head_shap[..n].iter().map(|r| r.to_vec()).collect(),
+            shap_cam: self.shap_cam[..n].iter().map(|r| r.to_vec()).collect(),
             text: self.text.as_str().to_string(),
             command: self.command,
             sent: self.sent,
@@ -148,6 +155,10 @@ impl TickSnapshot {
             mode: self.mode.to_string(),
             tick_us: self.tick_us,
             overrun: self.overrun,
+            exact_head_shapley: self
+                .exact
+                .map(|(_, e)| e[..n].iter().map(|r| r.to_vec()).collect()),
+            exact_of_tick: self.exact.map(|(t, _)| t),
         }
     }
 }

@@ -23,7 +23,7 @@
 //!
 //! Pure logic: no clock, no I/O, no allocation; the loop passes ages and the time in.
 
-use xnav_policy::{StateVec, Telemetry, ACTIONS};
+use xnav_policy::{StateVec, Telemetry, MAX_ACTIONS};
 
 use crate::config::{Config, FailsafeAction};
 
@@ -301,9 +301,10 @@ pub struct SafetyInput<'a> {
     /// Home (NED, m): where navigation started; `None` before (no fence yet).
     pub home_ned: Option<[f32; 3]>,
     /// The policy's output (tanh units), checked for finiteness.
-    pub action: &'a [f32; ACTIONS],
-    /// The policy's command in physical units: forward m/s, up m/s, yaw rate rad/s.
-    pub command: [f32; ACTIONS],
+    pub action: &'a [f32; MAX_ACTIONS],
+    /// The policy's command in physical units: forward m/s, up m/s, yaw rate rad/s (the
+    /// up speed from the height hold for a 2-action model).
+    pub command: [f32; 3],
     /// The state features fed to the network.
     pub state: &'a StateVec,
     /// Whether every value of the explanation (head features, head SHAP) is finite.

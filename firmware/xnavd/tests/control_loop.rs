@@ -27,8 +27,12 @@ struct Rig {
 
 impl Rig {
     fn new(cfg: &Config) -> Self {
+        Rig::with_model(cfg, &test_model())
+    }
+
+    fn with_model(cfg: &Config, model: &std::path::Path) -> Self {
         let clock = MockClock::at(1_000_000);
-        let lp = build_loop(cfg, clock.clone(), None);
+        let lp = build_loop_with(cfg, clock.clone(), None, model);
         let ticker = Ticker::new(clock.now_us(), lp.period_us());
         let r = Rig {
             lp,
@@ -65,7 +69,11 @@ impl Rig {
 
     /// Run until navigating (prestream 1 s, mode request, confirmation).
     fn navigating(cfg: &Config) -> Self {
-        let mut r = Rig::new(cfg);
+        Rig::navigating_with(cfg, &test_model())
+    }
+
+    fn navigating_with(cfg: &Config, model: &std::path::Path) -> Self {
+        let mut r = Rig::with_model(cfg, model);
         for _ in 0..200 {
             if r.tick().mode == "navigate" {
                 return r;
@@ -377,4 +385,49 @@ fn stopping_the_loop_stops_the_setpoints() {
     // ~18 ticks in 300 ms: the zero stream of the prestream went out, then nothing more
     // can (the loop returned and gave the link back).
     assert!(sent >= 10, "{sent}");
+}
+
+#[test]
+fn a_two_action_model_flies_with_the_daemon_holding_its_height() {
+    let model =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/test-actor-2a.onnx");
+    let mut cfg = Config::default();
+    cfg.limits.max_climb = 2.0;
+    cfg.limits.max_descent = 2.0;
+    let mut r = Rig::navigating_with(&cfg, &model);
+    // At 2 m with a 5 m hold: climb at the hold's clamp, 1 m/s (down = -1).
+    let mut nominal = 0;
+    for _ in 0..60 {
+        let o = r.tick();
+        if matches!(o.verdict.rule, Rule::Nominal | Rule::Clamped) {
+            nominal += 1;
+            let sp = r.lp.link().last_setpoint.get().unwrap();
+            assert_eq!(sp.vz, -1.0, "{sp:?}");
+        }
+        let e = r.lp.explanation();
+        assert_eq!(e.set.len(), 2);
+        assert!(
+            !e.text.contains("altitude"),
+            "no altitude clause: {}",
+            e.text
+        );
+    }
+    assert!(nominal > 30, "{nominal} nominal ticks");
+    // 0.3 m above the hold: descend at 0.3 m/s.
+    r.tel = |k| Telemetry {
+        pos_ned: [0.01 * k as f32, 0.0, -5.3],
+        vel_ned: [0.5, 0.0, 0.0],
+        yaw: 0.0,
+        yaw_rate: 0.0,
+    };
+    let mut seen = false;
+    for _ in 0..30 {
+        let o = r.tick();
+        if matches!(o.verdict.rule, Rule::Nominal | Rule::Clamped) {
+            let sp = r.lp.link().last_setpoint.get().unwrap();
+            assert!((sp.vz - 0.3).abs() < 1e-5, "{sp:?}");
+            seen = true;
+        }
+    }
+    assert!(seen);
 }

@@ -8,6 +8,7 @@ use std::cell::Cell;
 
 use link_common::read_all;
 use mavlink::dialects::common::MavMessage;
+use xnav_policy::ActionSet;
 use xnavd::encode::{Encoder, OutFrame};
 use xnavd::gcs::{Gcs, GcsConfig, ShapOutput, NAMED_VALUE_NAMES};
 
@@ -48,10 +49,17 @@ fn run(cfg: &GcsConfig, ticks: u64, text: impl Fn(u64) -> String) -> Vec<(u64, M
     for i in 0..ticks {
         let t = text(i);
         let mut bytes = Vec::new();
-        g.tick(i * TICK, &t, &sh, &mut enc, |f: &OutFrame| {
-            bytes.extend_from_slice(f.as_bytes());
-            true
-        });
+        g.tick(
+            i * TICK,
+            &t,
+            ActionSet::Full,
+            &sh,
+            &mut enc,
+            |f: &OutFrame| {
+                bytes.extend_from_slice(f.as_bytes());
+                true
+            },
+        );
         out.extend(read_all(&bytes).into_iter().map(|(_, m)| (i, m)));
     }
     out
@@ -218,7 +226,14 @@ fn shap_debug_float_array_carries_all_42() {
 fn a_refusing_sink_is_counted() {
     let mut g = Gcs::new(&GcsConfig::default());
     let mut enc = Encoder::new(1, 191, (1, 1), None);
-    g.tick(0, "hold altitude", &shap(), &mut enc, |_| false);
+    g.tick(
+        0,
+        "hold altitude",
+        ActionSet::Full,
+        &shap(),
+        &mut enc,
+        |_| false,
+    );
     assert!(g.frames_refused() > 0);
     assert_eq!(g.frames_sent(), 0);
 }
@@ -240,12 +255,13 @@ fn gcs_ticks_allocate_nothing() {
             "turn right, mainly because of the angle to the goal; keep speed; climb, because of the obstacle",
         ];
         let mut n = 0usize;
-        g.tick(0, sentences[0], &sh, &mut enc, |_| true);
+        g.tick(0, sentences[0], ActionSet::Full, &sh, &mut enc, |_| true);
         let before = ALLOCS.with(|c| c.get());
         for i in 1..20_000u64 {
             n += g.tick(
                 i * TICK,
                 sentences[(i / 7 % 2) as usize],
+                ActionSet::Full,
                 &sh,
                 &mut enc,
                 |f| {
@@ -257,4 +273,76 @@ fn gcs_ticks_allocate_nothing() {
         assert_eq!(ALLOCS.with(|c| c.get()) - before, 0);
         assert!(n > 1000);
     }
+}
+
+#[test]
+fn a_height_hold_model_sends_no_vertical_values() {
+    let cfg = GcsConfig {
+        shap: ShapOutput::NamedValueFloat,
+        shap_hz: 1.0,
+        max_frames_per_tick: 20,
+        ..GcsConfig::default()
+    };
+    let mut g = Gcs::new(&cfg);
+    let mut enc = Encoder::new(1, 191, (1, 1), None);
+    let mut names = Vec::new();
+    let mut arrays = Vec::new();
+    let sh = shap();
+    for i in 0..4u64 {
+        let mut bytes = Vec::new();
+        g.tick(
+            i * TICK,
+            "",
+            ActionSet::HeightHold,
+            &sh,
+            &mut enc,
+            |f: &OutFrame| {
+                bytes.extend_from_slice(f.as_bytes());
+                true
+            },
+        );
+        for (_, m) in read_all(&bytes) {
+            if let MavMessage::NAMED_VALUE_FLOAT(n) = m {
+                let s: String = n
+                    .name
+                    .iter()
+                    .take_while(|c| **c != 0)
+                    .map(|c| *c as char)
+                    .collect();
+                names.push((s, n.value));
+            }
+        }
+    }
+    assert_eq!(names.len(), 14, "{names:?}");
+    assert!(names
+        .iter()
+        .all(|(n, _)| n.starts_with("sv_") || n.starts_with("sy_")));
+    // The yaw row carries the model's second output (row 1 of the SHAP array).
+    let yr = names.iter().find(|(n, _)| n == "sy_dxy").unwrap().1;
+    assert!((yr - sh[1][8]).abs() < 1e-7);
+    let cfg = GcsConfig {
+        shap: ShapOutput::DebugFloatArray,
+        ..cfg
+    };
+    let mut g = Gcs::new(&cfg);
+    let mut bytes = Vec::new();
+    g.tick(
+        0,
+        "",
+        ActionSet::HeightHold,
+        &sh,
+        &mut enc,
+        |f: &OutFrame| {
+            bytes.extend_from_slice(f.as_bytes());
+            true
+        },
+    );
+    for (_, m) in read_all(&bytes) {
+        if let MavMessage::DEBUG_FLOAT_ARRAY(d) = m {
+            arrays.push(d.data);
+        }
+    }
+    assert_eq!(arrays.len(), 1);
+    assert_eq!(arrays[0][14 + 8], sh[1][8]);
+    assert_eq!(arrays[0][28], 0.0, "no third row");
 }

@@ -50,12 +50,13 @@ impl NativeEnv {
         Ok(obs_bytes(py, &obs))
     }
 
-    /// One control step with `action` in tanh units: (depth, state, reward, terminated, truncated, info).
+    /// One control step with `action` in tanh units, one value per model output (3, or 2
+    /// for a height-hold config): (depth, state, reward, terminated, truncated, info).
     #[allow(clippy::type_complexity)]
     fn step<'py>(
         &mut self,
         py: Python<'py>,
-        action: [f32; 3],
+        action: Vec<f32>,
     ) -> PyResult<(
         Bound<'py, PyBytes>,
         Vec<f32>,
@@ -64,9 +65,18 @@ impl NativeEnv {
         bool,
         Bound<'py, PyDict>,
     )> {
+        let n = self.env.config().actions.len();
+        if action.len() != n {
+            return Err(pyo3::exceptions::PyValueError::new_err(format!(
+                "action has {} values, this env's model has {n} outputs",
+                action.len()
+            )));
+        }
+        let mut a = [0.0f32; xnav_policy::MAX_ACTIONS];
+        a[..n].copy_from_slice(&action);
         let t = self
             .env
-            .step(action)
+            .step(a)
             .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
         let (d, s) = obs_bytes(py, &t.obs);
         let info = PyDict::new(py);

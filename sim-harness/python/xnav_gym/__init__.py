@@ -29,10 +29,26 @@ class XnavEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, world: str = "stones", seed_base: int = 0, noise: bool = False,
-                 config: dict[str, Any] | None = None) -> None:
+                 config: dict[str, Any] | None = None, actions: int = 3,
+                 hold_height_m: float = 5.0, ceiling: float | None = None) -> None:
+        """``actions=2`` is the paper's real-flight network (forward speed, yaw rate): the
+        controller holds ``hold_height_m`` (start and goal at that height) with the
+        firmware's clamped P-controller. ``ceiling`` fails an episode above it (m)."""
         cfg: dict[str, Any] = dict(config or {})
         cfg.setdefault("world", {})
         cfg["world"] = {**cfg["world"], "kind": world}
+        if actions not in (2, 3):
+            raise ValueError(f"actions={actions}: the firmware flies 2 or 3 actions")
+        if actions == 2:
+            cfg["actions"] = [
+                {"name": "v_xy", "unit": "m/s", "low": 0.0, "high": 4.0, "text_delta": 0.1},
+                {"name": "yaw_rate", "unit": "rad/s", "low": -1.0471976, "high": 1.0471976,
+                 "text_delta": 0.1},
+            ]
+            cfg["hold_height_m"] = float(hold_height_m)
+            cfg["world"] = {**cfg["world"], "flight_height_m": float(hold_height_m)}
+        if ceiling is not None:
+            cfg["max_height_m"] = float(ceiling)
         if noise:
             cfg.setdefault("camera", {})
             cfg["camera"] = {**cfg["camera"], "noise": {**cfg["camera"].get("noise", {}), "enabled": True}}
@@ -42,7 +58,8 @@ class XnavEnv(gym.Env):
             "depth": gym.spaces.Box(0.0, 1.0, (1, 80, 100), np.float32),
             "state": gym.spaces.Box(0.0, 1.0, (6,), np.float32),
         })
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+        self.n_actions = len(self.config["actions"])
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (self.n_actions,), np.float32)
         self._next_seed = int(seed_base)
         self._seed_base = int(seed_base)
 
@@ -63,7 +80,7 @@ class XnavEnv(gym.Env):
         return self._obs(d, s), {"seed": int(seed)}
 
     def step(self, action):
-        a = np.asarray(action, dtype=np.float32).reshape(3)
+        a = np.asarray(action, dtype=np.float32).reshape(self.n_actions)
         a = np.clip(a, -1.0, 1.0)
         d, s, r, term, trunc, info = self._native.step([float(x) for x in a])
         if trunc and not term and info.get("outcome") is None:

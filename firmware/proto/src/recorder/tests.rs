@@ -38,8 +38,8 @@ fn tick(i: u64, with_input: bool) -> Record {
                 .map(|k| ((k as f32) * 1.3e-4 + f * 1e-3).fract())
                 .collect()
         }),
-        action: [0.4, -0.02, 0.11 * (f * 0.1).cos()],
-        reference_action: [0.35, 0.0, 0.0],
+        action: vec![0.4, -0.02, 0.11 * (f * 0.1).cos()],
+        reference_action: vec![0.35, 0.0, 0.0],
         head_features: (0..14).map(|k| k as f32 * 0.07).collect(),
         head_shap: (0..3)
             .map(|a| {
@@ -63,6 +63,8 @@ fn tick(i: u64, with_input: bool) -> Record {
         mode: "navigating".into(),
         tick_us: 4100,
         overrun: false,
+        exact_head_shapley: None,
+        exact_of_tick: None,
     }))
 }
 

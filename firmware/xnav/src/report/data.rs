@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use xnav_policy::{ModelMeta, ACTIONS, CAM_LEN, CNN_FEATURES, DEPTH_LEN, HEAD_INPUTS, STATE_LEN};
+use xnav_policy::{ModelMeta, CAM_LEN, CNN_FEATURES, DEPTH_LEN, HEAD_INPUTS, STATE_LEN};
 use xnav_proto::record::{EpisodeRecord, EventRecord, LogMeta, Record, TickRecord};
 use xnav_proto::recorder::{self, Damage};
 
@@ -35,14 +35,14 @@ impl ActionInfo {
 }
 
 /// The paper's action ranges, used when the log carries no usable model metadata.
-fn default_actions() -> [ActionInfo; ACTIONS] {
+fn default_actions() -> Vec<ActionInfo> {
     let a = |name: &str, unit: &str, low, high| ActionInfo {
         name: name.into(),
         unit: unit.into(),
         low,
         high,
     };
-    [
+    vec![
         a("v_xy", "m/s", 0.0, 4.0),
         a("v_z", "m/s", -1.0, 1.0),
         a(
@@ -63,8 +63,9 @@ pub struct LogData {
     pub meta: Option<LogMeta>,
     /// The model metadata inside it, if it parses.
     pub model_meta: Option<ModelMeta>,
-    /// Action ranges and names (model metadata, else the paper's).
-    pub actions: [ActionInfo; ACTIONS],
+    /// Action ranges and names (model metadata, else the paper's), one per output: 3, or
+    /// 2 for a height-hold model.
+    pub actions: Vec<ActionInfo>,
     /// Reference state (model metadata, else the paper's).
     pub reference_state: [f32; STATE_LEN],
     /// Every tick with the expected shapes, in log order.
@@ -100,17 +101,31 @@ fn check_tick(t: &TickRecord) -> Option<String> {
             t.head_features.len()
         ));
     }
-    if t.head_shap.len() != ACTIONS || t.head_shap.iter().any(|r| r.len() != HEAD_INPUTS) {
+    let n = t.action.len();
+    if !(2..=3).contains(&n) || t.reference_action.len() != n {
         return Some(format!(
-            "tick {}: head_shap is not {ACTIONS} x {HEAD_INPUTS}",
+            "tick {}: {} actions and {} reference actions, expected 2 or 3 of each",
+            t.tick,
+            n,
+            t.reference_action.len()
+        ));
+    }
+    if t.head_shap.len() != n || t.head_shap.iter().any(|r| r.len() != HEAD_INPUTS) {
+        return Some(format!(
+            "tick {}: head_shap is not {n} x {HEAD_INPUTS}",
             t.tick
         ));
     }
-    if t.shap_cam.len() != ACTIONS || t.shap_cam.iter().any(|r| r.len() != CAM_LEN) {
-        return Some(format!(
-            "tick {}: shap_cam is not {ACTIONS} x {CAM_LEN}",
-            t.tick
-        ));
+    if t.shap_cam.len() != n || t.shap_cam.iter().any(|r| r.len() != CAM_LEN) {
+        return Some(format!("tick {}: shap_cam is not {n} x {CAM_LEN}", t.tick));
+    }
+    if let Some(e) = &t.exact_head_shapley {
+        if e.len() != n || e.iter().any(|r| r.len() != HEAD_INPUTS) {
+            return Some(format!(
+                "tick {}: exact_head_shapley is not {n} x {HEAD_INPUTS}",
+                t.tick
+            ));
+        }
     }
     if let Some(d) = &t.depth_input {
         if d.len() != DEPTH_LEN {
@@ -176,18 +191,46 @@ impl LogData {
         if let Some(m) = &d.meta {
             if let Ok(mm) = serde_json::from_value::<ModelMeta>(m.model_meta.clone()) {
                 if mm.validate().is_ok() {
-                    for (a, spec) in d.actions.iter_mut().zip(&mm.actions) {
-                        a.name = spec.name.clone();
-                        a.unit = spec.unit.clone();
-                        a.low = spec.low;
-                        a.high = spec.high;
-                    }
+                    d.actions = mm
+                        .actions
+                        .iter()
+                        .map(|spec| ActionInfo {
+                            name: spec.name.clone(),
+                            unit: spec.unit.clone(),
+                            low: spec.low,
+                            high: spec.high,
+                        })
+                        .collect();
                     if mm.reference_state.len() == STATE_LEN {
                         d.reference_state.copy_from_slice(&mm.reference_state);
                     }
                     d.model_meta = Some(mm);
                 }
             }
+        }
+        if d.model_meta.is_none() && d.ticks.first().is_some_and(|t| t.action.len() == 2) {
+            // No usable metadata and a 2-action log: the paper's real-flight ranges.
+            let mm = ModelMeta::assumed_for_plain(xnav_policy::ActionSet::HeightHold);
+            d.actions = mm
+                .actions
+                .iter()
+                .map(|spec| ActionInfo {
+                    name: spec.name.clone(),
+                    unit: spec.unit.clone(),
+                    low: spec.low,
+                    high: spec.high,
+                })
+                .collect();
+        }
+        // Every drawn tick has the model's action count.
+        let n = d.actions.len();
+        let before = d.ticks.len();
+        d.ticks.retain(|t| t.action.len() == n);
+        if d.ticks.len() < before {
+            d.malformed_ticks += (before - d.ticks.len()) as u64;
+            d.malformed_reason.get_or_insert(format!(
+                "ticks with another action count than the model's {n}"
+            ));
         }
         if d.ticks.is_empty() {
             let mut why = format!(

@@ -6,18 +6,19 @@ use std::path::Path;
 
 use anyhow::Result;
 use plotters::prelude::*;
-use xnav_policy::{ACTIONS, CNN_FEATURES, HEAD_INPUTS, HEAD_INPUT_NAMES, STATE_LEN};
+use xnav_policy::{CNN_FEATURES, HEAD_INPUTS, HEAD_INPUT_NAMES, STATE_LEN};
 use xnav_proto::record::TickRecord;
 
 use super::data::ActionInfo;
 use super::draw::{self, de, font};
 
 /// Mean |SHAP| of every head input for every action (non-finite values left out).
-pub fn mean_abs_shap(ticks: &[TickRecord]) -> [[f32; HEAD_INPUTS]; ACTIONS] {
-    let mut sum = [[0.0f64; HEAD_INPUTS]; ACTIONS];
-    let mut n = [[0u64; HEAD_INPUTS]; ACTIONS];
+pub fn mean_abs_shap(ticks: &[TickRecord]) -> Vec<[f32; HEAD_INPUTS]> {
+    let rows = ticks.iter().map(|t| t.head_shap.len()).max().unwrap_or(0);
+    let mut sum = vec![[0.0f64; HEAD_INPUTS]; rows];
+    let mut n = vec![[0u64; HEAD_INPUTS]; rows];
     for t in ticks {
-        for a in 0..ACTIONS {
+        for a in 0..t.head_shap.len() {
             for i in 0..HEAD_INPUTS {
                 let v = t.head_shap[a][i];
                 if v.is_finite() {
@@ -27,15 +28,17 @@ pub fn mean_abs_shap(ticks: &[TickRecord]) -> [[f32; HEAD_INPUTS]; ACTIONS] {
             }
         }
     }
-    std::array::from_fn(|a| {
-        std::array::from_fn(|i| {
-            if n[a][i] == 0 {
-                0.0
-            } else {
-                (sum[a][i] / n[a][i] as f64) as f32
-            }
+    (0..rows)
+        .map(|a| {
+            std::array::from_fn(|i| {
+                if n[a][i] == 0 {
+                    0.0
+                } else {
+                    (sum[a][i] / n[a][i] as f64) as f32
+                }
+            })
         })
-    })
+        .collect()
 }
 
 /// The `q` quantile (0..1) of finite values, or None.
@@ -82,7 +85,7 @@ fn swarm_offsets(xs: &[f32], lo: f32, hi: f32, half_height: f32) -> Vec<f32> {
 pub fn summary_figure(
     path: &Path,
     ticks: &[TickRecord],
-    actions: &[ActionInfo; ACTIONS],
+    actions: &[ActionInfo],
     episodes: usize,
 ) -> Result<()> {
     let root = BitMapBackend::new(path, (1800, 860)).into_drawing_area();
@@ -99,7 +102,7 @@ pub fn summary_figure(
     .map_err(de)?;
     let body = root.margin(40, 10, 4, 4);
     let (charts, bar) = body.split_horizontally(body.dim_in_pixel().0 - 90);
-    let panels = charts.split_evenly((1, ACTIONS));
+    let panels = charts.split_evenly((1, actions.len()));
     let mean = mean_abs_shap(ticks);
     // Colour scale per input: its 5 % .. 95 % range over the log (as shap does).
     let ranges: Vec<(f32, f32)> = (0..HEAD_INPUTS)
@@ -184,11 +187,7 @@ pub fn summary_figure(
 }
 
 /// Fig. 13: SHAP value of each state feature against its value, for each action.
-pub fn dependence_figure(
-    path: &Path,
-    ticks: &[TickRecord],
-    actions: &[ActionInfo; ACTIONS],
-) -> Result<()> {
+pub fn dependence_figure(path: &Path, ticks: &[TickRecord], actions: &[ActionInfo]) -> Result<()> {
     let root = BitMapBackend::new(path, (1500, 1800)).into_drawing_area();
     root.fill(&WHITE).map_err(de)?;
     root.draw_text(
@@ -201,11 +200,11 @@ pub fn dependence_figure(
     )
     .map_err(de)?;
     let body = root.margin(40, 4, 4, 4);
-    let cells = body.split_evenly((STATE_LEN, ACTIONS));
+    let cells = body.split_evenly((STATE_LEN, actions.len()));
     for s in 0..STATE_LEN {
         let i = CNN_FEATURES + s;
-        for a in 0..ACTIONS {
-            let area = &cells[s * ACTIONS + a];
+        for a in 0..actions.len() {
+            let area = &cells[s * actions.len() + a];
             let pts: Vec<(f32, f32)> = ticks
                 .iter()
                 .map(|t| (t.head_features[i], t.head_shap[a][i]))

@@ -5,7 +5,7 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use xnav_policy::{ACTIONS, HEAD_INPUTS, HEAD_INPUT_NAMES};
+use xnav_policy::{HEAD_INPUTS, HEAD_INPUT_NAMES};
 
 use super::data::{LogData, Selection};
 use super::{global, FigureOut};
@@ -31,6 +31,119 @@ h1{font-size:1.6em}h2{font-size:1.25em;margin-top:1.6em;border-bottom:1px solid 
 table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:.2em .6em;text-align:left}\
 th{background:#f3f3f3}img{max-width:100%;border:1px solid #ddd}.note{background:#fff4e5;border-left:4px solid #f0a020;padding:.5em 1em}\
 .skip{background:#f6f6f6;border-left:4px solid #999;padding:.5em 1em}figcaption{color:#444;margin:.4em 0 1em}code{background:#f3f3f3;padding:0 .2em}";
+
+/// Per tick with exact head Shapley values: relative L2 distance of DeepSHAP from them,
+/// `|deep - exact| / |exact|` per action, in action order (NaN when exact is all zero).
+pub fn exact_disagreement(d: &LogData) -> Vec<(u64, Vec<f32>)> {
+    let by_tick: std::collections::HashMap<u64, &xnav_proto::record::TickRecord> =
+        d.ticks.iter().map(|t| (t.tick, t)).collect();
+    let mut out = Vec::new();
+    for t in &d.ticks {
+        let (Some(ex), Some(of)) = (&t.exact_head_shapley, t.exact_of_tick) else {
+            continue;
+        };
+        let Some(src) = by_tick.get(&of) else {
+            continue;
+        };
+        let rel: Vec<f32> = ex
+            .iter()
+            .zip(&src.head_shap)
+            .map(|(e, s)| {
+                let num: f32 = e.iter().zip(s).map(|(a, b)| (a - b) * (a - b)).sum();
+                let den: f32 = e.iter().map(|a| a * a).sum();
+                if den > 0.0 {
+                    (num / den).sqrt()
+                } else {
+                    f32::NAN
+                }
+            })
+            .collect();
+        out.push((of, rel));
+    }
+    out
+}
+
+fn exact_section(h: &mut String, d: &LogData) {
+    let dis = exact_disagreement(d);
+    h.push_str("<h2>DeepSHAP against exact head Shapley</h2>");
+    if dis.is_empty() {
+        h.push_str("<p>This log carries no exact head Shapley values (<code>control.exact_head_shapley_hz = 0</code>, or a harness log).</p>\n");
+        return;
+    }
+    let _ = write!(
+        h,
+        "<p>{} ticks carry exact Shapley values of the 14 head inputs (all 2<sup>14</sup> coalitions, absent = reference). \
+Single-pass DeepSHAP approximates them; the relative L2 distance <code>|DeepSHAP - exact| / |exact|</code> per action says where to trust it.</p>\
+<table><tr><th>action</th><th>median</th><th>p90</th><th>max</th></tr>",
+        dis.len()
+    );
+    for (a, info) in d.actions.iter().enumerate() {
+        let mut v: Vec<f32> = dis
+            .iter()
+            .filter_map(|(_, r)| r.get(a).copied())
+            .filter(|x| x.is_finite())
+            .collect();
+        if v.is_empty() {
+            continue;
+        }
+        v.sort_by(|x, y| x.total_cmp(y));
+        let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+        let _ = write!(
+            h,
+            "<tr><td>{}</td><td>{:.1} %</td><td>{:.1} %</td><td>{:.1} %</td></tr>",
+            esc(&info.name),
+            100.0 * q(0.5),
+            100.0 * q(0.9),
+            100.0 * v[v.len() - 1]
+        );
+    }
+    h.push_str("</table>\n");
+    // The latest explained tick side by side.
+    let by_tick: std::collections::HashMap<u64, &xnav_proto::record::TickRecord> =
+        d.ticks.iter().map(|t| (t.tick, t)).collect();
+    if let Some(t) = d
+        .ticks
+        .iter()
+        .rev()
+        .find(|t| t.exact_of_tick.is_some_and(|of| by_tick.contains_key(&of)))
+    {
+        let of = t.exact_of_tick.unwrap_or(0);
+        let src = by_tick[&of];
+        let ex = t.exact_head_shapley.as_deref().unwrap_or(&[]);
+        let _ = write!(
+            h,
+            "<p>Tick {of}, DeepSHAP / exact per head input:</p><table><tr><th>input</th>"
+        );
+        for a in &d.actions {
+            let _ = write!(
+                h,
+                "<th>{} DeepSHAP</th><th>{} exact</th>",
+                esc(&a.name),
+                esc(&a.name)
+            );
+        }
+        h.push_str("</tr>");
+        for (i, name) in HEAD_INPUT_NAMES.iter().enumerate() {
+            let _ = write!(h, "<tr><td>{name}</td>");
+            for a in 0..d.actions.len() {
+                let deep = src
+                    .head_shap
+                    .get(a)
+                    .and_then(|r| r.get(i))
+                    .copied()
+                    .unwrap_or(f32::NAN);
+                let exv = ex
+                    .get(a)
+                    .and_then(|r| r.get(i))
+                    .copied()
+                    .unwrap_or(f32::NAN);
+                let _ = write!(h, "<td>{deep:.5}</td><td>{exv:.5}</td>");
+            }
+            h.push_str("</tr>");
+        }
+        h.push_str("</table>\n");
+    }
+}
 
 /// The whole page.
 pub fn page(d: &LogData, sel: &Selection, log: &Path, figs: &[FigureOut]) -> String {
@@ -188,12 +301,14 @@ pub fn page(d: &LogData, sel: &Selection, log: &Path, figs: &[FigureOut]) -> Str
     h.push_str("</tr>");
     for i in 0..HEAD_INPUTS {
         let _ = write!(h, "<tr><td>{}</td>", HEAD_INPUT_NAMES[i]);
-        for m in mean.iter().take(ACTIONS) {
+        for m in mean.iter() {
             let _ = write!(h, "<td>{:.5}</td>", m[i]);
         }
         h.push_str("</tr>");
     }
     h.push_str("</table>\n");
+
+    exact_section(&mut h, d);
 
     if !d.events.is_empty() {
         h.push_str("<h2>Events</h2><table><tr><th>t (s)</th><th>event</th><th>detail</th></tr>");

@@ -6,8 +6,8 @@ use std::path::Path;
 use anyhow::Result;
 use plotters::prelude::*;
 use xnav_policy::{
-    upsample_cam, ACTIONS, CAM_H, CAM_LEN, CAM_W, CNN_FEATURES, DEPTH_H, DEPTH_LEN, DEPTH_W,
-    HEAD_INPUTS, HEAD_INPUT_NAMES,
+    upsample_cam, CAM_H, CAM_LEN, CAM_W, CNN_FEATURES, DEPTH_H, DEPTH_LEN, DEPTH_W, HEAD_INPUTS,
+    HEAD_INPUT_NAMES,
 };
 use xnav_proto::record::TickRecord;
 
@@ -66,7 +66,7 @@ pub fn tick_figure(
     path: &Path,
     t: &TickRecord,
     depth_from: Option<&TickRecord>,
-    actions: &[ActionInfo; ACTIONS],
+    actions: &[ActionInfo],
 ) -> Result<()> {
     let root = BitMapBackend::new(path, (1600, 1040)).into_drawing_area();
     root.fill(&WHITE).map_err(de)?;
@@ -116,7 +116,7 @@ pub fn tick_figure(
             }
         }
     }
-    for a in 0..ACTIONS {
+    for a in 0..actions.len() {
         let p = &panels[a + 1];
         let (top, body) = p.split_vertically(30);
         top.draw_text(
@@ -149,7 +149,7 @@ pub fn tick_figure(
     wrapped(&sentence, &t.text, 24, 110, (16, 30))?;
 
     // Head SHAP bars, one chart per action.
-    let charts = bars.split_evenly((1, ACTIONS));
+    let charts = bars.split_evenly((1, actions.len()));
     let lim = t
         .head_shap
         .iter()
@@ -230,11 +230,7 @@ pub fn evenly<T: Copy>(v: &[T], n: usize) -> Vec<T> {
 /// Fig. 9: depth and the three SHAP-CAM maps at up to 10 evenly spaced ticks of the
 /// episode (ticks with a stored depth image when there are any). One colour scale per
 /// action row, so the maps of a row compare over time.
-pub fn strip_figure(
-    path: &Path,
-    ticks: &[&TickRecord],
-    actions: &[ActionInfo; ACTIONS],
-) -> Result<usize> {
+pub fn strip_figure(path: &Path, ticks: &[&TickRecord], actions: &[ActionInfo]) -> Result<usize> {
     let with_depth: Vec<&TickRecord> = ticks
         .iter()
         .copied()
@@ -268,12 +264,13 @@ pub fn strip_figure(
         (12, 10),
     )
     .map_err(de)?;
-    let ups: Vec<[Vec<f32>; ACTIONS]> = chosen
+    let ups: Vec<Vec<Vec<f32>>> = chosen
         .iter()
-        .map(|t| std::array::from_fn(|a| cam_up(&t.shap_cam[a])))
+        .map(|t| (0..actions.len()).map(|a| cam_up(&t.shap_cam[a])).collect())
         .collect();
-    let lims: [f32; ACTIONS] =
-        std::array::from_fn(|a| draw::abs_max(ups.iter().flat_map(|u| u[a].iter())));
+    let lims: Vec<f32> = (0..actions.len())
+        .map(|a| draw::abs_max(ups.iter().flat_map(|u| u[a].iter())))
+        .collect();
     let row_names = ["depth".to_string()]
         .into_iter()
         .chain(actions.iter().map(|a| format!("SHAP-CAM\n{}", a.name)));
@@ -335,7 +332,7 @@ pub fn activation_figure(
     path: &Path,
     t: &TickRecord,
     maps: &ActivationMaps,
-    actions: &[ActionInfo; ACTIONS],
+    actions: &[ActionInfo],
 ) -> Result<()> {
     let root = BitMapBackend::new(path, (1500, 700)).into_drawing_area();
     root.fill(&WHITE).map_err(de)?;
@@ -377,7 +374,7 @@ pub fn activation_figure(
             (4, 2),
         )
         .map_err(de)?;
-        let shap: Vec<String> = (0..ACTIONS)
+        let shap: Vec<String> = (0..actions.len())
             .map(|a| format!("{} {}", actions[a].name, draw::fmt_num(t.head_shap[a][k])))
             .collect();
         top.draw_text(

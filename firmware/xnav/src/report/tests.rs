@@ -145,8 +145,8 @@ fn simulate(ticks: u64, episodes: u32, decimation: u32, with_world: bool) -> Vec
                 },
                 depth_mean: depth.iter().sum::<f32>() / DEPTH_LEN as f32,
                 depth_input: (decimation > 0 && i % decimation as u64 == 0).then(|| depth.to_vec()),
-                action: ex.action,
-                reference_action: ex.reference_action,
+                action: ex.actions().to_vec(),
+                reference_action: ex.reference_action[..ex.set.len()].to_vec(),
                 head_features: ex.head_features.to_vec(),
                 head_shap: ex.head_shap.iter().map(|r| r.to_vec()).collect(),
                 shap_cam: ex.shap_cam.iter().map(|c| c.to_vec()).collect(),
@@ -157,6 +157,8 @@ fn simulate(ticks: u64, episodes: u32, decimation: u32, with_world: bool) -> Vec
                 mode: "navigating".into(),
                 tick_us: 900,
                 overrun: false,
+                exact_head_shapley: None,
+                exact_of_tick: None,
             })));
             let crashed = SPHERES.iter().any(|&(n, e, z, rad)| {
                 let d = [pos[0] - n, pos[1] - e, pos[2] - z];

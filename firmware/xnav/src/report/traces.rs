@@ -6,7 +6,7 @@ use std::path::Path;
 
 use anyhow::Result;
 use plotters::prelude::*;
-use xnav_policy::{ACTIONS, HEAD_INPUT_NAMES, STATE_LEN};
+use xnav_policy::{HEAD_INPUT_NAMES, STATE_LEN};
 use xnav_proto::record::TickRecord;
 
 use super::data::ActionInfo;
@@ -149,7 +149,7 @@ fn panel(
 pub fn traces_figure(
     path: &Path,
     ticks: &[&TickRecord],
-    actions: &[ActionInfo; ACTIONS],
+    actions: &[ActionInfo],
     reference_state: &[f32; STATE_LEN],
 ) -> Result<()> {
     let root = BitMapBackend::new(path, (1600, 1100)).into_drawing_area();
@@ -192,8 +192,7 @@ pub fn traces_figure(
             Some((0.0, 1.0)),
         )?;
     }
-    for a in 0..ACTIONS {
-        let info = &actions[a];
+    for (a, info) in actions.iter().enumerate() {
         let s: Vec<(f64, f32)> = ticks
             .iter()
             .filter(|t| finite(t.action[a]))

@@ -7,7 +7,7 @@ use std::path::Path;
 use anyhow::Result;
 use plotters::prelude::*;
 use serde_json::Value;
-use xnav_policy::{ACTIONS, CNN_FEATURES, HEAD_INPUT_NAMES, STATE_LEN};
+use xnav_policy::{CNN_FEATURES, HEAD_INPUT_NAMES, STATE_LEN};
 use xnav_proto::record::TickRecord;
 
 use super::draw::{de, font};
@@ -39,8 +39,8 @@ const COLORS: [RGBColor; REASONS] = [
 /// three actions (the CNN features pooled, as the sentence speaks of "the depth image").
 pub fn dominant_reason(t: &TickRecord) -> usize {
     let mut score = [0.0f32; REASONS];
-    for a in 0..ACTIONS {
-        for (i, v) in t.head_shap[a].iter().enumerate() {
+    for row in &t.head_shap {
+        for (i, v) in row.iter().enumerate() {
             if v.is_finite() {
                 let r = if i < CNN_FEATURES {
                     0

@@ -247,7 +247,17 @@ pub fn build_loop<C: Clock + Clone>(
     clock: C,
     recorder: Option<RecorderTx>,
 ) -> ControlLoop<C, FakeCamera<C>, FakeLink> {
-    let policy = Policy::load(&test_model()).expect("models/test-actor.onnx loads");
+    build_loop_with(cfg, clock, recorder, &test_model())
+}
+
+/// [`build_loop`] with another model file.
+pub fn build_loop_with<C: Clock + Clone>(
+    cfg: &Config,
+    clock: C,
+    recorder: Option<RecorderTx>,
+    model: &std::path::Path,
+) -> ControlLoop<C, FakeCamera<C>, FakeLink> {
+    let policy = Policy::load(model).expect("test model loads");
     ControlLoop::new(
         LoopSettings::from_config(cfg),
         clock.clone(),
