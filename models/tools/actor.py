@@ -107,13 +107,13 @@ class Head(nn.Module):
     Also the submodel that ``shap.DeepExplainer`` explains at head level.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, actions: int = ACTIONS) -> None:
         super().__init__()
         self.fc1 = nn.Linear(HEAD_INPUTS, HIDDEN1)
         self.relu1 = nn.ReLU(inplace=False)
         self.fc2 = nn.Linear(HIDDEN1, HIDDEN2)
         self.relu2 = nn.ReLU(inplace=False)
-        self.fc3 = nn.Linear(HIDDEN2, ACTIONS)
+        self.fc3 = nn.Linear(HIDDEN2, actions)
         self.tanh = nn.Tanh()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -121,12 +121,12 @@ class Head(nn.Module):
 
 
 class Actor(nn.Module):
-    """The paper's actor: ``forward(depth [N,1,80,100], state [N,6]) -> action [N,3]``."""
+    """The paper's actor: ``forward(depth [N,1,80,100], state [N,6]) -> action [N,A]``, A 3 or 2."""
 
-    def __init__(self) -> None:
+    def __init__(self, actions: int = ACTIONS) -> None:
         super().__init__()
-        self.cnn = Cnn()
-        self.head = Head()
+        self.cnn, self.actions = Cnn(), actions  # actions: 3 (v_xy, v_z, yaw_rate) or 2 (no v_z)
+        self.head = Head(actions)
 
     def head_features(self, depth: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """The 14 head inputs [N,14]: 8 CNN features then the 6 state features."""
@@ -151,20 +151,29 @@ def he_init(model: nn.Module, generator: torch.Generator, bias_scale: float = 0.
                 m.bias.copy_((torch.rand(m.bias.shape, generator=generator) * 2 - 1) * bias_scale)
 
 
+#: The 2-action model (the paper's real-flight network): forward speed and yaw rate; the
+#: height is held by a controller (``hold_height_m`` in the metadata), not by the network.
+ACTION_SPECS_2 = [ACTION_SPECS[0], ACTION_SPECS[2]]
+
+
 def make_meta(
     reference_depth: Sequence[float],
     reference_state: Sequence[float] = REFERENCE_STATE,
     provenance: dict[str, Any] | None = None,
     actions: list[dict[str, Any]] | None = None,
+    hold_height_m: float | None = None,
 ) -> dict[str, Any]:
-    """The ``xnav`` metadata document, exactly the fields of ``xnav_policy::ModelMeta``."""
+    """The ``xnav`` metadata document, exactly the fields of ``xnav_policy::ModelMeta``.
+
+    ``hold_height_m`` (2-action models only): the height the controller holds; written as
+    the last top-level field, left out entirely when ``None`` (3-action models)."""
     ref_depth = [float(v) for v in reference_depth]
     ref_state = [float(v) for v in reference_state]
     if len(ref_depth) != DEPTH_H * DEPTH_W:
         raise ValueError(f"reference_depth has {len(ref_depth)} values, want {DEPTH_H * DEPTH_W}")
     if len(ref_state) != STATE_LEN:
         raise ValueError(f"reference_state has {len(ref_state)} values, want {STATE_LEN}")
-    return {
+    meta = {
         "format": META_FORMAT,
         "actions": [dict(a) for a in (actions or ACTION_SPECS)],
         "depth_max_m": DEPTH_MAX_M,
@@ -173,6 +182,9 @@ def make_meta(
         "reference_state": ref_state,
         "provenance": dict(provenance or {}),
     }
+    if hold_height_m is not None:
+        meta["hold_height_m"] = float(hold_height_m)
+    return meta
 
 
 def _f32_json(doc: Any) -> str:
@@ -228,6 +240,9 @@ def export_onnx(model: Actor, path: str, exporter: str, meta: dict[str, Any]) ->
     import onnx
 
     model = model.eval()
+    n_act = getattr(model, "actions", ACTIONS)
+    if len(meta.get("actions", [])) != n_act:
+        raise ValueError(f"metadata has {len(meta.get('actions', []))} actions, the model {n_act}")
     args = (torch.zeros(1, 1, DEPTH_H, DEPTH_W), torch.full((1, STATE_LEN), 0.5))
     names = dict(input_names=["depth", "state"], output_names=["action"])
     if exporter == "legacy":
@@ -273,7 +288,8 @@ def load_actor_from_onnx(path: str) -> Actor:
 
     m = onnx.load(path)
     inits = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}
-    model = Actor()
+    fc3 = inits.get("head.fc3.weight")
+    model = Actor(int(fc3.shape[0]) if fc3 is not None else ACTIONS)
     state = model.state_dict()
     for name, tensor in state.items():
         if name not in inits:

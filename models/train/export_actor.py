@@ -30,18 +30,31 @@ def git(*args: str) -> str:
 
 
 def export(pt: Path, out: Path, world: str = "stones", run_dir: Path | None = None,
-           extra: dict | None = None, training_commit: str | None = None) -> dict:
+           extra: dict | None = None, training_commit: str | None = None,
+           flight_height_m: float | None = None, hold_height_m: float | None = None,
+           trainer: str | None = None) -> dict:
     """Write `out` from checkpoint `pt`; returns size, onnxruntime check and reference action.
 
     `training_commit`: the commit holding the training code as it ran; default the one
     dagger.py logged at its start (`commit ...` line of the run's log.txt), else unknown.
+    The action count comes from the checkpoint (`head.fc3.weight` rows): 3 (the paper's
+    v_xy, v_z, yaw_rate) or 2 (v_xy, yaw_rate; then `hold_height_m` is required and goes
+    into the metadata). `flight_height_m`: the world's start/goal height, which sets the
+    reference image (ground seen from that height); default the harness's (2 m).
     """
     torch.set_num_threads(1)
     import xnav_gym
 
-    ref = xnav_gym.XnavEnv(world=world).reference_depth()
-    actor = A.Actor()
-    actor.load_state_dict(torch.load(pt))
+    cfg = {"world": {"flight_height_m": float(flight_height_m)}} if flight_height_m is not None else None
+    ref = xnav_gym.XnavEnv(world=world, config=cfg).reference_depth()
+    sd = torch.load(pt)
+    n_act = int(sd["head.fc3.weight"].shape[0])
+    if n_act == 2 and hold_height_m is None:
+        raise SystemExit("a 2-action model needs --hold-height")
+    if n_act == 3 and hold_height_m is not None:
+        raise SystemExit("a 3-action model has no hold height")
+    actor = A.Actor(n_act)
+    actor.load_state_dict(sd)
     actor.eval()
 
     run: dict = {}
@@ -67,7 +80,7 @@ def export(pt: Path, out: Path, world: str = "stones", run_dir: Path | None = No
     dirty = git("status", "--porcelain", "--", "models/train", "sim-harness")
     export_commit = commit + ("-dirty" if dirty else "")
     provenance = {
-        "trainer": "models/train/dagger.py: DAgger from a privileged fly-over expert (not the paper's TD3)",
+        "trainer": trainer or "models/train/dagger.py: DAgger from a privileged fly-over expert (not the paper's TD3)",
         "checkpoint": pt.name,
         "world": world,
         "run": run,
@@ -76,11 +89,13 @@ def export(pt: Path, out: Path, world: str = "stones", run_dir: Path | None = No
         "export_commit": export_commit,
         "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "machine": "2-core x86_64 VM, shared load, torch 1 thread",
-        "reference_depth": "rendered by sim-harness Env::reference_depth (flight height 2 m, no obstacle)",
+        "reference_depth": "rendered by sim-harness Env::reference_depth (flight height "
+                           f"{flight_height_m if flight_height_m is not None else 2} m, no obstacle)",
         "judge": "sim-harness eval --episodes 100 --seed 100000 (models/EVAL.md)",
     }
     provenance.update(extra or {})
-    meta = A.make_meta(ref.reshape(-1).tolist(), provenance=provenance)
+    meta = A.make_meta(ref.reshape(-1).tolist(), provenance=provenance,
+                       actions=A.ACTION_SPECS_2 if n_act == 2 else None, hold_height_m=hold_height_m)
     out.parent.mkdir(parents=True, exist_ok=True)
     A.export_onnx(actor, str(out), "legacy", meta)
 
@@ -110,9 +125,15 @@ def main() -> None:
     ap.add_argument("--world", default="stones")
     ap.add_argument("--note", default="")
     ap.add_argument("--training-commit", default=None, help="override the commit logged by dagger.py")
+    ap.add_argument("--flight-height", type=float, default=None, help="world flight height (reference image)")
+    ap.add_argument("--hold-height", type=float, default=None, help="2-action models: the held height (m)")
+    ap.add_argument("--trainer", default=None, help="provenance trainer text")
+    ap.add_argument("--extra", default="{}", help="more provenance fields, JSON")
     args = ap.parse_args()
     extra = {"note": args.note} if args.note else {}
-    print(json.dumps(export(args.pt, args.out, args.world, args.run, extra, args.training_commit)))
+    extra.update(json.loads(args.extra))
+    print(json.dumps(export(args.pt, args.out, args.world, args.run, extra, args.training_commit,
+                            args.flight_height, args.hold_height, args.trainer)))
 
 
 if __name__ == "__main__":
