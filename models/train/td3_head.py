@@ -107,6 +107,7 @@ def main() -> None:
     ap.add_argument("--sigma", type=float, default=0.3, help="exploration noise (tanh units)")
     ap.add_argument("--gamma", type=float, default=0.99)
     ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--actor-lr", type=float, default=None, help="actor lr (default --lr, the paper's 3e-4)")
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument("--tau", type=float, default=0.005)
     ap.add_argument("--policy-delay", type=int, default=2)
@@ -153,7 +154,7 @@ def main() -> None:
     n_x = A.HEAD_INPUTS
     q1, q2 = Critic(n_x + n_act), Critic(n_x + n_act)
     q1_t, q2_t = copy.deepcopy(q1), copy.deepcopy(q2)
-    opt_pi = torch.optim.Adam(pi.parameters(), lr=args.lr)
+    opt_pi = torch.optim.Adam(pi.parameters(), lr=args.actor_lr or args.lr)
     opt_q = torch.optim.Adam(list(q1.parameters()) + list(q2.parameters()), lr=args.lr)
     rb = Replay(args.buffer, n_x, n_act)
     val_seeds = [args.val_seed0 + k for k in range(args.val_episodes)]
