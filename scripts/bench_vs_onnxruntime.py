@@ -135,7 +135,9 @@ def main() -> int:
         "ratio_pixel_shap_over_ort_forward": xnav_res["pixel_shap_ns_median"] / ort_ns,
         "ratio_tick_over_tract_forward": xnav_res["tick_ns_median"] / xnav_res["tract_forward_ns_median"],
         "ratio_forward_over_ort_forward": xnav_res["forward_ns_median"] / ort_ns,
-        "targets": {"tick_over_ort": 1.0, "pixel_shap_over_ort": 3.0, "tick_over_tract": 0.3},
+        "ratio_exact_head_over_tick": xnav_res.get("exact_head_ns_median", float("nan")) / xnav_res["tick_ns_median"],
+        "targets": {"tick_over_ort": 0.5, "pixel_shap_over_ort": 3.0, "tick_over_tract": 0.3,
+                    "exact_head_over_tick": 25.0},
     }
     print(json.dumps(out))
     return 0

@@ -28,7 +28,7 @@ pub struct EvalArgs {
     /// World kind: stones (the paper's) or trees.
     #[arg(long, default_value = "stones")]
     pub world: WorldKind,
-    /// Actor ONNX file (default: models/test-actor.onnx).
+    /// Actor ONNX file (default: the shipped trained policy, models/xnav-actor.onnx).
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Write a top-down PNG per episode into this directory.
@@ -154,14 +154,14 @@ impl Summary {
     }
 }
 
-/// Where the shipped test model lives: `models/test-actor.onnx` from the working
+/// Where the shipped trained policy lives: `models/xnav-actor.onnx` from the working
 /// directory, else from the workspace this binary was built in.
 pub fn default_model() -> PathBuf {
-    let local = PathBuf::from("models/test-actor.onnx");
+    let local = PathBuf::from("models/xnav-actor.onnx");
     if local.exists() {
         return local;
     }
-    let ws = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/test-actor.onnx");
+    let ws = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/xnav-actor.onnx");
     if ws.exists() {
         ws
     } else {

@@ -142,6 +142,9 @@ fn bad_input_fails_cleanly() {
         vec!["eval", "--world", "moon"],
         vec!["eval", "--episodes", "1", "--model", "/nonexistent.onnx"],
         vec!["eval", "--episodes", "1", "--density", "NaN"],
+        vec!["eval", "--episodes", "1", "--ceiling", "-3"],
+        vec!["eval", "--episodes", "1", "--ceiling", "1.5"],
+        vec!["eval", "--episodes", "1", "--depth-ablation", "blank"],
         vec!["bench", "--seconds", "-1"],
     ] {
         let out = bin().args(&args).output().unwrap();
@@ -171,4 +174,40 @@ fn bench_prints_one_json_line() {
     ] {
         assert!(j[k].as_f64().is_some_and(|v| v > 0.0), "{k} in {j}");
     }
+}
+
+#[test]
+fn eval_flies_a_two_action_model_with_height_hold_ceiling_and_depth_ablation() {
+    let m2 = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/test-actor-2a.onnx");
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("log");
+    let out = bin()
+        .args(["eval", "--episodes", "2", "--seed", "9", "--world", "trees"])
+        .args(["--ceiling", "8", "--depth-ablation", "zeros", "--model"])
+        .arg(&m2)
+        .arg("--record")
+        .arg(&log)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let j = last_json(&out.stdout);
+    assert_eq!(j["episodes"], 2);
+    for k in ["near_ticks", "near_cnn_led_ticks", "near_cnn_led_share"] {
+        assert!(j[k].is_number(), "{k} in {j}");
+    }
+    // The log holds 2-action ticks at the held height's world, zeroed depth inputs.
+    let records = xnav_proto::recorder::read_log(&log).unwrap().records;
+    let mut ticks = 0;
+    for r in records {
+        if let xnav_proto::record::Record::Tick(t) = r {
+            ticks += 1;
+            assert_eq!(t.action.len(), 2);
+            assert_eq!(t.head_shap.len(), 2);
+            assert!(t.depth_input.as_ref().unwrap().iter().all(|v| *v == 0.0));
+            // Start and goal at the 5 m hold height.
+            assert_eq!(t.goal_ned[2], -5.0);
+        }
+    }
+    assert!(ticks > 0);
 }

@@ -102,6 +102,24 @@ fn explained_ticks_and_pixel_deepshap_allocate_nothing() {
         p.forward(d, s);
     });
     assert_eq!(n, 0, "set_reference + forward allocated");
+    // Exact head Shapley: tables allocated when it is built, never when it runs.
+    let mut exact = p.exact_head_shapley();
+    let href = p.reference_head_features();
+    let mut phi = [[0.0f32; xnav_policy::HEAD_INPUTS]; xnav_policy::MAX_ACTIONS];
+    let heads: Vec<_> = inputs
+        .iter()
+        .map(|(d, s)| {
+            p.explain(d, s, &mut e);
+            e.head_features
+        })
+        .collect();
+    let (n, bytes) = count(|| {
+        for i in 0..20 {
+            exact.explain(&heads[i % heads.len()], &href, &mut phi);
+        }
+    });
+    assert_eq!((n, bytes), (0, 0), "exact head Shapley: {n} allocations");
+    assert!(phi[0].iter().any(|v| *v != 0.0));
     // The counter works: an allocation is seen.
     let (n, _) = count(|| drop(std::hint::black_box(vec![1u8; 16])));
     assert!(n >= 1);

@@ -270,8 +270,151 @@ fn bench_prints_one_json_line_with_every_timing() {
         "forward_ns_median",
         "pixel_shap_ns_median",
         "tract_forward_ns_median",
+        "exact_head_ns_median",
     ] {
         assert!(v[k].as_u64().unwrap() > 0, "{k} in {v}");
     }
+    assert_eq!(v["actions"], 3);
     assert!(v["tick_ns_p99"].as_u64() >= v["tick_ns_median"].as_u64());
+}
+
+/// `bytes` of an ONNX ModelProto without its top-level field `field` (metadata_props is
+/// 14): a plain export as `torch.onnx.export` writes it, without the xnav document.
+fn without_field(bytes: &[u8], field: u64) -> Vec<u8> {
+    fn varint(b: &[u8], i: &mut usize) -> u64 {
+        let mut v = 0u64;
+        let mut shift = 0;
+        loop {
+            let x = b[*i];
+            *i += 1;
+            v |= ((x & 0x7f) as u64) << shift;
+            if x & 0x80 == 0 {
+                return v;
+            }
+            shift += 7;
+        }
+    }
+    let mut out = Vec::with_capacity(bytes.len());
+    let mut i = 0;
+    while i < bytes.len() {
+        let start = i;
+        let tag = varint(bytes, &mut i);
+        match tag & 7 {
+            0 => {
+                varint(bytes, &mut i);
+            }
+            2 => {
+                let n = varint(bytes, &mut i) as usize;
+                i += n;
+            }
+            w => panic!("wire type {w} at top level"),
+        }
+        if tag >> 3 != field {
+            out.extend_from_slice(&bytes[start..i]);
+        }
+    }
+    out
+}
+
+#[test]
+fn a_plain_export_explains_with_a_reference_and_one_stderr_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let bytes = std::fs::read(model()).unwrap();
+    let plain = dir.path().join("plain.onnx");
+    std::fs::write(&plain, without_field(&bytes, 14)).unwrap();
+    let pm = plain.display().to_string();
+    let g = golden();
+    let c = &g["cases"][2];
+    let input = json!({"depth": c["depth"], "state": c["state"]});
+    let inp = write(dir.path(), "in.json", &input);
+    // Without --reference: refused, saying what to give.
+    let (code, out, err) = xnav(&["explain", "--model", &pm, "--input", &inp]);
+    assert_ne!(code, 0);
+    assert!(out.is_empty());
+    assert!(err.contains("--reference"), "{err}");
+    // With the paper's reference: the numbers of the file with metadata.
+    let r = write(dir.path(), "ref.json", &g["reference"]);
+    let (code, out, err) = xnav(&[
+        "explain",
+        "--model",
+        &pm,
+        "--input",
+        &inp,
+        "--reference",
+        &r,
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let notes: Vec<&str> = err
+        .lines()
+        .filter(|l| l.contains("no xnav metadata"))
+        .collect();
+    assert_eq!(notes.len(), 1, "one line on stderr: {err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    let with_meta = explain(dir.path(), &input, &[]);
+    assert_eq!(
+        v["results"][0]["head_shap"],
+        with_meta["results"][0]["head_shap"]
+    );
+    assert_eq!(v["results"][0]["action"], with_meta["results"][0]["action"]);
+    // bench times it too.
+    let (code, out, err) = xnav(&["bench", "--model", &pm, "--ticks", "20"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("exact_head_ns_median"));
+}
+
+#[test]
+fn explain_exact_matches_independent_exact_shapley_for_both_action_counts() {
+    for (model, gold) in [
+        ("models/test-actor.onnx", "models/golden/test-actor.json"),
+        (
+            "models/test-actor-2a.onnx",
+            "models/golden/test-actor-2a.json",
+        ),
+    ] {
+        let g: Value =
+            serde_json::from_str(&std::fs::read_to_string(root().join(gold)).unwrap()).unwrap();
+        let n = g["reference_action"].as_array().unwrap().len();
+        let cases: Vec<Value> = g["cases"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| json!({"depth": c["depth"], "state": c["state"]}))
+            .collect();
+        let dir = tempfile::tempdir().unwrap();
+        let inp = write(dir.path(), "in.json", &json!({ "cases": cases }));
+        let m = root().join(model).display().to_string();
+        let (code, out, err) = xnav(&["explain", "--model", &m, "--input", &inp, "--exact"]);
+        assert_eq!(code, 0, "{err}");
+        let v: Value = serde_json::from_str(&out).unwrap();
+        for (r, c) in v["results"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(g["cases"].as_array().unwrap())
+        {
+            let ex = &r["exact_head_shapley"];
+            assert_eq!(shape(ex), vec![n as u64, 14]);
+            assert_eq!(shape(&r["head_shap"]), vec![n as u64, 14]);
+            assert_eq!(r["action"].as_array().unwrap().len(), n);
+            let ours = nums(&ex["data"]);
+            let want = nums(&c["head_shapley_exact"]["data"]);
+            let scale = want.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+            let diff = ours
+                .iter()
+                .zip(&want)
+                .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+            assert!(
+                diff <= 2e-5 * scale.max(1e-6),
+                "{model}: {diff} vs scale {scale}"
+            );
+        }
+        if n == 2 {
+            let t = v["results"][1]["text"].as_str().unwrap();
+            assert_eq!(t.matches("; ").count(), 1, "two clauses: {t}");
+            assert!(
+                !t.contains("altitude") && !t.contains("climb") && !t.contains("descend"),
+                "{t}"
+            );
+        }
+    }
 }
