@@ -5,9 +5,10 @@
 //! Cost is dominated by the head's 64 -> 32 layer on 16 384 coalitions. The first layer of
 //! a coalition is `lo[S & 127] + hi[S >> 7]`: two tables of partial sums over 7 inputs
 //! each, built in f64 once per call, so no error drifts along the coalition order (a
-//! Gray-code walk would accumulate 16 384 float32 updates). The 64 -> 32 layer skips the
-//! inactive ReLUs. All buffers are allocated in [`ExactHeadShapley::new`]; the explainer
-//! owns a copy of the head so it can run on its own thread, beside the control loop.
+//! Gray-code walk would accumulate 16 384 float32 updates). The 64 -> 32 layer runs two
+//! coalitions at a time, dense (an inactive ReLU multiplies by 0). All buffers are
+//! allocated in [`ExactHeadShapley::new`]; the explainer owns a copy of the head so it can
+//! run on its own thread, beside the control loop.
 
 // Index loops mirror the sums they compute and vectorise as written.
 #![allow(clippy::needless_range_loop)]
@@ -100,16 +101,16 @@ impl ExactHeadShapley {
             self.values_impl::<kernels::Plain>();
         }
         let n_act = self.set.len();
+        // phi_i = sum over S without i of w(|S|) (v(S+i) - v(S)): a null input gets exactly 0.
         let mut phi = [[0.0f64; N]; MAX_ACTIONS];
         for s in 0..COALITIONS {
             let v = &self.values[s];
-            let size = (s as u32).count_ones() as usize;
+            let w = self.weight[(s as u32).count_ones() as usize % N];
             for i in 0..N {
                 if s & (1 << i) != 0 {
                     continue;
                 }
                 let with = &self.values[s | (1 << i)];
-                let w = self.weight[size];
                 for a in 0..n_act {
                     phi[a][i] += w * (with[a] as f64 - v[a] as f64);
                 }
@@ -166,39 +167,37 @@ impl ExactHeadShapley {
         self.values_impl::<kernels::Fused>()
     }
 
-    /// The head's output for every coalition.
+    /// The head's output for every coalition, two at a time (coalitions `2m` and `2m+1`
+    /// share the upper half table): eight independent 8-lane accumulators per hidden unit.
     #[inline(always)]
     fn values_impl<M: Madd>(&mut self) {
         let n_act = self.set.len();
-        let mut active = [0u8; HIDDEN1];
-        let mut h1 = [0.0f32; HIDDEN1];
-        for s in 0..COALITIONS {
-            let lo = &self.lo[s & (HALF_SETS - 1)];
+        for s in (0..COALITIONS).step_by(2) {
+            let lo0 = &self.lo[s & (HALF_SETS - 1)];
+            let lo1 = &self.lo[(s + 1) & (HALF_SETS - 1)];
             let hi = &self.hi[s >> HALF];
-            // ReLU, keeping only the active units (branch-free compaction).
-            let mut na = 0usize;
+            let mut acc0 = self.fc2_b;
+            let mut acc1 = self.fc2_b;
             for j in 0..HIDDEN1 {
-                let u = lo[j] + hi[j];
-                h1[na] = u;
-                active[na] = j as u8;
-                na += (u > 0.0) as usize;
-            }
-            let mut acc = self.fc2_b;
-            for t in 0..na {
-                let (h, w) = (h1[t], &self.fc2_t[active[t] as usize]);
+                let h0 = (lo0[j] + hi[j]).max(0.0);
+                let h1 = (lo1[j] + hi[j]).max(0.0);
+                let w = &self.fc2_t[j];
                 for k in 0..HIDDEN2 {
-                    acc[k] = M::madd(h, w[k], acc[k]);
+                    acc0[k] = M::madd(h0, w[k], acc0[k]);
+                    acc1[k] = M::madd(h1, w[k], acc1[k]);
                 }
             }
-            let mut v = [0.0f32; MAX_ACTIONS];
-            for a in 0..n_act {
-                let mut o = self.fc3_b[a];
-                for k in 0..HIDDEN2 {
-                    o = M::madd(self.fc3_w[a][k], acc[k].max(0.0), o);
+            for (idx, acc) in [(s, &acc0), (s + 1, &acc1)] {
+                let mut v = [0.0f32; MAX_ACTIONS];
+                for a in 0..n_act {
+                    let mut o = self.fc3_b[a];
+                    for k in 0..HIDDEN2 {
+                        o = M::madd(self.fc3_w[a][k], acc[k].max(0.0), o);
+                    }
+                    v[a] = o.tanh();
                 }
-                v[a] = o.tanh();
+                self.values[idx] = v;
             }
-            self.values[s] = v;
         }
     }
 }

@@ -52,3 +52,23 @@ def test_bad_config_is_a_clear_error():
         assert "no_such_field" in str(e)
     else:
         raise AssertionError("unknown config field accepted")
+
+
+def test_two_action_env_holds_its_height_and_respects_the_ceiling():
+    env = xnav_gym.XnavEnv(world="empty", actions=2, hold_height_m=5.0, ceiling=8.0)
+    assert env.action_space.shape == (2,)
+    check_env(env, skip_render_check=True)
+    env.reset(seed=7)
+    pos, _, goal = env.pose()
+    assert abs(pos[2] + 5.0) < 1e-4 and abs(goal[2] + 5.0) < 1e-4, "start and goal at 5 m"
+    for _ in range(20):
+        _, _, term, trunc, info = env.step(np.array([0.0, 0.0], dtype=np.float32))
+    # Hovering at the held height: the hold commands (almost) no vertical speed.
+    assert abs(info["command"][1]) < 0.1
+    assert env.config["max_height_m"] == 8.0
+    try:
+        env.step(np.zeros(3, dtype=np.float32))
+    except ValueError:
+        pass
+    else:
+        raise AssertionError("a 3-value action was accepted by a 2-action env")
