@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """xnav's explained tick against onnxruntime's plain forward of the same ONNX file.
 
-Why: the speed targets (issue 2) are ratios measured in one run on one machine:
+Why: the speed targets of the policy engine are ratios measured in one run on one machine:
 explained tick <= onnxruntime forward, pixel-level DeepSHAP <= 3 x onnxruntime forward,
 explained tick <= 0.3 x tract forward. This script measures onnxruntime (one thread, one
 input, median over many runs after warm-up), runs ``xnav bench`` on the same model, and

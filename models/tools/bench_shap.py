@@ -2,7 +2,7 @@
 """shap.DeepExplainer's pixel-level explanation of the paper network against `xnav bench`'s,
 in one run on one machine.
 
-Why: issue 2 asks for the firmware's pixel-level DeepSHAP (all 3 actions, every depth pixel
+Why: the speed target asks the firmware's pixel-level DeepSHAP (all 3 actions, every depth pixel
 and state feature) to be >= 60 x faster than shap's. This times exactly what
 ``make_golden.py`` checks the firmware against: ``shap.DeepExplainer(model, [ref_depth,
 ref_state]).shap_values([depth, state])`` for one input, float32, one torch thread, median

@@ -1,6 +1,6 @@
 //! The flight-log container: a writer with file rotation and a crash-tolerant reader.
 //!
-//! The daemon (issue 4) writes it off the control-loop thread, `sim-harness eval --record`
+//! The daemon writes it off the control-loop thread, `sim-harness eval --record`
 //! writes it per episode, and `xnav replay` / `xnav report` read it back. The content of
 //! each record is [`crate::record::Record`]; this module only frames it.
 //!

@@ -2,7 +2,7 @@
 //!
 //! Input `{"depth": T, "state": T}` or `{"cases": [{"depth": T, "state": T}, ...]}`, a
 //! tensor T being `{"shape": [...], "data": [...]}` in network units; output
-//! `{"results": [...]}` (see the contract; attribution tensors output index first).
+//! `{"results": [...]}` (the command-line contract; attribution tensors output index first).
 
 use std::path::{Path, PathBuf};
 
