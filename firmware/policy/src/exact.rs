@@ -154,12 +154,63 @@ impl ExactHeadShapley {
 
     #[cfg(target_arch = "x86_64")]
     fn values_fused(&mut self) {
-        #[target_feature(enable = "avx2,fma")]
-        fn inner(e: &mut ExactHeadShapley) {
-            e.values_impl::<kernels::Fused>()
-        }
         // SAFETY: `fused` is set only when `Kernels::best` detected AVX2 and FMA.
-        unsafe { inner(self) }
+        unsafe { self.values_avx2() }
+    }
+
+    /// [`Self::values_impl`] with the 64 -> 32 layer in AVX2 registers: two coalitions,
+    /// 4 x 8 outputs each, every weight row loaded once for both (LLVM did not keep the
+    /// generic loop's accumulators in registers). Same sums in the same order as the
+    /// generic `Fused` loop, so the same results.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn values_avx2(&mut self) {
+        use std::arch::x86_64::*;
+        let n_act = self.set.len();
+        let b2 = self.fc2_b.as_ptr();
+        for s in (0..COALITIONS).step_by(2) {
+            let lo0 = &self.lo[s & (HALF_SETS - 1)];
+            let lo1 = &self.lo[(s + 1) & (HALF_SETS - 1)];
+            let hi = &self.hi[s >> HALF];
+            // SAFETY: every pointer below points into a fixed-size array of 32 (or 64)
+            // f32, read 8 at a time at offsets 0, 8, 16, 24 (unaligned loads/stores).
+            unsafe {
+                let mut a0 = [
+                    _mm256_loadu_ps(b2),
+                    _mm256_loadu_ps(b2.add(8)),
+                    _mm256_loadu_ps(b2.add(16)),
+                    _mm256_loadu_ps(b2.add(24)),
+                ];
+                let mut a1 = a0;
+                for j in 0..HIDDEN1 {
+                    let h0 = (lo0[j] + hi[j]).max(0.0);
+                    let h1 = (lo1[j] + hi[j]).max(0.0);
+                    let (v0, v1) = (_mm256_set1_ps(h0), _mm256_set1_ps(h1));
+                    let w = self.fc2_t[j].as_ptr();
+                    for q in 0..4 {
+                        let wq = _mm256_loadu_ps(w.add(8 * q));
+                        a0[q] = _mm256_fmadd_ps(v0, wq, a0[q]);
+                        a1[q] = _mm256_fmadd_ps(v1, wq, a1[q]);
+                    }
+                }
+                let mut acc = [[0.0f32; HIDDEN2]; 2];
+                for q in 0..4 {
+                    _mm256_storeu_ps(acc[0].as_mut_ptr().add(8 * q), a0[q]);
+                    _mm256_storeu_ps(acc[1].as_mut_ptr().add(8 * q), a1[q]);
+                }
+                for (idx, acc) in [(s, &acc[0]), (s + 1, &acc[1])] {
+                    let mut v = [0.0f32; MAX_ACTIONS];
+                    for a in 0..n_act {
+                        let mut o = self.fc3_b[a];
+                        for k in 0..HIDDEN2 {
+                            o = self.fc3_w[a][k].mul_add(acc[k].max(0.0), o);
+                        }
+                        v[a] = o.tanh();
+                    }
+                    self.values[idx] = v;
+                }
+            }
+        }
     }
 
     #[cfg(not(target_arch = "x86_64"))]
