@@ -108,6 +108,19 @@ pub struct DepthConfig {
     /// (the default): a blank frame is never flown on. Opt-in, because a covered lens above
     /// this height looks the same as open sky.
     pub blank_frame_min_height_m: Option<f32>,
+    /// A frame in which more than this fraction of the pixels have no return is not flown
+    /// on below `blank_frame_min_height_m` (0..1): a mostly blank frame is a covered,
+    /// fogged or sun-blinded lens as often as open space, and the policy would read it as
+    /// open space. 1 turns the check off (only an all-blank frame is refused then).
+    pub max_no_return_fraction: f32,
+    /// The same bound for the central third of the image (the middle cell of a 3x3 grid):
+    /// what is straight ahead matters most, and a smudge there hides an obstacle while
+    /// the rest of the frame still looks fine.
+    pub max_no_return_fraction_centre: f32,
+    /// The sensor's minimum range (m; D435 ~0.2-0.3 m). A return nearer than this is not
+    /// a trustworthy distance but something right in front of the lens: the clearance
+    /// guard counts it as an obstacle at this range, never as open space.
+    pub min_range_m: f32,
 }
 
 impl Default for DepthConfig {
@@ -119,6 +132,9 @@ impl Default for DepthConfig {
             realsense: RealsenseConfig::default(),
             watchdog_ms: 1000,
             blank_frame_min_height_m: None,
+            max_no_return_fraction: 0.9,
+            max_no_return_fraction_centre: 0.9,
+            min_range_m: 0.2,
         }
     }
 }
@@ -448,6 +464,19 @@ impl Config {
 
         let d = &self.depth;
         range_u32("depth.watchdog_ms", d.watchdog_ms, 50, 60_000)?;
+        range(
+            "depth.max_no_return_fraction",
+            d.max_no_return_fraction,
+            0.0,
+            1.0,
+        )?;
+        range(
+            "depth.max_no_return_fraction_centre",
+            d.max_no_return_fraction_centre,
+            0.0,
+            1.0,
+        )?;
+        range("depth.min_range_m", d.min_range_m, 0.0, 5.0)?;
         match d.source {
             DepthKind::Sim => {
                 d.sim.bind.parse::<SocketAddr>().map_err(|e| {
@@ -567,6 +596,17 @@ impl Config {
         }
 
         range("clearance.d_min_m", self.clearance.d_min_m, 0.0, 50.0)?;
+        if self.clearance.enabled
+            && self.clearance.d_min_m > 0.0
+            && self.depth.min_range_m >= self.clearance.d_min_m
+        {
+            bail!(
+                "depth.min_range_m: {} m must be below clearance.d_min_m ({} m), or a return \
+                 nearer than the sensor's range would not stop the vehicle",
+                self.depth.min_range_m,
+                self.clearance.d_min_m
+            );
+        }
 
         let r = &self.recorder;
         if r.enabled && r.dir.as_os_str().is_empty() {
@@ -722,6 +762,15 @@ mod tests {
             ("[link]\naddress = \"carrier-pigeon:1\"\n", "link.address"),
             ("[handshake]\nprestream_s = 0.1\n", "handshake.prestream_s"),
             ("[gcs]\nshap_hz = 0.0\n", "gcs.shap_hz"),
+            (
+                "[depth]\nmax_no_return_fraction = 1.5\n",
+                "depth.max_no_return_fraction",
+            ),
+            (
+                "[depth]\nmax_no_return_fraction_centre = -0.1\n",
+                "depth.max_no_return_fraction_centre",
+            ),
+            ("[depth]\nmin_range_m = 1.5\n", "depth.min_range_m"),
         ] {
             let e = err(toml);
             assert!(e.contains(field), "{toml:?} gave {e:?}, wanted {field}");
@@ -775,5 +824,14 @@ mod tests {
         assert_eq!(cfg.recorder, want.recorder);
         assert_eq!(cfg.depth.realsense, want.depth.realsense);
         assert_eq!(cfg.depth.watchdog_ms, want.depth.watchdog_ms);
+        assert_eq!(
+            cfg.depth.max_no_return_fraction,
+            want.depth.max_no_return_fraction
+        );
+        assert_eq!(
+            cfg.depth.max_no_return_fraction_centre,
+            want.depth.max_no_return_fraction_centre
+        );
+        assert_eq!(cfg.depth.min_range_m, want.depth.min_range_m);
     }
 }

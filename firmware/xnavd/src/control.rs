@@ -21,7 +21,7 @@ use xnav_policy::preprocess::depth_to_input;
 use xnav_policy::{state_features, DepthImage, Explanation, Policy, StateVec, DEPTH_LEN};
 
 use crate::config::{Config, FailsafeAction, GoalConfig, GoalFrame};
-use crate::depth::{Watchdog, WatchdogEvent, WatchdogHandle};
+use crate::depth::{NoReturn, Watchdog, WatchdogEvent, WatchdogHandle};
 use crate::encode::{Encoder, OutFrame};
 use crate::gcs::Gcs;
 use crate::handshake::Handshake;
@@ -54,6 +54,13 @@ pub struct LoopSettings {
     pub safety: SafetyConfig,
     /// Blank frames are flown on above this height (`depth.blank_frame_min_height_m`).
     pub blank_frame_min_height_m: Option<f32>,
+    /// Frames with more no-return pixels than this fraction are not flown on below
+    /// `blank_frame_min_height_m` (`depth.max_no_return_fraction`).
+    pub max_no_return_fraction: f32,
+    /// The same for the central third of the image (`depth.max_no_return_fraction_centre`).
+    pub max_no_return_fraction_centre: f32,
+    /// Returns nearer than this count as an obstacle at this range (`depth.min_range_m`).
+    pub min_range_m: f32,
 }
 
 impl LoopSettings {
@@ -71,6 +78,9 @@ impl LoopSettings {
             overrun_log_interval_us: (cfg.control.overrun_log_interval_s as f64 * 1e6) as u64,
             safety: SafetyConfig::from_config(cfg),
             blank_frame_min_height_m: cfg.depth.blank_frame_min_height_m,
+            max_no_return_fraction: cfg.depth.max_no_return_fraction,
+            max_no_return_fraction_centre: cfg.depth.max_no_return_fraction_centre,
+            min_range_m: cfg.depth.min_range_m,
         }
     }
 }
@@ -154,7 +164,8 @@ pub struct LoopCounters {
     pub setpoints_sent: AtomicU64,
     /// Setpoints the link refused (queue full).
     pub setpoints_refused: AtomicU64,
-    /// Depth frames rejected (bad size or scale, or no valid pixel at all).
+    /// Depth frames rejected (bad size or scale, or more pixels without a return than
+    /// `depth.max_no_return_fraction[_centre]` allow below the blank-frame height).
     pub frames_rejected: AtomicU64,
     /// Ticks the supervisor overrode (anything but nominal).
     pub overrides: AtomicU64,
@@ -412,12 +423,22 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             let status = self.watchdog.observe(now, frame);
             if status.new_frame {
                 if let Some(f) = frame {
-                    match depth_to_input(&f.as_frame(), self.depth_max_m, &mut self.input) {
-                        // A frame without a single return is a covered or failed sensor,
-                        // not open space (the ground is in view): not flown on, unless
-                        // the vehicle is above `blank_frame_min_height_m`.
-                        Ok(d) if d.is_finite() || (d == f32::INFINITY && blank_is_open) => {
-                            self.depth_min_m = d;
+                    let df = f.as_frame();
+                    // A frame without a single return, or mostly without (whole frame or
+                    // its central third), is a covered or failed sensor, not open space
+                    // (the ground is in view): not flown on, unless the vehicle is above
+                    // `blank_frame_min_height_m`.
+                    let nr = NoReturn::measure(df.width, df.height, df.data);
+                    let too_blank = nr.whole > self.settings.max_no_return_fraction
+                        || nr.centre > self.settings.max_no_return_fraction_centre;
+                    match depth_to_input(&df, self.depth_max_m, &mut self.input) {
+                        Ok(d)
+                            if (!too_blank || blank_is_open)
+                                && (d.is_finite() || (d == f32::INFINITY && blank_is_open)) =>
+                        {
+                            // Nearer than the sensor's minimum range: something right at
+                            // the lens, an obstacle at that range, never open space.
+                            self.depth_min_m = d.max(self.settings.min_range_m);
                             self.input_received_us = Some(f.received_us);
                             self.input_frame_id = f.frame_id;
                             self.depth_mean = self.input.iter().sum::<f32>() / DEPTH_LEN as f32;
@@ -457,7 +478,9 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             self.event(
                 now,
                 "frame_rejected",
-                format_args!("{rejected} depth frames rejected (bad size/scale or no valid pixel)"),
+                format_args!(
+                    "{rejected} depth frames rejected (bad size/scale, or too many pixels without a return)"
+                ),
             );
         }
         let depth_age_us = self.input_received_us.map(|t| now.saturating_sub(t));

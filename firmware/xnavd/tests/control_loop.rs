@@ -227,6 +227,74 @@ fn frames_with_no_return_or_a_bad_size_are_not_flown_on() {
     }
 }
 
+/// `depth.max_no_return_fraction[_centre]`: a frame mostly without a return, or blank in
+/// its central third, is refused like an all-blank one (counted, the depth goes stale, the
+/// supervisor holds) below the blank-frame height, and flown on above it.
+#[test]
+fn mostly_blank_frames_or_a_blank_centre_are_not_flown_on_below_the_blank_frame_height() {
+    fn high(k: u64) -> Telemetry {
+        let mut t = hover(k);
+        t.pos_ned[2] = -6.0;
+        t
+    }
+    let mut cfg = Config::default();
+    cfg.depth.blank_frame_min_height_m = Some(4.5);
+    for fault in [3u32, 4] {
+        let mut r = Rig::navigating(&cfg);
+        r.ticks(5);
+        assert_eq!(
+            r.lp.counters().frames_rejected.load(Ordering::Relaxed),
+            0,
+            "the normal picture passes"
+        );
+        r.lp.depth().fault.store(fault, Ordering::Relaxed);
+        let o = r.ticks(8);
+        assert_eq!(o.verdict.rule, Rule::DepthStale, "fault {fault}");
+        assert_eq!(o.setpoint.as_array(), [0.0; 3]);
+        assert!(
+            r.lp.counters().frames_rejected.load(Ordering::Relaxed) >= 8,
+            "fault {fault}"
+        );
+        // Above the blank-frame height the same frames are flown on.
+        let mut r = Rig::navigating(&cfg);
+        r.tel = high;
+        r.ticks(5);
+        r.lp.depth().fault.store(fault, Ordering::Relaxed);
+        let o = r.ticks(8);
+        assert_ne!(o.verdict.rule, Rule::DepthStale, "fault {fault}, high");
+        assert_eq!(r.lp.counters().frames_rejected.load(Ordering::Relaxed), 0);
+    }
+    // The bounds are the configured ones: at 1 the mostly blank frame is flown on.
+    let mut loose = Config::default();
+    loose.depth.max_no_return_fraction = 1.0;
+    loose.depth.max_no_return_fraction_centre = 1.0;
+    let mut r = Rig::navigating(&loose);
+    r.lp.depth().fault.store(3, Ordering::Relaxed);
+    let o = r.ticks(8);
+    assert_ne!(o.verdict.rule, Rule::DepthStale);
+}
+
+/// `depth.min_range_m`: a return nearer than the sensor's minimum range is an obstacle at
+/// that range for the clearance guard, never open space.
+#[test]
+fn a_return_under_the_minimum_range_is_an_obstacle_at_that_range() {
+    let mut r = Rig::navigating(&Config::default());
+    let o = r.ticks(5);
+    assert_ne!(
+        o.verdict.rule,
+        Rule::Clearance,
+        "the normal picture is clear"
+    );
+    r.lp.depth().fault.store(5, Ordering::Relaxed);
+    let o = r.ticks(3);
+    assert_eq!(o.verdict.rule, Rule::Clearance);
+    assert_eq!(
+        o.verdict.value, 0.2,
+        "counted at depth.min_range_m, not 0.1 m"
+    );
+    assert_eq!(o.setpoint.vx_fwd, 0.0);
+}
+
 /// `depth.blank_frame_min_height_m`: a frame with no return is flown on (as open space)
 /// only above that height on fresh telemetry; below it, or without the setting, it is
 /// still a covered sensor.

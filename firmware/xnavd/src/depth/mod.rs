@@ -25,6 +25,50 @@ use std::thread::JoinHandle;
 use crate::hw::{DepthSource, FrameBuf};
 use crate::slots::{triple_buffer, TripleConsumer, TripleProducer};
 
+/// How much of a frame has no return (raw value 0), over the whole image and over its
+/// central third (the middle cell of a 3x3 grid, where what is straight ahead is).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct NoReturn {
+    /// Fraction of all pixels without a return (0..1).
+    pub whole: f32,
+    /// Fraction of the central third's pixels without a return (0..1).
+    pub centre: f32,
+}
+
+impl NoReturn {
+    /// Count the pixels of a row-major `width` x `height` frame without a return. Why here
+    /// and not in the preprocessing: the network input averages "no return" into "far"
+    /// and cannot tell a blank frame from open space; the loop needs the raw count to
+    /// refuse one. An empty or mis-sized frame counts as all blank.
+    pub fn measure(width: usize, height: usize, data: &[u16]) -> NoReturn {
+        if width == 0 || height == 0 || width.checked_mul(height) != Some(data.len()) {
+            return NoReturn {
+                whole: 1.0,
+                centre: 1.0,
+            };
+        }
+        let (x0, x1) = (width / 3, width - width / 3);
+        let (y0, y1) = (height / 3, height - height / 3);
+        let (mut all, mut mid) = (0usize, 0usize);
+        for (y, row) in data.chunks_exact(width).enumerate() {
+            let blank = row.iter().filter(|&&v| v == 0).count();
+            all += blank;
+            if (y0..y1).contains(&y) {
+                mid += row[x0..x1].iter().filter(|&&v| v == 0).count();
+            }
+        }
+        let centre_px = (x1 - x0) * (y1 - y0);
+        NoReturn {
+            whole: all as f32 / data.len() as f32,
+            centre: if centre_px == 0 {
+                1.0
+            } else {
+                mid as f32 / centre_px as f32
+            },
+        }
+    }
+}
+
 /// Counters a producer thread keeps (read by anyone, e.g. the recorder's health events).
 #[derive(Debug, Default)]
 pub struct SourceStats {
@@ -249,6 +293,28 @@ mod tests {
         f.frame_id = id;
         f.received_us = t;
         f
+    }
+
+    #[test]
+    fn no_return_counts_the_whole_frame_and_its_central_third() {
+        // 6 x 3: the centre third is columns 2..4 of row 1.
+        let mut d = [1000u16; 18];
+        let n = NoReturn::measure(6, 3, &d);
+        assert_eq!((n.whole, n.centre), (0.0, 0.0));
+        d[6 + 2] = 0;
+        d[6 + 3] = 0;
+        let n = NoReturn::measure(6, 3, &d);
+        assert_eq!(n.centre, 1.0, "the centre is blank");
+        assert!((n.whole - 2.0 / 18.0).abs() < 1e-6);
+        // Blank outside the centre does not count for it.
+        let mut d = [0u16; 18];
+        d[8] = 500;
+        d[9] = 500;
+        let n = NoReturn::measure(6, 3, &d);
+        assert_eq!(n.centre, 0.0);
+        assert!((n.whole - 16.0 / 18.0).abs() < 1e-6);
+        // A frame whose size does not add up is all blank, not all clear.
+        assert_eq!(NoReturn::measure(6, 4, &d).whole, 1.0);
     }
 
     #[test]

@@ -36,7 +36,10 @@ pub struct FakeCamera<C: Clock> {
     pub frame: FrameBuf,
     pub stalled: Arc<AtomicBool>,
     pub delay_us: u64,
-    /// 0 = normal picture; 1 = all zero (no return); 2 = wrong size.
+    /// 0 = normal picture; 1 = all zero (no return); 2 = wrong size; 3 = mostly without a
+    /// return (one band of 4 m returns, 5 % of the rows); 4 = the normal picture with its
+    /// central third blank; 5 = the normal picture with a return at 0.1 m (under the
+    /// sensor's minimum range) in one corner.
     pub fault: Arc<AtomicU32>,
     painted: Option<u32>,
 }
@@ -74,12 +77,24 @@ impl<C: Clock> FakeCamera<C> {
                 let row = &mut self.frame.pixels[y * w..(y + 1) * w];
                 if fault == 1 {
                     row.fill(0);
+                } else if fault == 3 {
+                    row.fill(if y < h / 20 { 4_000 } else { 0 });
                 } else if y >= h / 2 {
                     row.fill((1_500 + (h - y) * 30) as u16);
                 } else {
                     row.fill(0);
                     row[300..500].fill(4_000);
                 }
+            }
+        }
+        if fault == 4 {
+            for y in h / 3..h - h / 3 {
+                self.frame.pixels[y * w + w / 3..y * w + w - w / 3].fill(0);
+            }
+        }
+        if fault == 5 {
+            for y in 0..4 {
+                self.frame.pixels[y * w..y * w + 4].fill(100);
             }
         }
         if fault == 0 {
