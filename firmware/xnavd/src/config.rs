@@ -273,6 +273,13 @@ pub struct LimitsConfig {
     pub max_descent: f32,
     /// Largest yaw rate either way (deg/s).
     pub max_yaw_rate_deg_s: f32,
+    /// Lowest height above the ground (m) the loop descends to; 0 turns the floor off.
+    /// At or below it a descent becomes 0 vertical speed (climbing stays allowed): the
+    /// policy was trained above the ground and the depth camera does not look down, so
+    /// nothing else stops it from flying into the ground. The height is the downward
+    /// rangefinder's (DISTANCE_SENSOR, PITCH_270) when the autopilot sends one, else the
+    /// height above the local origin (`-z` of LOCAL_POSITION_NED, the take-off point).
+    pub min_height_m: f32,
 }
 
 impl Default for LimitsConfig {
@@ -282,6 +289,7 @@ impl Default for LimitsConfig {
             max_climb: 1.0,
             max_descent: 1.0,
             max_yaw_rate_deg_s: 60.0,
+            min_height_m: 1.0,
         }
     }
 }
@@ -540,6 +548,7 @@ impl Config {
             0.0,
             360.0,
         )?;
+        range("limits.min_height_m", l.min_height_m, 0.0, 1000.0)?;
 
         let f = &self.failsafe;
         if let Some(h) = self.depth.blank_frame_min_height_m {
@@ -646,7 +655,7 @@ impl Config {
              depth:     {}\n\
              control:   {} Hz\n\
              goal:      {:?} {:?} (within {} m)\n\
-             limits:    v_xy {} m/s, climb {} m/s, descent {} m/s, yaw {} deg/s\n\
+             limits:    v_xy {} m/s, climb {} m/s, descent {} m/s, yaw {} deg/s, floor {} m\n\
              failsafe:  depth {} ms, telemetry {} ms, then {:?} after {} s\n\
              geofence:  {}\n\
              clearance: {}\n\
@@ -672,6 +681,7 @@ impl Config {
             self.limits.max_climb,
             self.limits.max_descent,
             self.limits.max_yaw_rate_deg_s,
+            self.limits.min_height_m,
             self.failsafe.depth_stale_ms,
             self.failsafe.telemetry_stale_ms,
             self.failsafe.action,
@@ -747,6 +757,7 @@ mod tests {
             ("[control]\nrate_hz = 0.0\n", "control.rate_hz"),
             ("[limits]\nmax_v_xy = -1.0\n", "limits.max_v_xy"),
             ("[limits]\nmax_climb = nan\n", "limits.max_climb"),
+            ("[limits]\nmin_height_m = -1.0\n", "limits.min_height_m"),
             (
                 "[failsafe]\ndepth_stale_ms = 5\n",
                 "failsafe.depth_stale_ms",

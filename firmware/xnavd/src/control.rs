@@ -542,6 +542,12 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         }
 
         // --- safety ---
+        // Height above the ground for the floor: the downward rangefinder when the link
+        // has a fresh in-range reading, else height above the local origin.
+        let height_m = snap
+            .rangefinder
+            .and_then(|r| r.height_m(now, self.settings.safety.telemetry_stale_us))
+            .unwrap_or(-tel.pos_ned[2]);
         let (setpoint, verdict) = self.supervisor.check(&SafetyInput {
             now_us: now,
             depth_age_us,
@@ -553,6 +559,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             state: &self.state,
             explanation_finite,
             depth_min_m: self.depth_min_m,
+            height_m,
         });
         if verdict.rule != Rule::Nominal {
             self.counters.overrides.fetch_add(1, Ordering::Relaxed);

@@ -11,7 +11,8 @@
 //! 4. outside the geofence (radius and altitude band around home) → hold;
 //! 5. clearance guard: nearest depth under `d_min` → no forward speed (turning and climbing
 //!    stay allowed, so the policy can get itself out);
-//! 6. clamp forward speed to `0..max_v_xy`, climb/descent and yaw rate to their limits.
+//! 6. clamp forward speed to `0..max_v_xy`, climb/descent and yaw rate to their limits;
+//!    at or below `min_height_m` above the ground, no descent (climbing stays allowed).
 //!
 //! A forced hold (rules 1-4) that lasts `action_after` escalates to the configured action:
 //! keep holding, or ask the autopilot to land / return. Escalation to land/return latches:
@@ -38,6 +39,8 @@ pub struct Limits {
     pub max_descent: f32,
     /// Largest yaw rate either way (rad/s).
     pub max_yaw_rate: f32,
+    /// Lowest height above the ground (m) a descent may go on at; `None` = no floor.
+    pub min_height_m: Option<f32>,
 }
 
 /// The geofence: a cylinder around home.
@@ -79,6 +82,7 @@ impl SafetyConfig {
                 max_climb: cfg.limits.max_climb,
                 max_descent: cfg.limits.max_descent,
                 max_yaw_rate: cfg.limits.max_yaw_rate_deg_s.to_radians(),
+                min_height_m: (cfg.limits.min_height_m > 0.0).then_some(cfg.limits.min_height_m),
             },
             depth_stale_us: cfg.failsafe.depth_stale_ms as u64 * 1000,
             telemetry_stale_us: cfg.failsafe.telemetry_stale_ms as u64 * 1000,
@@ -103,6 +107,8 @@ pub enum Rule {
     Clamped,
     /// Forward speed removed: an obstacle is nearer than the minimum clearance.
     Clearance,
+    /// Descent removed: at or below the minimum height above the ground.
+    MinHeight,
     /// Hold: a non-finite value somewhere in the tick.
     NonFinite,
     /// Hold: no depth frame, or a stale one.
@@ -126,6 +132,7 @@ impl Rule {
             Rule::Nominal => "nominal",
             Rule::Clamped => "clamped",
             Rule::Clearance => "clearance",
+            Rule::MinHeight => "min_height",
             Rule::NonFinite => "non_finite",
             Rule::DepthStale => "depth_stale",
             Rule::TelemetryStale => "telemetry_stale",
@@ -138,7 +145,10 @@ impl Rule {
 
     /// Whether this rule replaces the policy's command by a zero-velocity hold.
     pub fn is_hold(self) -> bool {
-        !matches!(self, Rule::Nominal | Rule::Clamped | Rule::Clearance)
+        !matches!(
+            self,
+            Rule::Nominal | Rule::Clamped | Rule::Clearance | Rule::MinHeight
+        )
     }
 }
 
@@ -195,6 +205,21 @@ impl Verdict {
                 "no forward speed: obstacle at {:.1} m (minimum {:.1} m)",
                 self.value, self.limit
             ),
+            Rule::MinHeight => {
+                if self.value.is_nan() {
+                    write!(
+                        w,
+                        "no descent: height unknown (minimum {:.1} m)",
+                        self.limit
+                    )
+                } else {
+                    write!(
+                        w,
+                        "no descent: {:.1} m above the ground (minimum {:.1} m)",
+                        self.value, self.limit
+                    )
+                }
+            }
             Rule::NonFinite => {
                 let what = match self.non_finite {
                     Some(NonFiniteIn::Action) => "policy output",
@@ -311,6 +336,10 @@ pub struct SafetyInput<'a> {
     pub explanation_finite: bool,
     /// Nearest valid depth in the frame (m; infinity if none).
     pub depth_min_m: f32,
+    /// Height above the ground (m) for the minimum-height floor: the downward
+    /// rangefinder's when there is one, else height above the local origin; NaN if
+    /// unknown (then no descent at all while the floor is on: it cannot be checked).
+    pub height_m: f32,
 }
 
 /// The setpoint the supervisor allows, in the encoder's body NED terms.
@@ -475,7 +504,7 @@ impl Supervisor {
         let [fwd, up, yaw] = i.command;
         let mut v = Verdict::new(Rule::Nominal, f32::NAN, f32::NAN);
         let fwd_c = fwd.clamp(0.0, l.max_v_xy);
-        let up_c = up.clamp(-l.max_descent, l.max_climb);
+        let mut up_c = up.clamp(-l.max_descent, l.max_climb);
         let yaw_c = yaw.clamp(-l.max_yaw_rate, l.max_yaw_rate);
         let beyond =
             |x: f32, c: f32, scale: f32| (x - c).abs() > CLAMP_REPORT_SLACK * scale.max(1.0);
@@ -484,6 +513,13 @@ impl Supervisor {
             || beyond(yaw, yaw_c, l.max_yaw_rate)
         {
             v = Verdict::new(Rule::Clamped, f32::NAN, f32::NAN);
+        }
+        if let Some(h0) = l.min_height_m {
+            // Unknown (NaN) height is not "high enough".
+            if up_c < 0.0 && (i.height_m.is_nan() || i.height_m <= h0) {
+                up_c = 0.0;
+                v = Verdict::new(Rule::MinHeight, i.height_m, h0);
+            }
         }
         let mut sp = Setpoint {
             vx_fwd: fwd_c,
@@ -520,6 +556,7 @@ mod tests {
         state: StateVec,
         explanation_finite: bool,
         depth_min_m: f32,
+        height_m: f32,
     }
 
     impl Case {
@@ -535,6 +572,7 @@ mod tests {
                 state: [0.5; 6],
                 explanation_finite: true,
                 depth_min_m: 5.0,
+                height_m: 5.0,
             }
         }
         fn run(&self, s: &mut Supervisor) -> (Setpoint, Verdict) {
@@ -549,6 +587,7 @@ mod tests {
                 state: &self.state,
                 explanation_finite: self.explanation_finite,
                 depth_min_m: self.depth_min_m,
+                height_m: self.height_m,
             })
         }
     }
@@ -763,6 +802,47 @@ mod tests {
         let mut s = Supervisor::new(SafetyConfig::from_config(&cf));
         c.depth_min_m = 0.1;
         assert_eq!(c.run(&mut s).0.vx_fwd, 2.0);
+    }
+
+    #[test]
+    fn at_the_minimum_height_descent_stops_but_climbing_does_not() {
+        let mut s = Supervisor::new(cfg());
+        let mut c = Case::nominal();
+        c.command = [2.0, -0.8, 0.3];
+        // Above the floor: the descent flies.
+        c.height_m = 1.01;
+        let (sp, v) = c.run(&mut s);
+        assert_eq!((sp.vz_down, v.rule), (0.8, Rule::Nominal));
+        // At and below it (or not known): no vertical speed, everything else unchanged.
+        for h in [1.0, 0.4, f32::NAN] {
+            c.height_m = h;
+            let (sp, v) = c.run(&mut s);
+            assert_eq!(v.rule, Rule::MinHeight, "height {h}");
+            assert_eq!(
+                sp,
+                Setpoint {
+                    vx_fwd: 2.0,
+                    vz_down: 0.0,
+                    yaw_rate: 0.3
+                },
+                "height {h}"
+            );
+        }
+        c.height_m = 0.4;
+        assert_eq!(
+            text(&c.run(&mut s).1),
+            "no descent: 0.4 m above the ground (minimum 1.0 m)"
+        );
+        // Climbing is always allowed.
+        c.command = [2.0, 0.5, 0.3];
+        let (sp, v) = c.run(&mut s);
+        assert_eq!((sp.vz_down, v.rule), (-0.5, Rule::Nominal));
+        // 0 turns the floor off.
+        let mut cf = Config::default();
+        cf.limits.min_height_m = 0.0;
+        let mut s = Supervisor::new(SafetyConfig::from_config(&cf));
+        c.command = [2.0, -0.8, 0.3];
+        assert_eq!(c.run(&mut s).0.vz_down, 0.8);
     }
 
     #[test]

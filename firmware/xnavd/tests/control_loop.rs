@@ -499,3 +499,71 @@ fn a_two_action_model_flies_with_the_daemon_holding_its_height() {
     }
     assert!(seen);
 }
+
+/// `limits.min_height_m`: the floor is measured by the downward rangefinder when the link
+/// has a fresh reading (terrain under the vehicle), else above the local origin.
+#[test]
+fn the_minimum_height_stops_a_descent_over_rising_ground_seen_by_the_rangefinder() {
+    let model =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/test-actor-2a.onnx");
+    let mut r = Rig::navigating_with(&Config::default(), &model);
+    // 0.3 m above the 2-action model's 5 m hold: it descends (0.3 m/s).
+    r.tel = |k| Telemetry {
+        pos_ned: [0.01 * k as f32, 0.0, -5.3],
+        vel_ned: [0.5, 0.0, 0.0],
+        yaw: 0.0,
+        yaw_rate: 0.0,
+    };
+    let descending = r.ticks(5);
+    assert!(
+        (descending.setpoint.vz_down - 0.3).abs() < 1e-5,
+        "{descending:?}"
+    );
+    // The rangefinder sees the ground 0.8 m below: no descent, counted as an override.
+    let overrides = r.lp.counters().overrides.load(Ordering::Relaxed);
+    let mut floor = None;
+    for _ in 0..5 {
+        let mut s = r.lp.link().snap.get();
+        s.rangefinder = Some(xnavd::link::Rangefinder {
+            distance_m: 0.8,
+            min_m: 0.1,
+            max_m: 12.0,
+            stamp_us: r.clock.now_us(),
+        });
+        r.lp.link().snap.set(s);
+        floor = Some(r.tick());
+    }
+    let o = floor.unwrap();
+    assert_eq!(o.verdict.rule, Rule::MinHeight);
+    assert_eq!(o.verdict.value, 0.8);
+    assert_eq!(o.setpoint.vz_down, 0.0);
+    assert!(r.lp.counters().overrides.load(Ordering::Relaxed) >= overrides + 5);
+    // A stale reading falls back to the local height (5.3 m): descending again.
+    let o = r.ticks(20);
+    assert!((o.setpoint.vz_down - 0.3).abs() < 1e-5, "{o:?}");
+    // Without a rangefinder the local height counts: with the floor at 6 m, no descent
+    // at 5.3 m; a fresh rangefinder reading of 8 m (a slope falling away) lets it descend.
+    let mut cfg = Config::default();
+    cfg.limits.min_height_m = 6.0;
+    let mut r = Rig::navigating_with(&cfg, &model);
+    r.tel = |k| Telemetry {
+        pos_ned: [0.01 * k as f32, 0.0, -5.3],
+        vel_ned: [0.5, 0.0, 0.0],
+        yaw: 0.0,
+        yaw_rate: 0.0,
+    };
+    let o = r.ticks(5);
+    assert_eq!(o.verdict.rule, Rule::MinHeight);
+    assert!((o.verdict.value - 5.3).abs() < 1e-5, "{o:?}");
+    assert_eq!(o.setpoint.vz_down, 0.0);
+    let mut s = r.lp.link().snap.get();
+    s.rangefinder = Some(xnavd::link::Rangefinder {
+        distance_m: 8.0,
+        min_m: 0.1,
+        max_m: 12.0,
+        stamp_us: r.clock.now_us(),
+    });
+    r.lp.link().snap.set(s);
+    let o = r.tick();
+    assert!((o.setpoint.vz_down - 0.3).abs() < 1e-5, "{o:?}");
+}

@@ -412,3 +412,38 @@ fn parse_throughput_is_reported() {
     // 921600 baud is ~2600 such frames/s: the parser must be far faster.
     assert!(fps > 20_000.0, "{fps} frames/s");
 }
+
+#[test]
+fn a_downward_distance_sensor_is_the_rangefinder_and_others_are_not() {
+    use mavlink::dialects::common::{MavMessage, MavSensorOrientation, DISTANCE_SENSOR_DATA};
+    let reading = |orientation, current_distance| {
+        MavMessage::DISTANCE_SENSOR(DISTANCE_SENSOR_DATA {
+            time_boot_ms: 1000,
+            min_distance: 10,
+            max_distance: 1200,
+            current_distance,
+            orientation,
+            ..Default::default()
+        })
+    };
+    let mut rx = RxState::new((1, 1), None);
+    let forward = reading(MavSensorOrientation::MAV_SENSOR_ROTATION_NONE, 150);
+    assert_eq!(rx.feed(&frame(&forward, 1, 1, 0), 5), 1);
+    assert!(
+        rx.snapshot().rangefinder.is_none(),
+        "a forward sensor is no height"
+    );
+    let down = reading(MavSensorOrientation::MAV_SENSOR_ROTATION_PITCH_270, 150);
+    assert_eq!(rx.feed(&frame(&down, 1, 1, 1), 7), 1);
+    let r = rx.snapshot().rangefinder.expect("downward rangefinder");
+    assert_eq!(
+        (r.distance_m, r.min_m, r.max_m, r.stamp_us),
+        (1.5, 0.1, 12.0, 7)
+    );
+    assert_eq!(r.height_m(7 + 200_000, 200_000), Some(1.5));
+    assert_eq!(r.height_m(7 + 200_001, 200_000), None, "stale");
+    let far = reading(MavSensorOrientation::MAV_SENSOR_ROTATION_PITCH_270, 1200);
+    rx.feed(&frame(&far, 1, 1, 2), 9);
+    let r = rx.snapshot().rangefinder.expect("rangefinder");
+    assert_eq!(r.height_m(9, 200_000), None, "out of range says nothing");
+}

@@ -57,7 +57,7 @@ pub fn assert_holds(f: &Flown, what: &str, from: f64, to: f64, rules: &[&str], m
 }
 
 /// The first setpoint after `from` that moves the vehicle again, made by a tick the
-/// supervisor let through (`nominal`, `clamped`, `clearance`): its arrival time.
+/// supervisor let through (`nominal`, `clamped`, `clearance`, `min_height`): its arrival time.
 pub fn resumed_at(f: &Flown, from: f64) -> Option<f64> {
     f.setpoints
         .iter()
@@ -66,7 +66,10 @@ pub fn resumed_at(f: &Flown, from: f64) -> Option<f64> {
             s.t >= from
                 && !s.is_hold()
                 && f.tick_for(*i).is_some_and(|t| {
-                    matches!(t.safety.as_str(), "nominal" | "clamped" | "clearance")
+                    matches!(
+                        t.safety.as_str(),
+                        "nominal" | "clamped" | "clearance" | "min_height"
+                    )
                 })
         })
         .map(|(_, s)| s.t)

@@ -223,6 +223,30 @@ pub struct ExtendedState {
     pub stamp_us: u64,
 }
 
+/// The autopilot's last DISTANCE_SENSOR reading of a downward rangefinder.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Rangefinder {
+    /// Measured distance (m).
+    pub distance_m: f32,
+    /// The sensor's minimum distance (m).
+    pub min_m: f32,
+    /// The sensor's maximum distance (m): a reading at or beyond it is "out of range".
+    pub max_m: f32,
+    /// When it arrived ([`mono_us`]).
+    pub stamp_us: u64,
+}
+
+impl Rangefinder {
+    /// The height above the ground (m) if the reading is usable: within the sensor's
+    /// range and no older than `max_age_us` at `now_us`. Out of range (too high, or no
+    /// echo) says nothing about the height.
+    pub fn height_m(&self, now_us: u64, max_age_us: u64) -> Option<f32> {
+        let fresh = now_us.saturating_sub(self.stamp_us) <= max_age_us;
+        (fresh && self.distance_m.is_finite() && self.distance_m < self.max_m)
+            .then_some(self.distance_m)
+    }
+}
+
 /// The last COMMAND_ACK addressed to anyone, from the autopilot.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct CommandAck {
@@ -313,6 +337,10 @@ pub struct VehicleSnapshot {
     pub heartbeat: Option<HeartbeatInfo>,
     /// Last EXTENDED_SYS_STATE.
     pub extended: Option<ExtendedState>,
+    /// Last DISTANCE_SENSOR from a downward rangefinder (orientation PITCH_270): the
+    /// height above the ground itself, where the local position only knows the height
+    /// above the take-off point.
+    pub rangefinder: Option<Rangefinder>,
     /// Last COMMAND_ACK.
     pub ack: Option<CommandAck>,
     /// Last STATUSTEXT.

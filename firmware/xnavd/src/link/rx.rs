@@ -8,13 +8,16 @@ use mavlink::dialects::common::{ATTITUDE_DATA, LOCAL_POSITION_NED_DATA, STATUSTE
 use mavlink::{MavlinkVersion, MessageData};
 
 use super::frame::{padded, FrameParser, RawFrame};
-use super::{CommandAck, ExtendedState, HeartbeatInfo, StatusText, VehicleSnapshot};
+use super::{CommandAck, ExtendedState, HeartbeatInfo, Rangefinder, StatusText, VehicleSnapshot};
 use crate::encode::{compute_signature, signing_timestamp_now, SIGNATURE_LEN};
 
 const MSG_HEARTBEAT: u32 = 0;
 const MSG_ATTITUDE: u32 = 30;
 const MSG_LOCAL_POSITION_NED: u32 = 32;
 const MSG_COMMAND_ACK: u32 = 77;
+const MSG_DISTANCE_SENSOR: u32 = 132;
+/// `MAV_SENSOR_ROTATION_PITCH_270`: looking down.
+const SENSOR_PITCH_270: u8 = 25;
 const MSG_EXTENDED_SYS_STATE: u32 = 245;
 const MSG_STATUSTEXT: u32 = 253;
 
@@ -216,6 +219,20 @@ impl Inner {
                     landed_state: p[1],
                     stamp_us: now_us,
                 });
+            }
+            // Raw layout too: time_boot_ms u32, min/max/current distance u16 (cm), type,
+            // id, orientation, covariance. Only a downward sensor is a height.
+            MSG_DISTANCE_SENSOR => {
+                let p: [u8; 14] = padded(f.payload);
+                if p[12] == SENSOR_PITCH_270 {
+                    let cm = |i: usize| f32::from(u16::from_le_bytes([p[i], p[i + 1]])) / 100.0;
+                    self.snap.rangefinder = Some(Rangefinder {
+                        distance_m: cm(8),
+                        min_m: cm(4),
+                        max_m: cm(6),
+                        stamp_us: now_us,
+                    });
+                }
             }
             MSG_LOCAL_POSITION_NED => {
                 let Ok(m) = LOCAL_POSITION_NED_DATA::deser(version, f.payload) else {
