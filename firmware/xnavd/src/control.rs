@@ -16,7 +16,6 @@
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 
-use mavlink::dialects::common::MavCmd;
 use xnav_policy::preprocess::depth_to_input;
 use xnav_policy::{state_features, DepthImage, Explanation, Policy, StateVec, DEPTH_LEN};
 
@@ -24,7 +23,7 @@ use crate::config::{Config, FailsafeAction, GoalConfig, GoalFrame};
 use crate::depth::{NoReturn, Watchdog, WatchdogEvent, WatchdogHandle};
 use crate::encode::{Encoder, OutFrame};
 use crate::gcs::Gcs;
-use crate::handshake::Handshake;
+use crate::handshake::{Handover, Handshake};
 use crate::hw::{Clock, DepthSource, FlightLink};
 use crate::link::VehicleSnapshot;
 use crate::recording::RecorderTx;
@@ -33,9 +32,6 @@ use crate::safety::{
 };
 use crate::sdnotify::LoopHeartbeat;
 use crate::ticker::{TickInfo, Ticker};
-
-/// How often a land/return request is repeated until the autopilot leaves our mode (µs).
-const FAILSAFE_REPEAT_US: u64 = 1_000_000;
 
 /// The loop's settings, taken from the [`Config`] at start-up.
 #[derive(Clone, Debug)]
@@ -248,7 +244,6 @@ pub struct ControlLoop<C: Clock, D: DepthSource, L: FlightLink> {
     prev_rule: Rule,
     prev_connected: bool,
     prev_heartbeat: bool,
-    failsafe_sent_us: Option<u64>,
     overruns_logged: u64,
     last_overrun_log_us: Option<u64>,
     frames_rejected_logged: u64,
@@ -308,7 +303,6 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             prev_rule: Rule::Nominal,
             prev_connected: false,
             prev_heartbeat: false,
-            failsafe_sent_us: None,
             overruns_logged: 0,
             last_overrun_log_us: None,
             frames_rejected_logged: 0,
@@ -607,23 +601,24 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
                 ),
             );
         }
-        // Escalation to land/return: ask the autopilot (repeated at 1 Hz) while we still
-        // hold its mode; once it switches, the handshake stops all commanding.
+        // Escalation to land/return: hand the vehicle over through the handshake, which
+        // repeats the request until the autopilot has switched and then stops all
+        // commanding; the switch reads as ours (`failsafe_land` / `failsafe_rtl`, then
+        // `done`), not as a pilot override.
+        let mut mode = step.state;
         if let Some(action @ (FailsafeAction::Land | FailsafeAction::Return)) = verdict.escalated {
-            let due = self
-                .failsafe_sent_us
-                .is_none_or(|t| now.saturating_sub(t) >= FAILSAFE_REPEAT_US);
-            if due && self.handshake.in_control() {
-                self.failsafe_sent_us = Some(now);
-                let (cmd, what) = match action {
-                    FailsafeAction::Land => (MavCmd::MAV_CMD_NAV_LAND, "land"),
-                    _ => (MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH, "return to launch"),
-                };
-                self.encoder.command_long(cmd, [0.0; 7], 0, &mut self.frame);
+            let (to, name, what) = match action {
+                FailsafeAction::Land => (Handover::Land, "failsafe_land", "land"),
+                _ => (Handover::Return, "failsafe_rtl", "return to launch"),
+            };
+            if let Some(cmd) = self.handshake.hand_over(now, to) {
+                mode = self.handshake.state();
+                self.encoder
+                    .command_long(cmd.command, cmd.params, 0, &mut self.frame);
                 let ok = self.link.try_send(&self.frame);
                 self.event(
                     now,
-                    "failsafe",
+                    name,
                     format_args!(
                         "{what} requested after {:.1} s of forced hold ({})",
                         verdict.hold_ms / 1000.0,
@@ -648,15 +643,15 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         }
 
         // --- transitions worth an event ---
-        if step.state != self.prev_mode {
+        if mode != self.prev_mode {
             let prev = self.prev_mode;
-            self.prev_mode = step.state;
-            let name = if step.state == "pilot_override" {
+            self.prev_mode = mode;
+            let name = if mode == "pilot_override" {
                 "pilot_override"
             } else {
                 "mode"
             };
-            self.event(now, name, format_args!("{prev} -> {}", step.state));
+            self.event(now, name, format_args!("{prev} -> {mode}"));
         }
         if verdict.rule != self.prev_rule {
             let prev = self.prev_rule;
@@ -780,7 +775,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
                 s.command = out.unwrap_or(Setpoint::HOLD).as_array();
                 s.sent = sent;
                 s.safety = verdict.rule.name();
-                s.mode = step.state;
+                s.mode = mode;
                 s.tick_us = tick_us;
                 s.overrun = overrun;
             });
@@ -793,7 +788,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             sent,
             setpoint: out.unwrap_or(Setpoint::HOLD),
             verdict,
-            mode: step.state,
+            mode,
             tick_us,
         }
     }

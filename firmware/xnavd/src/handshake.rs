@@ -10,8 +10,9 @@
 //! setpoint stream) → request the mode with `MAV_CMD_DO_SET_MODE` (or wait for the pilot
 //! to select it) → confirm from the HEARTBEAT's `custom_mode`, never from the ACK alone →
 //! navigate → at the goal hold position with zero setpoints, or hand over to the
-//! autopilot's LOITER/LAND ([`Handshake::hand_over`] does the same for a failsafe
-//! LAND/RTL).
+//! autopilot's LOITER/LAND. The supervisor's escalation to land or return goes through
+//! [`Handshake::hand_over`] too, so that the mode change it asks for reads as ours
+//! (`failsafe_land` / `failsafe_rtl`, then `done`), never as a pilot override.
 //!
 //! Rules that protect the pilot: the moment the heartbeat shows another mode while we are
 //! in control, [`Step`] says "send nothing" in that same tick and the machine stays in
@@ -172,7 +173,8 @@ impl HandshakeConfig {
 /// A command the loop must send (COMMAND_LONG to the autopilot).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct HandshakeCommand {
-    /// The command (always `MAV_CMD_DO_SET_MODE` today).
+    /// The command: `MAV_CMD_DO_SET_MODE`, or for a failsafe `MAV_CMD_NAV_LAND` /
+    /// `MAV_CMD_NAV_RETURN_TO_LAUNCH`.
     pub command: MavCmd,
     /// param1..param7.
     pub params: [f32; 7],
@@ -207,7 +209,8 @@ enum State {
     WaitPilot,
     Navigate,
     GoalHold,
-    /// Asked the autopilot to take over in `to`; holding still until it has.
+    /// Asked the autopilot to take over in `to`; holding still until it has. `at_goal`
+    /// false: a failsafe (the supervisor's escalation), repeated until honoured.
     Handover {
         to: Handover,
         last_us: u64,
@@ -290,6 +293,25 @@ impl Kind {
         }
     }
 
+    /// A failsafe hand-over: land and return by their own commands, which both firmwares
+    /// take in any mode without mode numbers (and which their own failsafes run); a
+    /// loiter by mode.
+    fn request_failsafe(self, to: Handover) -> HandshakeCommand {
+        let command = |command, what| HandshakeCommand {
+            command,
+            params: [0.0; 7],
+            what,
+        };
+        match to {
+            Handover::Land => command(MavCmd::MAV_CMD_NAV_LAND, "failsafe: land"),
+            Handover::Return => command(
+                MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH,
+                "failsafe: return to launch",
+            ),
+            Handover::Loiter => self.request_handover(to),
+        }
+    }
+
     fn request_handover(self, to: Handover) -> HandshakeCommand {
         match (self, to) {
             (Kind::Px4, Handover::Loiter) => {
@@ -341,10 +363,12 @@ impl Handshake {
 
     /// Hand the vehicle to the autopilot in mode `to` (a safety failsafe: land or return
     /// after a long forced hold). Only while we are in control; returns the command to
-    /// send now (repeated by [`Handshake::step`] until the heartbeat confirms, zero
-    /// setpoints meanwhile), and from then on the mode change reads as `done`, not as a
-    /// pilot override. `None` (nothing to send) if we are not in control or already
-    /// handing over.
+    /// send now (`MAV_CMD_NAV_LAND` / `MAV_CMD_NAV_RETURN_TO_LAUNCH`, a mode request for
+    /// loiter), repeated by [`Handshake::step`] every `mode_retry_s` until the heartbeat
+    /// confirms, with zero setpoints meanwhile. The state reads `failsafe_land` /
+    /// `failsafe_rtl` meanwhile and `done` after, so the autopilot leaving our mode at our
+    /// request is never taken for a pilot override. `None` (nothing to send) if we are
+    /// not in control or already handing over.
     pub fn hand_over(&mut self, now_us: u64, to: Handover) -> Option<HandshakeCommand> {
         let kind = self.kind?;
         match self.state {
@@ -355,7 +379,7 @@ impl Handshake {
                     tries: 1,
                     at_goal: false,
                 };
-                Some(kind.request_handover(to))
+                Some(kind.request_failsafe(to))
             }
             _ => None,
         }
@@ -392,6 +416,16 @@ impl Handshake {
             State::Navigate => "navigate",
             State::GoalHold => "goal_hold",
             State::Handover { at_goal: true, .. } => "goal_handover",
+            State::Handover {
+                at_goal: false,
+                to: Handover::Land,
+                ..
+            } => "failsafe_land",
+            State::Handover {
+                at_goal: false,
+                to: Handover::Return,
+                ..
+            } => "failsafe_rtl",
             State::Handover { at_goal: false, .. } => "handover",
             State::Done => "done",
             State::PilotOverride => "pilot_override",
@@ -586,7 +620,17 @@ impl Handshake {
                 } else if !ours {
                     self.state = State::PilotOverride;
                 } else if now_us.saturating_sub(last_us) >= retry_us {
-                    if tries < self.cfg.mode_attempts {
+                    if !at_goal {
+                        // A failsafe is not given up: the supervisor will not fly again,
+                        // so keep asking (zero setpoints meanwhile).
+                        *command = Some(kind.request_failsafe(to));
+                        self.state = State::Handover {
+                            to,
+                            last_us: now_us,
+                            tries: tries.saturating_add(1),
+                            at_goal,
+                        };
+                    } else if tries < self.cfg.mode_attempts {
                         *command = Some(kind.request_handover(to));
                         self.state = State::Handover {
                             to,

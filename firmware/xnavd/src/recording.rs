@@ -379,7 +379,7 @@ fn log_event(ev: &EventSnapshot) {
     let t = ev.t_us as f64 / 1e6;
     match ev.name {
         "camera_stalled" | "frame_rejected" | "overrun" | "link_lost" | "autopilot_lost"
-        | "pilot_override" | "failsafe" => {
+        | "pilot_override" | "failsafe_land" | "failsafe_rtl" => {
             tracing::warn!("[{t:.3} s] {}: {}", ev.name, ev.detail)
         }
         "safety" if !ev.detail.contains("-> nominal") => {

@@ -379,15 +379,16 @@ fn a_long_stall_escalates_to_land_and_gives_control_away() {
     let mut r = Rig::navigating(&cfg);
     r.stall().store(true, Ordering::Relaxed);
     let cmds = r.lp.link().commands.get();
-    let mut landed = false;
+    let mut landed = None;
     for _ in 0..120 {
         let o = r.tick();
         if o.verdict.rule == Rule::FailsafeLand {
-            landed = true;
+            landed = Some(o);
             break;
         }
     }
-    assert!(landed);
+    let o = landed.expect("escalated to land");
+    assert_eq!(o.mode, "failsafe_land", "the hand-over is the handshake's");
     assert_eq!(r.lp.link().commands.get(), cmds + 1);
     assert_eq!(r.lp.link().last_command_id.get(), 21, "MAV_CMD_NAV_LAND");
     assert!(
@@ -400,11 +401,41 @@ fn a_long_stall_escalates_to_land_and_gives_control_away() {
     let o = r.ticks(30);
     assert_eq!(o.verdict.rule, Rule::FailsafeLand);
     assert_eq!(o.setpoint.as_array(), [0.0; 3]);
-    // The autopilot switching to AUTO.LAND ends our commanding.
+    assert_eq!(o.mode, "failsafe_land");
+    // The autopilot switching to AUTO.LAND ends our commanding, as the hand-over we
+    // asked for: `done`, not a pilot override.
     let mut s = r.lp.link().snap.get();
     s.heartbeat.as_mut().unwrap().custom_mode = (4 << 16) | (6 << 24);
     r.lp.link().snap.set(s);
-    assert!(!r.tick().sent);
+    let o = r.tick();
+    assert!(!o.sent);
+    assert_eq!(o.mode, "done");
+}
+
+#[test]
+fn a_long_stall_escalates_to_return_and_reads_as_failsafe_rtl() {
+    let mut cfg = Config::default();
+    cfg.failsafe.action = FailsafeAction::Return;
+    cfg.failsafe.action_after_s = 1.0;
+    let mut r = Rig::navigating(&cfg);
+    r.stall().store(true, Ordering::Relaxed);
+    let mut modes = Vec::new();
+    for _ in 0..240 {
+        modes.push(r.tick().mode);
+    }
+    assert!(modes.contains(&"failsafe_rtl"), "{modes:?}");
+    assert!(!modes.contains(&"pilot_override"), "{modes:?}");
+    assert_eq!(
+        r.lp.link().last_command_id.get(),
+        20,
+        "MAV_CMD_NAV_RETURN_TO_LAUNCH, repeated until honoured"
+    );
+    let mut s = r.lp.link().snap.get();
+    s.heartbeat.as_mut().unwrap().custom_mode = (4 << 16) | (5 << 24);
+    r.lp.link().snap.set(s);
+    let o = r.tick();
+    assert!(!o.sent);
+    assert_eq!(o.mode, "done");
 }
 
 #[test]

@@ -252,23 +252,27 @@ fn px4_loiter_and_hold_at_goal() {
 
 #[test]
 fn failsafe_handover_reads_as_done_not_as_a_pilot_override() {
-    for (autopilot, ours, to, want_params, confirmed) in [
+    let land = MavCmd::MAV_CMD_NAV_LAND;
+    let rtl = MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH;
+    for (autopilot, ours, to, want, name, confirmed) in [
         (
             PX4,
             px4_mode(6, 0),
             Handover::Land,
-            [1.0, 4.0, 6.0],
+            land,
+            "failsafe_land",
             px4_mode(4, 6),
         ),
         (
             PX4,
             px4_mode(6, 0),
             Handover::Return,
-            [1.0, 4.0, 5.0],
+            rtl,
+            "failsafe_rtl",
             px4_mode(4, 5),
         ),
-        (APM, 4, Handover::Return, [1.0, 6.0, 0.0], 6),
-        (APM, 4, Handover::Land, [1.0, 9.0, 0.0], 9),
+        (APM, 4, Handover::Return, rtl, "failsafe_rtl", 6),
+        (APM, 4, Handover::Land, land, "failsafe_land", 9),
     ] {
         let mut v = Vehicle::new(autopilot, ours, true);
         let mut r = Run::new(HandshakeConfig::default());
@@ -276,17 +280,22 @@ fn failsafe_handover_reads_as_done_not_as_a_pilot_override() {
         assert!(r.hs.hand_over(r.now, to).is_none());
         r.until(&mut v, "navigate", 3.0);
         let c = r.hs.hand_over(r.now, to).expect("in control");
-        assert_eq!(c.params[..3], want_params);
+        assert_eq!(c.command, want);
+        assert_eq!(r.hs.state(), name);
         assert!(r.hs.hand_over(r.now, to).is_none(), "already handing over");
-        // Zero setpoints until the autopilot confirms; the request is repeated.
+        // Zero setpoints until the autopilot confirms; the request is repeated every
+        // mode_retry_s, and a failsafe is not given up after mode_attempts.
         let mut repeats = 0;
-        for _ in 0..70 {
+        for _ in 0..70 * 5 {
             let s = r.tick(&mut v, false);
-            assert_eq!(s.state, "handover");
+            assert_eq!(s.state, name);
             assert!(s.stream_zero && !s.may_navigate);
-            repeats += usize::from(s.command.is_some());
+            if let Some(c) = s.command {
+                assert_eq!(c.command, want);
+                repeats += 1;
+            }
         }
-        assert_eq!(repeats, 1, "repeated after mode_retry_s");
+        assert_eq!(repeats, 5, "repeated after each mode_retry_s");
         v.switch(confirmed, r.now + 1);
         let s = r.tick(&mut v, false);
         assert_eq!(s.state, "done");

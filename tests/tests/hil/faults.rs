@@ -115,7 +115,17 @@ fn camera_stall_resume_zero_frames_garbage_then_long_stall_lands() {
         f.ticks().any(|t| t.safety == "failsafe_land"),
         "no failsafe_land tick"
     );
-    assert!(f.events_named("failsafe").next().is_some());
+    // The hand-over is ours: logged and recorded as failsafe_land, never as a pilot
+    // override.
+    assert!(f.events_named("failsafe_land").next().is_some());
+    assert!(
+        f.ticks().any(|t| t.mode == "failsafe_land"),
+        "no tick in handshake state failsafe_land"
+    );
+    assert!(
+        f.events_named("pilot_override").next().is_none(),
+        "the failsafe hand-over was logged as a pilot override"
+    );
     let landed = f
         .modes
         .iter()
