@@ -778,7 +778,21 @@ pub fn derive_daemon_config(
             }
         } else if let Some(s) = &cfg.fc.signing {
             let key_path = out_dir.join(format!("episode-{ep}.signing.key"));
-            std::fs::write(&key_path, &s.key_hex)?;
+            // Readable by us only: xnavd refuses a key file the group or others can read.
+            {
+                use std::os::unix::fs::OpenOptionsExt as _;
+                let mut f = std::fs::OpenOptions::new()
+                    .write(true)
+                    .create(true)
+                    .truncate(true)
+                    .mode(0o600)
+                    .open(&key_path)?;
+                f.write_all(s.key_hex.as_bytes())?;
+            }
+            {
+                use std::os::unix::fs::PermissionsExt as _;
+                std::fs::set_permissions(&key_path, std::fs::Permissions::from_mode(0o600))?;
+            }
             let mut t = toml::Table::new();
             t.insert(
                 "key_file".into(),
@@ -945,6 +959,15 @@ mod tests {
         assert_eq!(t["recorder"]["dir"].as_str(), Some("/etc/xnav/logs"));
         let key = t["link"]["signing"]["key_file"].as_str().unwrap();
         assert_eq!(std::fs::read_to_string(key).unwrap(), "ab".repeat(32));
+        {
+            use std::os::unix::fs::PermissionsExt as _;
+            let mode = std::fs::metadata(key).unwrap().permissions().mode();
+            assert_eq!(
+                mode & 0o077,
+                0,
+                "xnavd refuses a key others can read: {mode:o}"
+            );
+        }
         assert_eq!(t["link"]["signing"]["link_id"].as_integer(), Some(2));
     }
 }

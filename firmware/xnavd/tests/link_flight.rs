@@ -199,6 +199,9 @@ fn fly(kind: Kind, signed: bool) -> (Vec<Event>, Vec<(Instant, &'static str)>, l
     if signed {
         let p = dir.path().join("key");
         std::fs::write(&p, key).expect("key");
+        // The daemon refuses a key file others can read.
+        let private = <std::fs::Permissions as std::os::unix::fs::PermissionsExt>::from_mode(0o600);
+        std::fs::set_permissions(&p, private).expect("chmod");
         cfg.signing = Some(SigningConfig {
             key_file: p,
             link_id: 1,

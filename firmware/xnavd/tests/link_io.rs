@@ -254,7 +254,14 @@ fn key_file(dir: &tempfile::TempDir, key: &[u8; 32], hex: bool) -> std::path::Pa
     } else {
         std::fs::write(&p, key).expect("write");
     }
+    private(&p);
     p
+}
+
+/// `chmod 600`: the daemon refuses a key file others can read.
+fn private(p: &std::path::Path) {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(p, std::fs::Permissions::from_mode(0o600)).expect("chmod");
 }
 
 #[test]
@@ -336,6 +343,7 @@ fn bad_configs_are_refused_with_the_field_named() {
     let dir = tempfile::tempdir().expect("tmp");
     let short = dir.path().join("short.key");
     std::fs::write(&short, [1u8; 31]).expect("write");
+    private(&short);
     let mut c = cfg("udpin:0.0.0.0:0".into());
     c.signing = Some(SigningConfig {
         key_file: short,
@@ -530,4 +538,42 @@ fn try_send_never_blocks_and_counts_drops() {
     assert_eq!(rx.snapshot().counters.tx_dropped_full, refused);
     // An empty frame is refused, not sent.
     assert!(!tx.try_send(&OutFrame::new()));
+}
+
+/// A key file the group or others may read, or a key of all zero bytes, is a config error
+/// that names the file and says why; the same key chmod 600 is accepted.
+#[test]
+fn a_readable_or_all_zero_signing_key_is_refused() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().expect("tmp");
+    let key = test_key();
+    let mut c = cfg("udpin:127.0.0.1:0".into());
+    for hex in [false, true] {
+        let p = key_file(&dir, &key, hex);
+        c.signing = Some(SigningConfig {
+            key_file: p.clone(),
+            link_id: 0,
+        });
+        c.validate().expect("a private key file is accepted");
+        for mode in [0o640, 0o604, 0o644] {
+            std::fs::set_permissions(&p, std::fs::Permissions::from_mode(mode)).expect("chmod");
+            let e = format!("{:#}", c.validate().expect_err("readable key accepted"));
+            assert!(
+                e.contains("link.signing.key_file")
+                    && e.contains(&p.display().to_string())
+                    && e.contains("chmod 600"),
+                "mode {mode:o}: {e}"
+            );
+        }
+        let zero = key_file(&dir, &[0u8; 32], hex);
+        c.signing = Some(SigningConfig {
+            key_file: zero.clone(),
+            link_id: 0,
+        });
+        let e = format!("{:#}", c.validate().expect_err("zero key accepted"));
+        assert!(
+            e.contains(&zero.display().to_string()) && e.contains("all zero"),
+            "{e}"
+        );
+    }
 }

@@ -95,8 +95,9 @@ pub struct SigningConfig {
     /// characters (surrounding whitespace ignored) — the same key the autopilot has
     /// (PX4/ArduPilot `SETUP_SIGNING`). Make one with `head -c 32 /dev/urandom > key`; a
     /// key set up with MAVProxy's `signing setup PASSPHRASE` is SHA-256 of the passphrase:
-    /// `printf %s PASSPHRASE | sha256sum | cut -c1-64 > key`. Keep it readable by the
-    /// daemon's user only (a warning is logged otherwise).
+    /// `printf %s PASSPHRASE | sha256sum | cut -c1-64 > key`. It must be readable by the
+    /// daemon's user only (`chmod 600`): a key others can read is refused, as is one of
+    /// all zero bytes.
     pub key_file: PathBuf,
     /// The link id written into our signatures (0..255); one per physical link.
     #[serde(default)]
@@ -157,10 +158,37 @@ impl LinkConfig {
 }
 
 /// Read a 32-byte signing key: 32 raw bytes, or 64 hex characters.
+///
+/// Refused, with the file named: a key file the group or others may read (mode & 0o077):
+/// whoever reads the key can sign frames the autopilot obeys, so a leaked key is worse
+/// than none; and a key of all zero bytes, which is what an unset or wiped key looks like
+/// (and what anyone would try first).
 pub fn load_key(path: &Path) -> anyhow::Result<[u8; 32]> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let m = std::fs::metadata(path)
+            .with_context(|| format!("cannot read key file {}", path.display()))?;
+        let mode = m.permissions().mode() & 0o777;
+        if mode & 0o077 != 0 {
+            anyhow::bail!(
+                "key file {}: mode {mode:03o} lets the group or others read the signing key; \
+                 chmod 600 it",
+                path.display()
+            );
+        }
+    }
     let bytes =
         std::fs::read(path).with_context(|| format!("cannot read key file {}", path.display()))?;
-    parse_key(&bytes).with_context(|| format!("key file {}", path.display()))
+    let key = parse_key(&bytes).with_context(|| format!("key file {}", path.display()))?;
+    if key.iter().all(|&b| b == 0) {
+        anyhow::bail!(
+            "key file {}: the key is all zero bytes (unset or wiped); make one with \
+             head -c 32 /dev/urandom",
+            path.display()
+        );
+    }
+    Ok(key)
 }
 
 /// Parse key file contents: 32 raw bytes, or 64 hex characters (whitespace around ignored).
@@ -444,9 +472,6 @@ pub fn spawn(cfg: &LinkConfig, rt: &tokio::runtime::Handle) -> anyhow::Result<(L
     cfg.validate()?;
     let address = cfg.parsed_address()?;
     let signing = cfg.signing_key()?;
-    if let Some(s) = &cfg.signing {
-        warn_if_key_readable(&s.key_file);
-    }
     mono_us();
     let shared = Arc::new(Shared {
         snapshot: slot::LatestSlot::new(VehicleSnapshot::default()),
@@ -471,21 +496,4 @@ pub fn spawn(cfg: &LinkConfig, rt: &tokio::runtime::Handle) -> anyhow::Result<(L
             target: cfg.autopilot(),
         },
     ))
-}
-
-fn warn_if_key_readable(path: &Path) {
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        if let Ok(m) = std::fs::metadata(path) {
-            if m.permissions().mode() & 0o077 != 0 {
-                tracing::warn!(
-                    "signing key {} is readable by group/others; chmod 600 it",
-                    path.display()
-                );
-            }
-        }
-    }
-    #[cfg(not(unix))]
-    let _ = path;
 }
