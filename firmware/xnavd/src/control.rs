@@ -16,15 +16,14 @@
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 
-use mavlink::dialects::common::MavCmd;
 use xnav_policy::preprocess::depth_to_input;
 use xnav_policy::{state_features, DepthImage, Explanation, Policy, StateVec, DEPTH_LEN};
 
 use crate::config::{Config, FailsafeAction, GoalConfig, GoalFrame};
-use crate::depth::{Watchdog, WatchdogEvent, WatchdogHandle};
+use crate::depth::{NoReturn, Watchdog, WatchdogEvent, WatchdogHandle};
 use crate::encode::{Encoder, OutFrame};
 use crate::gcs::Gcs;
-use crate::handshake::Handshake;
+use crate::handshake::{Handover, Handshake};
 use crate::hw::{Clock, DepthSource, FlightLink};
 use crate::link::VehicleSnapshot;
 use crate::recording::RecorderTx;
@@ -33,9 +32,6 @@ use crate::safety::{
 };
 use crate::sdnotify::LoopHeartbeat;
 use crate::ticker::{TickInfo, Ticker};
-
-/// How often a land/return request is repeated until the autopilot leaves our mode (µs).
-const FAILSAFE_REPEAT_US: u64 = 1_000_000;
 
 /// The loop's settings, taken from the [`Config`] at start-up.
 #[derive(Clone, Debug)]
@@ -54,6 +50,13 @@ pub struct LoopSettings {
     pub safety: SafetyConfig,
     /// Blank frames are flown on above this height (`depth.blank_frame_min_height_m`).
     pub blank_frame_min_height_m: Option<f32>,
+    /// Frames with more no-return pixels than this fraction are not flown on below
+    /// `blank_frame_min_height_m` (`depth.max_no_return_fraction`).
+    pub max_no_return_fraction: f32,
+    /// The same for the central third of the image (`depth.max_no_return_fraction_centre`).
+    pub max_no_return_fraction_centre: f32,
+    /// Returns nearer than this count as an obstacle at this range (`depth.min_range_m`).
+    pub min_range_m: f32,
 }
 
 impl LoopSettings {
@@ -71,6 +74,9 @@ impl LoopSettings {
             overrun_log_interval_us: (cfg.control.overrun_log_interval_s as f64 * 1e6) as u64,
             safety: SafetyConfig::from_config(cfg),
             blank_frame_min_height_m: cfg.depth.blank_frame_min_height_m,
+            max_no_return_fraction: cfg.depth.max_no_return_fraction,
+            max_no_return_fraction_centre: cfg.depth.max_no_return_fraction_centre,
+            min_range_m: cfg.depth.min_range_m,
         }
     }
 }
@@ -154,7 +160,8 @@ pub struct LoopCounters {
     pub setpoints_sent: AtomicU64,
     /// Setpoints the link refused (queue full).
     pub setpoints_refused: AtomicU64,
-    /// Depth frames rejected (bad size or scale, or no valid pixel at all).
+    /// Depth frames rejected (bad size or scale, or more pixels without a return than
+    /// `depth.max_no_return_fraction[_centre]` allow below the blank-frame height).
     pub frames_rejected: AtomicU64,
     /// Ticks the supervisor overrode (anything but nominal).
     pub overrides: AtomicU64,
@@ -237,7 +244,6 @@ pub struct ControlLoop<C: Clock, D: DepthSource, L: FlightLink> {
     prev_rule: Rule,
     prev_connected: bool,
     prev_heartbeat: bool,
-    failsafe_sent_us: Option<u64>,
     overruns_logged: u64,
     last_overrun_log_us: Option<u64>,
     frames_rejected_logged: u64,
@@ -297,7 +303,6 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             prev_rule: Rule::Nominal,
             prev_connected: false,
             prev_heartbeat: false,
-            failsafe_sent_us: None,
             overruns_logged: 0,
             last_overrun_log_us: None,
             frames_rejected_logged: 0,
@@ -412,12 +417,22 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             let status = self.watchdog.observe(now, frame);
             if status.new_frame {
                 if let Some(f) = frame {
-                    match depth_to_input(&f.as_frame(), self.depth_max_m, &mut self.input) {
-                        // A frame without a single return is a covered or failed sensor,
-                        // not open space (the ground is in view): not flown on, unless
-                        // the vehicle is above `blank_frame_min_height_m`.
-                        Ok(d) if d.is_finite() || (d == f32::INFINITY && blank_is_open) => {
-                            self.depth_min_m = d;
+                    let df = f.as_frame();
+                    // A frame without a single return, or mostly without (whole frame or
+                    // its central third), is a covered or failed sensor, not open space
+                    // (the ground is in view): not flown on, unless the vehicle is above
+                    // `blank_frame_min_height_m`.
+                    let nr = NoReturn::measure(df.width, df.height, df.data);
+                    let too_blank = nr.whole > self.settings.max_no_return_fraction
+                        || nr.centre > self.settings.max_no_return_fraction_centre;
+                    match depth_to_input(&df, self.depth_max_m, &mut self.input) {
+                        Ok(d)
+                            if (!too_blank || blank_is_open)
+                                && (d.is_finite() || (d == f32::INFINITY && blank_is_open)) =>
+                        {
+                            // Nearer than the sensor's minimum range: something right at
+                            // the lens, an obstacle at that range, never open space.
+                            self.depth_min_m = d.max(self.settings.min_range_m);
                             self.input_received_us = Some(f.received_us);
                             self.input_frame_id = f.frame_id;
                             self.depth_mean = self.input.iter().sum::<f32>() / DEPTH_LEN as f32;
@@ -457,7 +472,9 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             self.event(
                 now,
                 "frame_rejected",
-                format_args!("{rejected} depth frames rejected (bad size/scale or no valid pixel)"),
+                format_args!(
+                    "{rejected} depth frames rejected (bad size/scale, or too many pixels without a return)"
+                ),
             );
         }
         let depth_age_us = self.input_received_us.map(|t| now.saturating_sub(t));
@@ -519,6 +536,12 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         }
 
         // --- safety ---
+        // Height above the ground for the floor: the downward rangefinder when the link
+        // has a fresh in-range reading, else height above the local origin.
+        let height_m = snap
+            .rangefinder
+            .and_then(|r| r.height_m(now, self.settings.safety.telemetry_stale_us))
+            .unwrap_or(-tel.pos_ned[2]);
         let (setpoint, verdict) = self.supervisor.check(&SafetyInput {
             now_us: now,
             depth_age_us,
@@ -530,6 +553,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             state: &self.state,
             explanation_finite,
             depth_min_m: self.depth_min_m,
+            height_m,
         });
         if verdict.rule != Rule::Nominal {
             self.counters.overrides.fetch_add(1, Ordering::Relaxed);
@@ -577,23 +601,24 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
                 ),
             );
         }
-        // Escalation to land/return: ask the autopilot (repeated at 1 Hz) while we still
-        // hold its mode; once it switches, the handshake stops all commanding.
+        // Escalation to land/return: hand the vehicle over through the handshake, which
+        // repeats the request until the autopilot has switched and then stops all
+        // commanding; the switch reads as ours (`failsafe_land` / `failsafe_rtl`, then
+        // `done`), not as a pilot override.
+        let mut mode = step.state;
         if let Some(action @ (FailsafeAction::Land | FailsafeAction::Return)) = verdict.escalated {
-            let due = self
-                .failsafe_sent_us
-                .is_none_or(|t| now.saturating_sub(t) >= FAILSAFE_REPEAT_US);
-            if due && self.handshake.in_control() {
-                self.failsafe_sent_us = Some(now);
-                let (cmd, what) = match action {
-                    FailsafeAction::Land => (MavCmd::MAV_CMD_NAV_LAND, "land"),
-                    _ => (MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH, "return to launch"),
-                };
-                self.encoder.command_long(cmd, [0.0; 7], 0, &mut self.frame);
+            let (to, name, what) = match action {
+                FailsafeAction::Land => (Handover::Land, "failsafe_land", "land"),
+                _ => (Handover::Return, "failsafe_rtl", "return to launch"),
+            };
+            if let Some(cmd) = self.handshake.hand_over(now, to) {
+                mode = self.handshake.state();
+                self.encoder
+                    .command_long(cmd.command, cmd.params, 0, &mut self.frame);
                 let ok = self.link.try_send(&self.frame);
                 self.event(
                     now,
-                    "failsafe",
+                    name,
                     format_args!(
                         "{what} requested after {:.1} s of forced hold ({})",
                         verdict.hold_ms / 1000.0,
@@ -618,15 +643,15 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         }
 
         // --- transitions worth an event ---
-        if step.state != self.prev_mode {
+        if mode != self.prev_mode {
             let prev = self.prev_mode;
-            self.prev_mode = step.state;
-            let name = if step.state == "pilot_override" {
+            self.prev_mode = mode;
+            let name = if mode == "pilot_override" {
                 "pilot_override"
             } else {
                 "mode"
             };
-            self.event(now, name, format_args!("{prev} -> {}", step.state));
+            self.event(now, name, format_args!("{prev} -> {mode}"));
         }
         if verdict.rule != self.prev_rule {
             let prev = self.prev_rule;
@@ -750,7 +775,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
                 s.command = out.unwrap_or(Setpoint::HOLD).as_array();
                 s.sent = sent;
                 s.safety = verdict.rule.name();
-                s.mode = step.state;
+                s.mode = mode;
                 s.tick_us = tick_us;
                 s.overrun = overrun;
             });
@@ -763,7 +788,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             sent,
             setpoint: out.unwrap_or(Setpoint::HOLD),
             verdict,
-            mode: step.state,
+            mode,
             tick_us,
         }
     }

@@ -227,6 +227,74 @@ fn frames_with_no_return_or_a_bad_size_are_not_flown_on() {
     }
 }
 
+/// `depth.max_no_return_fraction[_centre]`: a frame mostly without a return, or blank in
+/// its central third, is refused like an all-blank one (counted, the depth goes stale, the
+/// supervisor holds) below the blank-frame height, and flown on above it.
+#[test]
+fn mostly_blank_frames_or_a_blank_centre_are_not_flown_on_below_the_blank_frame_height() {
+    fn high(k: u64) -> Telemetry {
+        let mut t = hover(k);
+        t.pos_ned[2] = -6.0;
+        t
+    }
+    let mut cfg = Config::default();
+    cfg.depth.blank_frame_min_height_m = Some(4.5);
+    for fault in [3u32, 4] {
+        let mut r = Rig::navigating(&cfg);
+        r.ticks(5);
+        assert_eq!(
+            r.lp.counters().frames_rejected.load(Ordering::Relaxed),
+            0,
+            "the normal picture passes"
+        );
+        r.lp.depth().fault.store(fault, Ordering::Relaxed);
+        let o = r.ticks(8);
+        assert_eq!(o.verdict.rule, Rule::DepthStale, "fault {fault}");
+        assert_eq!(o.setpoint.as_array(), [0.0; 3]);
+        assert!(
+            r.lp.counters().frames_rejected.load(Ordering::Relaxed) >= 8,
+            "fault {fault}"
+        );
+        // Above the blank-frame height the same frames are flown on.
+        let mut r = Rig::navigating(&cfg);
+        r.tel = high;
+        r.ticks(5);
+        r.lp.depth().fault.store(fault, Ordering::Relaxed);
+        let o = r.ticks(8);
+        assert_ne!(o.verdict.rule, Rule::DepthStale, "fault {fault}, high");
+        assert_eq!(r.lp.counters().frames_rejected.load(Ordering::Relaxed), 0);
+    }
+    // The bounds are the configured ones: at 1 the mostly blank frame is flown on.
+    let mut loose = Config::default();
+    loose.depth.max_no_return_fraction = 1.0;
+    loose.depth.max_no_return_fraction_centre = 1.0;
+    let mut r = Rig::navigating(&loose);
+    r.lp.depth().fault.store(3, Ordering::Relaxed);
+    let o = r.ticks(8);
+    assert_ne!(o.verdict.rule, Rule::DepthStale);
+}
+
+/// `depth.min_range_m`: a return nearer than the sensor's minimum range is an obstacle at
+/// that range for the clearance guard, never open space.
+#[test]
+fn a_return_under_the_minimum_range_is_an_obstacle_at_that_range() {
+    let mut r = Rig::navigating(&Config::default());
+    let o = r.ticks(5);
+    assert_ne!(
+        o.verdict.rule,
+        Rule::Clearance,
+        "the normal picture is clear"
+    );
+    r.lp.depth().fault.store(5, Ordering::Relaxed);
+    let o = r.ticks(3);
+    assert_eq!(o.verdict.rule, Rule::Clearance);
+    assert_eq!(
+        o.verdict.value, 0.2,
+        "counted at depth.min_range_m, not 0.1 m"
+    );
+    assert_eq!(o.setpoint.vx_fwd, 0.0);
+}
+
 /// `depth.blank_frame_min_height_m`: a frame with no return is flown on (as open space)
 /// only above that height on fresh telemetry; below it, or without the setting, it is
 /// still a covered sensor.
@@ -311,15 +379,16 @@ fn a_long_stall_escalates_to_land_and_gives_control_away() {
     let mut r = Rig::navigating(&cfg);
     r.stall().store(true, Ordering::Relaxed);
     let cmds = r.lp.link().commands.get();
-    let mut landed = false;
+    let mut landed = None;
     for _ in 0..120 {
         let o = r.tick();
         if o.verdict.rule == Rule::FailsafeLand {
-            landed = true;
+            landed = Some(o);
             break;
         }
     }
-    assert!(landed);
+    let o = landed.expect("escalated to land");
+    assert_eq!(o.mode, "failsafe_land", "the hand-over is the handshake's");
     assert_eq!(r.lp.link().commands.get(), cmds + 1);
     assert_eq!(r.lp.link().last_command_id.get(), 21, "MAV_CMD_NAV_LAND");
     assert!(
@@ -332,11 +401,41 @@ fn a_long_stall_escalates_to_land_and_gives_control_away() {
     let o = r.ticks(30);
     assert_eq!(o.verdict.rule, Rule::FailsafeLand);
     assert_eq!(o.setpoint.as_array(), [0.0; 3]);
-    // The autopilot switching to AUTO.LAND ends our commanding.
+    assert_eq!(o.mode, "failsafe_land");
+    // The autopilot switching to AUTO.LAND ends our commanding, as the hand-over we
+    // asked for: `done`, not a pilot override.
     let mut s = r.lp.link().snap.get();
     s.heartbeat.as_mut().unwrap().custom_mode = (4 << 16) | (6 << 24);
     r.lp.link().snap.set(s);
-    assert!(!r.tick().sent);
+    let o = r.tick();
+    assert!(!o.sent);
+    assert_eq!(o.mode, "done");
+}
+
+#[test]
+fn a_long_stall_escalates_to_return_and_reads_as_failsafe_rtl() {
+    let mut cfg = Config::default();
+    cfg.failsafe.action = FailsafeAction::Return;
+    cfg.failsafe.action_after_s = 1.0;
+    let mut r = Rig::navigating(&cfg);
+    r.stall().store(true, Ordering::Relaxed);
+    let mut modes = Vec::new();
+    for _ in 0..240 {
+        modes.push(r.tick().mode);
+    }
+    assert!(modes.contains(&"failsafe_rtl"), "{modes:?}");
+    assert!(!modes.contains(&"pilot_override"), "{modes:?}");
+    assert_eq!(
+        r.lp.link().last_command_id.get(),
+        20,
+        "MAV_CMD_NAV_RETURN_TO_LAUNCH, repeated until honoured"
+    );
+    let mut s = r.lp.link().snap.get();
+    s.heartbeat.as_mut().unwrap().custom_mode = (4 << 16) | (5 << 24);
+    r.lp.link().snap.set(s);
+    let o = r.tick();
+    assert!(!o.sent);
+    assert_eq!(o.mode, "done");
 }
 
 #[test]
@@ -430,4 +529,72 @@ fn a_two_action_model_flies_with_the_daemon_holding_its_height() {
         }
     }
     assert!(seen);
+}
+
+/// `limits.min_height_m`: the floor is measured by the downward rangefinder when the link
+/// has a fresh reading (terrain under the vehicle), else above the local origin.
+#[test]
+fn the_minimum_height_stops_a_descent_over_rising_ground_seen_by_the_rangefinder() {
+    let model =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/test-actor-2a.onnx");
+    let mut r = Rig::navigating_with(&Config::default(), &model);
+    // 0.3 m above the 2-action model's 5 m hold: it descends (0.3 m/s).
+    r.tel = |k| Telemetry {
+        pos_ned: [0.01 * k as f32, 0.0, -5.3],
+        vel_ned: [0.5, 0.0, 0.0],
+        yaw: 0.0,
+        yaw_rate: 0.0,
+    };
+    let descending = r.ticks(5);
+    assert!(
+        (descending.setpoint.vz_down - 0.3).abs() < 1e-5,
+        "{descending:?}"
+    );
+    // The rangefinder sees the ground 0.8 m below: no descent, counted as an override.
+    let overrides = r.lp.counters().overrides.load(Ordering::Relaxed);
+    let mut floor = None;
+    for _ in 0..5 {
+        let mut s = r.lp.link().snap.get();
+        s.rangefinder = Some(xnavd::link::Rangefinder {
+            distance_m: 0.8,
+            min_m: 0.1,
+            max_m: 12.0,
+            stamp_us: r.clock.now_us(),
+        });
+        r.lp.link().snap.set(s);
+        floor = Some(r.tick());
+    }
+    let o = floor.unwrap();
+    assert_eq!(o.verdict.rule, Rule::MinHeight);
+    assert_eq!(o.verdict.value, 0.8);
+    assert_eq!(o.setpoint.vz_down, 0.0);
+    assert!(r.lp.counters().overrides.load(Ordering::Relaxed) >= overrides + 5);
+    // A stale reading falls back to the local height (5.3 m): descending again.
+    let o = r.ticks(20);
+    assert!((o.setpoint.vz_down - 0.3).abs() < 1e-5, "{o:?}");
+    // Without a rangefinder the local height counts: with the floor at 6 m, no descent
+    // at 5.3 m; a fresh rangefinder reading of 8 m (a slope falling away) lets it descend.
+    let mut cfg = Config::default();
+    cfg.limits.min_height_m = 6.0;
+    let mut r = Rig::navigating_with(&cfg, &model);
+    r.tel = |k| Telemetry {
+        pos_ned: [0.01 * k as f32, 0.0, -5.3],
+        vel_ned: [0.5, 0.0, 0.0],
+        yaw: 0.0,
+        yaw_rate: 0.0,
+    };
+    let o = r.ticks(5);
+    assert_eq!(o.verdict.rule, Rule::MinHeight);
+    assert!((o.verdict.value - 5.3).abs() < 1e-5, "{o:?}");
+    assert_eq!(o.setpoint.vz_down, 0.0);
+    let mut s = r.lp.link().snap.get();
+    s.rangefinder = Some(xnavd::link::Rangefinder {
+        distance_m: 8.0,
+        min_m: 0.1,
+        max_m: 12.0,
+        stamp_us: r.clock.now_us(),
+    });
+    r.lp.link().snap.set(s);
+    let o = r.tick();
+    assert!((o.setpoint.vz_down - 0.3).abs() < 1e-5, "{o:?}");
 }
