@@ -111,7 +111,10 @@ pub struct DepthConfig {
     /// A frame in which more than this fraction of the pixels have no return is not flown
     /// on below `blank_frame_min_height_m` (0..1): a mostly blank frame is a covered,
     /// fogged or sun-blinded lens as often as open space, and the policy would read it as
-    /// open space. 1 turns the check off (only an all-blank frame is refused then).
+    /// open space. 1 (the default) turns the check off (only an all-blank frame is refused
+    /// then): a level camera over open ground sees no return above the horizon and beyond
+    /// its range, so mostly blank frames are normal in flight; set a bound (e.g. 0.9) for
+    /// a camera pitched down at the ground.
     pub max_no_return_fraction: f32,
     /// The same bound for the central third of the image (the middle cell of a 3x3 grid):
     /// what is straight ahead matters most, and a smudge there hides an obstacle while
@@ -132,8 +135,8 @@ impl Default for DepthConfig {
             realsense: RealsenseConfig::default(),
             watchdog_ms: 1000,
             blank_frame_min_height_m: None,
-            max_no_return_fraction: 0.9,
-            max_no_return_fraction_centre: 0.9,
+            max_no_return_fraction: 1.0,
+            max_no_return_fraction_centre: 1.0,
             min_range_m: 0.2,
         }
     }

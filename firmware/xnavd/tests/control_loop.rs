@@ -239,6 +239,8 @@ fn mostly_blank_frames_or_a_blank_centre_are_not_flown_on_below_the_blank_frame_
     }
     let mut cfg = Config::default();
     cfg.depth.blank_frame_min_height_m = Some(4.5);
+    cfg.depth.max_no_return_fraction = 0.9;
+    cfg.depth.max_no_return_fraction_centre = 0.9;
     for fault in [3u32, 4] {
         let mut r = Rig::navigating(&cfg);
         r.ticks(5);
