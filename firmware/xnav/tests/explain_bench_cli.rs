@@ -418,3 +418,35 @@ fn explain_exact_matches_independent_exact_shapley_for_both_action_counts() {
         }
     }
 }
+
+#[test]
+fn explain_reads_its_input_from_stdin_with_a_dash() {
+    use std::io::Write as _;
+    let g = golden();
+    let c = &g["cases"][1];
+    let input = json!({"depth": c["depth"], "state": c["state"]});
+    let m = model().display().to_string();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_xnav"))
+        .args(["explain", "--model", &m, "--input", "-"])
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(input.to_string().as_bytes())
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let from_file = explain(dir.path(), &input, &[]);
+    assert_eq!(v, from_file, "stdin and a file give the same answer");
+}
