@@ -2,7 +2,7 @@
 # Instructions per explained tick (forward + head DeepSHAP + SHAP-CAM + text), per plain
 # forward and per pixel-level DeepSHAP, counted by valgrind's callgrind: runs the
 # `ticks` example with N1 and N2 iterations and divides the difference, so model loading
-# and start-up cancel out. Target (issue 2): <= 3 M instructions per explained tick.
+# and start-up cancel out. Target: <= 3 M instructions per explained tick.
 #
 #   scripts/callgrind_tick.sh [MODEL] [N1] [N2]
 set -euo pipefail

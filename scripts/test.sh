@@ -15,7 +15,7 @@ fi
 echo "test: deploy checks done at $SECONDS s; cargo test --workspace follows"
 cargo test --workspace
 
-# The training env (issue 5): build the pyo3 module into a throw-away venv (no torch) and
+# The training env: build the pyo3 module into a throw-away venv (no torch) and
 # run its Gymnasium smoke tests. Debug profile: reuses the test build's dependencies.
 echo "test: python env smoke test at $SECONDS s"
 PYENV_DIR="$(realpath -m "${CARGO_TARGET_DIR:-target}/ci-pyenv")"

@@ -157,32 +157,15 @@ pub fn reward(cfg: &RewardConfig, x: &RewardInputs) -> RewardTerms {
     }
 }
 
-/// The paper's action ranges: v_xy 0..4 m/s, v_z -1..1 m/s (up positive), yaw rate +-60 deg/s.
+/// The paper's action ranges: v_xy 0..4 m/s, v_z -1..1 m/s (up positive), yaw rate +-60 deg/s
+/// (the firmware's own copy, [`ModelMeta::assumed_for_plain`]).
 pub fn paper_actions() -> Vec<ActionSpec> {
-    let a = |name: &str, unit: &str, low: f32, high: f32| ActionSpec {
-        name: name.into(),
-        unit: unit.into(),
-        low,
-        high,
-        text_delta: 0.1,
-    };
-    vec![
-        a("v_xy", "m/s", 0.0, 4.0),
-        a("v_z", "m/s", -1.0, 1.0),
-        a("yaw_rate", "rad/s", -60f32.to_radians(), 60f32.to_radians()),
-    ]
+    ModelMeta::assumed_for_plain(ActionSet::Full).actions
 }
 
 /// The paper's state scaling (d_xy 70, d_z span 10 clip 5, v_xy 4, v_z 1, yaw rate 60 deg/s).
 pub fn paper_state_scale() -> StateScale {
-    StateScale {
-        d_xy_max: 70.0,
-        d_z_span: 10.0,
-        d_z_clip: 5.0,
-        v_xy_max: 4.0,
-        v_z_max: 1.0,
-        yaw_rate_max: 60f32.to_radians(),
-    }
+    ModelMeta::assumed_for_plain(ActionSet::Full).state_scale
 }
 
 /// Everything an episode needs. Defaults: the paper's training setup.

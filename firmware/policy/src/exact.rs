@@ -198,17 +198,8 @@ impl ExactHeadShapley {
                     _mm256_storeu_ps(acc[0].as_mut_ptr().add(8 * q), a0[q]);
                     _mm256_storeu_ps(acc[1].as_mut_ptr().add(8 * q), a1[q]);
                 }
-                for (idx, acc) in [(s, &acc[0]), (s + 1, &acc[1])] {
-                    let mut v = [0.0f32; MAX_ACTIONS];
-                    for a in 0..n_act {
-                        let mut o = self.fc3_b[a];
-                        for k in 0..HIDDEN2 {
-                            o = self.fc3_w[a][k].mul_add(acc[k].max(0.0), o);
-                        }
-                        v[a] = o.tanh();
-                    }
-                    self.values[idx] = v;
-                }
+                self.values[s] = self.head_out::<kernels::Fused>(&acc[0], n_act);
+                self.values[s + 1] = self.head_out::<kernels::Fused>(&acc[1], n_act);
             }
         }
     }
@@ -216,6 +207,20 @@ impl ExactHeadShapley {
     #[cfg(not(target_arch = "x86_64"))]
     fn values_fused(&mut self) {
         self.values_impl::<kernels::Fused>()
+    }
+
+    /// The last layer and tanh for one coalition's 32 second-layer pre-activations.
+    #[inline(always)]
+    fn head_out<M: Madd>(&self, acc: &[f32; HIDDEN2], n_act: usize) -> [f32; MAX_ACTIONS] {
+        let mut v = [0.0f32; MAX_ACTIONS];
+        for a in 0..n_act {
+            let mut o = self.fc3_b[a];
+            for k in 0..HIDDEN2 {
+                o = M::madd(self.fc3_w[a][k], acc[k].max(0.0), o);
+            }
+            v[a] = o.tanh();
+        }
+        v
     }
 
     /// The head's output for every coalition, two at a time (coalitions `2m` and `2m+1`
@@ -238,17 +243,8 @@ impl ExactHeadShapley {
                     acc1[k] = M::madd(h1, w[k], acc1[k]);
                 }
             }
-            for (idx, acc) in [(s, &acc0), (s + 1, &acc1)] {
-                let mut v = [0.0f32; MAX_ACTIONS];
-                for a in 0..n_act {
-                    let mut o = self.fc3_b[a];
-                    for k in 0..HIDDEN2 {
-                        o = M::madd(self.fc3_w[a][k], acc[k].max(0.0), o);
-                    }
-                    v[a] = o.tanh();
-                }
-                self.values[idx] = v;
-            }
+            self.values[s] = self.head_out::<M>(&acc0, n_act);
+            self.values[s + 1] = self.head_out::<M>(&acc1, n_act);
         }
     }
 }

@@ -34,24 +34,22 @@ impl ActionInfo {
     }
 }
 
+/// Names and ranges of a model's outputs, for axes and labels.
+fn action_infos(meta: &ModelMeta) -> Vec<ActionInfo> {
+    meta.actions
+        .iter()
+        .map(|spec| ActionInfo {
+            name: spec.name.clone(),
+            unit: spec.unit.clone(),
+            low: spec.low,
+            high: spec.high,
+        })
+        .collect()
+}
+
 /// The paper's action ranges, used when the log carries no usable model metadata.
-fn default_actions() -> Vec<ActionInfo> {
-    let a = |name: &str, unit: &str, low, high| ActionInfo {
-        name: name.into(),
-        unit: unit.into(),
-        low,
-        high,
-    };
-    vec![
-        a("v_xy", "m/s", 0.0, 4.0),
-        a("v_z", "m/s", -1.0, 1.0),
-        a(
-            "yaw_rate",
-            "rad/s",
-            -std::f32::consts::FRAC_PI_3,
-            std::f32::consts::FRAC_PI_3,
-        ),
-    ]
+fn default_actions(set: xnav_policy::ActionSet) -> Vec<ActionInfo> {
+    action_infos(&ModelMeta::assumed_for_plain(set))
 }
 
 /// The paper's reference state (network units).
@@ -147,7 +145,7 @@ impl LogData {
         let mut d = LogData {
             meta: None,
             model_meta: None,
-            actions: default_actions(),
+            actions: default_actions(xnav_policy::ActionSet::Full),
             reference_state: DEFAULT_REFERENCE_STATE,
             ticks: Vec::new(),
             episodes: Vec::new(),
@@ -191,16 +189,7 @@ impl LogData {
         if let Some(m) = &d.meta {
             if let Ok(mm) = serde_json::from_value::<ModelMeta>(m.model_meta.clone()) {
                 if mm.validate().is_ok() {
-                    d.actions = mm
-                        .actions
-                        .iter()
-                        .map(|spec| ActionInfo {
-                            name: spec.name.clone(),
-                            unit: spec.unit.clone(),
-                            low: spec.low,
-                            high: spec.high,
-                        })
-                        .collect();
+                    d.actions = action_infos(&mm);
                     if mm.reference_state.len() == STATE_LEN {
                         d.reference_state.copy_from_slice(&mm.reference_state);
                     }
@@ -210,17 +199,7 @@ impl LogData {
         }
         if d.model_meta.is_none() && d.ticks.first().is_some_and(|t| t.action.len() == 2) {
             // No usable metadata and a 2-action log: the paper's real-flight ranges.
-            let mm = ModelMeta::assumed_for_plain(xnav_policy::ActionSet::HeightHold);
-            d.actions = mm
-                .actions
-                .iter()
-                .map(|spec| ActionInfo {
-                    name: spec.name.clone(),
-                    unit: spec.unit.clone(),
-                    low: spec.low,
-                    high: spec.high,
-                })
-                .collect();
+            d.actions = default_actions(xnav_policy::ActionSet::HeightHold);
         }
         // Every drawn tick has the model's action count.
         let n = d.actions.len();

@@ -34,9 +34,7 @@ th{background:#f3f3f3}img{max-width:100%;border:1px solid #ddd}.note{background:
 
 /// Per tick with exact head Shapley values: relative L2 distance of DeepSHAP from them,
 /// `|deep - exact| / |exact|` per action, in action order (NaN when exact is all zero).
-pub fn exact_disagreement(d: &LogData) -> Vec<(u64, Vec<f32>)> {
-    let by_tick: std::collections::HashMap<u64, &xnav_proto::record::TickRecord> =
-        d.ticks.iter().map(|t| (t.tick, t)).collect();
+pub fn exact_disagreement(d: &LogData, by_tick: &TickIndex<'_>) -> Vec<(u64, Vec<f32>)> {
     let mut out = Vec::new();
     for t in &d.ticks {
         let (Some(ex), Some(of)) = (&t.exact_head_shapley, t.exact_of_tick) else {
@@ -63,8 +61,12 @@ pub fn exact_disagreement(d: &LogData) -> Vec<(u64, Vec<f32>)> {
     out
 }
 
+/// Ticks by their `tick` counter.
+pub type TickIndex<'a> = std::collections::HashMap<u64, &'a xnav_proto::record::TickRecord>;
+
 fn exact_section(h: &mut String, d: &LogData) {
-    let dis = exact_disagreement(d);
+    let by_tick: TickIndex<'_> = d.ticks.iter().map(|t| (t.tick, t)).collect();
+    let dis = exact_disagreement(d, &by_tick);
     h.push_str("<h2>DeepSHAP against exact head Shapley</h2>");
     if dis.is_empty() {
         h.push_str("<p>This log carries no exact head Shapley values (<code>control.exact_head_shapley_hz = 0</code>, or a harness log).</p>\n");
@@ -99,8 +101,6 @@ Single-pass DeepSHAP approximates them; the relative L2 distance <code>|DeepSHAP
     }
     h.push_str("</table>\n");
     // The latest explained tick side by side.
-    let by_tick: std::collections::HashMap<u64, &xnav_proto::record::TickRecord> =
-        d.ticks.iter().map(|t| (t.tick, t)).collect();
     if let Some(t) = d
         .ticks
         .iter()
