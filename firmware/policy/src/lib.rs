@@ -11,8 +11,10 @@ pub mod features;
 mod kernels;
 pub mod model;
 mod onnx;
+pub mod onnx_pb;
 pub mod preprocess;
 pub mod text;
+#[cfg(feature = "tract-ref")]
 pub mod tract_ref;
 
 pub use features::{state_features, Telemetry};

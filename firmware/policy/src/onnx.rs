@@ -2,15 +2,16 @@
 //! shapes both PyTorch exporters produce, refuse anything else with a message that says
 //! what differs, and copy the weights into fixed-size arrays.
 //!
-//! tract only parses the protobuf here; the graph is matched by hand so that a model
+//! `prost` only decodes the protobuf here ([`crate::onnx_pb`]); the graph is matched by hand so that a model
 //! which would *run* but is not the network the firmware computes (an extra layer, another
 //! pool, a transposed input) is refused at load instead of silently mis-explained.
 
 use std::collections::HashMap;
 use std::path::Path;
 
-use tract_onnx::pb::{self, tensor_proto::DataType, ModelProto, NodeProto, TensorProto};
-use tract_onnx::prelude::Framework;
+use prost::Message;
+
+use crate::onnx_pb::{self as pb, tensor_proto::DataType, ModelProto, NodeProto, TensorProto};
 
 use crate::model::{ActionSet, ModelError, ModelMeta, META_KEY};
 use crate::MAX_ACTIONS;
@@ -67,12 +68,14 @@ pub(crate) fn load(path: &Path, allow_plain: bool) -> Result<Loaded, ModelError>
     if path.is_dir() {
         return Err(err(path, "is a directory, not an ONNX model file"));
     }
-    let proto = tract_onnx::onnx().proto_model_for_path(path).map_err(|e| {
+    let bytes = std::fs::read(path).map_err(|e| err(path, format!("cannot read: {e}")))?;
+    let proto = ModelProto::decode(bytes.as_slice()).map_err(|e| {
         err(
             path,
             format!("not an ONNX model (protobuf decode failed: {e})"),
         )
     })?;
+    drop(bytes);
     let graph = proto
         .graph
         .as_ref()

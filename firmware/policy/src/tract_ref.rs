@@ -1,5 +1,6 @@
-//! tract's own execution of the same ONNX file: the reference our forward pass is tested
-//! against, and the baseline `xnav bench` measures in the same process.
+//! tract's own execution of the same ONNX file: the independent reference our forward pass
+//! is tested against, and the baseline `xnav bench` measures in the same process. Behind
+//! the `tract-ref` feature: tests and tools only, never the flight binary.
 //! Planned once, run many (it still allocates per run: not for the control loop).
 
 use std::path::Path;

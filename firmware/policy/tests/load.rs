@@ -5,7 +5,7 @@ mod common;
 
 use common::*;
 use prost::Message;
-use tract_onnx::pb::ModelProto;
+use xnav_policy::onnx_pb::ModelProto;
 use xnav_policy::{ActionSet, Policy};
 
 fn refused(path: &std::path::Path) -> String {
@@ -163,10 +163,10 @@ fn other_tensor_shapes_are_refused() {
     let small = with(&m, |m| {
         let g = m.graph.as_mut().unwrap();
         let v = &mut g.input[0];
-        let tract_onnx::pb::type_proto::Value::TensorType(t) =
+        let xnav_policy::onnx_pb::type_proto::Value::TensorType(t) =
             v.r#type.as_mut().unwrap().value.as_mut().unwrap();
         t.shape.as_mut().unwrap().dim[2].value =
-            Some(tract_onnx::pb::tensor_shape_proto::dimension::Value::DimValue(64));
+            Some(xnav_policy::onnx_pb::tensor_shape_proto::dimension::Value::DimValue(64));
     });
     let e = refused(&write_model(dir.path(), "small.onnx", &small));
     assert!(
@@ -353,12 +353,12 @@ fn an_output_that_is_not_two_or_three_wide_or_disagrees_with_the_metadata_is_ref
     // A 4-wide output is refused whatever the metadata says.
     let wide = with(&m, |m| {
         let g = m.graph.as_mut().unwrap();
-        if let Some(tract_onnx::pb::type_proto::Value::TensorType(t)) =
+        if let Some(xnav_policy::onnx_pb::type_proto::Value::TensorType(t)) =
             g.output[0].r#type.as_mut().and_then(|t| t.value.as_mut())
         {
             if let Some(s) = t.shape.as_mut() {
                 s.dim[1].value =
-                    Some(tract_onnx::pb::tensor_shape_proto::dimension::Value::DimValue(4));
+                    Some(xnav_policy::onnx_pb::tensor_shape_proto::dimension::Value::DimValue(4));
             }
         }
     });

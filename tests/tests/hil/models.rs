@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use prost::Message;
-use tract_onnx::pb::ModelProto;
+use xnav_policy::onnx_pb::ModelProto;
 
 const FC1: (usize, usize) = (64, 14);
 const FC2: (usize, usize) = (32, 64);

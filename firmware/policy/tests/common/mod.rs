@@ -9,10 +9,10 @@ use std::path::{Path, PathBuf};
 use prost::Message;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use tract_onnx::pb::{
-    self, attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto, type_proto,
-    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, StringStringEntryProto,
-    TensorProto, TensorShapeProto, TypeProto, ValueInfoProto,
+use xnav_policy::onnx_pb::{
+    self as pb, attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto,
+    type_proto, AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto,
+    StringStringEntryProto, TensorProto, TensorShapeProto, TypeProto, ValueInfoProto,
 };
 use xnav_policy::{DepthImage, StateVec, DEPTH_H, DEPTH_LEN, DEPTH_W};
 
