@@ -6,7 +6,10 @@
 //! a coalition is `lo[S & 127] + hi[S >> 7]`: two tables of partial sums over 7 inputs
 //! each, built in f64 once per call, so no error drifts along the coalition order (a
 //! Gray-code walk would accumulate 16 384 float32 updates). The 64 -> 32 layer runs two
-//! coalitions at a time, dense (an inactive ReLU multiplies by 0). All buffers are
+//! coalitions at a time over the units that can be on for the shared upper half (the
+//! rest are ReLU 0 in all 128 coalitions of that half: skipped, same sums). The output
+//! tanh runs branch-free in f64 over each action's row, and the Shapley sum over
+//! contiguous runs in four f64 lanes. All buffers are
 //! allocated in [`ExactHeadShapley::new`]; the explainer owns a copy of the head so it can
 //! run on its own thread, beside the control loop.
 
@@ -39,10 +42,14 @@ pub struct ExactHeadShapley {
     lo: Vec<[f32; HIDDEN1]>,
     /// First-layer partial sums over inputs 7..14, `[subset]`.
     hi: Vec<[f32; HIDDEN1]>,
-    /// Head output (tanh) of every coalition, `[coalition][action]`.
-    values: Vec<[f32; MAX_ACTIONS]>,
-    /// Shapley weight `|S|! (n-1-|S|)! / n!` by coalition size.
-    weight: [f64; N],
+    /// `max` over subsets of `lo`, per unit: with `lo_max[j] + hi[n][j] <= 0` unit `j` is
+    /// off (ReLU 0) in all 128 coalitions that share `hi[n]`, and is skipped there.
+    lo_max: [f32; HIDDEN1],
+    /// Head output (tanh) of every coalition, `[action][coalition]`: the Shapley sum runs
+    /// down contiguous rows.
+    values: Box<[[f32; COALITIONS]; MAX_ACTIONS]>,
+    /// Shapley weight `|S|! (n-1-|S|)! / n!` of every coalition `S`.
+    weight: Box<[f64; COALITIONS]>,
 }
 
 impl ExactHeadShapley {
@@ -62,7 +69,11 @@ impl ExactHeadShapley {
             }
         }
         let fact = |n: usize| (1..=n).map(|v| v as f64).product::<f64>();
-        let weight = std::array::from_fn(|s| fact(s) * fact(N - 1 - s) / fact(N));
+        let by_size: [f64; N] = std::array::from_fn(|s| fact(s) * fact(N - 1 - s) / fact(N));
+        let mut weight = Box::new([0.0f64; COALITIONS]);
+        for (s, w) in weight.iter_mut().enumerate() {
+            *w = by_size[(s as u32).count_ones() as usize % N];
+        }
         ExactHeadShapley {
             set,
             fc1_w: Box::new(*fc1_w),
@@ -74,7 +85,8 @@ impl ExactHeadShapley {
             fused: crate::Kernels::best() == crate::Kernels::Fused,
             lo: vec![[0.0; HIDDEN1]; HALF_SETS],
             hi: vec![[0.0; HIDDEN1]; HALF_SETS],
-            values: vec![[0.0; MAX_ACTIONS]; COALITIONS],
+            lo_max: [0.0; HIDDEN1],
+            values: Box::new([[0.0; COALITIONS]; MAX_ACTIONS]),
             weight,
         }
     }
@@ -101,26 +113,37 @@ impl ExactHeadShapley {
             self.values_impl::<kernels::Plain>();
         }
         let n_act = self.set.len();
-        // phi_i = sum over S without i of w(|S|) (v(S+i) - v(S)): a null input gets exactly 0.
         let mut phi = [[0.0f64; N]; MAX_ACTIONS];
-        for s in 0..COALITIONS {
-            let v = &self.values[s];
-            let w = self.weight[(s as u32).count_ones() as usize % N];
-            for i in 0..N {
-                if s & (1 << i) != 0 {
-                    continue;
-                }
-                let with = &self.values[s | (1 << i)];
-                for a in 0..n_act {
-                    phi[a][i] += w * (with[a] as f64 - v[a] as f64);
-                }
-            }
+        if self.fused {
+            self.shapley_sum_fused(n_act, &mut phi);
+        } else {
+            shapley_sum(&self.values, &self.weight, n_act, &mut phi);
         }
         for (a, row) in out.iter_mut().enumerate() {
             for (i, o) in row.iter_mut().enumerate() {
                 *o = if a < n_act { phi[a][i] as f32 } else { 0.0 };
             }
         }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn shapley_sum_fused(&self, n_act: usize, phi: &mut [[f64; N]; MAX_ACTIONS]) {
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2(
+            values: &[[f32; COALITIONS]; MAX_ACTIONS],
+            weight: &[f64; COALITIONS],
+            n_act: usize,
+            phi: &mut [[f64; N]; MAX_ACTIONS],
+        ) {
+            shapley_sum(values, weight, n_act, phi)
+        }
+        // SAFETY: `fused` is set only when `Kernels::best` detected AVX2 and FMA.
+        unsafe { avx2(&self.values, &self.weight, n_act, phi) }
+    }
+
+    #[cfg(not(target_arch = "x86_64"))]
+    fn shapley_sum_fused(&self, n_act: usize, phi: &mut [[f64; N]; MAX_ACTIONS]) {
+        shapley_sum(&self.values, &self.weight, n_act, phi)
     }
 
     /// The two first-layer half tables for this `x`, `r` (f64 sums, stored f32).
@@ -150,6 +173,27 @@ impl ExactHeadShapley {
                 self.hi[m][j] = hi as f32;
             }
         }
+        for j in 0..HIDDEN1 {
+            self.lo_max[j] = self
+                .lo
+                .iter()
+                .map(|l| l[j])
+                .fold(f32::NEG_INFINITY, f32::max);
+        }
+    }
+
+    /// The units that can be on in the 128 coalitions sharing `hi[n]`, in order. Float
+    /// addition is monotonic, so a unit left out has ReLU 0 in every one of them and the
+    /// sums over the rest are the dense sums exactly.
+    #[inline(always)]
+    fn live_units(&self, n: usize, live: &mut [u8; HIDDEN1]) -> usize {
+        let hi = &self.hi[n];
+        let mut count = 0;
+        for j in 0..HIDDEN1 {
+            live[count] = j as u8;
+            count += (self.lo_max[j] + hi[j] > 0.0) as usize;
+        }
+        count
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -160,15 +204,22 @@ impl ExactHeadShapley {
 
     /// [`Self::values_impl`] with the 64 -> 32 layer in AVX2 registers: two coalitions,
     /// 4 x 8 outputs each, every weight row loaded once for both (LLVM did not keep the
-    /// generic loop's accumulators in registers). Same sums in the same order as the
-    /// generic `Fused` loop, so the same results.
+    /// generic loop's accumulators in registers), and the last layer as four 8-wide FMAs
+    /// and a horizontal sum per action. The 64 -> 32 sums are the generic `Fused` loop's in
+    /// the same order; the last layer sums in another order (float32 rounding apart, the
+    /// same values).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn values_avx2(&mut self) {
         use std::arch::x86_64::*;
         let n_act = self.set.len();
         let b2 = self.fc2_b.as_ptr();
+        let mut live = [0u8; HIDDEN1];
+        let mut n_live = 0;
         for s in (0..COALITIONS).step_by(2) {
+            if s & (HALF_SETS - 1) == 0 {
+                n_live = self.live_units(s >> HALF, &mut live);
+            }
             let lo0 = &self.lo[s & (HALF_SETS - 1)];
             let lo1 = &self.lo[(s + 1) & (HALF_SETS - 1)];
             let hi = &self.hi[s >> HALF];
@@ -182,7 +233,8 @@ impl ExactHeadShapley {
                     _mm256_loadu_ps(b2.add(24)),
                 ];
                 let mut a1 = a0;
-                for j in 0..HIDDEN1 {
+                for &j in &live[..n_live] {
+                    let j = j as usize;
                     let h0 = (lo0[j] + hi[j]).max(0.0);
                     let h1 = (lo1[j] + hi[j]).max(0.0);
                     let (v0, v1) = (_mm256_set1_ps(h0), _mm256_set1_ps(h1));
@@ -193,14 +245,36 @@ impl ExactHeadShapley {
                         a1[q] = _mm256_fmadd_ps(v1, wq, a1[q]);
                     }
                 }
-                let mut acc = [[0.0f32; HIDDEN2]; 2];
-                for q in 0..4 {
-                    _mm256_storeu_ps(acc[0].as_mut_ptr().add(8 * q), a0[q]);
-                    _mm256_storeu_ps(acc[1].as_mut_ptr().add(8 * q), a1[q]);
+                // Last layer in registers: per action, 4 FMAs over the 32 ReLU'd units,
+                // then one horizontal sum (not a 32-long dependent chain per action).
+                let zero = _mm256_setzero_ps();
+                let r0 = a0.map(|v| _mm256_max_ps(v, zero));
+                let r1 = a1.map(|v| _mm256_max_ps(v, zero));
+                for a in 0..n_act {
+                    let w = self.fc3_w[a].as_ptr();
+                    let wq = [
+                        _mm256_loadu_ps(w),
+                        _mm256_loadu_ps(w.add(8)),
+                        _mm256_loadu_ps(w.add(16)),
+                        _mm256_loadu_ps(w.add(24)),
+                    ];
+                    let dot = |r: &[__m256; 4]| {
+                        let p = _mm256_fmadd_ps(r[1], wq[1], _mm256_mul_ps(r[0], wq[0]));
+                        let q = _mm256_fmadd_ps(r[3], wq[3], _mm256_mul_ps(r[2], wq[2]));
+                        let v = _mm256_add_ps(p, q);
+                        let h =
+                            _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+                        let h = _mm_add_ps(h, _mm_movehl_ps(h, h));
+                        let h = _mm_add_ss(h, _mm_shuffle_ps::<0b01>(h, h));
+                        _mm_cvtss_f32(h)
+                    };
+                    self.values[a][s] = dot(&r0) + self.fc3_b[a];
+                    self.values[a][s + 1] = dot(&r1) + self.fc3_b[a];
                 }
-                self.values[s] = self.head_out::<kernels::Fused>(&acc[0], n_act);
-                self.values[s + 1] = self.head_out::<kernels::Fused>(&acc[1], n_act);
             }
+        }
+        for row in self.values.iter_mut().take(n_act) {
+            tanh_row(row);
         }
     }
 
@@ -209,18 +283,16 @@ impl ExactHeadShapley {
         self.values_impl::<kernels::Fused>()
     }
 
-    /// The last layer and tanh for one coalition's 32 second-layer pre-activations.
+    /// The last layer for one coalition's 32 second-layer pre-activations, before tanh.
     #[inline(always)]
-    fn head_out<M: Madd>(&self, acc: &[f32; HIDDEN2], n_act: usize) -> [f32; MAX_ACTIONS] {
-        let mut v = [0.0f32; MAX_ACTIONS];
+    fn head_out<M: Madd>(&mut self, acc: &[f32; HIDDEN2], n_act: usize, s: usize) {
         for a in 0..n_act {
             let mut o = self.fc3_b[a];
             for k in 0..HIDDEN2 {
                 o = M::madd(self.fc3_w[a][k], acc[k].max(0.0), o);
             }
-            v[a] = o.tanh();
+            self.values[a][s] = o;
         }
-        v
     }
 
     /// The head's output for every coalition, two at a time (coalitions `2m` and `2m+1`
@@ -228,13 +300,19 @@ impl ExactHeadShapley {
     #[inline(always)]
     fn values_impl<M: Madd>(&mut self) {
         let n_act = self.set.len();
+        let mut live = [0u8; HIDDEN1];
+        let mut n_live = 0;
         for s in (0..COALITIONS).step_by(2) {
+            if s & (HALF_SETS - 1) == 0 {
+                n_live = self.live_units(s >> HALF, &mut live);
+            }
             let lo0 = &self.lo[s & (HALF_SETS - 1)];
             let lo1 = &self.lo[(s + 1) & (HALF_SETS - 1)];
             let hi = &self.hi[s >> HALF];
             let mut acc0 = self.fc2_b;
             let mut acc1 = self.fc2_b;
-            for j in 0..HIDDEN1 {
+            for &j in &live[..n_live] {
+                let j = j as usize;
                 let h0 = (lo0[j] + hi[j]).max(0.0);
                 let h1 = (lo1[j] + hi[j]).max(0.0);
                 let w = &self.fc2_t[j];
@@ -243,8 +321,100 @@ impl ExactHeadShapley {
                     acc1[k] = M::madd(h1, w[k], acc1[k]);
                 }
             }
-            self.values[s] = self.head_out::<M>(&acc0, n_act);
-            self.values[s + 1] = self.head_out::<M>(&acc1, n_act);
+            self.head_out::<M>(&acc0, n_act, s);
+            self.head_out::<M>(&acc1, n_act, s + 1);
+        }
+        for row in self.values.iter_mut().take(n_act) {
+            tanh_row(row);
+        }
+    }
+}
+
+/// The head's output activation over one action's row of coalition values.
+#[inline(always)]
+fn tanh_row(row: &mut [f32; COALITIONS]) {
+    for v in row.iter_mut() {
+        *v = tanh_via_f64(*v);
+    }
+}
+
+/// `tanh` of a float32, computed in f64 and rounded once: branch-free, so LLVM runs it
+/// four coalitions at a time (libm's `tanhf` is a call per value and was a third of the
+/// explainer's instructions). `(e - 1) / (e + 1)` with `e = exp(2x)` from a degree-10
+/// polynomial on the reduced argument (truncation < 3e-13 relative), which is far below
+/// float32's resolution; below `|x| < 1e-4` the series `x (1 - x^2/3)`. NaN stays NaN.
+#[inline(always)]
+fn tanh_via_f64(x: f32) -> f32 {
+    // 1.5 * 2^52: adding it rounds to an integer held in the low mantissa bits.
+    const ROUND: f64 = 6_755_399_441_055_744.0;
+    const LN2_HI: f64 = 0.693_147_180_369_123_8;
+    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+    let xd = x as f64;
+    // exp(+-40) keeps e + 1 finite; tanh(20) rounds to 1 in float32.
+    let y = (2.0 * xd).clamp(-40.0, 40.0);
+    let t = y * std::f64::consts::LOG2_E + ROUND;
+    let k = t - ROUND;
+    let r = (y - k * LN2_HI) - k * LN2_LO;
+    let mut p = 1.0 / 3_628_800.0;
+    for c in [
+        1.0 / 362_880.0,
+        1.0 / 40_320.0,
+        1.0 / 5_040.0,
+        1.0 / 720.0,
+        1.0 / 120.0,
+        1.0 / 24.0,
+        1.0 / 6.0,
+        0.5,
+        1.0,
+        1.0,
+    ] {
+        p = p * r + c;
+    }
+    // 2^k from the integer in t's low bits (k + 1023 in the exponent field).
+    let e = p * f64::from_bits(t.to_bits().wrapping_add(1023) << 52);
+    let big = (e - 1.0) / (e + 1.0);
+    let small = xd * (1.0 - xd * xd * (1.0 / 3.0));
+    (if xd.abs() < 1e-4 { small } else { big }) as f32
+}
+
+/// `phi[a][i] = sum over S without i of w(|S|) (v(S+i) - v(S))`, in f64: a null input gets
+/// exactly 0. For input `i`, the coalitions without it come in runs of `2^i` (then the
+/// same run with it): four f64 lanes over each run (inputs 0 and 1 have shorter runs and
+/// go one pair at a time). Plain mul + add, so every build sums in the same order.
+#[inline(always)]
+fn shapley_sum(
+    values: &[[f32; COALITIONS]; MAX_ACTIONS],
+    weight: &[f64; COALITIONS],
+    n_act: usize,
+    phi: &mut [[f64; N]; MAX_ACTIONS],
+) {
+    for a in 0..n_act {
+        let v = &values[a];
+        for i in 0..N {
+            let bit = 1usize << i;
+            let mut lanes = [0.0f64; 4];
+            if bit >= 4 {
+                for base in (0..COALITIONS).step_by(2 * bit) {
+                    let (without, with) = (&v[base..base + bit], &v[base + bit..base + 2 * bit]);
+                    let w = &weight[base..base + bit];
+                    for ((o, n), w) in without
+                        .chunks_exact(4)
+                        .zip(with.chunks_exact(4))
+                        .zip(w.chunks_exact(4))
+                    {
+                        for l in 0..4 {
+                            lanes[l] += w[l] * (n[l] as f64 - o[l] as f64);
+                        }
+                    }
+                }
+            } else {
+                for s in 0..COALITIONS {
+                    if s & bit == 0 {
+                        lanes[s & 3] += weight[s] * (v[s | bit] as f64 - v[s] as f64);
+                    }
+                }
+            }
+            phi[a][i] = (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]);
         }
     }
 }
@@ -252,6 +422,34 @@ impl ExactHeadShapley {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The f64 route agrees with f64's own tanh to float32 rounding over the whole range,
+    /// the series region, saturation, signed zero and NaN.
+    #[test]
+    fn tanh_via_f64_is_float32_accurate() {
+        let mut worst = 0.0f64;
+        let mut x = -30.0f32;
+        while x < 30.0 {
+            let want = (x as f64).tanh();
+            let got = tanh_via_f64(x) as f64;
+            // within one float32 rounding of the true value
+            let ulp = (want.abs() as f32).max(f32::MIN_POSITIVE) as f64 * f32::EPSILON as f64;
+            worst = worst.max((got - want).abs() / ulp);
+            x += 0.000_731;
+        }
+        for x in [
+            1e-3f32, 9.9e-5, 1e-4, 1e-7, 1e-30, -1e-5, 0.3, -0.7, 5.0, 9.0, 40.0, 1e30,
+        ] {
+            let want = (x as f64).tanh();
+            let ulp = (want.abs() as f32).max(f32::MIN_POSITIVE) as f64 * f32::EPSILON as f64;
+            worst = worst.max((tanh_via_f64(x) as f64 - want).abs() / ulp);
+        }
+        assert!(worst <= 0.5 + 1e-6, "worst error {worst} float32 ulps");
+        assert_eq!(tanh_via_f64(0.0).to_bits(), 0.0f32.to_bits());
+        assert!(tanh_via_f64(f32::NAN).is_nan());
+        assert_eq!(tanh_via_f64(f32::INFINITY), 1.0);
+        assert_eq!(tanh_via_f64(f32::NEG_INFINITY), -1.0);
+    }
 
     /// A small head with a closed form: a single active path makes the head linear in
     /// the inputs up to tanh; exact Shapley of f = tanh(sum c_i x_i) must sum to
