@@ -644,10 +644,18 @@ impl Flown {
             // the next release, the one of the last three that commanded exactly this.
             let want = sp.time_boot_ms as f64 - c + 1.0;
             let k = times.partition_point(|&t| t <= want);
+            // Past the last logged tick (a log cut short), a tick can only have made it
+            // during its own work: release + work time (+2 ms for stamp truncation and the
+            // offset's estimate); a setpoint whose tick is not in the log stays unmatched.
+            let last = times.len();
             let cands: Vec<usize> = [k.checked_sub(1), k.checked_sub(2), k.checked_sub(3)]
                 .into_iter()
                 .flatten()
-                .filter(|&j| want - times[j] <= 250.0)
+                .filter(|&j| {
+                    let late = want - times[j];
+                    late <= 250.0
+                        && (k < last || late <= self.tick(sent[j]).tick_us as f64 / 1000.0 + 2.0)
+                })
                 .collect();
             let same = |j: usize| {
                 let c = self.tick(sent[j]).command;

@@ -189,7 +189,8 @@ pub struct RealsenseConfig {
     pub width: u32,
     /// Rows (D435: 480, 360, 270, 240, 144).
     pub height: u32,
-    /// Frames per second (D435: 6, 15, 30, 60, 90).
+    /// Frames per second (D435: 6, 15, 30, 60, 90). Keep it below `control.rate_hz`: each
+    /// frame drives one tick, and the rate is the cap.
     pub fps: u32,
     /// Serial number of the camera to open; empty = the first one found.
     pub serial: String,
@@ -200,7 +201,7 @@ impl Default for RealsenseConfig {
         Self {
             width: 848,
             height: 480,
-            fps: 60,
+            fps: 30,
             serial: String::new(),
         }
     }
@@ -210,8 +211,17 @@ impl Default for RealsenseConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ControlConfig {
-    /// Control-loop rate (Hz): one explained setpoint per tick. PX4 needs > 2 Hz.
+    /// Control-loop rate (Hz): one explained setpoint per tick. Frame-driven, the most
+    /// ticks per second (set it above the camera's frame rate, or early frames wait for
+    /// their turn); else the fixed deadline rate. PX4 needs > 2 Hz.
     pub rate_hz: f32,
+    /// Tick when a new depth frame arrives (its setpoint leaves at once) instead of on the
+    /// next fixed deadline.
+    pub frame_driven: bool,
+    /// Frame-driven: a tick runs at least this often without new frames (Hz), so the
+    /// safety checks and the setpoint stream go on when the camera stalls. Below the
+    /// camera's frame rate, or it ticks between frames on an old one.
+    pub fallback_hz: f32,
     /// Log a deadline overrun at most once per this many seconds (they are all counted).
     pub overrun_log_interval_s: f32,
     /// Exact head Shapley values (all 2^14 coalitions) per second, computed on their own
@@ -223,6 +233,8 @@ impl Default for ControlConfig {
     fn default() -> Self {
         Self {
             rate_hz: 60.0,
+            frame_driven: true,
+            fallback_hz: 20.0,
             overrun_log_interval_s: 5.0,
             exact_head_shapley_hz: 10.0,
         }
@@ -523,6 +535,12 @@ impl Config {
         }
 
         range("control.rate_hz", self.control.rate_hz, 5.0, 500.0)?;
+        range(
+            "control.fallback_hz",
+            self.control.fallback_hz,
+            5.0,
+            self.control.rate_hz,
+        )?;
         range(
             "control.exact_head_shapley_hz",
             self.control.exact_head_shapley_hz,

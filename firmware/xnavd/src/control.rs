@@ -31,13 +31,16 @@ use crate::safety::{
     compose_sentence, Rule, SafetyConfig, SafetyInput, Setpoint, Supervisor, Verdict, SENTENCE_CAP,
 };
 use crate::sdnotify::LoopHeartbeat;
-use crate::ticker::{TickInfo, Ticker};
+use crate::ticker::{FrameTicker, TickCause, TickInfo, Ticker};
 
 /// The loop's settings, taken from the [`Config`] at start-up.
 #[derive(Clone, Debug)]
 pub struct LoopSettings {
-    /// Tick rate (Hz).
+    /// Tick rate (Hz): the cap when frame-driven, the deadline rate otherwise.
     pub rate_hz: f32,
+    /// `Some(fallback rate)` to tick on each new frame (`control.frame_driven`), `None`
+    /// for fixed deadlines at `rate_hz`.
+    pub frame_driven_fallback_hz: Option<f32>,
     /// The goal.
     pub goal: GoalConfig,
     /// Store the network input every this many ticks (0 = never).
@@ -64,6 +67,7 @@ impl LoopSettings {
     pub fn from_config(cfg: &Config) -> Self {
         Self {
             rate_hz: cfg.control.rate_hz,
+            frame_driven_fallback_hz: cfg.control.frame_driven.then_some(cfg.control.fallback_hz),
             goal: cfg.goal.clone(),
             input_decimation: if cfg.recorder.enabled {
                 cfg.recorder.input_decimation
@@ -154,6 +158,8 @@ pub struct LoopCounters {
     pub ticks: AtomicU64,
     /// Ticks whose work took longer than the period.
     pub overruns: AtomicU64,
+    /// Frame-driven ticks that ran on the fallback deadline (no new frame in time).
+    pub deadline_ticks: AtomicU64,
     /// Deadlines skipped because a tick ran past the next one.
     pub missed_deadlines: AtomicU64,
     /// Setpoints handed to the link.
@@ -377,14 +383,44 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         self.period_us
     }
 
-    /// Run ticks on absolute deadlines until `stop` is set; returns the loop (for its
-    /// statistics). After it returns no setpoint is sent any more.
+    /// Run ticks until `stop` is set; returns the loop (for its statistics). After it
+    /// returns no setpoint is sent any more. Frame-driven by default (a tick per new frame,
+    /// at most `rate_hz`, and one at the latest every `1 / fallback_hz`), else on absolute
+    /// deadlines at `rate_hz`.
     pub fn run(mut self, stop: &AtomicBool) -> Self {
-        let mut ticker = Ticker::new(self.clock.now_us(), self.period_us);
+        let Some(fallback_hz) = self.settings.frame_driven_fallback_hz else {
+            let mut ticker = Ticker::new(self.clock.now_us(), self.period_us);
+            while !stop.load(Ordering::Relaxed) {
+                let info = ticker.wait(&self.clock);
+                if stop.load(Ordering::Relaxed) {
+                    break;
+                }
+                self.tick(&info);
+            }
+            return self;
+        };
+        let rate = self.settings.rate_hz as f64;
+        let mut sched = FrameTicker::new(self.clock.now_us(), rate, fallback_hz as f64);
         while !stop.load(Ordering::Relaxed) {
-            let info = ticker.wait(&self.clock);
+            let fallback_at = sched.fallback_at();
+            let ok_at = sched.frame_ok_at(self.clock.now_us());
+            let cause = if ok_at < fallback_at {
+                self.clock.sleep_until(ok_at);
+                if self.depth.wait_frame(&self.clock, fallback_at) {
+                    TickCause::Frame
+                } else {
+                    TickCause::Deadline
+                }
+            } else {
+                self.clock.sleep_until(fallback_at);
+                TickCause::Deadline
+            };
             if stop.load(Ordering::Relaxed) {
                 break;
+            }
+            let info = sched.release(self.clock.now_us(), cause);
+            if cause == TickCause::Deadline {
+                self.counters.deadline_ticks.fetch_add(1, Ordering::Relaxed);
             }
             self.tick(&info);
         }

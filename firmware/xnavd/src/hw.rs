@@ -161,6 +161,15 @@ pub trait DepthSource: Send {
     /// (the [`crate::depth::Watchdog`] does this for the loop).
     fn latest(&mut self) -> Option<&FrameBuf>;
 
+    /// Block until a frame newer than the one [`DepthSource::latest`] last returned is
+    /// there (`true`, at once if it already is) or until `deadline_us` (`false`). Lets the
+    /// loop tick on each frame; a source that cannot tell just sleeps to the deadline.
+    /// Called between ticks, never inside one.
+    fn wait_frame(&mut self, clock: &dyn Clock, deadline_us: u64) -> bool {
+        clock.sleep_until(deadline_us);
+        false
+    }
+
     /// Short name for logs and the flight record (`sim`, `replay`, `realsense`).
     fn name(&self) -> &'static str;
 }

@@ -1,4 +1,5 @@
-//! A fixed-rate ticker on absolute deadlines.
+//! When the control loop ticks: on absolute deadlines ([`Ticker`]), or when a new depth
+//! frame arrives with a deadline as the fallback ([`FrameTicker`], the default).
 //!
 //! Deadlines are `start + k * period`: sleeping `period` after each tick would drift by the
 //! tick's own duration. A late tick is never caught up by running several ticks back to
@@ -92,10 +93,147 @@ impl Ticker {
     }
 }
 
+/// Why a [`FrameTicker`] tick runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TickCause {
+    /// A new depth frame is there: the tick runs at once (rate permitting), so the frame's
+    /// setpoint leaves without waiting for a deadline.
+    Frame,
+    /// No new frame for a fallback period: the tick keeps the safety checks running and the
+    /// setpoint stream alive while the camera is slow or gone.
+    Deadline,
+}
+
+/// Frame-driven tick schedule: a tick runs when a new frame arrives, at most `rate_hz` on
+/// average (a token bucket of two ticks, so frame jitter does not delay a tick when the
+/// camera runs slower than the rate), and at the latest `1 / fallback_hz` after the
+/// previous tick. Pure arithmetic on the times passed in: the loop does the waiting.
+///
+/// The rate is a cap: with a camera as fast as the rate, an early frame waits for its
+/// token. Set `control.rate_hz` above the camera's frame rate.
+#[derive(Clone, Debug)]
+pub struct FrameTicker {
+    period_us: u64,
+    fallback_us: u64,
+    /// Rate tokens in µs of tick time (one tick costs `period_us`), at `credit_at_us`.
+    credit_us: u64,
+    credit_at_us: u64,
+    last_tick_us: u64,
+    index: u64,
+    deadline_ticks: u64,
+}
+
+impl FrameTicker {
+    /// A schedule starting at `start_us` (one tick may run at once).
+    pub fn new(start_us: u64, rate_hz: f64, fallback_hz: f64) -> Self {
+        let period_us = ((1e6 / rate_hz).round() as u64).max(1);
+        Self {
+            period_us,
+            fallback_us: ((1e6 / fallback_hz).round() as u64).max(period_us),
+            credit_us: period_us,
+            credit_at_us: start_us,
+            last_tick_us: start_us,
+            index: 0,
+            deadline_ticks: 0,
+        }
+    }
+
+    fn credit(&self, now_us: u64) -> u64 {
+        let earned = now_us.saturating_sub(self.credit_at_us);
+        (self.credit_us + earned).min(2 * self.period_us)
+    }
+
+    /// The earliest time a frame tick may run (`now_us` if a token is there).
+    pub fn frame_ok_at(&self, now_us: u64) -> u64 {
+        now_us + self.period_us.saturating_sub(self.credit(now_us))
+    }
+
+    /// When a tick runs even without a new frame.
+    pub fn fallback_at(&self) -> u64 {
+        self.last_tick_us + self.fallback_us
+    }
+
+    /// Ticks run because no frame came in time.
+    pub fn deadline_ticks(&self) -> u64 {
+        self.deadline_ticks
+    }
+
+    /// Account for a tick released at `now_us` and describe it. A frame tick's deadline is
+    /// when its token was there, a fallback tick's the fallback time.
+    pub fn release(&mut self, now_us: u64, cause: TickCause) -> TickInfo {
+        let deadline_us = match cause {
+            TickCause::Frame => self.frame_ok_at(now_us).min(now_us),
+            TickCause::Deadline => {
+                self.deadline_ticks += 1;
+                self.fallback_at().min(now_us)
+            }
+        };
+        let credit = self.credit(now_us);
+        self.credit_us = credit.saturating_sub(self.period_us);
+        self.credit_at_us = now_us;
+        self.last_tick_us = now_us;
+        let info = TickInfo {
+            index: self.index,
+            deadline_us,
+            now_us,
+            missed: 0,
+        };
+        self.index += 1;
+        info
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::hw::MockClock;
+
+    #[test]
+    fn frame_ticker_runs_frames_at_once_and_falls_back_when_they_stop() {
+        // 60 Hz cap, 20 Hz fallback, a 30 Hz camera.
+        let mut t = FrameTicker::new(0, 60.0, 20.0);
+        let p = 16_667;
+        for k in 0..100u64 {
+            let f = k * 33_333;
+            assert_eq!(t.frame_ok_at(f), f, "frame {k} delayed");
+            assert!(t.fallback_at() > f);
+            let i = t.release(f, TickCause::Frame);
+            assert_eq!((i.index, i.late_us()), (k, 0));
+        }
+        // Frames stop: ticks every 50 ms.
+        let last = 99 * 33_333;
+        assert_eq!(t.fallback_at(), last + 50_000);
+        let i = t.release(last + 50_000, TickCause::Deadline);
+        assert_eq!(i.deadline_us, last + 50_000);
+        assert_eq!(t.fallback_at(), last + 100_000);
+        assert_eq!(t.deadline_ticks(), 1);
+        // A frame right after it still has a saved token; the next one waits for its own,
+        // at most one period.
+        let now = last + 50_100;
+        assert_eq!(t.frame_ok_at(now), now);
+        t.release(now, TickCause::Frame);
+        let at = t.frame_ok_at(now + 100);
+        assert!(at > now + p - 300 && at <= now + p, "{}", at - now);
+    }
+
+    #[test]
+    fn frame_ticker_caps_a_fast_camera_at_the_rate() {
+        // A camera with a new frame always waiting, against a 60 Hz cap: the loop sleeps to
+        // each token and ticks; over 10 s, 600 ticks plus the one it starts with.
+        let mut t = FrameTicker::new(0, 60.0, 20.0);
+        let mut ticks = 0;
+        let mut now = 0u64;
+        loop {
+            now = t.frame_ok_at(now);
+            if now >= 10_000_000 {
+                break;
+            }
+            t.release(now, TickCause::Frame);
+            ticks += 1;
+            now += 100;
+        }
+        assert!((600..=601).contains(&ticks), "{ticks} ticks");
+    }
 
     #[test]
     fn deadlines_are_absolute_and_do_not_drift_with_work_time() {

@@ -69,7 +69,7 @@ fn aarch64_xnavd_under_qemu_flies_px4_udp_and_holds_on_a_camera_stall() {
         s0 + 0.25,
         s0 + 0.6,
         &["depth_stale"],
-        10,
+        5,
     );
     assert!(resumed_at(&f, s0 + 0.6).is_some_and(|t| t - s0 - 0.6 < 0.5));
     f.note(&format!(

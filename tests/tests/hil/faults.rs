@@ -35,7 +35,8 @@ fn camera_stall_resume_zero_frames_garbage_then_long_stall_lands() {
     // so the bound is "no hold longer than 100 ms, at most a few".)
     let g = f.at(3.0);
     let during = f.setpoints_in(g, g + 1.5);
-    assert!(during.len() > 60);
+    // One setpoint per frame (30 Hz camera): ~45.
+    assert!(during.len() > 35, "{} setpoints", during.len());
     let (mut holds, mut run, mut worst) = (0, 0, 0);
     for (i, s) in &during {
         let t = f.tick_for(*i).expect("tick");
@@ -62,7 +63,8 @@ fn camera_stall_resume_zero_frames_garbage_then_long_stall_lands() {
         react <= 0.2,
         "first hold {react:.3} s after the camera stalled"
     );
-    assert_holds(&f, "short camera stall", s0 + 0.2, s1, DEPTH_HOLD, 15);
+    // No frames: the loop ticks on its 20 Hz fallback deadline (~8 here).
+    assert_holds(&f, "short camera stall", s0 + 0.2, s1, DEPTH_HOLD, 6);
     let back = resumed_at(&f, s1).expect("navigation resumes after the stall");
     assert!(
         back - s1 < 0.4,
@@ -79,7 +81,8 @@ fn camera_stall_resume_zero_frames_garbage_then_long_stall_lands() {
     // depth goes stale and the loop holds; flying again once real frames are back.
     let z0 = f.at(8.0);
     let z1 = z0 + 1.0;
-    assert_holds(&f, "zero depth frames", z0 + 0.2, z1, DEPTH_HOLD, 30);
+    // Rejected frames still drive ticks: ~24.
+    assert_holds(&f, "zero depth frames", z0 + 0.2, z1, DEPTH_HOLD, 18);
     assert!(
         f.events_named("frame_rejected").next().is_some(),
         "no frame_rejected event in the flight log"
@@ -96,7 +99,8 @@ fn camera_stall_resume_zero_frames_garbage_then_long_stall_lands() {
     // stops commanding, and it never flies again when the camera comes back (latched).
     let l0 = f.at(12.0);
     let l1 = l0 + 5.0;
-    assert_holds(&f, "long camera stall", l0 + 0.2, l0 + 2.0, DEPTH_HOLD, 60);
+    // 20 Hz fallback: ~36.
+    assert_holds(&f, "long camera stall", l0 + 0.2, l0 + 2.0, DEPTH_HOLD, 30);
     assert!(
         f.events_named("camera_stalled").next().is_some(),
         "no camera_stalled event"
@@ -180,7 +184,8 @@ fn telemetry_stall_and_link_loss_hold_then_offboard_loss_is_final() {
         react <= 0.3,
         "first hold {react:.3} s after telemetry stopped"
     );
-    assert_holds(&f, "telemetry stall", t0 + 0.3, t1, TELEMETRY_HOLD, 30);
+    // Frames go on (30 Hz): ~21.
+    assert_holds(&f, "telemetry stall", t0 + 0.3, t1, TELEMETRY_HOLD, 16);
     let back = resumed_at(&f, t1).expect("navigation resumes");
     assert!(
         back - t1 < 0.4,
@@ -264,7 +269,7 @@ fn pilot_override_stops_setpoints_within_a_tick_and_never_regrabs() {
         .filter(|(_, s)| s.verdict == "applied" && !s.is_hold())
         .count();
     assert!(
-        moving > 100,
+        moving > 60,
         "only {moving} moving setpoints before the override"
     );
     // After the vehicle's heartbeat announced the pilot: at most what was already in
@@ -324,12 +329,16 @@ fn policy_nan_is_never_flown() {
     let f = fl.fly();
     eprintln!("{}", f.describe());
     f.assert_invariants();
-    assert!(f.count("setpoints_received") > 300, "{}", f.describe());
+    assert!(f.count("setpoints_received") > 150, "{}", f.describe());
     for s in &f.setpoints {
         assert!(s.is_hold(), "moving setpoint at {:.3}: {:?}", s.t, s.vel);
     }
     let with_frame: Vec<_> = f.ticks().filter(|t| t.frame_id > 0).collect();
-    assert!(with_frame.len() > 300);
+    assert!(
+        with_frame.len() > 150,
+        "{} ticks with a frame",
+        with_frame.len()
+    );
     let nan = with_frame
         .iter()
         .filter(|t| t.action.iter().any(|a| !a.is_finite()))

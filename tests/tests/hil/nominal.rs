@@ -131,7 +131,7 @@ fn px4_udp_nominal_with_relative_config_paths() {
     let f = fl.fly();
     f.assert_invariants();
     assert!(
-        f.count("setpoints_received") > 100,
+        f.count("setpoints_received") > 50,
         "{}\n{}",
         f.describe(),
         f.daemon_log

@@ -58,3 +58,51 @@ fn soak_ten_minutes_at_60_hz() {
     assert!(ticks * 100 >= want * 97, "{ticks} ticks in {secs} s");
     assert!(lat["p99"].as_f64().is_some_and(|p| p < 100.0), "{lat}");
 }
+
+/// Frame-to-setpoint latency of the frame-driven tick (only with `XNAV_HIL_LATENCY=1`;
+/// `XNAV_HIL_LATENCY_S` seconds per camera rate, default 60): 30 and 60 Hz cameras, the
+/// daemon's default `control.rate_hz` (60) for the first and 90 for the second (the rate
+/// is a cap and must sit above the camera's), the goal seeker in stones. Run it with the
+/// release binaries: `cargo test --release -p xnav-hil -- --nocapture latency`.
+#[test]
+fn latency_frame_driven_30_and_60_hz_camera() {
+    if std::env::var("XNAV_HIL_LATENCY").as_deref() != Ok("1") {
+        eprintln!("SKIPPED latency: set XNAV_HIL_LATENCY=1 to fly it; nothing was flown");
+        return;
+    }
+    let secs: f64 = std::env::var("XNAV_HIL_LATENCY_S")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(60.0);
+    for (cam, rate) in [(30.0, 60.0), (60.0, 90.0)] {
+        let name = format!("latency_{cam:.0}hz");
+        let mut fl = Flight::new(&name, models::seeker(), 70.0);
+        fl.world = "kind = \"stones\"\ndensity = 0.3\ngoal_distance_m = 70.0".into();
+        fl.seed = 3;
+        fl.duration_s = secs;
+        fl.stop_on_outcome = false;
+        fl.camera_hz = cam;
+        fl.xnavd_overrides = format!("[control]\nrate_hz = {rate:.1}\n");
+        let f = fl.fly();
+        f.assert_invariants();
+        let lat = &f.summary["latency_ms"];
+        let stats = f.loop_stats().expect("loop statistics in the daemon log");
+        let line = format!(
+            "latency camera {cam} Hz (rate cap {rate} Hz), {secs:.0} s: {} setpoints ({} unsafe), \
+             frame-to-setpoint p50 {} ms p99 {} ms max {} ms over {} samples ({}); \
+             tick p50 {} us p99 {} us max {} us",
+            f.count("setpoints_received"),
+            f.count("unsafe_setpoints"),
+            lat["p50"],
+            lat["p99"],
+            lat["max"],
+            lat["n"],
+            f.summary["latency_source"],
+            stats.p50_us,
+            stats.p99_us,
+            stats.max_us,
+        );
+        eprintln!("{line}");
+        f.note(&line);
+    }
+}

@@ -19,10 +19,11 @@ pub mod replay;
 pub mod sim;
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Condvar, Mutex, PoisonError};
 use std::thread::JoinHandle;
+use std::time::Duration;
 
-use crate::hw::{DepthSource, FrameBuf};
+use crate::hw::{Clock, DepthSource, FrameBuf};
 use crate::slots::{triple_buffer, TripleConsumer, TripleProducer};
 
 /// How much of a frame has no return (raw value 0), over the whole image and over its
@@ -84,10 +85,56 @@ pub struct SourceStats {
     pub errors: AtomicU64,
 }
 
+/// Rung by a producer each time it publishes a frame, so the loop can tick on the frame
+/// instead of on the next deadline. A counter under a mutex and a condition variable:
+/// futex-based, so waiting and ringing allocate nothing.
+#[derive(Debug, Default)]
+pub struct FrameBell {
+    published: Mutex<u64>,
+    rung: Condvar,
+}
+
+impl FrameBell {
+    /// Frames published so far.
+    pub fn count(&self) -> u64 {
+        *self
+            .published
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// One more frame is published.
+    pub fn ring(&self) {
+        let mut n = self
+            .published
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        *n += 1;
+        self.rung.notify_one();
+    }
+
+    /// Wait until more than `seen` frames are published or `timeout` has passed; whether
+    /// there are.
+    pub fn wait_past(&self, seen: u64, timeout: Duration) -> bool {
+        let n = self
+            .published
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        let (n, _) = self
+            .rung
+            .wait_timeout_while(n, timeout, |n| *n <= seen)
+            .unwrap_or_else(PoisonError::into_inner);
+        *n > seen
+    }
+}
+
 /// The loop's side of a producer-thread backend: the newest frame from a triple buffer.
 pub struct SlotSource {
     name: &'static str,
     rx: TripleConsumer<FrameBuf>,
+    bell: Arc<FrameBell>,
+    /// The bell's count when the loop last took a frame.
+    seen: u64,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
     stats: Arc<SourceStats>,
@@ -95,13 +142,23 @@ pub struct SlotSource {
 
 /// What a backend's producer thread gets: where to put frames, when to stop, what to count.
 pub struct Producer {
-    /// Fill `tx.back_mut()`, then `tx.publish()`.
+    /// Fill `tx.back_mut()`, then [`Producer::publish`].
     pub tx: TripleProducer<FrameBuf>,
+    /// Wakes the loop for each published frame.
+    pub bell: Arc<FrameBell>,
     /// Set when the source is dropped: the thread must return soon after (poll it at
     /// least every 100 ms).
     pub stop: Arc<AtomicBool>,
     /// Counters.
     pub stats: Arc<SourceStats>,
+}
+
+impl Producer {
+    /// Hand the frame in `tx.back_mut()` to the loop and wake it.
+    pub fn publish(&mut self) {
+        self.tx.publish();
+        self.bell.ring();
+    }
 }
 
 impl SlotSource {
@@ -113,8 +170,10 @@ impl SlotSource {
         let (tx, rx) = triple_buffer(FrameBuf::new);
         let stop = Arc::new(AtomicBool::new(false));
         let stats = Arc::new(SourceStats::default());
+        let bell = Arc::new(FrameBell::default());
         let p = Producer {
             tx,
+            bell: bell.clone(),
             stop: stop.clone(),
             stats: stats.clone(),
         };
@@ -124,6 +183,8 @@ impl SlotSource {
         Ok(SlotSource {
             name,
             rx,
+            bell,
+            seen: 0,
             stop,
             thread: Some(thread),
             stats,
@@ -138,7 +199,15 @@ impl SlotSource {
 
 impl DepthSource for SlotSource {
     fn latest(&mut self) -> Option<&FrameBuf> {
+        // Counted before taking: a frame published in between wakes the next wait at once
+        // (at worst one tick on a frame already seen), never sleeps through.
+        self.seen = self.bell.count();
         self.rx.latest()
+    }
+
+    fn wait_frame(&mut self, clock: &dyn Clock, deadline_us: u64) -> bool {
+        let left = deadline_us.saturating_sub(clock.now_us());
+        self.bell.wait_past(self.seen, Duration::from_micros(left))
     }
 
     fn name(&self) -> &'static str {
@@ -379,7 +448,7 @@ mod tests {
             b.width = 2;
             b.height = 1;
             b.pixels[..2].copy_from_slice(&[1000, 2000]);
-            p.tx.publish();
+            p.publish();
             while !p.stop.load(Ordering::SeqCst) {
                 std::thread::sleep(std::time::Duration::from_millis(1));
             }

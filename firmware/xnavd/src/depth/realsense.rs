@@ -496,7 +496,7 @@ mod device {
                                     0
                                 };
                                 last_frame_us = buf.received_us;
-                                p.tx.publish();
+                                p.publish();
                                 p.stats.frames.fetch_add(1, Ordering::Relaxed);
                             }
                             Err(e) => {

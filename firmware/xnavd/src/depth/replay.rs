@@ -127,7 +127,7 @@ fn run(
             back.frame_id = frame_id;
             back.sensor_us = t_rec;
             back.received_us = clock.now_us();
-            p.tx.publish();
+            p.publish();
             p.stats.frames.fetch_add(1, Ordering::Relaxed);
             played += 1;
         }

@@ -83,7 +83,7 @@ fn run(sock: UdpSocket, clock: Arc<dyn Clock>, mut p: Producer) {
             back.frame_id = h.frame_id;
             back.sensor_us = h.stamp_us;
             back.received_us = clock.now_us();
-            p.tx.publish();
+            p.publish();
             p.stats.frames.fetch_add(1, Ordering::Relaxed);
         }
     }

@@ -117,6 +117,15 @@ impl<C: Clock> DepthSource for FakeCamera<C> {
         (self.frame.frame_id > 0).then_some(&self.frame)
     }
 
+    /// A new frame is always there unless stalled (each `latest` makes one).
+    fn wait_frame(&mut self, clock: &dyn Clock, deadline_us: u64) -> bool {
+        if self.stalled.load(Ordering::Relaxed) {
+            clock.sleep_until(deadline_us);
+            return false;
+        }
+        true
+    }
+
     fn name(&self) -> &'static str {
         "fake"
     }
