@@ -3,56 +3,19 @@
 
 mod common;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
-
 use common::*;
 use xnav_policy::{Explanation, PixelExplanation, Policy};
 
-struct Counting;
-thread_local! {
-    /// Only the thread running the engine counts: libtest's main thread allocates its
-    /// "has been running for over 60 seconds" line when the test is slow (under qemu it is:
-    /// 3 allocations, 758 bytes, none of them the engine's). Const-initialised, no
-    /// destructor: reading it never allocates.
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-}
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-static BYTES: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-            BYTES.fetch_add(l.size(), Ordering::Relaxed);
-        }
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-            BYTES.fetch_add(n, Ordering::Relaxed);
-        }
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
+// Per-thread counts: libtest's main thread allocates its "has been running for over 60
+// seconds" line when the test is slow (under qemu it is), none of it the engine's.
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: xnav_testkit::CountingAlloc = xnav_testkit::CountingAlloc;
 
 /// Count allocations made by `f` on this thread (the engine runs on the caller's thread and
 /// starts none; both scenarios are in one test function).
 fn count(f: impl FnOnce()) -> (usize, usize) {
-    ALLOCS.store(0, Ordering::SeqCst);
-    BYTES.store(0, Ordering::SeqCst);
-    COUNTING.with(|c| c.set(true));
-    f();
-    COUNTING.with(|c| c.set(false));
-    (ALLOCS.load(Ordering::SeqCst), BYTES.load(Ordering::SeqCst))
+    let ((), a) = xnav_testkit::count(f);
+    (a.count as usize, a.bytes as usize)
 }
 
 #[test]

@@ -2,40 +2,16 @@
 
 mod link_common;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
 use link_common::*;
 use mavlink::dialects::common::{MavCmd, MavMessage, MavSeverity, MavState};
 use xnavd::encode::{Encoder, OutFrame, SigningKey, TYPE_MASK_VELOCITY_YAW_RATE};
 
-/// Counts allocations made by the current thread only (other test threads and runtime
-/// workers do not disturb the count).
-struct Counting;
-
-thread_local! {
-    static ALLOCS: Cell<u64> = const { Cell::new(0) };
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
 #[global_allocator]
-static A: Counting = Counting;
+static A: xnav_testkit::CountingAlloc = xnav_testkit::CountingAlloc;
 
+/// Allocation calls of this thread so far.
 fn allocs() -> u64 {
-    ALLOCS.with(|c| c.get())
+    xnav_testkit::thread_allocs().count
 }
 
 fn vectors() -> serde_json::Value {

@@ -3,30 +3,14 @@
 
 mod link_common;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
 use link_common::read_all;
 use mavlink::dialects::common::MavMessage;
 use xnav_policy::ActionSet;
 use xnavd::encode::{Encoder, OutFrame};
 use xnavd::gcs::{Gcs, GcsConfig, ShapOutput, NAMED_VALUE_NAMES};
 
-struct Counting;
-thread_local! {
-    static ALLOCS: Cell<u64> = const { Cell::new(0) };
-}
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-}
 #[global_allocator]
-static A: Counting = Counting;
+static A: xnav_testkit::CountingAlloc = xnav_testkit::CountingAlloc;
 
 const TICK: u64 = 16_667;
 
@@ -256,7 +240,7 @@ fn gcs_ticks_allocate_nothing() {
         ];
         let mut n = 0usize;
         g.tick(0, sentences[0], ActionSet::Full, &sh, &mut enc, |_| true);
-        let before = ALLOCS.with(|c| c.get());
+        let before = xnav_testkit::thread_allocs().count;
         for i in 1..20_000u64 {
             n += g.tick(
                 i * TICK,
@@ -270,7 +254,7 @@ fn gcs_ticks_allocate_nothing() {
                 },
             );
         }
-        assert_eq!(ALLOCS.with(|c| c.get()) - before, 0);
+        assert_eq!(xnav_testkit::thread_allocs().count - before, 0);
         assert!(n > 1000);
     }
 }

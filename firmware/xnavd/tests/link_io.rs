@@ -13,22 +13,9 @@ use mavlink::dialects::common::MavMessage;
 use xnavd::encode::OutFrame;
 use xnavd::link::{self, LinkConfig, LinkRx, LinkTx, SigningConfig, VehicleSnapshot};
 
-/// Counts allocations of the current thread only (the runtime's threads allocate freely).
-struct Counting;
-thread_local! {
-    static ALLOCS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
-}
-unsafe impl std::alloc::GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: std::alloc::Layout) -> *mut u8 {
-        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-        unsafe { std::alloc::System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: std::alloc::Layout) {
-        unsafe { std::alloc::System.dealloc(p, l) }
-    }
-}
+// Counts per thread: the runtime's threads allocate freely.
 #[global_allocator]
-static A: Counting = Counting;
+static A: xnav_testkit::CountingAlloc = xnav_testkit::CountingAlloc;
 
 fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_multi_thread()
@@ -518,7 +505,7 @@ fn try_send_never_blocks_and_counts_drops() {
     tx.encoder().setpoint_body(1.0, 0.0, 0.0, 0.0, 0, &mut f);
     let mut refused = 0u64;
     let _ = rx.snapshot();
-    let before = ALLOCS.with(|c| c.get());
+    let before = xnav_testkit::thread_allocs().count;
     let t = Instant::now();
     let n = 20_000;
     for _ in 0..n {
@@ -529,7 +516,7 @@ fn try_send_never_blocks_and_counts_drops() {
     }
     let per = t.elapsed().as_nanos() as f64 / f64::from(n);
     assert_eq!(
-        ALLOCS.with(|c| c.get()) - before,
+        xnav_testkit::thread_allocs().count - before,
         0,
         "try_send/snapshot allocate nothing"
     );

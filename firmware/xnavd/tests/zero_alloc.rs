@@ -6,9 +6,9 @@
 
 mod common;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::Ordering;
+
+use xnav_testkit::Allocs;
 
 use common::*;
 use xnav_proto::recorder::WriterOptions;
@@ -17,56 +17,16 @@ use xnavd::hw::{Clock, MockClock};
 use xnavd::recording::{Recorder, RecorderOptions};
 use xnavd::ticker::Ticker;
 
-struct Counting;
-
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-}
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-static BYTES: AtomicU64 = AtomicU64::new(0);
-
-fn note(size: usize) {
-    if COUNTING.try_with(|c| c.get()).unwrap_or(false) {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        BYTES.fetch_add(size as u64, Ordering::Relaxed);
-    }
-}
-
-// SAFETY: forwards to the system allocator unchanged; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        note(l.size());
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
-        note(l.size());
-        unsafe { System.alloc_zeroed(l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        note(n);
-        unsafe { System.realloc(p, l, n) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-}
-
 #[global_allocator]
-static A: Counting = Counting;
+static A: xnav_testkit::CountingAlloc = xnav_testkit::CountingAlloc;
 
 #[test]
 fn ten_thousand_full_ticks_allocate_nothing() {
     // The counter sees an allocation on this thread (else the proof below proves nothing).
-    COUNTING.with(|c| c.set(true));
-    let probe = std::hint::black_box(vec![1u8; 16]);
-    COUNTING.with(|c| c.set(false));
-    assert!(
-        ALLOCS.load(Ordering::Relaxed) >= 1,
-        "the counting allocator counts"
-    );
+    let (probe, seen) = xnav_testkit::count(|| std::hint::black_box(vec![1u8; 16]));
+    assert!(seen.count >= 1, "the counting allocator counts");
     drop(probe);
-    ALLOCS.store(0, Ordering::Relaxed);
-    BYTES.store(0, Ordering::Relaxed);
+    let mut total = Allocs::default();
 
     let mut cfg = Config::default();
     cfg.recorder.input_decimation = 6;
@@ -95,7 +55,7 @@ fn ten_thousand_full_ticks_allocate_nothing() {
     let mut ticker = Ticker::new(clock.now_us(), lp.period_us());
     // Warm-up: handshake (prestream, mode request, navigate), first frames, first records.
     for k in 0..300 {
-        step(&mut lp, &mut ticker, &clock, k, false);
+        step(&mut lp, &mut ticker, &clock, k);
     }
     assert_eq!(lp.link().mode(), PX4_OFFBOARD);
     let stall = lp_camera_stall(&lp);
@@ -103,14 +63,14 @@ fn ten_thousand_full_ticks_allocate_nothing() {
     let mut overridden = 0;
     for k in 300..10_300u64 {
         stall.store(k % 1000 >= 100 && k % 1000 < 130, Ordering::Relaxed);
-        let out = step(&mut lp, &mut ticker, &clock, k, true);
+        let (out, a) = xnav_testkit::count(|| step(&mut lp, &mut ticker, &clock, k));
+        total += a;
         if out.verdict.rule.is_hold() {
             overridden += 1;
         }
         assert!(out.sent, "tick {k}: no setpoint ({})", out.mode);
     }
-    let allocs = ALLOCS.load(Ordering::Relaxed);
-    let bytes = BYTES.load(Ordering::Relaxed);
+    let (allocs, bytes) = (total.count, total.bytes);
     let sent = lp.link().setpoints.get() - sent_before;
     drop(lp);
     let ws = recorder.finish();
@@ -137,7 +97,6 @@ fn step(
     ticker: &mut Ticker,
     clock: &MockClock,
     k: u64,
-    count: bool,
 ) -> xnavd::control::TickOutcome {
     let info = ticker.wait(clock);
     let link = lp.link();
@@ -148,10 +107,7 @@ fn step(
         10_000
     };
     link.update(info.now_us, hover(k), link.mode(), tel_age);
-    COUNTING.with(|c| c.set(count));
-    let out = lp.tick(&info);
-    COUNTING.with(|c| c.set(false));
-    out
+    lp.tick(&info)
 }
 
 fn lp_camera_stall<C: Clock>(
