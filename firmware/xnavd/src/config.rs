@@ -262,7 +262,8 @@ pub struct GoalConfig {
     pub frame: GoalFrame,
     /// The three coordinates in that frame (m).
     pub position: [f32; 3],
-    /// The goal counts as reached within this horizontal distance (m; paper: 2).
+    /// The goal counts as reached within this straight-line (3-D) distance (m; paper: 2),
+    /// the same rule as the harness's `success_radius_m`.
     pub tolerance_m: f32,
 }
 

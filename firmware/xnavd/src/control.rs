@@ -182,6 +182,17 @@ pub struct Anchor {
     pub goal_ned: [f32; 3],
 }
 
+/// Straight-line (3-D) distance from `pos` to the goal (m): the one goal rule of the
+/// daemon and the harness (`success_radius_m`), within `goal.tolerance_m`.
+pub fn goal_distance(goal_ned: [f32; 3], pos_ned: [f32; 3]) -> f32 {
+    let d = [
+        goal_ned[0] - pos_ned[0],
+        goal_ned[1] - pos_ned[1],
+        goal_ned[2] - pos_ned[2],
+    ];
+    (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
+}
+
 /// The goal NED for a vehicle at `pos` with heading `yaw` (used at anchoring).
 pub fn goal_from(goal: &GoalConfig, pos: [f32; 3], yaw: f32) -> [f32; 3] {
     let p = goal.position;
@@ -524,9 +535,9 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             && tel.yaw.is_finite();
         let at_goal = match self.anchor {
             Some(a) if telemetry_fresh => {
-                let dn = a.goal_ned[0] - tel.pos_ned[0];
-                let de = a.goal_ned[1] - tel.pos_ned[1];
-                (dn * dn + de * de).sqrt() <= self.settings.goal.tolerance_m
+                // 3-D, the harness's and the paper's rule: a horizontal test let a vehicle
+                // arriving high stop short of what the evaluation counts as reached.
+                goal_distance(a.goal_ned, tel.pos_ned) <= self.settings.goal.tolerance_m
             }
             _ => false,
         };

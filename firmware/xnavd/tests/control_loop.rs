@@ -467,6 +467,19 @@ fn reaching_the_goal_holds_position() {
 }
 
 #[test]
+fn the_goal_counts_in_three_dimensions_as_in_the_harness() {
+    // 1.5 m ahead but 1.8 m up: within 2 m horizontally, 2.34 m away in 3-D: not reached.
+    let mut cfg = Config::default();
+    cfg.goal.position = [1.5, 0.0, 1.8];
+    cfg.goal.tolerance_m = 2.0;
+    let mut r = Rig::navigating(&cfg);
+    for _ in 0..5 {
+        assert_eq!(r.tick().mode, "navigate");
+    }
+    assert!((xnavd::control::goal_distance([1.5, 0.0, -1.8], [0.0; 3]) - 2.343).abs() < 1e-3);
+}
+
+#[test]
 fn stopping_the_loop_stops_the_setpoints() {
     // Real clock, the loop on its own thread, as the daemon runs it.
     let cfg = Config::default();
