@@ -428,8 +428,23 @@ fn range_u32(field: &str, v: u32, lo: u32, hi: u32) -> anyhow::Result<()> {
 
 impl Config {
     /// Parse a TOML document; relative paths are resolved against `base_dir`.
+    ///
+    /// `[depth] source` has no default in a file: a daemon that silently listened for
+    /// simulator frames on a vehicle with a camera would never fly and never say why.
     pub fn from_toml(text: &str, base_dir: &Path) -> anyhow::Result<Config> {
-        let mut cfg: Config = toml::from_str(text).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let table: toml::Table = text.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
+        let source = table
+            .get("depth")
+            .and_then(|d| d.as_table())
+            .and_then(|d| d.get("source"));
+        if source.is_none() {
+            bail!(
+                "depth.source: missing; the file must say where depth frames come from: \
+                 [depth] source = \"realsense\" (the camera), \"sim\" (sim-harness over UDP) \
+                 or \"replay\" (a flight log)"
+            );
+        }
+        let mut cfg: Config = table.try_into().map_err(|e| anyhow::anyhow!("{e}"))?;
         cfg.resolve_paths(base_dir);
         Ok(cfg)
     }
@@ -713,10 +728,41 @@ impl Config {
 mod tests {
     use super::*;
 
+    /// A file with a model and `extra`, plus `[depth] source = "sim"` unless `extra`
+    /// names a source itself.
     fn with_model(extra: &str) -> (tempfile::TempDir, String) {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("m.onnx"), b"x").unwrap();
+        let extra = if extra.contains("source =") {
+            extra.to_string()
+        } else if extra.contains("[depth]\n") {
+            extra.replace("[depth]\n", "[depth]\nsource = \"sim\"\n")
+        } else {
+            format!("{extra}\n[depth]\nsource = \"sim\"\n")
+        };
         (dir, format!("model = \"m.onnx\"\n{extra}"))
+    }
+
+    #[test]
+    fn a_file_without_a_depth_source_is_refused_naming_it() {
+        let dir = tempfile::tempdir().unwrap();
+        for text in [
+            "model = \"m.onnx\"\n",
+            "model = \"m.onnx\"\n[depth]\nmin_range_m = 0.3\n",
+            "model = \"m.onnx\"\n[depth.sim]\nbind = \"127.0.0.1:5600\"\n",
+        ] {
+            let e = format!("{:#}", Config::from_toml(text, dir.path()).unwrap_err());
+            assert!(
+                e.starts_with("depth.source: missing") && e.contains("realsense"),
+                "{text:?}: {e}"
+            );
+        }
+        let cfg = Config::from_toml(
+            "model = \"m.onnx\"\n[depth]\nsource = \"replay\"\n",
+            dir.path(),
+        )
+        .unwrap();
+        assert_eq!(cfg.depth.source, DepthKind::Replay);
     }
 
     fn check(extra: &str) -> anyhow::Result<Config> {
@@ -796,7 +842,11 @@ mod tests {
     #[test]
     fn missing_model_is_refused() {
         let dir = tempfile::tempdir().unwrap();
-        let cfg = Config::from_toml("model = \"nope.onnx\"\n", dir.path()).unwrap();
+        let cfg = Config::from_toml(
+            "model = \"nope.onnx\"\n[depth]\nsource = \"sim\"\n",
+            dir.path(),
+        )
+        .unwrap();
         let e = format!("{:#}", cfg.validate().unwrap_err());
         assert!(e.starts_with("model:"), "{e}");
     }

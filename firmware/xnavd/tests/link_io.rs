@@ -329,6 +329,8 @@ fn bad_configs_are_refused_with_the_field_named() {
         ("serial:/dev/ttyS0:fast", "baud"),
         ("udpin:localhost", "ip:port"),
         ("tcpout:host:0", "port"),
+        ("tcpin:somehost:5760", "ip:port"),
+        ("udpbcast:[::1]:14550", "IPv6"),
         ("", "no scheme"),
     ] {
         let e = link::spawn(&cfg(addr.to_string()), rt.handle())
@@ -403,6 +405,103 @@ fn tcp_reconnects_after_the_peer_closes() {
             !s.connected || s.counters.reconnects > u64::from(round)
         });
     }
+}
+
+#[test]
+fn tcpin_serves_one_peer_at_a_time_and_listens_again() {
+    let rt = runtime();
+    let port = {
+        let l = TcpListener::bind("127.0.0.1:0").expect("bind");
+        l.local_addr().expect("a").port()
+    };
+    let (rx, _tx) =
+        link::spawn(&cfg(format!("tcpin:127.0.0.1:{port}")), rt.handle()).expect("spawn");
+    let connect = || {
+        let end = Instant::now() + Duration::from_secs(3);
+        loop {
+            match std::net::TcpStream::connect(("127.0.0.1", port)) {
+                Ok(s) => return s,
+                Err(e) => {
+                    assert!(Instant::now() < end, "daemon never listened: {e}");
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+            }
+        }
+    };
+    for round in 0..2u8 {
+        let mut s = connect();
+        s.write_all(&frame(&hb_apm(4, true), 1, 1, round))
+            .expect("write");
+        wait_for(&rx, "heartbeat over tcpin", 2.0, |s| {
+            s.connected && s.heartbeat.is_some_and(|h| h.count == u32::from(round) + 1)
+        });
+        // While one peer is connected a second one is refused.
+        assert!(
+            std::net::TcpStream::connect(("127.0.0.1", port)).is_err(),
+            "a second peer got in"
+        );
+        s.set_read_timeout(Some(Duration::from_millis(1500)))
+            .expect("t");
+        let mut buf = [0u8; 256];
+        let n = s.read(&mut buf).expect("our heartbeat");
+        assert!(read_all(&buf[..n])
+            .iter()
+            .any(|(_, m)| matches!(m, MavMessage::HEARTBEAT(_))));
+        drop(s);
+        wait_for(&rx, "peer gone", 2.0, |s| !s.connected);
+    }
+}
+
+/// A socket on `0.0.0.0:port` that shares the port, as a GCS listening for broadcasts.
+fn shared_port_socket(port: u16) -> UdpSocket {
+    let s = socket2::Socket::new(
+        socket2::Domain::IPV4,
+        socket2::Type::DGRAM,
+        Some(socket2::Protocol::UDP),
+    )
+    .expect("socket");
+    s.set_reuse_address(true).expect("reuse");
+    s.set_broadcast(true).expect("broadcast");
+    s.bind(&std::net::SocketAddr::from(([0, 0, 0, 0], port)).into())
+        .expect("bind");
+    s.into()
+}
+
+#[test]
+fn udpbcast_sends_to_the_broadcast_address_and_hears_its_port() {
+    let rt = runtime();
+    let port = {
+        let s = UdpSocket::bind("127.0.0.1:0").expect("bind");
+        s.local_addr().expect("addr").port()
+    };
+    // Loopback's broadcast address: the traffic stays on this host.
+    let bcast = format!("127.255.255.255:{port}");
+    let fc = shared_port_socket(port);
+    let (rx, tx) = link::spawn(&cfg(format!("udpbcast:{bcast}")), rt.handle()).expect("spawn");
+    let got = udp_collect(&fc, 1.5);
+    let ours: Vec<_> = got
+        .iter()
+        .filter(|(h, m, _)| {
+            matches!(m, MavMessage::HEARTBEAT(_)) && (h.system_id, h.component_id) == (1, 191)
+        })
+        .collect();
+    assert!(!ours.is_empty(), "no heartbeat broadcast: {got:?}");
+    assert_eq!(ours[0].2.port(), port, "sent from the port it listens on");
+    // The autopilot's side broadcasts too (to the same port): the daemon hears it.
+    fc.send_to(&frame(&hb_px4(6, 0, true), 1, 1, 0), bcast.as_str())
+        .expect("send");
+    fc.send_to(&frame(&attitude(0.75, 0.0), 1, 1, 1), bcast.as_str())
+        .expect("send");
+    let s = wait_for(&rx, "heartbeat over udpbcast", 2.0, |s| {
+        s.heartbeat.is_some() && s.telemetry.yaw == 0.75
+    });
+    // Its own looped-back broadcasts are not counted as foreign systems.
+    assert_eq!(s.counters.drop_foreign, 0, "{s:#?}");
+    assert!(send_setpoint(&tx, 1.5));
+    let got = udp_collect(&fc, 0.5);
+    assert!(got
+        .iter()
+        .any(|(_, m, _)| matches!(m, MavMessage::SET_POSITION_TARGET_LOCAL_NED(d) if d.vx == 1.5)));
 }
 
 /// A pty pair: the master end plays the autopilot's UART; `path` is the slave device.

@@ -6,12 +6,18 @@
 //!   `udpout:HOST:PORT`).
 //! - `udpout:HOST:PORT` — send there from an ephemeral port, as PX4 SITL does to its onboard
 //!   link (the daemon then uses `udpin:0.0.0.0:PORT`).
+//! - `tcpin:HOST:PORT` — listen there for one TCP peer (the daemon then uses
+//!   `tcpout:HOST:PORT`, as against ArduPilot SITL's `--serial1 tcp:PORT`); when it leaves,
+//!   the next one may connect.
+//! - `udpbcast:BCAST:PORT` — bind `0.0.0.0:PORT` (shared with other listeners), send to
+//!   the broadcast address `BCAST:PORT`, hear whatever arrives on `PORT` (the daemon then
+//!   uses the same `udpbcast:BCAST:PORT`); our own looped-back broadcasts are skipped.
 //! - `pty` or `pty:/some/path` — open a pseudo-terminal pair; the daemon opens the slave
 //!   (`serial:<slave>:921600`); with a path, a symlink to the slave is made there.
 
 use std::fs::File;
 use std::io::{self, ErrorKind, Read, Write};
-use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
+use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs, UdpSocket};
 use std::os::fd::{AsFd, AsRawFd, OwnedFd};
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
@@ -28,6 +34,10 @@ pub enum LinkAddr {
     UdpIn(SocketAddr),
     /// Send here.
     UdpOut(SocketAddr),
+    /// Listen here for one TCP peer.
+    TcpIn(SocketAddr),
+    /// Send to this broadcast address, receive on its port.
+    UdpBcast(SocketAddr),
     /// A pty pair, optionally with a symlink to the slave.
     Pty(Option<PathBuf>),
 }
@@ -45,6 +55,17 @@ impl FromStr for LinkAddr {
             Ok(LinkAddr::UdpIn(resolve(a)?))
         } else if let Some(a) = s.strip_prefix("udpout:") {
             Ok(LinkAddr::UdpOut(resolve(a)?))
+        } else if let Some(a) = s.strip_prefix("tcpin:") {
+            Ok(LinkAddr::TcpIn(resolve(a)?))
+        } else if let Some(a) = s.strip_prefix("udpbcast:") {
+            match resolve(a)? {
+                SocketAddr::V4(v4) if v4.port() != 0 && !v4.ip().is_unspecified() => {
+                    Ok(LinkAddr::UdpBcast(SocketAddr::V4(v4)))
+                }
+                _ => Err(format!(
+                    "link address {s:?}: udpbcast needs an IPv4 broadcast address and port"
+                )),
+            }
         } else if s == "pty" {
             Ok(LinkAddr::Pty(None))
         } else if let Some(p) = s.strip_prefix("pty:") {
@@ -54,7 +75,8 @@ impl FromStr for LinkAddr {
             Ok(LinkAddr::Pty(Some(PathBuf::from(p))))
         } else {
             Err(format!(
-                "link address {s:?}: expected udpin:HOST:PORT, udpout:HOST:PORT, pty or pty:PATH"
+                "link address {s:?}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcpin:HOST:PORT, \
+                 udpbcast:BCAST:PORT, pty or pty:PATH"
             ))
         }
     }
@@ -78,6 +100,12 @@ enum Inner {
         peer: Option<SocketAddr>,
         last_from: Option<SocketAddr>,
         fixed: bool,
+        /// `udpbcast`: (system, component) of what we send, to skip our own echoes.
+        echo_of: Option<Option<(u8, u8)>>,
+    },
+    Tcp {
+        listener: TcpListener,
+        stream: Option<TcpStream>,
     },
     Pty {
         master: File,
@@ -106,6 +134,7 @@ impl Link {
                 peer: None,
                 last_from: None,
                 fixed: false,
+                echo_of: None,
             },
             LinkAddr::UdpOut(a) => {
                 let any: SocketAddr = if a.is_ipv4() {
@@ -118,8 +147,24 @@ impl Link {
                     peer: Some(*a),
                     last_from: None,
                     fixed: true,
+                    echo_of: None,
                 }
             }
+            LinkAddr::TcpIn(a) => {
+                let listener = TcpListener::bind(a)?;
+                listener.set_nonblocking(true)?;
+                Inner::Tcp {
+                    listener,
+                    stream: None,
+                }
+            }
+            LinkAddr::UdpBcast(a) => Inner::Udp {
+                sock: broadcast_socket(a.port())?,
+                peer: Some(*a),
+                last_from: None,
+                fixed: true,
+                echo_of: Some(None),
+            },
             LinkAddr::Pty(symlink) => open_pty(symlink.clone())?,
         };
         Ok(Link {
@@ -137,6 +182,7 @@ impl Link {
     pub fn local_addr(&self) -> Option<SocketAddr> {
         match &self.inner {
             Inner::Udp { sock, .. } => sock.local_addr().ok(),
+            Inner::Tcp { listener, .. } => listener.local_addr().ok(),
             Inner::Pty { .. } => None,
         }
     }
@@ -149,13 +195,26 @@ impl Link {
                 symlink,
                 ..
             } => Some(symlink.as_deref().unwrap_or(slave_path)),
-            Inner::Udp { .. } => None,
+            Inner::Udp { .. } | Inner::Tcp { .. } => None,
         }
     }
 
     /// The address string the *daemon* should use to reach this link.
     pub fn peer_address_hint(&self) -> String {
         match &self.inner {
+            Inner::Udp {
+                peer,
+                echo_of: Some(_),
+                ..
+            } => match peer {
+                Some(p) => format!("udpbcast:{p}"),
+                None => "udpbcast:?".into(),
+            },
+            Inner::Tcp { listener, .. } => match listener.local_addr() {
+                Ok(a) if a.ip().is_unspecified() => format!("tcpout:127.0.0.1:{}", a.port()),
+                Ok(a) => format!("tcpout:{a}"),
+                Err(_) => "tcpout:?".into(),
+            },
             Inner::Udp {
                 sock, fixed: false, ..
             } => match sock.local_addr() {
@@ -198,10 +257,33 @@ impl Link {
     /// Send one frame; `Ok(false)` when it was dropped (no peer yet, or the pty is full).
     pub fn send(&mut self, frame: &[u8]) -> io::Result<bool> {
         let r = match &mut self.inner {
-            Inner::Udp { sock, peer, .. } => match peer {
+            Inner::Tcp { stream, .. } => match stream {
+                None => Ok(false),
+                Some(st) => match st.write(frame) {
+                    Ok(n) if n == frame.len() => Ok(true),
+                    Ok(_) => Ok(false),
+                    Err(e) if e.kind() == ErrorKind::WouldBlock => Ok(false),
+                    Err(_) => {
+                        // The peer went away: listen for the next one.
+                        *stream = None;
+                        Ok(false)
+                    }
+                },
+            },
+            Inner::Udp {
+                sock,
+                peer,
+                echo_of,
+                ..
+            } => match peer {
                 None => Ok(false),
                 Some(p) => match sock.send_to(frame, *p) {
-                    Ok(_) => Ok(true),
+                    Ok(_) => {
+                        if let Some(own) = echo_of {
+                            *own = frame_source(frame);
+                        }
+                        Ok(true)
+                    }
                     // Nobody listening yet (ICMP port unreachable) or buffer full: lost.
                     Err(e)
                         if matches!(
@@ -233,8 +315,12 @@ impl Link {
     /// Wait up to `timeout` for input; `Ok(Some(n))` bytes were read into `buf`.
     pub fn recv(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<Option<usize>> {
         let r = match &mut self.inner {
+            Inner::Tcp { listener, stream } => tcp_recv(listener, stream, buf, timeout),
             Inner::Udp {
-                sock, last_from, ..
+                sock,
+                last_from,
+                echo_of,
+                ..
             } => {
                 if timeout.is_zero() {
                     sock.set_nonblocking(true)?;
@@ -243,6 +329,13 @@ impl Link {
                     sock.set_read_timeout(Some(timeout))?;
                 }
                 match sock.recv_from(buf) {
+                    Ok((n, _))
+                        if echo_of
+                            .is_some_and(|own| own.is_some() && frame_source(&buf[..n]) == own) =>
+                    {
+                        // Our own broadcast, looped back by the host.
+                        Ok(None)
+                    }
                     Ok((n, from)) => {
                         *last_from = Some(from);
                         Ok(Some(n))
@@ -307,6 +400,72 @@ impl Drop for Link {
     }
 }
 
+/// (system id, component id) of the MAVLink frame `d` starts with.
+fn frame_source(d: &[u8]) -> Option<(u8, u8)> {
+    match d {
+        [0xFD, _, _, _, _, sys, comp, ..] => Some((*sys, *comp)),
+        [0xFE, _, _, sys, comp, ..] => Some((*sys, *comp)),
+        _ => None,
+    }
+}
+
+/// `0.0.0.0:port`, allowed to broadcast, sharing the port with other listeners.
+fn broadcast_socket(port: u16) -> io::Result<UdpSocket> {
+    use socket2::{Domain, Protocol, Socket, Type};
+    let s = Socket::new(Domain::IPV4, Type::DGRAM, Some(Protocol::UDP))?;
+    s.set_reuse_address(true)?;
+    s.set_broadcast(true)?;
+    s.bind(&SocketAddr::from(([0, 0, 0, 0], port)).into())?;
+    Ok(s.into())
+}
+
+/// `tcpin`: accept a peer if none is connected, else read what it sent; a closed or
+/// failed stream makes room for the next peer.
+fn tcp_recv(
+    listener: &TcpListener,
+    stream: &mut Option<TcpStream>,
+    buf: &mut [u8],
+    timeout: Duration,
+) -> io::Result<Option<usize>> {
+    let ms = timeout.as_millis().min(60_000) as u16;
+    let Some(st) = stream else {
+        let mut fds = [PollFd::new(listener.as_fd(), PollFlags::POLLIN)];
+        match poll(&mut fds, PollTimeout::from(ms)) {
+            Ok(0) | Err(nix::errno::Errno::EINTR) => return Ok(None),
+            Ok(_) => {}
+            Err(e) => return Err(io::Error::from(e)),
+        }
+        match listener.accept() {
+            Ok((s, _)) => {
+                s.set_nonblocking(true)?;
+                s.set_nodelay(true)?;
+                *stream = Some(s);
+            }
+            Err(e) if e.kind() == ErrorKind::WouldBlock => {}
+            Err(e) => return Err(e),
+        }
+        return Ok(None);
+    };
+    let mut fds = [PollFd::new(st.as_fd(), PollFlags::POLLIN)];
+    match poll(&mut fds, PollTimeout::from(ms)) {
+        Ok(0) | Err(nix::errno::Errno::EINTR) => return Ok(None),
+        Ok(_) => {}
+        Err(e) => return Err(io::Error::from(e)),
+    }
+    match st.read(buf) {
+        Ok(0) => {
+            *stream = None;
+            Ok(None)
+        }
+        Ok(n) => Ok(Some(n)),
+        Err(e) if e.kind() == ErrorKind::WouldBlock => Ok(None),
+        Err(_) => {
+            *stream = None;
+            Ok(None)
+        }
+    }
+}
+
 mod ioctl {
     //! The one ioctl nix has no safe wrapper for.
     nix::ioctl_none_bad!(
@@ -367,6 +526,87 @@ mod tests {
         let e = "serial:/dev/ttyS0".parse::<LinkAddr>().unwrap_err();
         assert!(e.contains("expected udpin"), "{e}");
         assert!("udpout:nonsense".parse::<LinkAddr>().is_err());
+    }
+
+    #[test]
+    fn tcpin_and_udpbcast_parse() {
+        assert_eq!(
+            "tcpin:127.0.0.1:5760".parse::<LinkAddr>().unwrap(),
+            LinkAddr::TcpIn("127.0.0.1:5760".parse().unwrap())
+        );
+        assert_eq!(
+            "udpbcast:127.255.255.255:14555"
+                .parse::<LinkAddr>()
+                .unwrap(),
+            LinkAddr::UdpBcast("127.255.255.255:14555".parse().unwrap())
+        );
+        let e = "udpbcast:[::1]:14555".parse::<LinkAddr>().unwrap_err();
+        assert!(e.contains("IPv4 broadcast"), "{e}");
+        let e = "udpbcast:0.0.0.0:14555".parse::<LinkAddr>().unwrap_err();
+        assert!(e.contains("IPv4 broadcast"), "{e}");
+    }
+
+    fn recv_some(link: &mut Link, buf: &mut [u8], secs: f64) -> Option<usize> {
+        let end = std::time::Instant::now() + Duration::from_secs_f64(secs);
+        while std::time::Instant::now() < end {
+            if let Some(n) = link.recv(buf, Duration::from_millis(20)).unwrap() {
+                return Some(n);
+            }
+        }
+        None
+    }
+
+    #[test]
+    fn tcpin_takes_one_peer_then_the_next() {
+        let mut link = Link::open(&"tcpin:127.0.0.1:0".parse().unwrap()).unwrap();
+        let port = link.local_addr().unwrap().port();
+        assert_eq!(link.peer_address_hint(), format!("tcpout:127.0.0.1:{port}"));
+        assert!(!link.is_datagram());
+        // Nobody connected: nothing to send to.
+        assert!(!link.send(&[0xFD, 1]).unwrap());
+        let mut buf = [0u8; 64];
+        for round in 0..2u8 {
+            let mut peer = TcpStream::connect(("127.0.0.1", port)).unwrap();
+            peer.write_all(&[0xFD, round, 3]).unwrap();
+            let n = recv_some(&mut link, &mut buf, 2.0).expect("bytes from the peer");
+            assert_eq!(&buf[..n], &[0xFD, round, 3]);
+            assert!(link.send(&[0xFE, 9, round]).unwrap());
+            let mut got = [0u8; 3];
+            peer.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+            peer.read_exact(&mut got).unwrap();
+            assert_eq!(got, [0xFE, 9, round]);
+            drop(peer);
+            // The close is noticed; the next peer is accepted.
+            assert_eq!(recv_some(&mut link, &mut buf, 0.3), None);
+        }
+    }
+
+    #[test]
+    fn udpbcast_two_ends_on_one_port_hear_each_other_not_themselves() {
+        let port = UdpSocket::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let addr: LinkAddr = format!("udpbcast:127.255.255.255:{port}").parse().unwrap();
+        let mut a = Link::open(&addr).unwrap();
+        let mut b = Link::open(&addr).unwrap();
+        assert_eq!(
+            a.peer_address_hint(),
+            format!("udpbcast:127.255.255.255:{port}")
+        );
+        // MAVLink 2 headers: a is system 1 component 1, b is 1/191.
+        let fa = [0xFD, 0, 0, 0, 0, 1, 1, 0, 0, 0, 7];
+        let fb = [0xFD, 0, 0, 0, 0, 1, 191, 0, 0, 0, 8];
+        assert!(a.send(&fa).unwrap());
+        let mut buf = [0u8; 64];
+        let n = recv_some(&mut b, &mut buf, 2.0).expect("b hears a");
+        assert_eq!(&buf[..n], &fa);
+        assert!(b.send(&fb).unwrap());
+        let n = recv_some(&mut a, &mut buf, 2.0).expect("a hears b");
+        assert_eq!(&buf[..n], &fb, "a skipped its own echo and got b's frame");
+        assert_eq!(recv_some(&mut a, &mut buf, 0.2), None);
+        assert_eq!(recv_some(&mut b, &mut buf, 0.2), None, "b skipped its echo");
     }
 
     #[test]

@@ -17,7 +17,7 @@ fn config(dir: &Path, port: u16, model: &Path, extra: &str) -> std::path::PathBu
         .expect("read sim config");
     let mut t: toml::Table = base.parse().expect("toml");
     let over: toml::Table = format!(
-        "model = {:?}\n[link]\naddress = \"udpout:127.0.0.1:{port}\"\n[depth.sim]\nbind = \"127.0.0.1:{}\"\n[recorder]\ndir = {:?}\n",
+        "model = {:?}\n[link]\naddress = \"udpout:127.0.0.1:{port}\"\n[depth]\nsource = \"sim\"\n[depth.sim]\nbind = \"127.0.0.1:{}\"\n[recorder]\ndir = {:?}\n",
         model.display().to_string(),
         xnav_hil::free_udp_port(),
         dir.join("rec").display().to_string()

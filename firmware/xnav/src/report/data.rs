@@ -137,10 +137,39 @@ fn check_tick(t: &TickRecord) -> Option<String> {
     None
 }
 
+/// [`recorder::read_log`] with a tick counter.
+fn read_counting(
+    path: &Path,
+    ticks_read: &mut dyn FnMut(u64),
+) -> Result<recorder::LogRead, recorder::LogError> {
+    let mut reader = recorder::LogReader::open(path)?;
+    let mut records = Vec::new();
+    let mut ticks = 0u64;
+    for r in reader.by_ref() {
+        let r = r?;
+        if matches!(r, Record::Tick(_)) {
+            ticks += 1;
+            ticks_read(ticks);
+        }
+        records.push(r);
+    }
+    let s = reader.into_stats();
+    Ok(recorder::LogRead {
+        records,
+        truncated: s.truncated,
+        bad_frames: s.bad_frames,
+        undecodable: s.undecodable,
+        files: s.files,
+        damage: s.damage,
+    })
+}
+
 impl LogData {
-    /// Read the log at `path` (a file or a directory of rotated files).
-    pub fn load(path: &Path) -> Result<LogData> {
-        let log = recorder::read_log(path)
+    /// Read the log at `path` (a file or a directory of rotated files), calling
+    /// `ticks_read` with the running count of tick records as they are read (a long log
+    /// takes a while; the caller shows progress).
+    pub fn load_with(path: &Path, ticks_read: &mut dyn FnMut(u64)) -> Result<LogData> {
+        let log = read_counting(path, ticks_read)
             .with_context(|| format!("cannot read flight log {}", path.display()))?;
         let mut d = LogData {
             meta: None,

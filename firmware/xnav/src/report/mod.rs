@@ -9,7 +9,8 @@
 //!
 //! A damaged log is drawn as far as it reads (the page says where it ends); a figure
 //! that cannot be drawn is listed with the reason instead of stopping the report.
-//! stdout gets one JSON document naming what was written.
+//! stdout gets one JSON document naming what was written. Progress (ticks read, figures
+//! written) goes to stderr when it is a terminal, or always with `--progress`.
 
 mod data;
 mod draw;
@@ -50,6 +51,131 @@ pub struct Args {
     /// Model to re-run for the activation maps. Default: the log's `model_path`.
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Show progress (ticks read, figures written) on stderr even when it is not a
+    /// terminal (it is shown on a terminal anyway).
+    #[arg(long)]
+    pub progress: bool,
+}
+
+/// Figures the report draws (the `FigureOut` ids), for the progress count.
+pub const FIGURES: usize = 7;
+
+/// Where progress lines go.
+enum Sink {
+    Off,
+    /// stderr; on a terminal one line is rewritten in place.
+    Stderr {
+        tty: bool,
+    },
+    /// Kept for tests.
+    #[cfg(test)]
+    Capture(Vec<String>),
+}
+
+/// Progress of one report: ticks read while loading, then figures written.
+pub struct Progress {
+    sink: Sink,
+    last: Option<std::time::Instant>,
+}
+
+/// Show progress? With `--progress` always, else only when stderr is a terminal (a
+/// script or CI reading stderr gets no carriage-return noise).
+pub fn progress_wanted(flag: bool, stderr_is_terminal: bool) -> bool {
+    flag || stderr_is_terminal
+}
+
+impl Progress {
+    /// Progress as the command line asks for it.
+    pub fn for_args(args: &Args) -> Progress {
+        use std::io::IsTerminal;
+        let tty = std::io::stderr().is_terminal();
+        Progress {
+            sink: if progress_wanted(args.progress, tty) {
+                Sink::Stderr { tty }
+            } else {
+                Sink::Off
+            },
+            last: None,
+        }
+    }
+
+    /// No output.
+    #[cfg(test)]
+    pub fn off() -> Progress {
+        Progress {
+            sink: Sink::Off,
+            last: None,
+        }
+    }
+
+    #[cfg(test)]
+    fn capture() -> Progress {
+        Progress {
+            sink: Sink::Capture(Vec::new()),
+            last: None,
+        }
+    }
+
+    #[cfg(test)]
+    fn lines(&self) -> &[String] {
+        match &self.sink {
+            Sink::Capture(v) => v,
+            _ => &[],
+        }
+    }
+
+    fn emit(&mut self, line: String, final_line: bool) {
+        match &mut self.sink {
+            Sink::Off => {}
+            Sink::Stderr { tty: true } => {
+                use std::io::Write;
+                let mut e = std::io::stderr().lock();
+                let _ = write!(e, "\r\x1b[2K{line}");
+                if final_line {
+                    let _ = writeln!(e);
+                }
+                let _ = e.flush();
+            }
+            Sink::Stderr { tty: false } => eprintln!("{line}"),
+            #[cfg(test)]
+            Sink::Capture(v) => v.push(line),
+        }
+    }
+
+    /// `n` tick records read so far; printed at most every 0.2 s (1 s when not a terminal).
+    fn ticks(&mut self, n: u64) {
+        if matches!(self.sink, Sink::Off) {
+            return;
+        }
+        let every = match self.sink {
+            Sink::Stderr { tty: true } => 0.2,
+            _ => 1.0,
+        };
+        let now = std::time::Instant::now();
+        if self
+            .last
+            .is_some_and(|t| now.duration_since(t).as_secs_f64() < every)
+        {
+            return;
+        }
+        self.last = Some(now);
+        self.emit(format!("xnav report: {n} ticks read"), false);
+    }
+
+    fn loaded(&mut self, ticks: usize, files: usize) {
+        self.emit(
+            format!("xnav report: {ticks} ticks read from {files} file(s)"),
+            true,
+        );
+    }
+
+    fn figure(&mut self, done: usize, id: &str, skipped: bool) {
+        let what = if skipped { "skipped" } else { "written" };
+        self.emit(
+            format!("xnav report: {done}/{FIGURES} figures ({id} {what})"),
+            done == FIGURES,
+        );
+    }
 }
 
 /// One figure on the page: written, or why not.
@@ -144,7 +270,8 @@ fn attempt(f: impl FnOnce() -> Result<()>) -> Option<String> {
 
 /// Write the report; see the module doc.
 pub fn run(args: Args) -> Result<()> {
-    let summary = render(&args)?;
+    let mut progress = Progress::for_args(&args);
+    let summary = render_with(&args, &mut progress)?;
     println!("{}", serde_json::to_string_pretty(&summary)?);
     let failed: Vec<String> = summary
         .figures
@@ -164,9 +291,16 @@ pub fn run(args: Args) -> Result<()> {
 }
 
 /// Read the log, draw every figure, write the page; returns what was written.
+#[cfg(test)]
 pub fn render(args: &Args) -> Result<Summary> {
+    render_with(args, &mut Progress::off())
+}
+
+/// [`render`], reporting progress.
+pub fn render_with(args: &Args, progress: &mut Progress) -> Result<Summary> {
     draw::init_font()?;
-    let d = LogData::load(&args.log)?;
+    let d = LogData::load_with(&args.log, &mut |n| progress.ticks(n))?;
+    progress.loaded(d.ticks.len(), d.files.len());
     let sel: Selection = data::select(&d, args.tick, args.episode)?;
     fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create output directory {}", args.out.display()))?;
@@ -177,6 +311,7 @@ pub fn render(args: &Args) -> Result<Summary> {
     let mut figs: Vec<FigureOut> = Vec::new();
     let mut push =
         |id: &'static str, title: &str, file: &str, caption: String, r: Option<String>| {
+            progress.figure(figs.len() + 1, id, r.is_some());
             figs.push(FigureOut {
                 id,
                 title: title.into(),

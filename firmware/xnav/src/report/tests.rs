@@ -221,7 +221,32 @@ fn args(log: &Path, out: &Path) -> Args {
         tick: None,
         episode: None,
         model: None,
+        progress: false,
     }
+}
+
+#[test]
+fn progress_counts_ticks_read_and_figures_written() {
+    assert!(progress_wanted(true, false));
+    assert!(progress_wanted(false, true));
+    assert!(!progress_wanted(false, false));
+    let dir = tempfile::tempdir().unwrap();
+    let recs = simulate(30, 1, 2, true);
+    let log = write_log(dir.path(), &recs);
+    let mut p = Progress::capture();
+    let s = render_with(&args(&log, &dir.path().join("r")), &mut p).unwrap();
+    let lines = p.lines();
+    assert!(
+        lines[0].ends_with("1 ticks read"),
+        "the first tick is shown at once: {lines:?}"
+    );
+    let loaded = format!("{} ticks read from ", s.ticks);
+    assert!(lines.iter().any(|l| l.contains(&loaded)), "{lines:?}");
+    let figs: Vec<&String> = lines.iter().filter(|l| l.contains("figures (")).collect();
+    assert_eq!(figs.len(), FIGURES, "{lines:?}");
+    assert!(figs[0].contains("1/7 figures (tick written)"), "{figs:?}");
+    assert!(figs[6].contains("7/7 figures (trajectory"), "{figs:?}");
+    assert_eq!(s.figures.len(), FIGURES);
 }
 
 /// Decode a PNG and return (width, height, variance of the luma): a blank image has ~0.

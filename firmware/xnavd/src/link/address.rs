@@ -19,6 +19,13 @@ pub enum Address {
     UdpOut(String),
     /// `tcpout:host:5760`: connect as a TCP client; reconnect when it closes.
     TcpOut(String),
+    /// `tcpin:0.0.0.0:5760`: listen for one TCP peer (a SITL or a router connecting to
+    /// us); while it is connected nobody else can; when it leaves, listen again.
+    TcpIn(SocketAddr),
+    /// `udpbcast:192.168.1.255:14550`: send to a broadcast address and receive on the
+    /// same port (bound on all interfaces, shared with other listeners on the host), for
+    /// a radio bridge or a GCS that finds the vehicle by broadcast.
+    UdpBcast(SocketAddr),
 }
 
 impl std::fmt::Display for Address {
@@ -28,12 +35,15 @@ impl std::fmt::Display for Address {
             Address::UdpIn(a) => write!(f, "udpin:{a}"),
             Address::UdpOut(a) => write!(f, "udpout:{a}"),
             Address::TcpOut(a) => write!(f, "tcpout:{a}"),
+            Address::TcpIn(a) => write!(f, "tcpin:{a}"),
+            Address::UdpBcast(a) => write!(f, "udpbcast:{a}"),
         }
     }
 }
 
 const FORMS: &str = "expected serial:/dev/ttyTHS1:921600, udpin:0.0.0.0:14540, \
-                     udpout:127.0.0.1:14550 or tcpout:host:5760";
+                     udpout:127.0.0.1:14550, udpbcast:192.168.1.255:14550, \
+                     tcpout:host:5760 or tcpin:0.0.0.0:5760";
 
 impl std::str::FromStr for Address {
     type Err = String;
@@ -68,6 +78,23 @@ impl std::str::FromStr for Address {
                 .parse::<SocketAddr>()
                 .map(Address::UdpIn)
                 .map_err(|_| format!("'{s}': '{rest}' is not an ip:port to listen on")),
+            "tcpin" => match rest.parse::<SocketAddr>() {
+                Ok(a) if a.port() != 0 => Ok(Address::TcpIn(a)),
+                _ => Err(format!(
+                    "'{s}': '{rest}' is not an ip:port (port 1..65535) to listen on"
+                )),
+            },
+            "udpbcast" => match rest.parse::<SocketAddr>() {
+                Ok(SocketAddr::V4(a)) if a.port() != 0 && !a.ip().is_unspecified() => {
+                    Ok(Address::UdpBcast(SocketAddr::V4(a)))
+                }
+                Ok(SocketAddr::V6(_)) => Err(format!(
+                    "'{s}': IPv6 has no broadcast; give an IPv4 broadcast address"
+                )),
+                _ => Err(format!(
+                    "'{s}': '{rest}' is not a broadcast ipv4:port (e.g. 192.168.1.255:14550)"
+                )),
+            },
             "udpout" | "tcpout" => {
                 let Some((host, port)) = rest.rsplit_once(':') else {
                     return Err(format!("'{s}': needs host:port"));
@@ -87,5 +114,51 @@ impl std::str::FromStr for Address {
             }
             other => Err(format!("'{s}': unknown scheme '{other}'; {FORMS}")),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_form_parses_and_prints_back() {
+        for a in [
+            "serial:/dev/ttyTHS1:921600",
+            "udpin:0.0.0.0:14540",
+            "udpout:127.0.0.1:14550",
+            "tcpout:localhost:5760",
+            "tcpin:0.0.0.0:5760",
+            "tcpin:[::1]:5760",
+            "udpbcast:192.168.1.255:14550",
+            "udpbcast:127.255.255.255:14555",
+        ] {
+            let p: Address = a.parse().unwrap_or_else(|e| panic!("{a}: {e}"));
+            assert_eq!(p.to_string(), a);
+        }
+        assert_eq!(
+            "tcpin:0.0.0.0:5760".parse::<Address>(),
+            Ok(Address::TcpIn("0.0.0.0:5760".parse().unwrap()))
+        );
+    }
+
+    #[test]
+    fn bad_tcpin_and_udpbcast_say_why() {
+        for (a, want) in [
+            ("tcpin:localhost:5760", "ip:port"),
+            ("tcpin:0.0.0.0:0", "port 1..65535"),
+            ("udpbcast:[ff02::1]:14550", "IPv6 has no broadcast"),
+            ("udpbcast:0.0.0.0:14550", "broadcast ipv4:port"),
+            ("udpbcast:192.168.1.255", "broadcast ipv4:port"),
+            ("udpbcast:192.168.1.255:0", "broadcast ipv4:port"),
+        ] {
+            let e = a.parse::<Address>().unwrap_err();
+            assert!(e.contains(want), "{a}: {e}");
+        }
+        let e = "tcpserver:1".parse::<Address>().unwrap_err();
+        assert!(
+            e.contains("tcpin:0.0.0.0:5760") && e.contains("udpbcast"),
+            "{e}"
+        );
     }
 }

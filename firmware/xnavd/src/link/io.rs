@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use mavlink::dialects::common::MavState;
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
-use tokio::net::{TcpStream, UdpSocket};
+use tokio::net::{TcpListener, TcpStream, UdpSocket};
 
 use super::{mono_us, Address, LinkConfig, RxState, Shared};
 use crate::encode::{Encoder, OutFrame, SigningKey};
@@ -73,7 +73,7 @@ impl LinkTask {
             if shared.closed.load(Ordering::SeqCst) {
                 return;
             }
-            match self.connect().await {
+            match self.connect(&shared).await {
                 Ok(conn) => {
                     if ever_connected {
                         rx.snapshot_mut().counters.reconnects += 1;
@@ -120,7 +120,7 @@ impl LinkTask {
         }
     }
 
-    async fn connect(&self) -> std::io::Result<Conn> {
+    async fn connect(&self, shared: &Shared) -> std::io::Result<Conn> {
         match &self.address {
             Address::Serial { path, baud } => {
                 use tokio_serial::SerialPortBuilderExt;
@@ -140,6 +140,27 @@ impl LinkTask {
                 s.set_nodelay(true)?;
                 Ok(Conn::Stream(Box::new(s)))
             }
+            Address::TcpIn(addr) => {
+                // One peer: the listener lives only until it has accepted, so a second
+                // client is refused while the first is connected.
+                let listener = TcpListener::bind(addr).await?;
+                tracing::info!(address = %self.address, "waiting for a TCP peer");
+                let (s, from) = tokio::select! {
+                    r = listener.accept() => r?,
+                    _ = shared.closed_wake.notified() => {
+                        shared.closed_wake.notify_one();
+                        return Err(std::io::Error::other("link closed"));
+                    }
+                };
+                tracing::info!(address = %self.address, "TCP peer {from} connected");
+                s.set_nodelay(true)?;
+                Ok(Conn::Stream(Box::new(s)))
+            }
+            Address::UdpBcast(bcast) => Ok(Conn::Udp {
+                sock: broadcast_socket(bcast.port())?,
+                peer: Some(*bcast),
+                fixed: true,
+            }),
             Address::UdpIn(addr) => Ok(Conn::Udp {
                 sock: UdpSocket::bind(addr).await?,
                 peer: None,
@@ -212,6 +233,12 @@ impl LinkTask {
                 }
                 Ev::Read(Ok((0, None))) => return End::Lost("closed by the other end".into()),
                 Ev::Read(Ok((n, src))) => {
+                    if matches!(self.address, Address::UdpBcast(_))
+                        && frame_from(&buf[..n]) == Some(self.ids)
+                    {
+                        // Our own broadcast, looped back by the host: not the autopilot.
+                        continue;
+                    }
                     let now = mono_us();
                     let accepted = rx.feed(&buf[..n], now);
                     if let Some(src) = src {
@@ -266,6 +293,29 @@ impl LinkTask {
                 }
             }
         }
+    }
+}
+
+/// A UDP socket on `0.0.0.0:port` that may send to broadcast addresses and shares the
+/// port with other listeners on the host (SO_REUSEADDR), so a GCS or bridge on the same
+/// machine still hears the broadcasts.
+fn broadcast_socket(port: u16) -> std::io::Result<UdpSocket> {
+    use socket2::{Domain, Protocol, Socket, Type};
+    let s = Socket::new(Domain::IPV4, Type::DGRAM, Some(Protocol::UDP))?;
+    s.set_reuse_address(true)?;
+    s.set_broadcast(true)?;
+    s.set_nonblocking(true)?;
+    let any: SocketAddr = SocketAddr::from(([0, 0, 0, 0], port));
+    s.bind(&any.into())?;
+    UdpSocket::from_std(s.into())
+}
+
+/// (system id, component id) of the MAVLink frame a datagram starts with.
+fn frame_from(d: &[u8]) -> Option<(u8, u8)> {
+    match d {
+        [0xFD, _, _, _, _, sys, comp, ..] => Some((*sys, *comp)),
+        [0xFE, _, _, sys, comp, ..] => Some((*sys, *comp)),
+        _ => None,
     }
 }
 

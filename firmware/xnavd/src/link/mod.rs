@@ -7,7 +7,8 @@
 //! (copies a frame into a bounded, preallocated queue; a full queue drops and counts).
 //!
 //! Addresses (see [`Address`]): `serial:/dev/ttyTHS1:921600`, `udpin:0.0.0.0:14540`,
-//! `udpout:127.0.0.1:14550`, `tcpout:host:5760`. When the link goes away (serial device
+//! `udpout:127.0.0.1:14550`, `udpbcast:192.168.1.255:14550`, `tcpout:host:5760`,
+//! `tcpin:0.0.0.0:5760`. When the link goes away (serial device
 //! unplugged, TCP closed) the task reconnects every `reconnect_s`; on UDP, peer silence
 //! only makes the snapshot's stamps grow old.
 //!
@@ -51,8 +52,9 @@ pub fn mono_us() -> u64 {
 #[serde(deny_unknown_fields, default)]
 pub struct LinkConfig {
     /// Where the autopilot is: `serial:/dev/ttyTHS1:921600` (Jetson TELEM2),
-    /// `udpin:0.0.0.0:14540` (PX4 SITL's offboard port), `udpout:127.0.0.1:14550`, or
-    /// `tcpout:127.0.0.1:5760` (ArduPilot SITL).
+    /// `udpin:0.0.0.0:14540` (PX4 SITL's offboard port), `udpout:127.0.0.1:14550`,
+    /// `tcpout:127.0.0.1:5760` (ArduPilot SITL), `tcpin:0.0.0.0:5760` (one peer connects
+    /// to us) or `udpbcast:192.168.1.255:14550` (broadcast, receive on the same port).
     pub address: String,
     /// Our MAVLink system id. A companion shares its vehicle's id, so the default is the
     /// autopilot's usual 1.
