@@ -15,6 +15,7 @@ pub mod gcs;
 pub mod handshake;
 pub mod hw;
 pub mod link;
+pub mod logging;
 pub mod recording;
 pub mod safety;
 pub mod sdnotify;

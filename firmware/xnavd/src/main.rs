@@ -10,11 +10,11 @@
 //!
 //! Threads: the control loop on its own thread (`xnav-loop`), the MAVLink link on a small
 //! tokio runtime, the camera's producer thread, the recorder thread, and systemd's
-//! watchdog feeder when run under systemd. Logs go to stderr through `tracing` (no colours
-//! unless stderr is a terminal, no timestamps under journald, which adds its own);
-//! `RUST_LOG` filters them (default `info`).
+//! watchdog feeder when run under systemd. Logs go through `tracing`: to the systemd
+//! journal with priorities and fields under systemd (`--log`, see [`xnavd::logging`]),
+//! else to stderr (no colours unless stderr is a terminal); `RUST_LOG` filters them
+//! (default `info`).
 
-use std::io::IsTerminal as _;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -47,6 +47,10 @@ struct Args {
     /// Check this configuration file (and load its model), print a summary, and exit.
     #[arg(long, value_name = "FILE")]
     check_config: Option<PathBuf>,
+    /// Where the log goes: `auto` = the systemd journal (priorities and fields) when
+    /// started by systemd, else stderr; `journald` or `stderr` to force one.
+    #[arg(long, value_enum, default_value = "auto")]
+    log: xnavd::logging::LogFlag,
 }
 
 /// Failures sorted by exit code.
@@ -59,7 +63,10 @@ enum Failure {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    init_tracing();
+    xnavd::logging::init(xnavd::logging::choose(
+        args.log,
+        std::env::var_os("JOURNAL_STREAM").as_deref(),
+    ));
     let result = match (&args.check_config, &args.config) {
         (Some(path), _) => check_config(path),
         (None, Some(path)) => run(path),
@@ -77,22 +84,6 @@ fn main() -> ExitCode {
             tracing::error!("{e:#}");
             ExitCode::from(1)
         }
-    }
-}
-
-fn init_tracing() {
-    use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal())
-        .with_target(false);
-    // journald stamps every line itself.
-    if std::env::var_os("JOURNAL_STREAM").is_some() {
-        builder.without_time().init();
-    } else {
-        builder.init();
     }
 }
 

@@ -377,15 +377,18 @@ impl Drop for Recorder {
 /// The loop's events in the daemon's log (journald): faults as warnings, the rest as info.
 fn log_event(ev: &EventSnapshot) {
     let t = ev.t_us as f64 / 1e6;
+    // Journal fields (XNAV_EVENT, XNAV_MODE, XNAV_RULE); absent ones are not written.
+    let (mode, rule) = crate::logging::event_fields(ev.name, &ev.detail);
+    let event = ev.name;
     match ev.name {
         "camera_stalled" | "frame_rejected" | "overrun" | "link_lost" | "autopilot_lost"
         | "pilot_override" | "failsafe_land" | "failsafe_rtl" => {
-            tracing::warn!("[{t:.3} s] {}: {}", ev.name, ev.detail)
+            tracing::warn!(event, mode, rule, "[{t:.3} s] {}: {}", ev.name, ev.detail)
         }
         "safety" if !ev.detail.contains("-> nominal") => {
-            tracing::warn!("[{t:.3} s] {}: {}", ev.name, ev.detail)
+            tracing::warn!(event, mode, rule, "[{t:.3} s] {}: {}", ev.name, ev.detail)
         }
-        _ => tracing::info!("[{t:.3} s] {}: {}", ev.name, ev.detail),
+        _ => tracing::info!(event, mode, rule, "[{t:.3} s] {}: {}", ev.name, ev.detail),
     }
 }
 
