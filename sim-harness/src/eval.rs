@@ -1,15 +1,23 @@
 //! `sim-harness eval`: fly N lockstep episodes with the firmware's own policy code
 //! (`xnav_policy::Policy`, explained every tick as on the vehicle) and print one JSON
 //! summary line last on stdout. Progress goes to stderr.
+//!
+//! `--jobs N` flies episodes on N threads, each with its own environment and policy.
+//! Every episode depends only on its seed and results are gathered in episode order, so
+//! the summary, the progress lines' outcomes, the plots and the flight log are the same
+//! for any N; only the wall-clock rates (`steps_per_s`) differ.
 
+use std::collections::BTreeMap;
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::sync::mpsc;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use xnav_policy::{Explanation, Policy};
-use xnav_proto::record::{EpisodeRecord, LogMeta, Record, TickRecord};
+use xnav_proto::record::{LogMeta, Record, TickRecord};
 use xnav_proto::recorder::{Writer, WriterOptions};
 
 use crate::episode::{DepthAblation, Env, EpisodeConfig, EpisodeMetrics, Outcome};
@@ -52,6 +60,10 @@ pub struct EvalArgs {
     /// `reference` (the model's reference image): how much of the result the camera makes.
     #[arg(long)]
     pub depth_ablation: Option<DepthAblation>,
+    /// Fly episodes on this many threads (1..=256); the summary does not depend on it
+    /// apart from the wall-clock rate.
+    #[arg(long, default_value_t = 1)]
+    pub jobs: u32,
 }
 
 /// The summary line.
@@ -197,10 +209,139 @@ fn episode_config(args: &EvalArgs) -> Result<EpisodeConfig> {
     Ok(cfg)
 }
 
+/// What every episode needs besides its seed.
+struct Ctx<'a> {
+    args: &'a EvalArgs,
+    model: &'a Path,
+    meta_json: serde_json::Value,
+    rate_hz: f32,
+    start_unix_us: u64,
+}
+
+/// One flown episode, before it is merged in episode order.
+struct EpisodeOut {
+    metrics: EpisodeMetrics,
+    steps: u64,
+    near: u64,
+    near_led: u64,
+    /// Meta, ticks (numbered from 0 within the episode) and the Episode record, when
+    /// recording.
+    records: Vec<Record>,
+}
+
+/// Fly episode `i` (seed `seed`) to its end.
+fn fly_episode(
+    env: &mut Env,
+    policy: &mut Policy,
+    expl: &mut Explanation,
+    ctx: &Ctx<'_>,
+    i: u32,
+    seed: u64,
+) -> Result<EpisodeOut> {
+    let record = ctx.args.record.is_some();
+    let mut records = Vec::new();
+    let (mut near, mut near_led, mut steps) = (0u64, 0u64, 0u64);
+    let mut obs = env.reset(seed).map_err(anyhow::Error::msg)?;
+    if record {
+        let world = env.sim().map(|s| s.world().to_json());
+        records.push(Record::Meta(LogMeta {
+            writer: "sim-harness".into(),
+            version: env!("CARGO_PKG_VERSION").into(),
+            model_path: ctx.model.display().to_string(),
+            model_meta: ctx.meta_json.clone(),
+            rate_hz: ctx.rate_hz,
+            input_decimation: 1,
+            start_unix_us: ctx.start_unix_us,
+            world,
+        }));
+    }
+    loop {
+        let te = Instant::now();
+        policy.explain(&obs.depth, &obs.state, expl);
+        let explain_us = te.elapsed().as_micros() as u32;
+        if env.depth_min_m() < NEAR_M {
+            near += 1;
+            near_led += (cnn_share(expl) >= 0.5) as u64;
+        }
+        if let (true, Some(sim)) = (record, env.sim()) {
+            let s = sim.state();
+            let c = env.to_physical(&expl.action);
+            let n = expl.set.len();
+            records.push(Record::Tick(Box::new(TickRecord {
+                tick: steps,
+                t_us: sim.time_us(),
+                episode: i,
+                frame_id: steps as u32,
+                frame_age_ms: 0.0,
+                telemetry_age_ms: 0.0,
+                pos_ned: s.pos.to_array(),
+                vel_ned: s.vel.to_array(),
+                yaw: s.yaw,
+                goal_ned: sim.world().goal().to_array(),
+                state: obs.state,
+                depth_min_m: env.depth_min_m(),
+                depth_mean: obs.depth.iter().sum::<f32>() / obs.depth.len() as f32,
+                depth_input: Some(obs.depth.to_vec()),
+                action: expl.action[..n].to_vec(),
+                reference_action: expl.reference_action[..n].to_vec(),
+                head_features: expl.head_features.to_vec(),
+                head_shap: expl.head_shap[..n].iter().map(|r| r.to_vec()).collect(),
+                shap_cam: expl.shap_cam[..n].iter().map(|r| r.to_vec()).collect(),
+                text: expl.text.as_str().to_string(),
+                command: [c.v_xy, -c.v_z_up, c.yaw_rate],
+                sent: true,
+                safety: "nominal".into(),
+                mode: "navigating".into(),
+                tick_us: explain_us,
+                overrun: false,
+                exact_head_shapley: None,
+                exact_of_tick: None,
+            })));
+        }
+        let tr = env.step(expl.action).map_err(anyhow::Error::msg)?;
+        steps += 1;
+        obs = tr.obs;
+        if tr.terminated || tr.truncated {
+            break;
+        }
+    }
+    let metrics = env.metrics();
+    if record {
+        records.push(Record::Episode(metrics.to_record(i)));
+    }
+    if let (Some(dir), Some(sim)) = (&ctx.args.plot, env.sim()) {
+        let f = dir.join(format!("episode-{:04}-seed-{seed}.png", i));
+        crate::plot::write_png(&f, sim.world(), env.trajectory(), metrics.outcome)
+            .map_err(anyhow::Error::msg)?;
+    }
+    Ok(EpisodeOut {
+        metrics,
+        steps,
+        near,
+        near_led,
+        records,
+    })
+}
+
+/// The most threads `--jobs` accepts.
+pub const MAX_JOBS: u32 = 256;
+
 /// Run the eval command; prints progress to stderr and the summary to stdout.
 pub fn run(args: &EvalArgs) -> Result<Summary> {
+    let summary = evaluate(args)?;
+    let line = serde_json::to_string(&summary).context("summary to JSON")?;
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "{line}").context("stdout")?;
+    Ok(summary)
+}
+
+/// Fly the episodes and summarise them (progress on stderr, nothing on stdout).
+pub fn evaluate(args: &EvalArgs) -> Result<Summary> {
     if args.episodes == 0 {
         bail!("--episodes must be at least 1");
+    }
+    if !(1..=MAX_JOBS).contains(&args.jobs) {
+        bail!("--jobs {}: expected 1..={MAX_JOBS}", args.jobs);
     }
     if args.seed.checked_add(args.episodes as u64).is_none() {
         bail!(
@@ -210,15 +351,13 @@ pub fn run(args: &EvalArgs) -> Result<Summary> {
         );
     }
     let model = args.model.clone().unwrap_or_else(default_model);
-    let mut policy = Policy::load(&model)
-        .map_err(|e| anyhow::anyhow!("cannot load model {}: {e}", model.display()))?;
+    let load = || {
+        Policy::load(&model)
+            .map_err(|e| anyhow::anyhow!("cannot load model {}: {e}", model.display()))
+    };
+    let policy = load()?;
     let cfg = episode_config(args)?.with_model_meta(policy.meta());
     cfg.validate().map_err(anyhow::Error::msg)?;
-    let rate_hz = cfg.control_hz;
-    let mut env = Env::new(cfg).map_err(anyhow::Error::msg)?;
-    // The reference ablation shows the network the model's own reference image.
-    env.set_ablation_reference(policy.reference().0);
-    let (mut near, mut near_led) = (0u64, 0u64);
     if let Some(dir) = &args.plot {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("cannot create plot directory {}", dir.display()))?;
@@ -230,119 +369,129 @@ pub fn run(args: &EvalArgs) -> Result<Summary> {
         ),
         None => None,
     };
-    let meta_json = serde_json::to_value(policy.meta()).context("model metadata to JSON")?;
-    let start_unix_us = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_micros() as u64);
-    let mut expl = Explanation::new();
-    let mut all = Vec::with_capacity(args.episodes as usize);
+    let ctx = Ctx {
+        args,
+        model: &model,
+        meta_json: serde_json::to_value(policy.meta()).context("model metadata to JSON")?,
+        rate_hz: cfg.control_hz,
+        start_unix_us: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_micros() as u64),
+    };
+    let jobs = args.jobs.min(args.episodes);
+    let next = AtomicU32::new(0);
+    let stop = AtomicBool::new(false);
+    let (tx, rx) = mpsc::channel::<(u32, Result<EpisodeOut>)>();
     let t0 = Instant::now();
-    let mut steps: u64 = 0;
-    let mut tick: u64 = 0;
+    let mut all = Vec::with_capacity(args.episodes as usize);
+    let (mut steps, mut tick, mut near, mut near_led) = (0u64, 0u64, 0u64, 0u64);
     let mut record_errors: u64 = 0;
-    for i in 0..args.episodes {
-        let seed = args.seed + i as u64;
-        let mut obs = env.reset(seed).map_err(anyhow::Error::msg)?;
-        if let Some(w) = writer.as_mut() {
-            let world = env.sim().map(|s| s.world().to_json());
-            let meta = Record::Meta(LogMeta {
-                writer: "sim-harness".into(),
-                version: env!("CARGO_PKG_VERSION").into(),
-                model_path: model.display().to_string(),
-                model_meta: meta_json.clone(),
-                rate_hz,
-                input_decimation: 1,
-                start_unix_us,
-                world,
-            });
-            record_errors += w.write(&meta).is_err() as u64;
+    let mut first_policy = Some(policy);
+    let result: Result<()> = std::thread::scope(|scope| {
+        for j in 0..jobs {
+            let tx = tx.clone();
+            let (next, stop, ctx, cfg) = (&next, &stop, &ctx, cfg.clone());
+            let policy = match first_policy.take() {
+                Some(p) => Ok(p),
+                None => load(),
+            };
+            std::thread::Builder::new()
+                .name(format!("eval-{j}"))
+                .spawn_scoped(scope, move || {
+                    let setup = policy.and_then(|p| {
+                        let mut env = Env::new(cfg).map_err(anyhow::Error::msg)?;
+                        // The reference ablation shows the network the model's own reference image.
+                        env.set_ablation_reference(p.reference().0);
+                        Ok((env, p))
+                    });
+                    let (mut env, mut policy) = match setup {
+                        Ok(v) => v,
+                        Err(e) => {
+                            let _ = tx.send((u32::MAX, Err(e)));
+                            return;
+                        }
+                    };
+                    let mut expl = Explanation::new();
+                    while !stop.load(Ordering::Relaxed) {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        if i >= ctx.args.episodes {
+                            break;
+                        }
+                        let seed = ctx.args.seed + i as u64;
+                        let r = fly_episode(&mut env, &mut policy, &mut expl, ctx, i, seed);
+                        let failed = r.is_err();
+                        if tx.send((i, r)).is_err() || failed {
+                            break;
+                        }
+                    }
+                })
+                .context("cannot start an eval thread")?;
         }
-        loop {
-            let te = Instant::now();
-            policy.explain(&obs.depth, &obs.state, &mut expl);
-            let explain_us = te.elapsed().as_micros() as u32;
-            if env.depth_min_m() < NEAR_M {
-                near += 1;
-                near_led += (cnn_share(&expl) >= 0.5) as u64;
-            }
-            if let (Some(w), Some(sim)) = (writer.as_mut(), env.sim()) {
-                let s = sim.state();
-                let c = env.to_physical(&expl.action);
-                let n = expl.set.len();
-                let rec = Record::Tick(Box::new(TickRecord {
-                    tick,
-                    t_us: sim.time_us(),
-                    episode: i,
-                    frame_id: tick as u32,
-                    frame_age_ms: 0.0,
-                    telemetry_age_ms: 0.0,
-                    pos_ned: s.pos.to_array(),
-                    vel_ned: s.vel.to_array(),
-                    yaw: s.yaw,
-                    goal_ned: sim.world().goal().to_array(),
-                    state: obs.state,
-                    depth_min_m: env.depth_min_m(),
-                    depth_mean: obs.depth.iter().sum::<f32>() / obs.depth.len() as f32,
-                    depth_input: Some(obs.depth.to_vec()),
-                    action: expl.action[..n].to_vec(),
-                    reference_action: expl.reference_action[..n].to_vec(),
-                    head_features: expl.head_features.to_vec(),
-                    head_shap: expl.head_shap[..n].iter().map(|r| r.to_vec()).collect(),
-                    shap_cam: expl.shap_cam[..n].iter().map(|r| r.to_vec()).collect(),
-                    text: expl.text.as_str().to_string(),
-                    command: [c.v_xy, -c.v_z_up, c.yaw_rate],
-                    sent: true,
-                    safety: "nominal".into(),
-                    mode: "navigating".into(),
-                    tick_us: explain_us,
-                    overrun: false,
-                    exact_head_shapley: None,
-                    exact_of_tick: None,
-                }));
-                record_errors += w.write(&rec).is_err() as u64;
-            }
-            let tr = env.step(expl.action).map_err(anyhow::Error::msg)?;
-            steps += 1;
-            tick += 1;
-            obs = tr.obs;
-            if tr.terminated || tr.truncated {
-                break;
+        drop(tx);
+        // Merge in episode order, whatever order they finish in.
+        let mut done: BTreeMap<u32, EpisodeOut> = BTreeMap::new();
+        let mut merged = 0u32;
+        for (i, r) in rx {
+            let out = match r {
+                Ok(o) => o,
+                Err(e) => {
+                    stop.store(true, Ordering::Relaxed);
+                    return Err(e);
+                }
+            };
+            done.insert(i, out);
+            while let Some(out) = done.remove(&merged) {
+                let i = merged;
+                merged += 1;
+                let seed = args.seed + i as u64;
+                if let Some(w) = writer.as_mut() {
+                    for mut rec in out.records {
+                        if let Record::Tick(t) = &mut rec {
+                            t.tick += tick;
+                            t.frame_id = t.tick as u32;
+                        }
+                        record_errors += w.write(&rec).is_err() as u64;
+                    }
+                }
+                steps += out.steps;
+                tick += out.steps;
+                near += out.near;
+                near_led += out.near_led;
+                let m = out.metrics;
+                let el = t0.elapsed().as_secs_f64();
+                let what = match (m.outcome, m.crash.map(|c| c.kind)) {
+                    (Some(Outcome::Crash), Some(CrashKind::Ground)) => "crash (ground)".to_string(),
+                    (Some(Outcome::Crash), Some(CrashKind::Contact { index })) => {
+                        format!("crash (contact with obstacle {index})")
+                    }
+                    (Some(Outcome::Crash), Some(CrashKind::TooClose { index, distance_m })) => {
+                        format!("crash ({distance_m:.2} m from obstacle {index})")
+                    }
+                    (o, _) => o.map_or("running", Outcome::as_str).to_string(),
+                };
+                eprintln!(
+                    "[eval] {}/{} seed {seed} {}: {what} after {:.1} s, path {:.1} m, min obstacle {:.2} m, reward {:.1} ({:.0} steps/s)",
+                    i + 1,
+                    args.episodes,
+                    args.world.as_str(),
+                    m.time_s,
+                    m.path_m,
+                    m.min_obstacle_m,
+                    m.total_reward,
+                    steps as f64 / el.max(1e-9),
+                );
+                all.push(m);
             }
         }
-        let m = env.metrics();
-        if let Some(w) = writer.as_mut() {
-            let rec: EpisodeRecord = m.to_record(i);
-            record_errors += w.write(&Record::Episode(rec)).is_err() as u64;
+        if merged < args.episodes {
+            bail!(
+                "eval: only {merged} of {} episodes came back",
+                args.episodes
+            );
         }
-        if let (Some(dir), Some(sim)) = (&args.plot, env.sim()) {
-            let f = dir.join(format!("episode-{:04}-seed-{seed}.png", i));
-            crate::plot::write_png(&f, sim.world(), env.trajectory(), m.outcome)
-                .map_err(anyhow::Error::msg)?;
-        }
-        let el = t0.elapsed().as_secs_f64();
-        let what = match (m.outcome, m.crash.map(|c| c.kind)) {
-            (Some(Outcome::Crash), Some(CrashKind::Ground)) => "crash (ground)".to_string(),
-            (Some(Outcome::Crash), Some(CrashKind::Contact { index })) => {
-                format!("crash (contact with obstacle {index})")
-            }
-            (Some(Outcome::Crash), Some(CrashKind::TooClose { index, distance_m })) => {
-                format!("crash ({distance_m:.2} m from obstacle {index})")
-            }
-            (o, _) => o.map_or("running", Outcome::as_str).to_string(),
-        };
-        eprintln!(
-            "[eval] {}/{} seed {seed} {}: {what} after {:.1} s, path {:.1} m, min obstacle {:.2} m, reward {:.1} ({:.0} steps/s)",
-            i + 1,
-            args.episodes,
-            args.world.as_str(),
-            m.time_s,
-            m.path_m,
-            m.min_obstacle_m,
-            m.total_reward,
-            steps as f64 / el.max(1e-9),
-        );
-        all.push(m);
-    }
+        Ok(())
+    });
+    result?;
     if let Some(mut w) = writer {
         if w.flush().is_err() {
             record_errors += 1;
@@ -352,11 +501,7 @@ pub fn run(args: &EvalArgs) -> Result<Summary> {
     if record_errors > 0 {
         eprintln!("[eval] warning: {record_errors} log records could not be written");
     }
-    let summary = Summary::of(&all, steps, t0.elapsed().as_secs_f64()).with_near(near, near_led);
-    let line = serde_json::to_string(&summary).context("summary to JSON")?;
-    let mut out = std::io::stdout().lock();
-    writeln!(out, "{line}").context("stdout")?;
-    Ok(summary)
+    Ok(Summary::of(&all, steps, t0.elapsed().as_secs_f64()).with_near(near, near_led))
 }
 
 #[cfg(test)]
@@ -435,8 +580,17 @@ mod tests {
             config: None,
             ceiling: None,
             depth_ablation: None,
+            jobs: 1,
         };
         assert!(run(&args).is_err());
+        let e = run(&EvalArgs {
+            episodes: 1,
+            jobs: 0,
+            ..args.clone()
+        })
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("--jobs 0"), "{e}");
         let args = EvalArgs {
             episodes: 1,
             model: Some(PathBuf::from("/nonexistent/model.onnx")),
@@ -444,5 +598,64 @@ mod tests {
         };
         let e = run(&args).unwrap_err().to_string();
         assert!(e.contains("/nonexistent/model.onnx"), "{e}");
+    }
+
+    /// The summary with the wall-clock rate zeroed, as JSON.
+    fn without_rate(mut s: Summary) -> String {
+        assert!(s.steps_per_s > 0.0);
+        s.steps_per_s = 0.0;
+        serde_json::to_string(&s).unwrap()
+    }
+
+    #[test]
+    fn jobs_2_gives_the_summary_and_log_of_jobs_1() {
+        let dir = tempfile::tempdir().unwrap();
+        let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/xnav-actor.onnx");
+        let base = EvalArgs {
+            episodes: 3,
+            seed: 11,
+            world: WorldKind::Stones,
+            model: Some(model),
+            plot: None,
+            record: None,
+            density: None,
+            config: None,
+            ceiling: None,
+            depth_ablation: None,
+            jobs: 1,
+        };
+        let mut out = Vec::new();
+        for jobs in [1, 2] {
+            let rec = dir.path().join(format!("jobs{jobs}"));
+            let s = evaluate(&EvalArgs {
+                jobs,
+                record: Some(rec.clone()),
+                ..base.clone()
+            })
+            .unwrap();
+            assert_eq!(s.episodes, 3);
+            let log = xnav_proto::recorder::read_log(&rec).unwrap();
+            let ticks: Vec<(u64, u32, Vec<u32>)> = log
+                .records
+                .iter()
+                .filter_map(|r| match r {
+                    Record::Tick(t) => Some((
+                        t.tick,
+                        t.episode,
+                        t.action.iter().map(|a| a.to_bits()).collect(),
+                    )),
+                    _ => None,
+                })
+                .collect();
+            out.push((without_rate(s), ticks));
+        }
+        assert_eq!(out[0].0, out[1].0, "summaries differ");
+        assert_eq!(out[0].1.len(), out[1].1.len());
+        assert!(out[0].1 == out[1].1, "flight logs differ");
+        // Ticks numbered through the log, episodes in order.
+        for (k, t) in out[1].1.iter().enumerate() {
+            assert_eq!(t.0, k as u64);
+        }
+        assert!(out[1].1.windows(2).all(|w| w[0].1 <= w[1].1));
     }
 }
