@@ -187,6 +187,39 @@ pub fn render(world: &World, traj: &[TrajPoint], outcome: Option<Outcome>) -> Rg
     cv.img
 }
 
+/// Height of [`render_view`]'s picture (px).
+pub const VIEW_H: u32 = 400;
+
+/// One frame for a viewer (Gymnasium's `rgb_array`): the network's depth input on the
+/// left (80 x 100, near = bright, scaled 5x), the top-down view of the world and the path
+/// so far on the right (scaled to the same height), side by side: 900 x 400 px.
+pub fn render_view(
+    depth: &[f32],
+    world: &World,
+    traj: &[TrajPoint],
+    outcome: Option<Outcome>,
+) -> RgbImage {
+    use xnav_policy::{DEPTH_H, DEPTH_W};
+    let k = VIEW_H / DEPTH_H as u32;
+    let dw = DEPTH_W as u32 * k;
+    let top = image::imageops::resize(
+        &render(world, traj, outcome),
+        VIEW_H,
+        VIEW_H,
+        image::imageops::FilterType::Triangle,
+    );
+    let mut img = RgbImage::new(dw + VIEW_H, VIEW_H);
+    for y in 0..VIEW_H {
+        for x in 0..dw {
+            let i = (y / k) as usize * DEPTH_W + (x / k) as usize;
+            let v = (depth.get(i).copied().unwrap_or(0.0).clamp(0.0, 1.0) * 255.0).round() as u8;
+            img.put_pixel(x, y, Rgb([v, v, v]));
+        }
+    }
+    image::imageops::replace(&mut img, &top, dw as i64, 0);
+    img
+}
+
 /// Draw and write a PNG.
 pub fn write_png(
     path: &Path,
@@ -228,5 +261,21 @@ mod tests {
         write_png(&f, &w, &traj, Some(Outcome::Crash)).unwrap();
         assert!(std::fs::metadata(&f).unwrap().len() > 1000);
         assert!(write_png(Path::new("/nonexistent/dir/x.png"), &w, &traj, None).is_err());
+
+        // The viewer frame: depth on the left (a bright bottom row = near ground), the
+        // top-down view on the right.
+        let mut depth = vec![0.0f32; xnav_policy::DEPTH_LEN];
+        for v in &mut depth[79 * 100..] {
+            *v = 1.0;
+        }
+        let v = render_view(&depth, &w, &traj, None);
+        assert_eq!((v.width(), v.height()), (900, 400));
+        assert_eq!(v.get_pixel(10, 0).0, [0, 0, 0]);
+        assert_eq!(v.get_pixel(10, 399).0, [255, 255, 255]);
+        let right = (500..900)
+            .flat_map(|x| (0..400).map(move |y| (x, y)))
+            .filter(|&(x, y)| v.get_pixel(x, y).0[2] > 150 && v.get_pixel(x, y).0[0] < 100)
+            .count();
+        assert!(right > 10, "path visible in the top-down half");
     }
 }

@@ -19,10 +19,20 @@ fn obs_bytes<'py>(py: Python<'py>, obs: &Obs) -> (Bound<'py, PyBytes>, Vec<f32>)
 }
 
 /// The lockstep environment: `reset(seed)`, `step(action)`.
-#[pyclass(unsendable)]
+///
+/// Sendable (the harness's `Env` is `Send + Sync`; pyo3 guards `&mut self` itself), so an
+/// env can be created in one thread and stepped in another, and vector envs
+/// (`gymnasium.vector.AsyncVectorEnv`, SB3's `SubprocVecEnv`) can hold it.
+#[pyclass]
 struct NativeEnv {
     env: Env,
 }
+
+/// Compile-time proof that the env crosses threads.
+const _: fn() = || {
+    fn send_sync<T: Send + Sync>() {}
+    send_sync::<Env>();
+};
 
 #[pymethods]
 impl NativeEnv {
@@ -134,6 +144,22 @@ impl NativeEnv {
                 sim.physics().cast_ray(o, d, max_m).unwrap_or(max_m)
             })
             .collect())
+    }
+
+    /// The viewer frame (`render_mode="rgb_array"`): the network's depth input and the
+    /// top-down view side by side, as (height, width, RGB bytes row-major).
+    fn render_rgb<'py>(&self, py: Python<'py>) -> PyResult<(u32, u32, Bound<'py, PyBytes>)> {
+        let sim = self
+            .env
+            .sim()
+            .ok_or_else(|| PyRuntimeError::new_err("env: call reset() first"))?;
+        let img = sim_harness::plot::render_view(
+            &self.env.obs().depth[..],
+            sim.world(),
+            self.env.trajectory(),
+            self.env.metrics().outcome,
+        );
+        Ok((img.height(), img.width(), PyBytes::new(py, img.as_raw())))
     }
 
     /// Episode metrics as JSON.

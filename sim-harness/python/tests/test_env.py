@@ -72,3 +72,91 @@ def test_two_action_env_holds_its_height_and_respects_the_ceiling():
         pass
     else:
         raise AssertionError("a 3-value action was accepted by a 2-action env")
+
+
+def test_registered_ids_take_the_kwargs():
+    env = gym.make("xnav/Trees-v0", ceiling=6.0, actions="height_hold", hold_height_m=4.0)
+    base = env.unwrapped
+    assert base.config["world"]["kind"] == "trees"
+    assert base.config["max_height_m"] == 6.0
+    assert env.action_space.shape == (2,)
+    obs, info = env.reset(seed=3)
+    assert abs(base.pose()[0][2] + 4.0) < 1e-4, "held at 4 m"
+    stones = gym.make("xnav/Stones-v0")
+    assert stones.unwrapped.config["world"]["kind"] == "stones"
+    assert stones.action_space.shape == (3,)
+    try:
+        gym.make("xnav/Stones-v0", actions="hover")
+    except ValueError as e:
+        assert "height_hold" in str(e)
+    else:
+        raise AssertionError("unknown model kind accepted")
+
+
+def test_rgb_array_shows_depth_and_top_down_view():
+    env = gym.make("xnav/Stones-v0", render_mode="rgb_array")
+    obs, _ = env.reset(seed=4)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.shape == (400, 900, 3)
+    # Left: the depth input scaled 5x, grey (r == g == b), equal to the observation.
+    left = frame[:, :500]
+    assert np.array_equal(left[..., 0], left[..., 2])
+    want = np.round(np.clip(obs["depth"][0], 0, 1) * 255).astype(np.uint8)
+    assert np.array_equal(left[::5, ::5, 0], want)
+    # Right: the top-down view, in colour.
+    right = frame[:, 500:].astype(int)
+    assert (np.abs(right[..., 0] - right[..., 2]) > 20).mean() > 0.1
+    for _ in range(5):
+        env.step(env.action_space.sample())
+    assert not np.array_equal(env.render()[:, :500], left), "the depth view follows the flight"
+    check_env(gym.make("xnav/Stones-v0", render_mode="rgb_array").unwrapped)
+
+
+def _seeded_rollout(envs, steps):
+    obs, _ = envs.reset(seed=[21, 22])
+    out = [obs["state"].copy()]
+    for k in range(steps):
+        a = np.tile(np.array([0.4, 0.0, 0.1 * k % 1.0], dtype=np.float32), (2, 1))
+        obs, r, term, trunc, info = envs.step(a)
+        out += [obs["state"].copy(), r.copy()]
+    envs.close()
+    return out
+
+
+def test_async_vector_env_runs_in_subprocesses_like_the_sync_one():
+    # "xnav_gym:" makes gymnasium import the package in a fresh (spawned) process.
+    make = [lambda: gym.make("xnav_gym:xnav/Stones-v0")] * 2
+    a = _seeded_rollout(gym.vector.AsyncVectorEnv(make, context="spawn"), 10)
+    f = _seeded_rollout(gym.vector.AsyncVectorEnv(make, context="fork"), 10)
+    s = _seeded_rollout(gym.vector.SyncVectorEnv(make), 10)
+    assert len(a) == 21
+    assert all(np.array_equal(x, y) for x, y in zip(a, s))
+    assert all(np.array_equal(x, y) for x, y in zip(f, s))
+
+
+def test_env_crosses_threads():
+    import threading
+    env = xnav_gym.XnavEnv()
+    env.reset(seed=1)
+    got = []
+    t = threading.Thread(target=lambda: got.append(env.step(np.zeros(3, dtype=np.float32))[1]))
+    t.start()
+    t.join()
+    assert len(got) == 1 and np.isfinite(got[0])
+
+
+def test_sb3_subproc_vec_env():
+    sb3 = __import__("pytest").importorskip("stable_baselines3")
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+    venv = SubprocVecEnv([lambda: gym.make("xnav_gym:xnav/Stones-v0")] * 2,
+                         start_method="spawn")
+    try:
+        venv.seed(5)
+        obs = venv.reset()
+        assert obs["depth"].shape == (2, 1, 80, 100) and obs["state"].shape == (2, 6)
+        for _ in range(5):
+            obs, r, done, info = venv.step(np.zeros((2, 3), dtype=np.float32))
+        assert r.shape == (2,) and np.all(np.isfinite(r))
+    finally:
+        venv.close()
+    assert sb3.__version__
