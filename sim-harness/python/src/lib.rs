@@ -169,9 +169,162 @@ impl NativeEnv {
     }
 }
 
+fn f32_bytes<'py>(py: Python<'py>, v: impl IntoIterator<Item = f32>) -> Bound<'py, PyBytes> {
+    let bytes: Vec<u8> = v.into_iter().flat_map(f32::to_le_bytes).collect();
+    PyBytes::new(py, &bytes)
+}
+
+/// `bytes` (little-endian f32, as numpy's `<f4`) into `out`, checked for length and range.
+fn read_f32(bytes: &[u8], out: &mut [f32], what: &str) -> PyResult<()> {
+    if bytes.len() != out.len() * 4 {
+        return Err(PyValueError::new_err(format!(
+            "{what}: {} values, expected {}",
+            bytes.len() / 4,
+            out.len()
+        )));
+    }
+    for (o, c) in out.iter_mut().zip(bytes.chunks_exact(4)) {
+        *o = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+    }
+    if let Some(i) = out.iter().position(|v| !(0.0..=1.0).contains(v)) {
+        return Err(PyValueError::new_err(format!(
+            "{what}[{i}] = {} is outside 0..1 (network units)",
+            out[i]
+        )));
+    }
+    Ok(())
+}
+
+/// The firmware's policy engine: the actor ONNX file run and explained exactly as
+/// `xnavd` and `xnav explain` do (single-pass DeepSHAP against the model's reference,
+/// SHAP-CAM, the sentence), without torch.
+#[pyclass]
+struct NativePolicy {
+    policy: xnav_policy::Policy,
+    expl: Box<xnav_policy::Explanation>,
+    px: Box<xnav_policy::PixelExplanation>,
+    depth: Box<xnav_policy::DepthImage>,
+    state: xnav_policy::StateVec,
+}
+
+impl NativePolicy {
+    fn input(&mut self, depth: &[u8], state: &[u8]) -> PyResult<()> {
+        read_f32(depth, &mut self.depth[..], "depth")?;
+        read_f32(state, &mut self.state, "state")
+    }
+}
+
+#[pymethods]
+impl NativePolicy {
+    /// Load `path`. A plain export without xnav metadata needs `reference` =
+    /// (depth bytes, state bytes), the DeepSHAP reference; with metadata it replaces the
+    /// model's own.
+    #[new]
+    #[pyo3(signature = (path, reference=None))]
+    fn new(path: &str, reference: Option<(Vec<u8>, Vec<u8>)>) -> PyResult<Self> {
+        let (policy, note) = xnav_policy::Policy::load_allow_plain(std::path::Path::new(path))
+            .map_err(|e| PyValueError::new_err(format!("{path}: {e}")))?;
+        let mut me = Self {
+            policy,
+            expl: xnav_policy::Explanation::new(),
+            px: xnav_policy::PixelExplanation::new(),
+            depth: Box::new([0.0; xnav_policy::DEPTH_LEN]),
+            state: [0.0; xnav_policy::STATE_LEN],
+        };
+        match (reference, note) {
+            (Some((d, st)), _) => {
+                me.input(&d, &st)?;
+                let (d, st) = (me.depth.clone(), me.state);
+                me.policy.set_reference(&d, &st);
+            }
+            (None, Some(note)) => {
+                return Err(PyValueError::new_err(format!(
+                    "{path}: {note}; a model without xnav metadata has no reference input: \
+                     pass reference=(depth, state)"
+                )))
+            }
+            (None, None) => {}
+        }
+        Ok(me)
+    }
+
+    /// Number of outputs (3, or 2 for a height-hold model).
+    fn n_actions(&self) -> usize {
+        self.policy.action_set().len()
+    }
+
+    /// The model metadata (actions, ranges, reference state, ...) as JSON.
+    fn meta_json(&self) -> PyResult<String> {
+        serde_json::to_string(self.policy.meta())
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+
+    /// Actions in tanh units for one input (depth 8000 and state 6 values as `<f4` bytes).
+    fn act<'py>(
+        &mut self,
+        py: Python<'py>,
+        depth: &[u8],
+        state: &[u8],
+    ) -> PyResult<Bound<'py, PyBytes>> {
+        self.input(depth, state)?;
+        let n = self.n_actions();
+        let a = self.policy.forward(&self.depth, &self.state);
+        Ok(f32_bytes(py, a[..n].iter().copied()))
+    }
+
+    /// Head DeepSHAP, SHAP-CAM and the sentence for one input: (action, reference_action,
+    /// head_features, head_shap [n x 14], shap_cam [n x 20 x 25] as bytes, text).
+    #[allow(clippy::type_complexity)]
+    fn explain<'py>(
+        &mut self,
+        py: Python<'py>,
+        depth: &[u8],
+        state: &[u8],
+    ) -> PyResult<(
+        Bound<'py, PyBytes>,
+        Bound<'py, PyBytes>,
+        Bound<'py, PyBytes>,
+        Bound<'py, PyBytes>,
+        Bound<'py, PyBytes>,
+        String,
+    )> {
+        self.input(depth, state)?;
+        self.policy
+            .explain(&self.depth, &self.state, &mut self.expl);
+        let e = &self.expl;
+        let n = e.set.len();
+        Ok((
+            f32_bytes(py, e.action[..n].iter().copied()),
+            f32_bytes(py, e.reference_action[..n].iter().copied()),
+            f32_bytes(py, e.head_features.iter().copied()),
+            f32_bytes(py, e.head_shap[..n].iter().flatten().copied()),
+            f32_bytes(py, e.shap_cam[..n].iter().flatten().copied()),
+            e.text.as_str().to_string(),
+        ))
+    }
+
+    /// Pixel-level DeepSHAP for one input: (depth_shap [n x 80 x 100], state_shap [n x 6]).
+    fn explain_pixels<'py>(
+        &mut self,
+        py: Python<'py>,
+        depth: &[u8],
+        state: &[u8],
+    ) -> PyResult<(Bound<'py, PyBytes>, Bound<'py, PyBytes>)> {
+        self.input(depth, state)?;
+        self.policy
+            .explain_pixels(&self.depth, &self.state, &mut self.px);
+        let n = self.px.set.len();
+        Ok((
+            f32_bytes(py, self.px.depth_shap[..n].iter().flatten().copied()),
+            f32_bytes(py, self.px.state_shap[..n].iter().flatten().copied()),
+        ))
+    }
+}
+
 /// The native module.
 #[pymodule]
 fn xnav_gym_native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<NativeEnv>()?;
+    m.add_class::<NativePolicy>()?;
     Ok(())
 }

@@ -26,8 +26,9 @@ import numpy as np
 import gymnasium as gym
 
 from .xnav_gym_native import NativeEnv
+from .policy import Policy
 
-__all__ = ["XnavEnv", "NativeEnv", "ENV_IDS"]
+__all__ = ["XnavEnv", "NativeEnv", "ENV_IDS", "Policy"]
 
 #: The registered ids and the world each flies.
 ENV_IDS = {"xnav/Stones-v0": "stones", "xnav/Trees-v0": "trees"}
