@@ -761,3 +761,62 @@ fn a_harness_stall_is_not_blamed_on_the_companion() {
     assert_eq!(c.unsafe_setpoints, 1);
     assert_eq!(c.unsafe_reasons.get("stale_telemetry"), Some(&1));
 }
+
+/// ArduCopter streams no EXTENDED_SYS_STATE until MAV_CMD_SET_MESSAGE_INTERVAL asks for
+/// it (acknowledged), and its HEARTBEAT `system_status` is STANDBY on the ground (armed
+/// or not) and ACTIVE in the air; PX4 streams EXTENDED_SYS_STATE from boot.
+#[test]
+fn ardupilot_sends_extended_sys_state_only_on_request_and_standby_on_the_ground() {
+    use mavlink::dialects::common::MavState;
+    let apm = FcConfig::for_flavour(Flavour::Ardupilot);
+    let mut b = Bench::new(apm.clone(), vec![]);
+    b.fc = FcEmulator::new(
+        apm,
+        vec![ScriptedEvent {
+            at: 0.2,
+            kind: EventKind::Arm,
+        }],
+    )
+    .unwrap();
+    b.veh = KinematicVehicle::on_ground(0.0, 0.0, 0.0);
+    b.run(3.0);
+    let ext = |b: &Bench, from: usize| {
+        b.rx[from..]
+            .iter()
+            .filter(|(_, m)| matches!(m, MavMessage::EXTENDED_SYS_STATE(_)))
+            .count()
+    };
+    let status = |b: &Bench| {
+        b.rx.iter()
+            .rev()
+            .find_map(|(_, m)| match m {
+                MavMessage::HEARTBEAT(h) => Some((h.system_status, h.base_mode)),
+                _ => None,
+            })
+            .expect("heartbeat")
+    };
+    assert_eq!(ext(&b, 0), 0, "no EXTENDED_SYS_STATE unasked");
+    let (st, base) = status(&b);
+    assert!(b.fc.armed() && base.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED));
+    assert_eq!(st, MavState::MAV_STATE_STANDBY, "armed on the ground");
+    assert_eq!(
+        b.command(MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, 245.0, 200_000.0, 0.0),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
+    let from = b.rx.len();
+    b.run(1.0);
+    let n = ext(&b, from);
+    assert!(
+        (4..=6).contains(&n),
+        "{n} EXTENDED_SYS_STATE in 1 s at 5 Hz"
+    );
+    // In the air: ACTIVE.
+    let mut b = Bench::new(FcConfig::for_flavour(Flavour::Ardupilot), vec![]);
+    b.run(2.0);
+    assert_eq!(status(&b).0, MavState::MAV_STATE_ACTIVE);
+    assert_eq!(ext(&b, 0), 0);
+    // PX4: streamed from the start.
+    let mut b = Bench::new(px4(), vec![]);
+    b.run(1.0);
+    assert!(ext(&b, 0) >= 4);
+}

@@ -231,6 +231,8 @@ pub struct Flight {
     /// Run `sim-harness fly --config fly.toml` from the run directory with every path in
     /// both configs relative (the way a user types it), instead of absolute paths.
     pub relative: bool,
+    /// Start armed and hovering at flight height (default); false: disarmed on the ground.
+    pub start_airborne: bool,
 }
 
 impl Flight {
@@ -256,6 +258,7 @@ impl Flight {
             wrapper: Vec::new(),
             startup_timeout_s: 30.0,
             relative: false,
+            start_airborne: true,
         }
     }
 
@@ -334,13 +337,14 @@ impl Flight {
             format!("events = [\n  {},\n]\n", self.events.join(",\n  "))
         };
         let fly = format!(
-            "{events}episodes = 1\nseed = {seed}\nduration_s = {dur}\nstop_on_outcome = {stop}\nrun_dir = {run_dir:?}\n\
+            "{events}episodes = 1\nstart_airborne = {airborne}\nseed = {seed}\nduration_s = {dur}\nstop_on_outcome = {stop}\nrun_dir = {run_dir:?}\n\
              [world]\n{world}\n\
              [camera]\nwidth = 212\nheight = 120\nrate_hz = {cam}\n\
              [link]\nemulator = {link:?}\ndepth = \"127.0.0.1:{depth_port}\"\n\
              [fc]\nflavour = {flavour:?}\n{fc_extra}\n{signing}\
              [xnavd]\nmode = \"spawn\"\nbinary = {bin:?}\nconfig = {cfg:?}\nstartup_timeout_s = {st}\nstop_timeout_s = 10.0\n{wrapper}",
             seed = self.seed,
+            airborne = self.start_airborne,
             dur = self.duration_s,
             stop = self.stop_on_outcome,
             run_dir = if self.relative {

@@ -22,6 +22,7 @@ use xnav_policy::{state_features, DepthImage, Explanation, Policy, StateVec, DEP
 use crate::config::{Config, FailsafeAction, GoalConfig, GoalFrame};
 use crate::depth::{NoReturn, Watchdog, WatchdogEvent, WatchdogHandle};
 use crate::encode::{Encoder, OutFrame};
+use crate::engagement::{Engagement, EngagementTx, Status};
 use crate::gcs::Gcs;
 use crate::handshake::{Handover, Handshake};
 use crate::hw::{Clock, DepthSource, FlightLink};
@@ -31,6 +32,7 @@ use crate::safety::{
     compose_sentence, Rule, SafetyConfig, SafetyInput, Setpoint, Supervisor, Verdict, SENTENCE_CAP,
 };
 use crate::sdnotify::LoopHeartbeat;
+use crate::streams::{StreamEvent, StreamRequests};
 use crate::ticker::{TickInfo, Ticker};
 
 /// The loop's settings, taken from the [`Config`] at start-up.
@@ -217,6 +219,7 @@ pub struct ControlLoop<C: Clock, D: DepthSource, L: FlightLink> {
     policy: Policy,
     encoder: Encoder,
     handshake: Handshake,
+    streams: StreamRequests,
     gcs: Gcs,
     supervisor: Supervisor,
     watchdog: Watchdog,
@@ -251,6 +254,14 @@ pub struct ControlLoop<C: Clock, D: DepthSource, L: FlightLink> {
     exact: Option<crate::exact::ExactLane>,
     /// The head inputs of the DeepSHAP reference: the "absent" values of exact Shapley.
     reference_head: [f32; xnav_policy::HEAD_INPUTS],
+    /// Where engagement changes go to be kept across a restart ([`crate::engagement`]).
+    engagement: Option<EngagementTx>,
+    /// The companion's uptime (µs) minus this clock, for the autopilot's boot instant.
+    uptime_offset_us: i64,
+    /// The last status handed to the writer.
+    saved_status: Option<Status>,
+    /// A previous run's anchor, used if control is resumed.
+    resume_anchor: Option<Anchor>,
 }
 
 impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
@@ -273,6 +284,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         Self {
             supervisor: Supervisor::new(settings.safety),
             watchdog: Watchdog::new(settings.watchdog_us, now),
+            streams: StreamRequests::new(handshake.config().request_messages),
             settings,
             clock,
             depth,
@@ -308,7 +320,39 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             frames_rejected_logged: 0,
             exact: None,
             reference_head: [0.0; xnav_policy::HEAD_INPUTS],
+            engagement: None,
+            uptime_offset_us: 0,
+            saved_status: None,
+            resume_anchor: None,
         }
+    }
+
+    /// Keep the engagement across restarts: changes are posted to `tx`; `prior` is what a
+    /// previous run left for this companion boot (see [`Handshake::set_prior`]);
+    /// `uptime_offset_us` is the companion's uptime minus this loop's clock (µs), so that
+    /// the autopilot's `time_boot_ms` gives its boot instant on a clock that outlives us.
+    pub fn set_engagement(
+        &mut self,
+        tx: Option<EngagementTx>,
+        prior: Option<Engagement>,
+        uptime_offset_us: i64,
+    ) {
+        self.engagement = tx;
+        self.uptime_offset_us = uptime_offset_us;
+        self.resume_anchor = prior.map(|p| Anchor {
+            home_ned: p.home_ned,
+            goal_ned: p.goal_ned,
+        });
+        self.saved_status = prior.map(|p| p.status).filter(|s| *s == Status::Released);
+        self.handshake.set_prior(prior);
+    }
+
+    /// The autopilot's boot instant on the companion's uptime clock (ms), from the last
+    /// LOCAL_POSITION_NED's `time_boot_ms`.
+    fn autopilot_boot_ms(&self, snap: &VehicleSnapshot) -> Option<i64> {
+        snap.position_us.map(|t| {
+            (self.uptime_offset_us + t as i64) / 1000 - i64::from(snap.autopilot_time_boot_ms)
+        })
     }
 
     /// Explain ticks exactly on the worker behind `lane` (see [`crate::exact`]).
@@ -494,7 +538,22 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             }
             _ => false,
         };
+        let autopilot_boot = self.autopilot_boot_ms(&snap);
+        self.handshake.set_autopilot_boot(autopilot_boot);
         let step = self.handshake.step(now, &snap, at_goal);
+        if step.may_navigate && self.anchor.is_none() && self.handshake.resumed() {
+            if let Some(a) = self.resume_anchor.take() {
+                self.anchor = Some(a);
+                self.event(
+                    now,
+                    "navigation_resumed",
+                    format_args!(
+                        "control kept from a previous run: goal N{:.1} E{:.1} D{:.1}",
+                        a.goal_ned[0], a.goal_ned[1], a.goal_ned[2]
+                    ),
+                );
+            }
+        }
         if step.may_navigate && self.anchor.is_none() && telemetry_fresh {
             let a = Anchor {
                 home_ned: tel.pos_ned,
@@ -601,6 +660,29 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
                 ),
             );
         }
+        // Messages the autopilot does not send on its own (ArduCopter: EXTENDED_SYS_STATE).
+        let streams = self.streams.step(now, &snap);
+        if let Some(cmd) = streams.command {
+            self.encoder
+                .command_long(cmd.command, cmd.params, 0, &mut self.frame);
+            self.link.try_send(&self.frame);
+        }
+        match streams.event {
+            Some(StreamEvent::Requested { name, hz, n }) => self.event(
+                now,
+                "stream_request",
+                format_args!("asked the autopilot for {name} at {hz} Hz (request {n})"),
+            ),
+            Some(StreamEvent::Missing { name, n }) => self.event(
+                now,
+                "stream_missing",
+                format_args!("the autopilot does not send {name} after {n} requests; still asking"),
+            ),
+            Some(StreamEvent::Arriving { name }) => {
+                self.event(now, "stream_arriving", format_args!("{name} arriving"))
+            }
+            None => {}
+        }
         // Escalation to land/return: hand the vehicle over through the handshake, which
         // repeats the request until the autopilot has switched and then stops all
         // commanding; the switch reads as ours (`failsafe_land` / `failsafe_rtl`, then
@@ -642,6 +724,32 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             );
         }
 
+        // --- engagement kept across restarts ---
+        let status = match mode {
+            "navigate" | "goal_hold" if self.anchor.is_some() => Some(Status::Engaged),
+            "pilot_override" | "control_lost" | "disarmed" | "done" | "released"
+            | "failsafe_land" | "failsafe_rtl" | "goal_handover" | "handover" => {
+                Some(Status::Released)
+            }
+            _ => None,
+        };
+        if let (Some(st), Some(tx), Some(boot)) = (status, &self.engagement, autopilot_boot) {
+            // Released is for good in this flight: never overwritten.
+            if self.saved_status != Some(st) && self.saved_status != Some(Status::Released) {
+                let a = self
+                    .anchor
+                    .map_or(([0.0; 3], [0.0; 3]), |a| (a.home_ned, a.goal_ned));
+                if tx.post(Engagement {
+                    status: st,
+                    autopilot_boot_ms: boot,
+                    home_ned: a.0,
+                    goal_ned: a.1,
+                }) {
+                    self.saved_status = Some(st);
+                }
+            }
+        }
+
         // --- transitions worth an event ---
         if mode != self.prev_mode {
             let prev = self.prev_mode;
@@ -652,6 +760,10 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
                 "mode"
             };
             self.event(now, name, format_args!("{prev} -> {mode}"));
+            if matches!(mode, "wait_airborne" | "airborne_unknown") {
+                let (_, why) = self.handshake.airborne(now, &snap);
+                self.event(now, "engage_refused", format_args!("not engaging: {why}"));
+            }
         }
         if verdict.rule != self.prev_rule {
             let prev = self.prev_rule;

@@ -23,6 +23,7 @@
 use mavlink::dialects::common::MavCmd;
 use serde::{Deserialize, Serialize};
 
+use crate::engagement::{Engagement, Status};
 use crate::link::{HeartbeatInfo, VehicleSnapshot};
 
 /// `MAV_AUTOPILOT_PX4`.
@@ -33,8 +34,16 @@ pub const AUTOPILOT_ARDUPILOT: u8 = 3;
 const CUSTOM_MODE_ENABLED: u8 = 1;
 /// `MAV_MODE_FLAG_SAFETY_ARMED`.
 const SAFETY_ARMED: u8 = 128;
-/// `MAV_LANDED_STATE_IN_AIR`.
+/// `MAV_LANDED_STATE_ON_GROUND`, `_IN_AIR`, `_TAKEOFF`, `_LANDING`.
+const LANDED_STATE_ON_GROUND: u8 = 1;
 const LANDED_STATE_IN_AIR: u8 = 2;
+const LANDED_STATE_TAKEOFF: u8 = 3;
+const LANDED_STATE_LANDING: u8 = 4;
+/// `MAV_STATE_STANDBY` / `MAV_STATE_ACTIVE`: ArduCopter reports STANDBY while its
+/// `land_complete` flag is set (on the ground, armed or not) and ACTIVE once flying
+/// (`GCS_MAVLINK_Copter::vehicle_system_status`); PX4 reports ACTIVE whenever armed.
+const MAV_STATE_STANDBY: u8 = 3;
+const MAV_STATE_ACTIVE: u8 = 4;
 
 /// PX4 main modes (byte 2 of `custom_mode`) and AUTO sub modes (byte 3).
 const PX4_MAIN_AUTO: u32 = 4;
@@ -124,12 +133,25 @@ pub struct HandshakeConfig {
     pub heartbeat_timeout_s: f32,
     /// Only take control of an armed vehicle (the pilot arms and takes off).
     pub require_armed: bool,
-    /// Only take control of a vehicle in the air, when the autopilot reports its landed
-    /// state (EXTENDED_SYS_STATE `MAV_LANDED_STATE_IN_AIR`; the last report counts); an
-    /// autopilot that never reports one cannot be checked and is not blocked.
+    /// Only take control of a vehicle known to be in the air: a fresh EXTENDED_SYS_STATE
+    /// saying `MAV_LANDED_STATE_IN_AIR`, or (ArduCopter, which streams no landed state
+    /// unless asked) HEARTBEAT `system_status` ACTIVE with a fresh height above home of at
+    /// least `min_airborne_height_m`. While the airborne state is unknown, nothing is
+    /// engaged (state `airborne_unknown`).
     pub require_airborne: bool,
+    /// The height above home (m) that, with ArduCopter's HEARTBEAT `system_status` ACTIVE,
+    /// counts as airborne (GLOBAL_POSITION_INT `relative_alt`, else LOCAL_POSITION_NED
+    /// `-z`). 0 = the heartbeat alone decides.
+    pub min_airborne_height_m: f32,
     /// At the goal: `hold`, `loiter` or `land`.
     pub at_goal: AtGoal,
+    /// Ask the autopilot (`MAV_CMD_SET_MESSAGE_INTERVAL`) for EXTENDED_SYS_STATE,
+    /// LOCAL_POSITION_NED and ATTITUDE when they do not arrive (see [`crate::streams`]).
+    pub request_messages: bool,
+    /// Where the engagement state is kept across restarts of the daemon (see
+    /// [`crate::engagement`]); a tmpfs such as `/run/xnavd` (systemd `RuntimeDirectory=`).
+    /// Empty = not kept (a restarted daemon could then take the vehicle again).
+    pub state_dir: std::path::PathBuf,
 }
 
 impl Default for HandshakeConfig {
@@ -143,7 +165,10 @@ impl Default for HandshakeConfig {
             heartbeat_timeout_s: 3.0,
             require_armed: true,
             require_airborne: true,
+            min_airborne_height_m: 0.5,
             at_goal: AtGoal::Hold,
+            request_messages: true,
+            state_dir: std::path::PathBuf::from("/run/xnavd"),
         }
     }
 }
@@ -160,6 +185,12 @@ impl HandshakeConfig {
         range("prestream_s", self.prestream_s, 1.0, 30.0)?;
         range("mode_retry_s", self.mode_retry_s, 0.2, 10.0)?;
         range("heartbeat_timeout_s", self.heartbeat_timeout_s, 1.5, 30.0)?;
+        range(
+            "min_airborne_height_m",
+            self.min_airborne_height_m,
+            0.0,
+            100.0,
+        )?;
         if !(1..=20).contains(&self.mode_attempts) {
             anyhow::bail!(
                 "handshake.mode_attempts: {} is outside 1..20",
@@ -225,6 +256,8 @@ enum State {
     ControlLost,
     Disarmed,
     Refused,
+    /// A previous run of the daemon lost or gave up control in this same flight.
+    Released,
 }
 
 /// Where to go back to if the heartbeat returns in our mode.
@@ -336,6 +369,14 @@ pub struct Handshake {
     cfg: HandshakeConfig,
     state: State,
     kind: Option<Kind>,
+    /// The time of the last [`Handshake::step`].
+    now_us: u64,
+    /// What a previous run of the daemon left for this flight, until it is judged.
+    prior: Option<Engagement>,
+    /// The autopilot's boot instant on the companion's clock (ms), once known.
+    autopilot_boot_ms: Option<i64>,
+    /// Control was resumed from a previous run (no mode request).
+    resumed: bool,
 }
 
 impl Handshake {
@@ -345,7 +386,37 @@ impl Handshake {
             cfg: cfg.clone(),
             state: State::WaitAutopilot,
             kind: None,
+            now_us: 0,
+            prior: None,
+            autopilot_boot_ms: None,
+            resumed: false,
         }
+    }
+
+    /// What a previous run of the daemon recorded for this companion boot (see
+    /// [`crate::engagement`]). Until the autopilot's boot instant is known
+    /// ([`Handshake::set_autopilot_boot`]) nothing is engaged (state `check_restart`); then,
+    /// for the same autopilot boot, a `released` record ends here for good (state
+    /// `released`: the mode is never requested again in this flight), and an `engaged`
+    /// one resumes only if the vehicle is still armed, in the air and in our mode —
+    /// else `released` too. A record of another autopilot boot is ignored.
+    pub fn set_prior(&mut self, prior: Option<Engagement>) {
+        self.prior = prior;
+    }
+
+    /// The autopilot's boot instant on the companion's clock (ms), from telemetry.
+    pub fn set_autopilot_boot(&mut self, ms: Option<i64>) {
+        self.autopilot_boot_ms = ms;
+    }
+
+    /// Control was taken over from a previous run of the daemon, without a request.
+    pub fn resumed(&self) -> bool {
+        self.resumed
+    }
+
+    /// The configuration it was built with.
+    pub fn config(&self) -> &HandshakeConfig {
+        &self.cfg
     }
 
     /// The current state's name.
@@ -395,17 +466,19 @@ impl Handshake {
 
     fn state_name(&self, snap: Option<&VehicleSnapshot>) -> &'static str {
         match self.state {
+            State::WaitAutopilot if self.prior.is_some() => "check_restart",
             State::WaitAutopilot => {
                 let armed = snap
                     .and_then(|s| s.heartbeat)
                     .map(|h| h.base_mode & SAFETY_ARMED != 0);
                 if self.kind.is_some() && armed == Some(false) && self.cfg.require_armed {
                     "wait_armed"
-                } else if self.kind.is_some()
-                    && self.cfg.require_airborne
-                    && self.airborne(snap) == Some(false)
-                {
-                    "wait_airborne"
+                } else if self.kind.is_some() && self.cfg.require_airborne {
+                    match snap.map(|s| self.airborne(self.now_us, s).0) {
+                        Some(Some(false)) => "wait_airborne",
+                        Some(None) => "airborne_unknown",
+                        _ => "wait_autopilot",
+                    }
                 } else {
                     "wait_autopilot"
                 }
@@ -433,13 +506,72 @@ impl Handshake {
             State::ControlLost => "control_lost",
             State::Disarmed => "disarmed",
             State::Refused => "unsupported_autopilot",
+            State::Released => "released",
         }
     }
 
-    /// In the air? `None` if the autopilot has never said. The last report stands however
-    /// old it is: a vehicle last seen on the ground is not assumed to have taken off.
-    fn airborne(&self, snap: Option<&VehicleSnapshot>) -> Option<bool> {
-        Some(snap?.extended?.landed_state == LANDED_STATE_IN_AIR)
+    /// In the air at `now_us`? `None` if unknown, with the evidence in words (for the log).
+    ///
+    /// A fresh (within `heartbeat_timeout_s`) EXTENDED_SYS_STATE decides when it has a
+    /// landed state: only IN_AIR counts (taking off and landing do not). Without one, an
+    /// ArduPilot HEARTBEAT decides: STANDBY is on the ground; ACTIVE is in the air if the
+    /// height above home is fresh and at least `min_airborne_height_m`. Anything else
+    /// (PX4 without EXTENDED_SYS_STATE, ArduPilot in a failsafe's CRITICAL, stale reports)
+    /// is unknown: a vehicle is never assumed to be flying.
+    pub fn airborne(&self, now_us: u64, snap: &VehicleSnapshot) -> (Option<bool>, &'static str) {
+        let max_age = (self.cfg.heartbeat_timeout_s as f64 * 1e6) as u64;
+        let fresh = |t: u64| now_us.saturating_sub(t) <= max_age;
+        if let Some(e) = snap.extended.filter(|e| fresh(e.stamp_us)) {
+            match e.landed_state {
+                LANDED_STATE_IN_AIR => return (Some(true), "EXTENDED_SYS_STATE: in the air"),
+                LANDED_STATE_ON_GROUND => {
+                    return (Some(false), "EXTENDED_SYS_STATE: on the ground")
+                }
+                LANDED_STATE_TAKEOFF => return (Some(false), "EXTENDED_SYS_STATE: taking off"),
+                LANDED_STATE_LANDING => return (Some(false), "EXTENDED_SYS_STATE: landing"),
+                _ => {}
+            }
+        }
+        let apm = self.kind == Some(Kind::Ardupilot)
+            || snap
+                .heartbeat
+                .is_some_and(|h| h.autopilot == AUTOPILOT_ARDUPILOT);
+        let Some(hb) = snap.heartbeat.filter(|h| apm && fresh(h.stamp_us)) else {
+            return (
+                None,
+                "no fresh landed state (EXTENDED_SYS_STATE missing or stale)",
+            );
+        };
+        match hb.system_status {
+            MAV_STATE_STANDBY => (
+                Some(false),
+                "HEARTBEAT system_status STANDBY: on the ground",
+            ),
+            MAV_STATE_ACTIVE => {
+                let h0 = self.cfg.min_airborne_height_m;
+                if h0 <= 0.0 {
+                    return (Some(true), "HEARTBEAT system_status ACTIVE: flying");
+                }
+                match snap.height_above_home(now_us, max_age) {
+                    Some(h) if h >= h0 => (
+                        Some(true),
+                        "HEARTBEAT system_status ACTIVE and above min_airborne_height_m",
+                    ),
+                    Some(_) => (
+                        Some(false),
+                        "HEARTBEAT system_status ACTIVE but below min_airborne_height_m",
+                    ),
+                    None => (
+                        None,
+                        "HEARTBEAT system_status ACTIVE but no fresh height above home",
+                    ),
+                }
+            }
+            _ => (
+                None,
+                "no EXTENDED_SYS_STATE and HEARTBEAT system_status is neither STANDBY nor ACTIVE",
+            ),
+        }
     }
 
     fn resolve(&self, hb: &HeartbeatInfo) -> Option<Kind> {
@@ -458,6 +590,7 @@ impl Handshake {
 
     /// Advance one tick at `now_us` (the snapshot's time base, [`crate::link::mono_us`]).
     pub fn step(&mut self, now_us: u64, snap: &VehicleSnapshot, at_goal: bool) -> Step {
+        self.now_us = now_us;
         let timeout_us = (self.cfg.heartbeat_timeout_s as f64 * 1e6) as u64;
         let hb = snap
             .heartbeat
@@ -484,7 +617,8 @@ impl Handshake {
         if let Some(hb) = hb {
             // Re-evaluated until the state settles (at most a few hops), so that e.g. a
             // pilot switching away is acted on in the very tick it is seen.
-            let grounded = self.cfg.require_airborne && self.airborne(Some(snap)) == Some(false);
+            // Unknown is not airborne: never take a vehicle that may be on the ground.
+            let grounded = self.cfg.require_airborne && self.airborne(now_us, snap).0 != Some(true);
             for _ in 0..4 {
                 let before = self.state;
                 self.transition(now_us, &hb, grounded, at_goal, &mut command);
@@ -538,6 +672,22 @@ impl Handshake {
         match self.state {
             State::WaitAutopilot => {
                 self.kind = Some(kind);
+                if let Some(p) = self.prior {
+                    // A previous run's record: judge it before anything else.
+                    let Some(boot) = self.autopilot_boot_ms else {
+                        return;
+                    };
+                    self.prior = None;
+                    if p.same_boot(boot) {
+                        if p.status == Status::Engaged && ours && ready {
+                            self.resumed = true;
+                            self.state = State::Navigate;
+                        } else {
+                            self.state = State::Released;
+                        }
+                        return;
+                    }
+                }
                 if ready {
                     self.state = State::Prestream { since_us: now_us };
                 }
@@ -658,7 +808,8 @@ impl Handshake {
             | State::PilotOverride
             | State::ControlLost
             | State::Disarmed
-            | State::Refused => {}
+            | State::Refused
+            | State::Released => {}
         }
     }
 }

@@ -170,6 +170,46 @@ fn open_realsense(
     anyhow::bail!("depth.source: \"realsense\" needs xnavd built with `--features realsense`")
 }
 
+/// Open the engagement store (`handshake.state_dir`), hand the loop what a previous run
+/// left for this flight, and start its writer. Without a usable store the daemon still
+/// flies, and says loudly what that costs.
+fn attach_engagement<C: xnavd::hw::Clock, D: xnavd::hw::DepthSource, L: xnavd::hw::FlightLink>(
+    cfg: &Config,
+    control: &mut ControlLoop<C, D, L>,
+) {
+    let dir = &cfg.handshake.state_dir;
+    if dir.as_os_str().is_empty() {
+        tracing::warn!(
+            "handshake.state_dir is empty: engagement is not kept; a restarted xnavd may take              the vehicle again after the pilot took it"
+        );
+        return;
+    }
+    let opened =
+        xnavd::engagement::EngagementStore::open(dir, cfg.link.autopilot()).and_then(|store| {
+            let offset = xnavd::engagement::uptime_us()? - xnavd::link::mono_us() as i64;
+            let prior = store.load();
+            let tx = xnavd::engagement::spawn_writer(store.clone())
+                .context("starting the engagement writer")?;
+            Ok((store, prior, tx, offset))
+        });
+    match opened {
+        Ok((store, prior, tx, offset)) => {
+            match &prior {
+                Some(p) => tracing::warn!(
+                    "{}: a previous run left control {:?} in this companion boot; judged against                      the autopilot's boot time before anything is engaged",
+                    store.path().display(),
+                    p.status
+                ),
+                None => tracing::info!("engagement state: {}", store.path().display()),
+            }
+            control.set_engagement(Some(tx), prior, offset);
+        }
+        Err(e) => tracing::error!(
+            "engagement state unavailable ({e:#}): a restarted xnavd may take the vehicle              again after the pilot took it"
+        ),
+    }
+}
+
 /// `SIGXFSZ` (file size limit exceeded): 25 on Linux x86_64 and aarch64.
 const SIGXFSZ: i32 = 25;
 
@@ -269,6 +309,9 @@ fn run(path: &Path) -> Result<(), Failure> {
         Gcs::new(&cfg.gcs),
         Some(rec_tx),
     );
+
+    // Engagement across restarts: a restarted daemon never takes back what was taken away.
+    attach_engagement(&cfg, &mut control);
 
     // systemd: ready once the loop runs; the watchdog is fed only while it ticks.
     let notifier = Arc::new(Notifier::from_env().unwrap_or_else(|e| {

@@ -169,6 +169,15 @@ impl Fc {
                 next_tel = now + Duration::from_millis(20);
                 self.send(to, &attitude(0.3, 0.0), &mut seq);
                 self.send(to, &position([0.0, 0.0, -5.0], [0.0; 3]), &mut seq);
+                // PX4 streams its landed state; ArduCopter does not (its heartbeat's
+                // system_status ACTIVE and the height say "in the air").
+                if self.kind == Kind::Px4 {
+                    let ext = MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
+                        vtol_state: MavVtolState::MAV_VTOL_STATE_UNDEFINED,
+                        landed_state: MavLandedState::MAV_LANDED_STATE_IN_AIR,
+                    });
+                    self.send(to, &ext, &mut seq);
+                }
             }
             // Someone without the key claims our mode is on, 20 times a second.
             if let Some(imp) = &self.impostor {

@@ -18,6 +18,10 @@ struct Vehicle {
     hb: HeartbeatInfo,
     snap: VehicleSnapshot,
     alive: bool,
+    /// Report "in the air" the way the firmware does (PX4: EXTENDED_SYS_STATE; ArduPilot:
+    /// system_status ACTIVE, already in `hb`, and a height 5 m above home); false leaves
+    /// the landed state and position to the test.
+    flying: bool,
 }
 
 impl Vehicle {
@@ -35,6 +39,7 @@ impl Vehicle {
             hb,
             snap: VehicleSnapshot::default(),
             alive: true,
+            flying: true,
         }
     }
 
@@ -46,6 +51,18 @@ impl Vehicle {
             self.hb.stamp_us = now;
             self.hb.count += 1;
             self.snap.heartbeat = Some(self.hb);
+        }
+        if self.alive && self.flying {
+            if self.hb.autopilot == PX4 {
+                self.snap.extended = Some(ExtendedState {
+                    landed_state: 2,
+                    vtol_state: 0,
+                    stamp_us: now,
+                });
+            } else {
+                self.snap.telemetry.pos_ned = [0.0, 0.0, -5.0];
+                self.snap.position_us = Some(now);
+            }
         }
         &self.snap
     }
@@ -368,6 +385,7 @@ fn waits_for_arming_and_stops_on_disarm() {
 #[test]
 fn waits_until_airborne_when_the_landed_state_is_reported() {
     let mut v = Vehicle::new(PX4, px4_mode(3, 0), true);
+    v.flying = false;
     let mut r = Run::new(px4());
     let ground = |now| ExtendedState {
         landed_state: 1, // ON_GROUND
@@ -389,19 +407,101 @@ fn waits_until_airborne_when_the_landed_state_is_reported() {
     // Back on the ground before the request: stop streaming, wait again.
     v.snap.extended = Some(ground(r.now));
     assert_eq!(r.tick(&mut v, false).state, "wait_airborne");
-    // The last report stands, however old: still on the ground as far as we know.
-    v.snap.extended = Some(ground(r.now - 4_000_000));
-    assert_eq!(r.tick(&mut v, false).state, "wait_airborne");
-    // An autopilot that never reports a landed state is not blocked.
-    v.snap.extended = None;
-    assert_eq!(r.tick(&mut v, false).state, "prestream");
+    // Taking off or landing is not "in the air" yet.
+    for ls in [3, 4] {
+        v.snap.extended = Some(ExtendedState {
+            landed_state: ls,
+            ..ground(r.now)
+        });
+        assert_eq!(
+            r.tick(&mut v, false).state,
+            "wait_airborne",
+            "landed state {ls}"
+        );
+    }
+    // A report older than heartbeat_timeout_s says nothing; nor does none at all, nor
+    // MAV_LANDED_STATE_UNDEFINED: unknown is never taken for airborne.
+    for ext in [
+        Some(ExtendedState {
+            landed_state: 2,
+            ..ground(r.now - 4_000_000)
+        }),
+        None,
+        Some(ExtendedState {
+            landed_state: 0,
+            ..ground(r.now)
+        }),
+    ] {
+        v.snap.extended = ext;
+        for _ in 0..60 {
+            let s = r.tick(&mut v, false);
+            assert_eq!(s.state, "airborne_unknown", "{ext:?}");
+            assert!(!s.stream_zero && !s.may_navigate && s.command.is_none());
+        }
+    }
+    // A PX4 heartbeat's ACTIVE only means armed: still unknown.
+    assert_eq!(v.hb.system_status, 4);
+    let (air, why) = r.hs.airborne(r.now, &v.snap);
+    assert_eq!(air, None);
+    assert!(why.contains("EXTENDED_SYS_STATE"), "{why}");
     // And the check can be switched off.
     let mut v = Vehicle::new(PX4, px4_mode(3, 0), true);
+    v.flying = false;
     let mut r = Run::new(HandshakeConfig {
         require_airborne: false,
         ..px4()
     });
     v.snap.extended = Some(ground(r.now));
+    assert_eq!(r.tick(&mut v, false).state, "prestream");
+}
+
+/// Regression: ArduCopter streams no EXTENDED_SYS_STATE, and with no landed state the
+/// check did not block, so an armed copter on the ground in GUIDED was engaged.
+#[test]
+fn ardupilot_without_extended_sys_state_uses_heartbeat_status_and_height() {
+    let apm = || HandshakeConfig {
+        flavour: Flavour::Ardupilot,
+        ..HandshakeConfig::default()
+    };
+    // Armed on the ground in GUIDED: STANDBY (land_complete), height 0.
+    let mut v = Vehicle::new(APM, 4, true);
+    v.flying = false;
+    v.hb.system_status = 3;
+    let mut r = Run::new(apm());
+    for _ in 0..600 {
+        v.snap.position_us = Some(r.now);
+        let s = r.tick(&mut v, false);
+        assert_eq!(s.state, "wait_airborne");
+        assert!(!s.stream_zero && !s.may_navigate && s.command.is_none());
+    }
+    // ACTIVE (flying) but no height known: unknown, still refused.
+    v.hb.system_status = 4;
+    v.switch(4, r.now + 1);
+    v.snap.position_us = None;
+    assert_eq!(r.tick(&mut v, false).state, "airborne_unknown");
+    // ACTIVE below min_airborne_height_m (0.5 m): not yet.
+    v.snap.telemetry.pos_ned = [0.0, 0.0, -0.3];
+    v.snap.position_us = Some(r.now);
+    assert_eq!(r.tick(&mut v, false).state, "wait_airborne");
+    // ACTIVE at 2 m: airborne, and GUIDED is already on: navigate after the pre-stream.
+    v.snap.telemetry.pos_ned = [0.0, 0.0, -2.0];
+    v.snap.position_us = Some(r.now);
+    assert_eq!(r.tick(&mut v, false).state, "prestream");
+    // GLOBAL_POSITION_INT's height above home wins over the local origin's.
+    v.snap.relative_alt_m = 0.2;
+    v.snap.global_position_us = Some(r.now);
+    assert_eq!(r.tick(&mut v, false).state, "wait_airborne");
+    // In a failsafe (CRITICAL) the heartbeat says nothing about the ground.
+    v.snap.global_position_us = None;
+    v.hb.system_status = 5;
+    v.switch(4, r.now + 1);
+    assert_eq!(r.tick(&mut v, false).state, "airborne_unknown");
+    // A requested EXTENDED_SYS_STATE decides over the heartbeat.
+    v.snap.extended = Some(ExtendedState {
+        landed_state: 2,
+        vtol_state: 0,
+        stamp_us: r.now,
+    });
     assert_eq!(r.tick(&mut v, false).state, "prestream");
 }
 

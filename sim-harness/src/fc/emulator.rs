@@ -247,7 +247,7 @@ impl FcEmulator {
             companion: None,
             hb: Periodic::new(cfg.heartbeat_hz, 0.0),
             tel: Periodic::new(cfg.telemetry_hz, 0.0),
-            ext: Periodic::new(cfg.ext_state_hz, 0.0),
+            ext: ext_schedule(&cfg, 0.0),
             pos_on: true,
             att_on: true,
             alt_on: true,
@@ -870,6 +870,11 @@ impl FcEmulator {
                 self.takeoff_z = -height_m;
                 self.set_mode(now, Mode::Takeoff, "script");
             }
+            EventKind::Arm => {
+                self.note(now, "armed", "GCS: arm (no takeoff)".into());
+                self.armed = true;
+                self.hold = None;
+            }
             EventKind::Reboot { down_s } => self.start_reboot(now, *down_s, "scripted reboot"),
             EventKind::LinkDrop { duration_s } => {
                 self.link_down_until = Some(now + duration_s);
@@ -947,7 +952,7 @@ impl FcEmulator {
         self.enc.reset();
         self.hb = Periodic::new(self.cfg.heartbeat_hz, now);
         self.tel = Periodic::new(self.cfg.telemetry_hz, now);
-        self.ext = Periodic::new(self.cfg.ext_state_hz, now);
+        self.ext = ext_schedule(&self.cfg, now);
         self.pos_on = true;
         self.att_on = true;
         self.alt_on = true;
@@ -1203,10 +1208,15 @@ impl FcEmulator {
                 Flavour::Ardupilot => MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
             },
             base_mode: base,
-            system_status: if self.armed {
-                MavState::MAV_STATE_ACTIVE
-            } else {
-                MavState::MAV_STATE_STANDBY
+            system_status: match self.cfg.flavour {
+                // PX4: ACTIVE whenever armed, on the ground too.
+                Flavour::Px4 if self.armed => MavState::MAV_STATE_ACTIVE,
+                // ArduCopter (`vehicle_system_status`): STANDBY while `land_complete` is
+                // set — disarmed, or armed on the ground — and ACTIVE once flying.
+                Flavour::Ardupilot if self.armed && !self.last_state.on_ground => {
+                    MavState::MAV_STATE_ACTIVE
+                }
+                _ => MavState::MAV_STATE_STANDBY,
             },
             mavlink_version: 3,
         })
@@ -1346,6 +1356,16 @@ impl FcEmulator {
         }
         self.out.push_back(f);
     }
+}
+
+/// The EXTENDED_SYS_STATE schedule after boot: PX4 streams it (`ext_state_hz`);
+/// ArduCopter sends it only once a MAV_CMD_SET_MESSAGE_INTERVAL asks for it.
+fn ext_schedule(cfg: &FcConfig, now: f64) -> Periodic {
+    let mut p = Periodic::new(cfg.ext_state_hz, now);
+    if cfg.flavour == Flavour::Ardupilot {
+        p.interval = 0.0;
+    }
+    p
 }
 
 /// Where the vehicle stops if it brakes now (2.5 m/s² horizontally, 2 m/s² vertically).

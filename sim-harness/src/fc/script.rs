@@ -44,6 +44,9 @@ pub enum EventKind {
         /// Takeoff height (m).
         height_m: f64,
     },
+    /// A GCS arms the vehicle where it is, without a takeoff (on the ground it stays there,
+    /// armed, in whatever mode it is in).
+    Arm,
     /// The autopilot reboots: silent for `down_s`, then back with fresh state (the sim keeps
     /// the vehicle hovering meanwhile: a real reboot in the air would be a crash).
     Reboot {
@@ -163,7 +166,7 @@ impl ScriptedEvent {
                     return bad("duration must be > 0 s");
                 }
             }
-            EventKind::Corrupt { .. } | EventKind::CameraGarbage { .. } => {}
+            EventKind::Arm | EventKind::Corrupt { .. } | EventKind::CameraGarbage { .. } => {}
         }
         Ok(())
     }

@@ -15,6 +15,7 @@
 
 mod aarch64;
 mod faults;
+mod gates;
 mod models;
 mod nominal;
 mod soak;

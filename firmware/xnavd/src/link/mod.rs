@@ -365,6 +365,10 @@ pub struct VehicleSnapshot {
     pub heartbeat: Option<HeartbeatInfo>,
     /// Last EXTENDED_SYS_STATE.
     pub extended: Option<ExtendedState>,
+    /// Height above home (m, up) from the last GLOBAL_POSITION_INT `relative_alt`.
+    pub relative_alt_m: f32,
+    /// When GLOBAL_POSITION_INT last arrived.
+    pub global_position_us: Option<u64>,
     /// Last DISTANCE_SENSOR from a downward rangefinder (orientation PITCH_270): the
     /// height above the ground itself, where the local position only knows the height
     /// above the take-off point.
@@ -379,6 +383,20 @@ pub struct VehicleSnapshot {
     pub connected: bool,
     /// Counters.
     pub counters: LinkCounters,
+}
+
+impl VehicleSnapshot {
+    /// Height above home (m, up) no older than `max_age_us` at `now_us`: GLOBAL_POSITION_INT
+    /// `relative_alt` (home is where the vehicle armed), else LOCAL_POSITION_NED `-z` (the
+    /// local origin, usually the same place); `None` if neither is fresh.
+    pub fn height_above_home(&self, now_us: u64, max_age_us: u64) -> Option<f32> {
+        let fresh = |t: Option<u64>| t.is_some_and(|t| now_us.saturating_sub(t) <= max_age_us);
+        if fresh(self.global_position_us) && self.relative_alt_m.is_finite() {
+            return Some(self.relative_alt_m);
+        }
+        let z = self.telemetry.pos_ned[2];
+        (fresh(self.position_us) && z.is_finite()).then_some(-z)
+    }
 }
 
 /// State shared between the handles and the link task.

@@ -14,6 +14,7 @@ use crate::encode::{compute_signature, signing_timestamp_now, SIGNATURE_LEN};
 const MSG_HEARTBEAT: u32 = 0;
 const MSG_ATTITUDE: u32 = 30;
 const MSG_LOCAL_POSITION_NED: u32 = 32;
+const MSG_GLOBAL_POSITION_INT: u32 = 33;
 const MSG_COMMAND_ACK: u32 = 77;
 const MSG_DISTANCE_SENSOR: u32 = 132;
 /// `MAV_SENSOR_ROTATION_PITCH_270`: looking down.
@@ -233,6 +234,13 @@ impl Inner {
                         stamp_us: now_us,
                     });
                 }
+            }
+            // Raw layout: time_boot_ms u32, lat, lon, alt, relative_alt i32 (mm), ...
+            MSG_GLOBAL_POSITION_INT => {
+                let p: [u8; 28] = padded(f.payload);
+                let mm = i32::from_le_bytes([p[16], p[17], p[18], p[19]]);
+                self.snap.relative_alt_m = mm as f32 / 1000.0;
+                self.snap.global_position_us = Some(now_us);
             }
             MSG_LOCAL_POSITION_NED => {
                 let Ok(m) = LOCAL_POSITION_NED_DATA::deser(version, f.payload) else {

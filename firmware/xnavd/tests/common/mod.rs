@@ -15,7 +15,7 @@ use xnavd::encode::{Encoder, OutFrame};
 use xnavd::gcs::Gcs;
 use xnavd::handshake::Handshake;
 use xnavd::hw::{Clock, DepthSource, FlightLink, FrameBuf};
-use xnavd::link::{HeartbeatInfo, VehicleSnapshot};
+use xnavd::link::{ExtendedState, HeartbeatInfo, VehicleSnapshot};
 use xnavd::recording::RecorderTx;
 
 /// `models/test-actor.onnx`.
@@ -183,8 +183,8 @@ impl FakeLink {
         }
     }
 
-    /// Refresh the vehicle state at `now_us`: PX4 heartbeat in `custom_mode`, armed, and
-    /// telemetry stamped `age_us` ago.
+    /// Refresh the vehicle state at `now_us`: PX4 heartbeat in `custom_mode`, armed, in
+    /// the air (EXTENDED_SYS_STATE), and telemetry stamped `age_us` ago.
     pub fn update(&self, now_us: u64, t: Telemetry, custom_mode: u32, telemetry_age_us: u64) {
         let mut s = self.snap.get();
         let count = s.heartbeat.map_or(0, |h| h.count) + 1;
@@ -196,6 +196,11 @@ impl FakeLink {
             system_status: 4,
             stamp_us: now_us,
             count,
+        });
+        s.extended = Some(ExtendedState {
+            landed_state: 2,
+            vtol_state: 0,
+            stamp_us: now_us,
         });
         s.telemetry = t;
         s.telemetry_us = Some(now_us.saturating_sub(telemetry_age_us));

@@ -1,0 +1,67 @@
+//! Engage gates: the daemon never takes a vehicle it does not know to be flying, and never
+//! takes one back that the pilot took away, across a restart of the daemon.
+
+use xnav_hil::Flight;
+
+use crate::models;
+
+/// MAV_CMD_SET_MESSAGE_INTERVAL.
+const SET_MESSAGE_INTERVAL: u16 = 511;
+
+/// Regression: ArduCopter streams no EXTENDED_SYS_STATE, and without a landed state the
+/// airborne check did not block, so an armed copter standing in GUIDED was engaged.
+#[test]
+fn ardupilot_armed_on_the_ground_in_guided_is_never_engaged() {
+    let mut fl = Flight::new("gate_ardupilot_ground_guided", models::seeker(), 30.0);
+    fl.flavour = "ardupilot";
+    fl.start_airborne = false;
+    fl.duration_s = 10.0;
+    fl.stop_on_outcome = false;
+    let fl = fl
+        .event(r#"{ at = 0.3, kind = "arm" }"#)
+        .event(r#"{ at = 0.5, kind = "pilot_mode", mode = "guided" }"#);
+    let f = fl.fly();
+    eprintln!("{}", f.describe());
+    f.assert_invariants();
+    // The vehicle was armed, in GUIDED, on the ground, the whole time.
+    assert!(
+        f.modes.iter().any(|m| m.to == "GUIDED"),
+        "never in GUIDED: {:?}",
+        f.modes
+    );
+    assert_eq!(f.episode["fc"]["armed"], true, "{}", f.episode["fc"]);
+    // Nothing that moves, and nothing engaged.
+    let moving: Vec<_> = f.setpoints.iter().filter(|s| !s.is_hold()).collect();
+    assert!(moving.is_empty(), "{} moving setpoints", moving.len());
+    assert!(
+        f.setpoints.is_empty(),
+        "{} setpoints sent to a vehicle on the ground (first at {:.2} s)",
+        f.setpoints.len(),
+        f.setpoints[0].t
+    );
+    for bad in ["prestream", "navigate", "request_mode", "wait_pilot"] {
+        assert!(
+            f.ticks().all(|t| t.mode != bad),
+            "a tick in handshake state {bad}"
+        );
+    }
+    // Why, in the log: the landed state was asked for and says "on the ground".
+    let refused: Vec<_> = f.events_named("engage_refused").collect();
+    assert!(!refused.is_empty(), "no engage_refused event");
+    assert!(
+        f.ticks().any(|t| t.mode == "wait_airborne"),
+        "no tick in wait_airborne"
+    );
+    let asked: Vec<_> = f
+        .commands
+        .iter()
+        .filter(|c| c.command == SET_MESSAGE_INTERVAL && c.params[0] == 245.0)
+        .collect();
+    assert!(!asked.is_empty(), "EXTENDED_SYS_STATE never requested");
+    assert_eq!(asked[0].result, 0, "request not accepted: {:?}", asked[0]);
+    f.note(&format!(
+        "ardupilot armed on the ground in GUIDED: 0 setpoints, {} EXTENDED_SYS_STATE requests, refused: {}",
+        asked.len(),
+        refused[0].detail
+    ));
+}
