@@ -175,6 +175,23 @@ fi
 # Config and model readable by the service (group xnav), writable by root only.
 run chown -R root:xnav /etc/xnav
 run chmod 0750 /etc/xnav
+# The MAVLink signing key is the exception: xnavd refuses a key the group or others may
+# read, so it must be the service user's own, mode 0600 (root:xnav 0600 would leave xnavd
+# unable to read it; root:xnav 0640 would be refused). Every key_file the config names,
+# and /etc/xnav/*.key.
+keys="$(sed -n 's/^[[:space:]]*key_file[[:space:]]*=[[:space:]]*"\([^"]*\)".*/\1/p' "$D/etc/xnav/xnavd.toml" 2>/dev/null)"
+for k in $keys "$D"/etc/xnav/*.key; do
+    k="${k#"$D"}"
+    [ -n "$k" ] || continue
+    if [ ! -e "$D$k" ]; then
+        continue
+    elif [ -n "$DESTDIR" ]; then
+        echo "would run: chown xnav:xnav $k; chmod 0600 $k"
+    else
+        chown xnav:xnav "$k"
+        chmod 0600 "$k"
+    fi
+done
 
 # The installed binary must accept the installed config before the service is enabled.
 if [ -n "$DESTDIR" ]; then

@@ -82,12 +82,19 @@ if DESTDIR="$STAGE" XNAV_SYSTEMD_VERSION=252 deploy/install.sh --binary "$TMP/xn
     check 'grep -q "would run: runuser -u xnav -- /usr/local/bin/xnavd --check-config /etc/xnav/xnavd.toml" "$TMP/install2.log"' "does not check the config"
     # A second run (JetPack 4: systemd 237) keeps the operator's config, adds the drop-in.
     echo "# operator's edit" >>"$STAGE/etc/xnav/xnavd.toml"
+    # ... and gives the signing key (the one the config names, and *.key) to the service user,
+    # 0600: root:xnav after `chown -R` would leave xnavd unable to read it.
+    printf '[link.signing]\nkey_file = "/etc/xnav/autopilot.secret"\n' >>"$STAGE/etc/xnav/xnavd.toml"
+    head -c 32 /dev/urandom >"$STAGE/etc/xnav/autopilot.secret"
+    head -c 32 /dev/urandom >"$STAGE/etc/xnav/signing.key"
     if DESTDIR="$STAGE" XNAV_SYSTEMD_VERSION=237 PREFIX=/opt/xnav deploy/install.sh \
         --binary "$TMP/xnavd-bin" >"$TMP/install3.log" 2>&1; then
         check 'grep -q "operator.s edit" "$STAGE/etc/xnav/xnavd.toml"' "overwrote the operator's config"
         check 'grep -q "^SystemCallFilter=~@clock" "$STAGE/etc/systemd/system/xnavd.service.d/10-systemd-pre239.conf"' "no pre-239 drop-in on systemd 237"
         check 'grep -q "^ExecStart=/opt/xnav/bin/xnavd --config" "$STAGE/etc/systemd/system/xnavd.service"' "unit does not follow PREFIX"
         check '[ -x "$STAGE/opt/xnav/bin/xnavd" ]' "binary not under PREFIX"
+        check 'grep -q "would run: chown xnav:xnav /etc/xnav/autopilot.secret; chmod 0600 /etc/xnav/autopilot.secret" "$TMP/install3.log"' "the configured key_file is not given to xnav, 0600"
+        check 'grep -q "would run: chown xnav:xnav /etc/xnav/signing.key; chmod 0600 /etc/xnav/signing.key" "$TMP/install3.log"' "/etc/xnav/*.key is not given to xnav, 0600"
     else
         errs+=("second (upgrade) run failed: $(tail -n 3 "$TMP/install3.log")")
     fi

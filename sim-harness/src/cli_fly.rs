@@ -144,6 +144,10 @@ pub struct XnavdSection {
     /// aarch64 binary under `qemu-aarch64`, or with a resource limit under `prlimit`). The
     /// wrapper must `exec` the daemon, so that SIGTERM reaches it.
     pub wrapper: Vec<String>,
+    /// Kill the daemon (SIGKILL, like a crash) this many seconds after it was started and
+    /// start it again at once with the same config (like systemd's `Restart=`); its log
+    /// goes on in the same file. Times in increasing order.
+    pub restart_after_s: Vec<f64>,
 }
 
 impl Default for XnavdSection {
@@ -155,6 +159,7 @@ impl Default for XnavdSection {
             startup_timeout_s: 20.0,
             stop_timeout_s: 5.0,
             wrapper: Vec::new(),
+            restart_after_s: Vec::new(),
         }
     }
 }
@@ -507,10 +512,35 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
         };
         let mut last = Instant::now();
         let mut daemon_dead = false;
+        let started = Instant::now();
+        let mut restarts = cfg.xnavd.restart_after_s.iter().copied().peekable();
+        let mut restart_error = None;
         let r = hil.run(duration, &mut || {
             if last.elapsed() >= Duration::from_secs(5) {
                 last = Instant::now();
                 eprintln!("fly: episode {} running", ep + 1);
+            }
+            if restarts
+                .peek()
+                .is_some_and(|&t| started.elapsed().as_secs_f64() >= t)
+            {
+                restarts.next();
+                if let Some(d) = daemon.as_mut() {
+                    let pid = d.child.id();
+                    let _ = d.child.kill();
+                    let _ = d.child.wait();
+                    eprintln!(
+                        "fly: killed xnavd (pid {pid}) {:.2} s after its start; restarting",
+                        started.elapsed().as_secs_f64()
+                    );
+                    match d.restart() {
+                        Ok(()) => eprintln!("fly: restarted xnavd (pid {})", d.child.id()),
+                        Err(e) => {
+                            restart_error = Some(e);
+                            return true;
+                        }
+                    }
+                }
             }
             if let Some(d) = daemon.as_mut() {
                 if let Ok(Some(st)) = d.child.try_wait() {
@@ -522,6 +552,9 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
             }
             false
         })?;
+        if let Some(e) = restart_error {
+            return Err(e.context("restarting xnavd"));
+        }
         let (code, panics) = match daemon.take() {
             Some(d) => d.stop(Duration::from_secs_f64(cfg.xnavd.stop_timeout_s)),
             None => (None, 0),
@@ -638,9 +671,26 @@ fn abs(base: &Path, p: &Path) -> PathBuf {
 struct Daemon {
     child: Child,
     log: Option<PathBuf>,
+    /// How it was started, to start it again.
+    argv: Vec<std::ffi::OsString>,
 }
 
 impl Daemon {
+    /// Start the same command again (after a kill), appending to the same log.
+    fn restart(&mut self) -> Result<()> {
+        let log = self.log.as_ref().context("daemon log path")?;
+        let logf = std::fs::OpenOptions::new().append(true).open(log)?;
+        let (prog, args) = self.argv.split_first().context("daemon argv")?;
+        self.child = Command::new(prog)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(logf.try_clone()?)
+            .stderr(logf)
+            .spawn()
+            .context("cannot start xnavd again")?;
+        Ok(())
+    }
+
     /// SIGTERM, wait, SIGKILL; returns the exit code and the panics in its log.
     fn stop(mut self, grace: Duration) -> (Option<i32>, u64) {
         let pid = nix::unistd::Pid::from_raw(self.child.id() as i32);
@@ -697,6 +747,10 @@ fn spawn_daemon(
             cfg.xnavd.binary.clone()
         }
     };
+    let mut argv: Vec<std::ffi::OsString> = cfg.xnavd.wrapper.iter().map(Into::into).collect();
+    argv.push(binary.clone().into());
+    argv.push("--config".into());
+    argv.push(path.clone().into());
     let mut cmd = match cfg.xnavd.wrapper.split_first() {
         Some((w, rest)) => {
             let mut c = Command::new(w);
@@ -726,6 +780,7 @@ fn spawn_daemon(
     Ok(Daemon {
         child,
         log: Some(log),
+        argv,
     })
 }
 
@@ -809,6 +864,16 @@ pub fn derive_daemon_config(
             crate::fc::Flavour::Ardupilot => "ardupilot",
         };
         hs.insert("flavour".into(), Value::String(fl.into()));
+        // The engagement state of this episode only, never the host's /run/xnavd.
+        hs.insert(
+            "state_dir".into(),
+            Value::String(
+                out_dir
+                    .join(format!("episode-{ep}.state"))
+                    .display()
+                    .to_string(),
+            ),
+        );
     }
     {
         let depth = table(&mut doc, "depth")?;

@@ -228,11 +228,17 @@ pub struct Flight {
     pub wrapper: Vec<String>,
     /// Seconds the harness waits for the daemon's first HEARTBEAT.
     pub startup_timeout_s: f64,
+    /// Files (name, contents) put into the run directory before the flight, e.g. a plain
+    /// file where the daemon's recorder directory would go.
+    pub files: Vec<(String, Vec<u8>)>,
     /// Run `sim-harness fly --config fly.toml` from the run directory with every path in
     /// both configs relative (the way a user types it), instead of absolute paths.
     pub relative: bool,
     /// Start armed and hovering at flight height (default); false: disarmed on the ground.
     pub start_airborne: bool,
+    /// SIGKILL the daemon this many seconds after its start and start it again
+    /// (`[xnavd] restart_after_s`).
+    pub restart_after_s: Vec<f64>,
 }
 
 impl Flight {
@@ -259,6 +265,8 @@ impl Flight {
             startup_timeout_s: 30.0,
             relative: false,
             start_airborne: true,
+            restart_after_s: Vec::new(),
+            files: Vec::new(),
         }
     }
 
@@ -280,6 +288,9 @@ impl Flight {
         let dir = self.run_dir();
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).expect("create run dir");
+        for (name, bytes) in &self.files {
+            std::fs::write(dir.join(name), bytes).expect("write a run-dir file");
+        }
         // The daemon's base config: the shipped sim config with our overrides merged in.
         let base_path = workspace_root().join("deploy/xnavd-sim.toml");
         let base_text = std::fs::read_to_string(&base_path).expect("read deploy/xnavd-sim.toml");
@@ -342,7 +353,7 @@ impl Flight {
              [camera]\nwidth = 212\nheight = 120\nrate_hz = {cam}\n\
              [link]\nemulator = {link:?}\ndepth = \"127.0.0.1:{depth_port}\"\n\
              [fc]\nflavour = {flavour:?}\n{fc_extra}\n{signing}\
-             [xnavd]\nmode = \"spawn\"\nbinary = {bin:?}\nconfig = {cfg:?}\nstartup_timeout_s = {st}\nstop_timeout_s = 10.0\n{wrapper}",
+             [xnavd]\nmode = \"spawn\"\nbinary = {bin:?}\nconfig = {cfg:?}\nstartup_timeout_s = {st}\nstop_timeout_s = 10.0\nrestart_after_s = {restarts:?}\n{wrapper}",
             seed = self.seed,
             airborne = self.start_airborne,
             dur = self.duration_s,
@@ -363,6 +374,7 @@ impl Flight {
                 base_cfg.display().to_string()
             },
             st = self.startup_timeout_s,
+            restarts = self.restart_after_s,
         );
         let fly_path = dir.join("fly.toml");
         std::fs::write(&fly_path, &fly).expect("write fly.toml");
@@ -631,12 +643,33 @@ impl Flown {
         // The daemon reads `time_boot_ms` when it encodes, after the tick's release time
         // (`t_us`) by the tick's compute time (and any lateness): the offset is the
         // smallest difference over the first setpoints paired in order.
+        // The daemon logs `time_boot_ms` against its tick clock once (`clock_sync`): the
+        // offset. Without it, the smallest difference over the first setpoints paired in
+        // order (wrong by a tick if an early setpoint was superseded by the next tick's
+        // before the link wrote it: latest wins).
         let n = sent.len().min(self.setpoints.len()).min(200);
-        let c = (0..n)
-            .map(|k| {
-                self.setpoints[k].time_boot_ms as f64 - self.tick(sent[k]).t_us as f64 / 1000.0
+        let synced = self
+            .records
+            .iter()
+            .find_map(|r| match r {
+                Record::Event(e) if e.name == "clock_sync" => Some(e.detail.clone()),
+                _ => None,
             })
-            .fold(f64::INFINITY, f64::min);
+            .and_then(|d| {
+                let num = |key: &str| -> Option<f64> {
+                    d.split_whitespace()
+                        .find_map(|w| w.strip_prefix(key))
+                        .and_then(|v| v.parse().ok())
+                };
+                Some(num("time_boot_ms=")? - num("t_us=")? / 1000.0)
+            });
+        let c = synced.unwrap_or_else(|| {
+            (0..n)
+                .map(|k| {
+                    self.setpoints[k].time_boot_ms as f64 - self.tick(sent[k]).t_us as f64 / 1000.0
+                })
+                .fold(f64::INFINITY, f64::min)
+        });
         let times: Vec<f64> = sent
             .iter()
             .map(|&i| self.tick(i).t_us as f64 / 1000.0)
@@ -647,6 +680,10 @@ impl Flown {
             // the truncation of `time_boot_ms`); when a slow tick's encode came close to
             // the next release, the one of the last three that commanded exactly this.
             let want = sp.time_boot_ms as f64 - c + 1.0;
+            // Made after the log's last tick (a recorder that stopped early): no tick.
+            if times.last().is_some_and(|&t| want > t + 50.0) {
+                continue;
+            }
             let k = times.partition_point(|&t| t <= want);
             let cands: Vec<usize> = [k.checked_sub(1), k.checked_sub(2), k.checked_sub(3)]
                 .into_iter()

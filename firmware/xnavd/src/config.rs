@@ -307,6 +307,9 @@ pub enum FailsafeAction {
     Land,
     /// Ask the autopilot to return to launch (`MAV_CMD_NAV_RETURN_TO_LAUNCH`) and stop commanding.
     Return,
+    /// Stop sending setpoints for good, so the autopilot's own offboard-loss failsafe acts
+    /// (PX4 `COM_OF_LOSS_T` / `COM_OBL_RC_ACT`; ArduPilot GUIDED brakes after `GUID_TIMEOUT`).
+    Stop,
 }
 
 /// `[failsafe]`.
@@ -320,8 +323,17 @@ pub struct FailsafeConfig {
     /// A hold forced by the supervisor (stale input, non-finite value, geofence) that
     /// lasts this long (s) escalates to `action`.
     pub action_after_s: f32,
-    /// `hold`, `land` or `return`.
+    /// `hold`, `land`, `return` or `stop`.
     pub action: FailsafeAction,
+    /// A failsafe `hold` (zero setpoints) lasts at most this long (s; 0 = forever), then
+    /// `hold_limit_action`: zero setpoints streamed forever would keep the autopilot's
+    /// own offboard-loss failsafe from ever acting.
+    pub hold_limit_s: f32,
+    /// `stop` (stop streaming: the autopilot's failsafe acts), `land` or `return`.
+    pub hold_limit_action: FailsafeAction,
+    /// An input thread (camera producer, MAVLink link task) whose heartbeat counter has
+    /// not moved for this long (ms) is stuck: logged, its input counts as stale.
+    pub thread_stall_ms: u32,
 }
 
 impl Default for FailsafeConfig {
@@ -331,6 +343,9 @@ impl Default for FailsafeConfig {
             telemetry_stale_ms: 200,
             action_after_s: 5.0,
             action: FailsafeAction::Hold,
+            hold_limit_s: 5.0,
+            hold_limit_action: FailsafeAction::Stop,
+            thread_stall_ms: 3000,
         }
     }
 }
@@ -392,6 +407,9 @@ pub struct RecorderConfig {
     pub input_decimation: u32,
     /// Start a new file after this many MiB.
     pub max_file_mb: u32,
+    /// All logs in `dir` together stay within this many MiB: the oldest files are deleted
+    /// first (at start-up and at each new file). 0 = no bound.
+    pub max_total_mb: u32,
     /// Ticks the queue between loop and writer holds; when it is full, ticks are dropped
     /// (counted, and recorded as a `records_dropped` event), the loop never waits.
     pub queue_len: u32,
@@ -406,6 +424,7 @@ impl Default for RecorderConfig {
             dir: PathBuf::from("/var/log/xnav"),
             input_decimation: 6,
             max_file_mb: 64,
+            max_total_mb: 2048,
             queue_len: 120,
             sync_interval_s: 1.0,
         }
@@ -567,6 +586,11 @@ impl Config {
             10_000,
         )?;
         range("failsafe.action_after_s", f.action_after_s, 0.1, 600.0)?;
+        range("failsafe.hold_limit_s", f.hold_limit_s, 0.0, 600.0)?;
+        if f.hold_limit_action == FailsafeAction::Hold {
+            bail!("failsafe.hold_limit_action: \"hold\" is what the limit ends; use \"stop\", \"land\" or \"return\"");
+        }
+        range_u32("failsafe.thread_stall_ms", f.thread_stall_ms, 500, 60_000)?;
         let period_ms = 1000.0 / self.control.rate_hz;
         if (f.depth_stale_ms as f32) < period_ms {
             bail!(
@@ -626,6 +650,13 @@ impl Config {
         }
         range_u32("recorder.input_decimation", r.input_decimation, 0, 100_000)?;
         range_u32("recorder.max_file_mb", r.max_file_mb, 1, 1_000_000)?;
+        if r.max_total_mb != 0 && r.max_total_mb < r.max_file_mb.saturating_mul(2) {
+            bail!(
+                "recorder.max_total_mb: {} MiB leaves no room for two files of recorder.max_file_mb ({} MiB); 0 = no bound",
+                r.max_total_mb,
+                r.max_file_mb
+            );
+        }
         range_u32("recorder.queue_len", r.queue_len, 2, 10_000)?;
         range("recorder.sync_interval_s", r.sync_interval_s, 0.05, 60.0)?;
         Ok(())

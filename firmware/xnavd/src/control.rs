@@ -59,6 +59,9 @@ pub struct LoopSettings {
     pub max_no_return_fraction_centre: f32,
     /// Returns nearer than this count as an obstacle at this range (`depth.min_range_m`).
     pub min_range_m: f32,
+    /// An input thread whose heartbeat stops this long (µs) is stuck
+    /// (`failsafe.thread_stall_ms`).
+    pub thread_stall_us: u64,
 }
 
 impl LoopSettings {
@@ -79,6 +82,7 @@ impl LoopSettings {
             max_no_return_fraction: cfg.depth.max_no_return_fraction,
             max_no_return_fraction_centre: cfg.depth.max_no_return_fraction_centre,
             min_range_m: cfg.depth.min_range_m,
+            thread_stall_us: cfg.failsafe.thread_stall_ms as u64 * 1000,
         }
     }
 }
@@ -167,6 +171,54 @@ pub struct LoopCounters {
     pub frames_rejected: AtomicU64,
     /// Ticks the supervisor overrode (anything but nominal).
     pub overrides: AtomicU64,
+}
+
+/// Watches an input thread's heartbeat counter: a counter that stops moving for longer
+/// than the limit is a stuck thread (its input is then treated as stale).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct BeatWatch {
+    last: Option<u64>,
+    since_us: u64,
+    stalled: bool,
+}
+
+impl BeatWatch {
+    /// Look at `count` (`None`: this input has no counter, or it does not apply now) at
+    /// `now_us`; returns `Some(true)` when the thread just got stuck, `Some(false)` when it
+    /// just came back.
+    pub fn observe(&mut self, now_us: u64, count: Option<u64>, limit_us: u64) -> Option<bool> {
+        let Some(c) = count else {
+            self.last = None;
+            return self.stalled.then(|| {
+                self.stalled = false;
+                false
+            });
+        };
+        if self.last != Some(c) {
+            self.last = Some(c);
+            self.since_us = now_us;
+            if self.stalled {
+                self.stalled = false;
+                return Some(false);
+            }
+            return None;
+        }
+        if !self.stalled && now_us.saturating_sub(self.since_us) > limit_us {
+            self.stalled = true;
+            return Some(true);
+        }
+        None
+    }
+
+    /// Stuck now.
+    pub fn stalled(&self) -> bool {
+        self.stalled
+    }
+
+    /// How long the counter has not moved (µs).
+    pub fn still_for_us(&self, now_us: u64) -> u64 {
+        now_us.saturating_sub(self.since_us)
+    }
 }
 
 /// Where home and the goal are, fixed when navigation starts.
@@ -262,6 +314,12 @@ pub struct ControlLoop<C: Clock, D: DepthSource, L: FlightLink> {
     saved_status: Option<Status>,
     /// A previous run's anchor, used if control is resumed.
     resume_anchor: Option<Anchor>,
+    /// The camera producer thread's heartbeat.
+    camera_beat: BeatWatch,
+    /// The link task's heartbeat (watched while the link is up).
+    link_beat: BeatWatch,
+    /// A warning for the GCS (STATUSTEXT), sent once the autopilot is heard.
+    notice: Option<&'static str>,
 }
 
 impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
@@ -324,7 +382,16 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             uptime_offset_us: 0,
             saved_status: None,
             resume_anchor: None,
+            camera_beat: BeatWatch::default(),
+            link_beat: BeatWatch::default(),
+            notice: None,
         }
+    }
+
+    /// Tell the GCS `text` once (STATUSTEXT, severity WARNING) when the autopilot is first
+    /// heard, and record it as a `notice` event: e.g. that the flight log is off.
+    pub fn set_notice(&mut self, text: &'static str) {
+        self.notice = Some(text);
     }
 
     /// Keep the engagement across restarts: changes are posted to `tx`; `prior` is what a
@@ -521,11 +588,49 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
                 ),
             );
         }
-        let depth_age_us = self.input_received_us.map(|t| now.saturating_sub(t));
+        // --- input threads: a stuck one's input is stale, whatever its slot holds ---
+        let limit = self.settings.thread_stall_us;
+        let src = self.depth.name();
+        match self.camera_beat.observe(now, self.depth.beats(), limit) {
+            Some(true) => self.event(
+                now,
+                "thread_stalled",
+                format_args!(
+                    "camera thread ({src}) stuck for {} ms: depth counts as stale",
+                    limit / 1000
+                ),
+            ),
+            Some(false) => self.event(
+                now,
+                "thread_resumed",
+                format_args!("camera thread ({src}) runs again"),
+            ),
+            None => {}
+        }
+        let link_beats = self.link.io_beats().filter(|_| snap.connected);
+        match self.link_beat.observe(now, link_beats, limit) {
+            Some(true) => self.event(
+                now,
+                "thread_stalled",
+                format_args!(
+                    "MAVLink link task stuck for {} ms: telemetry counts as stale, nothing reaches the autopilot (its own failsafe acts)",
+                    limit / 1000
+                ),
+            ),
+            Some(false) => self.event(now, "thread_resumed", format_args!("MAVLink link task runs again")),
+            None => {}
+        }
+        let depth_age_us = self
+            .input_received_us
+            .map(|t| now.saturating_sub(t))
+            .filter(|_| !self.camera_beat.stalled());
 
         // --- telemetry, handshake, anchor ---
         let tel = snap.telemetry;
-        let telemetry_age_us = snap.telemetry_us.map(|t| now.saturating_sub(t));
+        let telemetry_age_us = snap
+            .telemetry_us
+            .map(|t| now.saturating_sub(t))
+            .filter(|_| !self.link_beat.stalled());
         let telemetry_fresh = telemetry_age_us
             .is_some_and(|a| a <= self.settings.safety.telemetry_stale_us)
             && tel.pos_ned.iter().all(|v| v.is_finite())
@@ -601,6 +706,10 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             .rangefinder
             .and_then(|r| r.height_m(now, self.settings.safety.telemetry_stale_us))
             .unwrap_or(-tel.pos_ned[2]);
+        // Only a hold we fly counts towards escalation.
+        if !step.may_navigate {
+            self.supervisor.reset_hold();
+        }
         let (setpoint, verdict) = self.supervisor.check(&SafetyInput {
             now_us: now,
             depth_age_us,
@@ -620,7 +729,20 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
 
         // --- setpoint: fresh, encoded into our buffer, handed over once ---
         let time_boot_ms = self.encoder.time_boot_ms();
-        let out = if step.may_navigate {
+        if self.tick == 0 {
+            // Ties the setpoints' time_boot_ms to this log's tick clock (for matching
+            // what the autopilot received with the ticks that made it).
+            let t = self.clock.now_us().saturating_sub(self.start_us);
+            self.event(
+                now,
+                "clock_sync",
+                format_args!("time_boot_ms={time_boot_ms} t_us={t}"),
+            );
+        }
+        let out = if verdict.rule == Rule::FailsafeStop {
+            // Stopped for good: silence, so the autopilot's own failsafe acts.
+            None
+        } else if step.may_navigate {
             Some(setpoint)
         } else if step.stream_zero {
             Some(Setpoint::HOLD)
@@ -688,6 +810,17 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         // commanding; the switch reads as ours (`failsafe_land` / `failsafe_rtl`, then
         // `done`), not as a pilot override.
         let mut mode = step.state;
+        if verdict.escalated == Some(FailsafeAction::Stop) && self.handshake.stop_streaming() {
+            mode = self.handshake.state();
+            self.event(
+                now,
+                "failsafe_stop",
+                format_args!(
+                    "no more setpoints after {:.1} s of forced hold: the autopilot's offboard-loss failsafe takes over",
+                    verdict.hold_ms / 1000.0
+                ),
+            );
+        }
         if let Some(action @ (FailsafeAction::Land | FailsafeAction::Return)) = verdict.escalated {
             let (to, name, what) = match action {
                 FailsafeAction::Land => (Handover::Land, "failsafe_land", "land"),
@@ -724,11 +857,27 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             );
         }
 
+        if let Some(text) = self.notice {
+            if snap.heartbeat.is_some() {
+                self.encoder.statustext(
+                    mavlink::dialects::common::MavSeverity::MAV_SEVERITY_WARNING,
+                    text.as_bytes(),
+                    0,
+                    0,
+                    &mut self.frame,
+                );
+                if self.link.try_send(&self.frame) {
+                    self.notice = None;
+                    self.event(now, "notice", format_args!("{text}"));
+                }
+            }
+        }
+
         // --- engagement kept across restarts ---
         let status = match mode {
             "navigate" | "goal_hold" if self.anchor.is_some() => Some(Status::Engaged),
             "pilot_override" | "control_lost" | "disarmed" | "done" | "released"
-            | "failsafe_land" | "failsafe_rtl" | "goal_handover" | "handover" => {
+            | "failsafe_land" | "failsafe_rtl" | "failsafe_stop" | "goal_handover" | "handover" => {
                 Some(Status::Released)
             }
             _ => None,
@@ -939,6 +1088,30 @@ mod tests {
             tolerance_m: 2.0,
         };
         assert_eq!(goal_from(&g, [1.0, 1.0, -2.0], 1.0), [5.0, -5.0, 1.0]);
+    }
+
+    #[test]
+    fn a_heartbeat_counter_that_stops_is_a_stuck_thread() {
+        let mut w = BeatWatch::default();
+        let limit = 3_000_000;
+        assert_eq!(w.observe(0, Some(1), limit), None);
+        // Moving: fine, however long.
+        for i in 1..100u64 {
+            assert_eq!(w.observe(i * 100_000, Some(i + 1), limit), None);
+        }
+        // Stuck from 9.9 s: reported once, after the limit, then still stalled.
+        let t = 9_900_000;
+        assert_eq!(w.observe(t + limit, Some(100), limit), None);
+        assert_eq!(w.observe(t + limit + 1, Some(100), limit), Some(true));
+        assert!(w.stalled());
+        assert_eq!(w.observe(t + limit + 2, Some(100), limit), None);
+        assert!(w.still_for_us(t + limit + 2) > limit);
+        // It moves again.
+        assert_eq!(w.observe(t + limit + 3, Some(101), limit), Some(false));
+        assert!(!w.stalled());
+        // No counter (or the link is down): not judged.
+        assert_eq!(w.observe(t + 20 * limit, None, limit), None);
+        assert_eq!(w.observe(t + 21 * limit, Some(5), limit), None);
     }
 
     #[test]

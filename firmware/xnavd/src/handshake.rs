@@ -258,6 +258,8 @@ enum State {
     Refused,
     /// A previous run of the daemon lost or gave up control in this same flight.
     Released,
+    /// The supervisor's failsafe stopped all setpoints; the autopilot's failsafe acts.
+    Stopped,
 }
 
 /// Where to go back to if the heartbeat returns in our mode.
@@ -456,6 +458,26 @@ impl Handshake {
         }
     }
 
+    /// Stop commanding for good (the supervisor's `stop` failsafe): no setpoint and no
+    /// command from now on, so the autopilot's own offboard-loss failsafe acts; the mode
+    /// change it makes then is expected, never a pilot override. `true` if this changed
+    /// the state (not already stopped or otherwise done).
+    pub fn stop_streaming(&mut self) -> bool {
+        match self.state {
+            State::Done
+            | State::PilotOverride
+            | State::ControlLost
+            | State::Disarmed
+            | State::Refused
+            | State::Released
+            | State::Stopped => false,
+            _ => {
+                self.state = State::Stopped;
+                true
+            }
+        }
+    }
+
     /// The resolved firmware, once the autopilot has been heard.
     pub fn flavour(&self) -> Option<Flavour> {
         self.kind.map(|k| match k {
@@ -507,6 +529,7 @@ impl Handshake {
             State::Disarmed => "disarmed",
             State::Refused => "unsupported_autopilot",
             State::Released => "released",
+            State::Stopped => "failsafe_stop",
         }
     }
 
@@ -809,7 +832,8 @@ impl Handshake {
             | State::ControlLost
             | State::Disarmed
             | State::Refused
-            | State::Released => {}
+            | State::Released
+            | State::Stopped => {}
         }
     }
 }

@@ -163,6 +163,12 @@ pub trait DepthSource: Send {
 
     /// Short name for logs and the flight record (`sim`, `replay`, `realsense`).
     fn name(&self) -> &'static str;
+
+    /// The producer thread's heartbeat counter, if it has one: it moves while the thread
+    /// runs, frames or not; a counter that stops means a stuck thread.
+    fn beats(&self) -> Option<u64> {
+        None
+    }
 }
 
 /// The autopilot, as the control loop sees it: the newest vehicle state and a
@@ -174,6 +180,12 @@ pub trait FlightLink {
     /// Hand one encoded frame to the writer; `false` if it was refused (queue full).
     /// Must not block or allocate. The frame is sent at most once.
     fn try_send(&self, frame: &OutFrame) -> bool;
+
+    /// The I/O task's heartbeat counter, if it has one (moves several times a second
+    /// while the task runs and the link is up).
+    fn io_beats(&self) -> Option<u64> {
+        None
+    }
 }
 
 /// The real link: the two handles [`crate::link::spawn`] returns.
@@ -191,6 +203,10 @@ impl FlightLink for MavLink {
 
     fn try_send(&self, frame: &OutFrame) -> bool {
         self.tx.try_send(frame)
+    }
+
+    fn io_beats(&self) -> Option<u64> {
+        Some(self.rx.task_beats())
     }
 }
 

@@ -180,7 +180,7 @@ fn attach_engagement<C: xnavd::hw::Clock, D: xnavd::hw::DepthSource, L: xnavd::h
     let dir = &cfg.handshake.state_dir;
     if dir.as_os_str().is_empty() {
         tracing::warn!(
-            "handshake.state_dir is empty: engagement is not kept; a restarted xnavd may take              the vehicle again after the pilot took it"
+            "handshake.state_dir is empty: engagement is not kept; a restarted xnavd may take the vehicle again after the pilot took it"
         );
         return;
     }
@@ -196,7 +196,7 @@ fn attach_engagement<C: xnavd::hw::Clock, D: xnavd::hw::DepthSource, L: xnavd::h
         Ok((store, prior, tx, offset)) => {
             match &prior {
                 Some(p) => tracing::warn!(
-                    "{}: a previous run left control {:?} in this companion boot; judged against                      the autopilot's boot time before anything is engaged",
+                    "{}: a previous run left control {:?} in this companion boot; judged against the autopilot's boot time before anything is engaged",
                     store.path().display(),
                     p.status
                 ),
@@ -205,7 +205,7 @@ fn attach_engagement<C: xnavd::hw::Clock, D: xnavd::hw::DepthSource, L: xnavd::h
             control.set_engagement(Some(tx), prior, offset);
         }
         Err(e) => tracing::error!(
-            "engagement state unavailable ({e:#}): a restarted xnavd may take the vehicle              again after the pilot took it"
+            "engagement state unavailable ({e:#}): a restarted xnavd may take the vehicle again after the pilot took it"
         ),
     }
 }
@@ -258,6 +258,8 @@ fn run(path: &Path) -> Result<(), Failure> {
     let clock = MonotonicClock;
     let (rx, tx) = xnavd::link::spawn(&cfg.link, rt.handle()).map_err(Failure::Run)?;
     let encoder = tx.encoder();
+    // A setpoint older than one tick when the link can take it is dropped, never flown.
+    tx.set_setpoint_max_age_us((1e6 / cfg.control.rate_hz as f64).round() as u64);
     let watchdog = WatchdogHandle::default();
     let depth = open_depth(
         &cfg,
@@ -268,6 +270,7 @@ fn run(path: &Path) -> Result<(), Failure> {
     .map_err(Failure::Run)?;
 
     let start_unix_us = unix_us();
+    let mut recorder_off = false;
     let (recorder, rec_tx) = if cfg.recorder.enabled {
         let meta = LogMeta {
             writer: "xnavd".into(),
@@ -288,10 +291,23 @@ fn run(path: &Path) -> Result<(), Failure> {
                 max_file_bytes: cfg.recorder.max_file_mb as u64 * 1024 * 1024,
                 sync_interval: Some(Duration::from_secs_f32(cfg.recorder.sync_interval_s)),
             },
+            max_total_bytes: (cfg.recorder.max_total_mb > 0)
+                .then_some(cfg.recorder.max_total_mb as u64 * 1024 * 1024),
         };
-        let (r, t) = Recorder::start(opts, meta).map_err(Failure::Run)?;
-        tracing::info!("flight log: {}", r.path().display());
-        (r, t)
+        // A full or unwritable disk costs the flight log, never the flight.
+        match Recorder::start(opts, meta) {
+            Ok((r, t)) => {
+                tracing::info!("flight log: {}", r.path().display());
+                (r, t)
+            }
+            Err(e) => {
+                tracing::error!(
+                    "recorder: {e:#}; flying WITHOUT a flight log (events still go to this log)"
+                );
+                recorder_off = true;
+                Recorder::events_only().map_err(Failure::Run)?
+            }
+        }
     } else {
         Recorder::events_only().map_err(Failure::Run)?
     };
@@ -310,6 +326,9 @@ fn run(path: &Path) -> Result<(), Failure> {
         Some(rec_tx),
     );
 
+    if recorder_off {
+        control.set_notice("xnavd: no flight log (recorder unavailable)");
+    }
     // Engagement across restarts: a restarted daemon never takes back what was taken away.
     attach_engagement(&cfg, &mut control);
 
@@ -404,7 +423,7 @@ fn run(path: &Path) -> Result<(), Failure> {
     );
     let lc = control.link().rx.snapshot().counters;
     tracing::info!(
-        "link: {} frames received, {} accepted; dropped {} bad CRC, {} unsigned, {} bad signature, {} replayed, {} from other systems, {} unknown, {} unparsable; {} bytes skipped; {} sent, {} send failures, {} reconnects",
+        "link: {} frames received, {} accepted; dropped {} bad CRC, {} unsigned, {} bad signature, {} replayed, {} from other systems, {} from other UDP endpoints, {} unknown, {} unparsable; {} bytes skipped; {} sent, {} send failures, {} reconnects; setpoints: {} superseded by a newer one, {} dropped older than a tick",
         lc.rx_frames,
         lc.rx_accepted,
         lc.drop_bad_crc,
@@ -412,12 +431,15 @@ fn run(path: &Path) -> Result<(), Failure> {
         lc.drop_bad_signature,
         lc.drop_replayed,
         lc.drop_foreign,
+        lc.drop_other_endpoint,
         lc.drop_unknown_msg,
         lc.drop_parse,
         lc.skipped_bytes,
         lc.tx_frames,
         lc.tx_dropped_full + lc.tx_failed,
         lc.reconnects,
+        lc.setpoints_superseded,
+        lc.setpoints_expired,
     );
     // The loop (and with it the link handles, the camera and the recorder's queue) goes
     // first; then the recorder drains and closes the log.

@@ -259,6 +259,42 @@ pub struct RecorderOptions {
     pub queue_len: usize,
     /// Writer rotation and sync.
     pub writer: WriterOptions,
+    /// Bound on all `*.xnlog` files in `dir` together (bytes): the oldest are deleted
+    /// first, at start-up and whenever the log moves on to a new file. `None` = no bound.
+    pub max_total_bytes: Option<u64>,
+}
+
+/// Delete the oldest `*.xnlog` files in `dir` (by modification time, then name) until the
+/// rest take at most `budget` bytes; `keep` is never deleted. Returns (files deleted, bytes
+/// freed). Other files are not touched.
+pub fn prune_logs(dir: &Path, budget: u64, keep: Option<&Path>) -> std::io::Result<(usize, u64)> {
+    let mut files = Vec::new();
+    for e in std::fs::read_dir(dir)? {
+        let e = e?;
+        let p = e.path();
+        if p.extension().is_some_and(|x| x == "xnlog") {
+            let m = e.metadata()?;
+            if m.is_file() {
+                files.push((m.modified()?, p, m.len()));
+            }
+        }
+    }
+    files.sort();
+    let mut total: u64 = files.iter().map(|f| f.2).sum();
+    let (mut n, mut freed) = (0, 0);
+    for (_, p, len) in &files {
+        if total <= budget {
+            break;
+        }
+        if keep.is_some_and(|k| k == p) {
+            continue;
+        }
+        std::fs::remove_file(p)?;
+        total -= len;
+        freed += len;
+        n += 1;
+    }
+    Ok((n, freed))
 }
 
 /// The recorder thread; dropping or [`Recorder::finish`] drains the queue and closes the log.
@@ -273,6 +309,21 @@ impl Recorder {
     /// Create the log (fails with the directory in the message if it cannot), write `meta`
     /// as its first record, allocate the pool and start the writer thread.
     pub fn start(opts: RecorderOptions, meta: LogMeta) -> anyhow::Result<(Recorder, RecorderTx)> {
+        // Room for this run's first file within the total budget.
+        let prune = opts.max_total_bytes.map(|max| {
+            let budget = max.saturating_sub(opts.writer.max_file_bytes);
+            (opts.dir.clone(), budget)
+        });
+        if let Some((dir, budget)) = &prune {
+            match prune_logs(dir, *budget, None) {
+                Ok((0, _)) => {}
+                Ok((n, b)) => tracing::info!(
+                    "recorder: deleted the {n} oldest logs ({} MiB) to stay within recorder.max_total_mb",
+                    b / (1024 * 1024)
+                ),
+                Err(e) => tracing::warn!("recorder: cannot prune {}: {e}", dir.display()),
+            }
+        }
         let mut writer = Writer::create(&opts.dir, &opts.prefix, opts.writer.clone())
             .with_context(|| {
                 format!("recorder.dir: cannot start a log in {}", opts.dir.display())
@@ -281,19 +332,20 @@ impl Recorder {
             .write(&Record::Meta(meta))
             .with_context(|| format!("recorder.dir: cannot write to {}", opts.dir.display()))?;
         let path = writer.current_path();
-        Self::spawn(Some(writer), opts.queue_len, path)
+        Self::spawn(Some(writer), opts.queue_len, path, prune)
     }
 
     /// No log file: the thread only logs the loop's events through `tracing` (the loop
     /// itself never logs). Ticks pushed are ignored.
     pub fn events_only() -> anyhow::Result<(Recorder, RecorderTx)> {
-        Self::spawn(None, 2, PathBuf::new())
+        Self::spawn(None, 2, PathBuf::new(), None)
     }
 
     fn spawn(
         writer: Option<Writer>,
         queue_len: usize,
         path: PathBuf,
+        prune: Option<(PathBuf, u64)>,
     ) -> anyhow::Result<(Recorder, RecorderTx)> {
         let ticks_enabled = writer.is_some();
         let n = queue_len.max(2);
@@ -319,6 +371,9 @@ impl Recorder {
             reported_events_dropped: 0,
             reported_failed: 0,
             last_error_log: None,
+            prune,
+            current: path.clone(),
+            since_check: 0,
         };
         let stop2 = stop.clone();
         let thread = std::thread::Builder::new()
@@ -399,9 +454,33 @@ struct Worker {
     reported_events_dropped: u64,
     reported_failed: u64,
     last_error_log: Option<Instant>,
+    /// `recorder.max_total_mb`: the directory and the budget for finished files.
+    prune: Option<(PathBuf, u64)>,
+    /// The file being written (a change means the writer moved on: prune).
+    current: PathBuf,
+    since_check: u32,
 }
 
 impl Worker {
+    /// After the writer moved on to a new file, delete the oldest beyond the budget.
+    fn prune_after_rotation(&mut self) {
+        let (Some((dir, budget)), Some(w)) = (&self.prune, &self.writer) else {
+            return;
+        };
+        let now = w.current_path();
+        if now == self.current {
+            return;
+        }
+        match prune_logs(dir, *budget, Some(&now)) {
+            Ok((0, _)) => {}
+            Ok((n, b)) => tracing::info!(
+                "recorder: deleted the {n} oldest logs ({b} bytes) to stay within recorder.max_total_mb"
+            ),
+            Err(e) => tracing::warn!("recorder: cannot prune {}: {e}", dir.display()),
+        }
+        self.current = now;
+    }
+
     fn run(mut self, stop: &AtomicBool) -> WriterStats {
         loop {
             // Read the flag before draining: whatever was queued before stop is written.
@@ -465,6 +544,11 @@ impl Worker {
         match writer.write(rec) {
             Ok(()) => {
                 self.stats.records_written.fetch_add(1, Ordering::Relaxed);
+                self.since_check += 1;
+                if self.since_check >= 64 {
+                    self.since_check = 0;
+                    self.prune_after_rotation();
+                }
             }
             Err(e) => {
                 self.stats.records_failed.fetch_add(1, Ordering::Relaxed);
@@ -518,6 +602,43 @@ impl Worker {
 }
 
 #[cfg(test)]
+mod prune_tests {
+    use super::*;
+
+    #[test]
+    fn the_oldest_logs_go_first_until_the_rest_fit() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        for (i, name) in [
+            "xnavd-100-0000.xnlog",
+            "xnavd-200-0000.xnlog",
+            "xnavd-300-0000.xnlog",
+        ]
+        .iter()
+        .enumerate()
+        {
+            std::fs::write(d.join(name), vec![0u8; 1000]).unwrap();
+            let t = std::time::SystemTime::UNIX_EPOCH + Duration::from_secs(1_000 + i as u64);
+            std::fs::File::options()
+                .write(true)
+                .open(d.join(name))
+                .unwrap()
+                .set_modified(t)
+                .unwrap();
+        }
+        std::fs::write(d.join("notes.txt"), vec![0u8; 5000]).unwrap();
+        // 3000 bytes of logs, budget 2500: the oldest goes.
+        assert_eq!(prune_logs(d, 2500, None).unwrap(), (1, 1000));
+        assert!(!d.join("xnavd-100-0000.xnlog").exists());
+        // The kept file survives even when it is the oldest left.
+        let keep = d.join("xnavd-200-0000.xnlog");
+        assert_eq!(prune_logs(d, 0, Some(&keep)).unwrap(), (1, 1000));
+        assert!(keep.exists() && d.join("notes.txt").exists());
+        assert_eq!(prune_logs(d, 10_000, None).unwrap(), (0, 0));
+    }
+}
+
+#[cfg(test)]
 mod tests {
     use super::*;
     use xnav_proto::recorder::read_log;
@@ -541,6 +662,7 @@ mod tests {
             prefix: "t".into(),
             queue_len,
             writer: WriterOptions::default(),
+            max_total_bytes: None,
         }
     }
 

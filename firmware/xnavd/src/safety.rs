@@ -67,6 +67,10 @@ pub struct SafetyConfig {
     pub action_after_us: u64,
     /// What escalation does.
     pub action: FailsafeAction,
+    /// How long a failsafe hold may last (µs) before `hold_limit_action`; `None` = forever.
+    pub hold_limit_us: Option<u64>,
+    /// What ends a failsafe hold (`Stop`, `Land` or `Return`).
+    pub hold_limit_action: FailsafeAction,
     /// The fence, when enabled.
     pub geofence: Option<Geofence>,
     /// Minimum clearance (m), when the guard is enabled.
@@ -88,6 +92,9 @@ impl SafetyConfig {
             telemetry_stale_us: cfg.failsafe.telemetry_stale_ms as u64 * 1000,
             action_after_us: (cfg.failsafe.action_after_s as f64 * 1e6) as u64,
             action: cfg.failsafe.action,
+            hold_limit_us: (cfg.failsafe.hold_limit_s > 0.0)
+                .then_some((cfg.failsafe.hold_limit_s as f64 * 1e6) as u64),
+            hold_limit_action: cfg.failsafe.hold_limit_action,
             geofence: cfg.geofence.enabled.then_some(Geofence {
                 radius_m: cfg.geofence.radius_m,
                 min_rel_alt_m: cfg.geofence.min_rel_alt_m,
@@ -123,6 +130,8 @@ pub enum Rule {
     FailsafeLand,
     /// A hold lasted too long: return to launch requested.
     FailsafeReturn,
+    /// A hold lasted too long: no more setpoints, the autopilot's own failsafe acts.
+    FailsafeStop,
 }
 
 impl Rule {
@@ -140,6 +149,7 @@ impl Rule {
             Rule::FailsafeHold => "failsafe_hold",
             Rule::FailsafeLand => "failsafe_land",
             Rule::FailsafeReturn => "failsafe_return",
+            Rule::FailsafeStop => "failsafe_stop",
         }
     }
 
@@ -265,6 +275,11 @@ impl Verdict {
             Rule::FailsafeReturn => write!(
                 w,
                 "returning to launch: forced hold for {:.1} s",
+                self.hold_ms / 1000.0
+            ),
+            Rule::FailsafeStop => write!(
+                w,
+                "stopped: forced hold for {:.1} s, the autopilot's failsafe is in charge",
                 self.hold_ms / 1000.0
             ),
         }
@@ -400,6 +415,14 @@ impl Supervisor {
         self.latched.is_some()
     }
 
+    /// Forget a hold in progress (not a latched escalation): called while the daemon does
+    /// not command the vehicle, so that only a hold it flies counts towards escalation.
+    pub fn reset_hold(&mut self) {
+        if self.latched.is_none() {
+            self.hold_since_us = None;
+        }
+    }
+
     /// Decide this tick's setpoint.
     pub fn check(&mut self, input: &SafetyInput<'_>) -> (Setpoint, Verdict) {
         if let Some(mut v) = self.latched {
@@ -414,13 +437,25 @@ impl Supervisor {
                 let held = input.now_us.saturating_sub(since);
                 v.hold_ms = held as f32 / 1000.0;
                 if held >= self.cfg.action_after_us {
-                    v.escalated = Some(self.cfg.action);
-                    v.rule = match self.cfg.action {
+                    // A failsafe hold has a limit of its own, then its own action.
+                    let limit = self
+                        .cfg
+                        .hold_limit_us
+                        .map(|l| self.cfg.action_after_us.saturating_add(l));
+                    let action = match self.cfg.action {
+                        FailsafeAction::Hold if limit.is_some_and(|l| held >= l) => {
+                            self.cfg.hold_limit_action
+                        }
+                        a => a,
+                    };
+                    v.escalated = Some(action);
+                    v.rule = match action {
                         FailsafeAction::Hold => Rule::FailsafeHold,
                         FailsafeAction::Land => Rule::FailsafeLand,
                         FailsafeAction::Return => Rule::FailsafeReturn,
+                        FailsafeAction::Stop => Rule::FailsafeStop,
                     };
-                    if self.cfg.action != FailsafeAction::Hold {
+                    if action != FailsafeAction::Hold {
                         self.latched = Some(v);
                     }
                 }
@@ -917,6 +952,58 @@ mod tests {
         let mut ok = Case::nominal();
         ok.now_us = 1_100_000;
         assert_eq!(ok.run(&mut s).1.rule, Rule::Nominal);
+    }
+
+    #[test]
+    fn a_failsafe_hold_ends_after_its_limit_and_latches() {
+        let mut cf = Config::default();
+        cf.failsafe.action = FailsafeAction::Hold;
+        cf.failsafe.action_after_s = 1.0;
+        cf.failsafe.hold_limit_s = 2.0;
+        for (then, rule) in [
+            (FailsafeAction::Stop, Rule::FailsafeStop),
+            (FailsafeAction::Land, Rule::FailsafeLand),
+            (FailsafeAction::Return, Rule::FailsafeReturn),
+        ] {
+            cf.failsafe.hold_limit_action = then;
+            let mut s = Supervisor::new(SafetyConfig::from_config(&cf));
+            let mut c = Case::nominal();
+            c.depth_age_us = None;
+            c.now_us = 0;
+            c.run(&mut s);
+            c.now_us = 2_999_999;
+            assert_eq!(c.run(&mut s).1.rule, Rule::FailsafeHold);
+            assert!(!s.latched());
+            c.now_us = 3_000_000;
+            let (sp, v) = c.run(&mut s);
+            assert_eq!(
+                (sp, v.rule, v.escalated),
+                (Setpoint::HOLD, rule, Some(then))
+            );
+            assert!(s.latched());
+            let mut ok = Case::nominal();
+            ok.now_us = 3_100_000;
+            assert_eq!(ok.run(&mut s).1.rule, rule, "latched");
+        }
+        let v = {
+            let mut s = Supervisor::new(SafetyConfig::from_config(&cf));
+            let mut c = Case::nominal();
+            c.depth_age_us = None;
+            c.now_us = 0;
+            c.run(&mut s);
+            c.now_us = 3_000_000;
+            c.run(&mut s).1
+        };
+        assert!(text(&v).starts_with("returning"), "{}", text(&v));
+        // 0 = the old behaviour: hold forever.
+        cf.failsafe.hold_limit_s = 0.0;
+        let mut s = Supervisor::new(SafetyConfig::from_config(&cf));
+        let mut c = Case::nominal();
+        c.depth_age_us = None;
+        c.now_us = 0;
+        c.run(&mut s);
+        c.now_us = 600_000_000;
+        assert_eq!(c.run(&mut s).1.rule, Rule::FailsafeHold);
     }
 
     #[test]

@@ -561,3 +561,55 @@ fn config_validation_names_the_field() {
         toml::from_str("flavour = \"ardupilot\"\nat_goal = \"land\"").expect("ok");
     assert_eq!((ok.flavour, ok.at_goal), (Flavour::Ardupilot, AtGoal::Land));
 }
+
+/// A restarted daemon and what the previous run left for this flight.
+#[test]
+fn a_previous_runs_engagement_decides_after_a_restart() {
+    use xnavd::engagement::{Engagement, Status};
+    let rec = |status| Engagement {
+        status,
+        autopilot_boot_ms: 100_000,
+        home_ned: [0.0; 3],
+        goal_ned: [70.0, 0.0, -5.0],
+    };
+    // Released earlier in this flight: never engaged again, whatever the mode.
+    for mode in [px4_mode(3, 0), px4_mode(6, 0)] {
+        let mut v = Vehicle::new(PX4, mode, true);
+        let mut r = Run::new(px4());
+        r.hs.set_prior(Some(rec(Status::Released)));
+        // Until the autopilot's boot instant is known: nothing at all.
+        for _ in 0..60 {
+            let s = r.tick(&mut v, false);
+            assert_eq!(s.state, "check_restart");
+            assert!(!s.stream_zero && !s.may_navigate && s.command.is_none());
+        }
+        r.hs.set_autopilot_boot(Some(100_000 + 400));
+        for _ in 0..600 {
+            let s = r.tick(&mut v, false);
+            assert_eq!(s.state, "released");
+            assert!(!s.stream_zero && !s.may_navigate && s.command.is_none());
+        }
+        assert!(r.commands.is_empty());
+    }
+    // Engaged and still in OFFBOARD, armed, in the air: resumed without a request.
+    let mut v = Vehicle::new(PX4, px4_mode(6, 0), true);
+    let mut r = Run::new(px4());
+    r.hs.set_prior(Some(rec(Status::Engaged)));
+    r.hs.set_autopilot_boot(Some(99_000));
+    let s = r.tick(&mut v, false);
+    assert_eq!(s.state, "navigate");
+    assert!(s.may_navigate && r.hs.resumed() && r.commands.is_empty());
+    // Engaged, but the autopilot's failsafe left OFFBOARD meanwhile: released.
+    let mut v = Vehicle::new(PX4, px4_mode(4, 3), true);
+    let mut r = Run::new(px4());
+    r.hs.set_prior(Some(rec(Status::Engaged)));
+    r.hs.set_autopilot_boot(Some(100_000));
+    assert_eq!(r.tick(&mut v, false).state, "released");
+    // The autopilot rebooted since (its boot instant moved): a new flight, normal start.
+    let mut v = Vehicle::new(PX4, px4_mode(3, 0), true);
+    let mut r = Run::new(px4());
+    r.hs.set_prior(Some(rec(Status::Released)));
+    r.hs.set_autopilot_boot(Some(160_000));
+    assert_eq!(r.tick(&mut v, false).state, "prestream");
+    r.until(&mut v, "request_mode", 2.0);
+}

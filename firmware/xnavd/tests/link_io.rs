@@ -577,3 +577,255 @@ fn a_readable_or_all_zero_signing_key_is_refused() {
         );
     }
 }
+
+/// udpin pins the autopilot at first contact: a forged HEARTBEAT from another UDP port
+/// (same system id, claiming OFFBOARD, unsigned like the real one) is dropped unread and
+/// counted, and our frames keep going to the real autopilot.
+#[test]
+fn udpin_pins_the_autopilot_and_drops_frames_from_other_endpoints() {
+    let rt = runtime();
+    let port = {
+        let s = UdpSocket::bind("127.0.0.1:0").expect("bind");
+        s.local_addr().expect("addr").port()
+    };
+    let (rx, tx) =
+        link::spawn(&cfg(format!("udpin:127.0.0.1:{port}")), rt.handle()).expect("spawn");
+    std::thread::sleep(Duration::from_millis(100));
+    let fc = UdpSocket::bind("127.0.0.1:0").expect("bind");
+    let forger = UdpSocket::bind("127.0.0.1:0").expect("bind");
+    // The autopilot, in POSCTL (main mode 3).
+    fc.send_to(&frame(&hb_px4(3, 0, true), 1, 1, 0), ("127.0.0.1", port))
+        .expect("send");
+    wait_for(&rx, "heartbeat", 2.0, |s| s.heartbeat.is_some());
+    // The forger claims OFFBOARD from another port, 20 times.
+    for i in 0..20u8 {
+        forger
+            .send_to(&frame(&hb_px4(6, 0, true), 1, 1, i), ("127.0.0.1", port))
+            .expect("send");
+    }
+    let s = wait_for(&rx, "drops", 2.0, |s| s.counters.drop_other_endpoint >= 20);
+    assert_eq!(s.counters.drop_other_endpoint, 20);
+    assert_eq!(
+        (s.heartbeat.unwrap().custom_mode >> 16) & 0xff,
+        3,
+        "the forged mode reached the snapshot"
+    );
+    assert_eq!(s.heartbeat.unwrap().count, 1);
+    // Our setpoints still go to the autopilot, none to the forger.
+    assert!(send_setpoint(&tx, 2.5));
+    let got = udp_collect(&fc, 0.5);
+    assert!(got
+        .iter()
+        .any(|(_, m, _)| matches!(m, MavMessage::SET_POSITION_TARGET_LOCAL_NED(d) if d.vx == 2.5)));
+    assert!(
+        udp_collect(&forger, 0.3).is_empty(),
+        "frames went to the forger"
+    );
+    // The real autopilot is still heard.
+    fc.send_to(&frame(&hb_px4(3, 0, true), 1, 1, 1), ("127.0.0.1", port))
+        .expect("send");
+    wait_for(&rx, "second heartbeat", 2.0, |s| {
+        s.heartbeat.is_some_and(|h| h.count == 2)
+    });
+}
+
+/// Setpoints do not queue: a burst leaves only the newest to be written (the rest counted
+/// as superseded), and one older than the age limit when the writer gets to it is dropped
+/// and counted, never sent late.
+#[test]
+fn setpoints_are_latest_wins_and_never_sent_old() {
+    let rt = runtime();
+    let fc = UdpSocket::bind("127.0.0.1:0").expect("bind");
+    let (rx, tx) = link::spawn(
+        &cfg(format!("udpout:{}", fc.local_addr().expect("a"))),
+        rt.handle(),
+    )
+    .expect("spawn");
+    // A burst of 200 in a few microseconds each (age limit 1 s: a loaded machine may
+    // delay the writer by more than a tick, and this part is about superseding).
+    tx.set_setpoint_max_age_us(1_000_000);
+    wait_for(&rx, "link up", 2.0, |s| s.connected);
+    for i in 0..200 {
+        assert!(send_setpoint(&tx, i as f32));
+    }
+    let got = udp_collect(&fc, 0.5);
+    let vx: Vec<f32> = got
+        .iter()
+        .filter_map(|(_, m, _)| match m {
+            MavMessage::SET_POSITION_TARGET_LOCAL_NED(d) => Some(d.vx),
+            _ => None,
+        })
+        .collect();
+    let c = rx.snapshot().counters;
+    eprintln!(
+        "burst of 200: {} written, {} superseded, {} expired",
+        vx.len(),
+        c.setpoints_superseded,
+        c.setpoints_expired
+    );
+    assert_eq!(
+        vx.last(),
+        Some(&199.0),
+        "the newest is written last: {vx:?}"
+    );
+    assert!(
+        vx.windows(2).all(|w| w[0] < w[1]),
+        "never an older one after: {vx:?}"
+    );
+    assert_eq!(
+        vx.len() as u64 + c.setpoints_superseded + c.setpoints_expired,
+        200,
+        "every setpoint is written or counted"
+    );
+    // An age limit nothing can meet: every setpoint is dropped at send time.
+    tx.set_setpoint_max_age_us(0);
+    std::thread::sleep(Duration::from_millis(50));
+    for i in 0..20 {
+        send_setpoint(&tx, 1000.0 + i as f32);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let late = udp_collect(&fc, 0.3);
+    assert!(
+        !late
+            .iter()
+            .any(|(_, m, _)| matches!(m, MavMessage::SET_POSITION_TARGET_LOCAL_NED(_))),
+        "a setpoint older than the limit was sent"
+    );
+    let c2 = rx.snapshot().counters;
+    assert_eq!(
+        c2.setpoints_expired + c2.setpoints_superseded
+            - c.setpoints_expired
+            - c.setpoints_superseded,
+        20
+    );
+}
+
+/// Setpoint age on arrival over a 57 600-baud serial link: the daemon's serial code path on
+/// a pty whose far end reads at 5 760 bytes/s (a pty itself has no baud rate, so the
+/// reader paces itself), with 60 Hz setpoints and `gcs_bytes_s` of other frames
+/// (NAMED_VALUE_FLOAT). Returns (ages of arrived setpoints in ms, sent, arrived, counters).
+fn serial_57600_ages(gcs_hz: u32, secs: f64) -> (Vec<f64>, usize, usize, link::LinkCounters) {
+    const BYTES_PER_S: f64 = 5760.0;
+    let rt = runtime();
+    let mut p = pty();
+    let (rx, tx) = link::spawn(
+        &cfg(format!("serial:{}:57600", p.path.display())),
+        rt.handle(),
+    )
+    .expect("spawn");
+    wait_for(&rx, "serial connected", 3.0, |s| s.connected);
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let sent_at = std::sync::Arc::new(std::sync::Mutex::new(Vec::<Instant>::new()));
+    let sender = {
+        let (tx, stop, sent_at) = (tx.clone(), stop.clone(), sent_at.clone());
+        std::thread::spawn(move || {
+            let mut enc = tx.encoder();
+            let mut f = OutFrame::new();
+            let t0 = Instant::now();
+            let mut i = 0u32;
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let due = t0 + Duration::from_micros(16_667 * u64::from(i));
+                if let Some(d) = due.checked_duration_since(Instant::now()) {
+                    std::thread::sleep(d);
+                }
+                sent_at.lock().unwrap().push(Instant::now());
+                enc.setpoint_body(i as f32, 0.0, 0.0, 0.0, 0, &mut f);
+                tx.try_send(&f);
+                // GCS frames: `gcs_hz` per second, spread over the ticks.
+                let per_tick = (gcs_hz as f32 / 60.0 * (i + 1) as f32) as u32
+                    - (gcs_hz as f32 / 60.0 * i as f32) as u32;
+                for _ in 0..per_tick {
+                    enc.named_value_float("shap_v_0", 0.5, 0, &mut f);
+                    tx.try_send(&f);
+                }
+                i += 1;
+            }
+        })
+    };
+    // The far end: read at 5 760 bytes/s, find setpoints (v2, msg id 84; vx at payload 16).
+    let t0 = Instant::now();
+    let mut consumed = 0f64;
+    let mut acc: Vec<u8> = Vec::new();
+    let mut arrivals: Vec<(u32, Instant)> = Vec::new();
+    let mut buf = [0u8; 256];
+    while t0.elapsed().as_secs_f64() < secs {
+        let allowed = (t0.elapsed().as_secs_f64() * BYTES_PER_S - consumed) as usize;
+        if allowed == 0 {
+            std::thread::sleep(Duration::from_millis(2));
+            continue;
+        }
+        match p.master.read(&mut buf[..allowed.min(256)]) {
+            Ok(n) if n > 0 => {
+                consumed += n as f64;
+                acc.extend_from_slice(&buf[..n]);
+            }
+            _ => std::thread::sleep(Duration::from_millis(2)),
+        }
+        let now = Instant::now();
+        let mut i = 0;
+        while i + 12 <= acc.len() {
+            if acc[i] != 0xFD {
+                i += 1;
+                continue;
+            }
+            let len = acc[1 + i] as usize;
+            let total = 12 + len + if acc[i + 2] & 1 != 0 { 13 } else { 0 };
+            if i + total > acc.len() {
+                break;
+            }
+            let id = u32::from_le_bytes([acc[i + 7], acc[i + 8], acc[i + 9], 0]);
+            if id == 84 && len >= 20 {
+                let p0 = i + 10;
+                let vx =
+                    f32::from_le_bytes([acc[p0 + 16], acc[p0 + 17], acc[p0 + 18], acc[p0 + 19]]);
+                arrivals.push((vx as u32, now));
+            }
+            i += total;
+        }
+        acc.drain(..i);
+    }
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    sender.join().unwrap();
+    let sent = sent_at.lock().unwrap().clone();
+    let ages: Vec<f64> = arrivals
+        .iter()
+        .filter_map(|(seq, t)| {
+            sent.get(*seq as usize)
+                .map(|s| t.duration_since(*s).as_secs_f64() * 1e3)
+        })
+        .collect();
+    let n = arrivals.len();
+    (ages, sent.len(), n, rx.snapshot().counters)
+}
+
+fn pct(v: &mut [f64], p: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * p / 100.0).round() as usize]
+}
+
+#[test]
+fn setpoint_age_on_arrival_over_a_57600_baud_serial_link() {
+    for (gcs_hz, what) in [
+        (0, "setpoints only"),
+        (40, "+ 40 GCS frames/s, near capacity"),
+        (120, "+ 120 GCS frames/s, over capacity"),
+    ] {
+        let (mut ages, sent, arrived, c) = serial_57600_ages(gcs_hz, 8.0);
+        assert!(arrived > 50, "{what}: only {arrived} setpoints arrived");
+        let (p50, p99, max) = (
+            pct(&mut ages, 50.0),
+            pct(&mut ages, 99.0),
+            pct(&mut ages, 100.0),
+        );
+        eprintln!(
+            "57600 baud, {what}: {sent} setpoints made, {arrived} arrived; age on arrival p50 {p50:.1} ms, p99 {p99:.1} ms, max {max:.1} ms; {} superseded, {} dropped older than a tick, {} other frames dropped (queue full)",
+            c.setpoints_superseded, c.setpoints_expired, c.tx_dropped_full
+        );
+        // Within the link's capacity a setpoint is never more than a few frame times old
+        // (loose for a loaded machine). Over it, the bytes wait in the tty's kernel buffer,
+        // which no check in user space sees: the number above is the measurement.
+        if gcs_hz <= 40 {
+            assert!(p99 < 200.0, "{what}: p99 age {p99:.0} ms");
+        }
+    }
+}

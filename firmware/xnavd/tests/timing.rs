@@ -69,6 +69,7 @@ fn recorder_throughput() {
             prefix: "tp".into(),
             queue_len: 64,
             writer: WriterOptions::default(),
+            max_total_bytes: None,
         },
         meta(),
     )

@@ -77,6 +77,7 @@ fn ten_thousand_full_ticks_allocate_nothing() {
             prefix: "alloc".into(),
             queue_len: 32,
             writer: WriterOptions::default(),
+            max_total_bytes: None,
         },
         xnav_proto::record::LogMeta {
             writer: "test".into(),

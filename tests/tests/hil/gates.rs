@@ -65,3 +65,68 @@ fn ardupilot_armed_on_the_ground_in_guided_is_never_engaged() {
         refused[0].detail
     ));
 }
+
+/// MAV_CMD_DO_SET_MODE.
+const DO_SET_MODE: u16 = 176;
+
+/// The pilot takes over; then the daemon crashes and is started again (systemd's
+/// `Restart=`): the new daemon finds the engagement state of this flight and never asks
+/// for OFFBOARD again, nor streams a single setpoint.
+#[test]
+fn px4_restart_after_a_pilot_override_never_requests_the_mode_again() {
+    let mut fl = Flight::new("gate_restart_after_override", models::seeker(), 80.0);
+    fl.duration_s = 17.0;
+    fl.stop_on_outcome = false;
+    fl.restart_after_s = vec![11.0];
+    let fl = fl.event(r#"{ at = 5.0, kind = "pilot_mode", mode = "posctl" }"#);
+    let f = fl.fly();
+    eprintln!("{}", f.describe());
+    f.assert_invariants();
+    assert!(
+        f.harness_log.contains("fly: restarted xnavd"),
+        "the daemon was not restarted"
+    );
+    let over = f
+        .modes
+        .iter()
+        .find(|m| m.cause == "pilot")
+        .expect("the pilot's mode change")
+        .t;
+    // Before the override the first daemon flew (one OFFBOARD, by command).
+    assert!(
+        f.modes
+            .iter()
+            .any(|m| m.to == "OFFBOARD" && m.cause == "command" && m.t < over),
+        "{:?}",
+        f.modes
+    );
+    // After it: no mode request from either daemon, no setpoint after the grace.
+    let req_after: Vec<_> = f
+        .commands
+        .iter()
+        .filter(|c| c.command == DO_SET_MODE && c.t > over)
+        .collect();
+    assert!(
+        req_after.is_empty(),
+        "mode requested after the override: {req_after:?}"
+    );
+    assert_eq!(f.count("control_grab_attempts"), 0);
+    let late = f.setpoints_in(over + 0.3, f64::INFINITY);
+    assert!(
+        late.is_empty(),
+        "{} setpoints after the override (first at {:.2} s)",
+        late.len(),
+        late[0].1.t
+    );
+    // The second daemon knew why.
+    assert!(
+        f.daemon_log
+            .contains("a previous run left control Released"),
+        "the restarted daemon did not find the engagement state"
+    );
+    assert_eq!(f.modes.last().map(|m| m.to.as_str()), Some("POSCTL"));
+    f.note(&format!(
+        "restart after a pilot override: 0 mode requests, 0 setpoints after {:.1} s",
+        over
+    ));
+}

@@ -16,6 +16,7 @@
 mod aarch64;
 mod faults;
 mod gates;
+mod limits;
 mod models;
 mod nominal;
 mod soak;
@@ -87,5 +88,6 @@ pub fn is_hold_rule(safety: &str) -> bool {
             | "failsafe_hold"
             | "failsafe_land"
             | "failsafe_return"
+            | "failsafe_stop"
     )
 }

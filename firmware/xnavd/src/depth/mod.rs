@@ -91,6 +91,7 @@ pub struct SlotSource {
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
     stats: Arc<SourceStats>,
+    beat: Arc<std::sync::atomic::AtomicU64>,
 }
 
 /// What a backend's producer thread gets: where to put frames, when to stop, what to count.
@@ -102,6 +103,18 @@ pub struct Producer {
     pub stop: Arc<AtomicBool>,
     /// Counters.
     pub stats: Arc<SourceStats>,
+    /// Bumped by [`Producer::running`]: the thread's heartbeat, which the loop watches so
+    /// that a thread stuck in a driver call (librealsense `stop()`) does not go unnoticed.
+    pub beat: Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl Producer {
+    /// Beat, then whether to go on (the source has not been dropped). Call it in every
+    /// loop iteration, at least every 100 ms.
+    pub fn running(&self) -> bool {
+        self.beat.fetch_add(1, Ordering::Relaxed);
+        !self.stop.load(Ordering::Relaxed)
+    }
 }
 
 impl SlotSource {
@@ -113,10 +126,12 @@ impl SlotSource {
         let (tx, rx) = triple_buffer(FrameBuf::new);
         let stop = Arc::new(AtomicBool::new(false));
         let stats = Arc::new(SourceStats::default());
+        let beat = Arc::new(std::sync::atomic::AtomicU64::new(0));
         let p = Producer {
             tx,
             stop: stop.clone(),
             stats: stats.clone(),
+            beat: beat.clone(),
         };
         let thread = std::thread::Builder::new()
             .name(format!("xnav-{name}"))
@@ -127,6 +142,7 @@ impl SlotSource {
             stop,
             thread: Some(thread),
             stats,
+            beat,
         })
     }
 
@@ -143,6 +159,10 @@ impl DepthSource for SlotSource {
 
     fn name(&self) -> &'static str {
         self.name
+    }
+
+    fn beats(&self) -> Option<u64> {
+        Some(self.beat.load(Ordering::Relaxed))
     }
 }
 
@@ -380,7 +400,7 @@ mod tests {
             b.height = 1;
             b.pixels[..2].copy_from_slice(&[1000, 2000]);
             p.tx.publish();
-            while !p.stop.load(Ordering::SeqCst) {
+            while p.running() {
                 std::thread::sleep(std::time::Duration::from_millis(1));
             }
         })

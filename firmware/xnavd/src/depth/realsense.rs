@@ -404,7 +404,7 @@ mod device {
     /// Sleep `total` in steps short enough to see `stop` within [`WAIT`].
     fn sleep_unless_stopped(p: &Producer, total: Duration) {
         let mut left = total;
-        while !left.is_zero() && !p.stop.load(Ordering::Relaxed) {
+        while !left.is_zero() && p.running() {
             let step = left.min(WAIT);
             std::thread::sleep(step);
             left -= step;
@@ -426,7 +426,7 @@ mod device {
         let mut last_wait_err = None;
         let mut last_bad_frame = None;
         let mut last_retry_log = None;
-        while !p.stop.load(Ordering::Relaxed) {
+        while p.running() {
             let Some(s) = session.as_mut() else {
                 // The camera went away: look for it again, once a second.
                 match start_stream(&settings) {

@@ -67,7 +67,7 @@ pub fn spawn(
 
 fn sleep_until(clock: &dyn Clock, p: &Producer, t_us: u64) -> bool {
     loop {
-        if p.stop.load(Ordering::Relaxed) {
+        if !p.running() {
             return false;
         }
         let now = clock.now_us();
@@ -140,7 +140,7 @@ fn run(
         }
         if !repeat {
             tracing::info!("replay camera: end of log after {played} frames");
-            while !p.stop.load(Ordering::Relaxed) {
+            while p.running() {
                 std::thread::sleep(Duration::from_millis(50));
             }
             return;

@@ -38,7 +38,7 @@ fn run(sock: UdpSocket, clock: Arc<dyn Clock>, mut p: Producer) {
     let mut asm = FrameAssembler::new();
     let mut buf = vec![0u8; MAX_DATAGRAM + 1];
     let (mut seen_rejected, mut seen_incomplete) = (0, 0);
-    while !p.stop.load(Ordering::Relaxed) {
+    while p.running() {
         let n = match sock.recv(&mut buf) {
             Ok(n) => n,
             Err(e)

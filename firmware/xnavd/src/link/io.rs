@@ -17,6 +17,11 @@ use crate::encode::{Encoder, OutFrame, SigningKey};
 const WRITE_TIMEOUT: Duration = Duration::from_secs(1);
 /// Read buffer: a few frames per wakeup.
 const READ_BUF: usize = 2048;
+/// udpin: a pinned autopilot silent this long may be re-pinned at a new endpoint (an
+/// autopilot or radio bridge restarted on another port); until then others are dropped.
+const REPIN_AFTER_US: u64 = 10_000_000;
+/// The task beats at least this often while it serves a connection.
+pub(super) const BEAT_EVERY: Duration = Duration::from_millis(250);
 /// Log a summary of dropped frames at most this often.
 const DROP_LOG_EVERY_US: u64 = 10_000_000;
 
@@ -26,11 +31,14 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Stream for T {}
 enum Conn {
     /// Serial or TCP: a byte stream.
     Stream(Box<dyn Stream>),
-    /// UDP: whole frames per datagram. `peer` is where we send; `fixed` for udpout.
+    /// UDP: whole frames per datagram. `peer` is where we send and the only endpoint we
+    /// listen to (udpout: the configured one; udpin: pinned at first contact); `fixed`
+    /// for udpout. `last_from_peer_us`: when the peer last sent an accepted frame.
     Udp {
         sock: UdpSocket,
         peer: Option<SocketAddr>,
         fixed: bool,
+        last_from_peer_us: u64,
     },
 }
 
@@ -144,6 +152,7 @@ impl LinkTask {
                 sock: UdpSocket::bind(addr).await?,
                 peer: None,
                 fixed: false,
+                last_from_peer_us: 0,
             }),
             Address::UdpOut(hostport) => {
                 let peer = tokio::net::lookup_host(hostport.as_str())
@@ -159,6 +168,7 @@ impl LinkTask {
                     sock: UdpSocket::bind(bind).await?,
                     peer: Some(peer),
                     fixed: true,
+                    last_from_peer_us: 0,
                 })
             }
         }
@@ -175,7 +185,10 @@ impl LinkTask {
         let mut hb = tokio::time::interval(self.heartbeat);
         hb.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let mut last_drop_log = (0u64, 0u64);
+        let mut beat = tokio::time::interval(BEAT_EVERY);
+        beat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         loop {
+            shared.beats.fetch_add(1, Ordering::Relaxed);
             if shared.closed.load(Ordering::SeqCst) {
                 return End::Closed;
             }
@@ -183,6 +196,7 @@ impl LinkTask {
                 Read(std::io::Result<(usize, Option<SocketAddr>)>),
                 Write,
                 Heartbeat,
+                Beat,
                 Closed,
             }
             let ev = match &mut conn {
@@ -190,17 +204,20 @@ impl LinkTask {
                     r = s.read(&mut buf) => Ev::Read(r.map(|n| (n, None))),
                     _ = shared.wake.notified() => Ev::Write,
                     _ = hb.tick() => Ev::Heartbeat,
+                    _ = beat.tick() => Ev::Beat,
                     _ = shared.closed_wake.notified() => Ev::Closed,
                 },
                 Conn::Udp { sock, .. } => tokio::select! {
                     r = sock.recv_from(&mut buf) => Ev::Read(r.map(|(n, a)| (n, Some(a)))),
                     _ = shared.wake.notified() => Ev::Write,
                     _ = hb.tick() => Ev::Heartbeat,
+                    _ = beat.tick() => Ev::Beat,
                     _ = shared.closed_wake.notified() => Ev::Closed,
                 },
             };
             match ev {
                 Ev::Closed => return End::Closed,
+                Ev::Beat => {}
                 Ev::Read(Err(e)) => {
                     if let Conn::Udp { .. } = conn {
                         // UDP has no connection to lose; e.g. an ICMP error. Keep going.
@@ -213,14 +230,55 @@ impl LinkTask {
                 Ev::Read(Ok((0, None))) => return End::Lost("closed by the other end".into()),
                 Ev::Read(Ok((n, src))) => {
                     let now = mono_us();
+                    // UDP: only the pinned endpoint is heard. Anyone else's datagram is
+                    // dropped whole before it is parsed, signed or not: a forged HEARTBEAT
+                    // from another port must neither move our replies nor reach the state.
+                    if let (
+                        Some(src),
+                        Conn::Udp {
+                            peer: Some(p),
+                            fixed,
+                            last_from_peer_us,
+                            ..
+                        },
+                    ) = (src, &mut conn)
+                    {
+                        let silent = now.saturating_sub(*last_from_peer_us) >= REPIN_AFTER_US;
+                        if src != *p && (*fixed || !silent) {
+                            let c = &mut rx.snapshot_mut().counters;
+                            c.drop_other_endpoint += 1;
+                            if c.drop_other_endpoint.is_power_of_two() {
+                                tracing::warn!(
+                                    "dropped {} datagrams from {src}: the autopilot is pinned at {p}",
+                                    c.drop_other_endpoint
+                                );
+                            }
+                            shared.snapshot.write(rx.snapshot());
+                            continue;
+                        }
+                    }
                     let accepted = rx.feed(&buf[..n], now);
                     if let Some(src) = src {
                         // Datagrams carry whole frames: never join two.
                         rx.reset_stream();
-                        if let Conn::Udp { peer, fixed, .. } = &mut conn {
-                            if !*fixed && accepted > 0 && *peer != Some(src) {
-                                tracing::info!("autopilot at {src}");
-                                *peer = Some(src);
+                        if let Conn::Udp {
+                            peer,
+                            last_from_peer_us,
+                            ..
+                        } = &mut conn
+                        {
+                            if accepted > 0 {
+                                if *peer != Some(src) {
+                                    match peer {
+                                        None => tracing::info!("autopilot at {src}: pinned"),
+                                        Some(old) => tracing::warn!(
+                                            "autopilot moved from {old} to {src} after {} s of silence: pinned there",
+                                            REPIN_AFTER_US / 1_000_000
+                                        ),
+                                    }
+                                    *peer = Some(src);
+                                }
+                                *last_from_peer_us = now;
                             }
                         }
                     }
@@ -253,6 +311,22 @@ impl LinkTask {
                     shared.snapshot.write(rx.snapshot());
                 }
                 Ev::Write => {
+                    // The setpoint first, if it is still fresh: latest wins, old ones go.
+                    if let Some((mut f, t)) = shared.take_setpoint() {
+                        let age = mono_us().saturating_sub(t);
+                        if age > shared.setpoint_max_age_us.load(Ordering::Relaxed) {
+                            let n = shared.setpoints_expired.fetch_add(1, Ordering::Relaxed) + 1;
+                            if n.is_power_of_two() {
+                                tracing::warn!(
+                                    "{n} setpoints dropped: older than one tick when the link could take them ({age} us)"
+                                );
+                            }
+                        } else if !enc.finalize(&mut f) {
+                            rx.snapshot_mut().counters.tx_failed += 1;
+                        } else if let Err(why) = write_frame(&mut conn, &f, rx).await {
+                            return End::Lost(why);
+                        }
+                    }
                     while let Some(mut f) = pop(shared) {
                         if !enc.finalize(&mut f) {
                             rx.snapshot_mut().counters.tx_failed += 1;
@@ -277,9 +351,9 @@ fn pop(shared: &Shared) -> Option<OutFrame> {
     q.pop_front()
 }
 
-/// Throw away everything queued; returns how many frames.
+/// Throw away everything queued (the setpoint slot too); returns how many frames.
 fn drain(shared: &Shared) -> u64 {
-    let mut n = 0;
+    let mut n = u64::from(shared.take_setpoint().is_some());
     while pop(shared).is_some() {
         n += 1;
     }

@@ -5,6 +5,9 @@
 //! The control loop touches it only through two allocation-free, non-blocking handles:
 //! [`LinkRx::snapshot`] (a `Copy` of the newest vehicle state) and [`LinkTx::try_send`]
 //! (copies a frame into a bounded, preallocated queue; a full queue drops and counts).
+//! Setpoints do not queue: they go into a one-frame slot where the newest wins, and the
+//! writer drops one that is older than one tick period when its turn comes (both
+//! counted), so a slow link never flies an old command.
 //!
 //! Addresses (see [`Address`]): `serial:/dev/ttyTHS1:921600`, `udpin:0.0.0.0:14540`,
 //! `udpout:127.0.0.1:14550`, `tcpout:host:5760`. When the link goes away (serial device
@@ -38,6 +41,11 @@ use crate::encode::{Encoder, OutFrame, SigningKey, COMP_ID_ONBOARD_COMPUTER};
 /// Frames the writer queue holds; the loop sends ~2 per tick at 60 Hz, so this is
 /// several ticks of slack before anything is dropped.
 pub const TX_QUEUE_LEN: usize = 32;
+
+/// `SET_POSITION_TARGET_LOCAL_NED`: the frames that take the latest-wins slot.
+const MSG_SET_POSITION_TARGET_LOCAL_NED: u32 = 84;
+/// One tick at 60 Hz: the default age limit of a setpoint at send time.
+pub const DEFAULT_SETPOINT_MAX_AGE_US: u64 = 16_667;
 
 /// Microseconds on the process-wide monotonic clock: the time base of every stamp in a
 /// [`VehicleSnapshot`] (its epoch is the first call in the process).
@@ -333,6 +341,9 @@ pub struct LinkCounters {
     pub drop_replayed: u64,
     /// Frames whose payload the dialect refused (e.g. an unknown enum value).
     pub drop_parse: u64,
+    /// UDP datagrams from another endpoint than the autopilot's (pinned at first contact
+    /// on `udpin`, the configured one on `udpout`), dropped unread.
+    pub drop_other_endpoint: u64,
     /// Bytes skipped looking for a frame start.
     pub skipped_bytes: u64,
     /// Frames written.
@@ -343,6 +354,10 @@ pub struct LinkCounters {
     pub tx_failed: u64,
     /// Times the link was re-established after it went away.
     pub reconnects: u64,
+    /// Setpoints replaced in the slot by a newer one before the writer got to them.
+    pub setpoints_superseded: u64,
+    /// Setpoints dropped by the writer because they were older than one tick period.
+    pub setpoints_expired: u64,
 }
 
 /// Everything the loop needs from the autopilot, copied out in one piece.
@@ -407,6 +422,24 @@ struct Shared {
     tx_dropped_full: AtomicU64,
     closed: std::sync::atomic::AtomicBool,
     closed_wake: tokio::sync::Notify,
+    /// The link task's heartbeat: bumped at least every [`io::BEAT_EVERY`] while it serves.
+    beats: AtomicU64,
+    /// The newest setpoint and when it was handed over ([`mono_us`]): latest wins.
+    setpoint: Mutex<Option<(OutFrame, u64)>>,
+    /// A setpoint older than this (µs) when the writer gets to it is dropped.
+    setpoint_max_age_us: AtomicU64,
+    setpoints_superseded: AtomicU64,
+    setpoints_expired: AtomicU64,
+}
+
+impl Shared {
+    /// Take the setpoint out of the slot (the writer).
+    fn take_setpoint(&self) -> Option<(OutFrame, u64)> {
+        self.setpoint
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .take()
+    }
 }
 
 /// Ends the link task when the last handle is gone.
@@ -427,10 +460,17 @@ pub struct LinkRx {
 }
 
 impl LinkRx {
+    /// The link task's heartbeat counter (see [`crate::hw::FlightLink::io_beats`]).
+    pub fn task_beats(&self) -> u64 {
+        self.shared.beats.load(Ordering::Relaxed)
+    }
+
     /// A copy of the newest vehicle state. Never blocks on I/O and never allocates.
     pub fn snapshot(&self) -> VehicleSnapshot {
         let mut s = self.shared.snapshot.read();
         s.counters.tx_dropped_full = self.shared.tx_dropped_full.load(Ordering::Relaxed);
+        s.counters.setpoints_superseded = self.shared.setpoints_superseded.load(Ordering::Relaxed);
+        s.counters.setpoints_expired = self.shared.setpoints_expired.load(Ordering::Relaxed);
         s
     }
 }
@@ -453,6 +493,9 @@ impl LinkTx {
         if frame.is_empty() {
             return false;
         }
+        if frame.msg_id() == Some(MSG_SET_POSITION_TARGET_LOCAL_NED) {
+            return self.put_setpoint(frame);
+        }
         // Both sides hold this lock only to copy one frame; spin briefly rather than park.
         for _ in 0..64 {
             if let Ok(mut q) = self.shared.queue.try_lock() {
@@ -469,6 +512,31 @@ impl LinkTx {
         }
         self.shared.tx_dropped_full.fetch_add(1, Ordering::Relaxed);
         false
+    }
+
+    /// Setpoints: into the one-frame slot, replacing (and counting) one not yet written.
+    fn put_setpoint(&self, frame: &OutFrame) -> bool {
+        let now = mono_us();
+        for _ in 0..64 {
+            if let Ok(mut slot) = self.shared.setpoint.try_lock() {
+                if slot.replace((*frame, now)).is_some() {
+                    self.shared
+                        .setpoints_superseded
+                        .fetch_add(1, Ordering::Relaxed);
+                }
+                drop(slot);
+                self.shared.wake.notify_one();
+                return true;
+            }
+            std::hint::spin_loop();
+        }
+        self.shared.tx_dropped_full.fetch_add(1, Ordering::Relaxed);
+        false
+    }
+
+    /// The age limit of a setpoint at send time (µs): the loop's tick period.
+    pub fn set_setpoint_max_age_us(&self, us: u64) {
+        self.shared.setpoint_max_age_us.store(us, Ordering::Relaxed);
     }
 
     /// An encoder with our ids addressed to the autopilot, for frames sent through
@@ -498,8 +566,19 @@ pub fn spawn(cfg: &LinkConfig, rt: &tokio::runtime::Handle) -> anyhow::Result<(L
         tx_dropped_full: AtomicU64::new(0),
         closed: std::sync::atomic::AtomicBool::new(false),
         closed_wake: tokio::sync::Notify::new(),
+        beats: AtomicU64::new(0),
+        setpoint: Mutex::new(None),
+        setpoint_max_age_us: AtomicU64::new(DEFAULT_SETPOINT_MAX_AGE_US),
+        setpoints_superseded: AtomicU64::new(0),
+        setpoints_expired: AtomicU64::new(0),
     });
     let guard = Arc::new(Guard(shared.clone()));
+    if signing.is_none() {
+        tracing::warn!(
+            "MAVLink signing is OFF (no [link.signing]): any device on this link can send \
+             frames as the autopilot; provision a key on both sides (deploy/README.md)"
+        );
+    }
     let task = io::LinkTask::new(cfg, address, signing);
     rt.spawn(task.run(shared.clone()));
     Ok((

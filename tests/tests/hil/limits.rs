@@ -1,0 +1,87 @@
+//! Limits on the daemon's own failsafes: a failsafe hold does not last forever.
+
+use xnav_hil::Flight;
+
+use crate::{assert_holds, models};
+
+/// A failsafe `hold` that streamed zero setpoints forever kept PX4's offboard-loss
+/// failsafe from ever acting. Now it lasts `failsafe.hold_limit_s`, then the setpoints stop
+/// (`hold_limit_action = "stop"`) and the autopilot takes over.
+#[test]
+fn px4_failsafe_hold_ends_after_its_limit_and_the_autopilot_takes_over() {
+    let mut fl = Flight::new("limit_failsafe_hold", models::seeker(), 60.0);
+    fl.duration_s = 16.0;
+    fl.stop_on_outcome = false;
+    fl.xnavd_overrides = "[failsafe]\naction = \"hold\"\naction_after_s = 1.0\nhold_limit_s = 2.0\nhold_limit_action = \"stop\"\n".into();
+    let fl = fl.event(r#"{ at = 5.0, kind = "camera_stall", duration_s = 8.0 }"#);
+    let f = fl.fly();
+    eprintln!("{}", f.describe());
+    f.assert_invariants();
+    let s0 = f.at(5.0);
+    // Holding first (stale depth, then the failsafe hold)...
+    assert_holds(
+        &f,
+        "camera stall",
+        s0 + 0.2,
+        s0 + 2.9,
+        &["depth_stale", "failsafe_hold"],
+        100,
+    );
+    assert!(f.ticks().any(|t| t.safety == "failsafe_hold"));
+    // ...then nothing: 3 s into the stall (1 s + 2 s), and never again, not even when the
+    // camera is back at 13 s.
+    let last = f.setpoints.last().expect("setpoints").t;
+    assert!(
+        (s0 + 2.8..s0 + 3.5).contains(&last),
+        "last setpoint {:.2} s into the stall (want ~3.0)",
+        last - s0
+    );
+    assert!(f.events_named("failsafe_stop").next().is_some());
+    assert!(f.ticks().any(|t| t.mode == "failsafe_stop"));
+    assert!(f.events_named("pilot_override").next().is_none());
+    // PX4's own offboard-loss failsafe acted (COM_OF_LOSS_T 1 s after the last setpoint).
+    let fs = f
+        .modes
+        .iter()
+        .find(|m| m.cause == "failsafe")
+        .expect("the autopilot's offboard-loss failsafe");
+    assert!(fs.t > last, "{fs:?}");
+    f.note(&format!(
+        "failsafe hold limit: setpoints stopped {:.2} s into the stall, autopilot failsafe ({}) {:.2} s later",
+        last - s0,
+        fs.to,
+        fs.t - last
+    ));
+}
+
+/// A recorder that cannot start (here: a plain file where its directory must go, as an
+/// unwritable or full disk does) used to fail the start (exit 1, nothing flown). Now the
+/// daemon flies without a log and says so: an error line in its log, a STATUSTEXT.
+#[test]
+fn px4_flies_without_a_flight_log_when_the_recorder_cannot_start() {
+    let mut fl = Flight::new("limit_no_disk", models::seeker(), 20.0);
+    fl.duration_s = 8.0;
+    fl.stop_on_outcome = false;
+    fl.files = vec![("episode-0.recorder".into(), b"not a directory".to_vec())];
+    let f = fl.fly();
+    eprintln!("{}", f.describe());
+    assert!(f.status.success(), "harness: {}", f.status);
+    assert_eq!(f.count("unsafe_setpoints"), 0);
+    assert_eq!(f.summary["daemon_exit_codes"], serde_json::json!([0]));
+    assert!(
+        f.daemon_log.contains("flying WITHOUT a flight log"),
+        "no log line saying the recorder is off"
+    );
+    assert!(f.records.is_empty(), "a flight log was written after all");
+    let moving = f.setpoints.iter().filter(|s| !s.is_hold()).count();
+    assert!(
+        moving > 100,
+        "only {moving} moving setpoints: it did not fly"
+    );
+    assert!(
+        f.notes
+            .iter()
+            .any(|n| n.kind == "companion_text" && n.detail.contains("no flight log")),
+        "no STATUSTEXT about the missing flight log"
+    );
+}
