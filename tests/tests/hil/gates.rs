@@ -130,3 +130,61 @@ fn px4_restart_after_a_pilot_override_never_requests_the_mode_again() {
         over
     ));
 }
+
+/// ArduCopter keeps GUIDED when the companion goes quiet (it brakes after GUID_TIMEOUT):
+/// a daemon restarted while it navigated finds the vehicle still in GUIDED by its hand and
+/// resumes, without asking for the mode again.
+#[test]
+fn ardupilot_restart_while_navigating_resumes_without_a_mode_request() {
+    let mut fl = Flight::new("gate_restart_resume", models::seeker(), 80.0);
+    fl.flavour = "ardupilot";
+    fl.duration_s = 16.0;
+    fl.stop_on_outcome = false;
+    fl.restart_after_s = vec![7.0];
+    let f = fl.fly();
+    eprintln!("{}", f.describe());
+    // Every invariant but the tick matching: two runs of the daemon wrote two flight logs
+    // with two clocks, which the matcher (one clock per flight) cannot pair.
+    if let Err(e) = f.check_invariants() {
+        let other: Vec<_> = e
+            .lines()
+            .filter(|l| {
+                !l.contains("differ from the command their tick recorded")
+                    && !l.contains("matched to a tick")
+                    && !l.trim().is_empty()
+                    && !l.contains("invariants failed")
+            })
+            .collect();
+        assert!(other.is_empty(), "{e}");
+    }
+    assert_eq!(f.count("unsafe_setpoints"), 0);
+    assert!(f.harness_log.contains("fly: restarted xnavd"));
+    let requests: Vec<_> = f
+        .commands
+        .iter()
+        .filter(|c| c.command == DO_SET_MODE)
+        .collect();
+    assert_eq!(requests.len(), 1, "mode requests: {requests:?}");
+    assert!(
+        f.daemon_log.contains("a previous run left control Engaged"),
+        "the restarted daemon did not find the engagement state"
+    );
+    assert!(
+        f.daemon_log.contains("navigation_resumed"),
+        "no navigation_resumed"
+    );
+    // Moving again after the restart: setpoints in the last 4 s, some of them moving.
+    let end = f.setpoints.last().expect("setpoints").t;
+    let late = f.setpoints_in(end - 4.0, f64::INFINITY);
+    assert!(
+        late.iter().filter(|(_, s)| !s.is_hold()).count() > 60,
+        "not flying after the restart"
+    );
+    assert!(
+        f.modes
+            .iter()
+            .all(|m| m.to != "LOITER" && m.cause != "pilot"),
+        "{:?}",
+        f.modes
+    );
+}
