@@ -183,6 +183,35 @@ fn a_stalled_camera_holds_within_100_ms_and_resumes() {
     assert_ne!(o.verdict.rule, Rule::DepthStale);
 }
 
+/// A camera thread stuck in a driver call (its heartbeat counter stops) is noticed even
+/// while its slot still hands out frames that look fresh: the depth counts as stale
+/// after `failsafe.thread_stall_ms`, and the loop holds until the thread runs again.
+#[test]
+fn a_stuck_camera_thread_holds_even_with_fresh_looking_frames() {
+    let mut cfg = Config::default();
+    cfg.failsafe.thread_stall_ms = 500;
+    let mut r = Rig::navigating(&cfg);
+    r.ticks(10);
+    let stuck = r.lp.depth().beat_stuck.clone();
+    stuck.store(true, Ordering::Relaxed);
+    // 500 ms = 30 ticks: still flying until then, holding after.
+    let mut held_after = None;
+    for i in 1..=60 {
+        let o = r.tick();
+        if o.verdict.rule == Rule::DepthStale {
+            held_after = Some(i);
+            assert_eq!(o.setpoint.as_array(), [0.0; 3]);
+            break;
+        }
+    }
+    let i = held_after.expect("a stuck camera thread was not noticed");
+    assert!((30..=32).contains(&i), "held after {i} ticks");
+    assert_eq!(r.ticks(30).verdict.rule, Rule::DepthStale);
+    stuck.store(false, Ordering::Relaxed);
+    r.tick();
+    assert_ne!(r.tick().verdict.rule, Rule::DepthStale);
+}
+
 #[test]
 fn stale_telemetry_holds() {
     let mut r = Rig::navigating(&Config::default());

@@ -41,6 +41,10 @@ pub struct FakeCamera<C: Clock> {
     /// central third blank; 5 = the normal picture with a return at 0.1 m (under the
     /// sensor's minimum range) in one corner.
     pub fault: Arc<AtomicU32>,
+    /// The producer thread's heartbeat stops (a thread stuck in a driver call) while the
+    /// slot keeps handing out fresh-looking frames.
+    pub beat_stuck: Arc<AtomicBool>,
+    beats: u64,
     painted: Option<u32>,
 }
 
@@ -56,6 +60,8 @@ impl<C: Clock> FakeCamera<C> {
             stalled: Arc::new(AtomicBool::new(false)),
             delay_us: 5_000,
             fault: Arc::new(AtomicU32::new(0)),
+            beat_stuck: Arc::new(AtomicBool::new(false)),
+            beats: 0,
             painted: None,
         }
     }
@@ -109,6 +115,9 @@ impl<C: Clock> FakeCamera<C> {
 
 impl<C: Clock> DepthSource for FakeCamera<C> {
     fn latest(&mut self) -> Option<&FrameBuf> {
+        if !self.beat_stuck.load(Ordering::Relaxed) {
+            self.beats += 1;
+        }
         if !self.stalled.load(Ordering::Relaxed) {
             self.frame.frame_id = self.frame.frame_id.wrapping_add(1);
             self.frame.received_us = self.clock.now_us().saturating_sub(self.delay_us);
@@ -119,6 +128,10 @@ impl<C: Clock> DepthSource for FakeCamera<C> {
 
     fn name(&self) -> &'static str {
         "fake"
+    }
+
+    fn beats(&self) -> Option<u64> {
+        Some(self.beats)
     }
 }
 
