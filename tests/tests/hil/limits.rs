@@ -25,7 +25,8 @@ fn px4_failsafe_hold_ends_after_its_limit_and_the_autopilot_takes_over() {
         s0 + 0.2,
         s0 + 2.9,
         &["depth_stale", "failsafe_hold"],
-        100,
+        // No frames: the loop ticks on its 20 Hz fallback deadline (~54 in 2.7 s).
+        40,
     );
     assert!(f.ticks().any(|t| t.safety == "failsafe_hold"));
     // ...then nothing: 3 s into the stall (1 s + 2 s), and never again, not even when the
