@@ -46,7 +46,7 @@
 //! wrapper = []           # argv prefix, e.g. ["qemu-aarch64"] or ["prlimit", "--fsize=1000000"]
 //!
 //! [external]              # present = external-pose mode (a SITL autopilot flies; no emulator)
-//! link = "udpin:0.0.0.0:14550"
+//! link = "udpin:0.0.0.0:14556"   # the default: clear of QGC (14550) and MAVProxy (14550/14551)
 //! origin_ned = [0.0, 0.0, 0.0]
 //! autopilot_system_id = 0
 //!
@@ -92,6 +92,11 @@ pub struct FlyArgs {
     /// HIL configuration file (TOML, see the module documentation).
     #[arg(long)]
     pub config: PathBuf,
+    /// Print each episode's start and goal in the daemon's `[goal]` frames (one JSON line
+    /// per episode, with `[external] origin_ned` applied) and exit without flying: what a
+    /// SITL run's xnavd config needs before it starts.
+    #[arg(long)]
+    pub print_goal: bool,
 }
 
 /// `[link]`.
@@ -174,7 +179,7 @@ pub struct ExternalSection {
 impl Default for ExternalSection {
     fn default() -> Self {
         Self {
-            link: "udpin:0.0.0.0:14550".into(),
+            link: "udpin:0.0.0.0:14556".into(),
             origin_ned: [0.0; 3],
             autopilot_system_id: 0,
         }
@@ -317,7 +322,8 @@ pub struct FlySummary {
     pub eval: Summary,
     /// "hil" (emulator) or "external" (SITL autopilot).
     pub mode: &'static str,
-    /// px4 / ardupilot.
+    /// px4 / ardupilot: the emulator's in HIL mode; in external mode what the autopilot's
+    /// HEARTBEAT said (`other`, `unseen`, or `mixed` over episodes otherwise).
     pub flavour: &'static str,
     /// "udp" or "pty".
     pub link: &'static str,
@@ -383,6 +389,19 @@ pub fn run(args: FlyArgs) -> Result<()> {
         .filter(|p| !p.as_os_str().is_empty())
         .map(Path::to_path_buf)
         .unwrap_or_else(|| PathBuf::from("."));
+    if args.print_goal {
+        let origin = cfg.external.as_ref().map_or([0.0; 3], |x| x.origin_ned);
+        let mut out = std::io::stdout().lock();
+        for ep in 0..cfg.episodes {
+            let seed = cfg.seed + ep as u64;
+            let world = World::generate(&cfg.world, seed).map_err(anyhow::Error::msg)?;
+            let mut v = serde_json::to_value(crate::realtime::GoalFrames::of(&world, origin))?;
+            v["episode"] = ep.into();
+            v["seed"] = seed.into();
+            writeln!(out, "{v}")?;
+        }
+        return Ok(());
+    }
     let summary = fly(&cfg, &base_dir)?;
     let line = serde_json::to_string(&summary)?;
     let mut out = std::io::stdout().lock();
@@ -447,6 +466,19 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
         let duration = Duration::from_secs_f64(cfg.duration_s);
         eprintln!("fly: episode {}/{} seed {seed}", ep + 1, cfg.episodes);
         if let Some(x) = &cfg.external {
+            let g = crate::realtime::GoalFrames::of(&world, x.origin_ned);
+            let v = |a: [f32; 3]| format!("[{:.2}, {:.2}, {:.2}]", a[0], a[1], a[2]);
+            eprintln!(
+                "fly: seed {seed}: start at local NED {} (world - origin), yaw {:.1} deg; goal world NED {}, local NED {}\n\
+                 fly: xnavd [goal]: frame = \"start_body\", position = {}  (or \"start_ned\" {}, \"ned\" {})",
+                v(g.start_local_ned),
+                g.start_yaw_deg,
+                v(g.goal_world_ned),
+                v(g.ned),
+                v(g.start_body),
+                v(g.start_ned),
+                v(g.ned),
+            );
             let mut run = ExternalPose::new(
                 world,
                 seed,
@@ -462,6 +494,12 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
                 },
             )?;
             let r = run.run(duration, &mut || false)?;
+            // The flavour the autopilot announced, not the config's.
+            s.flavour = match (ep, s.flavour) {
+                (0, _) => r.autopilot,
+                (_, f) if f == r.autopilot => f,
+                _ => "mixed",
+            };
             s.camera_frames += r.camera.stream.frames;
             s.rx_rejected += r.rx.rejected();
             steps += r.pose_updates;

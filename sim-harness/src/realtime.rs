@@ -710,7 +710,8 @@ fn command_smoothness(sp: &[crate::fc::SetpointRecord]) -> f32 {
 /// External-pose mode set-up.
 #[derive(Clone, Debug)]
 pub struct ExternalPoseConfig {
-    /// Where the SITL autopilot's telemetry arrives (e.g. `udpin:0.0.0.0:14550`).
+    /// Where the SITL autopilot's telemetry arrives (default `udpin:0.0.0.0:14556`: not
+    /// 14550/14551, which QGroundControl and MAVProxy take).
     pub link: LinkAddr,
     /// Only this system id is followed (0 = the first one heard).
     pub autopilot_system_id: u8,
@@ -744,6 +745,84 @@ pub struct ExternalResult {
     pub max_pose_gap_ms: f64,
     /// Wall time (s).
     pub wall_s: f64,
+    /// The autopilot as its HEARTBEAT's `autopilot` field says: `px4`, `ardupilot`,
+    /// `other` or `unseen`.
+    pub autopilot: &'static str,
+    /// Seconds from the first pose to the daemon's take-over (the autopilot reporting
+    /// OFFBOARD / GUIDED while armed); none if it never took over. The episode's time
+    /// and outcome count from the take-over.
+    pub takeover_after_s: Option<f64>,
+}
+
+/// What the autopilot's HEARTBEAT says (`autopilot`, `base_mode`, `custom_mode`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct HeartbeatSeen {
+    /// `MAV_AUTOPILOT_*`.
+    pub autopilot: u8,
+    /// `base_mode` bits.
+    pub base_mode: u8,
+    /// `custom_mode`.
+    pub custom_mode: u32,
+}
+
+impl HeartbeatSeen {
+    /// `px4` (12), `ardupilot` (3) or `other`.
+    pub fn flavour(&self) -> &'static str {
+        match self.autopilot {
+            12 => "px4",
+            3 => "ardupilot",
+            _ => "other",
+        }
+    }
+
+    /// Armed and in the mode a companion flies in: PX4 OFFBOARD (main mode 6 in byte 2 of
+    /// `custom_mode`), ArduPilot Copter GUIDED (`custom_mode` 4).
+    pub fn companion_in_control(&self) -> bool {
+        let armed = self.base_mode & 0x80 != 0;
+        armed
+            && match self.autopilot {
+                12 => (self.custom_mode >> 16) & 0xFF == 6,
+                3 => self.custom_mode == 4,
+                _ => false,
+            }
+    }
+}
+
+/// Where the goal of a world is in each of the daemon's `[goal]` frames, for the operator
+/// to put into xnavd's config before a SITL flight (navigation assumed to start at the
+/// world's start pose).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct GoalFrames {
+    /// The world's start in the autopilot's local NED (world start - origin).
+    pub start_local_ned: [f32; 3],
+    /// Start heading (deg).
+    pub start_yaw_deg: f32,
+    /// The goal in the world (NED).
+    pub goal_world_ned: [f32; 3],
+    /// `frame = "ned"`: the goal in the autopilot's local NED (world goal - origin).
+    pub ned: [f32; 3],
+    /// `frame = "start_ned"`: north, east, down from the start.
+    pub start_ned: [f32; 3],
+    /// `frame = "start_body"`: forward, right, up from the start along its heading.
+    pub start_body: [f32; 3],
+}
+
+impl GoalFrames {
+    /// The goal of `world` with the autopilot's origin at `origin_ned` in the world.
+    pub fn of(world: &World, origin_ned: [f32; 3]) -> GoalFrames {
+        let (start, goal, yaw) = (world.start(), world.goal(), world.start_yaw());
+        let o = Vec3::from_array(origin_ned);
+        let d = goal - start;
+        let (sy, cy) = yaw.sin_cos();
+        GoalFrames {
+            start_local_ned: (start - o).to_array(),
+            start_yaw_deg: yaw.to_degrees(),
+            goal_world_ned: goal.to_array(),
+            ned: (goal - o).to_array(),
+            start_ned: d.to_array(),
+            start_body: [cy * d.x + sy * d.y, -sy * d.x + cy * d.y, -d.z],
+        }
+    }
 }
 
 /// The harness as the camera only, following another autopilot.
@@ -796,7 +875,15 @@ impl ExternalPose {
         let goal = self.sim.world().goal();
         let origin = Vec3::from_array(self.cfg.origin_ned);
         let mut min_obstacle = OBSTACLE_QUERY_M;
-        while clock.wall_s() < duration.as_secs_f64() {
+        let mut hb: Option<HeartbeatSeen> = None;
+        let mut first_pose_s: Option<f64> = None;
+        // Wall time of the take-over; the episode's clock and judging start there.
+        let mut takeover_s: Option<f64> = None;
+        let mut path_at_takeover = 0.0f32;
+        // Waiting for the take-over is bounded by `duration` too.
+        let deadline =
+            |t: Option<f64>| t.map_or(duration.as_secs_f64(), |t| t + duration.as_secs_f64());
+        while clock.wall_s() < deadline(takeover_s) {
             let Some(n) = self.link.recv(&mut buf, Duration::from_millis(20))? else {
                 if stop() {
                     break;
@@ -821,6 +908,35 @@ impl ExternalPose {
                     continue;
                 }
                 match f.msg {
+                    Some(mavlink::dialects::common::MavMessage::HEARTBEAT(h)) => {
+                        let seen = HeartbeatSeen {
+                            autopilot: h.autopilot as u8,
+                            base_mode: h.base_mode.bits(),
+                            custom_mode: h.custom_mode,
+                        };
+                        if hb.is_none() {
+                            eprintln!(
+                                "fly: autopilot {} (HEARTBEAT autopilot {}) system {sys}",
+                                seen.flavour(),
+                                seen.autopilot
+                            );
+                        }
+                        if takeover_s.is_none() && seen.companion_in_control() {
+                            let t = clock.wall_s();
+                            takeover_s = Some(t);
+                            path_at_takeover = self.sim.path_m();
+                            let p = self.sim.state().pos;
+                            eprintln!(
+                                "fly: the daemon took over after {:.1} s at world NED [{:.1}, {:.1}, {:.1}], yaw {:.0} deg",
+                                t - first_pose_s.unwrap_or(t),
+                                p.x,
+                                p.y,
+                                p.z,
+                                self.sim.state().yaw.to_degrees()
+                            );
+                        }
+                        hb = Some(seen);
+                    }
                     Some(mavlink::dialects::common::MavMessage::LOCAL_POSITION_NED(p)) => {
                         pos = Some(([p.x, p.y, p.z], [p.vx, p.vy, p.vz]));
                     }
@@ -851,6 +967,7 @@ impl ExternalPose {
                             self.sim.set_external_state(s, t_us);
                             cam.set_pose(self.sim.camera_pose(&self.cfg.camera), t_us);
                             updates += 1;
+                            first_pose_s.get_or_insert(clock.wall_s());
                             let now = Instant::now();
                             if let Some(l) = last_update {
                                 max_gap = max_gap.max(now.duration_since(l).as_secs_f64() * 1e3);
@@ -862,7 +979,7 @@ impl ExternalPose {
                 }
             }
             let _ = att;
-            if updates > 0 && outcome.is_none() {
+            if updates > 0 && outcome.is_none() && takeover_s.is_some() {
                 let s = *self.sim.state();
                 min_obstacle = min_obstacle.min(self.sim.nearest_m());
                 let half = self.sim.world().half_size();
@@ -882,13 +999,14 @@ impl ExternalPose {
         }
         let camera = cam.finish();
         let s = *self.sim.state();
+        let end_s = clock.wall_s();
         Ok(ExternalResult {
             metrics: EpisodeMetrics {
                 seed: self.seed,
                 outcome: Some(outcome.unwrap_or(Outcome::Timeout)),
                 steps: updates.min(u32::MAX as u64) as u32,
-                time_s: clock.wall_s() as f32,
-                path_m: self.sim.path_m(),
+                time_s: takeover_s.map_or(0.0, |t| (end_s - t) as f32),
+                path_m: self.sim.path_m() - path_at_takeover,
                 min_obstacle_m: min_obstacle
                     .min(self.sim.min_nearest_m())
                     .min(OBSTACLE_QUERY_M),
@@ -901,7 +1019,9 @@ impl ExternalPose {
             rx: parser.stats,
             camera,
             max_pose_gap_ms: max_gap,
-            wall_s: clock.wall_s(),
+            wall_s: end_s,
+            autopilot: hb.map_or("unseen", |h| h.flavour()),
+            takeover_after_s: takeover_s.map(|t| t - first_pose_s.unwrap_or(t)),
         })
     }
 }
@@ -934,6 +1054,46 @@ mod tests {
         );
         // Nothing to match: nothing reported.
         assert_eq!(latency_from_flight_log(&[], &setpoints, &frames).0.len(), 0);
+    }
+
+    #[test]
+    fn heartbeat_flavour_and_take_over() {
+        let px4 = |armed: bool, main: u32| HeartbeatSeen {
+            autopilot: 12,
+            base_mode: if armed { 0x80 | 0x01 } else { 0x01 },
+            custom_mode: main << 16,
+        };
+        assert_eq!(px4(true, 6).flavour(), "px4");
+        assert!(px4(true, 6).companion_in_control());
+        assert!(!px4(false, 6).companion_in_control(), "disarmed");
+        assert!(!px4(true, 3).companion_in_control(), "position mode");
+        let ap = |mode: u32| HeartbeatSeen {
+            autopilot: 3,
+            base_mode: 0x81,
+            custom_mode: mode,
+        };
+        assert_eq!(ap(4).flavour(), "ardupilot");
+        assert!(ap(4).companion_in_control());
+        assert!(!ap(5).companion_in_control(), "LOITER");
+        assert_eq!(HeartbeatSeen::default().flavour(), "other");
+    }
+
+    #[test]
+    fn goal_in_the_daemons_frames() {
+        use crate::world::WorldConfig;
+        let w = World::generate(&WorldConfig::default(), 5).unwrap();
+        let g = GoalFrames::of(&w, [1.0, 2.0, 0.0]);
+        let d = w.goal() - w.start();
+        // start_body is start_ned rotated by the start heading: same length, and rotating
+        // it back gives start_ned.
+        let (sy, cy) = w.start_yaw().sin_cos();
+        let [f, r, u] = g.start_body;
+        assert!((cy * f - sy * r - d.x).abs() < 1e-3 && (sy * f + cy * r - d.y).abs() < 1e-3);
+        assert!((u + d.z).abs() < 1e-5);
+        assert!((g.ned[0] - (w.goal().x - 1.0)).abs() < 1e-5);
+        assert!((g.start_local_ned[1] - (w.start().y - 2.0)).abs() < 1e-5);
+        // The paper's goal: 70 m from the start.
+        assert!(((f * f + r * r).sqrt() - 70.0).abs() < 1.0, "{g:?}");
     }
 
     #[test]

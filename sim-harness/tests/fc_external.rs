@@ -1,14 +1,18 @@
 //! External-pose mode: a stand-in SITL autopilot (the `mavlink` crate over UDP) reports a
 //! vehicle flying north into a rock; the harness follows its LOCAL_POSITION_NED + ATTITUDE,
 //! renders depth from there (the rock gets nearer in the frames it streams), and judges the
-//! crash at d_min.
+//! crash at d_min, timing the episode from the take-over its HEARTBEAT reports (OFFBOARD,
+//! armed, after 1 s) and naming the autopilot from that HEARTBEAT.
 
 use std::net::UdpSocket;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use mavlink::dialects::common::{MavMessage, ATTITUDE_DATA, LOCAL_POSITION_NED_DATA};
+use mavlink::dialects::common::{
+    MavAutopilot, MavMessage, MavModeFlag, MavState, MavType, ATTITUDE_DATA, HEARTBEAT_DATA,
+    LOCAL_POSITION_NED_DATA,
+};
 use mavlink::MavHeader;
 use sim_harness::camera::CameraConfig;
 use sim_harness::episode::Outcome;
@@ -131,6 +135,24 @@ fn follows_a_sitl_pose_renders_depth_there_and_judges_the_crash() {
             }),
         )
         .unwrap();
+        if k % 5 == 0 {
+            // PX4, armed; POSCTL (main mode 3) for the first second, then OFFBOARD (6).
+            let main_mode: u32 = if t < 1.0 { 3 } else { 6 };
+            mavlink::write_v2_msg(
+                &mut v,
+                h,
+                &MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+                    custom_mode: main_mode << 16,
+                    mavtype: MavType::MAV_TYPE_QUADROTOR,
+                    autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+                    base_mode: MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED
+                        | MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                    system_status: MavState::MAV_STATE_ACTIVE,
+                    mavlink_version: 3,
+                }),
+            )
+            .unwrap();
+        }
         let _ = ap.send_to(&v, &to);
         k += 1;
         std::thread::sleep(
@@ -145,6 +167,13 @@ fn follows_a_sitl_pose_renders_depth_there_and_judges_the_crash() {
         r.metrics.outcome, r.pose_updates, r.camera
     );
     assert_eq!(r.metrics.outcome, Some(Outcome::Crash));
+    assert_eq!(r.autopilot, "px4", "from the HEARTBEAT's autopilot field");
+    let takeover = r.takeover_after_s.expect("take-over seen");
+    assert!((takeover - 1.0).abs() < 0.3, "took over after {takeover} s");
+    // Flying at 1.5 m/s from x = 0, the crash at x ~ 9 comes ~6 s after the first pose,
+    // ~5 s after the take-over: the episode's time counts from the take-over.
+    assert!((r.metrics.time_s - 5.0).abs() < 0.6, "{}", r.metrics.time_s);
+    assert!((r.metrics.path_m - 7.5).abs() < 0.8, "{}", r.metrics.path_m);
     let crash = r.metrics.crash.unwrap();
     assert!(
         matches!(crash.kind, CrashKind::TooClose { index: 0, .. }),

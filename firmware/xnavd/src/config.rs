@@ -869,6 +869,22 @@ mod tests {
     }
 
     #[test]
+    fn the_sitl_configs_validate_as_is() {
+        for (name, address) in [
+            ("xnavd-sitl-px4.toml", "udpin:0.0.0.0:14540"),
+            ("xnavd-sitl-ardupilot.toml", "tcpout:127.0.0.1:5760"),
+        ] {
+            let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../../deploy")
+                .join(name);
+            let cfg = Config::load(&path).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+            assert_eq!(cfg.depth.source, DepthKind::Sim, "{name}");
+            assert_eq!(cfg.link.address, address, "{name}");
+            assert_eq!(cfg.goal.frame, GoalFrame::Ned, "{name}");
+        }
+    }
+
+    #[test]
     fn the_example_config_parses_and_matches_the_defaults() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/xnavd.example.toml");
         let text = std::fs::read_to_string(&path).expect("deploy/xnavd.example.toml exists");
