@@ -1,4 +1,4 @@
-//! `xnav`: explain, bench, replay, report — the operator's and the policy designer's tool.
+//! `xnav`: explain, bench, replay, report, export — the operator's and the policy designer's tool.
 //!
 //! Every subcommand prints its result on stdout; on bad input it exits non-zero with one
 //! line on stderr naming the problem (other tools call these commands and parse both).
@@ -7,6 +7,7 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod explain;
+mod export;
 mod replay;
 mod report;
 
@@ -28,6 +29,9 @@ enum Command {
     Replay(replay::Args),
     /// Draw the paper's explanation figures from a flight log: PNGs and an index.html.
     Report(report::Args),
+    /// Convert a flight log to MCAP (Foxglove schemas: depth and SHAP-CAM images, the
+    /// per-tick explanation, sentences and events as log lines).
+    Export(export::Args),
 }
 
 fn main() {
@@ -37,6 +41,7 @@ fn main() {
         Command::Bench(a) => bench::run(a),
         Command::Replay(a) => replay::run(a),
         Command::Report(a) => report::run(a),
+        Command::Export(a) => export::run(a),
     };
     if let Err(e) = result {
         // One line, whatever the error chain looks like.
