@@ -11,7 +11,7 @@
 #         systemd                       systemd-analyze for the unit's checks
 #   rust  rustfmt, clippy, the aarch64-unknown-linux-gnu target
 #   pip   ziglang (zig, the linker of cargo-zigbuild: glibc 2.27 for the Jetson)
-#   cargo cargo-zigbuild
+#   cargo cargo-zigbuild, cargo-fuzz (scripts/fuzz.sh: builds the fuzz targets in fuzz/)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -21,6 +21,7 @@ if [ "$(id -u)" != 0 ]; then SUDO="sudo"; fi
 # Versions known to work together here (zigbuild with `.2.27` -> binary needs <= GLIBC_2.27).
 ZIGLANG_VERSION="0.17.1"
 CARGO_ZIGBUILD_VERSION="0.24.1"
+CARGO_FUZZ_VERSION="0.13.2"
 
 step_start=0
 step() { step_start=$(date +%s); echo "setup: $1"; }
@@ -69,4 +70,12 @@ if [ "$(cargo-zigbuild --version 2>/dev/null | awk '{print $2}')" != "$CARGO_ZIG
     nice -n 10 cargo install --locked --quiet "cargo-zigbuild@$CARGO_ZIGBUILD_VERSION"
 fi
 cargo-zigbuild --version
+done_step
+
+# --- cargo-fuzz (crates.io) ---------------------------------------------------------------------
+step "cargo-fuzz $CARGO_FUZZ_VERSION"
+if [ "$(cargo fuzz --version 2>/dev/null | awk '{print $2}')" != "$CARGO_FUZZ_VERSION" ]; then
+    nice -n 10 cargo install --locked --quiet "cargo-fuzz@$CARGO_FUZZ_VERSION"
+fi
+cargo fuzz --version
 done_step

@@ -12,10 +12,10 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context as _;
-use xnav_proto::camera::{FrameAssembler, MAX_DATAGRAM};
+use xnav_proto::camera::{ChunkHeader, FrameAssembler, MAX_DATAGRAM};
 
 use super::{Producer, SlotSource};
-use crate::hw::Clock;
+use crate::hw::{Clock, FrameBuf};
 
 /// How long a blocking receive waits before the thread checks whether to stop.
 const RECV_TIMEOUT: Duration = Duration::from_millis(50);
@@ -70,23 +70,32 @@ fn run(sock: UdpSocket, clock: Arc<dyn Clock>, mut p: Producer) {
             seen_incomplete = asm.incomplete;
         }
         if let Some(h) = done {
-            let px = asm.pixels();
-            let back = p.tx.back_mut();
-            if px.len() > back.pixels.len() {
+            if !fill_frame(&h, asm.pixels(), clock.now_us(), p.tx.back_mut()) {
                 p.stats.oversized.fetch_add(1, Ordering::Relaxed);
                 continue;
             }
-            back.pixels[..px.len()].copy_from_slice(px);
-            back.width = h.width as usize;
-            back.height = h.height as usize;
-            back.depth_scale_m = h.depth_scale_um as f32 * 1e-6;
-            back.frame_id = h.frame_id;
-            back.sensor_us = h.stamp_us;
-            back.received_us = clock.now_us();
             p.tx.publish();
             p.stats.frames.fetch_add(1, Ordering::Relaxed);
         }
     }
+}
+
+/// Copy a frame the assembler completed (`h`, its `pixels`) into `back`, stamped as
+/// received at `received_us`; `false`, leaving `back` untouched, if it does not fit.
+///
+/// Public so the datagram path can be driven without a socket (the fuzz targets do).
+pub fn fill_frame(h: &ChunkHeader, pixels: &[u16], received_us: u64, back: &mut FrameBuf) -> bool {
+    if pixels.len() > back.pixels.len() {
+        return false;
+    }
+    back.pixels[..pixels.len()].copy_from_slice(pixels);
+    back.width = h.width as usize;
+    back.height = h.height as usize;
+    back.depth_scale_m = h.depth_scale_um as f32 * 1e-6;
+    back.frame_id = h.frame_id;
+    back.sensor_us = h.stamp_us;
+    back.received_us = received_us;
+    true
 }
 
 #[cfg(test)]
