@@ -5,7 +5,7 @@
 
 use std::cell::Cell;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::Arc;
 
 use xnav_policy::{Policy, Telemetry};
@@ -35,7 +35,8 @@ pub struct FakeCamera<C: Clock> {
     pub clock: C,
     pub frame: FrameBuf,
     pub stalled: Arc<AtomicBool>,
-    pub delay_us: u64,
+    /// Shared so a test can change it while the loop owns the camera.
+    pub delay_us: Arc<AtomicU64>,
     /// 0 = normal picture; 1 = all zero (no return); 2 = wrong size; 3 = mostly without a
     /// return (one band of 4 m returns, 5 % of the rows); 4 = the normal picture with its
     /// central third blank; 5 = the normal picture with a return at 0.1 m (under the
@@ -54,7 +55,7 @@ impl<C: Clock> FakeCamera<C> {
             clock,
             frame,
             stalled: Arc::new(AtomicBool::new(false)),
-            delay_us: 5_000,
+            delay_us: Arc::new(AtomicU64::new(5_000)),
             fault: Arc::new(AtomicU32::new(0)),
             painted: None,
         }
@@ -111,7 +112,10 @@ impl<C: Clock> DepthSource for FakeCamera<C> {
     fn latest(&mut self) -> Option<&FrameBuf> {
         if !self.stalled.load(Ordering::Relaxed) {
             self.frame.frame_id = self.frame.frame_id.wrapping_add(1);
-            self.frame.received_us = self.clock.now_us().saturating_sub(self.delay_us);
+            self.frame.received_us = self
+                .clock
+                .now_us()
+                .saturating_sub(self.delay_us.load(Ordering::Relaxed));
             self.paint();
         }
         (self.frame.frame_id > 0).then_some(&self.frame)
