@@ -170,6 +170,30 @@ fn non_finite_telemetry_is_refused() {
     assert_eq!(rx.snapshot().counters.drop_parse, 2);
 }
 
+/// Found by the `mavlink_rx` fuzz target (fuzz/): an ATTITUDE whose fields are all finite
+/// but whose body rates are near `f32::MAX` made the heading rate -inf, and the snapshot
+/// handed the loop a non-finite yaw rate. Such a frame is refused like a non-finite one.
+#[test]
+fn attitude_whose_heading_rate_overflows_is_refused() {
+    use mavlink::dialects::common::{MavMessage, ATTITUDE_DATA};
+    let mut rx = RxState::new((1, 1), None);
+    assert_eq!(rx.feed(&frame(&attitude(0.3, 0.2), 1, 1, 0), 0), 1);
+    let huge = MavMessage::ATTITUDE(ATTITUDE_DATA {
+        time_boot_ms: 1000,
+        roll: 0.7,
+        pitch: 0.0,
+        yaw: 0.4,
+        rollspeed: 0.0,
+        pitchspeed: -f32::MAX,
+        yawspeed: -f32::MAX,
+    });
+    assert_eq!(rx.feed(&frame(&huge, 1, 1, 1), 10), 0);
+    assert_eq!(rx.last_verdict(), Some(Verdict::Parse));
+    let t = rx.snapshot().telemetry;
+    assert!(t.yaw_rate.is_finite(), "{t:?}");
+    assert_eq!(t.yaw, 0.3, "the refused frame changed nothing");
+}
+
 /// A stream of good frames with damage between and inside them.
 #[test]
 fn corrupted_truncated_and_garbage_input_is_survived() {

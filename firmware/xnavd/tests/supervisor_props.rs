@@ -290,8 +290,10 @@ fn loop_config() -> impl Strategy<Value = Config> {
         any::<bool>(),
     )
         .prop_map(|(l, depth_ms, tel_ms, after_s, land)| {
-            let mut c = Config::default();
-            c.model = test_model();
+            let mut c = Config {
+                model: test_model(),
+                ..Config::default()
+            };
             c.limits.max_v_xy = l.max_v_xy;
             c.limits.max_climb = l.max_climb;
             c.limits.max_descent = l.max_descent;

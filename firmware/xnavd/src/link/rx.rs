@@ -260,12 +260,14 @@ impl Inner {
                     m.pitchspeed,
                     m.yawspeed,
                 ];
-                if v.iter().any(|x| !x.is_finite()) {
+                // Finite body rates can still overflow the heading rate (f32::MAX-sized
+                // rates): refused like a non-finite field, so the snapshot never holds one.
+                let yaw_rate = heading_rate(m.roll, m.pitch, m.pitchspeed, m.yawspeed);
+                if v.iter().any(|x| !x.is_finite()) || !yaw_rate.is_finite() {
                     return false;
                 }
                 self.snap.telemetry.yaw = m.yaw;
-                self.snap.telemetry.yaw_rate =
-                    heading_rate(m.roll, m.pitch, m.pitchspeed, m.yawspeed);
+                self.snap.telemetry.yaw_rate = yaw_rate;
                 self.snap.attitude_us = Some(now_us);
                 self.update_telemetry_stamp();
             }
