@@ -14,11 +14,12 @@
 # `fuzz/target/x86_64-unknown-linux-gnu/release/<target> <file>`), 2 on a usage or build
 # error.
 #
-# Build: release (-O) with debug assertions and overflow checks, SanitizerCoverage
-# instrumentation, no sanitizer (-s none): the targets are safe Rust (ASan finds nothing
-# safe Rust can do, and roughly doubled the cold build here), so this needs no nightly
-# compiler. 16 codegen units: a cold build in about a third of the time of cargo-fuzz's
-# default of one, at a small cost in executions per second.
+# Build: release (-O) with debug assertions and overflow checks (-a), SanitizerCoverage
+# instrumentation, no sanitizer (-s none): the plain stable compiler builds that (ASan needs
+# -Zsanitizer, a nightly-only flag, i.e. RUSTC_BOOTSTRAP=1), and the targets exercise safe
+# Rust, where ASan has little to add to Rust's own bounds and overflow checks. 16 codegen
+# units instead of cargo-fuzz's default of one, for a faster cold build (it is built from
+# scratch in CI; about 23 CPU-minutes with 16, measured here).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
