@@ -878,7 +878,11 @@ fn reshape_like(w: &Walk<'_>, n: &NodeProto, shape: &[i64]) -> Result<Vec<i64>, 
                     s => return Err(format!("{} has shape entry {s}", desc(n))),
                 }
             }
-            let known: i64 = out.iter().product();
+            // Checked: a model's shape entries are untrusted (i64::MAX-sized ones overflowed).
+            let known = out
+                .iter()
+                .try_fold(1i64, |a, &d| a.checked_mul(d))
+                .ok_or_else(|| format!("{} reshapes to an impossible size {spec:?}", desc(n)))?;
             if let Some(i) = infer {
                 if known == 0 || total % known != 0 {
                     return Err(format!("{} cannot reshape {shape:?} to {spec:?}", desc(n)));

@@ -381,3 +381,17 @@ fn an_output_that_is_not_two_or_three_wide_or_disagrees_with_the_metadata_is_ref
         "{e}"
     );
 }
+
+/// Found by the `onnx_loader` fuzz target (fuzz/): a dynamo export whose Reshape shape
+/// holds huge entries made the size product overflow, a panic in a checked build (and a
+/// wrapped, meaningless size in release). It is refused with a message instead.
+#[test]
+fn a_reshape_whose_size_overflows_is_refused() {
+    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fuzz-regressions/reshape-size-overflow.onnx");
+    let msg = Policy::load_allow_plain(&p)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(msg.contains("Reshape") || msg.contains("reshape"), "{msg}");
+}
