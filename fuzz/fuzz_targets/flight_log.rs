@@ -39,13 +39,19 @@ fuzz_target!(|data: &[u8]| {
     }
     let path = if mode & 2 != 0 {
         let d = dir.join("rotated");
-        std::fs::create_dir_all(&d).unwrap();
-        std::fs::write(d.join("log-0000.xnlog"), &bytes).unwrap();
-        std::fs::write(d.join("log-0001.xnlog"), &bytes).unwrap();
+        // A scratch write that fails (disk full) says nothing about the reader: skip.
+        let ok = std::fs::create_dir_all(&d).is_ok()
+            && std::fs::write(d.join("log-0000.xnlog"), &bytes).is_ok()
+            && std::fs::write(d.join("log-0001.xnlog"), &bytes).is_ok();
+        if !ok {
+            return;
+        }
         d
     } else {
         let p = dir.join("one.xnlog");
-        std::fs::write(&p, &bytes).unwrap();
+        if std::fs::write(&p, &bytes).is_err() {
+            return;
+        }
         p
     };
     match read_log(&path) {

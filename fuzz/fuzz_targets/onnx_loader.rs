@@ -14,7 +14,10 @@ use xnav_policy::{Explanation, Policy, DEPTH_LEN};
 fuzz_target!(|data: &[u8]| {
     static PATH: OnceLock<std::path::PathBuf> = OnceLock::new();
     let path = PATH.get_or_init(|| xnav_fuzz::scratch_dir().join("model.onnx"));
-    std::fs::write(path, data).expect("scratch model");
+    // A scratch write that fails (disk full) says nothing about the loader: skip.
+    if std::fs::write(path, data).is_err() {
+        return;
+    }
     let (mut policy, _note) = match Policy::load_allow_plain(path) {
         Ok(p) => p,
         Err(e) => {
