@@ -401,7 +401,7 @@ fn run(path: &Path) -> Result<(), Failure> {
     };
     let h = control.histogram();
     tracing::info!(
-        "{} ticks: p50 {} us, p99 {} us, max {} us; {} overruns, {} deadlines skipped; {} setpoints sent, {} refused; {} overrides",
+        "{} ticks: p50 {} us, p99 {} us, max {} us; {} overruns, {} deadlines skipped; {} setpoints sent, {} refused; {} overrides; {} fallback ticks without a new frame",
         h.count(),
         h.percentile_us(50.0),
         h.percentile_us(99.0),
@@ -411,6 +411,7 @@ fn run(path: &Path) -> Result<(), Failure> {
         counters.setpoints_sent.load(Ordering::Relaxed),
         counters.setpoints_refused.load(Ordering::Relaxed),
         counters.overrides.load(Ordering::Relaxed),
+        counters.deadline_ticks.load(Ordering::Relaxed),
     );
     let lc = control.link().rx.snapshot().counters;
     tracing::info!(

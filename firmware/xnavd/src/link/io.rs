@@ -270,7 +270,6 @@ impl LinkTask {
                     if let (
                         Some(src),
                         Conn::Udp {
-                            peer,
                             heard: Some(p),
                             last_from_peer_us,
                             ..
@@ -279,8 +278,7 @@ impl LinkTask {
                     {
                         // udpout listens to its configured peer only; a pin made at first
                         // contact may move after a long silence.
-                        let configured =
-                            *peer == Some(*p) && matches!(self.address, Address::UdpOut(_));
+                        let configured = matches!(self.address, Address::UdpOut(_));
                         let silent = now.saturating_sub(*last_from_peer_us) >= REPIN_AFTER_US;
                         if src != *p && (configured || !silent) {
                             let c = &mut rx.snapshot_mut().counters;
