@@ -64,6 +64,56 @@ def fit(actor, buf, steps, batch, lr, log, seed):
     return run, time.time() - t0
 
 
+class HeadBuffer:
+    """Aggregated DAgger data for a frozen CNN: the 14 head features (CNN features computed
+    once, at collection) and the expert action; reservoir once full."""
+
+    def __init__(self, cap: int, actions: int, cnn, seed: int = 12345):
+        self.x = np.zeros((cap, A.HEAD_INPUTS), dtype=np.float32)
+        self.action = np.zeros((cap, actions), dtype=np.float32)
+        self.n = self.seen = 0
+        self.cap = cap
+        self.cnn = cnn
+        self.rng = np.random.default_rng(seed)
+
+    def add(self, depth, state, action) -> None:
+        self.seen += 1
+        if self.n < self.cap:
+            i = self.n
+            self.n += 1
+        else:
+            i = int(self.rng.integers(0, self.seen))
+            if i >= self.cap:
+                return
+        with torch.no_grad():
+            f = self.cnn(torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32)[None]))[0].numpy()
+        self.x[i, : A.CNN_FEATURES] = f
+        self.x[i, A.CNN_FEATURES:] = state
+        self.action[i] = action
+
+
+def fit_head(actor, buf, steps, batch, lr, log, seed):
+    """Adam on the MSE to the expert's actions, head only (the CNN is frozen)."""
+    opt = torch.optim.Adam(actor.head.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=lr * 0.1)
+    g = np.random.default_rng(seed)
+    t0 = time.time()
+    run = None
+    for k in range(steps):
+        idx = g.integers(0, buf.n, batch)
+        x = torch.from_numpy(buf.x[idx])
+        target = torch.from_numpy(buf.action[idx]).clamp(-0.97, 0.97)
+        loss = (actor.head(x) - target).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        run = loss.item() if run is None else 0.98 * run + 0.02 * loss.item()
+        if k % 2000 == 0 or k == steps - 1:
+            log(f"  fit {k}/{steps} loss {run:.4f} ({time.time() - t0:.0f} s)")
+    return run, time.time() - t0
+
+
 def plot_curve(rows, path: Path, title: str) -> None:
     import matplotlib
 
@@ -92,7 +142,13 @@ def plot_curve(rows, path: Path, title: str) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", choices=["trees", "stones4"], required=True)
-    ap.add_argument("--side", default="memory", choices=["memory", "free", "right"])
+    ap.add_argument("--side", default="memory", choices=["memory", "free", "right", "gap"],
+                    help="teacher: navlib.LateralExpert's turn rule, or gap = gap_expert.GapExpert")
+    ap.add_argument("--gap-params", type=Path, default=None, help="--side gap: the tuned parameter JSON")
+    ap.add_argument("--freeze-cnn", action="store_true",
+                    help="train the head only (on CNN features computed at collection): thousands of steps/s")
+    ap.add_argument("--init-cnn-area", action="store_true",
+                    help="start the CNN as gap_expert.init_cnn (the teacher's area features)")
     ap.add_argument("--cruise-h", type=float, default=3.3, help="stones4: cruise height above ground (m)")
     ap.add_argument("--expert-kw", default="{}", help="LateralExpert keyword arguments, JSON")
     ap.add_argument("--seed", type=int, default=1, help="torch / DAgger mixing seed")
@@ -125,10 +181,14 @@ def main() -> None:
 
     wa = N.world_args(args.task)
     env = N.NavEnv(**wa)
-    expert = N.make_expert(env, args.task, args.side, cruise_h=args.cruise_h, **json.loads(args.expert_kw))
     n_act = wa["actions"]
+    if args.side == "gap":
+        import gap_expert as G
+
+        expert = G.GapExpert(n_act, json.loads(args.gap_params.read_text())["params"])
+    else:
+        expert = N.make_expert(env, args.task, args.side, cruise_h=args.cruise_h, **json.loads(args.expert_kw))
     val_seeds = [args.val_seed0 + k for k in range(args.val_episodes)]
-    buf = N.Buffer(args.buffer, n_act)
     actor = A.Actor(n_act)
     A.he_init(actor, torch.Generator().manual_seed(args.seed))
     if args.init:
@@ -140,7 +200,17 @@ def main() -> None:
             if k.startswith("cnn.") or k.startswith("head.fc1.") or k.startswith("head.fc2."):
                 own[k] = v
         actor.load_state_dict(own)
-    actor = actor.to(memory_format=torch.channels_last)
+    if args.init_cnn_area:
+        import gap_expert as G
+
+        G.init_cnn(actor)
+    if args.freeze_cnn:
+        for p in actor.cnn.parameters():
+            p.requires_grad_(False)
+        buf = HeadBuffer(args.buffer, n_act, actor.cnn)
+    else:
+        actor = actor.to(memory_format=torch.channels_last)
+        buf = N.Buffer(args.buffer, n_act)
     root = HERE.parent.parent
     head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=root).stdout.strip()
     dirty = subprocess.run(["git", "status", "--porcelain", "--", "models/train", "models/tools"],
@@ -171,7 +241,8 @@ def main() -> None:
         log(f"round {rnd} beta {beta:.3f}: flown {dict((o, outs.count(o)) for o in sorted(set(outs)))} "
             f"{steps} steps in {dt:.0f} s ({steps / dt:.0f} steps/s), buffer {buf.n}/{buf.seen}")
         n_fit = args.fit_steps0 if rnd == 0 else args.fit_steps
-        loss, ft = fit(actor, buf, n_fit, args.batch, args.lr, log, args.seed * 1000 + rnd)
+        fitter = fit_head if args.freeze_cnn else fit
+        loss, ft = fitter(actor, buf, n_fit, args.batch, args.lr, log, args.seed * 1000 + rnd)
         fit_time += ft
         grad_steps += n_fit
         t0 = time.time()

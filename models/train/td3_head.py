@@ -118,6 +118,10 @@ def main() -> None:
     ap.add_argument("--val-episodes", type=int, default=30)
     ap.add_argument("--train-seed0", type=int, default=3_500_000)
     ap.add_argument("--val-seed0", type=int, default=2_950_000)
+    ap.add_argument("--bc-weight", type=float, default=0.0,
+                    help="TD3+BC-style anchor: actor loss -lambda Q/mean|Q| + this * |pi(x) - pi_start(x)|^2 "
+                         "(0: plain TD3, the paper's)")
+    ap.add_argument("--bc-alpha", type=float, default=2.5, help="TD3+BC's alpha (lambda = alpha / mean|Q|)")
     ap.add_argument("--max-wall-s", type=float, default=0.0, help="stop (with a last validation) after this wall time")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--threads", type=int, default=1)
@@ -151,6 +155,9 @@ def main() -> None:
         p.requires_grad_(False)
     pi = actor.head  # trained in place (the CNN is frozen)
     pi_t = copy.deepcopy(pi)
+    pi_start = copy.deepcopy(pi)  # the anchor of --bc-weight
+    for p in pi_start.parameters():
+        p.requires_grad_(False)
     n_x = A.HEAD_INPUTS
     q1, q2 = Critic(n_x + n_act), Critic(n_x + n_act)
     q1_t, q2_t = copy.deepcopy(q1), copy.deepcopy(q2)
@@ -230,7 +237,17 @@ def main() -> None:
             q_steps += 1
             last_q = lq.item()
             if t >= args.critic_warmup and t % args.policy_delay == 0:
-                lp = -q1(xb, pi(xb)).mean()
+                a_pi = pi(xb)
+                q_pi = q1(xb, a_pi)
+                if args.bc_weight > 0.0:
+                    # TD3+BC (Fujimoto & Gu 2021) with the starting actor as the behaviour:
+                    # the Q term normalised by its scale, the anchor keeps the fine-tune near it
+                    lam = args.bc_alpha / q_pi.abs().mean().detach().clamp_min(1e-6)
+                    with torch.no_grad():
+                        a_ref = pi_start(xb)
+                    lp = -lam * q_pi.mean() + args.bc_weight * (a_pi - a_ref).pow(2).mean()
+                else:
+                    lp = -q_pi.mean()
                 opt_pi.zero_grad()
                 lp.backward()
                 opt_pi.step()
