@@ -43,10 +43,12 @@ class NavEnv:
 
     def __init__(self, world: str, actions: int, flight_height_m: float | None = None,
                  max_height_m: float | None = None, hold_height_m: float | None = None,
-                 noise: bool = False):
+                 noise: bool = False, reward: dict | None = None):
         import xnav_gym
 
         cfg: dict = {}
+        if reward:
+            cfg["reward"] = dict(reward)
         if flight_height_m is not None:
             cfg["world"] = {"flight_height_m": float(flight_height_m)}
         if max_height_m is not None:

@@ -122,6 +122,9 @@ def main() -> None:
                     help="TD3+BC-style anchor: actor loss -lambda Q/mean|Q| + this * |pi(x) - pi_start(x)|^2 "
                          "(0: plain TD3, the paper's)")
     ap.add_argument("--bc-alpha", type=float, default=2.5, help="TD3+BC's alpha (lambda = alpha / mean|Q|)")
+    ap.add_argument("--terminal-penalty", type=float, default=None,
+                    help="reward of a crash or out-of-area step (the paper: the continuous part; its text "
+                         "'punish for collision' motivates e.g. -10, mirroring the +10 of success)")
     ap.add_argument("--max-wall-s", type=float, default=0.0, help="stop (with a last validation) after this wall time")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--threads", type=int, default=1)
@@ -145,7 +148,8 @@ def main() -> None:
     log(f"commit {head_commit}")
 
     wa = N.world_args(args.task)
-    env = N.NavEnv(**wa)
+    rw = None if args.terminal_penalty is None else {"crash": args.terminal_penalty, "out_of_area": args.terminal_penalty}
+    env = N.NavEnv(**wa, reward=rw)
     env_val = N.NavEnv(**wa)  # validation must not disturb the running training episode
     n_act = wa["actions"]
     actor = A.Actor(n_act)
