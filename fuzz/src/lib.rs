@@ -7,7 +7,7 @@ use std::path::PathBuf;
 
 use mavlink::dialects::common::MavMessage;
 use mavlink::Message;
-use xnavd::encode::{
+use xnav_proto::mav::{
     compute_signature, mavlink_crc, signing_timestamp_now, IFLAG_SIGNED, SIGNATURE_LEN, STX_V1,
     STX_V2, V2_HEADER_LEN,
 };

@@ -781,8 +781,11 @@ impl HeartbeatSeen {
         let armed = self.base_mode & 0x80 != 0;
         armed
             && match self.autopilot {
-                12 => (self.custom_mode >> 16) & 0xFF == 6,
-                3 => self.custom_mode == 4,
+                12 => {
+                    xnav_proto::modes::px4::main_mode(self.custom_mode)
+                        == xnav_proto::modes::px4::OFFBOARD
+                }
+                3 => self.custom_mode == xnav_proto::modes::ardupilot::GUIDED,
                 _ => false,
             }
     }

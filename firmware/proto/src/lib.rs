@@ -1,8 +1,12 @@
-//! Formats that cross a process boundary: the sim camera datagram (harness → daemon) and
-//! the flight-record schema (daemon / harness → `xnav replay` / `xnav report`).
+//! Formats that cross a process boundary: link addresses and MAVLink as both ends speak them
+//! (daemon ↔ autopilot or the harness's emulator), the sim camera datagram (harness →
+//! daemon) and the flight-record schema (daemon / harness → `xnav replay` / `xnav report`).
 //! Both sides link this crate, so there is exactly one definition of each.
 #![warn(missing_docs)]
 
+pub mod address;
 pub mod camera;
+pub mod mav;
+pub mod modes;
 pub mod record;
 pub mod recorder;

@@ -21,7 +21,6 @@ use xnav_policy::{state_features, DepthImage, Explanation, Policy, StateVec, DEP
 
 use crate::config::{Config, FailsafeAction, GoalConfig, GoalFrame};
 use crate::depth::{NoReturn, Watchdog, WatchdogEvent, WatchdogHandle};
-use crate::encode::{Encoder, OutFrame};
 use crate::engagement::{Engagement, EngagementTx, Status};
 use crate::gcs::Gcs;
 use crate::handshake::{Handover, Handshake};
@@ -34,6 +33,7 @@ use crate::safety::{
 use crate::sdnotify::LoopHeartbeat;
 use crate::streams::{StreamEvent, StreamRequests};
 use crate::ticker::{FrameTicker, TickCause, TickInfo, Ticker};
+use xnav_proto::mav::{Encoder, OutFrame};
 
 /// The loop's settings, taken from the [`Config`] at start-up.
 #[derive(Clone, Debug)]

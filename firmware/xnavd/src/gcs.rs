@@ -19,7 +19,7 @@ use xnav_policy::{
     ActionKind, ActionSet, CNN_FEATURES, HEAD_INPUTS, MAX_ACTIONS, STATE_LEN, TEXT_CAP,
 };
 
-use crate::encode::{Encoder, OutFrame, STATUSTEXT_LEN};
+use xnav_proto::mav::{Encoder, OutFrame, STATUSTEXT_LEN};
 
 /// How the SHAP values go out.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

@@ -45,17 +45,17 @@ const LANDED_STATE_LANDING: u8 = 4;
 const MAV_STATE_STANDBY: u8 = 3;
 const MAV_STATE_ACTIVE: u8 = 4;
 
-/// PX4 main modes (byte 2 of `custom_mode`) and AUTO sub modes (byte 3).
-const PX4_MAIN_AUTO: u32 = 4;
-const PX4_MAIN_OFFBOARD: u32 = 6;
-const PX4_AUTO_LOITER: u32 = 3;
-const PX4_AUTO_RTL: u32 = 5;
-const PX4_AUTO_LAND: u32 = 6;
-/// ArduCopter flight modes.
-const APM_GUIDED: u32 = 4;
-const APM_LOITER: u32 = 5;
-const APM_RTL: u32 = 6;
-const APM_LAND: u32 = 9;
+/// PX4 main modes and AUTO sub modes; ArduCopter flight modes (shared with the harness).
+use xnav_proto::modes::{ardupilot, px4};
+const PX4_MAIN_AUTO: u32 = px4::AUTO as u32;
+const PX4_MAIN_OFFBOARD: u32 = px4::OFFBOARD as u32;
+const PX4_AUTO_LOITER: u32 = px4::AUTO_LOITER as u32;
+const PX4_AUTO_RTL: u32 = px4::AUTO_RTL as u32;
+const PX4_AUTO_LAND: u32 = px4::AUTO_LAND as u32;
+const APM_GUIDED: u32 = ardupilot::GUIDED;
+const APM_LOITER: u32 = ardupilot::LOITER;
+const APM_RTL: u32 = ardupilot::RTL;
+const APM_LAND: u32 = ardupilot::LAND;
 
 /// Which autopilot firmware; decides the mode numbers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -284,7 +284,7 @@ impl Kind {
             return false;
         }
         match self {
-            Kind::Px4 => (hb.custom_mode >> 16) & 0xff == PX4_MAIN_OFFBOARD,
+            Kind::Px4 => u32::from(px4::main_mode(hb.custom_mode)) == PX4_MAIN_OFFBOARD,
             Kind::Ardupilot => hb.custom_mode == APM_GUIDED,
         }
     }
@@ -293,8 +293,8 @@ impl Kind {
         if hb.base_mode & CUSTOM_MODE_ENABLED == 0 {
             return false;
         }
-        let main = (hb.custom_mode >> 16) & 0xff;
-        let sub = (hb.custom_mode >> 24) & 0xff;
+        let main = u32::from(px4::main_mode(hb.custom_mode));
+        let sub = u32::from(px4::sub_mode(hb.custom_mode));
         match (self, to) {
             (Kind::Px4, Handover::Loiter) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_LOITER,
             (Kind::Px4, Handover::Land) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_LAND,

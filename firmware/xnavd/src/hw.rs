@@ -11,8 +11,8 @@ use std::time::Duration;
 
 use xnav_policy::preprocess::DepthFrame;
 
-use crate::encode::OutFrame;
 use crate::link::VehicleSnapshot;
+use xnav_proto::mav::OutFrame;
 
 /// Monotonic time in microseconds since the daemon's epoch (its start).
 ///

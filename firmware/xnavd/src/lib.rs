@@ -1,7 +1,7 @@
 //! The onboard daemon's library: everything `xnavd` is, testable without a vehicle.
 //!
-//! Logic ([`safety`], [`ticker`], [`control`]'s tick, [`handshake`], [`encode`], [`gcs`])
-//! is written against the small traits in [`hw`] and plain data; the I/O lives beside it
+//! Logic ([`safety`], [`ticker`], [`control`]'s tick, [`handshake`], [`gcs`]; MAVLink
+//! encoding is `xnav_proto::mav`, shared with the harness) is written against the small traits in [`hw`] and plain data; the I/O lives beside it
 //! ([`link`] on tokio, [`depth`] producer threads, the [`recording`] thread) and meets the
 //! 60 Hz loop only through the preallocated, lock-free hand-overs in [`slots`].
 #![warn(missing_docs)]
@@ -9,7 +9,6 @@
 pub mod config;
 pub mod control;
 pub mod depth;
-pub mod encode;
 pub mod engagement;
 pub mod exact;
 pub mod gcs;

@@ -4,7 +4,7 @@ mod link_common;
 
 use link_common::*;
 use mavlink::dialects::common::{MavCmd, MavMessage, MavSeverity, MavState};
-use xnavd::encode::{Encoder, OutFrame, SigningKey, TYPE_MASK_VELOCITY_YAW_RATE};
+use xnav_proto::mav::{Encoder, OutFrame, SigningKey, TYPE_MASK_VELOCITY_YAW_RATE};
 
 #[global_allocator]
 static A: xnav_testkit::CountingAlloc = xnav_testkit::CountingAlloc;

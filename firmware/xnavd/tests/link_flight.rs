@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use link_common::*;
 use mavlink::dialects::common::*;
 use mavlink::{MavHeader, MavlinkReader, SigningData};
-use xnavd::encode::OutFrame;
+use xnav_proto::mav::OutFrame;
 use xnavd::handshake::{Flavour, Handshake, HandshakeConfig};
 use xnavd::link::{self, mono_us, LinkConfig, SigningConfig};
 

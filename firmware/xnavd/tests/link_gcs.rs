@@ -6,7 +6,7 @@ mod link_common;
 use link_common::read_all;
 use mavlink::dialects::common::MavMessage;
 use xnav_policy::ActionSet;
-use xnavd::encode::{Encoder, OutFrame};
+use xnav_proto::mav::{Encoder, OutFrame};
 use xnavd::gcs::{Gcs, GcsConfig, ShapOutput, NAMED_VALUE_NAMES};
 
 #[global_allocator]

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use link_common::*;
 use mavlink::dialects::common::MavMessage;
-use xnavd::encode::OutFrame;
+use xnav_proto::mav::OutFrame;
 use xnavd::link::{self, LinkConfig, LinkRx, LinkTx, SigningConfig, VehicleSnapshot};
 
 // Counts per thread: the runtime's threads allocate freely.

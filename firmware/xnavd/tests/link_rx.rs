@@ -373,13 +373,13 @@ fn a_new_signing_stream_far_in_the_past_is_refused() {
     // A stream whose first timestamp is over a minute behind our clock is a replay of an
     // old capture (MAVLink signing spec).
     let key = test_key();
-    let mut enc = xnavd::encode::Encoder::new(
+    let mut enc = xnav_proto::mav::Encoder::new(
         1,
         1,
         (1, 191),
-        Some(xnavd::encode::SigningKey::with_counter(key, 4, 1_000)),
+        Some(xnav_proto::mav::SigningKey::with_counter(key, 4, 1_000)),
     );
-    let mut f = xnavd::encode::OutFrame::new();
+    let mut f = xnav_proto::mav::OutFrame::new();
     enc.heartbeat(
         mavlink::dialects::common::MavState::MAV_STATE_ACTIVE,
         &mut f,

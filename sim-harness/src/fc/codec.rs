@@ -3,27 +3,24 @@
 //!
 //! Why our own framing loop on top of the `mavlink` crate: the HIL suite asserts *how many*
 //! corrupted, unsigned or wrongly signed frames the vehicle saw, so each rejection reason has
-//! to be observable. Payload (de)serialisation, CRC and the signature hash are the crate's.
+//! to be observable. Payload (de)serialisation, CRC and the signature hash are the crate's;
+//! the wire constants, the key format and the encoder are the daemon's (`xnav_proto::mav`).
 
-use mavlink::dialects::common::MavMessage;
-use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message};
+use mavlink::dialects::common::{
+    MavMessage, COMMAND_ACK_DATA, COMMAND_INT_DATA, COMMAND_LONG_DATA,
+    SET_POSITION_TARGET_LOCAL_NED_DATA,
+};
+use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message, MessageData};
 use serde::Serialize;
+use xnav_proto::mav::{self, OutFrame, IFLAG_SIGNED, NEW_STREAM_WINDOW, STX_V1, STX_V2};
 
-/// Largest MAVLink frame on the wire (v2, signed).
+/// Buffer size for one MAVLink frame (the crate's raw-frame size: at least the largest
+/// frame on the wire, [`mav::MAX_FRAME_LEN`]).
 pub const MAX_FRAME: usize = mavlink::consts::MAX_FRAME_SIZE;
-/// v2 start byte.
-const STX_V2: u8 = 0xFD;
-/// v1 start byte.
-const STX_V1: u8 = 0xFE;
-/// v2 incompatibility flag: frame carries a signature.
-const IFLAG_SIGNED: u8 = 0x01;
 /// v2 signature trailer length (link id, 48-bit timestamp, 48-bit hash).
-const SIG_LEN: usize = 13;
+const SIG_LEN: usize = mav::SIGNATURE_LEN;
 /// Bytes held while waiting for the rest of a frame (a few frames' worth).
 const BUF_CAP: usize = 4 * MAX_FRAME;
-/// A new signing stream may start at most this far (10 µs units: one minute) behind the newest
-/// timestamp seen, as the MAVLink signing spec says.
-const NEW_STREAM_WINDOW: u64 = 60 * 100_000;
 
 /// A MAVLink 2 signing key with the link id we sign with.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -37,18 +34,12 @@ pub struct SigningKey {
 impl SigningKey {
     /// Key from 64 hex digits (how it is written in configs and key files).
     pub fn from_hex(hex: &str, link_id: u8) -> Result<Self, String> {
-        let hex = hex.trim();
-        if hex.len() != 64 || !hex.bytes().all(|b| b.is_ascii_hexdigit()) {
-            return Err(format!(
+        let secret = mav::key_from_hex(hex.as_bytes()).ok_or_else(|| {
+            format!(
                 "signing key must be 64 hex digits (32 bytes), got {} characters",
-                hex.len()
-            ));
-        }
-        let mut secret = [0u8; 32];
-        for (i, s) in secret.iter_mut().enumerate() {
-            *s = u8::from_str_radix(&hex[2 * i..2 * i + 2], 16)
-                .map_err(|e| format!("signing key: {e}"))?;
-        }
+                hex.trim().len()
+            )
+        })?;
         Ok(Self { secret, link_id })
     }
 }
@@ -341,13 +332,13 @@ pub const RAW_DECODED: [u32; 3] = [
     SET_POSITION_TARGET_LOCAL_NED_ID,
 ];
 /// Message id of COMMAND_INT.
-pub const COMMAND_INT_ID: u32 = 75;
+pub const COMMAND_INT_ID: u32 = COMMAND_INT_DATA::ID;
 /// Message id of COMMAND_LONG.
-pub const COMMAND_LONG_ID: u32 = 76;
+pub const COMMAND_LONG_ID: u32 = COMMAND_LONG_DATA::ID;
 /// Message id of COMMAND_ACK.
-pub const COMMAND_ACK_ID: u32 = 77;
+pub const COMMAND_ACK_ID: u32 = COMMAND_ACK_DATA::ID;
 /// Message id of SET_POSITION_TARGET_LOCAL_NED (decoded by hand, see [`RawLocalSetpoint`]).
-pub const SET_POSITION_TARGET_LOCAL_NED_ID: u32 = 84;
+pub const SET_POSITION_TARGET_LOCAL_NED_ID: u32 = SET_POSITION_TARGET_LOCAL_NED_DATA::ID;
 
 // A short-lived return value, moved once per frame: boxing the frame would cost an
 // allocation per frame for nothing.
@@ -455,30 +446,31 @@ impl RawCommand {
     }
 }
 
-/// Encoder: numbers frames, signs them when a key is set.
+/// Encoder: numbers frames, signs them when a key is set. The framing and signing are
+/// [`mav::Encoder`]'s, the daemon's own; this adds the per-frame key choice of the scripts.
 pub struct Encoder {
-    system_id: u8,
-    component_id: u8,
-    seq: u8,
+    inner: mav::Encoder,
     key: Option<SigningKey>,
-    last_ts: u64,
+    /// One signing stream for every key used: timestamps strictly increase across all of
+    /// our frames, whichever key signed them.
+    stamp: mav::SigningKey,
+    frame: OutFrame,
 }
 
 impl Encoder {
     /// Frames from `system_id`/`component_id`, signed with `key` if given.
     pub fn new(system_id: u8, component_id: u8, key: Option<SigningKey>) -> Self {
         Self {
-            system_id,
-            component_id,
-            seq: 0,
+            inner: mav::Encoder::new(system_id, component_id, (0, 0), None),
+            stamp: mav::SigningKey::new([0; 32], 0),
             key,
-            last_ts: 0,
+            frame: OutFrame::new(),
         }
     }
 
     /// Restart sequence numbering (reboot).
     pub fn reset(&mut self) {
-        self.seq = 0;
+        self.inner.set_sequence(0);
     }
 
     /// Serialize `msg` as MAVLink 2 into `out`; returns the frame length.
@@ -495,29 +487,10 @@ impl Encoder {
         key: Option<&SigningKey>,
         out: &mut [u8; MAX_FRAME],
     ) -> usize {
-        let header = MavHeader {
-            system_id: self.system_id as u32,
-            component_id: self.component_id,
-            sequence: self.seq,
-        };
-        self.seq = self.seq.wrapping_add(1);
-        let mut raw = MAVLinkV2MessageRaw::new();
-        match key {
-            None => raw.serialize_message(header, msg),
-            Some(k) => {
-                raw.serialize_message_for_signing(header, msg);
-                let ts = self.next_timestamp();
-                raw.signature_timestamp_bytes_mut()
-                    .copy_from_slice(&ts.to_le_bytes()[..6]);
-                *raw.signature_link_id_mut() = k.link_id;
-                let mut sig = [0u8; 6];
-                raw.calculate_signature(&k.secret, &mut sig);
-                raw.signature_value_mut().copy_from_slice(&sig);
-            }
-        }
-        let bytes = raw.raw_bytes();
-        out[..bytes.len()].copy_from_slice(bytes);
-        bytes.len()
+        let signing = rekeyed(&mut self.stamp, key);
+        self.inner
+            .encode_message_with(msg, signing, &mut self.frame);
+        self.copy_out(out)
     }
 
     /// Serialize a payload given as bytes (for messages the typed dialect cannot express,
@@ -530,49 +503,27 @@ impl Encoder {
         key: Option<&SigningKey>,
         out: &mut [u8; MAX_FRAME],
     ) -> usize {
-        let mut plen = payload.len().min(255);
-        while plen > 1 && payload[plen - 1] == 0 {
-            plen -= 1;
-        }
-        let mut raw = [0u8; MAX_FRAME];
-        raw[0] = STX_V2;
-        raw[1] = plen as u8;
-        raw[2] = if key.is_some() { IFLAG_SIGNED } else { 0 };
-        raw[3] = 0;
-        raw[4] = self.seq;
-        raw[5] = self.system_id;
-        raw[6] = self.component_id;
-        raw[7..10].copy_from_slice(&msg_id.to_le_bytes()[..3]);
-        raw[10..10 + plen].copy_from_slice(&payload[..plen]);
-        self.seq = self.seq.wrapping_add(1);
-        let crc = mavlink::calculate_crc(&raw[1..10 + plen], MavMessage::extra_crc(msg_id));
-        raw[10 + plen..12 + plen].copy_from_slice(&crc.to_le_bytes());
-        let mut len = 12 + plen;
-        if let Some(k) = key {
-            let ts = self.next_timestamp();
-            raw[len] = k.link_id;
-            raw[len + 1..len + 7].copy_from_slice(&ts.to_le_bytes()[..6]);
-            let mut r = MAVLinkV2MessageRaw::from_bytes_unparsed(raw);
-            let mut sig = [0u8; 6];
-            r.calculate_signature(&k.secret, &mut sig);
-            r.signature_value_mut().copy_from_slice(&sig);
-            raw = r.into_inner();
-            len += SIG_LEN;
-        }
-        out[..len].copy_from_slice(&raw[..len]);
-        len
+        let signing = rekeyed(&mut self.stamp, key);
+        self.inner
+            .encode_payload_with(msg_id, payload, signing, &mut self.frame);
+        self.copy_out(out)
     }
 
-    /// Signing timestamp: 10 µs units since 2015-01-01, strictly increasing per frame.
-    fn next_timestamp(&mut self) -> u64 {
-        let now = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_micros() as u64)
-            .unwrap_or(0);
-        let ts = now.saturating_sub(1_420_070_400_000_000) / 10;
-        self.last_ts = ts.max(self.last_ts + 1);
-        self.last_ts
+    fn copy_out(&self, out: &mut [u8; MAX_FRAME]) -> usize {
+        let bytes = self.frame.as_bytes();
+        out[..bytes.len()].copy_from_slice(bytes);
+        bytes.len()
     }
+}
+
+/// The signing stream `stamp`, switched to `key`; `None` (unsigned) without a key.
+fn rekeyed<'a>(
+    stamp: &'a mut mav::SigningKey,
+    key: Option<&SigningKey>,
+) -> Option<&'a mut mav::SigningKey> {
+    let k = key?;
+    stamp.rekey(k.secret, k.link_id);
+    Some(stamp)
 }
 
 #[cfg(test)]

@@ -79,7 +79,7 @@ const M_YAW: u16 = 0x0400;
 const M_YAW_RATE: u16 = 0x0800;
 /// Frames a companion may use.
 const FRAME_LOCAL_NED: u8 = 1;
-const FRAME_BODY_NED: u8 = 8;
+use xnav_proto::mav::FRAME_BODY_NED;
 
 /// How the yaw of the active setpoint is commanded.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -1,12 +1,12 @@
 //! The emulator's end of the link: UDP (like PX4/ArduPilot SITL) or a pseudo-terminal, so the
 //! daemon's real serial code path (`serial:/dev/pts/N:921600`) is exercised too.
 //!
-//! Address strings, the emulator's side:
-//! - `udpin:HOST:PORT` — bind there; send to whoever sent to us last (the daemon then uses
+//! Address strings (the daemon's grammar, [`xnav_proto::address`]), the emulator's side:
+//! - `udpin:IP:PORT` — bind there; send to whoever sent to us last (the daemon then uses
 //!   `udpout:HOST:PORT`).
 //! - `udpout:HOST:PORT` — send there from an ephemeral port, as PX4 SITL does to its onboard
 //!   link (the daemon then uses `udpin:0.0.0.0:PORT`).
-//! - `tcpin:HOST:PORT` — listen there for one TCP peer (the daemon then uses
+//! - `tcpin:IP:PORT` — listen there for one TCP peer (the daemon then uses
 //!   `tcpout:HOST:PORT`, as against ArduPilot SITL's `--serial1 tcp:PORT`); when it leaves,
 //!   the next one may connect.
 //! - `udpbcast:BCAST:PORT` — bind `0.0.0.0:PORT` (shared with other listeners), send to
@@ -18,10 +18,12 @@
 use std::fs::File;
 use std::io::{self, ErrorKind, Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs, UdpSocket};
+
 use std::os::fd::{AsFd, AsRawFd, OwnedFd};
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::Duration;
+use xnav_proto::address::Address;
 
 use nix::fcntl::{fcntl, FcntlArg, OFlag};
 use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
@@ -45,39 +47,37 @@ pub enum LinkAddr {
 impl FromStr for LinkAddr {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        let resolve = |a: &str| -> Result<SocketAddr, String> {
-            a.to_socket_addrs()
+        let forms = || {
+            format!(
+                "link address {s:?}: expected udpin:IP:PORT, udpout:HOST:PORT, tcpin:IP:PORT, \
+                 udpbcast:BCAST:PORT, pty or pty:PATH"
+            )
+        };
+        // The daemon's grammar (one for both ends); the emulator opens these forms of it.
+        let scheme = s
+            .trim()
+            .split_once(':')
+            .map_or(s.trim(), |(scheme, _)| scheme);
+        if !matches!(scheme, "udpin" | "udpout" | "tcpin" | "udpbcast" | "pty") {
+            return Err(forms());
+        }
+        match s
+            .parse::<Address>()
+            .map_err(|e| format!("link address {e}"))?
+        {
+            Address::UdpIn(a) => Ok(LinkAddr::UdpIn(a)),
+            Address::TcpIn(a) => Ok(LinkAddr::TcpIn(a)),
+            Address::UdpBcast(a) => Ok(LinkAddr::UdpBcast(a)),
+            Address::Pty(p) => Ok(LinkAddr::Pty(p)),
+            // Sent from an ephemeral port to where PX4 SITL's onboard peer listens: resolved
+            // once, here.
+            Address::UdpOut(hostport) => hostport
+                .to_socket_addrs()
                 .map_err(|e| format!("link address {s:?}: {e}"))?
                 .next()
-                .ok_or_else(|| format!("link address {s:?}: does not resolve"))
-        };
-        if let Some(a) = s.strip_prefix("udpin:") {
-            Ok(LinkAddr::UdpIn(resolve(a)?))
-        } else if let Some(a) = s.strip_prefix("udpout:") {
-            Ok(LinkAddr::UdpOut(resolve(a)?))
-        } else if let Some(a) = s.strip_prefix("tcpin:") {
-            Ok(LinkAddr::TcpIn(resolve(a)?))
-        } else if let Some(a) = s.strip_prefix("udpbcast:") {
-            match resolve(a)? {
-                SocketAddr::V4(v4) if v4.port() != 0 && !v4.ip().is_unspecified() => {
-                    Ok(LinkAddr::UdpBcast(SocketAddr::V4(v4)))
-                }
-                _ => Err(format!(
-                    "link address {s:?}: udpbcast needs an IPv4 broadcast address and port"
-                )),
-            }
-        } else if s == "pty" {
-            Ok(LinkAddr::Pty(None))
-        } else if let Some(p) = s.strip_prefix("pty:") {
-            if p.is_empty() {
-                return Err(format!("link address {s:?}: empty pty symlink path"));
-            }
-            Ok(LinkAddr::Pty(Some(PathBuf::from(p))))
-        } else {
-            Err(format!(
-                "link address {s:?}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcpin:HOST:PORT, \
-                 udpbcast:BCAST:PORT, pty or pty:PATH"
-            ))
+                .map(LinkAddr::UdpOut)
+                .ok_or_else(|| format!("link address {s:?}: does not resolve")),
+            Address::Serial { .. } | Address::TcpOut(_) => Err(forms()),
         }
     }
 }
@@ -403,8 +403,8 @@ impl Drop for Link {
 /// (system id, component id) of the MAVLink frame `d` starts with.
 fn frame_source(d: &[u8]) -> Option<(u8, u8)> {
     match d {
-        [0xFD, _, _, _, _, sys, comp, ..] => Some((*sys, *comp)),
-        [0xFE, _, _, sys, comp, ..] => Some((*sys, *comp)),
+        [xnav_proto::mav::STX_V2, _, _, _, _, sys, comp, ..] => Some((*sys, *comp)),
+        [xnav_proto::mav::STX_V1, _, _, sys, comp, ..] => Some((*sys, *comp)),
         _ => None,
     }
 }
@@ -526,6 +526,13 @@ mod tests {
         let e = "serial:/dev/ttyS0".parse::<LinkAddr>().unwrap_err();
         assert!(e.contains("expected udpin"), "{e}");
         assert!("udpout:nonsense".parse::<LinkAddr>().is_err());
+        // One grammar with the daemon: its errors, its forms.
+        let e = "tcpin:127.0.0.1:0".parse::<LinkAddr>().unwrap_err();
+        assert!(e.contains("port 1..65535"), "{e}");
+        assert_eq!(
+            "pty:/tmp/fc".parse::<LinkAddr>().unwrap(),
+            LinkAddr::Pty(Some(PathBuf::from("/tmp/fc")))
+        );
     }
 
     #[test]
@@ -543,7 +550,7 @@ mod tests {
         let e = "udpbcast:[::1]:14555".parse::<LinkAddr>().unwrap_err();
         assert!(e.contains("IPv4 broadcast"), "{e}");
         let e = "udpbcast:0.0.0.0:14555".parse::<LinkAddr>().unwrap_err();
-        assert!(e.contains("IPv4 broadcast"), "{e}");
+        assert!(e.contains("broadcast ipv4:port"), "{e}");
     }
 
     fn recv_some(link: &mut Link, buf: &mut [u8], secs: f64) -> Option<usize> {
@@ -558,7 +565,8 @@ mod tests {
 
     #[test]
     fn tcpin_takes_one_peer_then_the_next() {
-        let mut link = Link::open(&"tcpin:127.0.0.1:0".parse().unwrap()).unwrap();
+        // Port 0 (any free one) is for code: an address string names a port a peer can use.
+        let mut link = Link::open(&LinkAddr::TcpIn("127.0.0.1:0".parse().unwrap())).unwrap();
         let port = link.local_addr().unwrap().port();
         assert_eq!(link.peer_address_hint(), format!("tcpout:127.0.0.1:{port}"));
         assert!(!link.is_datagram());

@@ -40,54 +40,8 @@ pub enum Mode {
     Rtl,
 }
 
-/// PX4 main modes (byte 2 of `custom_mode`).
-pub mod px4 {
-    /// MANUAL.
-    pub const MANUAL: u8 = 1;
-    /// ALTCTL.
-    pub const ALTCTL: u8 = 2;
-    /// POSCTL.
-    pub const POSCTL: u8 = 3;
-    /// AUTO (sub-mode in byte 3).
-    pub const AUTO: u8 = 4;
-    /// OFFBOARD.
-    pub const OFFBOARD: u8 = 6;
-    /// STABILIZED.
-    pub const STABILIZED: u8 = 7;
-    /// AUTO sub-mode TAKEOFF.
-    pub const AUTO_TAKEOFF: u8 = 2;
-    /// AUTO sub-mode LOITER.
-    pub const AUTO_LOITER: u8 = 3;
-    /// AUTO sub-mode RTL.
-    pub const AUTO_RTL: u8 = 5;
-    /// AUTO sub-mode LAND.
-    pub const AUTO_LAND: u8 = 6;
-
-    /// `custom_mode` from main and sub mode.
-    pub fn custom_mode(main: u8, sub: u8) -> u32 {
-        ((main as u32) << 16) | ((sub as u32) << 24)
-    }
-}
-
-/// ArduPilot Copter mode numbers.
-pub mod ardupilot {
-    /// STABILIZE.
-    pub const STABILIZE: u32 = 0;
-    /// ALT_HOLD.
-    pub const ALT_HOLD: u32 = 2;
-    /// GUIDED.
-    pub const GUIDED: u32 = 4;
-    /// LOITER.
-    pub const LOITER: u32 = 5;
-    /// RTL.
-    pub const RTL: u32 = 6;
-    /// LAND.
-    pub const LAND: u32 = 9;
-    /// POSHOLD.
-    pub const POSHOLD: u32 = 16;
-    /// BRAKE.
-    pub const BRAKE: u32 = 17;
-}
+/// The mode numbers, shared with the daemon.
+pub use xnav_proto::modes::{ardupilot, px4};
 
 impl Mode {
     /// Stable lower-case name (logs, JSON, TOML).
@@ -172,10 +126,7 @@ impl Mode {
     /// Decode a full HEARTBEAT / SET_MODE `custom_mode`.
     pub fn from_custom_mode(flavour: Flavour, custom_mode: u32) -> Option<Mode> {
         match flavour {
-            Flavour::Px4 => Mode::from_px4(
-                ((custom_mode >> 16) & 0xff) as u8,
-                ((custom_mode >> 24) & 0xff) as u8,
-            ),
+            Flavour::Px4 => Mode::from_px4(px4::main_mode(custom_mode), px4::sub_mode(custom_mode)),
             Flavour::Ardupilot => Mode::from_ardupilot(custom_mode),
         }
     }

@@ -12,7 +12,7 @@
 use mavlink::dialects::common::MavMessage;
 use mavlink::Message;
 
-use crate::encode::{mavlink_crc, IFLAG_SIGNED, MAX_FRAME_LEN, SIGNATURE_LEN, STX_V1, STX_V2};
+use xnav_proto::mav::{mavlink_crc, IFLAG_SIGNED, MAX_FRAME_LEN, SIGNATURE_LEN, STX_V1, STX_V2};
 
 /// Internal buffer: enough for several maximum-size frames, so a read never has to wait
 /// for space.

@@ -10,7 +10,7 @@ use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream, UdpSocket};
 
 use super::{mono_us, Address, LinkConfig, RxState, Shared};
-use crate::encode::{Encoder, OutFrame, SigningKey};
+use xnav_proto::mav::{Encoder, OutFrame, SigningKey};
 
 /// A write that takes longer than this means the link is stuck (serial flow control,
 /// a TCP peer that stopped reading): drop the connection and reconnect.
@@ -181,6 +181,10 @@ impl LinkTask {
                 heard: None,
                 last_from_peer_us: 0,
             }),
+            // Refused when the config is read (`address::parse`).
+            Address::Pty(_) => Err(std::io::Error::other(
+                "a pty is the harness's end of a serial link",
+            )),
             Address::UdpOut(hostport) => {
                 let peer = tokio::net::lookup_host(hostport.as_str())
                     .await?

@@ -37,7 +37,7 @@ use xnav_policy::Telemetry;
 pub use address::Address;
 pub use rx::{heading_rate, RxState, Verdict};
 
-use crate::encode::{Encoder, OutFrame, SigningKey, COMP_ID_ONBOARD_COMPUTER};
+use xnav_proto::mav::{Encoder, OutFrame, SigningKey, COMP_ID_ONBOARD_COMPUTER};
 
 /// Frames the writer queue holds; the loop sends ~2 per tick at 60 Hz, so this is
 /// several ticks of slack before anything is dropped.
@@ -145,9 +145,7 @@ impl LinkConfig {
 
     /// The parsed address.
     pub fn parsed_address(&self) -> anyhow::Result<Address> {
-        self.address
-            .parse::<Address>()
-            .map_err(|e| anyhow::anyhow!("link.address: {e}"))
+        address::parse(&self.address).map_err(|e| anyhow::anyhow!("link.address: {e}"))
     }
 
     /// The signing key, loaded from the key file, if signing is configured.
@@ -190,7 +188,8 @@ pub fn load_key(path: &Path) -> anyhow::Result<[u8; 32]> {
     }
     let bytes =
         std::fs::read(path).with_context(|| format!("cannot read key file {}", path.display()))?;
-    let key = parse_key(&bytes).with_context(|| format!("key file {}", path.display()))?;
+    let key = xnav_proto::mav::parse_key(&bytes)
+        .with_context(|| format!("key file {}", path.display()))?;
     if key.iter().all(|&b| b == 0) {
         anyhow::bail!(
             "key file {}: the key is all zero bytes (unset or wiped); make one with \
@@ -199,28 +198,6 @@ pub fn load_key(path: &Path) -> anyhow::Result<[u8; 32]> {
         );
     }
     Ok(key)
-}
-
-/// Parse key file contents: 32 raw bytes, or 64 hex characters (whitespace around ignored).
-pub fn parse_key(bytes: &[u8]) -> anyhow::Result<[u8; 32]> {
-    let trimmed = bytes.trim_ascii();
-    if trimmed.len() == 64 && trimmed.iter().all(u8::is_ascii_hexdigit) {
-        let mut key = [0u8; 32];
-        for (i, pair) in trimmed.chunks(2).enumerate() {
-            let hex = std::str::from_utf8(pair).unwrap_or("00");
-            key[i] = u8::from_str_radix(hex, 16).unwrap_or(0);
-        }
-        return Ok(key);
-    }
-    if bytes.len() == 32 {
-        let mut key = [0u8; 32];
-        key.copy_from_slice(bytes);
-        return Ok(key);
-    }
-    anyhow::bail!(
-        "expected 32 raw bytes or 64 hex characters, found {} bytes",
-        bytes.len()
-    )
 }
 
 /// The autopilot's last HEARTBEAT.

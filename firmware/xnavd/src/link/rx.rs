@@ -9,7 +9,7 @@ use mavlink::{MavlinkVersion, MessageData};
 
 use super::frame::{padded, FrameParser, RawFrame};
 use super::{CommandAck, ExtendedState, HeartbeatInfo, Rangefinder, StatusText, VehicleSnapshot};
-use crate::encode::{compute_signature, signing_timestamp_now, SIGNATURE_LEN};
+use xnav_proto::mav::{compute_signature, signing_timestamp_now, NEW_STREAM_WINDOW, SIGNATURE_LEN};
 
 const MSG_HEARTBEAT: u32 = 0;
 const MSG_ATTITUDE: u32 = 30;
@@ -21,10 +21,6 @@ const MSG_DISTANCE_SENSOR: u32 = 132;
 const SENSOR_PITCH_270: u8 = 25;
 const MSG_EXTENDED_SYS_STATE: u32 = 245;
 const MSG_STATUSTEXT: u32 = 253;
-
-/// A new signing stream may start at most this far (10 µs units: one minute) behind our
-/// clock (the MAVLink signing spec's replay window).
-const NEW_STREAM_WINDOW: u64 = 60 * 100_000;
 
 /// What a frame turned out to be (for tests and logs).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

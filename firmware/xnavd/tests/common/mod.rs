@@ -9,9 +9,9 @@ use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::Arc;
 
 use xnav_policy::{Policy, Telemetry};
+use xnav_proto::mav::{Encoder, OutFrame};
 use xnavd::config::Config;
 use xnavd::control::{ControlLoop, LoopSettings};
-use xnavd::encode::{Encoder, OutFrame};
 use xnavd::gcs::Gcs;
 use xnavd::handshake::Handshake;
 use xnavd::hw::{Clock, DepthSource, FlightLink, FrameBuf};

@@ -1,13 +1,15 @@
-//! MAVLink 2 encoding into caller-owned buffers: no heap allocation, ever.
+//! MAVLink 2 as both ends of the link speak it: the wire constants, the signing key (its
+//! file format, timestamps and signature) and the encoder, used by the daemon and by the
+//! harness's flight-controller emulator alike, so the two cannot drift apart.
 //!
-//! The control loop encodes a setpoint every tick, so encoding must not allocate, lock or
-//! block. [`Encoder`] writes the MAVLink 2 framing itself (STX, header, the crate's
+//! Encoding goes into caller-owned buffers with no heap allocation, ever: the control loop
+//! encodes a setpoint every tick, so encoding must not allocate, lock or block. [`Encoder`] writes the MAVLink 2 framing itself (STX, header, the crate's
 //! `MessageData::ser` for the payload with its trailing-zero truncation, CRC-16/MCRF4XX
 //! with the message's CRC_EXTRA, and optionally the 13-byte signature) straight into an
 //! [`OutFrame`], a fixed 280-byte array: the largest MAVLink 2 frame.
 //!
 //! Sequence numbers and signing timestamps must be one monotonic stream per link. When
-//! frames go out through [`crate::link::LinkTx`], the link's writer task re-stamps every
+//! frames go out through the daemon's link, its writer task re-stamps every
 //! frame with [`Encoder::finalize`] (its own sequence number, CRC, signature) right before
 //! writing, so any number of producers (the loop, the GCS explainer, the heartbeat) share
 //! one sequence and one signing clock without sharing state.
@@ -31,6 +33,9 @@ pub const V2_HEADER_LEN: usize = 10;
 pub const SIGNATURE_LEN: usize = 13;
 /// Incompatibility flag: the frame carries a signature.
 pub const IFLAG_SIGNED: u8 = 0x01;
+/// A new signing stream may start at most this far (10 µs units: one minute) behind the
+/// receiver's clock or newest timestamp: the MAVLink signing spec's replay window.
+pub const NEW_STREAM_WINDOW: u64 = 60 * 100_000;
 
 /// `type_mask` for a velocity + yaw-rate setpoint: ignore position (bits 0-2),
 /// acceleration (bits 6-8) and yaw (bit 10); use vx, vy, vz and yaw rate.
@@ -198,6 +203,14 @@ impl SigningKey {
         self.link_id
     }
 
+    /// Sign with another secret and link id from now on, keeping this stream's timestamps
+    /// (they stay strictly increasing across the change): a test peer that sends one frame
+    /// with a wrong key in the middle of its own stream.
+    pub fn rekey(&mut self, key: [u8; 32], link_id: u8) {
+        self.key = key;
+        self.link_id = link_id;
+    }
+
     /// Next timestamp: the wall clock, but always at least one more than the last one.
     fn next_timestamp(&mut self) -> u64 {
         let clock = if self.wall_clock {
@@ -317,7 +330,58 @@ impl Encoder {
             MavlinkVersion::V2,
             &mut out.buf[V2_HEADER_LEN..V2_HEADER_LEN + 255],
         );
-        let id = D::ID.to_le_bytes();
+        self.header(D::ID, payload_len, out);
+        seal(out, D::EXTRA_CRC, self.signing.as_mut());
+    }
+
+    /// Frame any message of the common dialect given as the enum into `out`, signed with
+    /// this encoder's key (if any).
+    pub fn encode_message(&mut self, msg: &MavMessage, out: &mut OutFrame) {
+        let mut signing = self.signing.take();
+        self.encode_message_with(msg, signing.as_mut(), out);
+        self.signing = signing;
+    }
+
+    /// Frame `msg` into `out`, signed with `signing` instead of this encoder's own key
+    /// (`None`: unsigned). The sequence number is this encoder's.
+    pub fn encode_message_with(
+        &mut self,
+        msg: &MavMessage,
+        signing: Option<&mut SigningKey>,
+        out: &mut OutFrame,
+    ) {
+        let payload_len = msg.ser(
+            MavlinkVersion::V2,
+            &mut out.buf[V2_HEADER_LEN..V2_HEADER_LEN + 255],
+        );
+        self.header(msg.message_id(), payload_len, out);
+        seal(out, MavMessage::extra_crc(msg.message_id()), signing);
+    }
+
+    /// Frame a payload given as bytes (a message the typed dialect cannot express, e.g. a
+    /// COMMAND_ACK for a command id it does not know), signed with `signing` (`None`:
+    /// unsigned). MAVLink 2 trailing zeros are truncated, as the spec requires; the CRC_EXTRA
+    /// is the dialect's for `msg_id` (0 for an id it does not know).
+    pub fn encode_payload_with(
+        &mut self,
+        msg_id: u32,
+        payload: &[u8],
+        signing: Option<&mut SigningKey>,
+        out: &mut OutFrame,
+    ) {
+        let mut plen = payload.len().min(255);
+        while plen > 1 && payload[plen - 1] == 0 {
+            plen -= 1;
+        }
+        out.buf[V2_HEADER_LEN..V2_HEADER_LEN + plen].copy_from_slice(&payload[..plen]);
+        self.header(msg_id, plen, out);
+        seal(out, MavMessage::extra_crc(msg_id), signing);
+    }
+
+    /// Write the unsigned header of a frame with `payload_len` payload bytes already in
+    /// place, and take the next sequence number.
+    fn header(&mut self, msg_id: u32, payload_len: usize, out: &mut OutFrame) {
+        let id = msg_id.to_le_bytes();
         out.buf[..V2_HEADER_LEN].copy_from_slice(&[
             STX_V2,
             payload_len as u8,
@@ -332,7 +396,6 @@ impl Encoder {
         ]);
         out.len = (V2_HEADER_LEN + payload_len + 2) as u16;
         self.sequence = self.sequence.wrapping_add(1);
-        self.seal(out, D::EXTRA_CRC);
     }
 
     /// Re-stamp a frame made by another encoder as ours: our sequence number, a fresh CRC,
@@ -363,32 +426,8 @@ impl Encoder {
         frame.buf[2] = 0;
         frame.len = (V2_HEADER_LEN + payload_len + 2) as u16;
         self.sequence = self.sequence.wrapping_add(1);
-        self.seal(frame, extra);
+        seal(frame, extra, self.signing.as_mut());
         true
-    }
-
-    /// Set the signed flag if signing, write the CRC and the signature.
-    fn seal(&mut self, out: &mut OutFrame, extra_crc: u8) {
-        let payload_len = out.buf[1] as usize;
-        let crc_at = V2_HEADER_LEN + payload_len;
-        if self.signing.is_some() {
-            out.buf[2] |= IFLAG_SIGNED;
-        }
-        let crc = mavlink_crc(&out.buf[1..crc_at], extra_crc);
-        out.buf[crc_at..crc_at + 2].copy_from_slice(&crc.to_le_bytes());
-        out.len = (crc_at + 2) as u16;
-        if let Some(signing) = self.signing.as_mut() {
-            let sig_at = crc_at + 2;
-            let ts = signing.next_timestamp().to_le_bytes();
-            out.buf[sig_at] = signing.link_id;
-            out.buf[sig_at + 1..sig_at + 7].copy_from_slice(&ts[..6]);
-            let total = sig_at + SIGNATURE_LEN;
-            out.len = total as u16;
-            // The frame is complete except the signature bytes, which are not hashed.
-            if let Some(sig) = compute_signature(&signing.key, &out.buf[..total]) {
-                out.buf[sig_at + 7..total].copy_from_slice(&sig);
-            }
-        }
     }
 
     /// SET_POSITION_TARGET_LOCAL_NED: a body-frame velocity + yaw-rate setpoint
@@ -472,7 +511,7 @@ impl Encoder {
     }
 
     /// One STATUSTEXT chunk: up to 50 bytes of `text` (longer input is cut at 50 bytes; use
-    /// [`crate::gcs`] for chunking), with the MAVLink 2 `id`/`chunk_seq` extension fields
+    /// the daemon's GCS module for chunking), with the MAVLink 2 `id`/`chunk_seq` extension fields
     /// (`id` 0 = a single, complete message).
     pub fn statustext(
         &mut self,
@@ -530,6 +569,65 @@ impl Encoder {
         };
         self.encode(&msg, out);
     }
+}
+
+/// Set the signed flag if signing, write the CRC and the signature.
+fn seal(out: &mut OutFrame, extra_crc: u8, signing: Option<&mut SigningKey>) {
+    let payload_len = out.buf[1] as usize;
+    let crc_at = V2_HEADER_LEN + payload_len;
+    if signing.is_some() {
+        out.buf[2] |= IFLAG_SIGNED;
+    }
+    let crc = mavlink_crc(&out.buf[1..crc_at], extra_crc);
+    out.buf[crc_at..crc_at + 2].copy_from_slice(&crc.to_le_bytes());
+    out.len = (crc_at + 2) as u16;
+    if let Some(signing) = signing {
+        let sig_at = crc_at + 2;
+        let ts = signing.next_timestamp().to_le_bytes();
+        out.buf[sig_at] = signing.link_id;
+        out.buf[sig_at + 1..sig_at + 7].copy_from_slice(&ts[..6]);
+        let total = sig_at + SIGNATURE_LEN;
+        out.len = total as u16;
+        // The frame is complete except the signature bytes, which are not hashed.
+        if let Some(sig) = compute_signature(&signing.key, &out.buf[..total]) {
+            out.buf[sig_at + 7..total].copy_from_slice(&sig);
+        }
+    }
+}
+
+/// Why a signing key could not be read.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum KeyError {
+    /// Neither 32 raw bytes nor 64 hex digits.
+    #[error("expected 32 raw bytes or 64 hex characters, found {0} bytes")]
+    Length(usize),
+}
+
+/// A key as 64 hex digits (how configs and key files write it; whitespace around ignored);
+/// `None` unless it is exactly that.
+pub fn key_from_hex(hex: &[u8]) -> Option<[u8; 32]> {
+    let hex = hex.trim_ascii();
+    if hex.len() != 64 || !hex.iter().all(u8::is_ascii_hexdigit) {
+        return None;
+    }
+    let digit = |c: u8| match c {
+        b'0'..=b'9' => c - b'0',
+        b'a'..=b'f' => c - b'a' + 10,
+        _ => c - b'A' + 10,
+    };
+    let mut key = [0u8; 32];
+    for (k, pair) in key.iter_mut().zip(hex.chunks_exact(2)) {
+        *k = digit(pair[0]) << 4 | digit(pair[1]);
+    }
+    Some(key)
+}
+
+/// Key file contents: 32 raw bytes, or 64 hex characters (whitespace around ignored).
+pub fn parse_key(bytes: &[u8]) -> Result<[u8; 32], KeyError> {
+    if let Some(key) = key_from_hex(bytes) {
+        return Ok(key);
+    }
+    <[u8; 32]>::try_from(bytes).map_err(|_| KeyError::Length(bytes.len()))
 }
 
 /// A NUL-padded 10-byte name field (cut at 10 bytes, on a char boundary).
