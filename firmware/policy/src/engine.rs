@@ -381,12 +381,12 @@ impl Policy {
     }
 
     /// Tanh units (clamped to -1..1) to physical units per output, in output order
-    /// (`low + (t+1)/2 (high-low)`); rows past the model's action count are 0.
+    /// ([`crate::ActionSpec::to_physical`], the mapping the vehicle command uses too); rows
+    /// past the model's action count are 0.
     pub fn to_physical(&self, action: &[f32; MAX_ACTIONS]) -> [f32; MAX_ACTIONS] {
         let mut out = [0.0; MAX_ACTIONS];
-        for (i, (a, spec)) in action.iter().zip(&self.meta.actions).enumerate() {
-            let a = a.clamp(-1.0, 1.0);
-            out[i] = spec.low + (a + 1.0) * 0.5 * (spec.high - spec.low);
+        for (o, (a, spec)) in out.iter_mut().zip(action.iter().zip(&self.meta.actions)) {
+            *o = spec.to_physical(*a);
         }
         out
     }

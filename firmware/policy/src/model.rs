@@ -19,6 +19,16 @@ pub struct ActionSpec {
     pub text_delta: f32,
 }
 
+impl ActionSpec {
+    /// The physical value of a network output `t` in tanh units (clamped to -1..1):
+    /// `low + (t+1)/2 (high-low)`. The one mapping every consumer uses ([`ModelMeta::command`]
+    /// for the vehicle, `Policy::to_physical` for reports), so what is evaluated is what flies.
+    pub fn to_physical(&self, t: f32) -> f32 {
+        let t = t.clamp(-1.0, 1.0);
+        self.low + (t + 1.0) * 0.5 * (self.high - self.low)
+    }
+}
+
 /// How telemetry is scaled into the six 0..1 state features (see [`crate::features`]).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -213,11 +223,7 @@ impl ModelMeta {
     /// `v_z_up` for a 2-action model from `height_m` (height above the take-off ground).
     /// The one mapping from network output to vehicle command, for the harness and the daemon.
     pub fn command(&self, action: &[f32; crate::MAX_ACTIONS], height_m: f32) -> Command {
-        let phys = |i: usize| {
-            let s = &self.actions[i];
-            let a = action[i].clamp(-1.0, 1.0);
-            s.low + (a + 1.0) * 0.5 * (s.high - s.low)
-        };
+        let phys = |i: usize| self.actions[i].to_physical(action[i]);
         match self.action_set() {
             ActionSet::Full => Command {
                 v_xy: phys(0),
