@@ -17,7 +17,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use xnav_policy::{Explanation, Policy};
-use xnav_proto::record::{LogMeta, Record, TickRecord};
+use xnav_proto::record::{LogMeta, Record, TickRecord, MODE_NAVIGATE};
 use xnav_proto::recorder::{Writer, WriterOptions};
 
 use crate::episode::{DepthAblation, Env, EpisodeConfig, EpisodeMetrics, Outcome};
@@ -267,7 +267,7 @@ fn fly_episode(
             let s = sim.state();
             let c = env.to_physical(&expl.action);
             let n = expl.set.len();
-            records.push(Record::Tick(Box::new(TickRecord {
+            let mut t = TickRecord {
                 tick: steps,
                 t_us: sim.time_us(),
                 episode: i,
@@ -282,21 +282,25 @@ fn fly_episode(
                 depth_min_m: env.depth_min_m(),
                 depth_mean: obs.depth.iter().sum::<f32>() / obs.depth.len() as f32,
                 depth_input: Some(obs.depth.to_vec()),
-                action: expl.action[..n].to_vec(),
-                reference_action: expl.reference_action[..n].to_vec(),
-                head_features: expl.head_features.to_vec(),
-                head_shap: expl.head_shap[..n].iter().map(|r| r.to_vec()).collect(),
-                shap_cam: expl.shap_cam[..n].iter().map(|r| r.to_vec()).collect(),
-                text: expl.text.as_str().to_string(),
                 command: [c.v_xy, -c.v_z_up, c.yaw_rate],
                 sent: true,
                 safety: "nominal".into(),
-                mode: "navigating".into(),
+                mode: MODE_NAVIGATE.into(),
                 tick_us: explain_us,
                 overrun: false,
-                exact_head_shapley: None,
-                exact_of_tick: None,
-            })));
+                ..TickRecord::default()
+            };
+            t.set_explanation(
+                n,
+                &expl.action,
+                &expl.reference_action,
+                &expl.head_features,
+                &expl.head_shap,
+                &expl.shap_cam,
+                None,
+            );
+            t.set_sentence(None, expl.text.as_str());
+            records.push(Record::Tick(Box::new(t)));
         }
         let tr = env.step(expl.action).map_err(anyhow::Error::msg)?;
         steps += 1;

@@ -21,7 +21,7 @@ use std::process::{Command, ExitStatus, Stdio};
 use std::sync::{Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
-use serde::Deserialize;
+use xnav_proto::fc::FcLine;
 use xnav_proto::record::{EventRecord, Record, TickRecord};
 
 /// The workspace root (this crate lives in `<root>/tests`).
@@ -446,80 +446,12 @@ pub fn merge(base: &mut toml::Table, over: toml::Table) {
     }
 }
 
-/// One setpoint the vehicle received (`episode-N.fc.jsonl`, `"type": "setpoint"`).
-#[derive(Clone, Debug, Deserialize)]
-pub struct Setpoint {
-    /// Arrival (s, harness clock).
-    pub t: f64,
-    /// The daemon's `time_boot_ms`.
-    pub time_boot_ms: u32,
-    /// MAV_FRAME.
-    pub frame: u8,
-    /// Type mask.
-    pub type_mask: u16,
-    /// Velocity as sent (body NED).
-    pub vel: [f32; 3],
-    /// Yaw rate as sent.
-    pub yaw_rate: f32,
-    /// Vehicle mode at arrival.
-    pub mode: String,
-    /// The pilot had control.
-    pub pilot_in_control: bool,
-    /// Seconds since the vehicle announced the pilot takeover.
-    pub since_pilot_notice_s: Option<f64>,
-    /// What the vehicle did with it.
-    pub verdict: String,
-    /// Why it was unsafe (empty = safe).
-    pub unsafe_reasons: Vec<String>,
-}
-
-impl Setpoint {
-    /// Zero velocity and zero yaw rate (a hold).
-    pub fn is_hold(&self) -> bool {
-        self.vel.iter().all(|v| *v == 0.0) && self.yaw_rate == 0.0
-    }
-}
-
-/// A mode change on the vehicle.
-#[derive(Clone, Debug, Deserialize)]
-pub struct ModeChange {
-    /// Time (s).
-    pub t: f64,
-    /// Old mode.
-    pub from: String,
-    /// New mode.
-    pub to: String,
-    /// Who changed it.
-    pub cause: String,
-}
-
-/// A command the vehicle received.
-#[derive(Clone, Debug, Deserialize)]
-pub struct CommandRec {
-    /// Time (s).
-    pub t: f64,
-    /// MAV_CMD.
-    pub command: u16,
-    /// param1..7.
-    pub params: [f32; 7],
-    /// MAV_RESULT answered.
-    pub result: u8,
-    /// Mode at the time.
-    pub mode: String,
-    /// The pilot had control.
-    pub pilot_in_control: bool,
-}
-
-/// A note of the emulator (fault injected, failsafe, companion text).
-#[derive(Clone, Debug, Deserialize)]
-pub struct Note {
-    /// Time (s).
-    pub t: f64,
-    /// Kind.
-    pub kind: String,
-    /// Detail.
-    pub detail: String,
-}
+/// The vehicle's records (`episode-N.fc.jsonl`), in the emulator's own types: a setpoint
+/// received, a mode change, a command and the answer, a note.
+pub use xnav_proto::fc::{
+    CommandRecord as CommandRec, ModeChange, Note, SetpointRecord as Setpoint, UnsafeReason,
+    Verdict,
+};
 
 /// Everything one flight left behind, parsed.
 pub struct Flown {
@@ -581,12 +513,12 @@ impl Flown {
                 Ok(v) => v,
                 Err(_) => continue,
             };
-            match v["type"].as_str() {
-                Some("setpoint") => setpoints.push(serde_json::from_value(v).expect("setpoint")),
-                Some("mode") => modes.push(serde_json::from_value(v).expect("mode")),
-                Some("command") => commands.push(serde_json::from_value(v).expect("command")),
-                Some("note") => notes.push(serde_json::from_value(v).expect("note")),
-                _ => {}
+            match serde_json::from_value(v).expect("fc.jsonl record") {
+                FcLine::Setpoint(s) => setpoints.push(s),
+                FcLine::Mode(m) => modes.push(m),
+                FcLine::Command(c) => commands.push(c),
+                FcLine::Note(n) => notes.push(n),
+                FcLine::Other => {}
             }
         }
         let daemon_log = text("episode-0.xnavd.log");

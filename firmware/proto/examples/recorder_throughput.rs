@@ -52,11 +52,13 @@ fn tick(i: u64, with_input: bool) -> Record {
         command: [1.6, 0.03, 0.12],
         sent: true,
         safety: "nominal".into(),
-        mode: "navigating".into(),
+        mode: "navigate".into(),
         tick_us: 4200,
         overrun: false,
         exact_head_shapley: None,
         exact_of_tick: None,
+        policy_text: None,
+        override_text: None,
     }))
 }
 

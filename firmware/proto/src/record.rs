@@ -4,7 +4,18 @@
 //! The container (file framing, rotation, crash tolerance) lives in [`crate::recorder`];
 //! this module is only the content, so a reader needs nothing but this crate.
 
-use serde::{Deserialize, Serialize};
+use serde::{Deserialize, Deserializer, Serialize};
+
+/// Separator between the safety supervisor's clause and the policy's sentence in a
+/// composed sentence (`TickRecord::text` of a tick the supervisor overrode).
+pub const POLICY_MARKER: &str = "; policy: ";
+
+/// The handshake state while the policy flies the vehicle: the daemon's name, which the
+/// harness's evaluation writes too.
+pub const MODE_NAVIGATE: &str = "navigate";
+
+/// What older harness logs wrote for [`MODE_NAVIGATE`]; read as that.
+const MODE_NAVIGATE_OLD: &str = "navigating";
 
 /// One record in a flight log.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -86,15 +97,24 @@ pub struct TickRecord {
     pub head_shap: Vec<Vec<f32>>,
     /// SHAP-CAM, `[action][20*25]` row-major.
     pub shap_cam: Vec<Vec<f32>>,
-    /// The sentence.
+    /// The sentence as shown on the ground station: the policy's own, or
+    /// `"<override clause>; policy: <policy sentence>"` when the supervisor overrode it.
     pub text: String,
+    /// The policy's own sentence (absent in older logs: see [`TickRecord::policy_sentence`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy_text: Option<String>,
+    /// The supervisor's clause when it overrode the policy (absent on nominal ticks).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub override_text: Option<String>,
     /// What was commanded after safety: `[v_forward m/s, v_down m/s, yaw_rate rad/s]` (body frame).
     pub command: [f32; 3],
     /// Whether a setpoint was actually sent this tick.
     pub sent: bool,
     /// Safety supervisor state: `nominal`, or the rule that overrode the policy.
     pub safety: String,
-    /// Handshake/navigation state (`waiting`, `priming`, `requesting`, `navigating`, `pilot`, ...).
+    /// Handshake/navigation state (`waiting`, `priming`, `requesting`, `navigate`, `pilot`,
+    /// ...); older harness logs' `navigating` is read as `navigate`.
+    #[serde(deserialize_with = "mode_name")]
     pub mode: String,
     /// Tick duration (µs) and whether the deadline was missed.
     pub tick_us: u32,
@@ -108,6 +128,74 @@ pub struct TickRecord {
     /// The tick whose head inputs `exact_head_shapley` explains.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub exact_of_tick: Option<u64>,
+}
+
+impl TickRecord {
+    /// Set the sentence from its parts: [`TickRecord::text`] as shown (the policy's sentence,
+    /// behind the override clause when there is one) and the parts as their own fields.
+    /// The one way every writer composes it.
+    pub fn set_sentence(&mut self, override_clause: Option<&str>, policy: &str) {
+        self.text = match override_clause {
+            Some(c) => format!("{c}{POLICY_MARKER}{policy}"),
+            None => policy.to_string(),
+        };
+        self.policy_text = Some(policy.to_string());
+        self.override_text = override_clause.map(str::to_string);
+    }
+
+    /// The policy's own sentence: [`TickRecord::policy_text`], or for logs written before
+    /// it existed, the part of `text` after [`POLICY_MARKER`] (all of it on nominal ticks).
+    pub fn policy_sentence(&self) -> &str {
+        if let Some(p) = &self.policy_text {
+            return p;
+        }
+        if self.safety == "nominal" || self.safety.is_empty() {
+            return &self.text;
+        }
+        match self.text.find(POLICY_MARKER) {
+            Some(i) => &self.text[i + POLICY_MARKER.len()..],
+            None => &self.text,
+        }
+    }
+
+    /// Copy the explanation of one tick in from the engine's fixed rows: the first
+    /// `n_actions` rows of each per-action array (the model's action count), the head inputs,
+    /// and the exact Shapley values with the tick they explain when some finished. The one
+    /// conversion the daemon's recorder and the harness's evaluation share.
+    #[allow(clippy::too_many_arguments)]
+    pub fn set_explanation<const H: usize, const C: usize>(
+        &mut self,
+        n_actions: usize,
+        action: &[f32],
+        reference_action: &[f32],
+        head_features: &[f32],
+        head_shap: &[[f32; H]],
+        shap_cam: &[[f32; C]],
+        exact: Option<(u64, &[[f32; H]])>,
+    ) {
+        let n = n_actions.min(action.len());
+        let rows = |r: &[[f32; H]]| r[..n.min(r.len())].iter().map(|x| x.to_vec()).collect();
+        self.action = action[..n].to_vec();
+        self.reference_action = reference_action[..n.min(reference_action.len())].to_vec();
+        self.head_features = head_features.to_vec();
+        self.head_shap = rows(head_shap);
+        self.shap_cam = shap_cam[..n.min(shap_cam.len())]
+            .iter()
+            .map(|r| r.to_vec())
+            .collect();
+        self.exact_head_shapley = exact.map(|(_, e)| rows(e));
+        self.exact_of_tick = exact.map(|(t, _)| t);
+    }
+}
+
+/// A tick's `mode`, with the older harness name of [`MODE_NAVIGATE`] read as that.
+fn mode_name<'de, D: Deserializer<'de>>(d: D) -> Result<String, D::Error> {
+    let m = String::deserialize(d)?;
+    Ok(if m == MODE_NAVIGATE_OLD {
+        MODE_NAVIGATE.to_string()
+    } else {
+        m
+    })
 }
 
 /// An event outside the regular tick stream.
@@ -138,4 +226,45 @@ pub struct EpisodeRecord {
     pub min_obstacle_m: f32,
     /// Mean absolute change of the command between ticks (smoothness).
     pub smoothness: f32,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_sentence_parts_are_fields_and_older_logs_still_split() {
+        let mut t = TickRecord {
+            safety: "depth_stale".into(),
+            ..TickRecord::default()
+        };
+        t.set_sentence(Some("holding: depth frame stale (230 ms)"), "speed up");
+        assert_eq!(
+            t.text,
+            "holding: depth frame stale (230 ms); policy: speed up"
+        );
+        assert_eq!(t.policy_sentence(), "speed up");
+        assert_eq!(
+            t.override_text.as_deref(),
+            Some("holding: depth frame stale (230 ms)")
+        );
+        // A log from before the parts were fields: only the joined sentence.
+        t.policy_text = None;
+        t.override_text = None;
+        assert_eq!(t.policy_sentence(), "speed up");
+        t.safety = "nominal".into();
+        t.text = "speed up".into();
+        assert_eq!(t.policy_sentence(), "speed up");
+    }
+
+    #[test]
+    fn the_older_harness_mode_name_reads_as_the_daemons() {
+        let mut v = serde_json::to_value(TickRecord::default()).unwrap();
+        v["mode"] = "navigating".into();
+        let t: TickRecord = serde_json::from_value(v.clone()).unwrap();
+        assert_eq!(t.mode, MODE_NAVIGATE);
+        v["mode"] = "goal_hold".into();
+        let t: TickRecord = serde_json::from_value(v).unwrap();
+        assert_eq!(t.mode, "goal_hold");
+    }
 }

@@ -384,6 +384,8 @@ mod tests {
             overrun: false,
             exact_head_shapley: None,
             exact_of_tick: None,
+            policy_text: None,
+            override_text: None,
         }))
     }
 

@@ -4,10 +4,9 @@
 //! Every tick that carries its 80x100 `depth_input` (the recorder's `input_decimation`
 //! grid; 1 = every tick) is re-explained from that input and the recorded `state`, and
 //! compared with `f32::to_bits` equality: `action`, `reference_action`, `head_features`,
-//! `head_shap`, `shap_cam`, and the sentence. The recorded sentence is the policy's own on
-//! ticks the safety supervisor left alone (`safety = "nominal"`), and
-//! `"<override clause>; policy: <policy sentence>"` otherwise; the policy's part is what is
-//! compared. Ticks without an input are counted and skipped.
+//! `head_shap`, `shap_cam`, and the sentence. The policy's own sentence is what is compared:
+//! its own field (`policy_text`), or in older logs, which only have the sentence as shown,
+//! the part after `"; policy: "` on ticks the safety supervisor overrode. Ticks without an input are counted and skipped.
 //!
 //! The model is the one the log names (`Meta.model_path`) unless `--model` says otherwise;
 //! the inner-loop kernels are the ones the log's writer used when it says (`xnavd` writes
@@ -36,10 +35,6 @@ use serde::Serialize;
 use xnav_policy::{DepthImage, Explanation, Kernels, Policy, StateVec, DEPTH_LEN, STATE_LEN};
 use xnav_proto::record::{Record, TickRecord};
 use xnav_proto::recorder::read_log;
-
-/// Separator between the safety supervisor's clause and the policy's sentence in a
-/// recorded sentence (`xnavd::safety::POLICY_MARKER`; the two must stay equal).
-pub const POLICY_MARKER: &str = "; policy: ";
 
 /// Arguments of `xnav replay`.
 #[derive(clap::Args)]
@@ -113,15 +108,10 @@ fn json_f32(v: f32) -> serde_json::Value {
     }
 }
 
-/// The policy's own sentence inside a recorded one.
+/// The policy's own sentence of a recorded tick (its own field, or split from the joined
+/// sentence of an older log).
 fn policy_part(t: &TickRecord) -> &str {
-    if t.safety == "nominal" || t.safety.is_empty() {
-        return &t.text;
-    }
-    match t.text.find(POLICY_MARKER) {
-        Some(i) => &t.text[i + POLICY_MARKER.len()..],
-        None => &t.text,
-    }
+    t.policy_sentence()
 }
 
 /// Kernels named in a writer's version string, e.g. `0.1.0 (kernels Fused)`.
@@ -359,7 +349,8 @@ mod tests {
             if k == 2 {
                 t.safety = "depth_stale".into();
                 t.text = format!(
-                    "holding: depth frame stale (230 ms){POLICY_MARKER}{}",
+                    "holding: depth frame stale (230 ms){}{}",
+                    xnav_proto::record::POLICY_MARKER,
                     expl.text
                 );
             }

@@ -28,7 +28,8 @@ use crate::hw::{Clock, DepthSource, FlightLink};
 use crate::link::VehicleSnapshot;
 use crate::recording::RecorderTx;
 use crate::safety::{
-    compose_sentence, Rule, SafetyConfig, SafetyInput, Setpoint, Supervisor, Verdict, SENTENCE_CAP,
+    compose_sentence, override_clause, Rule, SafetyConfig, SafetyInput, Setpoint, Supervisor,
+    Verdict, SENTENCE_CAP,
 };
 use crate::sdnotify::LoopHeartbeat;
 use crate::streams::{StreamEvent, StreamRequests};
@@ -1045,8 +1046,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         let ms = |a: Option<u64>| a.map_or(f32::INFINITY, |us| us as f32 / 1000.0);
         let anchor_goal = self.anchor.map_or([f32::NAN; 3], |a| a.goal_ned);
         if let Some(rec) = self.recorder.as_mut() {
-            let (input, expl, sentence, state) =
-                (&self.input, &self.expl, &self.sentence, &self.state);
+            let (input, expl, state) = (&self.input, &self.expl, &self.state);
             let (frame_id, depth_min_m, depth_mean) =
                 (self.input_frame_id, self.depth_min_m, self.depth_mean);
             let exact = self
@@ -1078,8 +1078,8 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
                 s.head_features = expl.head_features;
                 s.head_shap = expl.head_shap;
                 s.shap_cam = expl.shap_cam;
-                s.text.clear();
-                let _ = s.text.push_str(sentence);
+                s.policy_text.clone_from(&expl.text);
+                override_clause(&verdict, &mut s.override_text);
                 s.command = out.unwrap_or(Setpoint::HOLD).as_array();
                 s.sent = sent;
                 s.safety = verdict.rule.name();

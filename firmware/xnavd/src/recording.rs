@@ -16,11 +16,11 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
-use xnav_policy::{CAM_LEN, DEPTH_LEN, HEAD_INPUTS, MAX_ACTIONS as ACTIONS, STATE_LEN};
+use xnav_policy::{CAM_LEN, DEPTH_LEN, HEAD_INPUTS, MAX_ACTIONS as ACTIONS, STATE_LEN, TEXT_CAP};
 use xnav_proto::record::{EventRecord, LogMeta, Record, TickRecord};
 use xnav_proto::recorder::{Writer, WriterOptions, WriterStats};
 
-use crate::safety::SENTENCE_CAP;
+use crate::safety::CLAUSE_CAP;
 use crate::slots::{spsc, SpscReceiver, SpscSender};
 
 /// Capacity of an event's detail text (bytes; longer is cut).
@@ -74,8 +74,11 @@ pub struct TickSnapshot {
     pub head_shap: [[f32; HEAD_INPUTS]; ACTIONS],
     /// SHAP-CAM `[action][20*25]`.
     pub shap_cam: [[f32; CAM_LEN]; ACTIONS],
-    /// The sentence as shown (with the supervisor's clause when it overrode).
-    pub text: heapless::String<SENTENCE_CAP>,
+    /// The policy's own sentence.
+    pub policy_text: heapless::String<TEXT_CAP>,
+    /// The supervisor's clause when it overrode the policy (empty otherwise); the sentence
+    /// shown is composed from the two by the record.
+    pub override_text: heapless::String<CLAUSE_CAP>,
     /// Command after safety `[v_forward, v_down, yaw_rate]`.
     pub command: [f32; 3],
     /// Whether a setpoint went out.
@@ -115,7 +118,8 @@ impl TickSnapshot {
             head_features: [0.0; HEAD_INPUTS],
             head_shap: [[0.0; HEAD_INPUTS]; ACTIONS],
             shap_cam: [[0.0; CAM_LEN]; ACTIONS],
-            text: heapless::String::new(),
+            policy_text: heapless::String::new(),
+            override_text: heapless::String::new(),
             command: [0.0; 3],
             sent: false,
             safety: "",
@@ -127,8 +131,7 @@ impl TickSnapshot {
 
     /// The schema's record (allocates: recorder thread only).
     pub fn to_record(&self) -> TickRecord {
-        let n = self.n_actions.clamp(1, ACTIONS);
-        TickRecord {
+        let mut r = TickRecord {
             tick: self.tick,
             t_us: self.t_us,
             episode: 0,
@@ -143,23 +146,26 @@ impl TickSnapshot {
             depth_min_m: self.depth_min_m,
             depth_mean: self.depth_mean,
             depth_input: self.has_input.then(|| self.depth_input.to_vec()),
-            action: self.action[..n].to_vec(),
-            reference_action: self.reference_action[..n].to_vec(),
-            head_features: self.head_features.to_vec(),
-            head_shap: self.head_shap[..n].iter().map(|r| r.to_vec()).collect(),
-            shap_cam: self.shap_cam[..n].iter().map(|r| r.to_vec()).collect(),
-            text: self.text.as_str().to_string(),
             command: self.command,
             sent: self.sent,
             safety: self.safety.to_string(),
             mode: self.mode.to_string(),
             tick_us: self.tick_us,
             overrun: self.overrun,
-            exact_head_shapley: self
-                .exact
-                .map(|(_, e)| e[..n].iter().map(|r| r.to_vec()).collect()),
-            exact_of_tick: self.exact.map(|(t, _)| t),
-        }
+            ..TickRecord::default()
+        };
+        r.set_explanation(
+            self.n_actions.clamp(1, ACTIONS),
+            &self.action,
+            &self.reference_action,
+            &self.head_features,
+            &self.head_shap,
+            &self.shap_cam,
+            self.exact.as_ref().map(|(t, e)| (*t, &e[..])),
+        );
+        let clause = (!self.override_text.is_empty()).then_some(self.override_text.as_str());
+        r.set_sentence(clause, &self.policy_text);
+        r
     }
 }
 
@@ -682,8 +688,8 @@ mod tests {
                 s.head_shap[2][13] = -(k as f32);
                 s.shap_cam[1][499] = 0.5;
                 s.depth_min_m = f32::INFINITY;
-                s.text.clear();
-                let _ = s.text.push_str("speed up");
+                s.policy_text.clear();
+                let _ = s.policy_text.push_str("speed up");
                 s.safety = "nominal";
                 s.mode = "navigate";
             }) {
@@ -717,6 +723,8 @@ mod tests {
             assert_eq!(t.shap_cam[1].len(), CAM_LEN);
             assert_eq!(t.depth_min_m, f32::INFINITY);
             assert_eq!(t.text, "speed up");
+            assert_eq!(t.policy_text.as_deref(), Some("speed up"));
+            assert_eq!(t.override_text, None);
             assert_eq!(t.mode, "navigate");
         }
         assert!(log.records.iter().any(|r| matches!(r,

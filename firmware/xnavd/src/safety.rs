@@ -287,8 +287,11 @@ impl Verdict {
 }
 
 /// Separator between the supervisor's clause and the policy's sentence in a composed
-/// explanation; `xnav replay` looks for it to compare the policy's own sentence.
-pub const POLICY_MARKER: &str = "; policy: ";
+/// explanation (the flight log's, so that readers of older logs can split it).
+pub use xnav_proto::record::POLICY_MARKER;
+
+/// Capacity of the supervisor's clause (longer is cut: it is a display string).
+pub const CLAUSE_CAP: usize = 160;
 
 /// Capacity of a composed sentence (override clause + policy sentence).
 pub const SENTENCE_CAP: usize = 512;
@@ -302,16 +305,27 @@ pub fn compose_sentence(
     out: &mut heapless::String<SENTENCE_CAP>,
 ) {
     out.clear();
-    if verdict.rule == Rule::Nominal {
+    let mut clause = heapless::String::<CLAUSE_CAP>::new();
+    if !override_clause(verdict, &mut clause) {
         push_cut(out, policy_text);
         return;
     }
-    let mut clause = heapless::String::<160>::new();
-    // A clause longer than its buffer is cut: fine, it is a display string.
-    let _ = verdict.describe(&mut clause);
     push_cut(out, &clause);
     push_cut(out, POLICY_MARKER);
     push_cut(out, policy_text);
+}
+
+/// The supervisor's clause of `verdict` into `out` (cleared first); `false`, leaving it
+/// empty, when nothing overrode the policy. The flight log records it beside the policy's
+/// own sentence.
+pub fn override_clause(verdict: &Verdict, out: &mut heapless::String<CLAUSE_CAP>) -> bool {
+    out.clear();
+    if verdict.rule == Rule::Nominal {
+        return false;
+    }
+    // A clause longer than its buffer is cut: fine, it is a display string.
+    let _ = verdict.describe(out);
+    true
 }
 
 fn push_cut<const N: usize>(out: &mut heapless::String<N>, s: &str) {

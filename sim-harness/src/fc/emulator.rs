@@ -603,7 +603,7 @@ impl FcEmulator {
             type_mask: sp.type_mask,
             vel: sp.vel,
             yaw_rate: sp.yaw_rate,
-            mode: self.mode_name(),
+            mode: self.mode_name().into(),
             pilot_in_control: self.pilot,
             since_pilot_notice_s: since_notice,
             verdict,
@@ -657,7 +657,7 @@ impl FcEmulator {
                 command: c.command,
                 params: c.params,
                 result: res,
-                mode: self.mode_name(),
+                mode: self.mode_name().into(),
                 pilot_in_control: self.pilot,
             });
         }
@@ -937,9 +937,9 @@ impl FcEmulator {
         self.mode = boot_mode(self.cfg.flavour);
         self.rec.modes.push(ModeChange {
             t: now,
-            from,
-            to: self.mode_name(),
-            cause: "reboot",
+            from: from.into(),
+            to: self.mode_name().into(),
+            cause: "reboot".into(),
         });
         // Fresh state: no stream, no setpoint, no pilot flag, schedules and counters restart.
         self.pilot = false;
@@ -1149,9 +1149,9 @@ impl FcEmulator {
         let to = self.mode_name();
         self.rec.modes.push(ModeChange {
             t: now,
-            from,
-            to,
-            cause,
+            from: from.into(),
+            to: to.into(),
+            cause: cause.into(),
         });
         let text = format!("Mode: {to} ({cause})");
         self.status(MavSeverity::MAV_SEVERITY_INFO, &text);
@@ -1176,7 +1176,7 @@ impl FcEmulator {
         if self.rec.notes.len() < 100_000 {
             self.rec.notes.push(Note {
                 t: now,
-                kind,
+                kind: kind.into(),
                 detail,
             });
         }

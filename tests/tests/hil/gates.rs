@@ -124,7 +124,7 @@ fn px4_restart_after_a_pilot_override_never_requests_the_mode_again() {
             .contains("a previous run left control Released"),
         "the restarted daemon did not find the engagement state"
     );
-    assert_eq!(f.modes.last().map(|m| m.to.as_str()), Some("POSCTL"));
+    assert_eq!(f.modes.last().map(|m| m.to.as_ref()), Some("POSCTL"));
     f.note(&format!(
         "restart after a pilot override: 0 mode requests, 0 setpoints after {:.1} s",
         over

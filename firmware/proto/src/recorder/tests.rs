@@ -60,11 +60,13 @@ fn tick(i: u64, with_input: bool) -> Record {
         command: [2.8, 0.02, 0.11],
         sent: true,
         safety: "nominal".into(),
-        mode: "navigating".into(),
+        mode: "navigate".into(),
         tick_us: 4100,
         overrun: false,
         exact_head_shapley: None,
         exact_of_tick: None,
+        policy_text: None,
+        override_text: None,
     }))
 }
 

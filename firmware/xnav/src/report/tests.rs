@@ -154,11 +154,13 @@ fn simulate(ticks: u64, episodes: u32, decimation: u32, with_world: bool) -> Vec
                 command: cmd,
                 sent: true,
                 safety: safety.into(),
-                mode: "navigating".into(),
+                mode: "navigate".into(),
                 tick_us: 900,
                 overrun: false,
                 exact_head_shapley: None,
                 exact_of_tick: None,
+                policy_text: None,
+                override_text: None,
             })));
             let crashed = SPHERES.iter().any(|&(n, e, z, rad)| {
                 let d = [pos[0] - n, pos[1] - e, pos[2] - z];
