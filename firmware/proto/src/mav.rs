@@ -267,7 +267,6 @@ pub struct Encoder {
     target: (u8, u8),
     sequence: u8,
     signing: Option<SigningKey>,
-    boot: std::time::Instant,
 }
 
 impl Encoder {
@@ -285,7 +284,6 @@ impl Encoder {
             target,
             sequence: 0,
             signing,
-            boot: std::time::Instant::now(),
         }
     }
 
@@ -317,11 +315,6 @@ impl Encoder {
     /// True if this encoder signs its frames.
     pub fn is_signing(&self) -> bool {
         self.signing.is_some()
-    }
-
-    /// Milliseconds since this encoder was made: a `time_boot_ms` for our own messages.
-    pub fn time_boot_ms(&self) -> u32 {
-        self.boot.elapsed().as_millis() as u32
     }
 
     /// Frame `data` (any message of the common dialect) into `out`.

@@ -776,7 +776,8 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         }
 
         // --- setpoint: fresh, encoded into our buffer, handed over once ---
-        let time_boot_ms = self.encoder.time_boot_ms();
+        // Our `time_boot_ms`: the loop's clock in ms (as the GCS explainer stamps its own).
+        let time_boot_ms = (now / 1000) as u32;
         if self.tick == 0 {
             // Ties the setpoints' time_boot_ms to this log's tick clock (for matching
             // what the autopilot received with the ticks that made it).

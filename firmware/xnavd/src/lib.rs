@@ -1,9 +1,11 @@
 //! The onboard daemon's library: everything `xnavd` is, testable without a vehicle.
 //!
-//! Logic ([`safety`], [`ticker`], [`control`]'s tick, [`handshake`], [`gcs`]; MAVLink
-//! encoding is `xnav_proto::mav`, shared with the harness) is written against the small traits in [`hw`] and plain data; the I/O lives beside it
-//! ([`link`] on tokio, [`depth`] producer threads, the [`recording`] thread) and meets the
-//! 60 Hz loop only through the preallocated, lock-free hand-overs in [`slots`].
+//! Logic ([`safety`], [`ticker`], [`control`]'s tick; [`handshake`], [`streams`] and
+//! [`gcs`] live in `xnav-logic`, which cannot reach I/O; MAVLink encoding is
+//! `xnav_proto::mav`, shared with the harness) is written against the small traits in
+//! [`hw`] and plain data; the I/O lives beside it ([`link`] on tokio, [`depth`] producer
+//! threads, the [`recording`] thread) and meets the 60 Hz loop only through the
+//! preallocated, lock-free hand-overs in [`slots`].
 #![warn(missing_docs)]
 
 pub mod config;
@@ -11,8 +13,6 @@ pub mod control;
 pub mod depth;
 pub mod engagement;
 pub mod exact;
-pub mod gcs;
-pub mod handshake;
 pub mod hw;
 pub mod link;
 pub mod logging;
@@ -20,5 +20,7 @@ pub mod recording;
 pub mod safety;
 pub mod sdnotify;
 pub mod slots;
-pub mod streams;
 pub mod ticker;
+
+/// The decisions without I/O, from `xnav-logic` (re-exported under their old paths).
+pub use xnav_logic::{gcs, handshake, streams};

@@ -246,7 +246,7 @@ fn fly(kind: Kind, signed: bool) -> (Vec<Event>, Vec<(Instant, &'static str)>, l
         if states.last().map(|s: &(Instant, &str)| s.1) != Some(step.state) {
             states.push((Instant::now(), step.state));
         }
-        let t = enc.time_boot_ms();
+        let t = (mono_us() / 1000) as u32;
         if step.may_navigate {
             enc.setpoint_body(1.0, 0.0, 0.0, 0.0, t, &mut f);
             assert!(tx.try_send(&f));

@@ -24,7 +24,7 @@ use mavlink::dialects::common::MavCmd;
 use serde::{Deserialize, Serialize};
 
 use crate::engagement::{Engagement, Status};
-use crate::link::{HeartbeatInfo, VehicleSnapshot};
+use crate::vehicle::{HeartbeatInfo, VehicleSnapshot};
 
 /// `MAV_AUTOPILOT_PX4`.
 pub const AUTOPILOT_PX4: u8 = 12;
@@ -149,7 +149,7 @@ pub struct HandshakeConfig {
     /// LOCAL_POSITION_NED and ATTITUDE when they do not arrive (see [`crate::streams`]).
     pub request_messages: bool,
     /// Where the engagement state is kept across restarts of the daemon (see
-    /// [`crate::engagement`]); a tmpfs such as `/run/xnavd` (systemd `RuntimeDirectory=`).
+    /// the daemon's engagement store); a tmpfs such as `/run/xnavd` (systemd `RuntimeDirectory=`).
     /// Empty = not kept (a restarted daemon could then take the vehicle again).
     pub state_dir: std::path::PathBuf,
 }
@@ -396,7 +396,7 @@ impl Handshake {
     }
 
     /// What a previous run of the daemon recorded for this companion boot (see
-    /// [`crate::engagement`]). Until the autopilot's boot instant is known
+    /// the daemon's engagement store). Until the autopilot's boot instant is known
     /// ([`Handshake::set_autopilot_boot`]) nothing is engaged (state `check_restart`); then,
     /// for the same autopilot boot, a `released` record ends here for good (state
     /// `released`: the mode is never requested again in this flight), and an `engaged`
@@ -611,7 +611,7 @@ impl Handshake {
         })
     }
 
-    /// Advance one tick at `now_us` (the snapshot's time base, [`crate::link::mono_us`]).
+    /// Advance one tick at `now_us` (the snapshot's time base: the link's monotonic clock, µs).
     pub fn step(&mut self, now_us: u64, snap: &VehicleSnapshot, at_goal: bool) -> Step {
         self.now_us = now_us;
         let timeout_us = (self.cfg.heartbeat_timeout_s as f64 * 1e6) as u64;

@@ -16,7 +16,7 @@
 use mavlink::dialects::common::MavCmd;
 
 use crate::handshake::HandshakeCommand;
-use crate::link::VehicleSnapshot;
+use crate::vehicle::VehicleSnapshot;
 
 /// Seconds after the first heartbeat before anything is requested (a streaming autopilot
 /// has sent everything by then).
@@ -211,7 +211,7 @@ impl StreamRequests {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::link::{ExtendedState, HeartbeatInfo};
+    use crate::vehicle::{ExtendedState, HeartbeatInfo};
 
     fn snap(now: u64) -> VehicleSnapshot {
         VehicleSnapshot {

@@ -4,7 +4,7 @@
 //! MAVLink inspector) or one DEBUG_FLOAT_ARRAY, at a configured rate.
 //!
 //! Allocation-free: called from the control loop every tick with the tick's explanation;
-//! frames are handed to a caller's sink (normally [`crate::link::LinkTx::try_send`]).
+//! frames are handed to a caller's sink (in the daemon, its link's `try_send`).
 //!
 //! NAMED_VALUE_FLOAT names (≤ 10 chars): `s<action>_<input>` with action `v` (forward
 //! speed), `z` (vertical speed) or `y` (yaw rate), and input `dxy`, `dz`, `xi`, `vxy`,

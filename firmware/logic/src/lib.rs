@@ -1,0 +1,17 @@
+//! The daemon's decisions, with no I/O: the mode handshake with the autopilot
+//! ([`handshake`]), the message-rate requests ([`streams`]), the ground-station explainer
+//! ([`gcs`]), on the vehicle state as plain data ([`vehicle`]) and the engagement record
+//! ([`engagement`]).
+//!
+//! Everything here is driven by the time passed in (`now_us`, the daemon's monotonic
+//! clock) and the inputs passed in, so a test or a simulation drives it with any clock it
+//! likes. The crate depends on no tokio, serial, socket or file crate, and its
+//! `clippy.toml` refuses the std clocks, files, sockets and threads (CI runs clippy with
+//! `-D warnings`): `xnavd` does the I/O around it.
+#![warn(missing_docs)]
+
+pub mod engagement;
+pub mod gcs;
+pub mod handshake;
+pub mod streams;
+pub mod vehicle;
