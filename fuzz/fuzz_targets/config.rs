@@ -10,7 +10,6 @@ use std::path::Path;
 
 use libfuzzer_sys::fuzz_target;
 use xnavd::config::Config;
-use xnavd::safety::SafetyConfig;
 
 fuzz_target!(|data: &[u8]| {
     let Ok(text) = std::str::from_utf8(data) else {
@@ -28,7 +27,7 @@ fuzz_target!(|data: &[u8]| {
     if cfg.validate().is_err() {
         return;
     }
-    let s = SafetyConfig::from_config(&cfg);
+    let s = cfg.safety_config();
     let l = s.limits;
     for (name, v) in [
         ("max_v_xy", l.max_v_xy),

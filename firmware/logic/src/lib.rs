@@ -1,6 +1,6 @@
-//! The daemon's decisions, with no I/O: the mode handshake with the autopilot
-//! ([`handshake`]), the message-rate requests ([`streams`]), the ground-station explainer
-//! ([`gcs`]), on the vehicle state as plain data ([`vehicle`]) and the engagement record
+//! The daemon's decisions, with no I/O: the safety supervisor ([`safety`]), the mode
+//! handshake with the autopilot ([`handshake`]), the message-rate requests ([`streams`]),
+//! the ground-station explainer ([`gcs`]), on the vehicle state as plain data ([`vehicle`]) and the engagement record
 //! ([`engagement`]).
 //!
 //! Everything here is driven by the time passed in (`now_us`, the daemon's monotonic
@@ -13,5 +13,6 @@
 pub mod engagement;
 pub mod gcs;
 pub mod handshake;
+pub mod safety;
 pub mod streams;
 pub mod vehicle;

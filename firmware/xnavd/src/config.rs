@@ -22,6 +22,7 @@ use serde::{Deserialize, Serialize};
 use crate::gcs::GcsConfig;
 use crate::handshake::HandshakeConfig;
 use crate::link::LinkConfig;
+use crate::safety::{Geofence, Limits, SafetyConfig};
 
 /// The whole file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -310,20 +311,9 @@ impl Default for LimitsConfig {
     }
 }
 
-/// What the supervisor asks the autopilot to do when a hold has lasted too long.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum FailsafeAction {
-    /// Keep streaming zero-velocity setpoints.
-    Hold,
-    /// Ask the autopilot to land (`MAV_CMD_NAV_LAND`) and stop commanding.
-    Land,
-    /// Ask the autopilot to return to launch (`MAV_CMD_NAV_RETURN_TO_LAUNCH`) and stop commanding.
-    Return,
-    /// Stop sending setpoints for good, so the autopilot's own offboard-loss failsafe acts
-    /// (PX4 `COM_OF_LOSS_T` / `COM_OBL_RC_ACT`; ArduPilot GUIDED brakes after `GUID_TIMEOUT`).
-    Stop,
-}
+/// What the supervisor asks the autopilot to do when a hold has lasted too long (the
+/// supervisor's own type, in `xnav-logic`).
+pub use xnav_logic::safety::FailsafeAction;
 
 /// `[failsafe]`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -771,6 +761,35 @@ impl Config {
             },
             recorder,
         )
+    }
+}
+
+impl Config {
+    /// The safety supervisor's part of the configuration, in its units (µs, rad/s).
+    pub fn safety_config(&self) -> SafetyConfig {
+        let cfg = self;
+        SafetyConfig {
+            limits: Limits {
+                max_v_xy: cfg.limits.max_v_xy,
+                max_climb: cfg.limits.max_climb,
+                max_descent: cfg.limits.max_descent,
+                max_yaw_rate: cfg.limits.max_yaw_rate_deg_s.to_radians(),
+                min_height_m: (cfg.limits.min_height_m > 0.0).then_some(cfg.limits.min_height_m),
+            },
+            depth_stale_us: cfg.failsafe.depth_stale_ms as u64 * 1000,
+            telemetry_stale_us: cfg.failsafe.telemetry_stale_ms as u64 * 1000,
+            action_after_us: (cfg.failsafe.action_after_s as f64 * 1e6) as u64,
+            action: cfg.failsafe.action,
+            hold_limit_us: (cfg.failsafe.hold_limit_s > 0.0)
+                .then_some((cfg.failsafe.hold_limit_s as f64 * 1e6) as u64),
+            hold_limit_action: cfg.failsafe.hold_limit_action,
+            geofence: cfg.geofence.enabled.then_some(Geofence {
+                radius_m: cfg.geofence.radius_m,
+                min_rel_alt_m: cfg.geofence.min_rel_alt_m,
+                max_rel_alt_m: cfg.geofence.max_rel_alt_m,
+            }),
+            clearance_m: cfg.clearance.enabled.then_some(cfg.clearance.d_min_m),
+        }
     }
 }
 

@@ -82,7 +82,7 @@ impl LoopSettings {
             },
             watchdog_us: cfg.depth.watchdog_ms as u64 * 1000,
             overrun_log_interval_us: (cfg.control.overrun_log_interval_s as f64 * 1e6) as u64,
-            safety: SafetyConfig::from_config(cfg),
+            safety: cfg.safety_config(),
             blank_frame_min_height_m: cfg.depth.blank_frame_min_height_m,
             max_no_return_fraction: cfg.depth.max_no_return_fraction,
             max_no_return_fraction_centre: cfg.depth.max_no_return_fraction_centre,

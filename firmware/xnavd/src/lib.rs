@@ -1,6 +1,6 @@
 //! The onboard daemon's library: everything `xnavd` is, testable without a vehicle.
 //!
-//! Logic ([`safety`], [`ticker`], [`control`]'s tick; [`handshake`], [`streams`] and
+//! Logic ([`ticker`], [`control`]'s tick; [`safety`], [`handshake`], [`streams`] and
 //! [`gcs`] live in `xnav-logic`, which cannot reach I/O; MAVLink encoding is
 //! `xnav_proto::mav`, shared with the harness) is written against the small traits in
 //! [`hw`] and plain data; the I/O lives beside it ([`link`] on tokio, [`depth`] producer
@@ -17,10 +17,9 @@ pub mod hw;
 pub mod link;
 pub mod logging;
 pub mod recording;
-pub mod safety;
 pub mod sdnotify;
 pub mod slots;
 pub mod ticker;
 
 /// The decisions without I/O, from `xnav-logic` (re-exported under their old paths).
-pub use xnav_logic::{gcs, handshake, streams};
+pub use xnav_logic::{gcs, handshake, safety, streams};

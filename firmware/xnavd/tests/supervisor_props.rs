@@ -325,7 +325,7 @@ proptest! {
         ticks in proptest::collection::vec(loop_tick(), 100..160),
     ) {
         prop_assume!(cfg.validate().is_ok());
-        let limits = SafetyConfig::from_config(&cfg).limits;
+        let limits = cfg.safety_config().limits;
         let clock = MockClock::at(1_000_000);
         let mut lp = build_loop(&cfg, clock.clone(), None);
         let mut ticker = Ticker::new(clock.now_us(), lp.period_us());
