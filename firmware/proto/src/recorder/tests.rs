@@ -1,7 +1,12 @@
+use super::writer::Opener;
 use super::*;
 use crate::record::{EpisodeRecord, EventRecord, LogMeta, TickRecord};
+use std::fs::{self, File, OpenOptions};
+use std::io::{Seek, Write};
+use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
+use std::time::Duration;
 
 fn meta(tag: &str) -> Record {
     Record::Meta(LogMeta {
