@@ -21,7 +21,6 @@ use xnav_policy::{state_features, DepthImage, Explanation, Policy, StateVec, DEP
 
 use crate::config::{Config, FailsafeAction, GoalConfig, GoalFrame};
 use crate::depth::{NoReturn, Watchdog, WatchdogEvent, WatchdogHandle};
-use crate::encode::{Encoder, OutFrame};
 use crate::engagement::{Engagement, EngagementTx, Status};
 use crate::gcs::Gcs;
 use crate::handshake::{Handover, Handshake};
@@ -29,11 +28,13 @@ use crate::hw::{Clock, DepthSource, FlightLink};
 use crate::link::VehicleSnapshot;
 use crate::recording::RecorderTx;
 use crate::safety::{
-    compose_sentence, Rule, SafetyConfig, SafetyInput, Setpoint, Supervisor, Verdict, SENTENCE_CAP,
+    compose_sentence, override_clause, Rule, SafetyConfig, SafetyInput, Setpoint, Supervisor,
+    Verdict, SENTENCE_CAP,
 };
 use crate::sdnotify::LoopHeartbeat;
 use crate::streams::{StreamEvent, StreamRequests};
 use crate::ticker::{FrameTicker, TickCause, TickInfo, Ticker};
+use xnav_proto::mav::{Encoder, OutFrame};
 
 /// The loop's settings, taken from the [`Config`] at start-up.
 #[derive(Clone, Debug)]
@@ -81,7 +82,7 @@ impl LoopSettings {
             },
             watchdog_us: cfg.depth.watchdog_ms as u64 * 1000,
             overrun_log_interval_us: (cfg.control.overrun_log_interval_s as f64 * 1e6) as u64,
-            safety: SafetyConfig::from_config(cfg),
+            safety: cfg.safety_config(),
             blank_frame_min_height_m: cfg.depth.blank_frame_min_height_m,
             max_no_return_fraction: cfg.depth.max_no_return_fraction,
             max_no_return_fraction_centre: cfg.depth.max_no_return_fraction_centre,
@@ -775,7 +776,8 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         }
 
         // --- setpoint: fresh, encoded into our buffer, handed over once ---
-        let time_boot_ms = self.encoder.time_boot_ms();
+        // Our `time_boot_ms`: the loop's clock in ms (as the GCS explainer stamps its own).
+        let time_boot_ms = (now / 1000) as u32;
         if self.tick == 0 {
             // Ties the setpoints' time_boot_ms to this log's tick clock (for matching
             // what the autopilot received with the ticks that made it).
@@ -1045,8 +1047,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         let ms = |a: Option<u64>| a.map_or(f32::INFINITY, |us| us as f32 / 1000.0);
         let anchor_goal = self.anchor.map_or([f32::NAN; 3], |a| a.goal_ned);
         if let Some(rec) = self.recorder.as_mut() {
-            let (input, expl, sentence, state) =
-                (&self.input, &self.expl, &self.sentence, &self.state);
+            let (input, expl, state) = (&self.input, &self.expl, &self.state);
             let (frame_id, depth_min_m, depth_mean) =
                 (self.input_frame_id, self.depth_min_m, self.depth_mean);
             let exact = self
@@ -1078,8 +1079,8 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
                 s.head_features = expl.head_features;
                 s.head_shap = expl.head_shap;
                 s.shap_cam = expl.shap_cam;
-                s.text.clear();
-                let _ = s.text.push_str(sentence);
+                s.policy_text.clone_from(&expl.text);
+                override_clause(&verdict, &mut s.override_text);
                 s.command = out.unwrap_or(Setpoint::HOLD).as_array();
                 s.sent = sent;
                 s.safety = verdict.rule.name();

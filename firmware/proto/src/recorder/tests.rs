@@ -1,7 +1,12 @@
+use super::writer::Opener;
 use super::*;
 use crate::record::{EpisodeRecord, EventRecord, LogMeta, TickRecord};
+use std::fs::{self, File, OpenOptions};
+use std::io::{Seek, Write};
+use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
+use std::time::Duration;
 
 fn meta(tag: &str) -> Record {
     Record::Meta(LogMeta {
@@ -60,11 +65,13 @@ fn tick(i: u64, with_input: bool) -> Record {
         command: [2.8, 0.02, 0.11],
         sent: true,
         safety: "nominal".into(),
-        mode: "navigating".into(),
+        mode: "navigate".into(),
         tick_us: 4100,
         overrun: false,
         exact_head_shapley: None,
         exact_of_tick: None,
+        policy_text: None,
+        override_text: None,
     }))
 }
 

@@ -24,7 +24,7 @@ use mavlink::dialects::common::MavCmd;
 use serde::{Deserialize, Serialize};
 
 use crate::engagement::{Engagement, Status};
-use crate::link::{HeartbeatInfo, VehicleSnapshot};
+use crate::vehicle::{HeartbeatInfo, VehicleSnapshot};
 
 /// `MAV_AUTOPILOT_PX4`.
 pub const AUTOPILOT_PX4: u8 = 12;
@@ -45,17 +45,17 @@ const LANDED_STATE_LANDING: u8 = 4;
 const MAV_STATE_STANDBY: u8 = 3;
 const MAV_STATE_ACTIVE: u8 = 4;
 
-/// PX4 main modes (byte 2 of `custom_mode`) and AUTO sub modes (byte 3).
-const PX4_MAIN_AUTO: u32 = 4;
-const PX4_MAIN_OFFBOARD: u32 = 6;
-const PX4_AUTO_LOITER: u32 = 3;
-const PX4_AUTO_RTL: u32 = 5;
-const PX4_AUTO_LAND: u32 = 6;
-/// ArduCopter flight modes.
-const APM_GUIDED: u32 = 4;
-const APM_LOITER: u32 = 5;
-const APM_RTL: u32 = 6;
-const APM_LAND: u32 = 9;
+/// PX4 main modes and AUTO sub modes; ArduCopter flight modes (shared with the harness).
+use xnav_proto::modes::{ardupilot, px4};
+const PX4_MAIN_AUTO: u32 = px4::AUTO as u32;
+const PX4_MAIN_OFFBOARD: u32 = px4::OFFBOARD as u32;
+const PX4_AUTO_LOITER: u32 = px4::AUTO_LOITER as u32;
+const PX4_AUTO_RTL: u32 = px4::AUTO_RTL as u32;
+const PX4_AUTO_LAND: u32 = px4::AUTO_LAND as u32;
+const APM_GUIDED: u32 = ardupilot::GUIDED;
+const APM_LOITER: u32 = ardupilot::LOITER;
+const APM_RTL: u32 = ardupilot::RTL;
+const APM_LAND: u32 = ardupilot::LAND;
 
 /// Which autopilot firmware; decides the mode numbers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -149,7 +149,7 @@ pub struct HandshakeConfig {
     /// LOCAL_POSITION_NED and ATTITUDE when they do not arrive (see [`crate::streams`]).
     pub request_messages: bool,
     /// Where the engagement state is kept across restarts of the daemon (see
-    /// [`crate::engagement`]); a tmpfs such as `/run/xnavd` (systemd `RuntimeDirectory=`).
+    /// the daemon's engagement store); a tmpfs such as `/run/xnavd` (systemd `RuntimeDirectory=`).
     /// Empty = not kept (a restarted daemon could then take the vehicle again).
     pub state_dir: std::path::PathBuf,
 }
@@ -284,7 +284,7 @@ impl Kind {
             return false;
         }
         match self {
-            Kind::Px4 => (hb.custom_mode >> 16) & 0xff == PX4_MAIN_OFFBOARD,
+            Kind::Px4 => u32::from(px4::main_mode(hb.custom_mode)) == PX4_MAIN_OFFBOARD,
             Kind::Ardupilot => hb.custom_mode == APM_GUIDED,
         }
     }
@@ -293,8 +293,8 @@ impl Kind {
         if hb.base_mode & CUSTOM_MODE_ENABLED == 0 {
             return false;
         }
-        let main = (hb.custom_mode >> 16) & 0xff;
-        let sub = (hb.custom_mode >> 24) & 0xff;
+        let main = u32::from(px4::main_mode(hb.custom_mode));
+        let sub = u32::from(px4::sub_mode(hb.custom_mode));
         match (self, to) {
             (Kind::Px4, Handover::Loiter) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_LOITER,
             (Kind::Px4, Handover::Land) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_LAND,
@@ -396,7 +396,7 @@ impl Handshake {
     }
 
     /// What a previous run of the daemon recorded for this companion boot (see
-    /// [`crate::engagement`]). Until the autopilot's boot instant is known
+    /// the daemon's engagement store). Until the autopilot's boot instant is known
     /// ([`Handshake::set_autopilot_boot`]) nothing is engaged (state `check_restart`); then,
     /// for the same autopilot boot, a `released` record ends here for good (state
     /// `released`: the mode is never requested again in this flight), and an `engaged`
@@ -611,7 +611,7 @@ impl Handshake {
         })
     }
 
-    /// Advance one tick at `now_us` (the snapshot's time base, [`crate::link::mono_us`]).
+    /// Advance one tick at `now_us` (the snapshot's time base: the link's monotonic clock, µs).
     pub fn step(&mut self, now_us: u64, snap: &VehicleSnapshot, at_goal: bool) -> Step {
         self.now_us = now_us;
         let timeout_us = (self.cfg.heartbeat_timeout_s as f64 * 1e6) as u64;
