@@ -16,12 +16,16 @@ echo "test: deploy checks done at $SECONDS s; cargo test --workspace follows"
 cargo test --workspace
 
 # The training env: build the pyo3 module into a throw-away venv (no torch) and
-# run its Gymnasium smoke tests. Debug profile: reuses the test build's dependencies.
+# run its Gymnasium smoke tests and the Ray path (sharded eval with the sim-harness
+# binary the test build made, a Tune sweep) on a local 2-CPU Ray instance. Debug
+# profile: reuses the test build's dependencies. The venv is remade when the list changes.
 echo "test: python env smoke test at $SECONDS s"
 PYENV_DIR="$(realpath -m "${CARGO_TARGET_DIR:-target}/ci-pyenv")"
-if [ ! -x "$PYENV_DIR/bin/python" ]; then
+PY_REQS=("maturin>=1.5,<2" "gymnasium>=1.0" numpy pytest "ray[tune]==2.61.0")
+if [ ! -x "$PYENV_DIR/bin/python" ] || [ "$(cat "$PYENV_DIR/reqs" 2>/dev/null)" != "${PY_REQS[*]}" ]; then
     python3 -m venv "$PYENV_DIR"
-    "$PYENV_DIR/bin/pip" install --quiet --disable-pip-version-check "maturin>=1.5,<2" "gymnasium>=1.0" numpy pytest
+    "$PYENV_DIR/bin/pip" install --quiet --disable-pip-version-check "${PY_REQS[@]}"
+    echo "${PY_REQS[*]}" > "$PYENV_DIR/reqs"
 fi
 (cd sim-harness/python && VIRTUAL_ENV="$PYENV_DIR" PATH="$PYENV_DIR/bin:$PATH" \
     maturin develop --quiet && "$PYENV_DIR/bin/python" -m pytest -q tests)
