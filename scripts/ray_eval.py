@@ -146,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.address is not None:
         ray.init(address=a.address, **init)
     else:
-        ray.init(num_cpus=a.num_cpus, **init)
+        # "local": a fresh instance even when this machine runs a cluster already.
+        ray.init(address="local", num_cpus=a.num_cpus, **init)
     plan = shards(a.episodes, a.seed, a.shard_episodes)
     t0 = time.monotonic()
     task = run_shard.options(num_cpus=a.jobs)

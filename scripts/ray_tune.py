@@ -95,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.address is not None:
         ray.init(address=a.address, **init)
     else:
-        ray.init(num_cpus=a.num_cpus, **init)
+        # "local": a fresh instance even when this machine runs a cluster already.
+        ray.init(address="local", num_cpus=a.num_cpus, **init)
     space = {
         "speed": tune.uniform(0.3, 1.0),
         "goal_gain": tune.uniform(0.5, 4.0),
