@@ -174,6 +174,11 @@ impl Default for HandshakeConfig {
 }
 
 impl HandshakeConfig {
+    /// `heartbeat_timeout_s` in µs: how long the autopilot may be silent and still alive.
+    pub fn heartbeat_timeout_us(&self) -> u64 {
+        (self.heartbeat_timeout_s as f64 * 1e6) as u64
+    }
+
     /// Check every field; errors name it (`handshake.prestream_s: ...`).
     pub fn validate(&self) -> anyhow::Result<()> {
         let range = |name: &str, v: f32, lo: f32, hi: f32| -> anyhow::Result<()> {
@@ -533,6 +538,12 @@ impl Handshake {
         }
     }
 
+    /// The autopilot's HEARTBEAT if it is alive at `now_us` (no older than
+    /// `heartbeat_timeout_s`): the rule the handshake engages and lets go by.
+    pub fn autopilot_alive(&self, now_us: u64, snap: &VehicleSnapshot) -> Option<HeartbeatInfo> {
+        snap.live_heartbeat(now_us, self.cfg.heartbeat_timeout_us())
+    }
+
     /// In the air at `now_us`? `None` if unknown, with the evidence in words (for the log).
     ///
     /// A fresh (within `heartbeat_timeout_s`) EXTENDED_SYS_STATE decides when it has a
@@ -542,8 +553,9 @@ impl Handshake {
     /// (PX4 without EXTENDED_SYS_STATE, ArduPilot in a failsafe's CRITICAL, stale reports)
     /// is unknown: a vehicle is never assumed to be flying.
     pub fn airborne(&self, now_us: u64, snap: &VehicleSnapshot) -> (Option<bool>, &'static str) {
-        let max_age = (self.cfg.heartbeat_timeout_s as f64 * 1e6) as u64;
-        let fresh = |t: u64| now_us.saturating_sub(t) <= max_age;
+        let max_age = self.cfg.heartbeat_timeout_us();
+        let fresh =
+            |t: u64| crate::vehicle::fresh(crate::vehicle::age_us(now_us, Some(t)), max_age);
         if let Some(e) = snap.extended.filter(|e| fresh(e.stamp_us)) {
             match e.landed_state {
                 LANDED_STATE_IN_AIR => return (Some(true), "EXTENDED_SYS_STATE: in the air"),
@@ -559,7 +571,7 @@ impl Handshake {
             || snap
                 .heartbeat
                 .is_some_and(|h| h.autopilot == AUTOPILOT_ARDUPILOT);
-        let Some(hb) = snap.heartbeat.filter(|h| apm && fresh(h.stamp_us)) else {
+        let Some(hb) = self.autopilot_alive(now_us, snap).filter(|_| apm) else {
             return (
                 None,
                 "no fresh landed state (EXTENDED_SYS_STATE missing or stale)",
@@ -614,10 +626,7 @@ impl Handshake {
     /// Advance one tick at `now_us` (the snapshot's time base: the link's monotonic clock, µs).
     pub fn step(&mut self, now_us: u64, snap: &VehicleSnapshot, at_goal: bool) -> Step {
         self.now_us = now_us;
-        let timeout_us = (self.cfg.heartbeat_timeout_s as f64 * 1e6) as u64;
-        let hb = snap
-            .heartbeat
-            .filter(|h| now_us.saturating_sub(h.stamp_us) <= timeout_us);
+        let hb = self.autopilot_alive(now_us, snap);
         let mut command = None;
         let mut may_navigate = false;
         let mut stream_zero = false;

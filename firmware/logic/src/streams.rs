@@ -81,6 +81,7 @@ pub struct StreamStep {
 pub struct StreamRequests {
     wanted: [Wanted; 3],
     enabled: bool,
+    heartbeat_timeout_us: u64,
     first_heartbeat_us: Option<u64>,
 }
 
@@ -93,8 +94,9 @@ pub const MSG_EXTENDED_SYS_STATE: u32 = 245;
 
 impl StreamRequests {
     /// Request EXTENDED_SYS_STATE (2 Hz), LOCAL_POSITION_NED and ATTITUDE (30 Hz) when
-    /// missing; `enabled` false never sends anything.
-    pub fn new(enabled: bool) -> Self {
+    /// missing, while the autopilot is alive (HEARTBEAT no older than
+    /// `heartbeat_timeout_us`, the handshake's rule); `enabled` false never sends anything.
+    pub fn new(enabled: bool, heartbeat_timeout_us: u64) -> Self {
         let w = |msg_id, name, hz| Wanted {
             msg_id,
             name,
@@ -111,6 +113,7 @@ impl StreamRequests {
                 w(MSG_ATTITUDE, "ATTITUDE", 30.0),
             ],
             enabled,
+            heartbeat_timeout_us,
             first_heartbeat_us: None,
         }
     }
@@ -138,10 +141,10 @@ impl StreamRequests {
         if !self.enabled {
             return out;
         }
-        let hb_fresh = snap
-            .heartbeat
-            .is_some_and(|h| now_us.saturating_sub(h.stamp_us) <= MISSING_AFTER_US);
-        if !hb_fresh {
+        if snap
+            .live_heartbeat(now_us, self.heartbeat_timeout_us)
+            .is_none()
+        {
             return out;
         }
         let start = *self.first_heartbeat_us.get_or_insert(now_us);
@@ -228,7 +231,7 @@ mod tests {
 
     #[test]
     fn requests_only_what_is_missing_and_repeats_until_it_arrives() {
-        let mut r = StreamRequests::new(true);
+        let mut r = StreamRequests::new(true, 3_000_000);
         let mut cmds = Vec::new();
         let mut events = Vec::new();
         let mut now = 10_000_000;
@@ -281,16 +284,45 @@ mod tests {
 
     #[test]
     fn silent_autopilot_or_disabled_gets_nothing() {
-        let mut r = StreamRequests::new(true);
+        let mut r = StreamRequests::new(true, 3_000_000);
         let mut s = VehicleSnapshot::default();
         for i in 0..600u64 {
             assert_eq!(r.step(i * 16_667, &s), StreamStep::default());
         }
         s = snap(0);
-        let mut off = StreamRequests::new(false);
+        let mut off = StreamRequests::new(false, 3_000_000);
         for i in 0..600u64 {
             s.heartbeat.as_mut().unwrap().stamp_us = i * 16_667;
             assert!(off.step(i * 16_667, &s).command.is_none());
         }
+    }
+
+    #[test]
+    fn asks_while_the_autopilot_is_alive_by_the_handshake_rule() {
+        // Heartbeats 4 s apart: alive under a 5 s timeout, dead under 3 s.
+        let run = |timeout_us: u64| {
+            let mut r = StreamRequests::new(true, timeout_us);
+            let mut n = 0;
+            for i in 0..1200u64 {
+                let now = i * 16_667;
+                let mut s = snap(now);
+                s.heartbeat.as_mut().unwrap().stamp_us = now - now % 4_000_000;
+                n += r.step(now, &s).command.is_some() as u32;
+            }
+            n
+        };
+        let (alive, dead) = (run(5_000_000), run(3_000_000));
+        assert!(alive > dead, "5 s timeout {alive} requests, 3 s {dead}");
+        let hb = snap(0).heartbeat.unwrap();
+        let s = snap(0);
+        assert_eq!(s.live_heartbeat(5_000_000, 5_000_000), Some(hb));
+        assert_eq!(s.live_heartbeat(5_000_001, 5_000_000), None);
+        assert!(crate::vehicle::fresh(Some(0), 0));
+        assert!(!crate::vehicle::fresh(None, u64::MAX));
+        assert_eq!(
+            crate::vehicle::age_us(5, Some(9)),
+            Some(0),
+            "a stamp from the future is age 0"
+        );
     }
 }

@@ -59,7 +59,7 @@ impl Rangefinder {
     /// range and no older than `max_age_us` at `now_us`. Out of range (too high, or no
     /// echo) says nothing about the height.
     pub fn height_m(&self, now_us: u64, max_age_us: u64) -> Option<f32> {
-        let fresh = now_us.saturating_sub(self.stamp_us) <= max_age_us;
+        let fresh = fresh(age_us(now_us, Some(self.stamp_us)), max_age_us);
         (fresh && self.distance_m.is_finite() && self.distance_m < self.max_m)
             .then_some(self.distance_m)
     }
@@ -183,12 +183,31 @@ pub struct VehicleSnapshot {
     pub counters: LinkCounters,
 }
 
+/// Age (µs) at `now_us` of something stamped `stamp_us`; `None` if it never came. Every
+/// "how old is it" in the daemon goes through here, so a future stamp counts as age 0.
+pub fn age_us(now_us: u64, stamp_us: Option<u64>) -> Option<u64> {
+    stamp_us.map(|t| now_us.saturating_sub(t))
+}
+
+/// The one freshness rule: an age exists and is at most `max_age_us`.
+pub fn fresh(age_us: Option<u64>, max_age_us: u64) -> bool {
+    age_us.is_some_and(|a| a <= max_age_us)
+}
+
 impl VehicleSnapshot {
+    /// The autopilot's last HEARTBEAT if it is at most `timeout_us` old at `now_us`: the
+    /// one liveness rule (the handshake's `heartbeat_timeout_s`, the stream requests and
+    /// the loop's `autopilot_seen`/`autopilot_lost` events all ask this).
+    pub fn live_heartbeat(&self, now_us: u64, timeout_us: u64) -> Option<HeartbeatInfo> {
+        self.heartbeat
+            .filter(|h| fresh(age_us(now_us, Some(h.stamp_us)), timeout_us))
+    }
+
     /// Height above home (m, up) no older than `max_age_us` at `now_us`: GLOBAL_POSITION_INT
     /// `relative_alt` (home is where the vehicle armed), else LOCAL_POSITION_NED `-z` (the
     /// local origin, usually the same place); `None` if neither is fresh.
     pub fn height_above_home(&self, now_us: u64, max_age_us: u64) -> Option<f32> {
-        let fresh = |t: Option<u64>| t.is_some_and(|t| now_us.saturating_sub(t) <= max_age_us);
+        let fresh = |t: Option<u64>| fresh(age_us(now_us, t), max_age_us);
         if fresh(self.global_position_us) && self.relative_alt_m.is_finite() {
             return Some(self.relative_alt_m);
         }
