@@ -253,6 +253,7 @@ fn fly_episode(
             input_decimation: 1,
             start_unix_us: ctx.start_unix_us,
             world,
+            kernels: Some(policy.kernels().name().into()),
         }));
     }
     loop {

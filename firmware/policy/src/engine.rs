@@ -49,6 +49,23 @@ impl Kernels {
         #[allow(unreachable_code)]
         Kernels::Portable
     }
+
+    /// Stable lower-case name (`portable`, `fused`): the flight log's `kernels` field.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernels::Portable => "portable",
+            Kernels::Fused => "fused",
+        }
+    }
+
+    /// The kernels [`Kernels::name`] names (any case); `None` for anything else.
+    pub fn from_name(s: &str) -> Option<Kernels> {
+        match s.to_ascii_lowercase().as_str() {
+            "portable" => Some(Kernels::Portable),
+            "fused" => Some(Kernels::Fused),
+            _ => None,
+        }
+    }
 }
 
 /// Activations of one forward pass (input or reference).

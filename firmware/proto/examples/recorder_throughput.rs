@@ -82,6 +82,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             input_decimation: 1,
             start_unix_us: 0,
             world: None,
+            kernels: None,
         }))?;
         let t0 = Instant::now();
         for r in &recs {

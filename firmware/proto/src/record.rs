@@ -51,6 +51,11 @@ pub struct LogMeta {
     /// World description when the log comes from the harness (seed, kind, obstacles).
     #[serde(default)]
     pub world: Option<serde_json::Value>,
+    /// The policy's inner-loop kernels (`portable` or `fused`), so that `xnav replay`
+    /// re-runs the recorded ticks bit for bit; absent in older logs (which name them in
+    /// `version`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kernels: Option<String>,
 }
 
 /// Everything one tick saw, decided and explained.

@@ -435,6 +435,7 @@ mod tests {
             input_decimation: 2,
             start_unix_us: 1_700_000_000_000_000,
             world: None,
+            kernels: None,
         }))
         .unwrap();
         for k in 0..10 {

@@ -114,18 +114,15 @@ fn policy_part(t: &TickRecord) -> &str {
     t.policy_sentence()
 }
 
-/// Kernels named in a writer's version string, e.g. `0.1.0 (kernels Fused)`.
+/// Kernels named in an older writer's version string, e.g. `0.1.0 (kernels Fused)` (logs
+/// from before the `kernels` field).
 fn kernels_from_version(v: &str) -> Option<Kernels> {
     let rest = &v[v.find("kernels ")? + "kernels ".len()..];
     let word: String = rest
         .chars()
         .take_while(|c| c.is_ascii_alphabetic())
         .collect();
-    match word.to_ascii_lowercase().as_str() {
-        "fused" => Some(Kernels::Fused),
-        "portable" => Some(Kernels::Portable),
-        _ => None,
-    }
+    Kernels::from_name(&word)
 }
 
 /// Run `xnav replay`.
@@ -145,7 +142,13 @@ pub fn run(args: Args) -> Result<()> {
     };
     let mut policy = Policy::load(&model_path)
         .map_err(|e| anyhow::anyhow!("model {}: {e}", model_path.display()))?;
-    if let Some(k) = meta.and_then(|m| kernels_from_version(&m.version)) {
+    let logged = meta.and_then(|m| {
+        m.kernels
+            .as_deref()
+            .and_then(Kernels::from_name)
+            .or_else(|| kernels_from_version(&m.version))
+    });
+    if let Some(k) = logged {
         policy.set_kernels(k);
         if policy.kernels() != k {
             eprintln!(
@@ -311,19 +314,25 @@ mod tests {
     /// A log written the way xnavd writes it: ticks explained by the policy, one of them
     /// overridden by the supervisor, one without input.
     fn write_log(dir: &std::path::Path, tamper: bool) {
+        write_log_with(dir, tamper, Kernels::best())
+    }
+
+    fn write_log_with(dir: &std::path::Path, tamper: bool, kernels: Kernels) {
         use xnav_proto::record::LogMeta;
         use xnav_proto::recorder::{Writer, WriterOptions};
         let mut policy = Policy::load(&test_model()).unwrap();
+        policy.set_kernels(kernels);
         let mut w = Writer::create(dir, "t", WriterOptions::default()).unwrap();
         w.write(&Record::Meta(LogMeta {
             writer: "xnavd".into(),
-            version: format!("0.1.0 (kernels {:?})", policy.kernels()),
+            version: "0.1.0".into(),
             model_path: test_model().display().to_string(),
             model_meta: serde_json::to_value(policy.meta()).unwrap(),
             rate_hz: 60.0,
             input_decimation: 1,
             start_unix_us: 0,
             world: None,
+            kernels: Some(policy.kernels().name().into()),
         }))
         .unwrap();
         let mut expl = Explanation::new();
@@ -380,6 +389,25 @@ mod tests {
         })
         .expect_err("one bit flipped");
         assert!(e.to_string().contains("1 of 5"), "{e}");
+    }
+
+    #[test]
+    fn the_logged_kernels_are_the_ones_replayed() {
+        // Written with the portable kernels on a CPU whose best are fused (where it has
+        // them): replayed bit for bit only if the log's `kernels` field is honoured.
+        let dir = tempfile::tempdir().unwrap();
+        write_log_with(dir.path(), false, Kernels::Portable);
+        run(Args {
+            log: dir.path().to_path_buf(),
+            model: None,
+        })
+        .expect("replays bit for bit with the logged kernels");
+        assert_eq!(Kernels::from_name("Fused"), Some(Kernels::Fused));
+        assert_eq!(
+            Kernels::from_name(Kernels::Portable.name()),
+            Some(Kernels::Portable)
+        );
+        assert_eq!(Kernels::from_name("avx512"), None);
     }
 
     #[test]

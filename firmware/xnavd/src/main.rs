@@ -265,14 +265,15 @@ fn run(path: &Path) -> Result<(), Failure> {
     let (recorder, rec_tx) = if cfg.recorder.enabled {
         let meta = LogMeta {
             writer: "xnavd".into(),
-            // `xnav replay` reads the kernels from here to re-run bit for bit.
-            version: format!("{} (kernels {kernels:?})", env!("CARGO_PKG_VERSION")),
+            version: env!("CARGO_PKG_VERSION").into(),
             model_path: cfg.model.display().to_string(),
             model_meta: serde_json::to_value(policy.meta()).unwrap_or_default(),
             rate_hz: cfg.control.rate_hz,
             input_decimation: cfg.recorder.input_decimation,
             start_unix_us,
             world: None,
+            // `xnav replay` reads them to re-run bit for bit.
+            kernels: Some(kernels.name().into()),
         };
         let opts = RecorderOptions {
             dir: cfg.recorder.dir.clone(),

@@ -662,6 +662,7 @@ mod tests {
             input_decimation: 1,
             start_unix_us: 0,
             world: None,
+            kernels: None,
         }
     }
 

@@ -24,6 +24,7 @@ fn meta() -> LogMeta {
         input_decimation: 1,
         start_unix_us: 0,
         world: None,
+        kernels: None,
     }
 }
 

@@ -48,6 +48,7 @@ fn ten_thousand_full_ticks_allocate_nothing() {
             input_decimation: 6,
             start_unix_us: 0,
             world: None,
+            kernels: None,
         },
     )
     .unwrap();

@@ -18,6 +18,7 @@ fn meta(tag: &str) -> Record {
         input_decimation: 4,
         start_unix_us: 1_700_000_000_000_000,
         world: Some(serde_json::json!({"seed": 7, "obstacles": [[1.0, 2.0, 0.5]]})),
+        kernels: Some("fused".into()),
     })
 }
 

@@ -93,6 +93,7 @@ fn simulate(ticks: u64, episodes: u32, decimation: u32, with_world: bool) -> Vec
         input_decimation: decimation,
         start_unix_us: 1_700_000_000_000_000,
         world: with_world.then(|| world_json(goal)),
+        kernels: None,
     })];
     let mut ex = Explanation::new();
     let mut k = 0u64;
