@@ -127,10 +127,8 @@ impl Flown {
         if sent.is_empty() || self.setpoints.is_empty() {
             return;
         }
-        // The daemon reads `time_boot_ms` when it encodes, after the tick's release time
-        // (`t_us`) by the tick's compute time (and any lateness): the offset is the
-        // smallest difference over the first setpoints paired in order.
-        // The daemon logs `time_boot_ms` against its tick clock once (`clock_sync`): the
+        // A setpoint's `time_boot_ms` is its tick's release time in ms. The daemon logs it
+        // against its tick clock once (`clock_sync`, both from the same release time): the
         // offset. Without it, the smallest difference over the first setpoints paired in
         // order (wrong by a tick if an early setpoint was superseded by the next tick's
         // before the link wrote it: latest wins).

@@ -320,8 +320,10 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         let time_boot_ms = (now / 1000) as u32;
         if self.tick == 0 {
             // Ties the setpoints' time_boot_ms to this log's tick clock (for matching
-            // what the autopilot received with the ticks that made it).
-            let t = self.clock.now_us().saturating_sub(self.start_us);
+            // what the autopilot received with the ticks that made it): both from the
+            // release time, so the offset is exact however long the tick's work took
+            // (the first tick on a slow CPU or under emulation takes tens of ms).
+            let t = now.saturating_sub(self.start_us);
             self.event(
                 now,
                 "clock_sync",
