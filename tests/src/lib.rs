@@ -68,16 +68,24 @@ pub fn bins() -> &'static (PathBuf, PathBuf) {
                 "hil: building xnavd and sim-harness (missing in {})",
                 dir.display()
             );
+            let release = dir.file_name().is_some_and(|n| n == "release");
             let st = Command::new(env!("CARGO"))
                 .args(["build", "-p", "xnavd", "-p", "sim-harness", "--bins"])
+                .args(release.then_some("--release"))
                 .current_dir(workspace_root())
                 .status()
                 .expect("run cargo build");
             assert!(st.success(), "cargo build -p xnavd -p sim-harness failed");
         }
         for (bin, src) in [
-            (&xnavd, &["firmware/xnavd", "firmware/policy", "firmware/proto"][..]),
-            (&harness, &["sim-harness/src", "firmware/proto"][..]),
+            (
+                &xnavd,
+                &["firmware/xnavd", "firmware/logic", "firmware/policy", "firmware/proto"][..],
+            ),
+            (
+                &harness,
+                &["sim-harness/src", "firmware/policy", "firmware/proto"][..],
+            ),
         ] {
             let built = mtime(bin);
             let newest = src

@@ -9,9 +9,10 @@
 //! the part after `"; policy: "` on ticks the safety supervisor overrode. Ticks without an input are counted and skipped.
 //!
 //! The model is the one the log names (`Meta.model_path`) unless `--model` says otherwise;
-//! the inner-loop kernels are the ones the log's writer used when it says (`xnavd` writes
-//! "(kernels Fused)" into `Meta.version`): fused multiply-add and separate multiply-add
-//! round differently, and bit-for-bit means the same arithmetic.
+//! the inner-loop kernels are the ones the log's writer used when it says (`Meta.kernels`,
+//! which `xnavd` and `sim-harness eval` write; older logs named them in `Meta.version`, e.g.
+//! "(kernels Fused)"): fused multiply-add and separate multiply-add round differently, and
+//! bit-for-bit means the same arithmetic.
 //!
 //! Output (stdout), one JSON object:
 //! ```json
