@@ -54,6 +54,26 @@ if have systemd-analyze && systemd-analyze security --help 2>&1 | grep -q -- --o
     rc=$?
     score="$(grep -o 'Overall exposure level for xnavd.service: .*' <<<"$sec")"
     if [ $rc -eq 0 ]; then ok "unit: $score ($(toc))"; else bad "unit: exposure above 2.0: $score"; fi
+    tic
+    # With the real-time drop-in beside it (control.realtime_priority): still clean, still
+    # <= 2.0, and it is really loaded (the base unit forbids real-time scheduling).
+    mkdir -p "$TMP/unit/xnavd.service.d"
+    cp deploy/xnavd-realtime.conf "$TMP/unit/xnavd.service.d/realtime.conf"
+    out="$(systemd-analyze verify --man=no "$TMP/unit/xnavd.service" 2>&1)"
+    vrc=$?
+    sec="$(systemd-analyze security --offline=yes --threshold=20 "$TMP/unit/xnavd.service" 2>&1)"
+    rc=$?
+    score="$(grep -o 'Overall exposure level for xnavd.service: .*' <<<"$sec")"
+    if [ $vrc -ne 0 ] || [ -n "$out" ]; then
+        bad "unit + realtime drop-in: systemd-analyze verify: $out"
+    elif ! grep -q 'RestrictRealtime=.*may acquire realtime' <<<"$sec"; then
+        bad "unit + realtime drop-in: the drop-in was not applied"
+    elif [ $rc -ne 0 ]; then
+        bad "unit + realtime drop-in: exposure above 2.0: $score"
+    else
+        ok "unit + realtime drop-in: verify silent, $score ($(toc))"
+    fi
+    rm -rf "$TMP/unit/xnavd.service.d"
 else
     skipped "unit: systemd-analyze with --offline (systemd >= 252) not installed"
 fi

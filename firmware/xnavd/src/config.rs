@@ -228,6 +228,11 @@ pub struct ControlConfig {
     /// Exact head Shapley values (all 2^14 coalitions) per second, computed on their own
     /// thread beside the loop and recorded next to DeepSHAP; 0 turns it off.
     pub exact_head_shapley_hz: f32,
+    /// SCHED_FIFO priority (1-99) of the control-loop thread, so that nothing else on the
+    /// companion delays a tick; 0 (the default) keeps normal scheduling. The shipped unit
+    /// forbids real-time scheduling: install `deploy/xnavd-realtime.conf` beside it (see
+    /// `deploy/README.md`) when this is on, or the request is refused and logged.
+    pub realtime_priority: u8,
 }
 
 impl Default for ControlConfig {
@@ -238,6 +243,7 @@ impl Default for ControlConfig {
             fallback_hz: 20.0,
             overrun_log_interval_s: 5.0,
             exact_head_shapley_hz: 10.0,
+            realtime_priority: 0,
         }
     }
 }
@@ -572,6 +578,12 @@ impl Config {
             0.0,
             self.control.rate_hz,
         )?;
+        if self.control.realtime_priority > 99 {
+            bail!(
+                "control.realtime_priority: {} is not a SCHED_FIFO priority (1-99, or 0 for normal scheduling)",
+                self.control.realtime_priority
+            );
+        }
         range(
             "control.overrun_log_interval_s",
             self.control.overrun_log_interval_s,
@@ -873,6 +885,10 @@ mod tests {
     fn bad_values_name_the_field() {
         for (toml, field) in [
             ("[control]\nrate_hz = 0.0\n", "control.rate_hz"),
+            (
+                "[control]\nrealtime_priority = 100\n",
+                "control.realtime_priority",
+            ),
             ("[limits]\nmax_v_xy = -1.0\n", "limits.max_v_xy"),
             ("[limits]\nmax_climb = nan\n", "limits.max_climb"),
             ("[limits]\nmin_height_m = -1.0\n", "limits.min_height_m"),

@@ -17,6 +17,7 @@ pub mod hw;
 pub mod link;
 pub mod logging;
 pub mod recording;
+pub mod sched;
 pub mod sdnotify;
 pub mod slots;
 pub mod ticker;

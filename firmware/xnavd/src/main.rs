@@ -350,9 +350,19 @@ fn run(path: &Path) -> Result<(), Failure> {
         }
         None => None,
     };
+    let realtime_priority = cfg.control.realtime_priority;
     let loop_thread = std::thread::Builder::new()
         .name("xnav-loop".into())
-        .spawn(move || control.run(&stop_loop))
+        .spawn(move || {
+            match xnavd::sched::set_thread_fifo(realtime_priority) {
+                Ok(true) => {
+                    tracing::info!("control loop under SCHED_FIFO, priority {realtime_priority}")
+                }
+                Ok(false) => {}
+                Err(msg) => tracing::warn!("{msg}"),
+            }
+            control.run(&stop_loop)
+        })
         .context("starting the control-loop thread")
         .map_err(Failure::Run)?;
     let _ = notifier.ready("control loop running");

@@ -63,7 +63,9 @@ fn soak_ten_minutes_at_60_hz() {
 /// `XNAV_HIL_LATENCY_S` seconds per camera rate, default 60): 30 and 60 Hz cameras, the
 /// daemon's default `control.rate_hz` (60) for the first and 90 for the second (the rate
 /// is a cap and must sit above the camera's), the goal seeker in stones. Run it with the
-/// release binaries: `cargo test --release -p xnav-hil -- --nocapture latency`.
+/// release binaries: `cargo test --release -p xnav-hil -- --nocapture latency`;
+/// `XNAV_HIL_REALTIME_PRIORITY=N` flies the daemon with `control.realtime_priority = N`
+/// (SCHED_FIFO; needs root or an RLIMIT_RTPRIO of N).
 #[test]
 fn latency_frame_driven_30_and_60_hz_camera() {
     if std::env::var("XNAV_HIL_LATENCY").as_deref() != Ok("1") {
@@ -74,6 +76,10 @@ fn latency_frame_driven_30_and_60_hz_camera() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(60.0);
+    let rt: u8 = std::env::var("XNAV_HIL_REALTIME_PRIORITY")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
     for (cam, rate) in [(30.0, 60.0), (60.0, 90.0)] {
         let name = format!("latency_{cam:.0}hz");
         let mut fl = Flight::new(&name, models::seeker(), 70.0);
@@ -82,13 +88,13 @@ fn latency_frame_driven_30_and_60_hz_camera() {
         fl.duration_s = secs;
         fl.stop_on_outcome = false;
         fl.camera_hz = cam;
-        fl.xnavd_overrides = format!("[control]\nrate_hz = {rate:.1}\n");
+        fl.xnavd_overrides = format!("[control]\nrate_hz = {rate:.1}\nrealtime_priority = {rt}\n");
         let f = fl.fly();
         f.assert_invariants();
         let lat = &f.summary["latency_ms"];
         let stats = f.loop_stats().expect("loop statistics in the daemon log");
         let line = format!(
-            "latency camera {cam} Hz (rate cap {rate} Hz), {secs:.0} s: {} setpoints ({} unsafe), \
+            "latency camera {cam} Hz (rate cap {rate} Hz, SCHED_FIFO priority {rt}), {secs:.0} s: {} setpoints ({} unsafe), \
              frame-to-setpoint p50 {} ms p99 {} ms max {} ms over {} samples ({}); \
              tick p50 {} us p99 {} us max {} us",
             f.count("setpoints_received"),
