@@ -43,13 +43,97 @@ pub fn depth_to_input(
     if !(scale.is_finite() && scale > 0.0 && max_m.is_finite() && max_m > 0.0) {
         return Err(PreprocessError::BadScale);
     }
-    let nearest_m = frame
+    // No return (0) as the largest value, so that the minimum vectorises; u16::MAX is a
+    // real (65.5 m) reading only if the frame holds one.
+    let nearest_raw = frame
         .data
         .iter()
-        .filter(|&&v| v != 0)
+        .map(|&v| v.wrapping_sub(1))
         .min()
-        .map_or(f32::INFINITY, |&v| v as f32 * scale);
-    // Metres of one raw sample, no return (0) as far, clipped to max_m.
+        .map(|v| v.wrapping_add(1))
+        .filter(|&v| v != 0);
+    let nearest_m = nearest_raw.map_or(f32::INFINITY, |v| v as f32 * scale);
+    if w >= DEPTH_W && w <= FAST_MAX_W {
+        area_resize_by_columns(frame, max_m, out);
+    } else {
+        area_resize_reference(frame, max_m, out);
+    }
+    Ok(nearest_m)
+}
+
+/// Widest frame [`area_resize_by_columns`] takes (the D435 streams at most 1280 columns);
+/// its column table lives on the stack.
+const FAST_MAX_W: usize = 1280;
+
+/// The area average with each source column's share of its (at most two, as the frame is
+/// at least 100 wide) output columns worked out once per frame instead of once per pixel:
+/// per pixel one nearness and two multiply-adds. The same weights as
+/// [`area_resize_reference`], summed in another order (equal to ~1e-7).
+fn area_resize_by_columns(frame: &DepthFrame<'_>, max_m: f32, out: &mut DepthImage) {
+    let (w, h) = (frame.width, frame.height);
+    let (scale, max_m) = (frame.depth_scale_m as f64, max_m as f64);
+    let k = scale / max_m;
+    let sy = h as f64 / DEPTH_H as f64;
+    let sx = w as f64 / DEPTH_W as f64;
+    // Source column x covers [x, x + 1): `w0` of it falls into output column `col[x]`, the
+    // rest (`w1`) into the next one.
+    let mut col = [0u8; FAST_MAX_W];
+    let mut w0 = [0.0f64; FAST_MAX_W];
+    let mut w1 = [0.0f64; FAST_MAX_W];
+    for x in 0..w {
+        let ox = ((x as f64 / sx).floor() as usize).min(DEPTH_W - 1);
+        let edge = (ox + 1) as f64 * sx;
+        let (a, b) = (x as f64, x as f64 + 1.0);
+        col[x] = ox as u8;
+        w0[x] = (b.min(edge) - a.max(ox as f64 * sx)).max(0.0);
+        w1[x] = if ox + 1 < DEPTH_W {
+            (b - edge).max(0.0)
+        } else {
+            0.0
+        };
+    }
+    // Per output row: the source rows' nearness, weighted by their share of the row,
+    // summed column by column (contiguous: vectorises), then the columns folded into the
+    // 100 output cells with the table above.
+    let mut col_acc = [0.0f32; FAST_MAX_W];
+    let col_acc = &mut col_acc[..w];
+    let area = sy * sx;
+    for (oy, out_row) in out.chunks_exact_mut(DEPTH_W).enumerate() {
+        col_acc.fill(0.0);
+        let (y0, y1) = (oy as f64 * sy, (oy + 1) as f64 * sy);
+        let mut y = y0.floor() as usize;
+        while (y as f64) < y1 && y < h {
+            let wy = (y1.min(y as f64 + 1.0) - y0.max(y as f64)).max(0.0);
+            let src = &frame.data[y * w..(y + 1) * w];
+            let (wy32, k32) = (wy as f32, k as f32);
+            for (acc, &raw) in col_acc.iter_mut().zip(src) {
+                // Nearness 1 - min(d, max_m)/max_m = max(0, 1 - raw * scale/max_m); no
+                // return (0) is far, i.e. exactly 0. Branch-free f32 (a few rows per
+                // column: the sum stays within 1e-6 of the f64 one), so it vectorises.
+                let near = (1.0 - f32::from(raw) * k32).max(0.0);
+                let weight = if raw == 0 { 0.0 } else { wy32 };
+                *acc += weight * near;
+            }
+            y += 1;
+        }
+        let mut row_acc = [0.0f64; DEPTH_W + 1];
+        for (x, &c) in col_acc.iter().enumerate() {
+            let ox = col[x] as usize;
+            let c = f64::from(c);
+            row_acc[ox] += w0[x] * c;
+            row_acc[ox + 1] += w1[x] * c;
+        }
+        for (o, acc) in out_row.iter_mut().zip(&row_acc[..DEPTH_W]) {
+            *o = (acc / area).clamp(0.0, 1.0) as f32;
+        }
+    }
+}
+
+/// The area average computed cell by cell, straight from its definition: any frame size
+/// (also narrower than the grid), and the reference the column version is tested against.
+fn area_resize_reference(frame: &DepthFrame<'_>, max_m: f32, out: &mut DepthImage) {
+    let (w, h) = (frame.width, frame.height);
+    let scale = frame.depth_scale_m;
     // Nearness of one raw sample (1 - d/max_m): no return (0) is far, i.e. exactly 0.
     let depth_m = |raw: u16| -> f64 {
         if raw == 0 {
@@ -88,7 +172,6 @@ pub fn depth_to_input(
             *o = (acc / area).clamp(0.0, 1.0) as f32;
         }
     }
-    Ok(nearest_m)
 }
 
 #[cfg(test)]
@@ -157,6 +240,56 @@ mod tests {
         assert!((out[0] - 0.6).abs() < 1e-5);
         assert!((out[33] - 0.2).abs() < 1e-4, "{}", out[33]);
         assert!(out[34].abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_column_version_equals_the_reference_at_every_camera_size() {
+        let mut seed = 0x2545_f491_4f6c_dd1du64;
+        let mut rnd = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            seed
+        };
+        for (w, h) in [
+            (848, 480),
+            (640, 480),
+            (1280, 720),
+            (424, 240),
+            (212, 120),
+            (100, 80),
+            (101, 79),
+            (333, 7),
+        ] {
+            // Depths up to 15 m (some beyond max_m = 10), a quarter without a return.
+            let data: Vec<u16> = (0..w * h)
+                .map(|_| {
+                    let r = rnd();
+                    if r % 4 == 0 {
+                        0
+                    } else {
+                        (r >> 8) as u16 % 15000
+                    }
+                })
+                .collect();
+            let f = frame(w, h, &data);
+            let mut fast = [0.0f32; DEPTH_LEN];
+            let mut slow = [0.0f32; DEPTH_LEN];
+            area_resize_by_columns(&f, 10.0, &mut fast);
+            area_resize_reference(&f, 10.0, &mut slow);
+            let worst = fast
+                .iter()
+                .zip(&slow)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(worst <= 1e-6, "{w}x{h}: differs by {worst}");
+            let mut via = [0.0f32; DEPTH_LEN];
+            depth_to_input(&f, 10.0, &mut via).unwrap();
+            assert_eq!(
+                via, fast,
+                "{w}x{h}: depth_to_input takes the column version"
+            );
+        }
     }
 
     #[test]
