@@ -53,7 +53,7 @@ pub fn depth_to_input(
         .map(|v| v.wrapping_add(1))
         .filter(|&v| v != 0);
     let nearest_m = nearest_raw.map_or(f32::INFINITY, |v| v as f32 * scale);
-    if w >= DEPTH_W && w <= FAST_MAX_W {
+    if (DEPTH_W..=FAST_MAX_W).contains(&w) {
         area_resize_by_columns(frame, max_m, out);
     } else {
         area_resize_reference(frame, max_m, out);
