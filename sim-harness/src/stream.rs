@@ -68,6 +68,12 @@ impl DepthStreamer {
         self.dest
     }
 
+    /// The id the next [`DepthStreamer::send_frame`] gives its frame (to announce a frame
+    /// before it leaves).
+    pub fn next_frame_id(&self) -> u32 {
+        self.next_id
+    }
+
     /// Send one z16 frame (`width * height` pixels, `depth_scale_um` micrometres per unit,
     /// 1000 = millimetres) stamped `stamp_us` (sim time). Returns its frame id.
     pub fn send_frame(

@@ -52,6 +52,18 @@ impl CameraThread {
         let (tx, rx) = mpsc::channel();
         let sh = shared.clone();
         let (w, h) = (cfg.width as u16, cfg.height as u16);
+        let px = cfg.width.saturating_mul(cfg.height);
+        if u16::try_from(cfg.width).is_err()
+            || u16::try_from(cfg.height).is_err()
+            || px > xnav_proto::camera::MAX_PIXELS
+        {
+            anyhow::bail!(
+                "camera {}x{}: more than the {} pixels a streamed depth frame holds",
+                cfg.width,
+                cfg.height,
+                xnav_proto::camera::MAX_PIXELS
+            );
+        }
         let scale_um = (cfg.depth_scale_m as f64 * 1e6).round().max(1.0) as u32;
         let handle = std::thread::Builder::new()
             .name("sim-camera".into())
@@ -92,9 +104,14 @@ impl CameraThread {
                         cam.render(&world, &pose)
                     };
                     render_ms.push(t0.elapsed().as_secs_f64() * 1e3);
-                    if let Ok(id) = streamer.send_frame(stamp_us, w, h, scale_um, frame) {
-                        let _ = tx.send((id, (stamp_us / 1000) as u32, Instant::now()));
-                    }
+                    // Announced before its first datagram leaves: a fast companion's setpoint
+                    // made from this frame can reach the emulator before this thread runs
+                    // again, and must be judged against this frame, not the one before.
+                    // (`send_frame` refuses only a size that does not fit the stream,
+                    // refused above before the thread starts.)
+                    let id = streamer.next_frame_id();
+                    let _ = tx.send((id, (stamp_us / 1000) as u32, Instant::now()));
+                    let _ = streamer.send_frame(stamp_us, w, h, scale_um, frame);
                 }
                 rep.stream = streamer.stats;
                 rep.render_ms = Percentiles::of(&render_ms);

@@ -41,7 +41,8 @@ pub struct HilResult {
     pub metrics: EpisodeMetrics,
     /// The autopilot's side: setpoints, unsafe ones, modes, rejected frames.
     pub fc: FcSummary,
-    /// Frame-to-setpoint latency (ms: setpoint arrival minus the frame leaving the harness),
+    /// Frame-to-setpoint latency (ms: setpoint arrival minus the frame starting to leave the
+    /// harness),
     /// measured when the companion writes the stamp (ms) of the frame a setpoint was made
     /// from into its `time_boot_ms`; empty unless at least half the setpoints match.
     pub latency_ms: Percentiles,
