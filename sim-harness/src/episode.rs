@@ -36,6 +36,24 @@ pub enum Outcome {
 }
 
 impl Outcome {
+    /// How the flight in `sim` has ended so far, by the paper's rules (timeouts are the
+    /// caller's): crashed, within `success_radius_m` of the goal in 3-D, or out of the
+    /// square or above `max_height_m`. The one rule for lockstep episodes, HIL and
+    /// external-pose flights.
+    pub fn of(sim: &Sim, success_radius_m: f32, max_height_m: f32) -> Option<Outcome> {
+        let s = sim.state();
+        let half = sim.world().half_size();
+        if sim.crash().is_some() {
+            Some(Outcome::Crash)
+        } else if (s.pos - sim.world().goal()).length() <= success_radius_m {
+            Some(Outcome::Success)
+        } else if s.pos.x.abs() > half || s.pos.y.abs() > half || s.height() > max_height_m {
+            Some(Outcome::OutOfArea)
+        } else {
+            None
+        }
+    }
+
     /// The name used in JSON and logs.
     pub fn as_str(self) -> &'static str {
         match self {
@@ -605,19 +623,8 @@ impl Env {
         let goal_m = (s.pos - goal).length();
         let nearest = sim.query_nearest(OBSTACLE_QUERY_M).min(OBSTACLE_QUERY_M);
         self.min_obstacle_m = self.min_obstacle_m.min(nearest).min(sim.min_nearest_m());
-        let half = sim.world().half_size();
-        let outcome = if sim.crash().is_some() {
-            Some(Outcome::Crash)
-        } else if goal_m <= self.cfg.success_radius_m {
-            Some(Outcome::Success)
-        } else if s.pos.x.abs() > half || s.pos.y.abs() > half || s.height() > self.cfg.max_height_m
-        {
-            Some(Outcome::OutOfArea)
-        } else if self.steps >= self.cfg.max_steps {
-            Some(Outcome::Timeout)
-        } else {
-            None
-        };
+        let outcome = Outcome::of(sim, self.cfg.success_radius_m, self.cfg.max_height_m)
+            .or((self.steps >= self.cfg.max_steps).then_some(Outcome::Timeout));
         let crash = sim.crash().copied();
         let lim = |s: &ActionSpec| s.low.abs().max(s.high.abs());
         let (vz_lim, yaw_lim) = match self.cfg.action_set() {

@@ -100,10 +100,7 @@ fn area_resize_by_columns(frame: &DepthFrame<'_>, max_m: f32, out: &mut DepthIma
     let area = sy * sx;
     for (oy, out_row) in out.chunks_exact_mut(DEPTH_W).enumerate() {
         col_acc.fill(0.0);
-        let (y0, y1) = (oy as f64 * sy, (oy + 1) as f64 * sy);
-        let mut y = y0.floor() as usize;
-        while (y as f64) < y1 && y < h {
-            let wy = (y1.min(y as f64 + 1.0) - y0.max(y as f64)).max(0.0);
+        for (y, wy) in rows_under(oy, sy, h) {
             let src = &frame.data[y * w..(y + 1) * w];
             let (wy32, k32) = (wy as f32, k as f32);
             for (acc, &raw) in col_acc.iter_mut().zip(src) {
@@ -114,7 +111,6 @@ fn area_resize_by_columns(frame: &DepthFrame<'_>, max_m: f32, out: &mut DepthIma
                 let weight = if raw == 0 { 0.0 } else { wy32 };
                 *acc += weight * near;
             }
-            y += 1;
         }
         let mut row_acc = [0.0f64; DEPTH_W + 1];
         for (x, &c) in col_acc.iter().enumerate() {
@@ -127,6 +123,15 @@ fn area_resize_by_columns(frame: &DepthFrame<'_>, max_m: f32, out: &mut DepthIma
             *o = (acc / area).clamp(0.0, 1.0) as f32;
         }
     }
+}
+
+/// The source rows under output row `oy` (`sy` source rows per output row, `h` rows in
+/// all), each with the share of it that falls into that output row.
+fn rows_under(oy: usize, sy: f64, h: usize) -> impl Iterator<Item = (usize, f64)> {
+    let (y0, y1) = (oy as f64 * sy, (oy + 1) as f64 * sy);
+    (y0.floor() as usize..h)
+        .take_while(move |&y| (y as f64) < y1)
+        .map(move |y| (y, (y1.min(y as f64 + 1.0) - y0.max(y as f64)).max(0.0)))
 }
 
 /// The area average computed cell by cell, straight from its definition: any frame size
@@ -149,10 +154,7 @@ fn area_resize_reference(frame: &DepthFrame<'_>, max_m: f32, out: &mut DepthImag
     let mut row_acc = [0.0f64; DEPTH_W];
     for (oy, out_row) in out.chunks_exact_mut(DEPTH_W).enumerate() {
         row_acc.fill(0.0);
-        let (y0, y1) = (oy as f64 * sy, (oy + 1) as f64 * sy);
-        let mut y = y0.floor() as usize;
-        while (y as f64) < y1 && y < h {
-            let wy = (y1.min(y as f64 + 1.0) - y0.max(y as f64)).max(0.0);
+        for (y, wy) in rows_under(oy, sy, h) {
             let src = &frame.data[y * w..(y + 1) * w];
             for (ox, acc) in row_acc.iter_mut().enumerate() {
                 let (x0, x1) = (ox as f64 * sx, (ox + 1) as f64 * sx);
@@ -165,7 +167,6 @@ fn area_resize_reference(frame: &DepthFrame<'_>, max_m: f32, out: &mut DepthImag
                 }
                 *acc += wy * s;
             }
-            y += 1;
         }
         let area = sy * sx;
         for (o, acc) in out_row.iter_mut().zip(&row_acc) {

@@ -278,18 +278,9 @@ impl ExternalPose {
             }
             let _ = att;
             if updates > 0 && outcome.is_none() && takeover_s.is_some() {
-                let s = *self.sim.state();
                 min_obstacle = min_obstacle.min(self.sim.nearest_m());
-                let half = self.sim.world().half_size();
-                outcome = if self.sim.crash().is_some() {
-                    Some(Outcome::Crash)
-                } else if (s.pos - goal).length() <= self.cfg.success_radius_m {
-                    Some(Outcome::Success)
-                } else if s.pos.x.abs() > half || s.pos.y.abs() > half {
-                    Some(Outcome::OutOfArea)
-                } else {
-                    None
-                };
+                // External-pose flights have no height ceiling (their config has none).
+                outcome = Outcome::of(&self.sim, self.cfg.success_radius_m, f32::INFINITY);
             }
             if (outcome.is_some() && self.cfg.stop_on_outcome) || stop() {
                 break;

@@ -144,7 +144,6 @@ impl Hil {
         }
         let mut companion_at: Option<u64> = None;
         let goal = self.sim.world().goal();
-        let half = self.sim.world().half_size();
         let mut last_check = Instant::now();
         let mut link_empty_at = 0.0f64;
         loop {
@@ -225,23 +224,12 @@ impl Hil {
             // Judge (the nearest-obstacle query is not free: 10 Hz is plenty).
             if last_check.elapsed() >= Duration::from_millis(100) || self.sim.crash().is_some() {
                 last_check = Instant::now();
-                let s = *self.sim.state();
                 min_obstacle = min_obstacle
                     .min(self.sim.query_nearest(OBSTACLE_QUERY_M))
                     .min(self.sim.min_nearest_m());
                 if outcome.is_none() {
-                    outcome = if self.sim.crash().is_some() {
-                        Some(Outcome::Crash)
-                    } else if (s.pos - goal).length() <= self.cfg.success_radius_m {
-                        Some(Outcome::Success)
-                    } else if s.pos.x.abs() > half
-                        || s.pos.y.abs() > half
-                        || s.height() > self.cfg.max_height_m
-                    {
-                        Some(Outcome::OutOfArea)
-                    } else {
-                        None
-                    };
+                    outcome =
+                        Outcome::of(&self.sim, self.cfg.success_radius_m, self.cfg.max_height_m);
                 }
                 if (outcome.is_some() && self.cfg.stop_on_outcome) || stop() {
                     break;
