@@ -86,6 +86,11 @@ pub fn spawn(
     let handle = std::thread::Builder::new()
         .name("xnav-exact".into())
         .spawn(move || {
+            if let Err(msg) =
+                crate::sched::lower_thread_priority(crate::sched::helper_nice::EXACT_LANE)
+            {
+                tracing::warn!("{msg}");
+            }
             let mut next = Instant::now();
             while !stop.load(Ordering::Relaxed) {
                 let now = Instant::now();

@@ -384,7 +384,14 @@ impl Recorder {
         let stop2 = stop.clone();
         let thread = std::thread::Builder::new()
             .name("xnav-recorder".into())
-            .spawn(move || worker.run(&stop2))
+            .spawn(move || {
+                if let Err(msg) =
+                    crate::sched::lower_thread_priority(crate::sched::helper_nice::RECORDER)
+                {
+                    tracing::warn!("{msg}");
+                }
+                worker.run(&stop2)
+            })
             .context("starting the recorder thread")?;
         Ok((
             Recorder {

@@ -28,6 +28,64 @@ pub fn set_thread_fifo(priority: u8) -> Result<bool, String> {
     ))
 }
 
+/// How far below the process's own priority a helper thread runs (nice steps): the
+/// exact-Shapley lane works only in time the loop leaves over, the recorder a little
+/// behind the loop. Why: on a companion with few cores a helper that holds a core when a
+/// frame arrives delays the tick by up to a scheduler slice (milliseconds); a lower
+/// priority lets the waking loop take the core at once.
+pub mod helper_nice {
+    /// The exact head Shapley lane (10 Hz is all it needs; it yields to everything).
+    pub const EXACT_LANE: i32 = 19;
+    /// The flight recorder (it must keep up with the loop, which a short queue covers).
+    pub const RECORDER: i32 = 5;
+}
+
+/// Lower the calling thread's priority by `delta` nice steps (clamped to 19). Lowering is
+/// allowed to every process; a refusal (a seccomp filter without `setpriority`) comes back
+/// as the message to log, and the thread then runs at the process's priority.
+pub fn lower_thread_priority(delta: i32) -> Result<i32, String> {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: gettid has no arguments and cannot fail.
+        let tid = unsafe { libc::gettid() } as libc::id_t;
+        // SAFETY: plain syscalls on the calling thread's own id. getpriority returns the
+        // nice value (-20..19), so -1 is a valid answer: errno tells an error apart.
+        let now = unsafe {
+            *libc::__errno_location() = 0;
+            libc::getpriority(libc::PRIO_PROCESS, tid)
+        };
+        // SAFETY: reading errno right after the call on the same thread.
+        if now == -1 && unsafe { *libc::__errno_location() } != 0 {
+            return Err(format!(
+                "helper thread priority: getpriority failed ({})",
+                std::io::Error::last_os_error()
+            ));
+        }
+        let want = (now + delta.max(0)).min(19);
+        // SAFETY: as above; only the calling thread is changed.
+        if unsafe { libc::setpriority(libc::PRIO_PROCESS, tid, want) } != 0 {
+            return Err(format!(
+                "helper thread priority: setpriority({want}) refused ({}); it runs at the \
+                 control loop's priority (the unit's system-call filter must allow setpriority)",
+                std::io::Error::last_os_error()
+            ));
+        }
+        Ok(want)
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let _ = delta;
+        Ok(0)
+    }
+}
+
+/// The calling thread's nice value.
+#[cfg(target_os = "linux")]
+pub fn thread_nice() -> i32 {
+    // SAFETY: plain syscalls on the calling thread's own id.
+    unsafe { libc::getpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t) }
+}
+
 /// The calling thread's scheduling policy is SCHED_FIFO.
 pub fn thread_is_fifo() -> bool {
     // SAFETY: no arguments besides the calling thread's id (0); only reads.
@@ -55,5 +113,21 @@ mod tests {
         })
         .join()
         .unwrap();
+    }
+
+    #[test]
+    fn a_helper_thread_runs_below_the_thread_that_started_it_and_others_keep_theirs() {
+        let base = thread_nice();
+        std::thread::spawn(move || {
+            let got = lower_thread_priority(helper_nice::RECORDER).expect("lowering is allowed");
+            assert_eq!(got, (base + helper_nice::RECORDER).min(19));
+            assert_eq!(thread_nice(), got);
+            assert!(thread_nice() > base || base == 19);
+            let got = lower_thread_priority(helper_nice::EXACT_LANE).unwrap();
+            assert_eq!(got, 19, "clamped to the lowest priority");
+        })
+        .join()
+        .unwrap();
+        assert_eq!(thread_nice(), base, "only the helper thread was changed");
     }
 }

@@ -37,10 +37,10 @@ pub struct NoReturn {
 }
 
 impl NoReturn {
-    /// Count the pixels of a row-major `width` x `height` frame without a return. Why here
-    /// and not in the preprocessing: the network input averages "no return" into "far"
-    /// and cannot tell a blank frame from open space; the loop needs the raw count to
-    /// refuse one. An empty or mis-sized frame counts as all blank.
+    /// The share of a row-major `width` x `height` frame's pixels without a return. Why
+    /// the loop needs it: the network input averages "no return" into "far" and cannot
+    /// tell a blank frame from open space; the raw count lets the loop refuse one. An empty
+    /// or mis-sized frame counts as all blank.
     pub fn measure(width: usize, height: usize, data: &[u16]) -> NoReturn {
         if width == 0 || height == 0 || width.checked_mul(height) != Some(data.len()) {
             return NoReturn {
@@ -50,14 +50,8 @@ impl NoReturn {
         }
         let (x0, x1) = (width / 3, width - width / 3);
         let (y0, y1) = (height / 3, height - height / 3);
-        let (mut all, mut mid) = (0usize, 0usize);
-        for (y, row) in data.chunks_exact(width).enumerate() {
-            let blank = row.iter().filter(|&&v| v == 0).count();
-            all += blank;
-            if (y0..y1).contains(&y) {
-                mid += row[x0..x1].iter().filter(|&&v| v == 0).count();
-            }
-        }
+        let (all, mid) =
+            xnav_policy::preprocess::no_return_counts(width, data).unwrap_or((data.len(), 0));
         let centre_px = (x1 - x0) * (y1 - y0);
         NoReturn {
             whole: all as f32 / data.len() as f32,
