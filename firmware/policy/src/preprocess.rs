@@ -184,15 +184,16 @@ fn area_resize_by_columns(frame: &DepthFrame<'_>, max_m: f32, out: &mut DepthIma
     // Per output row: the source rows' nearness, weighted by their share of the row,
     // summed column by column (contiguous: vectorises), then the columns folded into the
     // 100 output cells with the table above.
-    let mut col_acc = [0.0f32; FAST_MAX_W];
-    let col_acc = &mut col_acc[..w];
+    // `widest` zero columns past the frame's last, for the padded terms of the last cells.
+    let widest = span.iter().copied().max().unwrap_or(1);
+    let mut col_acc = [0.0f32; FAST_MAX_W + MAX_SPAN];
     let area = sy * sx;
     for (oy, out_row) in out.chunks_exact_mut(DEPTH_W).enumerate() {
-        col_acc.fill(0.0);
+        col_acc[..w].fill(0.0);
         for (y, wy) in rows_under(oy, sy, h) {
             let src = &frame.data[y * w..(y + 1) * w];
             let (wy32, k32) = (wy as f32, k as f32);
-            for (acc, &raw) in col_acc.iter_mut().zip(src) {
+            for (acc, &raw) in col_acc[..w].iter_mut().zip(src) {
                 // Nearness 1 - min(d, max_m)/max_m = max(0, 1 - raw * scale/max_m); no
                 // return (0) is far, i.e. exactly 0. Branch-free f32 (a few rows per
                 // column: the sum stays within 1e-6 of the f64 one), so it vectorises.
@@ -201,10 +202,13 @@ fn area_resize_by_columns(frame: &DepthFrame<'_>, max_m: f32, out: &mut DepthIma
                 *acc += weight * near;
             }
         }
+        // Every cell takes `widest` terms, the missing ones with share 0 (adding +0 changes
+        // no sum): a trip count that changes from cell to cell cost a branch miss per cell,
+        // most of the time of a small frame.
         for (ox, o) in out_row.iter_mut().enumerate() {
-            let cols = &col_acc[first[ox]..(first[ox] + span[ox]).min(w)];
+            let cols = &col_acc[first[ox]..first[ox] + widest];
             let mut acc = 0.0f64;
-            for (wx, &c) in share[ox].iter().zip(cols) {
+            for (wx, &c) in share[ox][..widest].iter().zip(cols) {
                 acc += wx * f64::from(c);
             }
             *o = (acc / area).clamp(0.0, 1.0) as f32;
