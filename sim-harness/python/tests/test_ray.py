@@ -71,3 +71,31 @@ def test_tune_sweep_reports_every_trial(tmp_path):
         assert 1 <= t["episodes"] <= 2  # ASHA may stop one after its first episode
         assert 0.0 <= t["success_rate"] <= 1.0 and 0.0 <= t["crash_rate"] <= 1.0
     assert out["best"] in trials
+
+
+def test_training_seed_sweep_trains_one_learner_per_seed(tmp_path):
+    r = subprocess.run([sys.executable, "scripts/ray_train_sweep.py", "--num-cpus", "2",
+                        "--seeds", "2", "--iterations", "2", "--population", "3", "--elite", "2",
+                        "--episodes", "1", "--val-episodes", "2", "--max-steps", "30",
+                        "--storage", str(tmp_path)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = last_json(r.stdout)
+    trials = out["trials"]
+    assert [t["train_seed"] for t in trials] == [0, 1], "one trial per training seed"
+    for t in trials:
+        assert [c["iteration"] for c in t["curve"]] == [1, 2], "a learning curve per trial"
+        for c in t["curve"]:
+            assert 0.0 <= c["val_success_rate"] <= 1.0 and 0.0 <= c["val_crash_rate"] <= 1.0
+            assert math.isfinite(c["train_return"])
+        assert 0.3 <= t["final"]["speed"] <= 1.0 and 0.0 <= t["final"]["brake"] <= 1.0
+    assert trials[0]["final"] != trials[1]["final"], "different seeds, different learners"
+    finals = [t["curve"][-1]["val_success_rate"] for t in trials]
+    assert out["final_val_success"]["min"] == min(finals)
+
+
+def test_training_seed_sweep_refuses_overlapping_seed_sets():
+    r = subprocess.run([sys.executable, "scripts/ray_train_sweep.py", "--seeds", "2",
+                        "--train-seed", "100", "--val-seed", "105"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "overlap the held-out seeds" in r.stderr, r.stderr
