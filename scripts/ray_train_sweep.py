@@ -84,6 +84,30 @@ def trial(config: dict[str, Any]) -> None:
                      **{f"p_{k}": float(v) for k, v in zip(PARAMS, mu)}})
 
 
+def judge(a: argparse.Namespace) -> int:
+    """Fly one trial's final parameters on a seed range (e.g. the report seeds)."""
+    import gymnasium as gym
+    import xnav_gym  # noqa: F401
+
+    with open(a.judge) as f:
+        sweep = json.loads(f.read().strip().splitlines()[-1])
+    [t] = [t for t in sweep["trials"] if t["train_seed"] == a.judge_trial][:1] or [None]
+    if t is None:
+        print(f"ray_train_sweep: no trial with training seed {a.judge_trial} in {a.judge}", file=sys.stderr)
+        return 2
+    p = np.array([t["final"][k] for k in PARAMS])
+    cfg = {"max_steps": a.max_steps} if a.max_steps else None
+    env = gym.make("xnav_gym:xnav/" + sweep["world"].capitalize() + "-v0", actions="height_hold",
+                   config=cfg).unwrapped
+    ref = env.reference_depth()
+    outs = [fly(env, ref, p, a.judge_seed + k)[1] for k in range(a.judge_episodes)]
+    n = len(outs)
+    print(json.dumps({"world": sweep["world"], "train_seed": a.judge_trial, "params": t["final"],
+                      "episodes": n, "seed": a.judge_seed,
+                      **{o: outs.count(o) for o in ("success", "crash", "timeout", "out_of_area")}}))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=4, help="training seeds 0..N-1 (one trial each)")
@@ -103,7 +127,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local instance")
     ap.add_argument("--storage", default=None,
                     help="Tune's results directory (default: a fresh temporary one)")
+    ap.add_argument("--judge", default=None, metavar="SWEEP_JSON",
+                    help="no sweep: fly the final parameters of --judge-trial from a sweep's "
+                         "output (its last JSON line) on --judge-episodes from --judge-seed, "
+                         "one process, and print one summary line")
+    ap.add_argument("--judge-trial", type=int, default=0, help="training seed of the trial to judge")
+    ap.add_argument("--judge-seed", type=int, default=100_000)
+    ap.add_argument("--judge-episodes", type=int, default=100)
     a = ap.parse_args(argv)
+    if a.judge is not None:
+        return judge(a)
     if min(a.seeds, a.iterations, a.population, a.episodes, a.val_episodes) < 1:
         ap.error("--seeds, --iterations, --population, --episodes and --val-episodes must be >= 1")
     if not 1 <= a.elite <= a.population:
