@@ -505,11 +505,11 @@ fn forward_impl<M: Madd>(w: &Weights, a: &mut Acts, depth: &DepthImage, state: &
         a.dpad[(y + 1) * wp + 1..(y + 1) * wp + 1 + DEPTH_W].copy_from_slice(row);
     }
     kernels::conv1::<M>(&a.dpad, DEPTH_H, DEPTH_W, &w.conv1_w, &w.conv1_b, &mut a.z1);
-    kernels::pool_relu(&a.z1, DEPTH_H, DEPTH_W, &mut a.p1, W1 + 2, W1 + 3);
-    kernels::conv8::<M>(&a.p1, H1, W1, &w.conv2_w, &w.conv2_b, &mut a.z2);
-    kernels::pool_relu(&a.z2, H1, W1, &mut a.p2, W2 + 2, W2 + 3);
-    kernels::conv8::<M>(&a.p2, H2, W2, &w.conv3_w, &w.conv3_b, &mut a.z3);
-    kernels::pool_relu(&a.z3, H2, W2, &mut a.p3, W3, 0);
+    kernels::pool_relu::<M>(&a.z1, DEPTH_H, DEPTH_W, &mut a.p1, W1 + 2, W1 + 3);
+    kernels::conv8_wino::<M>(&a.p1, H1, W1, &w.conv2_w, &w.conv2_u, &w.conv2_b, &mut a.z2);
+    kernels::pool_relu::<M>(&a.z2, H1, W1, &mut a.p2, W2 + 2, W2 + 3);
+    kernels::conv8_wino::<M>(&a.p2, H2, W2, &w.conv3_w, &w.conv3_u, &w.conv3_b, &mut a.z3);
+    kernels::pool_relu::<M>(&a.z3, H2, W2, &mut a.p3, W3, 0);
     let mut sum = Z8;
     for v in &a.p3 {
         for c in 0..C {

@@ -16,8 +16,8 @@ pub(crate) const Z8: V8 = [0.0; CNN_FEATURES];
 /// How `a * b + c` is computed in the kernels.
 pub(crate) trait Madd {
     fn madd(a: f32, b: f32, c: f32) -> f32;
-    /// The backward kernels that LLVM does not vectorize well from the generic loops run
-    /// hand-written AVX2 ([`avx2`]) instead. Only [`Fused`] on x86-64, which the engine
+    /// The kernels that LLVM does not vectorize well from the generic loops (and the
+    /// Winograd convs) run hand-written AVX2 ([`avx2`]) instead. Only [`Fused`] on x86-64, which the engine
     /// selects only after detecting AVX2 and FMA.
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     const AVX2: bool = false;
@@ -153,6 +153,69 @@ pub(crate) fn conv8<M: Madd>(
     }
 }
 
+/// Positions of a Winograd F(2x2, 3x3) tile (4x4, row-major).
+pub(crate) const WINO_POS: usize = 16;
+
+/// An 8 -> 8 conv's weights in Winograd F(2x2, 3x3) form (`U = G g G^T` per channel
+/// pair): a 2x2 block of outputs then costs 16 x 8 8-lane multiply-adds instead of
+/// 4 x 72, the input and output transforms being adds only. Stored as XOR diagonals,
+/// `[position][k][lane] = U[position][in = lane ^ k][out = lane]`, so that the channel
+/// mix needs only lane permutations of the input vector, not a broadcast per channel.
+pub(crate) type WinoWeights = [[V8; CNN_FEATURES]; WINO_POS];
+
+/// [`WinoWeights`] of `wt` (`[tap][in][out]`), computed in f64 and rounded once.
+pub(crate) fn wino_weights(wt: &[[V8; CNN_FEATURES]; 9]) -> WinoWeights {
+    const G: [[f64; 3]; 4] = [
+        [1.0, 0.0, 0.0],
+        [0.5, 0.5, 0.5],
+        [0.5, -0.5, 0.5],
+        [0.0, 0.0, 1.0],
+    ];
+    let mut u = [[Z8; CNN_FEATURES]; WINO_POS];
+    for ci in 0..CNN_FEATURES {
+        for co in 0..CNN_FEATURES {
+            for (i, gi) in G.iter().enumerate() {
+                for (j, gj) in G.iter().enumerate() {
+                    let mut s = 0.0f64;
+                    for ky in 0..3 {
+                        for kx in 0..3 {
+                            s += gi[ky] * wt[ky * 3 + kx][ci][co] as f64 * gj[kx];
+                        }
+                    }
+                    u[i * 4 + j][ci ^ co][co] = s as f32;
+                }
+            }
+        }
+    }
+    u
+}
+
+/// [`conv8`] with the weights also in Winograd form (`u = wino_weights(wt)`). The AVX2
+/// kernels run Winograd F(2x2, 3x3): equal to the direct conv up to f32 rounding (~1e-6
+/// relative), at less than half the multiply-adds. The other instantiations run the
+/// direct [`conv8`] (`Plain` stays the reference, aarch64 keeps its loops).
+#[inline(always)]
+pub(crate) fn conv8_wino<M: Madd>(
+    inp: &[V8],
+    h: usize,
+    w: usize,
+    wt: &[[V8; CNN_FEATURES]; 9],
+    u: &WinoWeights,
+    bias: &V8,
+    out: &mut [V8],
+) {
+    assert!(inp.len() >= (h + 2) * (w + 2) && out.len() >= h * w);
+    #[cfg(target_arch = "x86_64")]
+    if M::AVX2 {
+        // SAFETY: `M::AVX2` is only true for `Fused`, run only on CPUs with AVX2 and FMA
+        // (`Kernels::best`); the sizes were checked just above.
+        return unsafe { avx2::conv8_wino(inp, h, w, u, bias, out) };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = u;
+    conv8::<M>(inp, h, w, wt, bias, out)
+}
+
 /// Transposed conv 1 <- 8 (the input gradient of conv1): `out[p] = sum_tap,c g[p+tap][c] * wt[tap][c]`
 /// on a zero-padded `(h+2) x (w+2)` gradient map; `wt` is the flipped kernel.
 /// Two output pixels per step share each weight load (as [`conv8`]); the 8 channel lanes are
@@ -221,10 +284,22 @@ fn lane_sum(a: &V8) -> f32 {
 /// `z` is `h x w`; the result goes to `out` at row stride `ostride`, offset `ooff`
 /// (to write into the interior of a padded map).
 #[inline(always)]
-pub(crate) fn pool_relu(z: &[V8], h: usize, w: usize, out: &mut [V8], ostride: usize, ooff: usize) {
+pub(crate) fn pool_relu<M: Madd>(
+    z: &[V8],
+    h: usize,
+    w: usize,
+    out: &mut [V8],
+    ostride: usize,
+    ooff: usize,
+) {
     let oh = h.div_ceil(2);
     let ow = w.div_ceil(2);
     assert!(z.len() >= h * w && out.len() >= ooff + (oh - 1) * ostride + ow);
+    #[cfg(target_arch = "x86_64")]
+    if M::AVX2 {
+        // SAFETY: as in `conv1_t`: AVX2 detected, sizes checked above.
+        return unsafe { avx2::pool_relu(z, h, w, out, ostride, ooff) };
+    }
     for oy in 0..oh {
         let y0 = 2 * oy;
         let r0 = &z[y0 * w..(y0 + 1) * w];
@@ -483,9 +558,10 @@ pub(crate) fn unpool_scale<M: Madd>(g: &[V8], k: &[V8], h: usize, w: usize, out:
     }
 }
 
-/// Hand-written AVX2+FMA forms of the backward kernels (the `Fused` instantiation on
-/// x86-64). Same arithmetic as the generic loops: the multipliers bit for bit, the
-/// transposed conv up to the order of its final 8-lane sum.
+/// Hand-written AVX2+FMA forms of the kernels (the `Fused` instantiation on x86-64). Same
+/// arithmetic as the generic loops: the multipliers and pools bit for bit, the transposed
+/// conv up to the order of its final 8-lane sum; the Winograd conv equals the direct one
+/// up to f32 rounding.
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{CNN_FEATURES, MAXPOOL_EPS, NONLINEAR_EPS, V8};
@@ -675,6 +751,148 @@ mod avx2 {
         }
     }
 
+    /// [`super::conv8_wino`]: one 2x2 output tile at a time, all in registers: the 4x4
+    /// input tile to `B^T d B`, per position the 8x8 channel mix as 8 lane-permuted
+    /// copies of the input vector times the weight diagonals ([`super::WinoWeights`]),
+    /// then `A^T m A`. The bias enters at position (1, 1), which reaches all 4 outputs
+    /// with weight 1. A tile cut by an odd edge reads a zero-padded copy of its input and
+    /// stores only its outputs inside the map.
+    ///
+    /// # Safety
+    /// AVX2 and FMA present; `inp.len() >= (h+2)*(w+2)`, `out.len() >= h*w`.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn conv8_wino(
+        inp: &[V8],
+        h: usize,
+        w: usize,
+        u: &super::WinoWeights,
+        bias: &V8,
+        out: &mut [V8],
+    ) {
+        unsafe {
+            let wp = w + 2;
+            let (ip, op) = (inp.as_ptr(), out.as_mut_ptr());
+            let b = ld(bias);
+            for y in (0..h).step_by(2) {
+                let full_y = y + 1 < h;
+                for x in (0..w).step_by(2) {
+                    let full_x = x + 1 < w;
+                    let q = ip.add(y * wp + x);
+                    let o = op.add(y * w + x);
+                    if full_x && full_y {
+                        let t = wino_tile(q, wp, u, b);
+                        st(o, t[0]);
+                        st(o.add(1), t[1]);
+                        st(o.add(w), t[2]);
+                        st(o.add(w + 1), t[3]);
+                        continue;
+                    }
+                    // Edge tile: the input rows/columns past the padded map are zero.
+                    let (rows, cols) = (if full_y { 4 } else { 3 }, if full_x { 4 } else { 3 });
+                    let mut d = [[0.0f32; CNN_FEATURES]; 16];
+                    for r in 0..rows {
+                        for c in 0..cols {
+                            d[r * 4 + c] = *q.add(r * wp + c);
+                        }
+                    }
+                    let t = wino_tile(d.as_ptr(), 4, u, b);
+                    st(o, t[0]);
+                    if full_x {
+                        st(o.add(1), t[1]);
+                    }
+                    if full_y {
+                        st(o.add(w), t[2]);
+                    }
+                }
+            }
+        }
+    }
+
+    /// One tile of [`conv8_wino`]; `q` is its top-left input, `stride` the input row
+    /// stride. Returns the outputs (0, 0), (0, 1), (1, 0), (1, 1).
+    #[inline(always)]
+    unsafe fn wino_tile(
+        q: *const V8,
+        stride: usize,
+        u: &super::WinoWeights,
+        b: __m256,
+    ) -> [__m256; 4] {
+        unsafe {
+            let zero = _mm256_setzero_ps();
+            let mut y = [zero; 4];
+            for r in 0..4 {
+                // Row r of B^T d, then of (B^T d) B. (Plain loops, no closures: a closure
+                // passed to a generic helper is not compiled with AVX2.)
+                let mut e = [zero; 4];
+                for (c, ec) in e.iter_mut().enumerate() {
+                    let dc = q.add(c);
+                    *ec = match r {
+                        0 => _mm256_sub_ps(ld(dc), ld(dc.add(2 * stride))),
+                        1 => _mm256_add_ps(ld(dc.add(stride)), ld(dc.add(2 * stride))),
+                        2 => _mm256_sub_ps(ld(dc.add(2 * stride)), ld(dc.add(stride))),
+                        _ => _mm256_sub_ps(ld(dc.add(stride)), ld(dc.add(3 * stride))),
+                    };
+                }
+                let v = [
+                    _mm256_sub_ps(e[0], e[2]),
+                    _mm256_add_ps(e[1], e[2]),
+                    _mm256_sub_ps(e[2], e[1]),
+                    _mm256_sub_ps(e[1], e[3]),
+                ];
+                let mut m = [zero; 4];
+                for (c, mc) in m.iter_mut().enumerate() {
+                    let p = 4 * r + c;
+                    *mc = wino_mix(v[c], &u[p], if p == 5 { b } else { zero });
+                }
+                // Row r of m A, accumulated into A^T (m A).
+                let s0 = _mm256_add_ps(_mm256_add_ps(m[0], m[1]), m[2]);
+                let s1 = _mm256_sub_ps(_mm256_sub_ps(m[1], m[2]), m[3]);
+                match r {
+                    0 => {
+                        y[0] = s0;
+                        y[1] = s1;
+                    }
+                    1 => {
+                        y[0] = _mm256_add_ps(y[0], s0);
+                        y[1] = _mm256_add_ps(y[1], s1);
+                        y[2] = s0;
+                        y[3] = s1;
+                    }
+                    2 => {
+                        y[0] = _mm256_add_ps(y[0], s0);
+                        y[1] = _mm256_add_ps(y[1], s1);
+                        y[2] = _mm256_sub_ps(y[2], s0);
+                        y[3] = _mm256_sub_ps(y[3], s1);
+                    }
+                    _ => {
+                        y[2] = _mm256_sub_ps(y[2], s0);
+                        y[3] = _mm256_sub_ps(y[3], s1);
+                    }
+                }
+            }
+            y
+        }
+    }
+
+    /// The channel mix of one position: `init + sum_k perm_k(v) * dk[k]`, `perm_k(v)[l] =
+    /// v[l ^ k]` (in-lane shuffles for k < 4, the same after swapping the halves for
+    /// k >= 4): no broadcast, no index register. Two chains of 4 multiply-adds.
+    #[inline(always)]
+    unsafe fn wino_mix(v: __m256, dk: &[V8; CNN_FEATURES], init: __m256) -> __m256 {
+        unsafe {
+            let sw = _mm256_permute2f128_ps::<0x01>(v, v);
+            let mut a = _mm256_fmadd_ps(v, ld(&dk[0]), init);
+            a = _mm256_fmadd_ps(_mm256_permute_ps::<0xB1>(v), ld(&dk[1]), a);
+            a = _mm256_fmadd_ps(_mm256_permute_ps::<0x4E>(v), ld(&dk[2]), a);
+            a = _mm256_fmadd_ps(_mm256_permute_ps::<0x1B>(v), ld(&dk[3]), a);
+            let mut c = _mm256_mul_ps(sw, ld(&dk[4]));
+            c = _mm256_fmadd_ps(_mm256_permute_ps::<0xB1>(sw), ld(&dk[5]), c);
+            c = _mm256_fmadd_ps(_mm256_permute_ps::<0x4E>(sw), ld(&dk[6]), c);
+            c = _mm256_fmadd_ps(_mm256_permute_ps::<0x1B>(sw), ld(&dk[7]), c);
+            _mm256_add_ps(a, c)
+        }
+    }
+
     /// [`super::conv1_t`]: the 9 flipped taps stay in registers, one accumulator per kernel
     /// row so the multiply-add chains are short; 8 pixels' lane sums share one transpose
     /// (`hadd`) tree.
@@ -737,6 +955,46 @@ mod avx2 {
             a1 = _mm256_fmadd_ps(ld(q.add(wp + 2)), wv[5], a1);
             a2 = _mm256_fmadd_ps(ld(q.add(2 * wp + 2)), wv[8], a2);
             _mm256_add_ps(_mm256_add_ps(a0, a1), a2)
+        }
+    }
+
+    /// [`super::pool_relu`], one pool cell (8 channels) per step: `maxps` has the same
+    /// "second operand unless the first is greater" rule as the generic `max`, so the
+    /// results are the same bits. (LLVM leaves the generic lane loop scalar.)
+    ///
+    /// # Safety
+    /// AVX2 present; the sizes [`super::pool_relu`] asserts.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn pool_relu(
+        z: &[V8],
+        h: usize,
+        w: usize,
+        out: &mut [V8],
+        ostride: usize,
+        ooff: usize,
+    ) {
+        unsafe {
+            let (zp, op) = (z.as_ptr(), out.as_mut_ptr());
+            #[inline(always)]
+            unsafe fn cell(r0: *const V8, r1: *const V8, x0: usize, x1: usize) -> __m256 {
+                unsafe {
+                    let top = _mm256_max_ps(ld(r0.add(x0)), ld(r0.add(x1)));
+                    let bot = _mm256_max_ps(ld(r1.add(x0)), ld(r1.add(x1)));
+                    _mm256_max_ps(_mm256_max_ps(top, bot), _mm256_setzero_ps())
+                }
+            }
+            for oy in 0..h.div_ceil(2) {
+                let y0 = 2 * oy;
+                let r0 = zp.add(y0 * w);
+                let r1 = if y0 + 1 < h { r0.add(w) } else { r0 };
+                let o = op.add(ooff + oy * ostride);
+                for ox in 0..w / 2 {
+                    st(o.add(ox), cell(r0, r1, 2 * ox, 2 * ox + 1));
+                }
+                if w % 2 == 1 {
+                    st(o.add(w / 2), cell(r0, r1, w - 1, w - 1));
+                }
+            }
         }
     }
 
@@ -875,6 +1133,94 @@ mod tests {
             }
         }
         (zx, zr)
+    }
+
+    /// Uniform values in -1..1 from a fixed seed.
+    fn uniform(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                (s >> 40) as f32 / (1u64 << 23) as f32 * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn winograd_conv_equals_the_direct_conv() {
+        // The layers' sizes, odd widths and heights, single rows and columns.
+        for (h, w) in [(40, 50), (20, 25), (5, 7), (7, 4), (1, 1), (3, 2), (2, 11)] {
+            for seed in 0..4u64 {
+                let n = (h + 2) * (w + 2);
+                let inp: Vec<V8> = uniform(n * CNN_FEATURES, seed)
+                    .chunks_exact(CNN_FEATURES)
+                    .map(|c| c.try_into().unwrap())
+                    .collect();
+                let wv = uniform(9 * CNN_FEATURES * CNN_FEATURES, seed + 100);
+                let mut wt = [[Z8; CNN_FEATURES]; 9];
+                for (i, v) in wv.iter().enumerate() {
+                    wt[i / 64][(i / 8) % 8][i % 8] = *v * 0.3;
+                }
+                let bias: V8 = uniform(CNN_FEATURES, seed + 200).try_into().unwrap();
+                let u = wino_weights(&wt);
+                let mut direct = vec![[f32::NAN; CNN_FEATURES]; h * w];
+                conv8::<Plain>(&inp, h, w, &wt, &bias, &mut direct);
+                let mut runs = vec![];
+                for k in [crate::Kernels::Portable, crate::Kernels::best()] {
+                    // One element past the map: it must stay untouched.
+                    let mut out = vec![[f32::NAN; CNN_FEATURES]; h * w + 1];
+                    match k {
+                        crate::Kernels::Portable => {
+                            conv8_wino::<Plain>(&inp, h, w, &wt, &u, &bias, &mut out)
+                        }
+                        crate::Kernels::Fused => {
+                            conv8_wino::<Fused>(&inp, h, w, &wt, &u, &bias, &mut out)
+                        }
+                    }
+                    assert!(
+                        out[h * w].iter().all(|v| v.is_nan()),
+                        "{h}x{w}: wrote past the map"
+                    );
+                    runs.push(out);
+                }
+                let scale = direct.iter().flatten().fold(0.0f32, |m, v| m.max(v.abs()));
+                for out in &runs {
+                    for (i, (a, b)) in out.iter().zip(&direct).enumerate() {
+                        for c in 0..CNN_FEATURES {
+                            assert!(
+                                (a[c] - b[c]).abs() <= 1e-5 * scale,
+                                "{h}x{w} seed {seed} pixel {i} channel {c}: {} vs {}",
+                                a[c],
+                                b[c]
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn vector_pool_equals_the_generic_pool_bit_for_bit() {
+        for (h, w) in [(80, 100), (40, 50), (20, 25), (5, 7), (1, 1), (3, 2)] {
+            let (z, _) = maps(h * w, h as u64 * 7 + w as u64);
+            let (oh, ow) = (h.div_ceil(2), w.div_ceil(2));
+            // Into the interior of a padded map, as the forward pass writes it.
+            let (ostride, ooff) = (ow + 2, ow + 3);
+            let mut plain = vec![[f32::NAN; CNN_FEATURES]; (oh + 2) * ostride];
+            let mut fused = plain.clone();
+            pool_relu::<Plain>(&z, h, w, &mut plain, ostride, ooff);
+            if crate::Kernels::best() == crate::Kernels::Fused {
+                pool_relu::<Fused>(&z, h, w, &mut fused, ostride, ooff);
+            } else {
+                fused.clone_from(&plain);
+            }
+            for (i, (a, b)) in fused.iter().zip(&plain).enumerate() {
+                assert_eq!(a.map(f32::to_bits), b.map(f32::to_bits), "{h}x{w} cell {i}");
+            }
+        }
     }
 
     #[test]

@@ -12,6 +12,7 @@ use prost::Message;
 
 use crate::onnx_pb::{self as pb, ModelProto, NodeProto};
 
+use crate::kernels::WinoWeights;
 use crate::model::{ActionSet, ModelError, ModelMeta, META_KEY};
 use crate::MAX_ACTIONS;
 
@@ -39,6 +40,10 @@ pub(crate) struct Weights {
     /// conv3 `[tap][in channel][out channel]`.
     pub conv3_w: [[[f32; C]; C]; TAPS],
     pub conv3_b: [f32; C],
+    /// conv2 and conv3 in Winograd form ([`crate::kernels::wino_weights`]), for the
+    /// kernels that run the forward convs that way.
+    pub conv2_u: WinoWeights,
+    pub conv3_u: WinoWeights,
     /// fc1 `[out][in]`.
     pub fc1_w: [[f32; HEAD_INPUTS]; HIDDEN1],
     pub fc1_b: [f32; HIDDEN1],

@@ -3,6 +3,7 @@
 
 use super::graph::*;
 use super::*;
+use crate::kernels::{wino_weights, WINO_POS};
 
 /// Match the whole graph against the paper actor and extract its weights.
 pub(super) fn match_actor(g: &pb::GraphProto) -> Result<Box<Weights>, String> {
@@ -312,6 +313,8 @@ pub(super) fn match_actor(g: &pb::GraphProto) -> Result<Box<Weights>, String> {
         conv2_b: [0.0; C],
         conv3_w: [[[0.0; C]; C]; TAPS],
         conv3_b: [0.0; C],
+        conv2_u: [[[0.0; C]; C]; WINO_POS],
+        conv3_u: [[[0.0; C]; C]; WINO_POS],
         fc1_w: [[0.0; HEAD_INPUTS]; HIDDEN1],
         fc1_b: [0.0; HIDDEN1],
         fc2_w: [[0.0; HIDDEN1]; HIDDEN2],
@@ -332,6 +335,8 @@ pub(super) fn match_actor(g: &pb::GraphProto) -> Result<Box<Weights>, String> {
             }
         }
     }
+    out.conv2_u = wino_weights(&out.conv2_w);
+    out.conv3_u = wino_weights(&out.conv3_w);
     out.conv1_b.copy_from_slice(&conv_b[0]);
     out.conv2_b.copy_from_slice(&conv_b[1]);
     out.conv3_b.copy_from_slice(&conv_b[2]);
