@@ -526,6 +526,18 @@ fn forward_impl<M: Madd>(w: &Weights, a: &mut Acts, depth: &DepthImage, state: &
     a.head = head_forward(w, &h);
 }
 
+/// ReLU as PyTorch and onnxruntime compute it: a NaN stays NaN (`f64::max` would make it
+/// 0). A network whose arithmetic broke must end in a NaN action, which the supervisor
+/// refuses, not in a finite one.
+#[inline(always)]
+fn relu(v: f64) -> f64 {
+    if v.is_nan() {
+        v
+    } else {
+        v.max(0.0)
+    }
+}
+
 fn head_forward(w: &Weights, h: &[f64; HEAD_INPUTS]) -> Head {
     let mut u1 = [0.0f64; HIDDEN1];
     for (j, u) in u1.iter_mut().enumerate() {
@@ -539,7 +551,7 @@ fn head_forward(w: &Weights, h: &[f64; HEAD_INPUTS]) -> Head {
     for (j, u) in u2.iter_mut().enumerate() {
         let mut s = w.fc2_b[j] as f64;
         for (wi, v) in w.fc2_w[j].iter().zip(&u1) {
-            s += *wi as f64 * v.max(0.0);
+            s += *wi as f64 * relu(*v);
         }
         *u = s;
     }
@@ -547,7 +559,7 @@ fn head_forward(w: &Weights, h: &[f64; HEAD_INPUTS]) -> Head {
     for (j, u) in o.iter_mut().enumerate().take(w.set.len()) {
         let mut s = w.fc3_b[j] as f64;
         for (wi, v) in w.fc3_w[j].iter().zip(&u2) {
-            s += *wi as f64 * v.max(0.0);
+            s += *wi as f64 * relu(*v);
         }
         *u = s;
     }

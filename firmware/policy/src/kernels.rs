@@ -282,7 +282,9 @@ fn lane_sum(a: &V8) -> f32 {
 
 /// Max-pool 2x2 stride 2 (ceil mode) of `relu(z)`: `max(0, max z)` is the same value.
 /// `z` is `h x w`; the result goes to `out` at row stride `ostride`, offset `ooff`
-/// (to write into the interior of a padded map).
+/// (to write into the interior of a padded map). A NaN in a window gives NaN: a network
+/// whose arithmetic overflows (inf - inf in the Winograd transforms) must end in a NaN
+/// action, which the supervisor refuses, never in a finite one because a max dropped it.
 #[inline(always)]
 pub(crate) fn pool_relu<M: Madd>(
     z: &[V8],
@@ -315,7 +317,11 @@ pub(crate) fn pool_relu<M: Madd>(
             let (a, b, c, d) = (&r0[x0], &r0[x1], &r1[x0], &r1[x1]);
             let mut m = Z8;
             for k in 0..CNN_FEATURES {
-                m[k] = max(max(max(a[k], b[k]), max(c[k], d[k])), 0.0);
+                m[k] = if a[k].is_nan() || b[k].is_nan() || c[k].is_nan() || d[k].is_nan() {
+                    f32::NAN
+                } else {
+                    max(max(max(a[k], b[k]), max(c[k], d[k])), 0.0)
+                };
             }
             *o = m;
         }
@@ -323,7 +329,7 @@ pub(crate) fn pool_relu<M: Madd>(
 }
 
 /// `if a > b { a } else { b }`: one `maxps` lane. (`f32::max`'s NaN rule costs a compare and
-/// a blend per lane; the maps hold no NaN: inputs and weights are checked finite.)
+/// a blend per lane; [`pool_relu`] carries a NaN itself, once per window.)
 #[inline(always)]
 fn max(a: f32, b: f32) -> f32 {
     if a > b {
@@ -959,8 +965,9 @@ mod avx2 {
     }
 
     /// [`super::pool_relu`], one pool cell (8 channels) per step: `maxps` has the same
-    /// "second operand unless the first is greater" rule as the generic `max`, so the
-    /// results are the same bits. (LLVM leaves the generic lane loop scalar.)
+    /// "second operand unless the first is greater" rule as the generic `max`, and a NaN
+    /// in the window gives the same `f32::NAN`, so the results are the same bits. (LLVM
+    /// leaves the generic lane loop scalar.)
     ///
     /// # Safety
     /// AVX2 present; the sizes [`super::pool_relu`] asserts.
@@ -978,9 +985,17 @@ mod avx2 {
             #[inline(always)]
             unsafe fn cell(r0: *const V8, r1: *const V8, x0: usize, x1: usize) -> __m256 {
                 unsafe {
-                    let top = _mm256_max_ps(ld(r0.add(x0)), ld(r0.add(x1)));
-                    let bot = _mm256_max_ps(ld(r1.add(x0)), ld(r1.add(x1)));
-                    _mm256_max_ps(_mm256_max_ps(top, bot), _mm256_setzero_ps())
+                    let (a, b) = (ld(r0.add(x0)), ld(r0.add(x1)));
+                    let (c, d) = (ld(r1.add(x0)), ld(r1.add(x1)));
+                    let top = _mm256_max_ps(a, b);
+                    let bot = _mm256_max_ps(c, d);
+                    let m = _mm256_max_ps(_mm256_max_ps(top, bot), _mm256_setzero_ps());
+                    // NaN in, NaN out (see `super::pool_relu`): `maxps` alone would drop it.
+                    let nan = _mm256_or_ps(
+                        _mm256_cmp_ps::<_CMP_UNORD_Q>(a, b),
+                        _mm256_cmp_ps::<_CMP_UNORD_Q>(c, d),
+                    );
+                    _mm256_blendv_ps(m, _mm256_set1_ps(f32::NAN), nan)
                 }
             }
             for oy in 0..h.div_ceil(2) {
@@ -1219,6 +1234,38 @@ mod tests {
             }
             for (i, (a, b)) in fused.iter().zip(&plain).enumerate() {
                 assert_eq!(a.map(f32::to_bits), b.map(f32::to_bits), "{h}x{w} cell {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_nan_in_a_pool_window_stays_nan_and_touches_no_other_cell() {
+        let (h, w) = (5, 7);
+        for (y, x, c) in [(0, 0, 0), (1, 3, 5), (4, 6, 7), (3, 2, 2)] {
+            let (mut z, _) = maps(h * w, 11);
+            z[y * w + x][c] = f32::NAN;
+            // inf in the same window: a max alone would keep the inf (or a finite value).
+            let yi = if y % 2 == 1 { y - 1 } else { y + 1 };
+            if yi < h {
+                z[yi * w + x][c] = f32::INFINITY;
+            }
+            let (oh, ow) = (h.div_ceil(2), w.div_ceil(2));
+            for k in [crate::Kernels::Portable, crate::Kernels::best()] {
+                let mut out = vec![Z8; oh * ow];
+                match k {
+                    crate::Kernels::Portable => pool_relu::<Plain>(&z, h, w, &mut out, ow, 0),
+                    crate::Kernels::Fused => pool_relu::<Fused>(&z, h, w, &mut out, ow, 0),
+                }
+                for (i, cell) in out.iter().enumerate() {
+                    for (ch, v) in cell.iter().enumerate() {
+                        let hit = i == (y / 2) * ow + x / 2 && ch == c;
+                        assert_eq!(
+                            v.is_nan(),
+                            hit,
+                            "{k:?} NaN at ({y},{x},{c}): cell {i} ch {ch} = {v}"
+                        );
+                    }
+                }
             }
         }
     }
