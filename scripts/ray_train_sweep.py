@@ -32,11 +32,10 @@ import tempfile
 from typing import Any
 
 import numpy as np
-import ray
 from ray import tune
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from ray_tune import PARAMS, controller  # noqa: E402
+from ray_tune import PARAMS, controller, make_env, start_ray  # noqa: E402
 
 # Starting mean and the bounds each parameter is clipped to (as ray_tune's search space).
 START = np.array([0.6, 2.0, 3.0, 0.5])
@@ -58,12 +57,7 @@ def fly(env, ref: np.ndarray, p: np.ndarray, seed: int) -> tuple[float, str | No
 
 def trial(config: dict[str, Any]) -> None:
     """CEM from the trial's training seed; reports the curve to Tune per iteration."""
-    import gymnasium as gym
-    import xnav_gym  # noqa: F401  (registers the ids in this worker)
-
-    cfg = {"max_steps": config["max_steps"]} if config["max_steps"] else None
-    env = gym.make(config["env_id"], actions="height_hold", config=cfg).unwrapped
-    ref = env.reference_depth()
+    env, ref = make_env(config["env_id"], config["max_steps"])
     rng = np.random.default_rng(config["train_seed"])
     mu = START.copy()
     sd = config["sigma"] * (HIGH - LOW)
@@ -86,20 +80,14 @@ def trial(config: dict[str, Any]) -> None:
 
 def judge(a: argparse.Namespace) -> int:
     """Fly one trial's final parameters on a seed range (e.g. the report seeds)."""
-    import gymnasium as gym
-    import xnav_gym  # noqa: F401
-
     with open(a.judge) as f:
         sweep = json.loads(f.read().strip().splitlines()[-1])
-    [t] = [t for t in sweep["trials"] if t["train_seed"] == a.judge_trial][:1] or [None]
+    t = next((t for t in sweep["trials"] if t["train_seed"] == a.judge_trial), None)
     if t is None:
         print(f"ray_train_sweep: no trial with training seed {a.judge_trial} in {a.judge}", file=sys.stderr)
         return 2
     p = np.array([t["final"][k] for k in PARAMS])
-    cfg = {"max_steps": a.max_steps} if a.max_steps else None
-    env = gym.make("xnav_gym:xnav/" + sweep["world"].capitalize() + "-v0", actions="height_hold",
-                   config=cfg).unwrapped
-    ref = env.reference_depth()
+    env, ref = make_env("xnav_gym:xnav/" + sweep["world"].capitalize() + "-v0", a.max_steps)
     outs = [fly(env, ref, p, a.judge_seed + k)[1] for k in range(a.judge_episodes)]
     n = len(outs)
     print(json.dumps({"world": sweep["world"], "train_seed": a.judge_trial, "params": t["final"],
@@ -151,11 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         if lo < a.val_seed + a.val_episodes and a.val_seed < lo + used:
             ap.error(f"training seed {s}'s episodes ({lo}..) overlap the held-out seeds: "
                      "move --train-seed or --val-seed")
-    init: dict[str, Any] = {"include_dashboard": False}
-    if a.address is not None:
-        ray.init(address=a.address, **init)
-    else:
-        ray.init(address="local", num_cpus=a.num_cpus, **init)
+    start_ray(a.address, a.num_cpus)
     space = {
         "train_seed": tune.grid_search(list(range(a.seeds))),
         "sigma": tune.grid_search(a.sigma),

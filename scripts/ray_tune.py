@@ -45,14 +45,29 @@ def controller(obs: dict[str, np.ndarray], ref: np.ndarray, p: dict[str, float])
     return np.array([2.0 * v - 1.0, np.clip(yaw, -1.0, 1.0)], dtype=np.float32)
 
 
-def trial(config: dict[str, Any]) -> None:
-    """Fly the trial's episodes, reporting the running results after each."""
+def make_env(env_id: str, max_steps: int | None):
+    """The height-hold env the controller flies, and its empty-world reference image."""
     import gymnasium as gym
     import xnav_gym  # noqa: F401  (registers the ids in this worker)
 
-    cfg = {"max_steps": config["max_steps"]} if config["max_steps"] else None
-    env = gym.make(config["env_id"], actions="height_hold", config=cfg).unwrapped
-    ref = env.reference_depth()
+    cfg = {"max_steps": max_steps} if max_steps else None
+    env = gym.make(env_id, actions="height_hold", config=cfg).unwrapped
+    return env, env.reference_depth()
+
+
+def start_ray(address: str | None, num_cpus: int | None) -> None:
+    """An existing cluster at `address`, else a fresh local instance (even when this
+    machine runs a cluster already)."""
+    init: dict[str, Any] = {"include_dashboard": False}
+    if address is not None:
+        ray.init(address=address, **init)
+    else:
+        ray.init(address="local", num_cpus=num_cpus, **init)
+
+
+def trial(config: dict[str, Any]) -> None:
+    """Fly the trial's episodes, reporting the running results after each."""
+    env, ref = make_env(config["env_id"], config["max_steps"])
     counts = {"success": 0, "crash": 0}
     time_s = 0.0
     for i in range(config["episodes"]):
@@ -91,12 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if a.trials < 1 or a.episodes < 1:
         ap.error("--trials and --episodes must be >= 1")
-    init: dict[str, Any] = {"include_dashboard": False}
-    if a.address is not None:
-        ray.init(address=a.address, **init)
-    else:
-        # "local": a fresh instance even when this machine runs a cluster already.
-        ray.init(address="local", num_cpus=a.num_cpus, **init)
+    start_ray(a.address, a.num_cpus)
     space = {
         "speed": tune.uniform(0.3, 1.0),
         "goal_gain": tune.uniform(0.5, 4.0),

@@ -66,7 +66,7 @@ fn nearest_raw(data: &[u16]) -> Option<u16> {
 }
 
 /// How many pixels of a row-major `width`-wide frame have no return (raw 0): in the whole
-/// frame, and in its central third (columns and rows `[n/3, n - n/3)`). Read once per frame
+/// frame, and in its central third ([`centre_third`]). Read once per frame
 /// by the daemon's blank-frame rule; here because it is a pass over the same raw pixels,
 /// vectorised the same way. `data.len()` must be a multiple of `width` (else `None`).
 pub fn no_return_counts(width: usize, data: &[u16]) -> Option<(usize, usize)> {
@@ -76,11 +76,22 @@ pub fn no_return_counts(width: usize, data: &[u16]) -> Option<(usize, usize)> {
     Some(no_return_counts_wide(width, data))
 }
 
+/// The central third of a `width` x `height` frame, as (columns, rows): `[n/3, n - n/3)`.
+/// The one definition the blank-frame rule and [`no_return_counts`] use.
+pub fn centre_third(
+    width: usize,
+    height: usize,
+) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
+    (
+        width / 3..width - width / 3,
+        height / 3..height - height / 3,
+    )
+}
+
 #[inline(always)]
 fn no_return_counts_in(width: usize, data: &[u16]) -> (usize, usize) {
-    let height = data.len() / width;
-    let (x0, x1) = (width / 3, width - width / 3);
-    let (y0, y1) = (height / 3, height - height / 3);
+    let (cols, rows) = centre_third(width, data.len() / width);
+    let (x0, x1, y0, y1) = (cols.start, cols.end, rows.start, rows.end);
     // Counted as a sum of 0/1 in 32-bit lanes: a compare and an add per pixel (an
     // iterator `filter().count()` does not vectorise).
     let zeros = |s: &[u16]| s.iter().map(|&v| u32::from(v == 0)).sum::<u32>() as usize;
@@ -334,7 +345,7 @@ mod tests {
 
     #[test]
     fn the_gathering_fold_gives_the_same_bits_as_the_scattering_one() {
-        let mut seed = 5u64;
+        let seed = 5u64;
         for (w, h) in [
             (100, 80),
             (101, 81),
@@ -344,18 +355,7 @@ mod tests {
             (848, 480),
             (1280, 720),
         ] {
-            let data: Vec<u16> = (0..w * h)
-                .map(|_| {
-                    seed = seed
-                        .wrapping_mul(6364136223846793005)
-                        .wrapping_add(1442695040888963407);
-                    if seed >> 61 == 0 {
-                        0
-                    } else {
-                        (seed >> 50) as u16
-                    }
-                })
-                .collect();
+            let data = noisy_frame(w, h, seed);
             let f = frame(w, h, &data);
             let mut old = [0.0f32; DEPTH_LEN];
             let mut new = [0.0f32; DEPTH_LEN];
@@ -372,20 +372,9 @@ mod tests {
 
     #[test]
     fn the_wide_build_gives_the_same_bits_as_the_plain_one() {
-        let mut seed = 77u64;
+        let seed = 77u64;
         for (w, h) in [(212, 120), (848, 480)] {
-            let data: Vec<u16> = (0..w * h)
-                .map(|_| {
-                    seed = seed
-                        .wrapping_mul(6364136223846793005)
-                        .wrapping_add(1442695040888963407);
-                    if seed >> 61 == 0 {
-                        0
-                    } else {
-                        (seed >> 50) as u16
-                    }
-                })
-                .collect();
+            let data = noisy_frame(w, h, seed);
             let f = frame(w, h, &data);
             let mut plain = [0.0f32; DEPTH_LEN];
             let mut wide_out = [0.0f32; DEPTH_LEN];
@@ -404,7 +393,7 @@ mod tests {
 
     #[test]
     fn no_return_counts_equal_a_plain_count_at_every_size() {
-        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let seed = 0x9e37_79b9_7f4a_7c15u64;
         for (w, h) in [
             (1, 1),
             (3, 2),
@@ -415,18 +404,7 @@ mod tests {
             (848, 480),
             (1280, 720),
         ] {
-            let data: Vec<u16> = (0..w * h)
-                .map(|_| {
-                    seed ^= seed << 13;
-                    seed ^= seed >> 7;
-                    seed ^= seed << 17;
-                    if seed % 5 == 0 {
-                        0
-                    } else {
-                        (seed >> 20) as u16
-                    }
-                })
-                .collect();
+            let data = noisy_frame(w, h, seed);
             let (x0, x1, y0, y1) = (w / 3, w - w / 3, h / 3, h - h / 3);
             let all = data.iter().filter(|&&v| v == 0).count();
             let mid = (y0..y1)
@@ -437,6 +415,24 @@ mod tests {
         }
         assert_eq!(no_return_counts(0, &[]), None);
         assert_eq!(no_return_counts(3, &[0; 4]), None, "not whole rows");
+    }
+
+    /// A `w` x `h` z16 frame of pseudo-random depths, about one pixel in eight without a
+    /// return (xorshift from `seed`, so each size gets its own frame).
+    fn noisy_frame(w: usize, h: usize, seed: u64) -> Vec<u16> {
+        let mut x = seed ^ ((w as u64) << 32 | h as u64) | 1;
+        (0..w * h)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                if x >> 61 == 0 {
+                    0
+                } else {
+                    (x >> 48) as u16
+                }
+            })
+            .collect()
     }
 
     fn frame(w: usize, h: usize, data: &[u16]) -> DepthFrame<'_> {

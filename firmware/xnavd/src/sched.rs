@@ -79,9 +79,9 @@ pub fn lower_thread_priority(delta: i32) -> Result<i32, String> {
     }
 }
 
-/// The calling thread's nice value.
-#[cfg(target_os = "linux")]
-pub fn thread_nice() -> i32 {
+/// The calling thread's nice value (what the tests check).
+#[cfg(all(test, target_os = "linux"))]
+fn thread_nice() -> i32 {
     // SAFETY: plain syscalls on the calling thread's own id.
     unsafe { libc::getpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t) }
 }

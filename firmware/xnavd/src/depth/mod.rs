@@ -48,11 +48,10 @@ impl NoReturn {
                 centre: 1.0,
             };
         }
-        let (x0, x1) = (width / 3, width - width / 3);
-        let (y0, y1) = (height / 3, height - height / 3);
         let (all, mid) =
             xnav_policy::preprocess::no_return_counts(width, data).unwrap_or((data.len(), 0));
-        let centre_px = (x1 - x0) * (y1 - y0);
+        let (cols, rows) = xnav_policy::preprocess::centre_third(width, height);
+        let centre_px = cols.len() * rows.len();
         NoReturn {
             whole: all as f32 / data.len() as f32,
             centre: if centre_px == 0 {
