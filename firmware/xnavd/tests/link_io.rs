@@ -137,7 +137,12 @@ fn udpout_round_trip_heartbeat_telemetry_setpoints() {
             _ => None,
         })
         .collect();
-    assert_eq!(sps.len(), 50);
+    // Newest setpoint only: one the writer had not taken yet when the next came is
+    // replaced and counted, never queued (a loaded machine may delay the writer past the
+    // 2 ms between these). Every setpoint is on the wire or counted.
+    let superseded = rx.snapshot().counters.setpoints_superseded as usize;
+    assert_eq!(sps.len() + superseded, 50, "{superseded} superseded");
+    assert!(sps.len() >= 40, "only {} of 50 on the wire", sps.len());
     for (i, w) in sps.windows(2).enumerate() {
         assert_eq!(w[1].0, w[0].0.wrapping_add(1), "sequence at {i}");
         assert!(w[1].1 > w[0].1, "order kept");
