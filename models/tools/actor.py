@@ -121,15 +121,30 @@ class Head(nn.Module):
 
 
 class Actor(nn.Module):
-    """The paper's actor: ``forward(depth [N,1,80,100], state [N,6]) -> action [N,A]``, A 3 or 2."""
+    """The paper's actor: ``forward(depth [N,1,80,100], state [N,6]) -> action [N,A]``, A 3 or 2.
 
-    def __init__(self, actions: int = ACTIONS) -> None:
+    ``depth_gain`` (optional, ``[80,100]``): a fixed per-pixel factor applied to the depth
+    input before the first conv, exported as ``Mul(depth, depth_gain)``. The global average
+    pool makes the CNN's features blind to *where* in the image something is (a shift by 8
+    pixels gives the same features); a gain of -1 on the left half and +1 on the right
+    lets one conv channel see the left half and another the right half, with the network
+    otherwise the paper's.
+    """
+
+    def __init__(self, actions: int = ACTIONS, depth_gain: torch.Tensor | None = None) -> None:
         super().__init__()
         self.cnn, self.actions = Cnn(), actions  # actions: 3 (v_xy, v_z, yaw_rate) or 2 (no v_z)
         self.head = Head(actions)
+        if depth_gain is not None:
+            g = torch.as_tensor(depth_gain, dtype=torch.float32).reshape(1, 1, DEPTH_H, DEPTH_W)
+            self.register_buffer("depth_gain", g.clone())
+        else:
+            self.depth_gain = None
 
     def head_features(self, depth: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """The 14 head inputs [N,14]: 8 CNN features then the 6 state features."""
+        if self.depth_gain is not None:
+            depth = depth * self.depth_gain
         return torch.cat([self.cnn(depth), state], dim=1)
 
     def forward(self, depth: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
@@ -149,6 +164,13 @@ def he_init(model: nn.Module, generator: torch.Generator, bias_scale: float = 0.
                 std = math.sqrt(2.0 / fan_in)
                 m.weight.copy_(torch.randn(m.weight.shape, generator=generator) * std)
                 m.bias.copy_((torch.rand(m.bias.shape, generator=generator) * 2 - 1) * bias_scale)
+
+
+def signed_halves_gain() -> torch.Tensor:
+    """The depth gain that tells the halves apart: -1 on the left 50 columns, +1 on the right."""
+    g = torch.ones(DEPTH_H, DEPTH_W)
+    g[:, : DEPTH_W // 2] = -1.0
+    return g
 
 
 #: The 2-action model (the paper's real-flight network): forward speed and yaw rate; the
@@ -289,7 +311,9 @@ def load_actor_from_onnx(path: str) -> Actor:
     m = onnx.load(path)
     inits = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}
     fc3 = inits.get("head.fc3.weight")
-    model = Actor(int(fc3.shape[0]) if fc3 is not None else ACTIONS)
+    gain = inits.get("depth_gain")
+    model = Actor(int(fc3.shape[0]) if fc3 is not None else ACTIONS,
+                  None if gain is None else torch.from_numpy(gain.copy()))
     state = model.state_dict()
     for name, tensor in state.items():
         if name not in inits:

@@ -146,7 +146,7 @@ def exact_head_shapley(head: torch.nn.Module, x: np.ndarray, r: np.ndarray) -> n
 def pool_argmax(model: A.Actor, depth: torch.Tensor) -> list[torch.Tensor]:
     """Argmax indices of the three max-pools for ``depth`` [N,1,80,100]."""
     out = []
-    x = depth
+    x = depth if model.depth_gain is None else depth * model.depth_gain.to(depth.dtype)
     for blk in (model.cnn.block1, model.cnn.block2, model.cnn.block3):
         a = blk.relu(blk.conv(x))
         p = blk.pool

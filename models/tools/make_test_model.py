@@ -14,6 +14,10 @@ height held at ``hold_height_m`` 5 m by a controller), seed 20240612, written to
 
     models/.venv/bin/python models/tools/make_test_model.py
     models/.venv/bin/python models/tools/make_test_model.py --actions 2
+    models/.venv/bin/python models/tools/make_test_model.py --actions 2 --gain
+
+``--gain`` adds the signed-halves depth gain (``Mul(depth, depth_gain)`` before conv 1,
+``actor.signed_halves_gain``) and writes ``models/test-actor-2a-gain*.onnx``.
 """
 
 from __future__ import annotations
@@ -38,10 +42,15 @@ HOLD_HEIGHT_M = 5.0
 MODELS_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def build_test_actor(seed: int = SEED, actions: int = A.ACTIONS) -> A.Actor:
-    """The test actor: He-initialised weights and small random biases from ``seed``."""
+def build_test_actor(seed: int = SEED, actions: int = A.ACTIONS, gain: bool = False) -> A.Actor:
+    """The test actor: He-initialised weights and small random biases from ``seed``;
+    with ``gain``, the signed-halves depth gain in front of conv 1."""
     g = torch.Generator().manual_seed(seed)
-    model = A.Actor(actions)
+    # The gain's sign pattern is the real one; its magnitude is dithered by up to 5 % per
+    # pixel so that no max-pool window of the row-constant reference ground holds two equal
+    # values (a tie is broken by rounding, differently in float32 and float64).
+    dither = 1.0 + 0.05 * torch.rand(A.DEPTH_H, A.DEPTH_W, generator=torch.Generator().manual_seed(seed + 1))
+    model = A.Actor(actions, A.signed_halves_gain() * dither if gain else None)
     A.he_init(model, g)
     return model.eval()
 
@@ -75,14 +84,16 @@ def main() -> int:
     ap.add_argument("--actions", type=int, choices=(2, 3), default=3,
                     help="3: v_xy, v_z, yaw_rate (test-actor*.onnx); 2: v_xy, yaw_rate (test-actor-2a*.onnx)")
     ap.add_argument("--seed", type=int, default=None, help=f"default {SEED} (3 actions), {SEED_2} (2 actions)")
+    ap.add_argument("--gain", action="store_true",
+                    help="with the signed-halves depth gain (Mul before conv 1): test-actor-2a-gain*.onnx")
     args = ap.parse_args()
     n_act = args.actions
     if args.seed is None:
         args.seed = SEED if n_act == 3 else SEED_2
-    stem = "test-actor" if n_act == 3 else "test-actor-2a"
+    stem = ("test-actor" if n_act == 3 else "test-actor-2a") + ("-gain" if args.gain else "")
     meta_kw = {} if n_act == 3 else {"actions": A.ACTION_SPECS_2, "hold_height_m": HOLD_HEIGHT_M}
 
-    model = build_test_actor(args.seed, n_act)
+    model = build_test_actor(args.seed, n_act, args.gain)
     ref_depth, ref_state = reference_inputs()
     n_params = sum(p.numel() for p in model.parameters())
     print(f"actor: {n_params} parameters ({4 * n_params} bytes float32)")
@@ -94,6 +105,7 @@ def main() -> int:
     for exporter, path in paths.items():
         prov = {
             "kind": "test model: random He-initialised weights, NOT trained; do not fly",
+            **({"depth_gain": "signed halves (-1 on columns 0..49, +1 on 50..99), magnitude dithered 1..1.05"} if args.gain else {}),
             "generator": "models/tools/make_test_model.py",
             "seed": args.seed,
             "exporter": f"torch.onnx.export(dynamo={exporter == 'dynamo'})",

@@ -53,7 +53,7 @@ def export(pt: Path, out: Path, world: str = "stones", run_dir: Path | None = No
         raise SystemExit("a 2-action model needs --hold-height")
     if n_act == 3 and hold_height_m is not None:
         raise SystemExit("a 3-action model has no hold height")
-    actor = A.Actor(n_act)
+    actor = A.Actor(n_act, sd.get("depth_gain"))
     actor.load_state_dict(sd)
     actor.eval()
 

@@ -501,8 +501,24 @@ fn forward_impl<M: Madd>(w: &Weights, a: &mut Acts, depth: &DepthImage, state: &
     a.depth.copy_from_slice(depth);
     a.state = *state;
     let wp = DEPTH_W + 2;
-    for (y, row) in depth.chunks_exact(DEPTH_W).enumerate() {
-        a.dpad[(y + 1) * wp + 1..(y + 1) * wp + 1 + DEPTH_W].copy_from_slice(row);
+    match &w.depth_gain {
+        None => {
+            for (y, row) in depth.chunks_exact(DEPTH_W).enumerate() {
+                a.dpad[(y + 1) * wp + 1..(y + 1) * wp + 1 + DEPTH_W].copy_from_slice(row);
+            }
+        }
+        Some(g) => {
+            for (y, (row, gr)) in depth
+                .chunks_exact(DEPTH_W)
+                .zip(g.chunks_exact(DEPTH_W))
+                .enumerate()
+            {
+                let dst = &mut a.dpad[(y + 1) * wp + 1..(y + 1) * wp + 1 + DEPTH_W];
+                for ((d, &v), &k) in dst.iter_mut().zip(row).zip(gr) {
+                    *d = v * k;
+                }
+            }
+        }
     }
     kernels::conv1::<M>(&a.dpad, DEPTH_H, DEPTH_W, &w.conv1_w, &w.conv1_b, &mut a.z1);
     kernels::pool_relu::<M>(&a.z1, DEPTH_H, DEPTH_W, &mut a.p1, W1 + 2, W1 + 3);
@@ -633,6 +649,12 @@ fn pixels_impl<M: Madd>(p: &mut Policy, g: &HeadGrad, out: &mut PixelExplanation
         kernels::conv8::<M>(&s.gz2, H1, W1, &bw.conv2_t, &Z8, &mut s.gp1);
         kernels::unpool_scale::<M>(&s.gp1, &s.k1, DEPTH_H, DEPTH_W, &mut s.gz1);
         kernels::conv1_t::<M>(&s.gz1, DEPTH_H, DEPTH_W, &bw.conv1_t, &mut s.gd);
+        if let Some(gain) = &p.w.depth_gain {
+            // The gain is linear per pixel: its multiplier is the gain itself.
+            for (gd, &k) in s.gd.iter_mut().zip(gain.iter()) {
+                *gd *= k;
+            }
+        }
         for (((o, gd), dx), dr) in out.depth_shap[a]
             .iter_mut()
             .zip(&s.gd)

@@ -20,7 +20,8 @@ mod actor;
 mod graph;
 
 use crate::{
-    CAM_H, CAM_W, CNN_FEATURES, DEPTH_H, DEPTH_W, HEAD_INPUTS, HIDDEN1, HIDDEN2, STATE_LEN,
+    DepthImage, CAM_H, CAM_W, CNN_FEATURES, DEPTH_H, DEPTH_LEN, DEPTH_W, HEAD_INPUTS, HIDDEN1,
+    HIDDEN2, STATE_LEN,
 };
 use actor::match_actor;
 
@@ -52,6 +53,9 @@ pub(crate) struct Weights {
     /// fc3 `[out][in]`: rows past the model's action count stay zero.
     pub fc3_w: [[f32; HIDDEN2]; MAX_ACTIONS],
     pub fc3_b: [f32; MAX_ACTIONS],
+    /// A fixed per-pixel factor on the depth input (`Mul` in front of conv 1), when the
+    /// model has one: it lets the global-average-pooled features tell image regions apart.
+    pub depth_gain: Option<Box<DepthImage>>,
     /// The output layout the graph has (2 or 3 outputs).
     pub set: ActionSet,
 }

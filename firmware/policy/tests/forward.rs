@@ -52,6 +52,66 @@ fn forward_equals_tract_on_the_shipped_models() {
     check_tract(&root.join("test-actor-dynamo.onnx"), Kernels::Portable, 4);
 }
 
+#[test]
+fn forward_equals_tract_with_a_depth_gain() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
+    check_tract(&root.join("test-actor-2a-gain.onnx"), Kernels::best(), 5);
+    check_tract(
+        &root.join("test-actor-2a-gain-dynamo.onnx"),
+        Kernels::Portable,
+        6,
+    );
+}
+
+/// A near vertical bar (a trunk) 8 pixels wide in columns `x0..x0 + 8`, nothing else.
+fn trunk_at(x0: usize) -> Box<[f32; DEPTH_LEN]> {
+    let mut d = Box::new([0.0f32; DEPTH_LEN]);
+    for y in 8..72 {
+        for x in x0..x0 + 8 {
+            d[y * 100 + x] = 0.8;
+        }
+    }
+    d
+}
+
+/// Why the depth gain exists: the global average pool makes the CNN features blind to
+/// where a thing is. A trunk moved sideways by a multiple of 8 pixels (the three pools'
+/// stride), away from the borders, gives the same 8 features; with the signed-halves
+/// gain, the left and right trunk differ.
+#[test]
+fn without_a_gain_the_cnn_features_cannot_tell_left_from_right() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
+    let features = |model: &str, x0: usize| {
+        let mut p = Policy::load(&root.join(model)).unwrap();
+        let mut e = Explanation::new();
+        p.explain(&trunk_at(x0), &[0.5; STATE_LEN], &mut e);
+        e.head_features
+    };
+    for model in ["test-actor-2a.onnx", "xnav-trees.onnx", "xnav-actor.onnx"] {
+        let (l, r) = (features(model, 24), features(model, 64));
+        let scale = l[..CNN_FEATURES]
+            .iter()
+            .fold(1e-6f32, |m, v| m.max(v.abs()));
+        for k in 0..CNN_FEATURES {
+            assert!(
+                (l[k] - r[k]).abs() <= 1e-5 * scale,
+                "{model}: feature {k} left {} right {}",
+                l[k],
+                r[k]
+            );
+        }
+    }
+    let (l, r) = (
+        features("test-actor-2a-gain.onnx", 24),
+        features("test-actor-2a-gain.onnx", 64),
+    );
+    let diff = (0..CNN_FEATURES).fold(0.0f32, |m, k| m.max((l[k] - r[k]).abs()));
+    let scale = l[..CNN_FEATURES]
+        .iter()
+        .fold(1e-6f32, |m, v| m.max(v.abs()));
+    assert!(diff > 0.05 * scale, "gain model: left {l:?} right {r:?}");
+}
+
 fn rel_err(sum: f64, want: f64) -> f64 {
     (sum - want).abs() / want.abs().max(1e-12)
 }

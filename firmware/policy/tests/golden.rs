@@ -210,3 +210,21 @@ fn two_action_dynamo_export_matches_shap() {
         2.5e-5,
     );
 }
+
+#[test]
+fn a_depth_gain_in_front_of_conv1_matches_shap_both_kernels_and_exporters() {
+    for kernels in [Kernels::Portable, Kernels::best()] {
+        golden_tol(
+            "test-actor-2a-gain.onnx",
+            "test-actor-2a-gain.json",
+            kernels,
+            2.5e-5,
+        );
+    }
+    golden_tol(
+        "test-actor-2a-gain-dynamo.onnx",
+        "test-actor-2a-gain.json",
+        Kernels::best(),
+        2.5e-5,
+    );
+}

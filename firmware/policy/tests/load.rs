@@ -395,3 +395,115 @@ fn a_reshape_whose_size_overflows_is_refused() {
         .to_string();
     assert!(msg.contains("Reshape") || msg.contains("reshape"), "{msg}");
 }
+
+/// The base model with `Mul(depth, gain)` (gain an initializer of `dims`) in front of conv 1.
+fn with_gain(m: &ModelProto, dims: &[i64], gain: &[f32], second: &str) -> ModelProto {
+    with(m, |m| {
+        let g = m.graph.as_mut().unwrap();
+        for n in g.node.iter_mut() {
+            for i in n.input.iter_mut() {
+                if i == "depth" {
+                    *i = "depth_scaled".into();
+                }
+            }
+        }
+        g.initializer.push(ftensor("depth_gain", dims, gain));
+        g.node.insert(
+            0,
+            node("Mul", "gain", &["depth", second], &["depth_scaled"], vec![]),
+        );
+    })
+}
+
+#[test]
+fn a_depth_gain_loads_and_scales_the_input() {
+    let (dir, m, _raw) = base();
+    let mut gain = vec![1.0f32; 8000];
+    gain.iter_mut().step_by(3).for_each(|v| *v = -0.5);
+    let gm = with_gain(&m, &[1, 1, 80, 100], &gain, "depth_gain");
+    let mut gained = Policy::load(&write_model(dir.path(), "gain.onnx", &gm)).unwrap();
+    let mut plain = Policy::load(&write_model(dir.path(), "plain.onnx", &m)).unwrap();
+    let mut r = rng(3);
+    let d = scene(&mut r);
+    let s = random_state(&mut r);
+    // The same network without the gain, fed the scaled image (the engine takes inputs
+    // outside 0..1 here; only the daemon's input check limits them).
+    let mut scaled = Box::new([0.0f32; xnav_policy::DEPTH_LEN]);
+    for i in 0..xnav_policy::DEPTH_LEN {
+        scaled[i] = d[i] * gain[i];
+    }
+    assert_eq!(
+        gained.forward(&d, &s).map(f32::to_bits),
+        plain.forward(&scaled, &s).map(f32::to_bits)
+    );
+    // Gain first in the Mul, and a 2-D gain, load too.
+    let swapped = with(&gm, |m| {
+        let n = &mut m.graph.as_mut().unwrap().node[0];
+        n.input.swap(0, 1);
+    });
+    assert!(Policy::load(&write_model(dir.path(), "swapped.onnx", &swapped)).is_ok());
+    let flat = with_gain(&m, &[80, 100], &gain, "depth_gain");
+    assert!(Policy::load(&write_model(dir.path(), "flat.onnx", &flat)).is_ok());
+}
+
+#[test]
+fn a_depth_gain_of_another_shape_non_finite_or_not_constant_is_refused() {
+    let (dir, m, _raw) = base();
+    let e = refused(&write_model(
+        dir.path(),
+        "scalar.onnx",
+        &with_gain(&m, &[1], &[2.0], "depth_gain"),
+    ));
+    assert!(e.contains("depth gain") && e.contains("[1]"), "{e}");
+    let mut gain = vec![1.0f32; 8000];
+    gain[4321] = f32::NAN;
+    let e = refused(&write_model(
+        dir.path(),
+        "nan.onnx",
+        &with_gain(&m, &[1, 1, 80, 100], &gain, "depth_gain"),
+    ));
+    assert!(e.contains("non-finite") && e.contains("4321"), "{e}");
+    let e = refused(&write_model(
+        dir.path(),
+        "square.onnx",
+        &with_gain(&m, &[1, 1, 80, 100], &[1.0; 8000], "depth"),
+    ));
+    // depth x depth: the depth input feeds the Mul twice, which is not the chain.
+    assert!(
+        e.contains("other graph shape") && e.contains("depth"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_weight_aliased_by_identity_loads_as_its_source() {
+    // PyTorch's exporter writes identical initializers once: conv3's weight becomes an
+    // Identity of conv2's.
+    let (dir, m, mut raw) = base();
+    raw.conv[2] = raw.conv[1].clone();
+    let m2 = actor_model(&raw, Style::Legacy, Some(&meta_json(&ground_depth())));
+    let aliased = with(&m2, |m| {
+        let g = m.graph.as_mut().unwrap();
+        g.initializer.retain(|t| t.name != "conv2.weight");
+        g.node.insert(
+            0,
+            node(
+                "Identity",
+                "alias",
+                &["conv1.weight"],
+                &["conv2.weight"],
+                vec![],
+            ),
+        );
+    });
+    let mut a = Policy::load(&write_model(dir.path(), "aliased.onnx", &aliased)).unwrap();
+    let mut b = Policy::load(&write_model(dir.path(), "copied.onnx", &m2)).unwrap();
+    let mut r = rng(9);
+    let d = scene(&mut r);
+    let s = random_state(&mut r);
+    assert_eq!(
+        a.forward(&d, &s).map(f32::to_bits),
+        b.forward(&d, &s).map(f32::to_bits)
+    );
+    let _ = m;
+}

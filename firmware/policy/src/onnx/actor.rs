@@ -72,6 +72,7 @@ pub(super) fn match_actor(g: &pb::GraphProto) -> Result<Box<Weights>, String> {
     check_io(&g.output[0], &[1, set.len() as i64], "output")?;
 
     let mut cur = depth_in.name.clone();
+    let depth_gain = match_depth_gain(&mut w, &mut cur)?;
     let mut conv_w: Vec<Vec<f32>> = Vec::new();
     let mut conv_b: Vec<Vec<f32>> = Vec::new();
     let sizes = [
@@ -321,6 +322,7 @@ pub(super) fn match_actor(g: &pb::GraphProto) -> Result<Box<Weights>, String> {
         fc2_b: [0.0; HIDDEN2],
         fc3_w: [[0.0; HIDDEN2]; MAX_ACTIONS],
         fc3_b: [0.0; MAX_ACTIONS],
+        depth_gain,
         set,
     });
     // ONNX conv weight is [out][in][ky][kx].
@@ -524,4 +526,53 @@ pub(super) fn linear(
         }
     }
     Ok((wt, vec![0.0; fout]))
+}
+
+/// An optional `Mul(depth, gain)` in front of conv 1, `gain` a constant `[1,1,80,100]` (or
+/// `[80,100]`) tensor of finite values: a fixed per-pixel factor on the network's input.
+/// Anything else consuming the depth input is left for the conv matcher to refuse.
+fn match_depth_gain(w: &mut Walk<'_>, cur: &mut String) -> Result<Option<Box<DepthImage>>, String> {
+    let cons = w.consumers.get(cur.as_str()).cloned().unwrap_or_default();
+    let [i] = cons.as_slice() else {
+        return Ok(None);
+    };
+    let n = w.nodes[*i];
+    if n.op_type != "Mul" {
+        return Ok(None);
+    }
+    let other = match n.input.as_slice() {
+        [a, _] if a == cur.as_str() => 1,
+        [a, b] if b == cur.as_str() && a != b => 0,
+        _ => {
+            return Err(format!(
+                "other graph shape: {} on the depth input is not depth x a constant",
+                desc(n)
+            ))
+        }
+    };
+    let c = w.konst(n, other, "depth gain")?;
+    let dims_ok = c.dims == [1, 1, DEPTH_H, DEPTH_W] || c.dims == [DEPTH_H, DEPTH_W];
+    if !dims_ok {
+        return Err(format!(
+            "other tensor shapes: {} depth gain has shape {:?}, expected [1, 1, {DEPTH_H}, {DEPTH_W}] (one factor per pixel)",
+            desc(n),
+            c.dims
+        ));
+    }
+    let v = c
+        .floats
+        .as_ref()
+        .ok_or_else(|| format!("{} depth gain is not float32", desc(n)))?;
+    if let Some(k) = v.iter().position(|x| !x.is_finite()) {
+        return Err(format!(
+            "{} depth gain has a non-finite value ({} at pixel {k})",
+            desc(n),
+            v[k]
+        ));
+    }
+    let mut g = Box::new([0.0f32; DEPTH_LEN]);
+    g.copy_from_slice(v);
+    w.used[*i] = true;
+    *cur = first_out(n)?;
+    Ok(Some(g))
 }

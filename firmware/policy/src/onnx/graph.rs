@@ -179,6 +179,17 @@ impl<'a> Walk<'a> {
                     .first()
                     .ok_or_else(|| format!("{} has no output", desc(n)))?;
                 consts.insert(out.as_str(), constant_node_value(n)?);
+            } else if n.op_type == "Identity"
+                && n.input.len() == 1
+                && consts.contains_key(n.input[0].as_str())
+            {
+                // PyTorch's exporter writes identical weights once and aliases the copies.
+                let out = n
+                    .output
+                    .first()
+                    .ok_or_else(|| format!("{} has no output", desc(n)))?;
+                let c = consts[n.input[0].as_str()].clone();
+                consts.insert(out.as_str(), c);
             } else {
                 nodes.push(n);
             }
