@@ -32,7 +32,7 @@ def git(*args: str) -> str:
 def export(pt: Path, out: Path, world: str = "stones", run_dir: Path | None = None,
            extra: dict | None = None, training_commit: str | None = None,
            flight_height_m: float | None = None, hold_height_m: float | None = None,
-           trainer: str | None = None) -> dict:
+           trainer: str | None = None, reference_state: list | None = None) -> dict:
     """Write `out` from checkpoint `pt`; returns size, onnxruntime check and reference action.
 
     `training_commit`: the commit holding the training code as it ran; default the one
@@ -95,6 +95,7 @@ def export(pt: Path, out: Path, world: str = "stones", run_dir: Path | None = No
     }
     provenance.update(extra or {})
     meta = A.make_meta(ref.reshape(-1).tolist(), provenance=provenance,
+                       reference_state=reference_state or A.REFERENCE_STATE,
                        actions=A.ACTION_SPECS_2 if n_act == 2 else None, hold_height_m=hold_height_m)
     out.parent.mkdir(parents=True, exist_ok=True)
     A.export_onnx(actor, str(out), "legacy", meta)
@@ -104,7 +105,7 @@ def export(pt: Path, out: Path, world: str = "stones", run_dir: Path | None = No
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     g = np.random.default_rng(0)
     worst = 0.0
-    cases = [(ref[None, None].astype(np.float32), np.asarray([A.REFERENCE_STATE], np.float32))]
+    cases = [(ref[None, None].astype(np.float32), np.asarray([meta["reference_state"]], np.float32))]
     cases += [(g.random((1, 1, 80, 100), np.float32), g.random((1, 6), np.float32)) for _ in range(4)]
     for d, s in cases:
         want = actor(torch.from_numpy(d), torch.from_numpy(s)).detach().numpy()

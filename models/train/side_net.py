@@ -15,7 +15,10 @@ with four thresholds per side, conv2 and conv3 pass their channel on, and the he
 
     yaw     = tanh(avoid * (L - R) + goal * (xi - 0.5))        (L, R: left/right nearness)
     forward = tanh(f0 + f1 * relu(1 - brake * (L + R)))
-    v_z     = tanh(climb * (hold - d_z))                        (3-action models only)
+    v_z     = tanh(climb * (hold - d_z) + lift * n)               (3-action models only)
+
+(3 actions: the yaw also gets ``tie * n``, with ``n = 1 - relu(1 - brake (L + R))`` the
+near content of both halves, a turn that breaks the tie when a wide rock fills both.)
 
 so it turns away from the half with more near content, toward the goal otherwise, and
 slows for near content. A 3-action model holds ``hold_dz`` above the goal's height and its
@@ -55,7 +58,9 @@ PARAMS = [
 #: 3-action models: the vertical-speed gain, the height held above the goal's (m), and the
 #: first image row the gain zeroes (the ground and anything below the flight height sits
 #: under the horizon; what is taller than the flight height reaches above it).
-CLIMB = [("climb", 8.0, 0.0, 40.0), ("hold_dz", 1.2, 0.0, 2.0), ("cut", 46.0, 30.0, 80.0)]
+CLIMB = [("climb", 8.0, 0.0, 40.0), ("hold_dz", 1.2, 0.0, 2.0), ("cut", 46.0, 30.0, 80.0),
+         ("tie", 0.0, -2.0, 2.0),   # turn (+ right) for near content seen equally on both sides
+         ("lift", 0.0, 0.0, 3.0)]   # climb for near content
 SELECT_SEED0 = 8_200_000
 
 
@@ -107,6 +112,12 @@ def build(p: dict, actions: int) -> A.Actor:
         h.fc3.weight[0, 2], h.fc3.bias[0] = p["f1"], p["f0"]
         if actions == 3:
             h.fc3.weight[1, 5], h.fc3.weight[1, 6] = p["climb"], -p["climb"]
+            # 1 - unit 2 grows with the near content of both halves.
+            tie, lift = p.get("tie", 0.0), p.get("lift", 0.0)
+            h.fc3.weight[yaw, 2] -= tie
+            h.fc3.bias[yaw] += tie
+            h.fc3.weight[1, 2] -= lift
+            h.fc3.bias[1] += lift
     return net.eval()
 
 
@@ -146,8 +157,8 @@ def fly(job) -> dict:
     return out
 
 
-def score(o: dict) -> float:
-    return o.get("success", 0) - 2.0 * (o.get("crash", 0) + o.get("out_of_area", 0))
+def score(o: dict, crash_weight: float = 2.0) -> float:
+    return o.get("success", 0) - crash_weight * (o.get("crash", 0) + o.get("out_of_area", 0))
 
 
 def search(a: argparse.Namespace) -> None:
@@ -158,7 +169,7 @@ def search(a: argparse.Namespace) -> None:
     if a.start:
         st = json.loads(Path(a.start).read_text())["params"]
         mu = np.array([st.get(n, d) for n, d in zip(names, mu)])
-    sd = 0.15 * (hi - lo)
+    sd = a.sd_scale * (hi - lo)
     rng = np.random.default_rng(a.seed)
     task = {"env_id": a.env_id, "actions": a.actions, "ceiling": a.ceiling}
     out = Path(a.out)
@@ -176,7 +187,7 @@ def search(a: argparse.Namespace) -> None:
             P = np.clip(mu + sd * rng.standard_normal((a.pop, len(mu))), lo, hi)
             P[0] = mu
             res = pool.map(fly, [(task, dict(zip(names, map(float, x))), seeds) for x in P])
-            sc = np.array([score(r) for r in res])
+            sc = np.array([score(r, a.crash_weight) for r in res])
             el = np.argsort(-sc)[: a.elite]
             mu = P[el].mean(0)
             sd = np.maximum(P[el].std(0), 0.02 * (hi - lo))
@@ -187,7 +198,7 @@ def search(a: argparse.Namespace) -> None:
                    "selection": tot, "params": dict(zip(names, map(float, mu)))}
             print(json.dumps(row), file=log, flush=True)
             print(f"iter {it}: train best {res[el[0]]} selection {tot}", flush=True)
-            if best is None or score(tot) >= score(best["selection"]):  # ties: the later, more refined mean
+            if best is None or score(tot, a.crash_weight) >= score(best["selection"], a.crash_weight):  # ties: the later, more refined mean
                 best = row
                 (out / "best.json").write_text(json.dumps(best, indent=1))
 
@@ -198,11 +209,20 @@ def export(a: argparse.Namespace) -> None:
 
     row = json.loads(Path(a.params).read_text())
     net = build(row["params"], a.actions)
+    # A 3-action model's explanation baseline is cruising at its hold height over empty
+    # ground: the reference state's d_z is the held one and the reference image is the
+    # ground seen from there, so the explanation asks what differs from cruising.
+    ref_state, flight_h = None, a.flight_height
+    if a.actions == 3:
+        hold = row["params"]["hold_dz"]
+        ref_state = list(A.REFERENCE_STATE)
+        ref_state[1] = 0.5 + hold / A.STATE_SCALE["d_z_span"]
+        flight_h = (a.flight_height if a.flight_height is not None else 2.0) + hold
     pt = Path(a.params).with_suffix(".pt")
     torch.save(net.state_dict(), pt)
     info = E.export(pt, Path(a.onnx), world=a.world, run_dir=Path(a.params).parent,
                     training_commit=a.training_commit,
-                    flight_height_m=a.flight_height, hold_height_m=a.hold_height,
+                    flight_height_m=flight_h, hold_height_m=a.hold_height, reference_state=ref_state,
                     trainer="models/train/side_net.py: the paper's network with a signed-halves "
                             "depth gain, structured weights, gains tuned by CEM in the harness",
                     extra={"gains": row["params"], "selection": row.get("selection"),
@@ -225,7 +245,9 @@ def main() -> None:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--seed0", type=int, default=8_100_000)
     s.add_argument("--procs", type=int, default=2)
-    s.add_argument("--start", default=None)
+    s.add_argument("--start", default=None, help="a best.json to start the mean from")
+    s.add_argument("--sd-scale", type=float, default=0.15, help="initial spread, share of each range")
+    s.add_argument("--crash-weight", type=float, default=2.0, help="score = successes - w * (crashes + out of area)")
     s.add_argument("--out", required=True)
     e = sub.add_parser("export")
     e.add_argument("--params", required=True)

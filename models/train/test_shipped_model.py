@@ -34,7 +34,12 @@ def test_graph_is_the_paper_actor_with_the_contract_names():
     assert dims(m.graph.input[0]) == [1, 1, 80, 100]
     assert dims(m.graph.input[1]) == [1, 6]
     assert dims(m.graph.output[0]) == [1, 3]
-    assert A.node_op_types(str(MODEL)) == A.node_op_types(str(HERE.parent / "test-actor.onnx"))
+    # The paper actor, with the signed-halves depth gain in front of conv 1.
+    assert A.node_op_types(str(MODEL)) == ["Mul"] + A.node_op_types(str(HERE.parent / "test-actor.onnx"))
+    from onnx import numpy_helper
+
+    gain = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}["depth_gain"].reshape(80, 100)
+    assert set(np.unique(gain[:, :50])) <= {-1.0, 0.0} and set(np.unique(gain[:, 50:])) <= {0.0, 1.0}
 
 
 def test_metadata_matches_actor_py(meta):
@@ -42,9 +47,12 @@ def test_metadata_matches_actor_py(meta):
     assert meta["actions"] == A.ACTION_SPECS
     assert meta["state_scale"] == pytest.approx(A.STATE_SCALE)
     assert meta["depth_max_m"] == A.DEPTH_MAX_M
-    assert meta["reference_state"] == A.REFERENCE_STATE
     prov = meta["provenance"]
-    for key in ("trainer", "training_commit", "date", "selected_round", "selection_result"):
+    # The explanation baseline is cruising at the held height: d_z is the held one.
+    want = list(A.REFERENCE_STATE)
+    want[1] = 0.5 + prov["gains"]["hold_dz"] / A.STATE_SCALE["d_z_span"]
+    assert meta["reference_state"] == pytest.approx(want)
+    for key in ("trainer", "training_commit", "date", "gains", "selection"):
         assert key in prov, key
     assert len(prov["training_commit"].split("-")[0]) == 40
 
@@ -52,7 +60,8 @@ def test_metadata_matches_actor_py(meta):
 def test_reference_depth_is_the_harness_render(meta):
     import xnav_gym
 
-    ref = xnav_gym.XnavEnv(world="stones").reference_depth().reshape(-1)
+    h = 2.0 + meta["provenance"]["gains"]["hold_dz"]
+    ref = xnav_gym.XnavEnv(world="stones", config={"world": {"flight_height_m": h}}).reference_depth().reshape(-1)
     got = np.asarray(meta["reference_depth"], dtype=np.float32)
     assert got.shape == ref.shape
     assert np.array_equal(got, ref), "metadata reference depth must be bit-identical to the render"
