@@ -76,8 +76,9 @@ fn trunk_at(x0: usize) -> Box<[f32; DEPTH_LEN]> {
 
 /// Why the depth gain exists: the global average pool makes the CNN features blind to
 /// where a thing is. A trunk moved sideways by a multiple of 8 pixels (the three pools'
-/// stride), away from the borders, gives the same 8 features; with the signed-halves
-/// gain, the left and right trunk differ.
+/// stride), away from the borders, gives the same 8 features (the models without a gain,
+/// the earlier trained fly-over actor among them); with the signed-halves gain (the
+/// shipped models), the left and right trunk differ.
 #[test]
 fn without_a_gain_the_cnn_features_cannot_tell_left_from_right() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
@@ -87,7 +88,11 @@ fn without_a_gain_the_cnn_features_cannot_tell_left_from_right() {
         p.explain(&trunk_at(x0), &[0.5; STATE_LEN], &mut e);
         e.head_features
     };
-    for model in ["test-actor-2a.onnx", "xnav-trees.onnx", "xnav-actor.onnx"] {
+    for model in [
+        "test-actor.onnx",
+        "test-actor-2a.onnx",
+        "train/record/dagger-seed1/xnav-actor-flyover.onnx",
+    ] {
         let (l, r) = (features(model, 24), features(model, 64));
         let scale = l[..CNN_FEATURES]
             .iter()
@@ -101,15 +106,18 @@ fn without_a_gain_the_cnn_features_cannot_tell_left_from_right() {
             );
         }
     }
-    let (l, r) = (
-        features("test-actor-2a-gain.onnx", 24),
-        features("test-actor-2a-gain.onnx", 64),
-    );
-    let diff = (0..CNN_FEATURES).fold(0.0f32, |m, k| m.max((l[k] - r[k]).abs()));
-    let scale = l[..CNN_FEATURES]
-        .iter()
-        .fold(1e-6f32, |m, v| m.max(v.abs()));
-    assert!(diff > 0.05 * scale, "gain model: left {l:?} right {r:?}");
+    for model in [
+        "test-actor-2a-gain.onnx",
+        "xnav-trees.onnx",
+        "xnav-actor.onnx",
+    ] {
+        let (l, r) = (features(model, 24), features(model, 64));
+        let diff = (0..CNN_FEATURES).fold(0.0f32, |m, k| m.max((l[k] - r[k]).abs()));
+        let scale = l[..CNN_FEATURES]
+            .iter()
+            .fold(1e-6f32, |m, v| m.max(v.abs()));
+        assert!(diff > 0.05 * scale, "{model}: left {l:?} right {r:?}");
+    }
 }
 
 fn rel_err(sum: f64, want: f64) -> f64 {
