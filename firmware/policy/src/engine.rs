@@ -232,6 +232,12 @@ impl Policy {
         p
     }
 
+    /// The model's fixed per-pixel factor on the depth input (a `Mul` in front of conv 1),
+    /// if it has one: operators and reports say so, since it decides what the CNN can see.
+    pub fn depth_gain(&self) -> Option<&DepthImage> {
+        self.w.depth_gain.as_deref()
+    }
+
     /// The model's metadata (action ranges, scaling, reference).
     pub fn meta(&self) -> &ModelMeta {
         &self.meta

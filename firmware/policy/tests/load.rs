@@ -432,6 +432,8 @@ fn a_depth_gain_loads_and_scales_the_input() {
     for i in 0..xnav_policy::DEPTH_LEN {
         scaled[i] = d[i] * gain[i];
     }
+    assert_eq!(gained.depth_gain().map(|g| g[3]), Some(-0.5));
+    assert!(plain.depth_gain().is_none());
     assert_eq!(
         gained.forward(&d, &s).map(f32::to_bits),
         plain.forward(&scaled, &s).map(f32::to_bits)

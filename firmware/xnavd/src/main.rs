@@ -223,9 +223,18 @@ fn run(path: &Path) -> Result<(), Failure> {
     }
     let policy = load_policy(&cfg).map_err(Failure::Run)?;
     let kernels = policy.kernels();
+    let gain = match policy.depth_gain() {
+        None => String::new(),
+        Some(g) => format!(
+            ", depth gain in front of conv 1 ({} of {} pixels zero)",
+            g.iter().filter(|v| **v == 0.0).count(),
+            g.len()
+        ),
+    };
     tracing::info!(
-        "model loaded: {} ({kernels:?} kernels)",
-        cfg.model.display()
+        "model loaded: {} ({kernels:?} kernels, {} actions{gain})",
+        cfg.model.display(),
+        policy.action_set().len()
     );
 
     let rt = tokio::runtime::Builder::new_multi_thread()
