@@ -11,7 +11,7 @@ import xnav_gym
 
 ROOT = pathlib.Path(__file__).resolve().parents[3]
 EXAMPLE = ROOT / "models/examples/input.json"
-MODELS = [ROOT / "models/xnav-actor.onnx", ROOT / "models/test-actor.onnx"]
+MODELS = [ROOT / "models/xnav-actor.onnx", ROOT / "models/xnav-trees.onnx", ROOT / "models/test-actor.onnx"]
 
 
 def xnav_bin():
