@@ -334,3 +334,36 @@ fn trained_model_in_stones_reports_its_outcome() {
         f.describe()
     ));
 }
+
+/// The trees policy (2 actions, height held at 5 m, a depth gain in front of its CNN) flown
+/// by the real daemon through a forest: it must meet trunks on the way (the nearest depth
+/// falls under 5 m while navigating), turn for them, and reach the goal without a crash.
+/// Flying it blind crashes in 82 % of episodes (`models/EVAL.md`).
+#[test]
+fn trained_trees_model_flies_through_a_forest_to_the_goal() {
+    let model = xnav_hil::workspace_root().join("models/xnav-trees.onnx");
+    let mut fl = Flight::new("trained_trees", &model, 30.0);
+    fl.world =
+        "kind = \"trees\"\ndensity = 1.5\ngoal_distance_m = 30.0\nflight_height_m = 5.0".into();
+    fl.duration_s = 45.0;
+    let f = fl.fly();
+    f.assert_invariants();
+    let navigating: Vec<_> = f.ticks().filter(|t| t.mode == "navigate").collect();
+    let nearest = navigating
+        .iter()
+        .map(|t| t.depth_min_m)
+        .fold(f32::INFINITY, f32::min);
+    let hardest_turn = navigating
+        .iter()
+        .map(|t| t.command[2].abs())
+        .fold(0.0f32, f32::max);
+    f.note(&format!(
+        "trained trees model: {}; nearest depth {nearest:.2} m, hardest yaw command {hardest_turn:.2} rad/s",
+        f.describe()
+    ));
+    assert!(
+        nearest < 5.0,
+        "no trunk came within 5 m ({nearest} m): the flight did not test avoidance"
+    );
+    assert_eq!(f.outcome(), "success", "{}", f.describe());
+}
