@@ -15,7 +15,7 @@ with four thresholds per side, conv2 and conv3 pass their channel on, and the he
 
     yaw     = tanh(avoid * (L - R) + goal * (xi - 0.5))        (L, R: left/right nearness)
     forward = tanh(f0 + f1 * relu(1 - brake * (L + R)))
-    v_z     = tanh(climb * (hold - d_z) + lift * n)               (3-action models only)
+    v_z     = tanh(climb * (hold - desc relu(r0 - d_xy) - d_z) + lift * n)   (3 actions only)
 
 (3 actions: the yaw also gets ``tie * n``, with ``n = 1 - relu(1 - brake (L + R))`` the
 near content of both halves, a turn that breaks the tie when a wide rock fills both.)
@@ -60,7 +60,9 @@ PARAMS = [
 #: under the horizon; what is taller than the flight height reaches above it).
 CLIMB = [("climb", 8.0, 0.0, 40.0), ("hold_dz", 1.2, 0.0, 2.0), ("cut", 46.0, 30.0, 80.0),
          ("tie", 0.0, -2.0, 2.0),   # turn (+ right) for near content seen equally on both sides
-         ("lift", 0.0, 0.0, 3.0)]   # climb for near content
+         ("lift", 0.0, 0.0, 3.0),   # climb for near content
+         ("desc", 0.0, 0.0, 3.0),   # lower the held height by desc * relu(r0 - d_xy) near the goal
+         ("r0", 0.0, 0.0, 0.3)]     # (both in network units: d_xy / 70 m)
 SELECT_SEED0 = 8_200_000
 
 
@@ -104,8 +106,17 @@ def build(p: dict, actions: int) -> A.Actor:
         target = 0.5 + p.get("hold_dz", 0.0) / A.STATE_SCALE["d_z_span"]
         h.fc1.weight[5, dz], h.fc1.bias[5] = -1.0, target
         h.fc1.weight[6, dz], h.fc1.bias[6] = 1.0, -target
+        dxy = c
+        h.fc1.weight[7, dxy], h.fc1.bias[7] = -1.0, p.get("r0", 0.0)
         for u in range(7):
             h.fc2.weight[u, u] = 1.0
+        # Held height, lowered near the goal: fc2 units 5 and 6 are relu(+-(target -
+        # desc * relu(r0 - d_xy) - d_z)); with desc = 0 they are fc1's units 5 and 6.
+        d = p.get("desc", 0.0)
+        h.fc2.weight[5].zero_()
+        h.fc2.weight[6].zero_()
+        h.fc2.weight[5, 5], h.fc2.weight[5, 6], h.fc2.weight[5, 7] = 1.0, -1.0, -d
+        h.fc2.weight[6, 5], h.fc2.weight[6, 6], h.fc2.weight[6, 7] = -1.0, 1.0, d
         yaw = actions - 1
         h.fc3.weight[yaw, 0], h.fc3.weight[yaw, 1] = p["avoid"], -p["avoid"]
         h.fc3.weight[yaw, 3], h.fc3.weight[yaw, 4] = p["goal"], -p["goal"]
