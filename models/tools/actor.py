@@ -310,6 +310,10 @@ def load_actor_from_onnx(path: str) -> Actor:
 
     m = onnx.load(path)
     inits = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}
+    # PyTorch's exporter writes identical weights once and aliases the copies by Identity.
+    for n in m.graph.node:
+        if n.op_type == "Identity" and len(n.input) == 1 and n.input[0] in inits:
+            inits[n.output[0]] = inits[n.input[0]]
     fc3 = inits.get("head.fc3.weight")
     gain = inits.get("depth_gain")
     model = Actor(int(fc3.shape[0]) if fc3 is not None else ACTIONS,

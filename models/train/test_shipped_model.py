@@ -35,7 +35,9 @@ def test_graph_is_the_paper_actor_with_the_contract_names():
     assert dims(m.graph.input[1]) == [1, 6]
     assert dims(m.graph.output[0]) == [1, 3]
     # The paper actor, with the signed-halves depth gain in front of conv 1.
-    assert A.node_op_types(str(MODEL)) == ["Mul"] + A.node_op_types(str(HERE.parent / "test-actor.onnx"))
+    # (Identity nodes: the exporter aliases identical weights, here conv 3's to conv 2's.)
+    ops = [op for op in A.node_op_types(str(MODEL)) if op != "Identity"]
+    assert ops == ["Mul"] + A.node_op_types(str(HERE.parent / "test-actor.onnx"))
     from onnx import numpy_helper
 
     gain = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}["depth_gain"].reshape(80, 100)
