@@ -87,3 +87,32 @@ fn explained_ticks_and_pixel_deepshap_allocate_nothing() {
     let (n, _) = count(|| drop(std::hint::black_box(vec![1u8; 16])));
     assert!(n >= 1);
 }
+
+#[test]
+fn the_depth_gain_path_allocates_nothing() {
+    // The shipped trees model has a depth gain in front of conv 1.
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/xnav-trees.onnx");
+    let mut p = Policy::load(&path).unwrap();
+    assert!(p.depth_gain().is_some());
+    let mut e = Explanation::new();
+    let mut px = PixelExplanation::new();
+    let mut r = rng(2);
+    let inputs: Vec<_> = (0..4)
+        .map(|_| (scene(&mut r), random_state(&mut r)))
+        .collect();
+    for (d, s) in &inputs {
+        p.explain(d, s, &mut e);
+        p.explain_pixels(d, s, &mut px);
+    }
+    let (n, bytes) = count(|| {
+        for i in 0..10_000 {
+            let (d, s) = &inputs[i % inputs.len()];
+            p.explain(d, s, &mut e);
+            if i % 50 == 0 {
+                p.explain_pixels(d, s, &mut px);
+            }
+        }
+    });
+    assert_eq!((n, bytes), (0, 0), "{n} allocations, {bytes} bytes");
+}
