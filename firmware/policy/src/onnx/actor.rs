@@ -550,28 +550,15 @@ fn match_depth_gain(w: &mut Walk<'_>, cur: &mut String) -> Result<Option<Box<Dep
             ))
         }
     };
-    let c = w.konst(n, other, "depth gain")?;
-    let dims_ok = c.dims == [1, 1, DEPTH_H, DEPTH_W] || c.dims == [DEPTH_H, DEPTH_W];
-    if !dims_ok {
-        return Err(format!(
-            "other tensor shapes: {} depth gain has shape {:?}, expected [1, 1, {DEPTH_H}, {DEPTH_W}] (one factor per pixel)",
-            desc(n),
-            c.dims
-        ));
-    }
-    let v = c
-        .floats
-        .as_ref()
-        .ok_or_else(|| format!("{} depth gain is not float32", desc(n)))?;
-    if let Some(k) = v.iter().position(|x| !x.is_finite()) {
-        return Err(format!(
-            "{} depth gain has a non-finite value ({} at pixel {k})",
-            desc(n),
-            v[k]
-        ));
-    }
+    // One factor per pixel, as [1, 1, 80, 100] or [80, 100].
+    let want: &[usize] = if w.konst(n, other, "depth gain")?.dims.len() == 2 {
+        &[DEPTH_H, DEPTH_W]
+    } else {
+        &[1, 1, DEPTH_H, DEPTH_W]
+    };
+    let v = w.floats(n, other, "depth gain", want)?;
     let mut g = Box::new([0.0f32; DEPTH_LEN]);
-    g.copy_from_slice(v);
+    g.copy_from_slice(&v);
     w.used[*i] = true;
     *cur = first_out(n)?;
     Ok(Some(g))
