@@ -507,19 +507,12 @@ fn forward_impl<M: Madd>(w: &Weights, a: &mut Acts, depth: &DepthImage, state: &
     a.depth.copy_from_slice(depth);
     a.state = *state;
     let wp = DEPTH_W + 2;
-    match &w.depth_gain {
-        None => {
-            for (y, row) in depth.chunks_exact(DEPTH_W).enumerate() {
-                a.dpad[(y + 1) * wp + 1..(y + 1) * wp + 1 + DEPTH_W].copy_from_slice(row);
-            }
-        }
-        Some(g) => {
-            for (y, (row, gr)) in depth
-                .chunks_exact(DEPTH_W)
-                .zip(g.chunks_exact(DEPTH_W))
-                .enumerate()
-            {
-                let dst = &mut a.dpad[(y + 1) * wp + 1..(y + 1) * wp + 1 + DEPTH_W];
+    for (y, row) in depth.chunks_exact(DEPTH_W).enumerate() {
+        let dst = &mut a.dpad[(y + 1) * wp + 1..(y + 1) * wp + 1 + DEPTH_W];
+        match &w.depth_gain {
+            None => dst.copy_from_slice(row),
+            Some(g) => {
+                let gr = &g[y * DEPTH_W..(y + 1) * DEPTH_W];
                 for ((d, &v), &k) in dst.iter_mut().zip(row).zip(gr) {
                     *d = v * k;
                 }

@@ -18,21 +18,34 @@ fn count(f: impl FnOnce()) -> (usize, usize) {
     (a.count as usize, a.bytes as usize)
 }
 
+type Inputs = Vec<(Box<xnav_policy::DepthImage>, xnav_policy::StateVec)>;
+
+/// A few different inputs, alternated so every tick runs the whole forward pass, each
+/// explained once (head and pixel level) as the warm-up.
+fn warmed_inputs(
+    p: &mut Policy,
+    e: &mut Explanation,
+    px: &mut PixelExplanation,
+    seed: u64,
+) -> Inputs {
+    let mut r = rng(seed);
+    let inputs: Inputs = (0..4)
+        .map(|_| (scene(&mut r), random_state(&mut r)))
+        .collect();
+    for (d, s) in &inputs {
+        p.explain(d, s, e);
+        p.explain_pixels(d, s, px);
+    }
+    inputs
+}
+
 #[test]
 fn explained_ticks_and_pixel_deepshap_allocate_nothing() {
     let f = fixture(31);
     let mut p = Policy::load(&f.legacy).unwrap();
     let mut e = Explanation::new();
     let mut px = PixelExplanation::new();
-    let mut r = rng(1);
-    // A few different inputs, alternated so every tick runs the whole forward pass.
-    let inputs: Vec<_> = (0..4)
-        .map(|_| (scene(&mut r), random_state(&mut r)))
-        .collect();
-    for (d, s) in &inputs {
-        p.explain(d, s, &mut e); // warm-up
-        p.explain_pixels(d, s, &mut px);
-    }
+    let inputs = warmed_inputs(&mut p, &mut e, &mut px, 1);
     let ticks = 10_000;
     let mut texts = 0usize;
     let (n, bytes) = count(|| {
@@ -97,14 +110,7 @@ fn the_depth_gain_path_allocates_nothing() {
     assert!(p.depth_gain().is_some());
     let mut e = Explanation::new();
     let mut px = PixelExplanation::new();
-    let mut r = rng(2);
-    let inputs: Vec<_> = (0..4)
-        .map(|_| (scene(&mut r), random_state(&mut r)))
-        .collect();
-    for (d, s) in &inputs {
-        p.explain(d, s, &mut e);
-        p.explain_pixels(d, s, &mut px);
-    }
+    let inputs = warmed_inputs(&mut p, &mut e, &mut px, 2);
     let (n, bytes) = count(|| {
         for i in 0..10_000 {
             let (d, s) = &inputs[i % inputs.len()];

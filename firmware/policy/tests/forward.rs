@@ -82,21 +82,27 @@ fn trunk_at(x0: usize) -> Box<[f32; DEPTH_LEN]> {
 #[test]
 fn without_a_gain_the_cnn_features_cannot_tell_left_from_right() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
-    let features = |model: &str, x0: usize| {
+    // The head features of a trunk on the left (x 24) and on the right (x 64), and their
+    // largest CNN magnitude.
+    let left_right = |model: &str| {
         let mut p = Policy::load(&root.join(model)).unwrap();
         let mut e = Explanation::new();
-        p.explain(&trunk_at(x0), &[0.5; STATE_LEN], &mut e);
-        e.head_features
+        let mut at = |x0| {
+            p.explain(&trunk_at(x0), &[0.5; STATE_LEN], &mut e);
+            e.head_features
+        };
+        let (l, r) = (at(24), at(64));
+        let scale = l[..CNN_FEATURES]
+            .iter()
+            .fold(1e-6f32, |m, v| m.max(v.abs()));
+        (l, r, scale)
     };
     for model in [
         "test-actor.onnx",
         "test-actor-2a.onnx",
         "train/record/dagger-seed1/xnav-actor-flyover.onnx",
     ] {
-        let (l, r) = (features(model, 24), features(model, 64));
-        let scale = l[..CNN_FEATURES]
-            .iter()
-            .fold(1e-6f32, |m, v| m.max(v.abs()));
+        let (l, r, scale) = left_right(model);
         for k in 0..CNN_FEATURES {
             assert!(
                 (l[k] - r[k]).abs() <= 1e-5 * scale,
@@ -111,11 +117,8 @@ fn without_a_gain_the_cnn_features_cannot_tell_left_from_right() {
         "xnav-trees.onnx",
         "xnav-actor.onnx",
     ] {
-        let (l, r) = (features(model, 24), features(model, 64));
+        let (l, r, scale) = left_right(model);
         let diff = (0..CNN_FEATURES).fold(0.0f32, |m, k| m.max((l[k] - r[k]).abs()));
-        let scale = l[..CNN_FEATURES]
-            .iter()
-            .fold(1e-6f32, |m, v| m.max(v.abs()));
         assert!(diff > 0.05 * scale, "{model}: left {l:?} right {r:?}");
     }
 }

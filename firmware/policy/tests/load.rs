@@ -21,6 +21,17 @@ fn with(m: &ModelProto, f: impl FnOnce(&mut ModelProto)) -> ModelProto {
     m
 }
 
+/// Both policies give bit-identical actions on a random scene.
+fn assert_same_forward(a: &mut Policy, b: &mut Policy, seed: u64) {
+    let mut r = rng(seed);
+    let d = scene(&mut r);
+    let s = random_state(&mut r);
+    assert_eq!(
+        a.forward(&d, &s).map(f32::to_bits),
+        b.forward(&d, &s).map(f32::to_bits)
+    );
+}
+
 fn base() -> (tempfile::TempDir, ModelProto, Raw) {
     let dir = tempfile::tempdir().unwrap();
     let raw = random_weights(7);
@@ -300,13 +311,7 @@ fn a_plain_export_loads_for_explaining_with_a_note_but_not_for_flying() {
     // Same weights with metadata: same outputs.
     let with_meta = actor_model(&raw, Style::Legacy, Some(&meta_json(&ground_depth())));
     let mut full = Policy::load(&write_model(dir.path(), "full.onnx", &with_meta)).unwrap();
-    let mut r = rng(3);
-    let d = scene(&mut r);
-    let s = random_state(&mut r);
-    assert_eq!(
-        policy.forward(&d, &s).map(f32::to_bits),
-        full.forward(&d, &s).map(f32::to_bits)
-    );
+    assert_same_forward(&mut policy, &mut full, 3);
     // A model with metadata gives no note.
     let (_, none) = Policy::load_allow_plain(&dir.path().join("full.onnx")).unwrap();
     assert!(none.is_none());
@@ -481,7 +486,7 @@ fn a_depth_gain_of_another_shape_non_finite_or_not_constant_is_refused() {
 fn a_weight_aliased_by_identity_loads_as_its_source() {
     // PyTorch's exporter writes identical initializers once: conv3's weight becomes an
     // Identity of conv2's.
-    let (dir, m, mut raw) = base();
+    let (dir, _, mut raw) = base();
     raw.conv[2] = raw.conv[1].clone();
     let m2 = actor_model(&raw, Style::Legacy, Some(&meta_json(&ground_depth())));
     let aliased = with(&m2, |m| {
@@ -500,12 +505,5 @@ fn a_weight_aliased_by_identity_loads_as_its_source() {
     });
     let mut a = Policy::load(&write_model(dir.path(), "aliased.onnx", &aliased)).unwrap();
     let mut b = Policy::load(&write_model(dir.path(), "copied.onnx", &m2)).unwrap();
-    let mut r = rng(9);
-    let d = scene(&mut r);
-    let s = random_state(&mut r);
-    assert_eq!(
-        a.forward(&d, &s).map(f32::to_bits),
-        b.forward(&d, &s).map(f32::to_bits)
-    );
-    let _ = m;
+    assert_same_forward(&mut a, &mut b, 9);
 }

@@ -173,22 +173,21 @@ impl<'a> Walk<'a> {
                     n.domain
                 ));
             }
-            if n.op_type == "Constant" {
-                let out = n
-                    .output
-                    .first()
-                    .ok_or_else(|| format!("{} has no output", desc(n)))?;
-                consts.insert(out.as_str(), constant_node_value(n)?);
-            } else if n.op_type == "Identity"
+            // PyTorch's exporter writes identical weights once and aliases the copies
+            // with Identity: such an alias is the constant it names.
+            let alias = n.op_type == "Identity"
                 && n.input.len() == 1
-                && consts.contains_key(n.input[0].as_str())
-            {
-                // PyTorch's exporter writes identical weights once and aliases the copies.
+                && consts.contains_key(n.input[0].as_str());
+            if n.op_type == "Constant" || alias {
                 let out = n
                     .output
                     .first()
                     .ok_or_else(|| format!("{} has no output", desc(n)))?;
-                let c = consts[n.input[0].as_str()].clone();
+                let c = if alias {
+                    consts[n.input[0].as_str()].clone()
+                } else {
+                    constant_node_value(n)?
+                };
                 consts.insert(out.as_str(), c);
             } else {
                 nodes.push(n);
