@@ -63,32 +63,73 @@ CLIMB = [("climb", 8.0, 0.0, 40.0), ("hold_dz", 1.2, 0.0, 2.0), ("cut", 46.0, 30
          ("lift", 0.0, 0.0, 3.0),   # climb for near content
          ("desc", 0.0, 0.0, 3.0),   # lower the held height by desc * relu(r0 - d_xy) near the goal
          ("r0", 0.0, 0.0, 0.3)]     # (both in network units: d_xy / 70 m)
+#: The lower band (3-action models, optional): rows from ``cut`` down carry a gain that
+#: alternates sign like a checkerboard and scales each row by ``1 / (n_ground + lb_m)``,
+#: with ``n_ground`` the nearness of the empty ground there seen from the held height. The
+#: upper-band channels average row pairs, where the alternation cancels the lower band (and
+#: what is left of it falls on both halves alike); two channels take half the difference of
+#: a row pair instead and see only the lower band,
+#: normalised so that the ground sits under 1 and a rock rising from it above. The head
+#: climbs (``lift_lb``) and slows (``brake_lb``) for what that band sees.
+BAND = [("lb_m", 0.2, 0.02, 0.8), ("lb_theta", 1.1, 0.5, 2.5), ("lift_lb", 1.0, 0.0, 4.0),
+        ("brake_lb", 0.5, 0.0, 6.0)]
 SELECT_SEED0 = 8_200_000
 
 
-def space(actions: int) -> list:
-    return PARAMS + (CLIMB if actions == 3 else [])
+def space(actions: int, band: bool = False) -> list:
+    return PARAMS + (CLIMB if actions == 3 else []) + (BAND if band and actions == 3 else [])
+
+
+def ground_nearness(flight_height_m: float) -> np.ndarray:
+    """Nearness of the empty ground per image row seen from ``flight_height_m`` [80]."""
+    import xnav_gym
+
+    cfg = {"world": {"flight_height_m": float(flight_height_m)}}
+    return np.asarray(xnav_gym.XnavEnv(world="stones", config=cfg).reference_depth()).mean(axis=1)
+
+
+_GROUND: dict = {}
 
 
 def build(p: dict, actions: int) -> A.Actor:
     """The structured actor for gains ``p`` (see the module doc)."""
     gain = A.signed_halves_gain()
-    if "cut" in p:
-        gain[int(round(p["cut"])):, :] = 0.0
+    band = "lb_m" in p
+    cut = int(round(p["cut"])) if "cut" in p else None
+    if cut is not None:
+        gain[cut:, :] = 0.0
+    if band:
+        h = round(2.0 + p["hold_dz"], 3)
+        if h not in _GROUND:
+            _GROUND[h] = ground_nearness(h)
+        checker = torch.tensor([(-1.0) ** c for c in range(A.DEPTH_W)])
+        for r in range(cut, A.DEPTH_H):
+            gain[r, :] = checker * (-1.0) ** (r - cut) / (float(_GROUND[h][r]) + p["lb_m"])
     net = A.Actor(actions, gain)
     c = A.CNN_FEATURES
+    # Band models: three thresholds per side in channels 0-2 (right) and 4-6 (left), each
+    # the mean of a row pair; channels 3 and 7 the lower band.
+    upper = 3 if band else 4
     with torch.no_grad():
         for m in net.modules():
             if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear)):
                 m.weight.zero_()
                 m.bias.zero_()
         b1 = net.cnn.block1.conv
-        for k in range(4):
+        for k in range(upper):
             th = p["theta"] + k * p["delta"]
-            b1.weight[k, 0, 1, 1] = 1.0       # right half (gain +1)
-            b1.weight[4 + k, 0, 1, 1] = -1.0  # left half (gain -1)
+            if band:
+                b1.weight[k, 0, 1:3, 1] = 0.5       # right half (gain +1), a row pair
+                b1.weight[4 + k, 0, 1:3, 1] = -0.5  # left half (gain -1)
+            else:
+                b1.weight[k, 0, 1, 1] = 1.0       # right half (gain +1)
+                b1.weight[4 + k, 0, 1, 1] = -1.0  # left half (gain -1)
             b1.bias[k] = -th
             b1.bias[4 + k] = -th
+        if band:
+            for ch, th in ((3, p["lb_theta"]), (7, p["lb_theta"] + 0.3)):
+                b1.weight[ch, 0, 1, 1], b1.weight[ch, 0, 2, 1] = 0.5, -0.5
+                b1.bias[ch] = -th
         for blk in (net.cnn.block2, net.cnn.block3):
             for ch in range(c):
                 blk.conv.weight[ch, ch, 1, 1] = 1.0
@@ -96,7 +137,7 @@ def build(p: dict, actions: int) -> A.Actor:
         xi, dz = c + 2, c + 1
         # fc1 units: 0 relu(L-R), 1 relu(R-L), 2 relu(1 - brake (L+R)), 3 relu(xi-.5),
         # 4 relu(.5-xi), 5 relu(.5-dz), 6 relu(dz-.5)
-        for k in range(4):
+        for k in range(upper):
             h.fc1.weight[0, 4 + k], h.fc1.weight[0, k] = 0.25, -0.25
             h.fc1.weight[1, 4 + k], h.fc1.weight[1, k] = -0.25, 0.25
             h.fc1.weight[2, 4 + k] = h.fc1.weight[2, k] = -0.25 * p["brake"]
@@ -108,7 +149,11 @@ def build(p: dict, actions: int) -> A.Actor:
         h.fc1.weight[6, dz], h.fc1.bias[6] = 1.0, -target
         dxy = c
         h.fc1.weight[7, dxy], h.fc1.bias[7] = -1.0, p.get("r0", 0.0)
-        for u in range(7):
+        if band:
+            # unit 8: the lower band's near content; it also brakes (unit 2).
+            h.fc1.weight[8, 3] = h.fc1.weight[8, 7] = 0.5
+            h.fc1.weight[2, 3] = h.fc1.weight[2, 7] = -0.5 * p["brake_lb"]
+        for u in range(9 if band else 7):
             h.fc2.weight[u, u] = 1.0
         # Held height, lowered near the goal: fc2 units 5 and 6 are relu(+-(target -
         # desc * relu(r0 - d_xy) - d_z)); with desc = 0 they are fc1's units 5 and 6.
@@ -129,6 +174,8 @@ def build(p: dict, actions: int) -> A.Actor:
             h.fc3.bias[yaw] += tie
             h.fc3.weight[1, 2] -= lift
             h.fc3.bias[1] += lift
+            if band:
+                h.fc3.weight[1, 8] = p["lift_lb"]
     return net.eval()
 
 
@@ -173,7 +220,7 @@ def score(o: dict, crash_weight: float = 2.0) -> float:
 
 
 def search(a: argparse.Namespace) -> None:
-    sp = space(a.actions)
+    sp = space(a.actions, a.band)
     names = [s[0] for s in sp]
     lo, hi = np.array([s[2] for s in sp]), np.array([s[3] for s in sp])
     mu = np.array([s[1] for s in sp])
@@ -259,6 +306,7 @@ def main() -> None:
     s.add_argument("--start", default=None, help="a best.json to start the mean from")
     s.add_argument("--sd-scale", type=float, default=0.15, help="initial spread, share of each range")
     s.add_argument("--crash-weight", type=float, default=2.0, help="score = successes - w * (crashes + out of area)")
+    s.add_argument("--band", action="store_true", help="3 actions: search the lower-band gains too")
     s.add_argument("--out", required=True)
     e = sub.add_parser("export")
     e.add_argument("--params", required=True)
