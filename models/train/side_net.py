@@ -99,7 +99,7 @@ def build(p: dict, actions: int) -> A.Actor:
     if cut is not None:
         gain[cut:, :] = 0.0
     if band:
-        h = round(2.0 + p["hold_dz"], 3)
+        h = round(2.0 + p["hold_dz"], 3)  # the held height, to the millimetre
         if h not in _GROUND:
             _GROUND[h] = ground_nearness(h)
         checker = torch.tensor([(-1.0) ** c for c in range(A.DEPTH_W)])

@@ -34,14 +34,25 @@ def test_graph_is_the_paper_actor_with_the_contract_names():
     assert dims(m.graph.input[0]) == [1, 1, 80, 100]
     assert dims(m.graph.input[1]) == [1, 6]
     assert dims(m.graph.output[0]) == [1, 3]
-    # The paper actor, with the signed-halves depth gain in front of conv 1.
+    # The paper actor, with the depth gain in front of conv 1.
     # (Identity nodes: the exporter aliases identical weights, here conv 3's to conv 2's.)
     ops = [op for op in A.node_op_types(str(MODEL)) if op != "Identity"]
     assert ops == ["Mul"] + A.node_op_types(str(HERE.parent / "test-actor.onnx"))
     from onnx import numpy_helper
 
     gain = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}["depth_gain"].reshape(80, 100)
-    assert set(np.unique(gain[:, :50])) <= {-1.0, 0.0} and set(np.unique(gain[:, 50:])) <= {0.0, 1.0}
+    meta = A.read_meta(str(MODEL))
+    g = meta["provenance"]["gains"]
+    cut = int(round(g["cut"]))
+    # Above row `cut`: -1 on the left half, +1 on the right.
+    assert set(np.unique(gain[:cut, :50])) == {-1.0} and set(np.unique(gain[:cut, 50:])) == {1.0}
+    # From row `cut` down: a checkerboard, each row scaled by 1 / (n_ground + lb_m), with
+    # n_ground the row's nearness in the reference image (the ground seen from the held height;
+    # the gain's was rendered at that height rounded to the millimetre).
+    ref = np.asarray(meta["reference_depth"], np.float32).reshape(80, 100)
+    r, c = np.mgrid[cut:80, 0:100]
+    want = (-1.0) ** (r - cut + c) / (ref[cut:].mean(axis=1, keepdims=True) + g["lb_m"])
+    np.testing.assert_allclose(gain[cut:], want, rtol=1e-3)
 
 
 def test_metadata_matches_actor_py(meta):

@@ -307,3 +307,43 @@ fn last_conv_maps_pool_to_the_head_features() {
     }
     assert!(maps.iter().flatten().any(|v| *v > 0.0), "maps all zero");
 }
+
+/// The shipped stones policy's lower image band: it slows down and climbs for a rock
+/// rising from the ground below its flight height, and not for the empty ground it flies
+/// over. Its explanation baseline is that ground seen from the held height; the same image
+/// with a near rock face across the lower rows asks for less speed and some climb, with no
+/// turn to either side (the band carries no side), and the CNN features carry the change.
+#[test]
+fn the_stones_model_slows_and_climbs_for_a_low_rock_and_not_for_the_ground() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
+    let mut p = Policy::load(&root.join("xnav-actor.onnx")).unwrap();
+    let (ground, state) = {
+        let (d, s) = p.reference();
+        (Box::new(*d), *s)
+    };
+    let mut e = Explanation::new();
+    p.explain(&ground, &state, &mut e);
+    let still = e.action;
+    assert!(
+        (0..3).all(|a| (still[a] - e.reference_action[a]).abs() < 1e-6),
+        "the ground alone is the baseline"
+    );
+    // A rock face about 2 m ahead (nearness 0.8) across rows 62..80, under the horizon.
+    let mut rock = ground.clone();
+    for y in 62..80 {
+        for x in 0..100 {
+            rock[y * 100 + x] = rock[y * 100 + x].max(0.8);
+        }
+    }
+    p.explain(&rock, &state, &mut e);
+    let [fwd, v_z, yaw, ..] = e.action;
+    assert!(fwd < still[0] - 0.2, "slows: forward {} -> {fwd}", still[0]);
+    assert!(v_z > still[1] + 0.03, "climbs: v_z {} -> {v_z}", still[1]);
+    assert!(yaw.abs() < 0.1, "no side: yaw {yaw}");
+    let (mut cnn, mut all) = (0.0f32, 0.0f32);
+    for row in &e.head_shap[..3] {
+        cnn += row[..CNN_FEATURES].iter().map(|v| v.abs()).sum::<f32>();
+        all += row.iter().map(|v| v.abs()).sum::<f32>();
+    }
+    assert!(cnn >= 0.9 * all, "head SHAP: CNN {cnn} of {all}");
+}
