@@ -23,9 +23,11 @@ near content of both halves, a turn that breaks the tie when a wide rock fills b
 so it turns away from the half with more near content, toward the goal otherwise, and
 slows for near content. A 3-action model holds ``hold_dz`` above the goal's height and its
 gain is zero from row ``cut`` down, so it sees only what reaches above about its flight
-height: lower rocks pass under it, taller ones are flown around. ``search`` tunes the gains by the cross-entropy method in the
-harness (Gymnasium env, this very network in torch); ``export`` writes the ONNX file with
-metadata. Seeds: training ``--seed0`` (default 8 100 000 + 1000 k per iteration), selection
+height: lower rocks pass under it, taller ones are flown around. With ``--band`` (the
+shipped stones model) those rows are not zeroed but form the lower band (``BAND`` below):
+two channels see it alone, and the head slows and climbs for a rock rising from the ground
+there. ``search`` tunes the gains by the cross-entropy method in the harness (Gymnasium env,
+this very network in torch); ``export`` writes the ONNX file with metadata. Seeds: training ``--seed0`` (default 8 100 000 + 1000 k per iteration), selection
 8 200 000..8 200 099; the report seeds 100000..100099 are never used here.
 """
 from __future__ import annotations
