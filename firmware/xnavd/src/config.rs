@@ -248,42 +248,6 @@ impl Default for ControlConfig {
     }
 }
 
-/// How the goal's coordinates are meant.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum GoalFrame {
-    /// `[forward, right, up]` metres from where navigation starts, along the heading there
-    /// (the paper's "goal 70 m away at a bearing").
-    StartBody,
-    /// `[north, east, down]` metres offset from where navigation starts.
-    StartNed,
-    /// `[north, east, down]` in the autopilot's local NED frame.
-    Ned,
-}
-
-/// `[goal]`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct GoalConfig {
-    /// `start_body`, `start_ned` or `ned` (see [`GoalFrame`]).
-    pub frame: GoalFrame,
-    /// The three coordinates in that frame (m).
-    pub position: [f32; 3],
-    /// The goal counts as reached within this straight-line (3-D) distance (m; paper: 2),
-    /// the same rule as the harness's `success_radius_m`.
-    pub tolerance_m: f32,
-}
-
-impl Default for GoalConfig {
-    fn default() -> Self {
-        Self {
-            frame: GoalFrame::StartBody,
-            position: [70.0, 0.0, 0.0],
-            tolerance_m: 2.0,
-        }
-    }
-}
-
 /// `[limits]`: applied after the policy, whatever the model's action ranges say.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -319,6 +283,7 @@ impl Default for LimitsConfig {
 
 /// What the supervisor asks the autopilot to do when a hold has lasted too long (the
 /// supervisor's own type, in `xnav-logic`).
+pub use xnav_logic::control::{GoalConfig, GoalFrame};
 pub use xnav_logic::safety::FailsafeAction;
 
 /// `[failsafe]`.

@@ -125,6 +125,12 @@ impl EngagementTx {
     }
 }
 
+impl xnav_logic::ports::EngagementSink for EngagementTx {
+    fn post(&self, e: Engagement) -> bool {
+        EngagementTx::post(self, e)
+    }
+}
+
 /// Start the writer thread for `store`; it ends when every [`EngagementTx`] is dropped.
 pub fn spawn_writer(store: EngagementStore) -> std::io::Result<EngagementTx> {
     let (tx, rx): (SyncSender<Engagement>, Receiver<Engagement>) = sync_channel(4);

@@ -7,7 +7,10 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use xnav_policy::{ExactHeadShapley, HEAD_INPUTS, MAX_ACTIONS};
+use xnav_policy::{ExactHeadShapley, HEAD_INPUTS};
+
+pub use xnav_logic::ports::ExactResult;
+use xnav_logic::ports::ExactShapley;
 
 use crate::slots::{triple_buffer, TripleConsumer, TripleProducer};
 
@@ -20,15 +23,6 @@ pub struct ExactRequest {
     pub x: [f32; HEAD_INPUTS],
     /// Head inputs of the DeepSHAP reference (the "absent" values).
     pub r: [f32; HEAD_INPUTS],
-}
-
-/// The worker's newest answer.
-#[derive(Clone, Copy, Debug, Default)]
-pub struct ExactResult {
-    /// The tick it explains.
-    pub tick: u64,
-    /// Exact Shapley values, `[action][head input]` (rows past the model's count are 0).
-    pub values: [[f32; HEAD_INPUTS]; MAX_ACTIONS],
 }
 
 /// The loop's end: post requests, collect results; never blocks, never allocates.
@@ -69,6 +63,16 @@ impl ExactLane {
     /// Shared counters.
     pub fn stats(&self) -> &Arc<ExactStats> {
         &self.stats
+    }
+}
+
+impl ExactShapley for ExactLane {
+    fn post(&mut self, tick: u64, x: &[f32; HEAD_INPUTS], r: &[f32; HEAD_INPUTS]) {
+        ExactLane::post(self, tick, x, r)
+    }
+
+    fn take(&mut self) -> Option<ExactResult> {
+        ExactLane::take(self)
     }
 }
 

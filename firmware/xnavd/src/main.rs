@@ -28,7 +28,7 @@ use xnav_proto::record::LogMeta;
 use xnav_proto::recorder::WriterOptions;
 
 use xnavd::config::{Config, DepthKind};
-use xnavd::control::{ControlLoop, LoopSettings};
+use xnavd::control::ControlLoop;
 use xnavd::depth::{self, SlotSource, WatchdogHandle};
 use xnavd::gcs::Gcs;
 use xnavd::handshake::Handshake;
@@ -316,7 +316,7 @@ fn run(path: &Path) -> Result<(), Failure> {
     let exact_explainer =
         (cfg.control.exact_head_shapley_hz > 0.0).then(|| policy.exact_head_shapley());
     let mut control = ControlLoop::new(
-        LoopSettings::from_config(&cfg),
+        xnavd::control::loop_settings(&cfg),
         clock,
         depth,
         MavLink { rx, tx },
@@ -324,7 +324,7 @@ fn run(path: &Path) -> Result<(), Failure> {
         encoder,
         Handshake::new(&cfg.handshake),
         Gcs::new(&cfg.gcs),
-        Some(rec_tx),
+        Some(Box::new(rec_tx)),
     );
 
     if recorder_off {

@@ -22,7 +22,7 @@ use std::ffi::OsStr;
 use std::io;
 use std::os::unix::ffi::OsStrExt;
 use std::os::unix::net::UnixDatagram;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
@@ -31,32 +31,7 @@ use std::time::Duration;
 /// `WatchdogSec=` must not turn the feeder into a busy loop.
 const MIN_FEED_PERIOD: Duration = Duration::from_millis(10);
 
-/// The control loop's sign of life, shared between the loop and the watchdog feeder.
-///
-/// The loop calls [`beat`](Self::beat) once per tick: one relaxed atomic add, no allocation,
-/// no system call, nothing that can block.
-#[derive(Debug, Default)]
-pub struct LoopHeartbeat {
-    ticks: AtomicU64,
-}
-
-impl LoopHeartbeat {
-    /// A heartbeat that has not beaten yet (the feeder sends nothing until the first tick).
-    pub fn new() -> Self {
-        Self::default()
-    }
-
-    /// Record one completed control-loop tick. Call it from the loop, after the tick's work.
-    #[inline]
-    pub fn beat(&self) {
-        self.ticks.fetch_add(1, Ordering::Relaxed);
-    }
-
-    /// Ticks counted so far (for the feeder and for tests).
-    pub fn ticks(&self) -> u64 {
-        self.ticks.load(Ordering::Relaxed)
-    }
-}
+pub use xnav_logic::ports::LoopHeartbeat;
 
 /// A connection to systemd's notification socket, or nothing when not run by systemd.
 #[derive(Debug)]
@@ -285,6 +260,7 @@ pub fn spawn_watchdog_feeder(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::sync::atomic::AtomicU64;
     use std::time::Instant;
 
     /// A bound socket in a fresh directory, removed on drop (no tempfile dependency needed).

@@ -11,7 +11,7 @@ use std::sync::Arc;
 use xnav_policy::{Policy, Telemetry};
 use xnav_proto::mav::{Encoder, OutFrame};
 use xnavd::config::Config;
-use xnavd::control::{ControlLoop, LoopSettings};
+use xnavd::control::{loop_settings, ControlLoop};
 use xnavd::gcs::Gcs;
 use xnavd::handshake::Handshake;
 use xnavd::hw::{Clock, DepthSource, FlightLink, FrameBuf};
@@ -305,7 +305,7 @@ pub fn build_loop_with<C: Clock + Clone>(
 ) -> ControlLoop<C, FakeCamera<C>, FakeLink> {
     let policy = Policy::load(model).expect("test model loads");
     ControlLoop::new(
-        LoopSettings::from_config(cfg),
+        loop_settings(cfg),
         clock.clone(),
         FakeCamera::new(clock),
         FakeLink::new(),
@@ -313,7 +313,7 @@ pub fn build_loop_with<C: Clock + Clone>(
         Encoder::new(1, 191, (1, 1), None),
         Handshake::new(&cfg.handshake),
         Gcs::new(&cfg.gcs),
-        recorder,
+        recorder.map(|r| Box::new(r) as Box<dyn xnav_logic::ports::TickSink>),
     )
 }
 

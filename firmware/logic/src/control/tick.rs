@@ -6,21 +6,22 @@
 
 use std::sync::atomic::Ordering;
 
-use xnav_logic::handshake::Step;
-use xnav_logic::vehicle::{age_us, fresh};
+use crate::handshake::Step;
+use crate::vehicle::{age_us, fresh};
 use xnav_policy::preprocess::depth_to_input;
 use xnav_policy::{state_features, DEPTH_LEN};
 
 use super::{goal_distance, goal_from, Anchor, ControlLoop, TickOutcome};
-use crate::config::FailsafeAction;
-use crate::depth::{NoReturn, WatchdogEvent};
+use crate::camera::{NoReturn, WatchdogEvent};
 use crate::engagement::{Engagement, Status};
 use crate::handshake::Handover;
-use crate::hw::{Clock, DepthSource, FlightLink};
-use crate::link::VehicleSnapshot;
-use crate::safety::{compose_sentence, override_clause, Rule, SafetyInput, Setpoint, Verdict};
+use crate::ports::{Clock, DepthSource, FlightLink};
+use crate::safety::{
+    compose_sentence, override_clause, FailsafeAction, Rule, SafetyInput, Setpoint, Verdict,
+};
 use crate::streams::StreamEvent;
 use crate::ticker::TickInfo;
+use crate::vehicle::VehicleSnapshot;
 
 /// What the stages of one tick have established, handed from one to the next.
 #[derive(Clone, Copy, Debug)]
@@ -643,7 +644,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
                 .as_mut()
                 .and_then(|l| l.take())
                 .map(|r| (r.tick, r.values));
-            rec.push_tick(|s| {
+            rec.push_tick(&mut |s| {
                 s.tick = tick_no;
                 s.t_us = t_rel;
                 s.frame_id = frame_id;

@@ -1,0 +1,178 @@
+//! The camera as the loop judges it: whether a frame is blank (no returns), and the frame
+//! watchdog that decides a camera is gone.
+//!
+//! The [`Watchdog`] sees every frame the loop takes, reports a stall once no new frame came
+//! for its timeout (librealsense's disconnect callback does not always fire) and the resume
+//! when frames come back, and shares that verdict through a [`WatchdogHandle`] so the
+//! daemon's camera backend can restart its device.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+
+use crate::ports::FrameBuf;
+
+/// How much of a frame has no return (raw value 0), over the whole image and over its
+/// central third (the middle cell of a 3x3 grid, where what is straight ahead is).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct NoReturn {
+    /// Fraction of all pixels without a return (0..1).
+    pub whole: f32,
+    /// Fraction of the central third's pixels without a return (0..1).
+    pub centre: f32,
+}
+
+impl NoReturn {
+    /// The share of a row-major `width` x `height` frame's pixels without a return. Why
+    /// the loop needs it: the network input averages "no return" into "far" and cannot
+    /// tell a blank frame from open space; the raw count lets the loop refuse one. An empty
+    /// or mis-sized frame counts as all blank.
+    pub fn measure(width: usize, height: usize, data: &[u16]) -> NoReturn {
+        if width == 0 || height == 0 || width.checked_mul(height) != Some(data.len()) {
+            return NoReturn {
+                whole: 1.0,
+                centre: 1.0,
+            };
+        }
+        let (all, mid) =
+            xnav_policy::preprocess::no_return_counts(width, data).unwrap_or((data.len(), 0));
+        let (cols, rows) = xnav_policy::preprocess::centre_third(width, height);
+        let centre_px = cols.len() * rows.len();
+        NoReturn {
+            whole: all as f32 / data.len() as f32,
+            centre: if centre_px == 0 {
+                1.0
+            } else {
+                mid as f32 / centre_px as f32
+            },
+        }
+    }
+}
+
+/// What the watchdog saw this tick.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WatchdogEvent {
+    /// The first frame ever.
+    FirstFrame,
+    /// No new frame for the timeout: the camera counts as stalled (ms since the last one).
+    Stalled {
+        /// Time since the last new frame (ms).
+        since_ms: u64,
+    },
+    /// Frames are back after a stall.
+    Resumed {
+        /// How long the stall lasted (ms).
+        after_ms: u64,
+    },
+}
+
+#[derive(Debug, Default)]
+struct WatchdogShared {
+    stalled: AtomicBool,
+    last_frame_us: AtomicU64,
+    stalls: AtomicU64,
+}
+
+/// The watchdog's verdict, shared with a backend (to restart its device) and the health
+/// report. Cheap to clone.
+#[derive(Clone, Debug, Default)]
+pub struct WatchdogHandle(Arc<WatchdogShared>);
+
+impl WatchdogHandle {
+    /// Whether the camera is stalled now.
+    pub fn stalled(&self) -> bool {
+        self.0.stalled.load(Ordering::Relaxed)
+    }
+
+    /// When the last new frame was seen (daemon clock, µs; 0 = never).
+    pub fn last_frame_us(&self) -> u64 {
+        self.0.last_frame_us.load(Ordering::Relaxed)
+    }
+
+    /// Stalls since start.
+    pub fn stalls(&self) -> u64 {
+        self.0.stalls.load(Ordering::Relaxed)
+    }
+}
+
+/// Freshness of the depth stream, as the loop sees it.
+#[derive(Debug)]
+pub struct Watchdog {
+    timeout_us: u64,
+    last: Option<(u32, u64)>,
+    stalled: bool,
+    started_us: u64,
+    shared: WatchdogHandle,
+}
+
+/// [`Watchdog::observe`]'s answer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FrameStatus {
+    /// This is a frame the loop has not seen before.
+    pub new_frame: bool,
+    /// Age of the newest frame (µs); `None` if there never was one.
+    pub age_us: Option<u64>,
+    /// A state change worth logging and recording.
+    pub event: Option<WatchdogEvent>,
+}
+
+impl Watchdog {
+    /// A watchdog that calls the camera stalled after `timeout_us` without a new frame
+    /// (counted from `now_us` before the first frame).
+    pub fn new(timeout_us: u64, now_us: u64) -> Self {
+        Self {
+            timeout_us,
+            last: None,
+            stalled: false,
+            started_us: now_us,
+            shared: WatchdogHandle::default(),
+        }
+    }
+
+    /// The shared verdict, for the backend and the health report.
+    pub fn handle(&self) -> WatchdogHandle {
+        self.shared.clone()
+    }
+
+    /// Publish the verdict through `handle` (made before the backend was started).
+    pub fn set_handle(&mut self, handle: WatchdogHandle) {
+        self.shared = handle;
+    }
+
+    /// Look at the newest frame (as returned by [`crate::ports::DepthSource::latest`]) at `now_us`.
+    pub fn observe(&mut self, now_us: u64, frame: Option<&FrameBuf>) -> FrameStatus {
+        let key = frame.map(|f| (f.frame_id, f.received_us));
+        let new_frame = key.is_some() && key != self.last;
+        let mut event = None;
+        if new_frame {
+            let first = self.last.is_none();
+            let prev_us = self.last.map(|l| l.1).unwrap_or(self.started_us);
+            self.last = key;
+            let t = key.map(|k| k.1).unwrap_or(now_us);
+            self.shared.0.last_frame_us.store(t, Ordering::Relaxed);
+            if self.stalled {
+                self.stalled = false;
+                self.shared.0.stalled.store(false, Ordering::Relaxed);
+                event = Some(WatchdogEvent::Resumed {
+                    after_ms: t.saturating_sub(prev_us) / 1000,
+                });
+            } else if first {
+                event = Some(WatchdogEvent::FirstFrame);
+            }
+        }
+        let last_us = self.last.map(|l| l.1).unwrap_or(self.started_us);
+        let since = now_us.saturating_sub(last_us);
+        if !self.stalled && since > self.timeout_us {
+            self.stalled = true;
+            self.shared.0.stalled.store(true, Ordering::Relaxed);
+            self.shared.0.stalls.fetch_add(1, Ordering::Relaxed);
+            event = Some(WatchdogEvent::Stalled {
+                since_ms: since / 1000,
+            });
+        }
+        FrameStatus {
+            new_frame,
+            age_us: self.last.map(|l| now_us.saturating_sub(l.1)),
+            event,
+        }
+    }
+}
