@@ -13,6 +13,13 @@ if [ -s "$AARCH64_PATH_FILE" ]; then
     export XNAV_AARCH64_XNAVD
 fi
 echo "test: deploy checks done at $SECONDS s; cargo test --workspace follows"
+# The control loop's crate reaches no I/O crate (its clippy.toml refuses the std clocks,
+# files, sockets and threads; this refuses the crates that would bring them).
+IO_CRATES='^(tokio|tokio-serial|mio|socket2|serialport|nix|libc|realsense-rust|tracing-journald) '
+if cargo tree -p xnav-logic -e normal --prefix none | grep -E "$IO_CRATES"; then
+    echo "test: xnav-logic depends on an I/O crate (above)" >&2
+    exit 1
+fi
 cargo test --workspace
 
 # The training env: build the pyo3 module into a throw-away venv (no torch) and
