@@ -75,6 +75,8 @@ CLIMB = [("climb", 8.0, 0.0, 40.0), ("hold_dz", 1.2, 0.0, 2.0), ("cut", 46.0, 30
 #: climbs (``lift_lb``) and slows (``brake_lb``) for what that band sees.
 BAND = [("lb_m", 0.2, 0.02, 0.8), ("lb_theta", 1.1, 0.5, 2.5), ("lift_lb", 1.0, 0.0, 4.0),
         ("brake_lb", 0.5, 0.0, 6.0)]
+#: Not searched (set by hand in the shipped stones file): ``goal_far``, a turn towards a goal
+#: more than 90 degrees off the nose over what the sides see (band models only).
 SELECT_SEED0 = 8_200_000
 
 
@@ -155,7 +157,10 @@ def build(p: dict, actions: int) -> A.Actor:
             # unit 8: the lower band's near content; it also brakes (unit 2).
             h.fc1.weight[8, 3] = h.fc1.weight[8, 7] = 0.5
             h.fc1.weight[2, 3] = h.fc1.weight[2, 7] = -0.5 * p["brake_lb"]
-        for u in range(9 if band else 7):
+            # units 9, 10: the goal more than 90 degrees off the nose, right and left.
+            h.fc1.weight[9, xi], h.fc1.bias[9] = 1.0, -0.75
+            h.fc1.weight[10, xi], h.fc1.bias[10] = -1.0, 0.25
+        for u in range(11 if band else 7):
             h.fc2.weight[u, u] = 1.0
         # Held height, lowered near the goal: fc2 units 5 and 6 are relu(+-(target -
         # desc * relu(r0 - d_xy) - d_z)); with desc = 0 they are fc1's units 5 and 6.
@@ -178,6 +183,9 @@ def build(p: dict, actions: int) -> A.Actor:
             h.fc3.bias[1] += lift
             if band:
                 h.fc3.weight[1, 8] = p["lift_lb"]
+                # A goal behind turns harder (``goal_far``), over what the sides see.
+                gf = p.get("goal_far", 0.0)
+                h.fc3.weight[yaw, 9], h.fc3.weight[yaw, 10] = gf, -gf
     return net.eval()
 
 
