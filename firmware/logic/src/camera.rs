@@ -176,3 +176,91 @@ impl Watchdog {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(id: u32, t: u64) -> FrameBuf {
+        let mut f = FrameBuf::new();
+        f.frame_id = id;
+        f.received_us = t;
+        f
+    }
+
+    #[test]
+    fn no_return_counts_the_whole_frame_and_its_central_third() {
+        // 6 x 3: the centre third is columns 2..4 of row 1.
+        let mut d = [1000u16; 18];
+        let n = NoReturn::measure(6, 3, &d);
+        assert_eq!((n.whole, n.centre), (0.0, 0.0));
+        d[6 + 2] = 0;
+        d[6 + 3] = 0;
+        let n = NoReturn::measure(6, 3, &d);
+        assert_eq!(n.centre, 1.0, "the centre is blank");
+        assert!((n.whole - 2.0 / 18.0).abs() < 1e-6);
+        // Blank outside the centre does not count for it.
+        let mut d = [0u16; 18];
+        d[8] = 500;
+        d[9] = 500;
+        let n = NoReturn::measure(6, 3, &d);
+        assert_eq!(n.centre, 0.0);
+        assert!((n.whole - 16.0 / 18.0).abs() < 1e-6);
+        // A frame whose size does not add up is all blank, not all clear.
+        assert_eq!(NoReturn::measure(6, 4, &d).whole, 1.0);
+    }
+
+    #[test]
+    fn watchdog_reports_first_stall_and_resume_once_each() {
+        let mut w = Watchdog::new(1_000_000, 0);
+        let h = w.handle();
+        let s = w.observe(10_000, None);
+        assert_eq!(
+            s,
+            FrameStatus {
+                new_frame: false,
+                age_us: None,
+                event: None
+            }
+        );
+        let f1 = frame(1, 20_000);
+        let s = w.observe(25_000, Some(&f1));
+        assert!(s.new_frame);
+        assert_eq!(s.age_us, Some(5_000));
+        assert_eq!(s.event, Some(WatchdogEvent::FirstFrame));
+        // Same frame again: not new, ages.
+        let s = w.observe(525_000, Some(&f1));
+        assert!(!s.new_frame);
+        assert_eq!(s.age_us, Some(505_000));
+        assert_eq!(s.event, None);
+        let s = w.observe(1_020_001, Some(&f1));
+        assert_eq!(s.event, Some(WatchdogEvent::Stalled { since_ms: 1000 }));
+        assert!(h.stalled());
+        assert_eq!(w.observe(1_500_000, Some(&f1)).event, None, "reported once");
+        let f2 = frame(2, 2_020_000);
+        let s = w.observe(2_021_000, Some(&f2));
+        assert_eq!(s.event, Some(WatchdogEvent::Resumed { after_ms: 2000 }));
+        assert!(!h.stalled());
+        assert_eq!(h.stalls(), 1);
+        assert_eq!(h.last_frame_us(), 2_020_000);
+    }
+
+    #[test]
+    fn watchdog_stalls_when_no_frame_ever_comes() {
+        let mut w = Watchdog::new(500_000, 1_000);
+        assert_eq!(w.observe(400_000, None).event, None);
+        assert_eq!(
+            w.observe(501_001, None).event,
+            Some(WatchdogEvent::Stalled { since_ms: 500 })
+        );
+    }
+
+    #[test]
+    fn a_restarted_source_with_the_same_id_counts_as_new() {
+        // A camera that restarts its frame counter still gives new frames: the receive
+        // time tells them apart.
+        let mut w = Watchdog::new(1_000_000, 0);
+        w.observe(10, Some(&frame(5, 10)));
+        assert!(w.observe(20, Some(&frame(5, 20))).new_frame);
+    }
+}
