@@ -700,7 +700,8 @@ fn flight_log_latency(dir: &Path, hil: &Hil, r: &crate::realtime::HilResult) -> 
         .iter()
         .map(|s| (s.t, s.time_boot_ms))
         .collect();
-    crate::realtime::latency_from_flight_log(&ticks, &setpoints, &r.frames_sent)
+    let sync = xnav_proto::record::clock_sync_offset_ms(&log.records);
+    crate::realtime::latency_from_flight_log(&ticks, &setpoints, &r.frames_sent, sync)
 }
 
 #[cfg(test)]

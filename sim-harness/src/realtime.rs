@@ -176,7 +176,7 @@ mod tests {
             .map(|&(t_us, fid)| (frames[fid as usize].1 + 0.012, (t_us / 1000 + 1234) as u32))
             .collect();
         setpoints.drain(300..320); // lost on the link
-        let (lat, f) = latency_from_flight_log(&ticks, &setpoints, &frames);
+        let (lat, f) = latency_from_flight_log(&ticks, &setpoints, &frames, None);
         assert!((f - 1.0).abs() < 1e-9, "all matched: {f}");
         let p = Percentiles::of(&lat);
         assert!(
@@ -184,7 +184,42 @@ mod tests {
             "{p:?}"
         );
         // Nothing to match: nothing reported.
-        assert_eq!(latency_from_flight_log(&[], &setpoints, &frames).0.len(), 0);
+        assert_eq!(
+            latency_from_flight_log(&[], &setpoints, &frames, None)
+                .0
+                .len(),
+            0
+        );
+    }
+
+    #[test]
+    fn flight_log_latency_takes_the_logged_clock_offset_when_an_early_setpoint_is_lost() {
+        // A 60 Hz camera, a tick per frame from t = 1 s of the daemon's clock; each setpoint
+        // arrives 0.5 ms after its frame left; time_boot_ms = tick time + 1234 ms.
+        let ticks: Vec<(u64, u32)> = (0..600)
+            .map(|k| (1_000_000 + k * 16_667, k as u32))
+            .collect();
+        let frames: Vec<(u32, f64)> = (0..600).map(|j| (j, 0.5 + j as f64 * 0.016_667)).collect();
+        let mut setpoints: Vec<(f64, u32)> = ticks
+            .iter()
+            .map(|&(t_us, fid)| (frames[fid as usize].1 + 0.0005, (t_us / 1000 + 1234) as u32))
+            .collect();
+        // The first setpoint never reached the vehicle: paired in order, every later one
+        // sits beside the tick before its own.
+        setpoints.remove(0);
+        let p_of =
+            |sync| Percentiles::of(&latency_from_flight_log(&ticks, &setpoints, &frames, sync).0);
+        let guessed = p_of(None);
+        assert!(
+            (guessed.p50.unwrap() - 17.17).abs() < 0.1,
+            "one period too long: {guessed:?}"
+        );
+        // The daemon's clock_sync event (time_boot_ms=2234 t_us=1000000): exact.
+        let synced = p_of(Some(2234.0 - 1_000_000.0 / 1000.0));
+        assert!(
+            (synced.p50.unwrap() - 0.5).abs() < 1e-6 && (synced.max.unwrap() - 0.5).abs() < 1e-6,
+            "{synced:?}"
+        );
     }
 
     #[test]

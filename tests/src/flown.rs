@@ -133,21 +133,7 @@ impl Flown {
         // order (wrong by a tick if an early setpoint was superseded by the next tick's
         // before the link wrote it: latest wins).
         let n = sent.len().min(self.setpoints.len()).min(200);
-        let synced = self
-            .records
-            .iter()
-            .find_map(|r| match r {
-                Record::Event(e) if e.name == "clock_sync" => Some(e.detail.clone()),
-                _ => None,
-            })
-            .and_then(|d| {
-                let num = |key: &str| -> Option<f64> {
-                    d.split_whitespace()
-                        .find_map(|w| w.strip_prefix(key))
-                        .and_then(|v| v.parse().ok())
-                };
-                Some(num("time_boot_ms=")? - num("t_us=")? / 1000.0)
-            });
+        let synced = xnav_proto::record::clock_sync_offset_ms(&self.records);
         let c = synced.unwrap_or_else(|| {
             (0..n)
                 .map(|k| {

@@ -214,6 +214,36 @@ pub struct EventRecord {
     pub detail: String,
 }
 
+/// Name of the event that ties the setpoints' `time_boot_ms` to the log's tick clock.
+pub const CLOCK_SYNC_EVENT: &str = "clock_sync";
+
+impl EventRecord {
+    /// The `clock_sync` event's offset, `time_boot_ms - t_us / 1000` (ms): a setpoint
+    /// stamped `time_boot_ms = b` was made by the tick released at `t_us = (b - offset) *
+    /// 1000` (to the millisecond `time_boot_ms` is cut to). `None` for any other event or
+    /// a detail that does not parse.
+    pub fn clock_sync_offset_ms(&self) -> Option<f64> {
+        if self.name != CLOCK_SYNC_EVENT {
+            return None;
+        }
+        let num = |key: &str| -> Option<f64> {
+            self.detail
+                .split_whitespace()
+                .find_map(|w| w.strip_prefix(key))
+                .and_then(|v| v.parse().ok())
+        };
+        Some(num("time_boot_ms=")? - num("t_us=")? / 1000.0)
+    }
+}
+
+/// The first `clock_sync` offset in a log (see [`EventRecord::clock_sync_offset_ms`]).
+pub fn clock_sync_offset_ms(records: &[Record]) -> Option<f64> {
+    records.iter().find_map(|r| match r {
+        Record::Event(e) => e.clock_sync_offset_ms(),
+        _ => None,
+    })
+}
+
 /// Outcome and metrics of one harness episode.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeRecord {
@@ -236,6 +266,27 @@ pub struct EpisodeRecord {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn clock_sync_offset_is_read_from_its_event_only() {
+        let ev = |name: &str, detail: &str| EventRecord {
+            t_us: 0,
+            name: name.into(),
+            detail: detail.into(),
+        };
+        let e = ev(CLOCK_SYNC_EVENT, "time_boot_ms=2234 t_us=1000000");
+        assert_eq!(e.clock_sync_offset_ms(), Some(1234.0));
+        assert_eq!(
+            ev("mode", "time_boot_ms=2234 t_us=1000000").clock_sync_offset_ms(),
+            None
+        );
+        assert_eq!(
+            ev(CLOCK_SYNC_EVENT, "time_boot_ms=x t_us=1").clock_sync_offset_ms(),
+            None
+        );
+        let log = [Record::Event(ev("link_up", "")), Record::Event(e)];
+        assert_eq!(clock_sync_offset_ms(&log), Some(1234.0));
+    }
 
     #[test]
     fn the_sentence_parts_are_fields_and_older_logs_still_split() {

@@ -204,25 +204,30 @@ impl SentFrames {
 /// depth frame used). `setpoints`: what the vehicle received, in order: (arrival s on our
 /// clock, the setpoint's `time_boot_ms`). `frames`: (frame id, departure s on our clock).
 ///
-/// The daemon stamps setpoints with its own clock, a constant offset from its tick clock;
-/// the offset is the median difference over the first setpoints paired in order (before
-/// any fault could lose one), and every setpoint is then matched to the tick within 3 ms
-/// of it. Latency = arrival - departure of that tick's frame. Returns the latencies (ms)
-/// and the fraction of setpoints matched.
+/// The daemon stamps setpoints with its own clock, a constant offset from its tick clock.
+/// `clock_sync_ms` is that offset as the daemon logged it (`clock_sync`, from the same
+/// release time: exact to the millisecond); without it, the median difference over the
+/// first setpoints paired in order, which is a whole tick wrong when an early setpoint
+/// never reached the vehicle (every latency then reads one frame period too long). Every
+/// setpoint is then matched to the tick within 3 ms of it. Latency = arrival - departure
+/// of that tick's frame. Returns the latencies (ms) and the fraction of setpoints matched.
 pub fn latency_from_flight_log(
     ticks: &[(u64, u32)],
     setpoints: &[(f64, u32)],
     frames: &[(u32, f64)],
+    clock_sync_ms: Option<f64>,
 ) -> (Vec<f64>, f64) {
     if ticks.is_empty() || setpoints.is_empty() {
         return (Vec::new(), 0.0);
     }
-    let n = ticks.len().min(setpoints.len()).min(200);
-    let mut d: Vec<f64> = (0..n)
-        .map(|i| setpoints[i].1 as f64 - ticks[i].0 as f64 / 1000.0)
-        .collect();
-    d.sort_by(f64::total_cmp);
-    let c = d[n / 2];
+    let c = clock_sync_ms.unwrap_or_else(|| {
+        let n = ticks.len().min(setpoints.len()).min(200);
+        let mut d: Vec<f64> = (0..n)
+            .map(|i| setpoints[i].1 as f64 - ticks[i].0 as f64 / 1000.0)
+            .collect();
+        d.sort_by(f64::total_cmp);
+        d[n / 2]
+    });
     let departure: std::collections::HashMap<u32, f64> = frames.iter().copied().collect();
     let mut lat = Vec::new();
     for &(arrival, tbm) in setpoints {

@@ -327,7 +327,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             let t = now.saturating_sub(self.start_us);
             self.event(
                 now,
-                "clock_sync",
+                xnav_proto::record::CLOCK_SYNC_EVENT,
                 format_args!("time_boot_ms={time_boot_ms} t_us={t}"),
             );
         }
