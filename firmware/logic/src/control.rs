@@ -370,7 +370,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         encoder: Encoder,
         handshake: Handshake,
         gcs: Gcs,
-        recorder: Option<Box<dyn TickSink>>,
+        recorder: Option<impl TickSink + 'static>,
     ) -> Self {
         let now = clock.now_us();
         let period_us = (1e6 / settings.rate_hz as f64).round().max(1.0) as u64;
@@ -390,7 +390,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             encoder,
             handshake,
             gcs,
-            recorder,
+            recorder: recorder.map(|r| Box::new(r) as Box<dyn TickSink>),
             heartbeat: None,
             counters: Arc::new(LoopCounters::default()),
             hist: TickHistogram::new(),

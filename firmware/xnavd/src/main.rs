@@ -324,7 +324,7 @@ fn run(path: &Path) -> Result<(), Failure> {
         encoder,
         Handshake::new(&cfg.handshake),
         Gcs::new(&cfg.gcs),
-        Some(Box::new(rec_tx)),
+        Some(rec_tx),
     );
 
     if recorder_off {

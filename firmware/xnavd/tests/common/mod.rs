@@ -313,7 +313,7 @@ pub fn build_loop_with<C: Clock + Clone>(
         Encoder::new(1, 191, (1, 1), None),
         Handshake::new(&cfg.handshake),
         Gcs::new(&cfg.gcs),
-        recorder.map(|r| Box::new(r) as Box<dyn xnav_logic::ports::TickSink>),
+        recorder,
     )
 }
 
