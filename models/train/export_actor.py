@@ -29,6 +29,15 @@ def git(*args: str) -> str:
     return subprocess.run(["git", *args], capture_output=True, text=True, cwd=ROOT).stdout.strip()
 
 
+def reference_depth(world: str, flight_height_m: float | None):
+    """The DeepSHAP reference image: the empty ground seen from ``flight_height_m`` (default
+    the harness's), as sim-harness renders it ([80, 100] nearness)."""
+    import xnav_gym
+
+    cfg = {"world": {"flight_height_m": float(flight_height_m)}} if flight_height_m is not None else None
+    return xnav_gym.XnavEnv(world=world, config=cfg).reference_depth()
+
+
 def export(pt: Path, out: Path, world: str = "stones", run_dir: Path | None = None,
            extra: dict | None = None, training_commit: str | None = None,
            flight_height_m: float | None = None, hold_height_m: float | None = None,
@@ -43,10 +52,7 @@ def export(pt: Path, out: Path, world: str = "stones", run_dir: Path | None = No
     reference image (ground seen from that height); default the harness's (2 m).
     """
     torch.set_num_threads(1)
-    import xnav_gym
-
-    cfg = {"world": {"flight_height_m": float(flight_height_m)}} if flight_height_m is not None else None
-    ref = xnav_gym.XnavEnv(world=world, config=cfg).reference_depth()
+    ref = reference_depth(world, flight_height_m)
     sd = torch.load(pt)
     n_act = int(sd["head.fc3.weight"].shape[0])
     if n_act == 2 and hold_height_m is None:

@@ -85,11 +85,12 @@ def space(actions: int, band: bool = False) -> list:
 
 
 def ground_nearness(flight_height_m: float) -> np.ndarray:
-    """Nearness of the empty ground per image row seen from ``flight_height_m`` [80]."""
-    import xnav_gym
+    """Nearness of the empty ground per image row seen from ``flight_height_m`` [80]: the
+    reference image's rows."""
+    sys.path.insert(0, str(HERE))
+    import export_actor as E
 
-    cfg = {"world": {"flight_height_m": float(flight_height_m)}}
-    return np.asarray(xnav_gym.XnavEnv(world="stones", config=cfg).reference_depth()).mean(axis=1)
+    return np.asarray(E.reference_depth("stones", flight_height_m)).mean(axis=1)
 
 
 _GROUND: dict = {}
@@ -151,8 +152,9 @@ def build(p: dict, actions: int) -> A.Actor:
         target = 0.5 + p.get("hold_dz", 0.0) / A.STATE_SCALE["d_z_span"]
         h.fc1.weight[5, dz], h.fc1.bias[5] = -1.0, target
         h.fc1.weight[6, dz], h.fc1.bias[6] = 1.0, -target
-        dxy = c
-        h.fc1.weight[7, dxy], h.fc1.bias[7] = -1.0, p.get("r0", 0.0)
+        if actions == 3:
+            # unit 7: nearness of the goal, for the descent (3 actions only).
+            h.fc1.weight[7, c], h.fc1.bias[7] = -1.0, p.get("r0", 0.0)
         if band:
             # unit 8: the lower band's near content; it also brakes (unit 2).
             h.fc1.weight[8, 3] = h.fc1.weight[8, 7] = 0.5
@@ -164,11 +166,12 @@ def build(p: dict, actions: int) -> A.Actor:
             h.fc2.weight[u, u] = 1.0
         # Held height, lowered near the goal: fc2 units 5 and 6 are relu(+-(target -
         # desc * relu(r0 - d_xy) - d_z)); with desc = 0 they are fc1's units 5 and 6.
-        d = p.get("desc", 0.0)
-        h.fc2.weight[5].zero_()
-        h.fc2.weight[6].zero_()
-        h.fc2.weight[5, 5], h.fc2.weight[5, 6], h.fc2.weight[5, 7] = 1.0, -1.0, -d
-        h.fc2.weight[6, 5], h.fc2.weight[6, 6], h.fc2.weight[6, 7] = -1.0, 1.0, d
+        if actions == 3:
+            d = p.get("desc", 0.0)
+            h.fc2.weight[5].zero_()
+            h.fc2.weight[6].zero_()
+            h.fc2.weight[5, 5], h.fc2.weight[5, 6], h.fc2.weight[5, 7] = 1.0, -1.0, -d
+            h.fc2.weight[6, 5], h.fc2.weight[6, 6], h.fc2.weight[6, 7] = -1.0, 1.0, d
         yaw = actions - 1
         h.fc3.weight[yaw, 0], h.fc3.weight[yaw, 1] = p["avoid"], -p["avoid"]
         h.fc3.weight[yaw, 3], h.fc3.weight[yaw, 4] = p["goal"], -p["goal"]

@@ -24,7 +24,7 @@ def meta():
     return A.read_meta(str(MODEL))
 
 
-def test_graph_is_the_paper_actor_with_the_contract_names():
+def test_graph_is_the_paper_actor_with_the_contract_names(meta):
     import onnx
 
     m = onnx.load(str(MODEL))
@@ -41,7 +41,6 @@ def test_graph_is_the_paper_actor_with_the_contract_names():
     from onnx import numpy_helper
 
     gain = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}["depth_gain"].reshape(80, 100)
-    meta = A.read_meta(str(MODEL))
     g = meta["provenance"]["gains"]
     cut = int(round(g["cut"]))
     # Above row `cut`: -1 on the left half, +1 on the right.
