@@ -8,6 +8,29 @@ use std::process::ExitStatus;
 use xnav_proto::fc::FcLine;
 use xnav_proto::record::{EventRecord, Record, TickRecord};
 
+/// Where frame-to-setpoint time went ([`Flown::latency_stages`]): (p50, p99) in ms.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LatencyStages {
+    /// Setpoints matched to a tick.
+    pub n: usize,
+    /// Frame received by the daemon to its tick starting.
+    pub wait_ms: (f64, f64),
+    /// The tick's work.
+    pub work_ms: (f64, f64),
+    /// Tick's end to the vehicle's arrival.
+    pub send_ms: (f64, f64),
+}
+
+impl std::fmt::Display for LatencyStages {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "received to tick p50 {:.2} p99 {:.2} ms, tick p50 {:.2} p99 {:.2} ms, tick end to arrival p50 {:.2} p99 {:.2} ms ({} setpoints)",
+            self.wait_ms.0, self.wait_ms.1, self.work_ms.0, self.work_ms.1, self.send_ms.0, self.send_ms.1, self.n
+        )
+    }
+}
+
 /// Everything one flight left behind, parsed.
 pub struct Flown {
     /// Test name.
@@ -315,6 +338,37 @@ impl Flown {
             max_us: num("max", " us;")?,
             overruns: num(";", " overruns")?,
             deadlines_skipped: num(",", " deadlines skipped")?,
+        })
+    }
+
+    /// Where the setpoints' time went, over those matched to a tick: the frame waiting for
+    /// its tick (received to tick start: the tick's `frame_age_ms`), the tick's work
+    /// (`tick_us`), and the tick's end to the vehicle's arrival (the link writer's
+    /// hand-over, the wire and the harness waking up). The last is on the harness clock
+    /// through the logged clock offset, so it carries that offset's millisecond
+    /// resolution as one constant error; its tail is what it says it is.
+    pub fn latency_stages(&self) -> Option<LatencyStages> {
+        let (mut wait, mut work, mut send) = (Vec::new(), Vec::new(), Vec::new());
+        for (i, sp) in self.setpoints.iter().enumerate() {
+            let Some(t) = self.tick_for(i) else { continue };
+            let off = self.clock_offset_s?;
+            wait.push(t.frame_age_ms as f64);
+            work.push(t.tick_us as f64 / 1e3);
+            send.push((sp.t - (t.t_us as f64 * 1e-6 + off)) * 1e3 - t.tick_us as f64 / 1e3);
+        }
+        if wait.is_empty() {
+            return None;
+        }
+        let q = |v: &mut Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            let n = v.len();
+            (v[n / 2], v[(n * 99 / 100).min(n - 1)])
+        };
+        Some(LatencyStages {
+            n: wait.len(),
+            wait_ms: q(&mut wait),
+            work_ms: q(&mut work),
+            send_ms: q(&mut send),
         })
     }
 

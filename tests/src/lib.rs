@@ -15,10 +15,12 @@
 
 mod daemon;
 mod flight;
+mod floor;
 mod flown;
 
 pub use daemon::*;
 pub use flight::*;
+pub use floor::*;
 pub use flown::*;
 
 use std::net::UdpSocket;

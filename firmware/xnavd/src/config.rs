@@ -233,6 +233,12 @@ pub struct ControlConfig {
     /// forbids real-time scheduling: install `deploy/xnavd-realtime.conf` beside it (see
     /// `deploy/README.md`) when this is on, or the request is refused and logged.
     pub realtime_priority: u8,
+    /// Longest wake-up latency (µs) any CPU's idle state may have while the daemon runs
+    /// (the kernel's PM QoS request, `/dev/cpu_dma_latency`), so that a frame handed from
+    /// one thread to the next does not wait for a deeply sleeping core; absent (the
+    /// default) leaves idle to the kernel. Costs power: 0 keeps every core polling. The
+    /// shipped unit cannot open the device: see `deploy/xnavd-realtime.conf`.
+    pub cpu_wake_latency_us: Option<u32>,
 }
 
 impl Default for ControlConfig {
@@ -244,6 +250,7 @@ impl Default for ControlConfig {
             overrun_log_interval_s: 5.0,
             exact_head_shapley_hz: 10.0,
             realtime_priority: 0,
+            cpu_wake_latency_us: None,
         }
     }
 }
@@ -549,6 +556,13 @@ impl Config {
                 self.control.realtime_priority
             );
         }
+        if let Some(us) = self.control.cpu_wake_latency_us {
+            if us > 1_000_000 {
+                bail!(
+                    "control.cpu_wake_latency_us: {us} is over 1 s; leave it out to let the kernel choose"
+                );
+            }
+        }
         range(
             "control.overrun_log_interval_s",
             self.control.overrun_log_interval_s,
@@ -853,6 +867,10 @@ mod tests {
             (
                 "[control]\nrealtime_priority = 100\n",
                 "control.realtime_priority",
+            ),
+            (
+                "[control]\ncpu_wake_latency_us = 2000000\n",
+                "control.cpu_wake_latency_us",
             ),
             ("[limits]\nmax_v_xy = -1.0\n", "limits.max_v_xy"),
             ("[limits]\nmax_climb = nan\n", "limits.max_climb"),

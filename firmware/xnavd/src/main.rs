@@ -237,6 +237,21 @@ fn run(path: &Path) -> Result<(), Failure> {
         policy.action_set().len()
     );
 
+    // Before any thread starts, for the daemon's whole life (released when it exits).
+    let _cpu_wake = cfg.control.cpu_wake_latency_us.and_then(|us| {
+        let path = Path::new(xnavd::sched::PM_QOS_CPU_LATENCY);
+        match xnavd::sched::hold_cpu_wake_latency(path, us) {
+            Ok(h) => {
+                tracing::info!("CPU idle states held to a wake-up latency of at most {us} us");
+                Some(h)
+            }
+            Err(msg) => {
+                tracing::warn!("{msg}");
+                None
+            }
+        }
+    });
+
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .thread_name("xnav-io")
@@ -435,7 +450,7 @@ fn run(path: &Path) -> Result<(), Failure> {
     );
     let lc = control.link().rx.snapshot().counters;
     tracing::info!(
-        "link: {} frames received, {} accepted; dropped {} bad CRC, {} unsigned, {} bad signature, {} replayed, {} from other systems, {} from other UDP endpoints, {} unknown, {} unparsable; {} bytes skipped; {} sent, {} send failures, {} reconnects; setpoints: {} superseded by a newer one, {} dropped older than a tick",
+        "link: {} frames received, {} accepted; dropped {} bad CRC, {} unsigned, {} bad signature, {} replayed, {} from other systems, {} from other UDP endpoints, {} unknown, {} unparsable; {} bytes skipped; {} sent, {} send failures, {} reconnects; setpoints: {} written by the loop's own thread, {} superseded by a newer one, {} dropped older than a tick",
         lc.rx_frames,
         lc.rx_accepted,
         lc.drop_bad_crc,
@@ -450,6 +465,7 @@ fn run(path: &Path) -> Result<(), Failure> {
         lc.tx_frames,
         lc.tx_dropped_full + lc.tx_failed,
         lc.reconnects,
+        control.link().rx.setpoints_written_directly(),
         lc.setpoints_superseded,
         lc.setpoints_expired,
     );

@@ -28,6 +28,46 @@ pub fn set_thread_fifo(priority: u8) -> Result<bool, String> {
     ))
 }
 
+/// The kernel's CPU wake-up latency request (PM QoS): the value written is held while the
+/// file stays open, and released when it closes (the process ends).
+pub const PM_QOS_CPU_LATENCY: &str = "/dev/cpu_dma_latency";
+
+/// The daemon's hold on the CPUs' idle states (`control.cpu_wake_latency_us`): while it
+/// lives, no CPU enters an idle state it takes longer than the value to wake from. Why: a
+/// frame passes several threads on its way to the link, and each hand-over to a core that
+/// sleeps deeply (a Jetson's power-gated cores; a VM's halted vCPU) costs the wake-up.
+#[derive(Debug)]
+pub struct CpuWakeLatency {
+    _file: std::fs::File,
+    /// What was requested (µs).
+    pub us: u32,
+}
+
+/// Request that no CPU sleeps deeper than `us` to wake from, for as long as the returned
+/// hold lives. `path` is [`PM_QOS_CPU_LATENCY`] (tests pass a file of their own). A refusal
+/// comes back as the message to log: the CPUs then idle as the kernel chooses, which is how
+/// they idle by default.
+pub fn hold_cpu_wake_latency(path: &std::path::Path, us: u32) -> Result<CpuWakeLatency, String> {
+    use std::io::Write as _;
+    let refused = |e: std::io::Error| {
+        format!(
+            "control.cpu_wake_latency_us {us}: {} refused ({e}); under systemd install \
+             deploy/xnavd-realtime.conf as /etc/systemd/system/xnavd.service.d/realtime.conf \
+             (DeviceAllow) with the udev rule of deploy/99-xnav.rules (group write), \
+             elsewhere run as a user who may write it; the CPUs idle as the kernel chooses",
+            path.display()
+        )
+    };
+    let mut file = std::fs::OpenOptions::new()
+        .write(true)
+        .open(path)
+        .map_err(refused)?;
+    // The binary form the kernel reads: one native-endian s32 (µs).
+    let v = i32::try_from(us).unwrap_or(i32::MAX);
+    file.write_all(&v.to_ne_bytes()).map_err(refused)?;
+    Ok(CpuWakeLatency { _file: file, us })
+}
+
 /// How far below the process's own priority a helper thread runs (nice steps): the
 /// exact-Shapley lane works only in time the loop leaves over, the recorder a little
 /// behind the loop. Why: on a companion with few cores a helper that holds a core when a
@@ -113,6 +153,23 @@ mod tests {
         })
         .join()
         .unwrap();
+    }
+
+    #[test]
+    fn a_wake_latency_hold_writes_the_kernels_binary_value_and_a_refusal_says_what_allows_it() {
+        let dir = std::env::temp_dir().join(format!("xnavd-pmqos-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("cpu_dma_latency");
+        std::fs::write(&f, b"").unwrap();
+        let hold = hold_cpu_wake_latency(&f, 50).expect("a writable file");
+        assert_eq!(hold.us, 50);
+        assert_eq!(std::fs::read(&f).unwrap(), 50i32.to_ne_bytes());
+        drop(hold);
+        let msg = hold_cpu_wake_latency(&dir.join("absent"), 0).unwrap_err();
+        assert!(msg.contains("xnavd-realtime.conf"), "{msg}");
+        assert!(msg.contains("99-xnav.rules"), "{msg}");
+        assert!(msg.contains("cpu_wake_latency_us 0"), "{msg}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

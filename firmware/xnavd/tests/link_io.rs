@@ -720,11 +720,11 @@ fn udpin_pins_the_autopilot_and_drops_frames_from_other_endpoints() {
     });
 }
 
-/// Setpoints do not queue: a burst leaves only the newest to be written (the rest counted
-/// as superseded), and one older than the age limit when the writer gets to it is dropped
-/// and counted, never sent late.
+/// On UDP a setpoint leaves from the thread that hands it over: it is in the autopilot's
+/// socket when `try_send` returns, without waiting for the link task, and a burst arrives
+/// whole and in order, one sequence with the task's own frames.
 #[test]
-fn setpoints_are_latest_wins_and_never_sent_old() {
+fn udp_setpoints_leave_from_the_callers_thread_in_order() {
     let rt = runtime();
     let fc = UdpSocket::bind("127.0.0.1:0").expect("bind");
     let (rx, tx) = link::spawn(
@@ -732,6 +732,83 @@ fn setpoints_are_latest_wins_and_never_sent_old() {
         rt.handle(),
     )
     .expect("spawn");
+    wait_for(&rx, "link up", 2.0, |s| s.connected);
+    fc.set_nonblocking(true).expect("nonblocking");
+    let mut buf = [0u8; 2048];
+    // Whatever the task sent so far (its first HEARTBEAT).
+    while fc.recv(&mut buf).is_ok() {}
+    let mut at_once = 0;
+    for i in 0..20 {
+        assert!(send_setpoint(&tx, 100.0 + i as f32));
+        // Loopback delivers during send_to: a setpoint sent here is there now; one left
+        // for the task would usually not be.
+        if let Ok(n) = fc.recv(&mut buf) {
+            if read_all(&buf[..n])
+                .iter()
+                .any(|(_, m)| matches!(m, MavMessage::SET_POSITION_TARGET_LOCAL_NED(d) if d.vx == 100.0 + i as f32))
+            {
+                at_once += 1;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    assert_eq!(at_once, 20, "setpoints waited for the link task");
+    assert_eq!(rx.setpoints_written_directly(), 20);
+    fc.set_nonblocking(false).expect("blocking");
+    for i in 0..200 {
+        assert!(send_setpoint(&tx, i as f32));
+    }
+    let got = udp_collect(&fc, 0.5);
+    let sps: Vec<(u8, f32)> = got
+        .iter()
+        .filter_map(|(h, m, _)| match m {
+            MavMessage::SET_POSITION_TARGET_LOCAL_NED(d) => Some((h.sequence, d.vx)),
+            _ => None,
+        })
+        .collect();
+    let c = rx.snapshot().counters;
+    assert_eq!(
+        sps.len() as u64 + c.setpoints_superseded + c.setpoints_expired,
+        200,
+        "every setpoint is written or counted"
+    );
+    assert!(sps.len() >= 190, "only {} of 200 on the wire", sps.len());
+    assert!(sps.windows(2).all(|w| w[0].1 < w[1].1), "order kept");
+    assert_eq!(sps.last().map(|s| s.1), Some(199.0));
+    assert!(
+        c.tx_frames >= 220,
+        "{} frames counted as written",
+        c.tx_frames
+    );
+}
+
+/// Where the link task writes (serial, TCP, or UDP while the socket is full), setpoints do
+/// not queue: a burst leaves only the newest to be written (the rest counted as
+/// superseded), and one older than the age limit when the writer gets to it is dropped
+/// and counted, never sent late.
+#[test]
+fn setpoints_are_latest_wins_and_never_sent_old() {
+    let rt = runtime();
+    let listener = TcpListener::bind("127.0.0.1:0").expect("bind");
+    let (rx, tx) = link::spawn(
+        &cfg(format!("tcpout:{}", listener.local_addr().expect("a"))),
+        rt.handle(),
+    )
+    .expect("spawn");
+    let (mut fc, _) = listener.accept().expect("link connects");
+    fc.set_read_timeout(Some(Duration::from_millis(20)))
+        .expect("timeout");
+    let mut collect = |secs: f64| {
+        let end = Instant::now() + Duration::from_secs_f64(secs);
+        let mut bytes = Vec::new();
+        let mut buf = [0u8; 4096];
+        while Instant::now() < end {
+            if let Ok(n) = fc.read(&mut buf) {
+                bytes.extend_from_slice(&buf[..n]);
+            }
+        }
+        read_all(&bytes)
+    };
     // A burst of 200 in a few microseconds each (age limit 1 s: a loaded machine may
     // delay the writer by more than a tick, and this part is about superseding).
     tx.set_setpoint_max_age_us(1_000_000);
@@ -739,10 +816,9 @@ fn setpoints_are_latest_wins_and_never_sent_old() {
     for i in 0..200 {
         assert!(send_setpoint(&tx, i as f32));
     }
-    let got = udp_collect(&fc, 0.5);
-    let vx: Vec<f32> = got
+    let vx: Vec<f32> = collect(0.5)
         .iter()
-        .filter_map(|(_, m, _)| match m {
+        .filter_map(|(_, m)| match m {
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(d) => Some(d.vx),
             _ => None,
         })
@@ -768,6 +844,11 @@ fn setpoints_are_latest_wins_and_never_sent_old() {
         200,
         "every setpoint is written or counted"
     );
+    assert_eq!(
+        rx.setpoints_written_directly(),
+        0,
+        "a stream is the task's alone"
+    );
     // An age limit nothing can meet: every setpoint is dropped at send time.
     tx.set_setpoint_max_age_us(0);
     std::thread::sleep(Duration::from_millis(50));
@@ -775,11 +856,11 @@ fn setpoints_are_latest_wins_and_never_sent_old() {
         send_setpoint(&tx, 1000.0 + i as f32);
         std::thread::sleep(Duration::from_millis(5));
     }
-    let late = udp_collect(&fc, 0.3);
+    let late = collect(0.3);
     assert!(
         !late
             .iter()
-            .any(|(_, m, _)| matches!(m, MavMessage::SET_POSITION_TARGET_LOCAL_NED(_))),
+            .any(|(_, m)| matches!(m, MavMessage::SET_POSITION_TARGET_LOCAL_NED(_))),
         "a setpoint older than the limit was sent"
     );
     let c2 = rx.snapshot().counters;

@@ -2,6 +2,8 @@
 //! it): frame-to-setpoint latency p50/p99 and the loop's deadline misses over a long
 //! flight in stones, with the invariants of every flight.
 
+use std::time::Duration;
+
 use xnav_hil::Flight;
 
 use crate::models;
@@ -65,7 +67,10 @@ fn soak_ten_minutes_at_60_hz() {
 /// is a cap and must sit above the camera's), the goal seeker in stones. Run it with the
 /// release binaries: `cargo test --release -p xnav-hil -- --nocapture latency`;
 /// `XNAV_HIL_REALTIME_PRIORITY=N` flies the daemon with `control.realtime_priority = N`
-/// (SCHED_FIFO; needs root or an RLIMIT_RTPRIO of N).
+/// (SCHED_FIFO; needs root or an RLIMIT_RTPRIO of N); `XNAV_HIL_CPU_WAKE_LATENCY_US=N`
+/// with `control.cpu_wake_latency_us = N`. Before each flight the machine's own floor for
+/// the same path is measured for 10 s ([`xnav_hil::machine_floor`]: two wake-ups and the
+/// tick's work, nothing else) and reported beside the flight's figures.
 #[test]
 fn latency_frame_driven_30_and_60_hz_camera() {
     if std::env::var("XNAV_HIL_LATENCY").as_deref() != Ok("1") {
@@ -80,6 +85,10 @@ fn latency_frame_driven_30_and_60_hz_camera() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(0);
+    let wake = std::env::var("XNAV_HIL_CPU_WAKE_LATENCY_US")
+        .ok()
+        .map(|s| format!("cpu_wake_latency_us = {}\n", s.trim()))
+        .unwrap_or_default();
     for (cam, rate) in [(30.0, 60.0), (60.0, 90.0)] {
         let name = format!("latency_{cam:.0}hz");
         let mut fl = Flight::new(&name, models::seeker(), 70.0);
@@ -88,7 +97,14 @@ fn latency_frame_driven_30_and_60_hz_camera() {
         fl.duration_s = secs;
         fl.stop_on_outcome = false;
         fl.camera_hz = cam;
-        fl.xnavd_overrides = format!("[control]\nrate_hz = {rate:.1}\nrealtime_priority = {rt}\n");
+        fl.xnavd_overrides =
+            format!("[control]\nrate_hz = {rate:.1}\nrealtime_priority = {rt}\n{wake}");
+        // Under the daemon's idle-state request, if it makes one (held while this lives).
+        let _hold = (!wake.is_empty()).then(|| hold_wake_latency(&wake));
+        // The tick's own cost on this machine (p50 of a full tick, 0.25-0.3 ms).
+        let floor = xnav_hil::machine_floor((10.0 * cam) as usize, cam, Duration::from_micros(300))
+            .expect("loopback sockets for the machine floor");
+        drop(_hold);
         let f = fl.fly();
         f.assert_invariants();
         let lat = &f.summary["latency_ms"];
@@ -96,7 +112,7 @@ fn latency_frame_driven_30_and_60_hz_camera() {
         let line = format!(
             "latency camera {cam} Hz (rate cap {rate} Hz, SCHED_FIFO priority {rt}), {secs:.0} s: {} setpoints ({} unsafe), \
              frame-to-setpoint p50 {} ms p99 {} ms max {} ms over {} samples ({}); \
-             tick p50 {} us p99 {} us max {} us",
+             tick p50 {} us p99 {} us max {} us; machine floor just before ({}): {floor}",
             f.count("setpoints_received"),
             f.count("unsafe_setpoints"),
             lat["p50"],
@@ -107,8 +123,30 @@ fn latency_frame_driven_30_and_60_hz_camera() {
             stats.p50_us,
             stats.p99_us,
             stats.max_us,
+            if wake.is_empty() { "idle as the kernel chooses".to_string() } else { wake.trim().to_string() },
         );
+        let line = match f.latency_stages() {
+            Some(st) => format!("{line}; stages: {st}"),
+            None => line,
+        };
         eprintln!("{line}");
         f.note(&line);
     }
+}
+
+/// Make the daemon's PM QoS request from this process (`cpu_wake_latency_us = N` in `line`)
+/// for as long as the file stays open: the machine floor then runs as the flight will.
+fn hold_wake_latency(line: &str) -> std::fs::File {
+    use std::io::Write as _;
+    let us: i32 = line
+        .trim()
+        .trim_start_matches("cpu_wake_latency_us = ")
+        .parse()
+        .expect("XNAV_HIL_CPU_WAKE_LATENCY_US: a number of microseconds");
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/cpu_dma_latency")
+        .expect("/dev/cpu_dma_latency writable (root) for XNAV_HIL_CPU_WAKE_LATENCY_US");
+    f.write_all(&us.to_ne_bytes()).expect("PM QoS request");
+    f
 }

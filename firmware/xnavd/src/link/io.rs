@@ -76,8 +76,6 @@ impl LinkTask {
 
     pub(super) async fn run(self, shared: Arc<Shared>) {
         let mut rx = RxState::new(self.autopilot, self.signing.as_ref().map(|k| *k.secret()));
-        // The one encoder that stamps everything we write: one sequence, one signing clock.
-        let mut enc = Encoder::new(self.ids.0, self.ids.1, self.autopilot, self.signing.clone());
         let mut ever_connected = false;
         let mut failures: u64 = 0;
         loop {
@@ -97,7 +95,9 @@ impl LinkTask {
                     let stale = drain(&shared);
                     rx.snapshot_mut().counters.tx_failed += stale;
                     shared.snapshot.write(rx.snapshot());
-                    let end = self.serve(conn, &mut rx, &mut enc, &shared).await;
+                    let end = self.serve(conn, &mut rx, &shared).await;
+                    // The socket is going: setpoints take the slot again.
+                    shared.lane().udp = None;
                     rx.snapshot_mut().connected = false;
                     rx.reset_stream();
                     shared.snapshot.write(rx.snapshot());
@@ -206,14 +206,9 @@ impl LinkTask {
         }
     }
 
-    async fn serve(
-        &self,
-        mut conn: Conn,
-        rx: &mut RxState,
-        enc: &mut Encoder,
-        shared: &Shared,
-    ) -> End {
+    async fn serve(&self, mut conn: Conn, rx: &mut RxState, shared: &Shared) -> End {
         let mut buf = [0u8; READ_BUF];
+        open_lane(&conn, shared);
         let mut hb = tokio::time::interval(self.heartbeat);
         hb.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let mut last_drop_log = (0u64, 0u64);
@@ -298,6 +293,7 @@ impl LinkTask {
                         }
                     }
                     let accepted = rx.feed(&buf[..n], now);
+                    let mut peer_moved = false;
                     if let Some(src) = src {
                         // Datagrams carry whole frames: never join two.
                         rx.reset_stream();
@@ -320,12 +316,16 @@ impl LinkTask {
                                     }
                                     *heard = Some(src);
                                 }
-                                if !*fixed {
+                                if !*fixed && *peer != Some(src) {
                                     *peer = Some(src);
+                                    peer_moved = true;
                                 }
                                 *last_from_peer_us = now;
                             }
                         }
+                    }
+                    if peer_moved {
+                        open_lane(&conn, shared);
                     }
                     if rx.take_new_statustext() {
                         if let Some(t) = rx.snapshot().statustext {
@@ -348,16 +348,23 @@ impl LinkTask {
                     shared.snapshot.write(rx.snapshot());
                 }
                 Ev::Heartbeat => {
-                    let mut f = OutFrame::new();
-                    enc.heartbeat(MavState::MAV_STATE_ACTIVE, &mut f);
-                    if let Err(why) = write_frame(&mut conn, &f, rx).await {
+                    let hb = |enc: &mut Encoder, f: &mut OutFrame| {
+                        enc.heartbeat(MavState::MAV_STATE_ACTIVE, f);
+                        Stamp::Send
+                    };
+                    if let Err(why) = write_stamped(&mut conn, rx, shared, hb).await {
                         return End::Lost(why);
                     }
                     shared.snapshot.write(rx.snapshot());
                 }
                 Ev::Write => {
                     // The setpoint first, if it is still fresh: latest wins, old ones go.
-                    if let Some((mut f, t)) = shared.take_setpoint() {
+                    // Taken under the lane's lock, so one the loop sends itself meanwhile
+                    // (newer) never goes out before it.
+                    let setpoint = |enc: &mut Encoder, f: &mut OutFrame| {
+                        let Some((sp, t)) = shared.take_setpoint() else {
+                            return Stamp::Skip;
+                        };
                         let age = mono_us().saturating_sub(t);
                         if age > shared.setpoint_max_age_us.load(Ordering::Relaxed) {
                             let n = shared.setpoints_expired.fetch_add(1, Ordering::Relaxed) + 1;
@@ -366,19 +373,34 @@ impl LinkTask {
                                     "{n} setpoints dropped: older than one tick when the link could take them ({age} us)"
                                 );
                             }
-                        } else if !enc.finalize(&mut f) {
-                            rx.snapshot_mut().counters.tx_failed += 1;
-                        } else if let Err(why) = write_frame(&mut conn, &f, rx).await {
-                            return End::Lost(why);
+                            return Stamp::Skip;
                         }
+                        *f = sp;
+                        if enc.finalize(f) {
+                            Stamp::Send
+                        } else {
+                            Stamp::Failed
+                        }
+                    };
+                    if let Err(why) = write_stamped(&mut conn, rx, shared, setpoint).await {
+                        return End::Lost(why);
                     }
-                    while let Some(mut f) = pop(shared) {
-                        if !enc.finalize(&mut f) {
-                            rx.snapshot_mut().counters.tx_failed += 1;
-                            continue;
-                        }
-                        if let Err(why) = write_frame(&mut conn, &f, rx).await {
-                            return End::Lost(why);
+                    loop {
+                        let queued = |enc: &mut Encoder, f: &mut OutFrame| match pop(shared) {
+                            None => Stamp::Skip,
+                            Some(q) => {
+                                *f = q;
+                                if enc.finalize(f) {
+                                    Stamp::Send
+                                } else {
+                                    Stamp::Failed
+                                }
+                            }
+                        };
+                        match write_stamped(&mut conn, rx, shared, queued).await {
+                            Ok(Stamp::Skip) => break,
+                            Ok(_) => {}
+                            Err(why) => return End::Lost(why),
                         }
                     }
                     shared.snapshot.write(rx.snapshot());
@@ -428,39 +450,125 @@ fn drain(shared: &Shared) -> u64 {
     n
 }
 
-/// Write one frame; `Err` means the connection is gone. Counts into `rx`'s snapshot.
-async fn write_frame(conn: &mut Conn, f: &OutFrame, rx: &mut RxState) -> Result<(), String> {
-    let c = &mut rx.snapshot_mut().counters;
-    match conn {
-        Conn::Stream(s) => {
-            match tokio::time::timeout(WRITE_TIMEOUT, s.write_all(f.as_bytes())).await {
-                Ok(Ok(())) => {
+/// What a stamping step made of its frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Stamp {
+    /// Stamped: write it.
+    Send,
+    /// Nothing to write (no setpoint waiting, an expired one, an empty queue).
+    Skip,
+    /// Not a frame the encoder can stamp: counted as failed.
+    Failed,
+}
+
+/// While a UDP link knows its peer, give the lane a handle on the socket (a duplicate of
+/// its descriptor, non-blocking like the original) so setpoints leave from the loop's
+/// thread; without one they take the slot, as on a stream.
+fn open_lane(conn: &Conn, shared: &Shared) {
+    let Conn::Udp {
+        sock,
+        peer: Some(peer),
+        ..
+    } = conn
+    else {
+        return;
+    };
+    use std::os::fd::AsFd as _;
+    match sock.as_fd().try_clone_to_owned() {
+        Ok(fd) => shared.lane().udp = Some((std::net::UdpSocket::from(fd), *peer)),
+        Err(e) => tracing::debug!(
+            "udp socket not shared with the loop ({e}): setpoints go through the link task"
+        ),
+    }
+}
+
+/// Stamp one frame with the lane's encoder (`make` fills and stamps it, or says there is
+/// nothing to write) and write it. On UDP the stamp and the send happen under the lane's
+/// lock, so the wire order is the stamp order, setpoints the loop sends itself included; a
+/// full socket releases the lock, waits, and stamps the same frame again. On a stream the
+/// task is the only writer: the lock covers only the stamp. `Err`: the connection is gone.
+async fn write_stamped(
+    conn: &mut Conn,
+    rx: &mut RxState,
+    shared: &Shared,
+    mut make: impl FnMut(&mut Encoder, &mut OutFrame) -> Stamp,
+) -> Result<Stamp, String> {
+    let mut f = OutFrame::new();
+    let (sock, peer) = match conn {
+        Conn::Udp { sock, peer, .. } => (sock, peer),
+        Conn::Stream(st) => {
+            let made = make(&mut shared.lane().enc, &mut f);
+            return match made {
+                Stamp::Send => write_frame(st, &f, rx).await.map(|()| Stamp::Send),
+                Stamp::Failed => {
+                    rx.snapshot_mut().counters.tx_failed += 1;
+                    Ok(Stamp::Failed)
+                }
+                Stamp::Skip => Ok(Stamp::Skip),
+            };
+        }
+    };
+    let mut made = false;
+    loop {
+        {
+            let mut lane = shared.lane();
+            let lane = &mut *lane;
+            if !made {
+                match make(&mut lane.enc, &mut f) {
+                    Stamp::Send => made = true,
+                    Stamp::Failed => {
+                        rx.snapshot_mut().counters.tx_failed += 1;
+                        return Ok(Stamp::Failed);
+                    }
+                    Stamp::Skip => return Ok(Stamp::Skip),
+                }
+            } else if !lane.enc.finalize(&mut f) {
+                rx.snapshot_mut().counters.tx_failed += 1;
+                return Ok(Stamp::Failed);
+            }
+            let c = &mut rx.snapshot_mut().counters;
+            // udpin before the autopilot has spoken: nowhere to send yet.
+            let Some(p) = *peer else {
+                c.tx_failed += 1;
+                return Ok(Stamp::Send);
+            };
+            match sock.try_send_to(f.as_bytes(), p) {
+                Ok(_) => {
                     c.tx_frames += 1;
-                    Ok(())
+                    return Ok(Stamp::Send);
                 }
-                Ok(Err(e)) => {
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {}
+                Err(e) => {
+                    tracing::debug!("udp send to {p}: {e}");
                     c.tx_failed += 1;
-                    Err(format!("write error: {e}"))
-                }
-                Err(_) => {
-                    c.tx_failed += 1;
-                    Err(format!("write stuck for {WRITE_TIMEOUT:?}"))
+                    return Ok(Stamp::Send);
                 }
             }
         }
-        Conn::Udp { sock, peer, .. } => {
-            match peer {
-                Some(p) => match sock.send_to(f.as_bytes(), *p).await {
-                    Ok(_) => c.tx_frames += 1,
-                    Err(e) => {
-                        tracing::debug!("udp send to {p}: {e}");
-                        c.tx_failed += 1;
-                    }
-                },
-                // udpin before the autopilot has spoken: nowhere to send yet.
-                None => c.tx_failed += 1,
-            }
+        let _ = sock.writable().await;
+    }
+}
+
+/// Write one frame to a stream; `Err` means the connection is gone. Counts into `rx`'s
+/// snapshot.
+async fn write_frame(
+    s: &mut Box<dyn Stream>,
+    f: &OutFrame,
+    rx: &mut RxState,
+) -> Result<(), String> {
+    let c = &mut rx.snapshot_mut().counters;
+    match tokio::time::timeout(WRITE_TIMEOUT, s.write_all(f.as_bytes())).await {
+        Ok(Ok(())) => {
+            c.tx_frames += 1;
             Ok(())
+        }
+        Ok(Err(e)) => {
+            c.tx_failed += 1;
+            Err(format!("write error: {e}"))
+        }
+        Err(_) => {
+            c.tx_failed += 1;
+            Err(format!("write stuck for {WRITE_TIMEOUT:?}"))
         }
     }
 }

@@ -205,8 +205,25 @@ pub use xnav_logic::vehicle::{
     VehicleSnapshot,
 };
 
+/// What stamps and sends our frames, shared by the link task and the loop's thread: the
+/// one encoder (one sequence, one signing clock), and, while a UDP link is up and knows its
+/// peer, that socket. A setpoint then leaves on the thread that made it: no hand-over to the
+/// link task, whose wake-up on a busy or sleeping core would be the largest part of the
+/// frame-to-setpoint time. Every frame is stamped and sent under this lock, so frames reach
+/// the wire in the order they were stamped (a signed link's receiver drops a frame whose
+/// timestamp is older than one it has seen).
+struct Lane {
+    enc: Encoder,
+    udp: Option<(std::net::UdpSocket, std::net::SocketAddr)>,
+}
+
 /// State shared between the handles and the link task.
 struct Shared {
+    lane: Mutex<Lane>,
+    /// Setpoints the loop's thread wrote itself, and those of them the socket refused
+    /// (counted into the snapshot's `tx_frames` and `tx_failed`).
+    tx_direct: AtomicU64,
+    tx_direct_failed: AtomicU64,
     snapshot: slot::LatestSlot<VehicleSnapshot>,
     queue: Mutex<heapless::Deque<OutFrame, TX_QUEUE_LEN>>,
     wake: tokio::sync::Notify,
@@ -230,6 +247,13 @@ impl Shared {
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
             .take()
+    }
+
+    /// The lane, waited for (the link task: it holds it only to stamp and send one frame).
+    fn lane(&self) -> std::sync::MutexGuard<'_, Lane> {
+        self.lane
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 }
 
@@ -262,7 +286,16 @@ impl LinkRx {
         s.counters.tx_dropped_full = self.shared.tx_dropped_full.load(Ordering::Relaxed);
         s.counters.setpoints_superseded = self.shared.setpoints_superseded.load(Ordering::Relaxed);
         s.counters.setpoints_expired = self.shared.setpoints_expired.load(Ordering::Relaxed);
+        let direct = self.shared.tx_direct.load(Ordering::Relaxed);
+        let failed = self.shared.tx_direct_failed.load(Ordering::Relaxed);
+        s.counters.tx_frames += direct - failed;
+        s.counters.tx_failed += failed;
         s
+    }
+
+    /// Setpoints the loop's thread wrote to a UDP link itself (see [`LinkTx::try_send`]).
+    pub fn setpoints_written_directly(&self) -> u64 {
+        self.shared.tx_direct.load(Ordering::Relaxed)
     }
 }
 
@@ -279,7 +312,10 @@ impl LinkTx {
     /// Queue `frame` for writing. Never blocks: if the queue is full (or momentarily
     /// contended) the frame is dropped, counted, and `false` returned.
     ///
-    /// The writer re-stamps the frame (sequence number, CRC, signature) before writing.
+    /// The writer re-stamps the frame (sequence number, CRC, signature) before writing. A
+    /// setpoint on a UDP link whose peer is known is stamped and sent here, on the
+    /// caller's thread (a non-blocking `send_to`); when the socket would block or the
+    /// link task holds the lane, it takes the latest-wins slot as on any link.
     pub fn try_send(&self, frame: &OutFrame) -> bool {
         if frame.is_empty() {
             return false;
@@ -305,8 +341,46 @@ impl LinkTx {
         false
     }
 
-    /// Setpoints: into the one-frame slot, replacing (and counting) one not yet written.
+    /// A setpoint straight onto a UDP link from this thread: `None` when it must take the
+    /// slot instead (no UDP peer, the lane busy, the socket full).
+    fn send_setpoint_directly(&self, frame: &OutFrame) -> Option<bool> {
+        for _ in 0..64 {
+            if let Ok(mut lane) = self.shared.lane.try_lock() {
+                let lane = &mut *lane;
+                let (sock, peer) = lane.udp.as_ref()?;
+                let mut f = *frame;
+                if !lane.enc.finalize(&mut f) {
+                    return None;
+                }
+                let ok = match sock.send_to(f.as_bytes(), peer) {
+                    Ok(_) => true,
+                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => return None,
+                    // As the writer: UDP is lossy, an error (an ICMP refusal) costs the frame.
+                    Err(_) => false,
+                };
+                // One waiting in the slot is older than this one: never send it after.
+                if self.shared.take_setpoint().is_some() {
+                    self.shared
+                        .setpoints_superseded
+                        .fetch_add(1, Ordering::Relaxed);
+                }
+                self.shared.tx_direct.fetch_add(1, Ordering::Relaxed);
+                if !ok {
+                    self.shared.tx_direct_failed.fetch_add(1, Ordering::Relaxed);
+                }
+                return Some(true);
+            }
+            std::hint::spin_loop();
+        }
+        None
+    }
+
+    /// Setpoints: onto the wire from here on UDP, else into the one-frame slot, replacing
+    /// (and counting) one not yet written.
     fn put_setpoint(&self, frame: &OutFrame) -> bool {
+        if let Some(sent) = self.send_setpoint_directly(frame) {
+            return sent;
+        }
         let now = mono_us();
         for _ in 0..64 {
             if let Ok(mut slot) = self.shared.setpoint.try_lock() {
@@ -351,6 +425,18 @@ pub fn spawn(cfg: &LinkConfig, rt: &tokio::runtime::Handle) -> anyhow::Result<(L
     let signing = cfg.signing_key()?;
     mono_us();
     let shared = Arc::new(Shared {
+        // The one encoder that stamps everything we write: one sequence, one signing clock.
+        lane: Mutex::new(Lane {
+            enc: Encoder::new(
+                cfg.system_id,
+                cfg.component_id,
+                cfg.autopilot(),
+                signing.clone(),
+            ),
+            udp: None,
+        }),
+        tx_direct: AtomicU64::new(0),
+        tx_direct_failed: AtomicU64::new(0),
         snapshot: slot::LatestSlot::new(VehicleSnapshot::default()),
         queue: Mutex::new(heapless::Deque::new()),
         wake: tokio::sync::Notify::new(),
