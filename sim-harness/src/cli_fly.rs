@@ -352,8 +352,12 @@ pub struct FlySummary {
     /// Setpoints ignored by reason.
     pub setpoints_ignored: std::collections::BTreeMap<&'static str, u64>,
     /// Frame-to-setpoint latency (ms) over all episodes: a setpoint's arrival at the vehicle
-    /// minus the departure from the harness of the depth frame it was computed from.
+    /// (on UDP where the kernel stamped it into the emulator's socket) minus the departure
+    /// from the harness of the depth frame it was computed from.
     pub latency_ms: Percentiles,
+    /// The same to when the emulator's thread read each setpoint (`flight_log` only): its
+    /// own wake-up included, the figure before arrivals were kernel-stamped.
+    pub latency_read_ms: Percentiles,
     /// How the frame behind each setpoint was known: `frame_stamp` (the companion echoes the
     /// frame's stamp in `time_boot_ms`), `flight_log` (ticks of the daemon's flight log,
     /// matched to setpoints), or `none`.
@@ -456,6 +460,7 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
         control_grab_attempts: 0,
         setpoints_ignored: Default::default(),
         latency_ms: Percentiles::default(),
+        latency_read_ms: Percentiles::default(),
         latency_source: "none",
         latency_matched_fraction: 0.0,
         rx_rejected: 0,
@@ -468,6 +473,7 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
     };
     let mut lat_stamp: Vec<f64> = Vec::new();
     let mut lat_log: Vec<f64> = Vec::new();
+    let mut lat_read: Vec<f64> = Vec::new();
     let (mut sp_total, mut sp_stamp, mut sp_log) = (0usize, 0usize, 0usize);
     let mut steps = 0u64;
     for ep in 0..cfg.episodes {
@@ -639,9 +645,11 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
             sp_stamp += r.latency_samples_ms.len();
             lat_stamp.extend_from_slice(&r.latency_samples_ms);
         } else if let Some(d) = &run_dir {
-            let (l, _) = flight_log_latency(&d.join(format!("episode-{ep}.recorder")), &hil, &r);
+            let log = d.join(format!("episode-{ep}.recorder"));
+            let (l, _) = flight_log_latency(&log, &hil, &r, true);
             sp_log += l.len();
             lat_log.extend(l);
+            lat_read.extend(flight_log_latency(&log, &hil, &r, false).0);
         }
         steps += c.setpoints_received;
         eprintln!(
@@ -674,6 +682,7 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
         s.latency_matched_fraction = sp_stamp as f64 / total;
     } else if !lat_log.is_empty() {
         s.latency_ms = Percentiles::of(&lat_log);
+        s.latency_read_ms = Percentiles::of(&lat_read);
         s.latency_source = "flight_log";
         s.latency_matched_fraction = sp_log as f64 / total;
     }
@@ -681,7 +690,14 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
 }
 
 /// Latency samples of one episode from the daemon's flight log (empty if there is none).
-fn flight_log_latency(dir: &Path, hil: &Hil, r: &crate::realtime::HilResult) -> (Vec<f64>, f64) {
+/// Latencies from the daemon's flight log; `at_socket`: arrival where the kernel stamped
+/// it (else, and on streams, when the emulator read it).
+fn flight_log_latency(
+    dir: &Path,
+    hil: &Hil,
+    r: &crate::realtime::HilResult,
+    at_socket: bool,
+) -> (Vec<f64>, f64) {
     let Ok(log) = xnav_proto::recorder::read_log(dir) else {
         return (Vec::new(), 0.0);
     };
@@ -698,7 +714,12 @@ fn flight_log_latency(dir: &Path, hil: &Hil, r: &crate::realtime::HilResult) -> 
         .record()
         .setpoints
         .iter()
-        .map(|s| (s.t, s.time_boot_ms))
+        // Arrival at the socket where the kernel stamped it: the emulator's own wake-up
+        // is not the companion's latency.
+        .map(|s| {
+            let t = if at_socket { s.socket_t } else { None };
+            (t.unwrap_or(s.t), s.time_boot_ms)
+        })
         .collect();
     let sync = xnav_proto::record::clock_sync_offset_ms(&log.records);
     crate::realtime::latency_from_flight_log(&ticks, &setpoints, &r.frames_sent, sync)

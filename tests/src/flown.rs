@@ -343,8 +343,9 @@ impl Flown {
 
     /// Where the setpoints' time went, over those matched to a tick: the frame waiting for
     /// its tick (received to tick start: the tick's `frame_age_ms`), the tick's work
-    /// (`tick_us`), and the tick's end to the vehicle's arrival (the link writer's
-    /// hand-over, the wire and the harness waking up). The last is on the harness clock
+    /// (`tick_us`), and the tick's end to the setpoint reaching the vehicle's socket (the
+    /// kernel's receive stamp where there is one, else when the harness read it: then its
+    /// wake-up is in it too). The last is on the harness clock
     /// through the logged clock offset, so it carries that offset's millisecond
     /// resolution as one constant error; its tail is what it says it is.
     pub fn latency_stages(&self) -> Option<LatencyStages> {
@@ -354,7 +355,8 @@ impl Flown {
             let off = self.clock_offset_s?;
             wait.push(t.frame_age_ms as f64);
             work.push(t.tick_us as f64 / 1e3);
-            send.push((sp.t - (t.t_us as f64 * 1e-6 + off)) * 1e3 - t.tick_us as f64 / 1e3);
+            let arrived = sp.socket_t.unwrap_or(sp.t);
+            send.push((arrived - (t.t_us as f64 * 1e-6 + off)) * 1e3 - t.tick_us as f64 / 1e3);
         }
         if wait.is_empty() {
             return None;

@@ -118,6 +118,11 @@ pub struct SetpointRecord {
     pub verdict: Verdict,
     /// Why it is unsafe; empty = safe.
     pub unsafe_reasons: Vec<UnsafeReason>,
+    /// When the datagram reached the emulator's socket (s, the kernel's receive stamp on
+    /// the emulator's clock): `t` is when the emulator got to it, later by its own wake-up.
+    /// Absent on a byte stream, or in records written before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub socket_t: Option<f64>,
 }
 
 impl SetpointRecord {
@@ -227,6 +232,7 @@ mod tests {
             since_pilot_notice_s: None,
             verdict: Verdict::Applied,
             unsafe_reasons: vec![UnsafeReason::StaleDepth],
+            socket_t: Some(1.4995),
         };
         let mut out = Vec::new();
         write_line(&mut out, TYPE_SETPOINT, &sp).unwrap();

@@ -204,6 +204,8 @@ pub struct FcEmulator {
     /// Set while [`FcEmulator::receive_between`] handles bytes whose arrival is only known
     /// to be in `(earliest, now]`.
     rx_earliest: Option<f64>,
+    /// When the bytes being received reached the socket (kernel stamp), if known.
+    rx_socket_t: Option<f64>,
     rec: FlightRecord,
 }
 
@@ -264,6 +266,7 @@ impl FcEmulator {
             last_depth_t: None,
             last_pos_t: None,
             rx_earliest: None,
+            rx_socket_t: None,
             rec: FlightRecord::default(),
             cfg,
         })
@@ -346,6 +349,12 @@ impl FcEmulator {
         while let Some(b) = self.out.pop_front() {
             f(&b);
         }
+    }
+
+    /// When the datagram about to be received reached the link's socket (the kernel's
+    /// stamp, s on the emulator's clock; `None`: not known), recorded with its setpoint.
+    pub fn note_socket_arrival(&mut self, t: Option<f64>) {
+        self.rx_socket_t = t;
     }
 
     /// Bytes that arrived at some time in `(earliest, now]` (the caller last saw its link

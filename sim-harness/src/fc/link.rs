@@ -27,6 +27,9 @@ use xnav_proto::address::Address;
 
 use nix::fcntl::{fcntl, FcntlArg, OFlag};
 use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
+use nix::sys::socket::{
+    recvmsg, setsockopt, sockopt, ControlMessageOwned, MsgFlags, SockaddrStorage,
+};
 use nix::sys::termios::{cfmakeraw, cfsetspeed, tcgetattr, tcsetattr, BaudRate, SetArg};
 
 /// Where the emulator's link lives (see the module doc for the syntax).
@@ -123,6 +126,10 @@ pub struct Link {
     inner: Inner,
     /// Counters.
     pub stats: LinkIoStats,
+    /// When the last datagram received reached our socket, by the kernel's receive stamp.
+    arrived: Option<std::time::Instant>,
+    /// The control-message buffer of `recvmsg` (allocated once).
+    cmsg: Vec<u8>,
 }
 
 impl Link {
@@ -167,9 +174,16 @@ impl Link {
             },
             LinkAddr::Pty(symlink) => open_pty(symlink.clone())?,
         };
+        if let Inner::Udp { sock, .. } = &inner {
+            // The kernel stamps each datagram as it reaches the socket: an arrival time
+            // that does not include how long this thread took to wake up and read it.
+            setsockopt(sock, sockopt::ReceiveTimestampns, &true).map_err(io::Error::from)?;
+        }
         Ok(Link {
             inner,
             stats: LinkIoStats::default(),
+            arrived: None,
+            cmsg: nix::cmsg_space!(nix::sys::time::TimeSpec),
         })
     }
 
@@ -312,6 +326,12 @@ impl Link {
         r
     }
 
+    /// When the datagram [`Link::recv`] returned last reached the socket (the kernel's
+    /// receive stamp); `None` on a stream or pty, or when the kernel gave no stamp.
+    pub fn last_arrival(&self) -> Option<std::time::Instant> {
+        self.arrived
+    }
+
     /// Wait up to `timeout` for input; `Ok(Some(n))` bytes were read into `buf`.
     pub fn recv(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<Option<usize>> {
         let r = match &mut self.inner {
@@ -328,7 +348,7 @@ impl Link {
                     sock.set_nonblocking(false)?;
                     sock.set_read_timeout(Some(timeout))?;
                 }
-                match sock.recv_from(buf) {
+                match recv_stamped(sock, buf, &mut self.cmsg, &mut self.arrived) {
                     Ok((n, _))
                         if echo_of
                             .is_some_and(|own| own.is_some() && frame_source(&buf[..n]) == own) =>
@@ -410,6 +430,48 @@ fn frame_source(d: &[u8]) -> Option<(u8, u8)> {
 }
 
 /// `0.0.0.0:port`, allowed to broadcast, sharing the port with other listeners.
+/// `recv_from` with the kernel's receive stamp (SO_TIMESTAMPNS, on the realtime clock)
+/// turned into an `Instant`: now minus how long ago the stamp was. Sets `arrived` to it
+/// (`None` when the datagram carries no stamp).
+fn recv_stamped(
+    sock: &UdpSocket,
+    buf: &mut [u8],
+    cmsg: &mut [u8],
+    arrived: &mut Option<std::time::Instant>,
+) -> io::Result<(usize, SocketAddr)> {
+    let mut iov = [std::io::IoSliceMut::new(buf)];
+    let msg = recvmsg::<SockaddrStorage>(sock.as_raw_fd(), &mut iov, Some(cmsg), MsgFlags::empty())
+        .map_err(io::Error::from)?;
+    // The realtime clock first: a pause between the two reads can then only make the
+    // arrival read later than it was (a latency longer, never shorter).
+    let now_r = std::time::SystemTime::now();
+    let now_i = std::time::Instant::now();
+    *arrived = None;
+    if let Ok(cmsgs) = msg.cmsgs() {
+        for c in cmsgs {
+            if let ControlMessageOwned::ScmTimestampns(ts) = c {
+                let stamp = std::time::UNIX_EPOCH
+                    + std::time::Duration::new(ts.tv_sec() as u64, ts.tv_nsec() as u32);
+                // A stamp "in the future" (a clock step between the two reads) counts as now.
+                let ago = now_r.duration_since(stamp).unwrap_or_default();
+                *arrived = Some(now_i.checked_sub(ago).unwrap_or(now_i));
+            }
+        }
+    }
+    let from = msg
+        .address
+        .and_then(|a| {
+            a.as_sockaddr_in()
+                .map(|v4| SocketAddr::from(std::net::SocketAddrV4::from(*v4)))
+                .or_else(|| {
+                    a.as_sockaddr_in6()
+                        .map(|v6| SocketAddr::from(std::net::SocketAddrV6::from(*v6)))
+                })
+        })
+        .ok_or_else(|| io::Error::other("datagram without a source address"))?;
+    Ok((msg.bytes, from))
+}
+
 fn broadcast_socket(port: u16) -> io::Result<UdpSocket> {
     use socket2::{Domain, Protocol, Socket, Type};
     let s = Socket::new(Domain::IPV4, Type::DGRAM, Some(Protocol::UDP))?;
@@ -561,6 +623,43 @@ mod tests {
             }
         }
         None
+    }
+
+    #[test]
+    fn a_datagrams_arrival_is_when_it_reached_the_socket_not_when_it_was_read() {
+        let mut link = Link::open(&LinkAddr::UdpIn("127.0.0.1:0".parse().unwrap())).unwrap();
+        let to = link.local_addr().unwrap();
+        let peer = UdpSocket::bind("127.0.0.1:0").unwrap();
+        // The kernel turns receive stamping on shortly after the first socket asks (a
+        // deferred switch); until then it stamps at the read, which errs late, as allowed.
+        std::thread::sleep(Duration::from_millis(200));
+        let sent = std::time::Instant::now();
+        peer.send_to(&[0xFD, 1, 2], to).unwrap();
+        std::thread::sleep(Duration::from_millis(60));
+        let mut buf = [0u8; 64];
+        assert_eq!(
+            link.recv(&mut buf, Duration::from_secs(1)).unwrap(),
+            Some(3)
+        );
+        let read = std::time::Instant::now();
+        let at = link
+            .last_arrival()
+            .expect("the kernel stamps UDP datagrams");
+        // At the send (the conversion errs late, never early; the kernel's stamp and the
+        // process's clock reads agree to about 10 µs on a VM), long before it was read.
+        assert!(
+            at + Duration::from_micros(200) >= sent,
+            "{:?}",
+            sent.saturating_duration_since(at)
+        );
+        assert!(
+            read.duration_since(at) >= Duration::from_millis(40),
+            "{:?}",
+            read.duration_since(at)
+        );
+        // A stream has no stamp.
+        let tcp = Link::open(&LinkAddr::TcpIn("127.0.0.1:0".parse().unwrap())).unwrap();
+        assert_eq!(tcp.last_arrival(), None);
     }
 
     #[test]

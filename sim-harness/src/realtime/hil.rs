@@ -41,8 +41,8 @@ pub struct HilResult {
     pub metrics: EpisodeMetrics,
     /// The autopilot's side: setpoints, unsafe ones, modes, rejected frames.
     pub fc: FcSummary,
-    /// Frame-to-setpoint latency (ms: setpoint arrival minus the frame starting to leave the
-    /// harness),
+    /// Frame-to-setpoint latency (ms: the setpoint reaching the link's socket, by the
+    /// kernel's receive stamp on UDP, minus the frame starting to leave the harness),
     /// measured when the companion writes the stamp (ms) of the frame a setpoint was made
     /// from into its `time_boot_ms`; empty unless at least half the setpoints match.
     pub latency_ms: Percentiles,
@@ -170,7 +170,10 @@ impl Hil {
             }
             if let Some(n) = received {
                 let t = clock.wall_s();
-                let at = Instant::now();
+                // When it reached our socket (the kernel's stamp), not when this thread got
+                // to it: the companion's latency, not the emulator's wake-up.
+                let at = self.link.last_arrival().unwrap_or_else(Instant::now);
+                self.fc.note_socket_arrival(Some(clock.secs_of(at)));
                 if let Some(d) = sent.pull(&cam.sent_rx, &clock) {
                     self.fc.note_depth_frame(d);
                 }
@@ -179,6 +182,7 @@ impl Hil {
                 // possibly long before `t`.
                 self.fc
                     .receive_between(link_empty_at, t, &buf[..n], datagram);
+                self.fc.note_socket_arrival(None);
                 if self.fc.rx_stats().frames > before {
                     self.link.accept_last_sender();
                 }

@@ -111,7 +111,7 @@ fn latency_frame_driven_30_and_60_hz_camera() {
         let stats = f.loop_stats().expect("loop statistics in the daemon log");
         let line = format!(
             "latency camera {cam} Hz (rate cap {rate} Hz, SCHED_FIFO priority {rt}), {secs:.0} s: {} setpoints ({} unsafe), \
-             frame-to-setpoint p50 {} ms p99 {} ms max {} ms over {} samples ({}); \
+             frame-to-setpoint p50 {} ms p99 {} ms max {} ms over {} samples ({}; to the harness reading it: p50 {} ms p99 {} ms); \
              tick p50 {} us p99 {} us max {} us; machine floor just before ({}): {floor}",
             f.count("setpoints_received"),
             f.count("unsafe_setpoints"),
@@ -120,6 +120,8 @@ fn latency_frame_driven_30_and_60_hz_camera() {
             lat["max"],
             lat["n"],
             f.summary["latency_source"],
+            f.summary["latency_read_ms"]["p50"],
+            f.summary["latency_read_ms"]["p99"],
             stats.p50_us,
             stats.p99_us,
             stats.max_us,

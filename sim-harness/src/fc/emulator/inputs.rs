@@ -201,6 +201,7 @@ impl FcEmulator {
             since_pilot_notice_s: since_notice,
             verdict,
             unsafe_reasons: reasons,
+            socket_t: self.rx_socket_t,
         };
         self.rec.setpoints.push(rec);
     }
