@@ -9,7 +9,7 @@ use std::net::{TcpListener, UdpSocket};
 use std::time::{Duration, Instant};
 
 use link_common::*;
-use mavlink::dialects::common::MavMessage;
+use mavlink::dialects::common::{MavCmd, MavMessage};
 use xnav_proto::mav::OutFrame;
 use xnavd::link::{self, LinkConfig, LinkRx, LinkTx, SigningConfig, VehicleSnapshot};
 
@@ -1000,4 +1000,92 @@ fn setpoint_age_on_arrival_over_a_57600_baud_serial_link() {
             assert!(p99 < 200.0, "{what}: p99 age {p99:.0} ms");
         }
     }
+}
+
+/// Signed UDP: the setpoints the caller's thread sends itself and the frames the link task
+/// writes (heartbeats at 10 Hz, queued commands from another thread) share one signing
+/// clock and reach the wire in stamp order: every signature timestamp is newer than the one
+/// before it, as the autopilot's replay check demands, and every frame verifies.
+#[test]
+fn signed_udp_frames_reach_the_wire_in_stamp_order() {
+    let rt = runtime();
+    let dir = tempfile::tempdir().expect("tmp");
+    let key = test_key();
+    let fc = UdpSocket::bind("127.0.0.1:0").expect("bind");
+    let mut c = cfg(format!("udpout:{}", fc.local_addr().expect("addr")));
+    c.heartbeat_hz = 10.0;
+    c.signing = Some(SigningConfig {
+        key_file: key_file(&dir, &key, false),
+        link_id: 3,
+    });
+    let (rx, tx) = link::spawn(&c, rt.handle()).expect("spawn");
+    wait_for(&rx, "link up", 2.0, |s| s.connected);
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let stop = done.clone();
+    let collector = std::thread::spawn(move || {
+        fc.set_read_timeout(Some(Duration::from_millis(20)))
+            .expect("timeout");
+        let mut datagrams = Vec::new();
+        let mut buf = [0u8; 600];
+        let mut quiet_since = None;
+        // Until the senders are done and then 300 ms more (heartbeats keep coming).
+        loop {
+            if let Ok(n) = fc.recv(&mut buf) {
+                datagrams.push(buf[..n].to_vec());
+            }
+            if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let t = *quiet_since.get_or_insert_with(Instant::now);
+                if t.elapsed() > Duration::from_millis(300) {
+                    return datagrams;
+                }
+            }
+        }
+    });
+    let tx2 = tx.clone();
+    let commands = std::thread::spawn(move || {
+        let mut enc = tx2.encoder();
+        let mut f = OutFrame::new();
+        for _ in 0..300 {
+            enc.command_long(MavCmd::MAV_CMD_REQUEST_MESSAGE, [0.0; 7], 0, &mut f);
+            tx2.try_send(&f);
+            std::thread::sleep(Duration::from_micros(700));
+        }
+    });
+    for i in 0..600 {
+        send_setpoint(&tx, i as f32);
+        std::thread::sleep(Duration::from_micros(500));
+    }
+    commands.join().expect("commands");
+    done.store(true, std::sync::atomic::Ordering::Relaxed);
+    let datagrams = collector.join().expect("collector");
+    let good = signer(key, 0);
+    let (mut last, mut kinds) = (0u64, [0usize; 3]);
+    for d in &datagrams {
+        let msgs = read_all_signed(d, &good);
+        assert_eq!(msgs.len(), 1, "one verified frame per datagram");
+        match msgs[0].1 {
+            MavMessage::SET_POSITION_TARGET_LOCAL_NED(_) => kinds[0] += 1,
+            MavMessage::COMMAND_LONG(_) => kinds[1] += 1,
+            MavMessage::HEARTBEAT(_) => kinds[2] += 1,
+            _ => {}
+        }
+        // The signature block: link id, 48-bit timestamp (10 µs units), signature.
+        let n = d.len();
+        assert_eq!(d[n - 13], 3, "our link id");
+        let mut ts = [0u8; 8];
+        ts[..6].copy_from_slice(&d[n - 12..n - 6]);
+        let ts = u64::from_le_bytes(ts);
+        assert!(ts > last, "timestamp {ts} after {last}: out of stamp order");
+        last = ts;
+    }
+    let direct = rx.setpoints_written_directly();
+    eprintln!("signed: {kinds:?} setpoints/commands/heartbeats, {direct} setpoints sent directly");
+    assert!(
+        kinds[0] >= 500 && kinds[1] >= 250 && kinds[2] >= 3,
+        "{kinds:?}"
+    );
+    assert!(
+        direct >= 500,
+        "{direct} setpoints left from the caller's thread"
+    );
 }
