@@ -5,9 +5,10 @@
 //! The control loop touches it only through two allocation-free, non-blocking handles:
 //! [`LinkRx::snapshot`] (a `Copy` of the newest vehicle state) and [`LinkTx::try_send`]
 //! (copies a frame into a bounded, preallocated queue; a full queue drops and counts).
-//! Setpoints do not queue: they go into a one-frame slot where the newest wins, and the
-//! writer drops one that is older than one tick period when its turn comes (both
-//! counted), so a slow link never flies an old command.
+//! Setpoints do not queue: on a UDP link they are stamped and sent from the loop's own
+//! thread (no hand-over to the task's wake-up), else they go into a one-frame slot where
+//! the newest wins, and the writer drops one that is older than one tick period when its
+//! turn comes (both counted), so a slow link never flies an old command.
 //!
 //! Addresses (see [`Address`]): `serial:/dev/ttyTHS1:921600`, `udpin:0.0.0.0:14540`,
 //! `udpout:127.0.0.1:14550`, `udpbcast:192.168.1.255:14550`, `tcpout:host:5760`,
