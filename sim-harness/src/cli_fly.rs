@@ -646,10 +646,10 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
             lat_stamp.extend_from_slice(&r.latency_samples_ms);
         } else if let Some(d) = &run_dir {
             let log = d.join(format!("episode-{ep}.recorder"));
-            let (l, _) = flight_log_latency(&log, &hil, &r, true);
-            sp_log += l.len();
-            lat_log.extend(l);
-            lat_read.extend(flight_log_latency(&log, &hil, &r, false).0);
+            let (at_socket, at_read) = flight_log_latency(&log, &hil, &r);
+            sp_log += at_socket.len();
+            lat_log.extend(at_socket);
+            lat_read.extend(at_read);
         }
         steps += c.setpoints_received;
         eprintln!(
@@ -689,17 +689,16 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
     Ok(s)
 }
 
-/// Latency samples of one episode from the daemon's flight log (empty if there is none).
-/// Latencies from the daemon's flight log; `at_socket`: arrival where the kernel stamped
-/// it (else, and on streams, when the emulator read it).
+/// Latency samples of one episode from the daemon's flight log (empty if there is none),
+/// read once: to where the kernel stamped each setpoint into the emulator's socket (on a
+/// stream, or without a stamp, to when the emulator read it), and to when it read it.
 fn flight_log_latency(
     dir: &Path,
     hil: &Hil,
     r: &crate::realtime::HilResult,
-    at_socket: bool,
-) -> (Vec<f64>, f64) {
+) -> (Vec<f64>, Vec<f64>) {
     let Ok(log) = xnav_proto::recorder::read_log(dir) else {
-        return (Vec::new(), 0.0);
+        return (Vec::new(), Vec::new());
     };
     let ticks: Vec<(u64, u32)> = log
         .records
@@ -709,20 +708,16 @@ fn flight_log_latency(
             _ => None,
         })
         .collect();
-    let setpoints: Vec<(f64, u32)> = hil
-        .fc()
-        .record()
-        .setpoints
-        .iter()
-        // Arrival at the socket where the kernel stamped it: the emulator's own wake-up
-        // is not the companion's latency.
-        .map(|s| {
-            let t = if at_socket { s.socket_t } else { None };
-            (t.unwrap_or(s.t), s.time_boot_ms)
-        })
-        .collect();
     let sync = xnav_proto::record::clock_sync_offset_ms(&log.records);
-    crate::realtime::latency_from_flight_log(&ticks, &setpoints, &r.frames_sent, sync)
+    let setpoints = &hil.fc().record().setpoints;
+    let with = |arrival: &dyn Fn(&crate::fc::SetpointRecord) -> f64| {
+        let sp: Vec<(f64, u32)> = setpoints
+            .iter()
+            .map(|s| (arrival(s), s.time_boot_ms))
+            .collect();
+        crate::realtime::latency_from_flight_log(&ticks, &sp, &r.frames_sent, sync).0
+    };
+    (with(&|s| s.socket_t.unwrap_or(s.t)), with(&|s| s.t))
 }
 
 #[cfg(test)]

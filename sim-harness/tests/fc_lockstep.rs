@@ -753,7 +753,7 @@ fn a_harness_stall_is_not_blamed_on_the_companion() {
         &setpoint_msg(1.0, 0.0, 0.0, 0x05C7, MavFrame::MAV_FRAME_BODY_NED),
         &mut buf,
     );
-    b.fc.receive_between(empty_at + 0.002, b.t, &buf[..n], true);
+    b.fc.receive_between(empty_at + 0.002, b.t, &buf[..n], true, None);
     assert_eq!(b.fc.record().counters.unsafe_setpoints, 0);
     // The same setpoint known to have arrived late is stale.
     b.fc.receive(b.t, &buf[..n], true);

@@ -106,16 +106,19 @@ pub fn machine_floor(samples: usize, rate_hz: f64, work: Duration) -> std::io::R
     Ok(summarise(&mut lat))
 }
 
+/// The `q` quantile (0..=1) of samples sorted ascending; NaN for none.
+pub(crate) fn quantile(sorted: &[f64], q: f64) -> f64 {
+    let n = sorted.len();
+    if n == 0 {
+        return f64::NAN;
+    }
+    sorted[((n as f64 * q) as usize).min(n - 1)]
+}
+
 fn summarise(lat: &mut [f64]) -> Floor {
     lat.sort_by(f64::total_cmp);
     let n = lat.len();
-    let at = |q: f64| {
-        if n == 0 {
-            f64::NAN
-        } else {
-            lat[((n as f64 * q) as usize).min(n - 1)]
-        }
-    };
+    let at = |q: f64| quantile(lat, q);
     Floor {
         n,
         p50_ms: at(0.5),

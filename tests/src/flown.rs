@@ -363,8 +363,10 @@ impl Flown {
         }
         let q = |v: &mut Vec<f64>| {
             v.sort_by(f64::total_cmp);
-            let n = v.len();
-            (v[n / 2], v[(n * 99 / 100).min(n - 1)])
+            (
+                crate::floor::quantile(v, 0.5),
+                crate::floor::quantile(v, 0.99),
+            )
         };
         Some(LatencyStages {
             n: wait.len(),

@@ -204,7 +204,8 @@ pub struct FcEmulator {
     /// Set while [`FcEmulator::receive_between`] handles bytes whose arrival is only known
     /// to be in `(earliest, now]`.
     rx_earliest: Option<f64>,
-    /// When the bytes being received reached the socket (kernel stamp), if known.
+    /// Set while [`FcEmulator::receive_between`] handles bytes whose arrival at the socket
+    /// the kernel stamped.
     rx_socket_t: Option<f64>,
     rec: FlightRecord,
 }
@@ -351,22 +352,26 @@ impl FcEmulator {
         }
     }
 
-    /// When the datagram about to be received reached the link's socket (the kernel's
-    /// stamp, s on the emulator's clock; `None`: not known), recorded with its setpoint.
-    pub fn note_socket_arrival(&mut self, t: Option<f64>) {
-        self.rx_socket_t = t;
-    }
-
     /// Bytes that arrived at some time in `(earliest, now]` (the caller last saw its link
     /// empty at `earliest` and was itself late, e.g. descheduled on a loaded machine, so the
     /// bytes may have waited in its socket). Handled as [`FcEmulator::receive`] at `now`,
     /// except that the stale-input judge asks whether a setpoint was stale at `earliest`:
     /// the harness's own stall, during which it sent no telemetry and drained nothing, is
-    /// not blamed on the companion.
-    pub fn receive_between(&mut self, earliest: f64, now: f64, bytes: &[u8], datagram: bool) {
+    /// not blamed on the companion. `socket_t`: when the bytes reached the link's socket
+    /// (the kernel's stamp, s on the emulator's clock), if known, recorded with a setpoint.
+    pub fn receive_between(
+        &mut self,
+        earliest: f64,
+        now: f64,
+        bytes: &[u8],
+        datagram: bool,
+        socket_t: Option<f64>,
+    ) {
         self.rx_earliest = Some(earliest.min(now));
+        self.rx_socket_t = socket_t;
         self.receive(now, bytes, datagram);
         self.rx_earliest = None;
+        self.rx_socket_t = None;
     }
 
     /// Bytes arrived from the link (`datagram`: one whole UDP datagram, else a chunk of a

@@ -172,17 +172,21 @@ impl Hil {
                 let t = clock.wall_s();
                 // When it reached our socket (the kernel's stamp), not when this thread got
                 // to it: the companion's latency, not the emulator's wake-up.
-                let at = self.link.last_arrival().unwrap_or_else(Instant::now);
-                self.fc.note_socket_arrival(Some(clock.secs_of(at)));
+                let stamped = self.link.last_arrival();
+                let at = stamped.unwrap_or_else(Instant::now);
                 if let Some(d) = sent.pull(&cam.sent_rx, &clock) {
                     self.fc.note_depth_frame(d);
                 }
                 let before = self.fc.rx_stats().frames;
                 // It arrived after we last saw the link empty; when we were late ourselves,
                 // possibly long before `t`.
-                self.fc
-                    .receive_between(link_empty_at, t, &buf[..n], datagram);
-                self.fc.note_socket_arrival(None);
+                self.fc.receive_between(
+                    link_empty_at,
+                    t,
+                    &buf[..n],
+                    datagram,
+                    stamped.map(|a| clock.secs_of(a)),
+                );
                 if self.fc.rx_stats().frames > before {
                     self.link.accept_last_sender();
                 }

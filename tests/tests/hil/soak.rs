@@ -85,9 +85,13 @@ fn latency_frame_driven_30_and_60_hz_camera() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(0);
-    let wake = std::env::var("XNAV_HIL_CPU_WAKE_LATENCY_US")
-        .ok()
-        .map(|s| format!("cpu_wake_latency_us = {}\n", s.trim()))
+    let wake_us: Option<u32> = std::env::var("XNAV_HIL_CPU_WAKE_LATENCY_US").ok().map(|s| {
+        s.trim()
+            .parse()
+            .expect("XNAV_HIL_CPU_WAKE_LATENCY_US: a number of microseconds")
+    });
+    let wake = wake_us
+        .map(|us| format!("cpu_wake_latency_us = {us}\n"))
         .unwrap_or_default();
     for (cam, rate) in [(30.0, 60.0), (60.0, 90.0)] {
         let name = format!("latency_{cam:.0}hz");
@@ -100,7 +104,7 @@ fn latency_frame_driven_30_and_60_hz_camera() {
         fl.xnavd_overrides =
             format!("[control]\nrate_hz = {rate:.1}\nrealtime_priority = {rt}\n{wake}");
         // Under the daemon's idle-state request, if it makes one (held while this lives).
-        let _hold = (!wake.is_empty()).then(|| hold_wake_latency(&wake));
+        let _hold = wake_us.map(hold_wake_latency);
         // The tick's own cost on this machine (p50 of a full tick, 0.25-0.3 ms).
         let floor = xnav_hil::machine_floor((10.0 * cam) as usize, cam, Duration::from_micros(300))
             .expect("loopback sockets for the machine floor");
@@ -136,15 +140,11 @@ fn latency_frame_driven_30_and_60_hz_camera() {
     }
 }
 
-/// Make the daemon's PM QoS request from this process (`cpu_wake_latency_us = N` in `line`)
-/// for as long as the file stays open: the machine floor then runs as the flight will.
-fn hold_wake_latency(line: &str) -> std::fs::File {
+/// Make the daemon's PM QoS request (`us`) from this process for as long as the file
+/// stays open: the machine floor then runs as the flight will.
+fn hold_wake_latency(us: u32) -> std::fs::File {
     use std::io::Write as _;
-    let us: i32 = line
-        .trim()
-        .trim_start_matches("cpu_wake_latency_us = ")
-        .parse()
-        .expect("XNAV_HIL_CPU_WAKE_LATENCY_US: a number of microseconds");
+    let us = i32::try_from(us).unwrap_or(i32::MAX);
     let mut f = std::fs::OpenOptions::new()
         .write(true)
         .open("/dev/cpu_dma_latency")
