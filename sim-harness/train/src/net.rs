@@ -56,37 +56,49 @@ pub fn init_encoder(rng: &mut ChaCha8Rng) -> Vec<f32> {
     p
 }
 
-/// Per-sample buffers of the encoder (allocated once, reused).
+/// Per-sample buffers of the encoder (allocated once, reused). Conv inputs are stored
+/// with a zero border of one pixel (row stride `w + 2`), and conv outputs in the same
+/// stride with two unused columns per row, so that every 3x3 tap is one long
+/// multiply-add over a whole plane.
 #[derive(Clone)]
 pub struct EncCache {
-    x: Vec<f32>,
+    /// Padded inputs of the three convs: (cin, h + 2, w + 2) plus two spare floats.
+    inp: [Vec<f32>; 3],
+    /// Their gradients (same layout).
+    dinp: [Vec<f32>; 3],
+    /// Conv outputs before the ReLU, (8, h, w + 2).
     z: [Vec<f32>; 3],
-    p: [Vec<f32>; 3],
-    idx: [Vec<u32>; 3],
     dz: [Vec<f32>; 3],
-    dp: [Vec<f32>; 3],
+    /// Winner of each pool window (index into `z`).
+    idx: [Vec<u32>; 3],
+    /// The last pool's output (8, 10, 13) and its gradient.
+    p3: Vec<f32>,
+    dp3: Vec<f32>,
     /// The 8 features of the last forward.
     pub feat: [f32; FEATURES],
 }
 
+fn padded_len(cin: usize, h: usize, w: usize) -> usize {
+    cin * (h + 2) * (w + 2) + 2
+}
+
 impl Default for EncCache {
     fn default() -> Self {
-        let z = SIZES.map(|(h, w)| vec![0.0; CH * h * w]);
-        let p = SIZES.map(|(h, w)| {
-            let (ph, pw) = pooled(h, w);
-            vec![0.0; CH * ph * pw]
-        });
-        let idx = SIZES.map(|(h, w)| {
-            let (ph, pw) = pooled(h, w);
+        let cins = [1, CH, CH];
+        let inp: [Vec<f32>; 3] = std::array::from_fn(|l| vec![0.0; padded_len(cins[l], SIZES[l].0, SIZES[l].1)]);
+        let z: [Vec<f32>; 3] = std::array::from_fn(|l| vec![0.0; CH * SIZES[l].0 * (SIZES[l].1 + 2)]);
+        let idx = std::array::from_fn(|l| {
+            let (ph, pw) = pooled(SIZES[l].0, SIZES[l].1);
             vec![0u32; CH * ph * pw]
         });
         EncCache {
-            x: vec![0.0; DEPTH_LEN],
+            dinp: inp.clone(),
+            inp,
             dz: z.clone(),
-            dp: p.clone(),
             z,
-            p,
             idx,
+            p3: vec![0.0; CH * LAST.0 * LAST.1],
+            dp3: vec![0.0; CH * LAST.0 * LAST.1],
             feat: [0.0; FEATURES],
         }
     }
@@ -121,36 +133,31 @@ pub fn dot(x: &[f32], y: &[f32]) -> f32 {
     s + acc.iter().sum::<f32>()
 }
 
-/// 3x3 'same' conv, stride 1: `out[co] = b[co] + sum_ci w[co][ci] * in[ci]`.
+/// 3x3 'same' conv, stride 1, on a padded input (stride `w + 2`) into `out` (stride
+/// `w + 2`, the last two columns of each row unused).
 #[inline(always)]
 fn conv_fwd(inp: &[f32], cin: usize, h: usize, w: usize, wt: &[f32], b: &[f32], out: &mut [f32]) {
-    let hw = h * w;
+    let s = w + 2;
+    let plane_in = (h + 2) * s;
+    let n = h * s;
     for co in 0..CH {
-        let o = &mut out[co * hw..(co + 1) * hw];
+        let o = &mut out[co * n..(co + 1) * n];
         o.fill(b[co]);
         for ci in 0..cin {
-            let src = &inp[ci * hw..(ci + 1) * hw];
+            let src = &inp[ci * plane_in..];
             for ki in 0..3 {
                 for kj in 0..3 {
                     let wv = wt[((co * cin + ci) * 3 + ki) * 3 + kj];
-                    let (j0, j1) = (1usize.saturating_sub(kj), (w + 1 - kj).min(w));
-                    for i in 0..h {
-                        let si = i + ki;
-                        if si < 1 || si > h {
-                            continue;
-                        }
-                        let srow = &src[(si - 1) * w..si * w];
-                        let orow = &mut o[i * w..(i + 1) * w];
-                        axpy(&mut orow[j0..j1], wv, &srow[j0 + kj - 1..j1 + kj - 1]);
-                    }
+                    let off = ki * s + kj;
+                    axpy(o, wv, &src[off..off + n]);
                 }
             }
         }
     }
 }
 
-/// Backward of [`conv_fwd`]: accumulates weight and bias gradients, and the input's
-/// gradient when `din` is given.
+/// Backward of [`conv_fwd`]: weight and bias gradients, and the padded input's gradient
+/// when `din` is given. `dz` must be zero in the unused columns.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn conv_bwd(
@@ -164,46 +171,40 @@ fn conv_bwd(
     gb: &mut [f32],
     mut din: Option<&mut [f32]>,
 ) {
-    let hw = h * w;
+    let s = w + 2;
+    let plane_in = (h + 2) * s;
+    let n = h * s;
     if let Some(d) = din.as_deref_mut() {
         d.fill(0.0);
     }
     for co in 0..CH {
-        let g = &dz[co * hw..(co + 1) * hw];
+        let g = &dz[co * n..(co + 1) * n];
         gb[co] += g.iter().sum::<f32>();
         for ci in 0..cin {
-            let src = &inp[ci * hw..(ci + 1) * hw];
             for ki in 0..3 {
                 for kj in 0..3 {
                     let k = ((co * cin + ci) * 3 + ki) * 3 + kj;
-                    let (j0, j1) = (1usize.saturating_sub(kj), (w + 1 - kj).min(w));
-                    let mut acc = 0.0;
-                    for i in 0..h {
-                        let si = i + ki;
-                        if si < 1 || si > h {
-                            continue;
-                        }
-                        let grow = &g[i * w + j0..i * w + j1];
-                        acc += dot(grow, &src[(si - 1) * w + j0 + kj - 1..(si - 1) * w + j1 + kj - 1]);
-                        if let Some(d) = din.as_deref_mut() {
-                            let drow = &mut d[ci * hw + (si - 1) * w..ci * hw + si * w];
-                            axpy(&mut drow[j0 + kj - 1..j1 + kj - 1], wt[k], grow);
-                        }
+                    let off = ci * plane_in + ki * s + kj;
+                    gw[k] += dot(g, &inp[off..off + n]);
+                    if let Some(d) = din.as_deref_mut() {
+                        axpy(&mut d[off..off + n], wt[k], g);
                     }
-                    gw[k] += acc;
                 }
             }
         }
     }
 }
 
-/// ReLU then 2x2 max-pool (stride 2, ceil mode), first maximum in row-major order wins
-/// (PyTorch's rule); records the winner's index into the conv output.
+/// ReLU then 2x2 max-pool (stride 2, ceil mode) of `z` (stride `w + 2`), first maximum in
+/// row-major order wins (PyTorch's rule); the winner's index into `z` is kept. The result
+/// goes to `out` at `(c, i, j) -> c * plane + (i + pad) * stride + j + pad`.
 #[inline(always)]
-fn relu_pool(z: &[f32], h: usize, w: usize, p: &mut [f32], idx: &mut [u32]) {
+#[allow(clippy::too_many_arguments)]
+fn relu_pool(z: &[f32], h: usize, w: usize, out: &mut [f32], plane: usize, stride: usize, pad: usize, idx: &mut [u32]) {
     let (ph, pw) = pooled(h, w);
+    let s = w + 2;
     for c in 0..CH {
-        let zc = &z[c * h * w..(c + 1) * h * w];
+        let zc = c * h * s;
         for i in 0..ph {
             for j in 0..pw {
                 let mut best = f32::NEG_INFINITY;
@@ -218,36 +219,56 @@ fn relu_pool(z: &[f32], h: usize, w: usize, p: &mut [f32], idx: &mut [u32]) {
                         if col >= w {
                             continue;
                         }
-                        let v = zc[r * w + col].max(0.0);
+                        let v = z[zc + r * s + col].max(0.0);
                         if v > best {
                             best = v;
-                            bi = r * w + col;
+                            bi = zc + r * s + col;
                         }
                     }
                 }
-                p[c * ph * pw + i * pw + j] = best;
-                idx[c * ph * pw + i * pw + j] = (c * h * w + bi) as u32;
+                out[c * plane + (i + pad) * stride + j + pad] = best;
+                idx[c * ph * pw + i * pw + j] = bi as u32;
             }
         }
     }
 }
 
+/// Where layer `l`'s pool writes: (plane, stride, pad) of the next conv's padded input,
+/// or of the unpadded last pool.
+fn pool_target(l: usize) -> (usize, usize, usize) {
+    if l < 2 {
+        let (h, w) = SIZES[l + 1];
+        ((h + 2) * (w + 2), w + 2, 1)
+    } else {
+        (LAST.0 * LAST.1, LAST.1, 0)
+    }
+}
+
 #[inline(always)]
 fn enc_forward_impl(params: &[f32], gain: &[f32], depth: &[f32], c: &mut EncCache) {
-    for ((x, d), g) in c.x.iter_mut().zip(depth).zip(gain) {
-        *x = d * g;
+    let s0 = DEPTH_W + 2;
+    for r in 0..DEPTH_H {
+        let row = &mut c.inp[0][(r + 1) * s0 + 1..(r + 1) * s0 + 1 + DEPTH_W];
+        for ((x, d), g) in row.iter_mut().zip(&depth[r * DEPTH_W..]).zip(&gain[r * DEPTH_W..]) {
+            *x = d * g;
+        }
     }
     for l in 0..3 {
         let (h, w) = SIZES[l];
         let (wo, bo, cin) = conv_offsets(l);
-        let (pre, rest) = c.p.split_at_mut(l);
-        let inp: &[f32] = if l == 0 { &c.x } else { &pre[l - 1] };
-        conv_fwd(inp, cin, h, w, &params[wo..bo], &params[bo..bo + CH], &mut c.z[l]);
-        relu_pool(&c.z[l], h, w, &mut rest[0], &mut c.idx[l]);
+        conv_fwd(&c.inp[l], cin, h, w, &params[wo..bo], &params[bo..bo + CH], &mut c.z[l]);
+        let (plane, stride, pad) = pool_target(l);
+        if l < 2 {
+            let (lo, hi) = c.inp.split_at_mut(l + 1);
+            let _ = lo;
+            relu_pool(&c.z[l], h, w, &mut hi[0], plane, stride, pad, &mut c.idx[l]);
+        } else {
+            relu_pool(&c.z[l], h, w, &mut c.p3, plane, stride, pad, &mut c.idx[l]);
+        }
     }
     let n = (LAST.0 * LAST.1) as f32;
     for k in 0..CH {
-        let s: f32 = c.p[2][k * LAST.0 * LAST.1..(k + 1) * LAST.0 * LAST.1].iter().sum();
+        let s: f32 = c.p3[k * LAST.0 * LAST.1..(k + 1) * LAST.0 * LAST.1].iter().sum();
         c.feat[k] = s / n;
     }
 }
@@ -256,28 +277,34 @@ fn enc_forward_impl(params: &[f32], gain: &[f32], depth: &[f32], c: &mut EncCach
 fn enc_backward_impl(params: &[f32], dfeat: &[f32; FEATURES], c: &mut EncCache, grad: &mut [f32]) {
     let n = (LAST.0 * LAST.1) as f32;
     for k in 0..CH {
-        c.dp[2][k * LAST.0 * LAST.1..(k + 1) * LAST.0 * LAST.1].fill(dfeat[k] / n);
+        c.dp3[k * LAST.0 * LAST.1..(k + 1) * LAST.0 * LAST.1].fill(dfeat[k] / n);
     }
     for l in (0..3).rev() {
         let (h, w) = SIZES[l];
+        let (ph, pw) = pooled(h, w);
+        let (plane, stride, pad) = pool_target(l);
         // pool + ReLU backward: to the winner, only where it was positive
         c.dz[l].fill(0.0);
-        for (g, &i) in c.dp[l].iter().zip(&c.idx[l]) {
-            if c.z[l][i as usize] > 0.0 {
-                c.dz[l][i as usize] += g;
+        {
+            let dsrc: &[f32] = if l < 2 { &c.dinp[l + 1] } else { &c.dp3 };
+            for ch in 0..CH {
+                for i in 0..ph {
+                    for j in 0..pw {
+                        let g = dsrc[ch * plane + (i + pad) * stride + j + pad];
+                        let zi = c.idx[l][ch * ph * pw + i * pw + j] as usize;
+                        if c.z[l][zi] > 0.0 {
+                            c.dz[l][zi] += g;
+                        }
+                    }
+                }
             }
         }
         let (wo, bo, cin) = conv_offsets(l);
         let (gw, gb) = grad.split_at_mut(bo);
         let gw = &mut gw[wo..];
         let gb = &mut gb[..CH];
-        if l == 0 {
-            conv_bwd(&c.x, cin, h, w, &params[wo..bo], &c.dz[0], gw, gb, None);
-        } else {
-            let (lo, hi) = c.dp.split_at_mut(l);
-            let _ = hi;
-            conv_bwd(&c.p[l - 1], cin, h, w, &params[wo..bo], &c.dz[l], gw, gb, Some(&mut lo[l - 1]));
-        }
+        let din = if l > 0 { Some(&mut c.dinp[l][..]) } else { None };
+        conv_bwd(&c.inp[l], cin, h, w, &params[wo..bo], &c.dz[l], gw, gb, din);
     }
 }
 
@@ -638,7 +665,7 @@ mod speed {
         let d: Vec<f32> = (0..DEPTH_LEN).map(|i| ((i * 7919) % 1000) as f32 / 1000.0).collect();
         let mut c = EncCache::default();
         let mut g = vec![0.0; ENC_PARAMS];
-        let n = 400;
+        let n: usize = std::env::var("XNAV_SPEED_N").ok().and_then(|v| v.parse().ok()).unwrap_or(400);
         let t = std::time::Instant::now();
         for _ in 0..n {
             enc_forward(&a.enc, &a.gain, &d, &mut c);
