@@ -206,28 +206,38 @@ fn relu_pool(z: &[f32], h: usize, w: usize, out: &mut [f32], plane: usize, strid
     for c in 0..CH {
         let zc = c * h * s;
         for i in 0..ph {
+            let r0 = zc + 2 * i * s;
+            let two_rows = 2 * i + 1 < h;
+            let o = c * plane + (i + pad) * stride + pad;
+            let ix = c * ph * pw + i * pw;
             for j in 0..pw {
-                let mut best = f32::NEG_INFINITY;
-                let mut bi = 0usize;
-                for di in 0..2 {
-                    let r = 2 * i + di;
-                    if r >= h {
-                        continue;
+                let k = r0 + 2 * j;
+                let two_cols = 2 * j + 1 < w;
+                // first maximum in row-major order: (0,0), (0,1), (1,0), (1,1)
+                let (mut best, mut bi) = (z[k].max(0.0), k);
+                if two_cols {
+                    let v = z[k + 1].max(0.0);
+                    if v > best {
+                        best = v;
+                        bi = k + 1;
                     }
-                    for dj in 0..2 {
-                        let col = 2 * j + dj;
-                        if col >= w {
-                            continue;
-                        }
-                        let v = z[zc + r * s + col].max(0.0);
+                }
+                if two_rows {
+                    let v = z[k + s].max(0.0);
+                    if v > best {
+                        best = v;
+                        bi = k + s;
+                    }
+                    if two_cols {
+                        let v = z[k + s + 1].max(0.0);
                         if v > best {
                             best = v;
-                            bi = zc + r * s + col;
+                            bi = k + s + 1;
                         }
                     }
                 }
-                out[c * plane + (i + pad) * stride + j + pad] = best;
-                idx[c * ph * pw + i * pw + j] = bi as u32;
+                out[o + j] = best;
+                idx[ix + j] = bi as u32;
             }
         }
     }
