@@ -114,6 +114,8 @@ fn without_a_gain_the_cnn_features_cannot_tell_left_from_right() {
     }
     for model in [
         "test-actor-2a-gain.onnx",
+        "fixtures/side-trees.onnx",
+        "fixtures/side-stones.onnx",
         "xnav-trees.onnx",
         "xnav-actor.onnx",
     ] {
@@ -308,7 +310,7 @@ fn last_conv_maps_pool_to_the_head_features() {
     assert!(maps.iter().flatten().any(|v| *v > 0.0), "maps all zero");
 }
 
-/// The shipped stones policy's lower image band: it slows down and climbs for a rock
+/// The hand-wired stones fixture's lower image band: it slows down and climbs for a rock
 /// rising from the ground below its flight height, and not for the empty ground it flies
 /// over. Its explanation baseline is that ground seen from the held height; the same image
 /// with a near rock face across the lower rows asks for less speed and some climb, with no
@@ -316,7 +318,7 @@ fn last_conv_maps_pool_to_the_head_features() {
 #[test]
 fn the_stones_model_slows_and_climbs_for_a_low_rock_and_not_for_the_ground() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
-    let mut p = Policy::load(&root.join("xnav-actor.onnx")).unwrap();
+    let mut p = Policy::load(&root.join("fixtures/side-stones.onnx")).unwrap();
     let (ground, state) = {
         let (d, s) = p.reference();
         (Box::new(*d), *s)
@@ -346,4 +348,48 @@ fn the_stones_model_slows_and_climbs_for_a_low_rock_and_not_for_the_ground() {
         all += row.iter().map(|v| v.abs()).sum::<f32>();
     }
     assert!(cnn >= 0.9 * all, "head SHAP: CNN {cnn} of {all}");
+}
+
+/// Fidelity of the explanation on a network whose features mean something known by
+/// construction (the hand-wired trees fixture: `cnn0`-`cnn3` see near content in the right
+/// image half, `cnn4`-`cnn7` in the left; `models/fixtures/`). A trunk in the right half
+/// must turn it left, the yaw's head attribution must sit on the right-half features, and
+/// the yaw's SHAP-CAM on the trunk's columns.
+#[test]
+fn a_trunk_on_the_right_is_explained_by_the_right_half_features_and_its_own_pixels() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
+    let mut p = Policy::load(&root.join("fixtures/side-trees.onnx")).unwrap();
+    let (ground, state) = {
+        let (d, s) = p.reference();
+        (Box::new(*d), *s)
+    };
+    // A trunk 3-4 m ahead (nearness 0.65) in columns 64..72, over the ground.
+    let mut d = ground.clone();
+    for y in 4..76 {
+        for x in 64..72 {
+            d[y * 100 + x] = d[y * 100 + x].max(0.65);
+        }
+    }
+    let mut e = Explanation::new();
+    p.explain(&d, &state, &mut e);
+    let yaw = 1; // 2-action model: [v_xy, yaw_rate]
+    assert!(e.action[yaw] < e.reference_action[yaw] - 0.05, "turns left: {:?}", e.action);
+    let right: f32 = e.head_shap[yaw][..4].iter().map(|v| v.abs()).sum();
+    let left: f32 = e.head_shap[yaw][4..CNN_FEATURES].iter().map(|v| v.abs()).sum();
+    assert!(right > 4.0 * left, "yaw attribution: right-half features {right}, left-half {left}");
+    let cam = &e.shap_cam[yaw];
+    let (mut on, mut all) = (0.0f32, 0.0f32);
+    let mut best = (0.0f32, 0usize);
+    for (i, v) in cam.iter().enumerate() {
+        let col = i % 25;
+        all += v.abs();
+        if (15..19).contains(&col) {
+            on += v.abs();
+        }
+        if v.abs() > best.0 {
+            best = (v.abs(), col);
+        }
+    }
+    assert!((15..19).contains(&best.1), "SHAP-CAM peak in column {} of 25", best.1);
+    assert!(on > 0.6 * all, "SHAP-CAM on the trunk's columns: {on} of {all}");
 }

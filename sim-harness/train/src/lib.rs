@@ -8,5 +8,6 @@ pub mod common;
 pub mod dagger;
 pub mod export;
 pub mod net;
+pub mod select;
 pub mod td3;
 pub mod teacher;

@@ -20,6 +20,8 @@ enum Cmd {
     Dagger(xnav_train::dagger::DaggerArgs),
     /// Stage 2 (`--init`: fine-tune the head on the frozen encoder) or the paper's TD3 from scratch.
     Td3(xnav_train::td3::Td3Args),
+    /// Judge candidate files on selection seeds and install the best.
+    Select(xnav_train::select::SelectArgs),
 }
 
 fn main() -> Result<()> {
@@ -44,6 +46,10 @@ fn main() -> Result<()> {
         Cmd::Dagger(a) => {
             let best = xnav_train::dagger::run(&a)?;
             println!("{}", serde_json::json!({"selected": best}));
+        }
+        Cmd::Select(a) => {
+            let best = xnav_train::select::run(&a)?;
+            println!("{}", serde_json::json!({"selected": best, "installed": a.out}));
         }
         Cmd::Td3(a) => {
             let best = xnav_train::td3::run(&a)?;
