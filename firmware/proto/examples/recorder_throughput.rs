@@ -19,6 +19,7 @@ fn tick(i: u64, with_input: bool) -> Record {
         frame_id: i as u32,
         frame_age_ms: 11.0 + (f * 0.1).sin(),
         telemetry_age_ms: 4.2,
+        autopilot_time_boot_ms: Some(12_345),
         pos_ned: [f * 0.05, 0.3, -2.0],
         vel_ned: [2.9, 0.1, 0.0],
         yaw: 0.01 * f,

@@ -74,6 +74,12 @@ pub struct TickRecord {
     pub frame_age_ms: f32,
     /// Age of the telemetry at the tick (ms).
     pub telemetry_age_ms: f32,
+    /// The autopilot's own clock, `time_boot_ms` of the LOCAL_POSITION_NED the tick used:
+    /// the key that lines this log up with the autopilot's log of the same flight (PX4
+    /// ULog, ArduPilot DataFlash). Absent before the first one and where no autopilot
+    /// flies (the harness's in-process evaluation).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub autopilot_time_boot_ms: Option<u32>,
     /// Vehicle position NED (m) and yaw (rad) from telemetry.
     pub pos_ned: [f32; 3],
     /// Vehicle velocity NED (m/s).
@@ -311,6 +317,26 @@ mod tests {
         t.safety = "nominal".into();
         t.text = "speed up".into();
         assert_eq!(t.policy_sentence(), "speed up");
+    }
+
+    #[test]
+    fn the_autopilot_clock_is_kept_and_older_logs_read_without_it() {
+        let t = TickRecord {
+            autopilot_time_boot_ms: Some(4_294_967_295),
+            ..TickRecord::default()
+        };
+        let v = serde_json::to_value(&t).unwrap();
+        assert_eq!(v["autopilot_time_boot_ms"], 4_294_967_295u32);
+        assert_eq!(serde_json::from_value::<TickRecord>(v.clone()).unwrap(), t);
+        // A log from before the field (and a harness tick, which has none): absent, None.
+        let mut old = v;
+        old.as_object_mut()
+            .unwrap()
+            .remove("autopilot_time_boot_ms");
+        let t: TickRecord = serde_json::from_value(old).unwrap();
+        assert_eq!(t.autopilot_time_boot_ms, None);
+        let none = serde_json::to_value(TickRecord::default()).unwrap();
+        assert!(none.get("autopilot_time_boot_ms").is_none());
     }
 
     #[test]

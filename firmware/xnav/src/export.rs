@@ -358,6 +358,7 @@ mod tests {
             frame_id: k as u32,
             frame_age_ms: 1.0,
             telemetry_age_ms: 2.0,
+            autopilot_time_boot_ms: None,
             pos_ned: [k as f32, 0.0, -5.0],
             vel_ned: [1.0, 0.0, 0.0],
             yaw: 0.1,

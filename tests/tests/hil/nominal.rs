@@ -97,6 +97,60 @@ fn assert_goal(f: &Flown) {
     assert!(d < 3.0, "{}: {d:.1} m from the goal at the end", f.name);
 }
 
+/// Every tick after the first telemetry carries the autopilot's `time_boot_ms`, and those
+/// follow the autopilot's clock: never backwards, advancing with the log's own clock (the
+/// emulator's boot clock runs in real time), and offset from it by no more than the
+/// telemetry's age. That is what lines the log up with the autopilot's own log.
+fn assert_autopilot_clock(f: &Flown) {
+    let ticks: Vec<_> = f
+        .ticks()
+        .skip_while(|t| t.autopilot_time_boot_ms.is_none())
+        .collect();
+    assert!(
+        ticks.len() > 100,
+        "{}: {} ticks with telemetry",
+        f.name,
+        ticks.len()
+    );
+    let ms: Vec<u32> = ticks
+        .iter()
+        .map(|t| {
+            t.autopilot_time_boot_ms
+                .expect("every tick after the first telemetry")
+        })
+        .collect();
+    assert!(
+        ms.windows(2).all(|w| w[1] >= w[0]),
+        "{}: autopilot time went backwards",
+        f.name
+    );
+    assert!(
+        ms.windows(2).any(|w| w[1] > w[0]),
+        "{}: autopilot time never moved",
+        f.name
+    );
+    // offset = autopilot ms - log ms; it moves only by the telemetry's age at each tick
+    // (plus the link's jitter on a loaded machine).
+    let offsets: Vec<f64> = ticks
+        .iter()
+        .zip(&ms)
+        .map(|(t, &b)| f64::from(b) - t.t_us as f64 / 1000.0)
+        .collect();
+    let (lo, hi) = offsets
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(lo, hi), &o| (lo.min(o), hi.max(o)));
+    let max_age = ticks
+        .iter()
+        .map(|t| f64::from(t.telemetry_age_ms))
+        .fold(0.0, f64::max);
+    assert!(
+        hi - lo <= max_age + 20.0,
+        "{}: autopilot-to-log offset spread {:.1} ms (from {lo:.1} to {hi:.1}), telemetry age at most {max_age:.1} ms",
+        f.name,
+        hi - lo
+    );
+}
+
 #[test]
 fn px4_udp_nominal_flight_reaches_the_goal() {
     let mut fl = Flight::new("px4_udp_nominal", models::seeker(), 15.0);
@@ -107,6 +161,7 @@ fn px4_udp_nominal_flight_reaches_the_goal() {
     f.assert_invariants();
     let engaged = assert_handshake(&f, 6.0, "OFFBOARD");
     assert_goal(&f);
+    assert_autopilot_clock(&f);
     let lat = &f.summary["latency_ms"];
     assert_eq!(f.summary["latency_source"], "flight_log");
     let p50 = lat["p50"].as_f64().expect("latency measured");

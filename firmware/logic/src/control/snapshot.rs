@@ -20,6 +20,9 @@ pub struct TickSnapshot {
     pub frame_age_ms: f32,
     /// Telemetry age (ms; infinity if there was none).
     pub telemetry_age_ms: f32,
+    /// The autopilot's `time_boot_ms` of that telemetry's LOCAL_POSITION_NED (`None`
+    /// before the first).
+    pub autopilot_time_boot_ms: Option<u32>,
     /// Position NED (m).
     pub pos_ned: [f32; 3],
     /// Velocity NED (m/s).
@@ -80,6 +83,7 @@ impl TickSnapshot {
             frame_id: 0,
             frame_age_ms: 0.0,
             telemetry_age_ms: 0.0,
+            autopilot_time_boot_ms: None,
             pos_ned: [0.0; 3],
             vel_ned: [0.0; 3],
             yaw: 0.0,
@@ -116,6 +120,7 @@ impl TickSnapshot {
             frame_id: self.frame_id,
             frame_age_ms: self.frame_age_ms,
             telemetry_age_ms: self.telemetry_age_ms,
+            autopilot_time_boot_ms: self.autopilot_time_boot_ms,
             pos_ned: self.pos_ned,
             vel_ned: self.vel_ned,
             yaw: self.yaw,

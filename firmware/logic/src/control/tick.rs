@@ -634,6 +634,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         let ms = |a: Option<u64>| a.map_or(f32::INFINITY, |us| us as f32 / 1000.0);
         let anchor_goal = self.anchor.map_or([f32::NAN; 3], |a| a.goal_ned);
         let tel = snap.telemetry;
+        let autopilot_ms = snap.position_us.map(|_| snap.autopilot_time_boot_ms);
         let (depth_age_us, telemetry_age_us) = (facts.depth_age_us, facts.telemetry_age_us);
         if let Some(rec) = self.recorder.as_mut() {
             let (input, expl, state) = (&self.input, &self.expl, &self.state);
@@ -650,6 +651,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
                 s.frame_id = frame_id;
                 s.frame_age_ms = ms(depth_age_us);
                 s.telemetry_age_ms = ms(telemetry_age_us);
+                s.autopilot_time_boot_ms = autopilot_ms;
                 s.pos_ned = tel.pos_ned;
                 s.vel_ned = tel.vel_ned;
                 s.yaw = tel.yaw;

@@ -32,6 +32,7 @@ fn tick(i: u64, with_input: bool) -> Record {
         frame_id: i as u32 + 3,
         frame_age_ms: 12.5 + (f * 0.37).sin(),
         telemetry_age_ms: 4.0,
+        autopilot_time_boot_ms: (i % 7 != 0).then_some(5_000 + i as u32 * 17),
         pos_ned: [f * 0.05, -f * 0.01, -2.0],
         vel_ned: [1.2, 0.1, -0.01],
         yaw: 0.3 + f * 1e-3,

@@ -134,6 +134,7 @@ fn simulate(ticks: u64, episodes: u32, decimation: u32, with_world: bool) -> Vec
                 frame_id: k as u32,
                 frame_age_ms: 8.0,
                 telemetry_age_ms: 3.0,
+                autopilot_time_boot_ms: None,
                 pos_ned: pos,
                 vel_ned: tel.vel_ned,
                 yaw,
