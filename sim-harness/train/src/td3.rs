@@ -250,6 +250,7 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
     let mut curve: Vec<CurvePoint> = Vec::new();
     let mut best: Option<(f64, f64, u64)> = None;
     let mut ec = EncCache::default();
+    let mut ec_next = EncCache::default();
     let mut hc = actor.head.cache();
     let mut episode = 0u64;
     let mut obs = env.reset(a.train_seed0).map_err(anyhow::Error::msg)?;
@@ -310,9 +311,8 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
         let nh = if scratch {
             [0.0; HEAD_IN]
         } else {
-            let mut e2 = EncCache::default();
-            enc_forward(&actor.enc, &actor.gain, &tr.obs.depth[..], &mut e2);
-            Actor::head_input(&e2.feat, &tr.obs.state)
+            enc_forward(&actor.enc, &actor.gain, &tr.obs.depth[..], &mut ec_next);
+            Actor::head_input(&ec_next.feat, &tr.obs.state)
         };
         replay.push(&obs.depth[..], &h, &obs.state, act, r, &tr.obs.depth[..], &nh, &tr.obs.state, tr.terminated);
         if tr.terminated || tr.truncated {
