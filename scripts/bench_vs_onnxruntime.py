@@ -8,7 +8,8 @@ input, median over many runs after warm-up), runs ``xnav bench`` on the same mod
 prints one JSON line with both and the ratios.
 
 Needs only ``pip install onnxruntime numpy`` (no torch) and a release build of ``xnav``
-(built with ``cargo build --release -p xnav`` if missing).
+with its ``tract`` feature (made with ``cargo build --release -p xnav --features tract``
+unless ``--xnav`` names a binary).
 
     python3 scripts/bench_vs_onnxruntime.py [--model models/test-actor.onnx] [--ticks 20000]
 """
@@ -77,16 +78,19 @@ def bench_onnxruntime(model: str, runs: int, warmup: int) -> dict:
 
 
 def xnav_binary(path: str | None) -> str:
-    """The release ``xnav`` binary, built if missing."""
+    """The release ``xnav`` binary with tract's forward timed: ``path`` as given, or built
+    (a no-op when it is up to date)."""
+    if path:
+        if not os.path.exists(path):
+            fail(f"{path} does not exist")
+        return path
     target = os.environ.get("CARGO_TARGET_DIR", os.path.join(ROOT, "target"))
-    exe = path or os.path.join(target, "release", "xnav")
-    if not os.path.exists(exe):
-        if path:
-            fail(f"{exe} does not exist")
-        print("bench_vs_onnxruntime: building xnav (cargo build --release -p xnav)", file=sys.stderr)
-        r = subprocess.run(["cargo", "build", "--release", "-p", "xnav"], cwd=ROOT)
-        if r.returncode != 0 or not os.path.exists(exe):
-            fail("cargo build --release -p xnav failed")
+    exe = os.path.join(target, "release", "xnav")
+    cmd = ["cargo", "build", "--release", "-p", "xnav", "--features", "tract"]
+    print(f"bench_vs_onnxruntime: {' '.join(cmd)}", file=sys.stderr)
+    r = subprocess.run(cmd, cwd=ROOT)
+    if r.returncode != 0 or not os.path.exists(exe):
+        fail(f"{' '.join(cmd)} failed")
     return exe
 
 
@@ -104,7 +108,8 @@ def bench_xnav(exe: str, model: str, ticks: int) -> dict:
         fail(f"xnav bench printed no JSON ({e}): {lines[-1][:200]}")
     for key in ("tick_ns_median", "forward_ns_median", "pixel_shap_ns_median", "tract_forward_ns_median"):
         if not isinstance(doc.get(key), (int, float)) or doc[key] <= 0:
-            fail(f"xnav bench output lacks a positive {key}: {lines[-1][:200]}")
+            hint = " (build xnav with --features tract)" if key.startswith("tract") else ""
+            fail(f"xnav bench output lacks a positive {key}{hint}: {lines[-1][:200]}")
     return doc
 
 
@@ -114,7 +119,7 @@ def main() -> int:
     ap.add_argument("--ticks", type=int, default=20000, help="explained ticks for xnav bench")
     ap.add_argument("--runs", type=int, default=20000, help="timed onnxruntime runs")
     ap.add_argument("--warmup", type=int, default=2000, help="untimed onnxruntime runs first")
-    ap.add_argument("--xnav", default=None, help="path of the xnav binary (default: target/release/xnav)")
+    ap.add_argument("--xnav", default=None, help="path of an xnav binary built with --features tract (default: build target/release/xnav)")
     args = ap.parse_args()
     if not os.path.exists(args.model):
         fail(f"{args.model} does not exist")

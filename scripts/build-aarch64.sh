@@ -5,7 +5,7 @@
 # binary then refuses to start on the Jetson. `cargo zigbuild --target
 # aarch64-unknown-linux-gnu.2.27` links with `zig cc` against glibc 2.27 stubs instead.
 # cargo-zigbuild finds zig on PATH or, failing that, as `python3 -m ziglang` (the PyPI package
-# `ziglang`); scripts/setup.sh installs both.
+# `ziglang`), here the venv's python (scripts/tools-env.sh); scripts/setup.sh installs both.
 #
 # One build, the deploy profile (fat LTO, panic=abort), nice'd so that the other builds on this
 # 2-core machine are not starved; then the glibc gate. Prints the binary's path last.
@@ -24,11 +24,10 @@ TARGET=aarch64-unknown-linux-gnu
 export CARGO_TARGET_DIR="${XNAV_CROSS_TARGET_DIR:-${CARGO_TARGET_DIR:-target}/cross}"
 
 die() { echo "build-aarch64: $*" >&2; exit 2; }
+. scripts/tools-env.sh
 
 command -v cargo-zigbuild >/dev/null || die "cargo-zigbuild missing (cargo install --locked cargo-zigbuild; or scripts/setup.sh)"
-if ! command -v zig >/dev/null && ! python3 -m ziglang version >/dev/null 2>&1; then
-    die "zig missing (pip install ziglang; or scripts/setup.sh)"
-fi
+have_zig || die "zig missing (scripts/setup.sh installs ziglang into $XNAV_VENV)"
 rustup target list --installed 2>/dev/null | grep -qx "$TARGET" ||
     die "rust target $TARGET missing (rustup target add $TARGET)"
 

@@ -36,13 +36,15 @@ LIB="$OUT/lib"
 STAMP="$OUT/.done-$VERSION"
 
 die() { echo "realsense-shim: $*" >&2; exit 1; }
+# pip from the venv of scripts/setup.sh (a fresh Debian has no system pip).
+. scripts/tools-env.sh
 
 if [ "$(uname -m)" != x86_64 ]; then
     die "only x86_64 wheels carry the C API in a usable form (found $(uname -m)); on the Jetson install librealsense2-dev instead (deploy/README.md)"
 fi
 
 if [ ! -f "$STAMP" ]; then
-    command -v python3 >/dev/null || die "python3 is needed (for pip)"
+    "$XNAV_PY" -m pip --version >/dev/null 2>&1 || die "no pip: scripts/setup.sh makes the venv $XNAV_VENV with it"
 
     # libpython3.11: the running python if it is 3.11 with a shared library, else Debian's.
     PYLIB=""
@@ -70,7 +72,7 @@ if [ ! -f "$STAMP" ]; then
     rm -rf "$WORK" "$LIB"
     mkdir -p "$WORK" "$LIB/pkgconfig"
     # The cp311 manylinux wheel whatever the local python is: we only take its .so.
-    python3 -m pip download --quiet --no-deps --only-binary=:all: \
+    "$XNAV_PY" -m pip download --quiet --no-deps --only-binary=:all: \
         --platform manylinux1_x86_64 --python-version 3.11 --implementation cp \
         "pyrealsense2==$VERSION" -d "$WORK" ||
         die "pip could not fetch pyrealsense2==$VERSION"

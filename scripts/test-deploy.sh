@@ -33,6 +33,7 @@ ok() { pass=$((pass + 1)); echo "deploy: ok      $1"; }
 bad() { fail=$((fail + 1)); echo "deploy: FAILED  $1" >&2; }
 skipped() { skip=$((skip + 1)); echo "deploy: skipped $1"; }
 have() { command -v "$1" >/dev/null 2>&1; }
+. scripts/tools-env.sh
 t0=0
 tic() { t0=$(date +%s); }
 toc() { echo "$(($(date +%s) - t0)) s"; }
@@ -141,7 +142,7 @@ fi
 # --- aarch64: one build, the glibc check, qemu ---------------------------------------------------
 if [ "${XNAV_SKIP_AARCH64:-0}" = 1 ]; then
     skipped "aarch64: XNAV_SKIP_AARCH64=1"
-elif ! have cargo-zigbuild || { ! have zig && ! python3 -m ziglang version >/dev/null 2>&1; } ||
+elif ! have cargo-zigbuild || ! have_zig ||
     ! rustup target list --installed 2>/dev/null | grep -qx aarch64-unknown-linux-gnu; then
     skipped "aarch64: cargo-zigbuild, zig (pip ziglang) or the rust target missing (scripts/setup.sh installs them)"
 else

@@ -21,19 +21,27 @@ if cargo tree -p xnav-logic -e normal --prefix none | grep -E "$IO_CRATES"; then
     exit 1
 fi
 cargo test --workspace
+# `xnav bench` with tract's forward timed too (its `tract` feature; tract itself is built
+# already, for the policy crate's own tests): only the xnav crate is compiled again.
+cargo test --workspace --features xnav/tract --test explain_bench_cli bench
 
-# The training env: build the pyo3 module into a throw-away venv (no torch) and
-# run its Gymnasium smoke tests and the Ray path (sharded eval with the sim-harness
-# binary the test build made, a Tune sweep) on a local 2-CPU Ray instance. Debug
-# profile: reuses the test build's dependencies. The venv is remade when the list changes.
+# The training env: build the pyo3 module into a throw-away venv and run its Gymnasium
+# smoke tests, the Stable-Baselines3 SubprocVecEnv test (SB3 brings torch: PyPI's wheel
+# with its CUDA libraries, ~3 GB, about a minute here; the CPU is all it uses) and the Ray
+# path (sharded eval with the sim-harness binary the test build made, a Tune sweep) on a
+# local 2-CPU Ray instance. Debug profile: reuses the test build's dependencies. The venv
+# is remade when the list changes; XNAV_TEST_ENV=1 makes the tests of pinned packages fail
+# instead of skip when one is missing.
 echo "test: python env smoke test at $SECONDS s"
 PYENV_DIR="$(realpath -m "${CARGO_TARGET_DIR:-target}/ci-pyenv")"
-PY_REQS=("maturin>=1.5,<2" "gymnasium>=1.0" numpy pytest "ray[tune]==2.61.0")
+PY_REQS=("maturin>=1.5,<2" "gymnasium==1.4.0" "numpy==2.4.6" pytest "ray[tune]==2.61.0"
+    "stable-baselines3==2.9.2" "torch==2.15.0" "tqdm==4.70.2" "mcap==1.6.0"
+    "shap==0.51.0" "matplotlib==3.11.2")
 if [ ! -x "$PYENV_DIR/bin/python" ] || [ "$(cat "$PYENV_DIR/reqs" 2>/dev/null)" != "${PY_REQS[*]}" ]; then
     python3 -m venv "$PYENV_DIR"
     "$PYENV_DIR/bin/pip" install --quiet --disable-pip-version-check "${PY_REQS[@]}"
     echo "${PY_REQS[*]}" > "$PYENV_DIR/reqs"
 fi
 (cd sim-harness/python && VIRTUAL_ENV="$PYENV_DIR" PATH="$PYENV_DIR/bin:$PATH" \
-    maturin develop --quiet && "$PYENV_DIR/bin/python" -m pytest -q tests)
+    maturin develop --quiet && XNAV_TEST_ENV=1 "$PYENV_DIR/bin/python" -m pytest -q tests)
 echo "test: all done at $SECONDS s"

@@ -1,6 +1,7 @@
 //! `sim-harness eval`: fly N lockstep episodes with the firmware's own policy code
 //! (`xnav_policy::Policy`, explained every tick as on the vehicle) and print one JSON
-//! summary line last on stdout. Progress goes to stderr.
+//! summary line last on stdout. Progress goes to stderr: a line per episode, under a bar
+//! with the time left when stderr is a terminal.
 //!
 //! `--jobs N` flies episodes on N threads, each with its own environment and policy.
 //! Every episode depends only on its seed and results are gathered in episode order, so
@@ -392,6 +393,7 @@ pub fn evaluate(args: &EvalArgs) -> Result<Summary> {
     let (mut steps, mut tick, mut near, mut near_led) = (0u64, 0u64, 0u64, 0u64);
     let mut record_errors: u64 = 0;
     let mut first_policy = Some(policy);
+    let progress = crate::progress::Progress::new(args.episodes as u64, "episodes");
     let result: Result<()> = std::thread::scope(|scope| {
         for j in 0..jobs {
             let tx = tx.clone();
@@ -474,7 +476,7 @@ pub fn evaluate(args: &EvalArgs) -> Result<Summary> {
                     }
                     (o, _) => o.map_or("running", Outcome::as_str).to_string(),
                 };
-                eprintln!(
+                progress.done(&format!(
                     "[eval] {}/{} seed {seed} {}: {what} after {:.1} s, path {:.1} m, min obstacle {:.2} m, reward {:.1} ({:.0} steps/s)",
                     i + 1,
                     args.episodes,
@@ -484,7 +486,7 @@ pub fn evaluate(args: &EvalArgs) -> Result<Summary> {
                     m.min_obstacle_m,
                     m.total_reward,
                     steps as f64 / el.max(1e-9),
-                );
+                ));
                 all.push(m);
             }
         }
@@ -496,6 +498,7 @@ pub fn evaluate(args: &EvalArgs) -> Result<Summary> {
         }
         Ok(())
     });
+    progress.finish();
     result?;
     if let Some(mut w) = writer {
         if w.flush().is_err() {

@@ -12,7 +12,8 @@
 //! - [`camera`]: the D435 stand-in (z16 frames, the network input via the firmware's
 //!   preprocessing, optional noise), fast analytic caster checked against rapier's.
 //! - [`episode`]: the paper's rules, reward and metrics, and the lockstep [`episode::Env`].
-//! - [`eval`], [`bench`], [`plot`]: the `eval` and `bench` commands and episode pictures;
+//! - [`eval`], [`bench`], [`plot`], [`progress`]: the `eval` and `bench` commands, episode
+//!   pictures and the progress bar;
 //!   [`cli_fly`]: the `fly` command (real-time HIL); [`fc`], [`stream`], [`realtime`]: the
 //!   MAVLink flight-controller emulator, camera streaming and the real-time driver.
 //!
@@ -62,6 +63,7 @@ pub mod eval;
 pub mod geom;
 pub mod physics;
 pub mod plot;
+pub mod progress;
 pub mod sim;
 pub mod vehicle;
 pub mod world;

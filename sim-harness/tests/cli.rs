@@ -51,6 +51,11 @@ fn eval_summary_plot_and_record() {
         stderr.contains("[eval] 2/2 seed 6"),
         "progress on stderr: {stderr}"
     );
+    // Not a terminal: plain lines, no bar and no control characters.
+    assert!(
+        !stderr.contains(['\r', '\x1b']) && !stderr.contains("ETA"),
+        "plain progress lines off a terminal: {stderr:?}"
+    );
     let j = last_json(&out.stdout);
     let n = |k: &str| {
         j[k].as_f64()
@@ -210,4 +215,54 @@ fn eval_flies_a_two_action_model_with_height_hold_ceiling_and_depth_ablation() {
         }
     }
     assert!(ticks > 0);
+}
+
+/// On a terminal, stderr gets a bar with the time left (the episode lines above it), and
+/// stdout still holds exactly the one JSON summary line.
+#[test]
+fn eval_draws_a_bar_with_eta_on_a_terminal() {
+    use std::io::Read as _;
+    let pty = nix::pty::openpty(None, None).expect("openpty");
+    let mut master = std::fs::File::from(pty.master);
+    let reader = std::thread::spawn(move || {
+        let mut all = Vec::new();
+        let mut buf = [0u8; 4096];
+        // EIO once the child (the only holder of the slave) has gone.
+        while let Ok(n) = master.read(&mut buf) {
+            if n == 0 {
+                break;
+            }
+            all.extend_from_slice(&buf[..n]);
+        }
+        String::from_utf8_lossy(&all).into_owned()
+    });
+    let mut cmd = bin();
+    cmd.args([
+        "eval",
+        "--episodes",
+        "2",
+        "--seed",
+        "5",
+        "--density",
+        "0",
+        "--model",
+    ])
+    .arg(model())
+    .stderr(std::process::Stdio::from(std::fs::File::from(pty.slave)))
+    .stdout(std::process::Stdio::piped());
+    let out = cmd.output().unwrap();
+    drop(cmd);
+    let tty = reader.join().unwrap();
+    assert!(out.status.success(), "{tty}");
+    assert!(
+        tty.contains("[eval] 2/2 seed 6"),
+        "episode lines on the terminal: {tty:?}"
+    );
+    assert!(
+        tty.contains("ETA") && tty.contains("episodes"),
+        "a bar: {tty:?}"
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(stdout.lines().count(), 1, "stdout: {stdout:?}");
+    assert_eq!(last_json(&out.stdout)["episodes"], 2);
 }

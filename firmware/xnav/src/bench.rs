@@ -1,15 +1,17 @@
 //! `xnav bench`: time explained ticks (forward + head DeepSHAP + SHAP-CAM + text), the
-//! plain forward, pixel-level DeepSHAP, exact head Shapley (2^14 coalitions) and tract's
-//! forward of the same model, in one run, one thread, on a fixed input; prints one JSON
-//! line of medians (ns).
+//! plain forward, pixel-level DeepSHAP, exact head Shapley (2^14 coalitions) and, built
+//! with the `tract` feature, tract's forward of the same model, in one run, one thread, on
+//! a fixed input; prints one JSON line of medians (ns).
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Result};
+#[cfg(feature = "tract")]
+use xnav_policy::tract_ref::TractActor;
 use xnav_policy::{
-    tract_ref::TractActor, DepthImage, Explanation, PixelExplanation, Policy, StateVec, DEPTH_H,
-    DEPTH_LEN, DEPTH_W, HEAD_INPUTS, MAX_ACTIONS,
+    DepthImage, Explanation, PixelExplanation, Policy, StateVec, DEPTH_H, DEPTH_LEN, DEPTH_W,
+    HEAD_INPUTS, MAX_ACTIONS,
 };
 
 /// Arguments of `xnav bench`.
@@ -60,6 +62,7 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(note) = &note {
         eprintln!("xnav: {note}");
     }
+    #[cfg(feature = "tract")]
     let mut tract = TractActor::load(&args.model)?;
     let (d, s) = inputs(&policy);
     let mut e = Explanation::new();
@@ -101,15 +104,6 @@ pub fn run(args: Args) -> Result<()> {
         })
         .skip(3)
         .collect();
-    let mut tract_err = None;
-    let tr = time(&mut |i| {
-        if let Err(err) = tract.run(&d[i & 1], &s) {
-            tract_err.get_or_insert(err);
-        }
-    });
-    if let Some(err) = tract_err {
-        bail!("tract failed: {err}");
-    }
     let (tick_med, tick_p99) = stats(tick);
     let line = serde_json::json!({
         "ticks": n,
@@ -117,11 +111,25 @@ pub fn run(args: Args) -> Result<()> {
         "tick_ns_p99": tick_p99,
         "forward_ns_median": stats(fwd).0,
         "pixel_shap_ns_median": stats(pix).0,
-        "tract_forward_ns_median": stats(tr).0,
         "exact_head_ns_median": stats(exact_ns).0,
         "exact_head_runs": exact_runs,
         "actions": policy.action_set().len(),
     });
+    #[cfg(feature = "tract")]
+    let line = {
+        let mut line = line;
+        let mut tract_err = None;
+        let tr = time(&mut |i| {
+            if let Err(err) = tract.run(&d[i & 1], &s) {
+                tract_err.get_or_insert(err);
+            }
+        });
+        if let Some(err) = tract_err {
+            bail!("tract failed: {err}");
+        }
+        line["tract_forward_ns_median"] = stats(tr).0.into();
+        line
+    };
     println!("{line}");
     Ok(())
 }

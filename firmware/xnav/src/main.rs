@@ -23,7 +23,8 @@ struct Cli {
 enum Command {
     /// Run the policy on inputs and print actions, DeepSHAP, SHAP-CAM and the sentence as JSON.
     Explain(explain::Args),
-    /// Time explained ticks, the forward pass, pixel-level DeepSHAP and tract's forward.
+    /// Time explained ticks, the forward pass, pixel-level DeepSHAP, exact head Shapley and
+    /// (with the `tract` feature) tract's forward.
     Bench(bench::Args),
     /// Re-run the policy on a flight log's recorded inputs; report bit-for-bit agreement as JSON.
     Replay(replay::Args),

@@ -269,10 +269,15 @@ fn bench_prints_one_json_line_with_every_timing() {
         "tick_ns_p99",
         "forward_ns_median",
         "pixel_shap_ns_median",
-        "tract_forward_ns_median",
         "exact_head_ns_median",
     ] {
         assert!(v[k].as_u64().unwrap() > 0, "{k} in {v}");
+    }
+    // tract's forward only with the `tract` feature (it builds all of tract-onnx).
+    if cfg!(feature = "tract") {
+        assert!(v["tract_forward_ns_median"].as_u64().unwrap() > 0, "{v}");
+    } else {
+        assert!(v.get("tract_forward_ns_median").is_none(), "{v}");
     }
     assert_eq!(v["actions"], 3);
     assert!(v["tick_ns_p99"].as_u64() >= v["tick_ns_median"].as_u64());

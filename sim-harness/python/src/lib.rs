@@ -1,10 +1,14 @@
-//! `xnav_gym.xnav_gym_native`: the harness's lockstep [`sim_harness::episode::Env`] for Python.
+//! `xnav._native`: the harness's lockstep [`sim_harness::episode::Env`] for Python.
 //!
-//! Observations cross as little-endian f32 bytes (the Python side views them with
-//! `numpy.frombuffer`, no copy per element, no numpy C API needed); the observation is
-//! made by the firmware's own preprocessing, so training sees what the daemon feeds the net.
+//! and the firmware's policy engine for the `xnav` Python package.
+//!
+//! The env's observations cross as little-endian f32 bytes (the Python side views them
+//! with `numpy.frombuffer`, no copy per element); the observation is made by the
+//! firmware's own preprocessing, so training sees what the daemon feeds the net. The
+//! policy's inputs and results cross as numpy arrays (rust-numpy), a batch at a time.
 #![allow(unsafe_op_in_unsafe_fn)]
 
+use numpy::{IntoPyArray, PyReadonlyArrayDyn};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
@@ -169,35 +173,53 @@ impl NativeEnv {
     }
 }
 
-fn f32_bytes<'py>(py: Python<'py>, v: impl IntoIterator<Item = f32>) -> Bound<'py, PyBytes> {
-    let bytes: Vec<u8> = v.into_iter().flat_map(f32::to_le_bytes).collect();
-    PyBytes::new(py, &bytes)
+/// Network-unit inputs must be in 0..1: the first value outside, as an error.
+fn check_units(v: &[f32], what: &str, row_len: usize) -> PyResult<()> {
+    match v.iter().position(|x| !(0.0..=1.0).contains(x)) {
+        None => Ok(()),
+        Some(i) => Err(PyValueError::new_err(format!(
+            "{what} [{}][{}] = {} is outside 0..1 (network units)",
+            i / row_len,
+            i % row_len,
+            v[i]
+        ))),
+    }
 }
 
-/// `bytes` (little-endian f32, as numpy's `<f4`) into `out`, checked for length and range.
-fn read_f32(bytes: &[u8], out: &mut [f32], what: &str) -> PyResult<()> {
-    if bytes.len() != out.len() * 4 {
+/// A batch of inputs as numpy hands it over (float32, C-contiguous: read in place, no
+/// copy): `depth` B x 8000 values, `state` B x 6, checked for length and range.
+fn batch<'a>(
+    depth: &'a PyReadonlyArrayDyn<'_, f32>,
+    state: &'a PyReadonlyArrayDyn<'_, f32>,
+) -> PyResult<(usize, &'a [f32], &'a [f32])> {
+    use xnav_policy::{DEPTH_LEN, STATE_LEN};
+    let contiguous = |what: &str| {
+        PyValueError::new_err(format!("{what}: expected a C-contiguous float32 array"))
+    };
+    let d = depth.as_slice().map_err(|_| contiguous("depth"))?;
+    let s = state.as_slice().map_err(|_| contiguous("state"))?;
+    if s.is_empty() || s.len() % STATE_LEN != 0 {
         return Err(PyValueError::new_err(format!(
-            "{what}: {} values, expected {}",
-            bytes.len() / 4,
-            out.len()
+            "state: {} values, expected B x {STATE_LEN}",
+            s.len()
         )));
     }
-    for (o, c) in out.iter_mut().zip(bytes.chunks_exact(4)) {
-        *o = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
-    }
-    if let Some(i) = out.iter().position(|v| !(0.0..=1.0).contains(v)) {
+    let b = s.len() / STATE_LEN;
+    if d.len() != b * DEPTH_LEN {
         return Err(PyValueError::new_err(format!(
-            "{what}[{i}] = {} is outside 0..1 (network units)",
-            out[i]
+            "depth: {} values for a batch of {b} states, expected {b} x {DEPTH_LEN}",
+            d.len()
         )));
     }
-    Ok(())
+    check_units(d, "depth", DEPTH_LEN)?;
+    check_units(s, "state", STATE_LEN)?;
+    Ok((b, d, s))
 }
 
 /// The firmware's policy engine: the actor ONNX file run and explained exactly as
 /// `xnavd` and `xnav explain` do (single-pass DeepSHAP against the model's reference,
-/// SHAP-CAM, the sentence), without torch.
+/// SHAP-CAM, the sentence), without torch. Arrays cross as numpy arrays both ways (read
+/// in place, results moved into new arrays); a batch runs here, not in a Python loop.
 #[pyclass]
 struct NativePolicy {
     policy: xnav_policy::Policy,
@@ -208,20 +230,38 @@ struct NativePolicy {
 }
 
 impl NativePolicy {
-    fn input(&mut self, depth: &[u8], state: &[u8]) -> PyResult<()> {
-        read_f32(depth, &mut self.depth[..], "depth")?;
-        read_f32(state, &mut self.state, "state")
+    /// Row `i` of a batch into the engine's input buffers.
+    fn load_row(&mut self, d: &[f32], s: &[f32], i: usize) {
+        use xnav_policy::{DEPTH_LEN, STATE_LEN};
+        self.depth
+            .copy_from_slice(&d[i * DEPTH_LEN..(i + 1) * DEPTH_LEN]);
+        self.state
+            .copy_from_slice(&s[i * STATE_LEN..(i + 1) * STATE_LEN]);
     }
+}
+
+/// `v` as a numpy array of `shape` (moved, not copied).
+fn shaped<'py, Sh: numpy::ndarray::ShapeBuilder>(
+    py: Python<'py>,
+    shape: Sh,
+    v: Vec<f32>,
+) -> PyResult<Bound<'py, numpy::PyArray<f32, Sh::Dim>>> {
+    numpy::ndarray::Array::from_shape_vec(shape, v)
+        .map(|a| a.into_pyarray(py))
+        .map_err(|e| PyRuntimeError::new_err(e.to_string()))
 }
 
 #[pymethods]
 impl NativePolicy {
     /// Load `path`. A plain export without xnav metadata needs `reference` =
-    /// (depth bytes, state bytes), the DeepSHAP reference; with metadata it replaces the
-    /// model's own.
+    /// (depth [80 x 100], state [6]), the DeepSHAP reference; with metadata it replaces
+    /// the model's own.
     #[new]
     #[pyo3(signature = (path, reference=None))]
-    fn new(path: &str, reference: Option<(Vec<u8>, Vec<u8>)>) -> PyResult<Self> {
+    fn new(
+        path: &str,
+        reference: Option<(PyReadonlyArrayDyn<'_, f32>, PyReadonlyArrayDyn<'_, f32>)>,
+    ) -> PyResult<Self> {
         let (policy, note) = xnav_policy::Policy::load_allow_plain(std::path::Path::new(path))
             .map_err(|e| PyValueError::new_err(format!("{path}: {e}")))?;
         let mut me = Self {
@@ -233,7 +273,11 @@ impl NativePolicy {
         };
         match (reference, note) {
             (Some((d, st)), _) => {
-                me.input(&d, &st)?;
+                let (b, d, st) = batch(&d, &st)?;
+                if b != 1 {
+                    return Err(PyValueError::new_err("reference: one input, not a batch"));
+                }
+                me.load_row(d, st, 0);
                 let (d, st) = (me.depth.clone(), me.state);
                 me.policy.set_reference(&d, &st);
             }
@@ -259,72 +303,109 @@ impl NativePolicy {
             .map_err(|e| PyRuntimeError::new_err(e.to_string()))
     }
 
-    /// Actions in tanh units for one input (depth 8000 and state 6 values as `<f4` bytes).
+    /// Actions in tanh units of a batch: [B x n].
     fn act<'py>(
         &mut self,
         py: Python<'py>,
-        depth: &[u8],
-        state: &[u8],
-    ) -> PyResult<Bound<'py, PyBytes>> {
-        self.input(depth, state)?;
+        depth: PyReadonlyArrayDyn<'py, f32>,
+        state: PyReadonlyArrayDyn<'py, f32>,
+    ) -> PyResult<Bound<'py, numpy::PyArray2<f32>>> {
+        let (b, d, s) = batch(&depth, &state)?;
         let n = self.n_actions();
-        let a = self.policy.forward(&self.depth, &self.state);
-        Ok(f32_bytes(py, a[..n].iter().copied()))
+        let mut out = Vec::with_capacity(b * n);
+        for i in 0..b {
+            self.load_row(d, s, i);
+            let a = self.policy.forward(&self.depth, &self.state);
+            out.extend_from_slice(&a[..n]);
+        }
+        shaped(py, (b, n), out)
     }
 
-    /// Head DeepSHAP, SHAP-CAM and the sentence for one input: (action, reference_action,
-    /// head_features, head_shap [n x 14], shap_cam [n x 20 x 25] as bytes, text).
+    /// Head DeepSHAP, SHAP-CAM and the sentence of a batch: (action [B x n],
+    /// reference_action [n], head_features [B x 14], head_shap [B x n x 14], shap_cam
+    /// [B x n x 20 x 25], texts [B]).
     #[allow(clippy::type_complexity)]
     fn explain<'py>(
         &mut self,
         py: Python<'py>,
-        depth: &[u8],
-        state: &[u8],
+        depth: PyReadonlyArrayDyn<'py, f32>,
+        state: PyReadonlyArrayDyn<'py, f32>,
     ) -> PyResult<(
-        Bound<'py, PyBytes>,
-        Bound<'py, PyBytes>,
-        Bound<'py, PyBytes>,
-        Bound<'py, PyBytes>,
-        Bound<'py, PyBytes>,
-        String,
+        Bound<'py, numpy::PyArray2<f32>>,
+        Bound<'py, numpy::PyArray1<f32>>,
+        Bound<'py, numpy::PyArray2<f32>>,
+        Bound<'py, numpy::PyArray3<f32>>,
+        Bound<'py, numpy::PyArray4<f32>>,
+        Vec<String>,
     )> {
-        self.input(depth, state)?;
-        self.policy
-            .explain(&self.depth, &self.state, &mut self.expl);
-        let e = &self.expl;
-        let n = e.set.len();
+        use xnav_policy::{CAM_H, CAM_W, HEAD_INPUTS};
+        let (b, d, s) = batch(&depth, &state)?;
+        let n = self.n_actions();
+        let mut action = Vec::with_capacity(b * n);
+        let mut head = Vec::with_capacity(b * HEAD_INPUTS);
+        let mut head_shap = Vec::with_capacity(b * n * HEAD_INPUTS);
+        let mut cam = Vec::with_capacity(b * n * CAM_H * CAM_W);
+        let mut texts = Vec::with_capacity(b);
+        for i in 0..b {
+            self.load_row(d, s, i);
+            self.policy
+                .explain(&self.depth, &self.state, &mut self.expl);
+            let e = &self.expl;
+            action.extend_from_slice(&e.action[..n]);
+            head.extend_from_slice(&e.head_features);
+            head_shap.extend(e.head_shap[..n].iter().flatten());
+            cam.extend(e.shap_cam[..n].iter().flatten());
+            texts.push(e.text.as_str().to_string());
+        }
+        // The same for every row: the model's reference input's action.
+        let reference = self.expl.reference_action[..n].to_vec();
         Ok((
-            f32_bytes(py, e.action[..n].iter().copied()),
-            f32_bytes(py, e.reference_action[..n].iter().copied()),
-            f32_bytes(py, e.head_features.iter().copied()),
-            f32_bytes(py, e.head_shap[..n].iter().flatten().copied()),
-            f32_bytes(py, e.shap_cam[..n].iter().flatten().copied()),
-            e.text.as_str().to_string(),
+            shaped(py, (b, n), action)?,
+            reference.into_pyarray(py),
+            shaped(py, (b, HEAD_INPUTS), head)?,
+            shaped(py, (b, n, HEAD_INPUTS), head_shap)?,
+            shaped(py, (b, n, CAM_H, CAM_W), cam)?,
+            texts,
         ))
     }
 
-    /// Pixel-level DeepSHAP for one input: (depth_shap [n x 80 x 100], state_shap [n x 6]).
+    /// Pixel-level DeepSHAP of a batch: (depth_shap [B x n x 80 x 100], state_shap
+    /// [B x n x 6]).
+    #[allow(clippy::type_complexity)]
     fn explain_pixels<'py>(
         &mut self,
         py: Python<'py>,
-        depth: &[u8],
-        state: &[u8],
-    ) -> PyResult<(Bound<'py, PyBytes>, Bound<'py, PyBytes>)> {
-        self.input(depth, state)?;
-        self.policy
-            .explain_pixels(&self.depth, &self.state, &mut self.px);
-        let n = self.px.set.len();
+        depth: PyReadonlyArrayDyn<'py, f32>,
+        state: PyReadonlyArrayDyn<'py, f32>,
+    ) -> PyResult<(
+        Bound<'py, numpy::PyArray4<f32>>,
+        Bound<'py, numpy::PyArray3<f32>>,
+    )> {
+        use xnav_policy::{DEPTH_H, DEPTH_W, STATE_LEN};
+        let (b, d, s) = batch(&depth, &state)?;
+        let n = self.n_actions();
+        let mut ds = Vec::with_capacity(b * n * DEPTH_H * DEPTH_W);
+        let mut ss = Vec::with_capacity(b * n * STATE_LEN);
+        for i in 0..b {
+            self.load_row(d, s, i);
+            self.policy
+                .explain_pixels(&self.depth, &self.state, &mut self.px);
+            ds.extend(self.px.depth_shap[..n].iter().flatten());
+            ss.extend(self.px.state_shap[..n].iter().flatten());
+        }
         Ok((
-            f32_bytes(py, self.px.depth_shap[..n].iter().flatten().copied()),
-            f32_bytes(py, self.px.state_shap[..n].iter().flatten().copied()),
+            shaped(py, (b, n, DEPTH_H, DEPTH_W), ds)?,
+            shaped(py, (b, n, STATE_LEN), ss)?,
         ))
     }
 }
 
-/// The native module.
+/// The native module (`xnav._native`; `xnav_gym` takes the env from it).
 #[pymodule]
-fn xnav_gym_native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+#[pyo3(name = "_native")]
+fn xnav_native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<NativeEnv>()?;
     m.add_class::<NativePolicy>()?;
+    m.add("HEAD_INPUT_NAMES", xnav_policy::HEAD_INPUT_NAMES.to_vec())?;
     Ok(())
 }

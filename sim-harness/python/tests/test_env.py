@@ -1,4 +1,7 @@
 """Smoke test of the Gymnasium env over sim-harness (CI runs it after `maturin develop`)."""
+import importlib
+import os
+
 import numpy as np
 import gymnasium as gym
 from gymnasium.utils.env_checker import check_env
@@ -145,8 +148,16 @@ def test_env_crosses_threads():
     assert len(got) == 1 and np.isfinite(got[0])
 
 
+def _pinned(module):
+    """Import a package scripts/test.sh pins: skipped where it is absent, except in that
+    env (XNAV_TEST_ENV=1), where a missing one is a failure, not a silent skip."""
+    if os.environ.get("XNAV_TEST_ENV") == "1":
+        return importlib.import_module(module)
+    return __import__("pytest").importorskip(module)
+
+
 def test_sb3_subproc_vec_env():
-    sb3 = __import__("pytest").importorskip("stable_baselines3")
+    sb3 = _pinned("stable_baselines3")
     from stable_baselines3.common.vec_env import SubprocVecEnv
     venv = SubprocVecEnv([lambda: gym.make("xnav_gym:xnav/Stones-v0")] * 2,
                          start_method="spawn")

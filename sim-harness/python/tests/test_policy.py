@@ -1,4 +1,5 @@
-"""xnav_gym.Policy against `xnav explain` on the shipped example input (no torch needed)."""
+"""The `xnav` package's Policy (also `xnav_gym.Policy`) against `xnav explain` on the shipped
+example input (no torch needed), batches, and shap's own plots of its `shap.Explanation`."""
 import json
 import os
 import pathlib
@@ -94,8 +95,8 @@ def test_bad_inputs_are_clear_errors():
 
 
 def test_shap_plots_take_the_pixel_values():
-    shap = pytest.importorskip("shap")
-    matplotlib = pytest.importorskip("matplotlib")
+    shap = _pinned("shap")
+    matplotlib = _pinned("matplotlib")
     matplotlib.use("Agg")
     depth, state = example()
     p = xnav_gym.Policy(str(MODELS[0]))
@@ -105,3 +106,63 @@ def test_shap_plots_take_the_pixel_values():
     # image_plot wants channels last: [B, H, W, C] per output.
     shap.image_plot([v[0].transpose(0, 2, 3, 1) for v in sv], d.transpose(0, 2, 3, 1), show=False)
     shap.summary_plot([v[1] for v in sv], s, show=False)
+
+
+def _pinned(module):
+    """A package scripts/test.sh pins: a failure there when missing, a skip elsewhere."""
+    if os.environ.get("XNAV_TEST_ENV") == "1":
+        return __import__(module)
+    return pytest.importorskip(module)
+
+
+def batch_inputs():
+    depth, state = example()
+    d = np.stack([depth, depth * 0.5, np.zeros_like(depth)])[:, None]
+    s = np.stack([state, np.full(6, 0.5, np.float32), state[::-1].copy()])
+    return d, s
+
+
+def test_the_xnav_package_explains_a_batch_in_one_call_row_for_row():
+    import xnav
+    assert xnav_gym.Policy is xnav.Policy, "the Gym package uses the same explainer"
+    p = xnav.Policy(str(MODELS[1]))
+    d, s = batch_inputs()
+    eb = p.explain(d, s)
+    n = p.n_actions
+    assert eb["action"].shape == (3, n) and eb["head_shap"].shape == (3, n, 14)
+    assert eb["shap_cam"].shape == (3, n, 20, 25) and len(eb["text"]) == 3
+    for i in range(3):
+        one = p.explain(d[i], s[i])
+        for k in ["action", "head_features", "head_shap", "shap_cam"]:
+            np.testing.assert_array_equal(eb[k][i], one[k], err_msg=k)
+        assert eb["text"][i] == one["text"]
+    np.testing.assert_array_equal(p.act(d, s), eb["action"])
+    # Results are numpy arrays of their own (moved out of Rust, not views of bytes).
+    assert eb["head_shap"].dtype == np.float32 and eb["head_shap"].flags.c_contiguous
+    with pytest.raises(ValueError, match="batch of 3"):
+        p.explain(d[:2], s)
+
+
+def test_shap_explanation_is_drawn_by_shaps_own_plots():
+    shap = _pinned("shap")
+    matplotlib = _pinned("matplotlib")
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import xnav
+    p = xnav.Policy(str(MODELS[0]))
+    d, s = batch_inputs()
+    ex = p.shap_explanation(d, s)
+    assert isinstance(ex, shap.Explanation)
+    n = p.n_actions
+    assert ex.values.shape == (3, 14, n) and ex.base_values.shape == (3, n)
+    assert ex.data.shape == (3, 14) and list(ex.feature_names)[8:] == [
+        "d_xy", "d_z", "xi", "v_xy", "v_z", "yaw_rate"]
+    # Local accuracy per sample and output: base + sum(values) = the action.
+    acts = p.act(d, s)
+    np.testing.assert_allclose(ex.base_values + ex.values.sum(axis=1), acts, atol=1e-4)
+    shap.plots.waterfall(ex[0, :, 0], show=False)
+    plt.close("all")
+    shap.plots.beeswarm(ex[:, :, 2], show=False)
+    plt.close("all")
+    shap.plots.bar(ex[:, :, 1], show=False)
+    plt.close("all")

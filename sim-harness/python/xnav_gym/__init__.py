@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import gymnasium as gym
 
-from .xnav_gym_native import NativeEnv
+from xnav._native import NativeEnv
 from .policy import Policy
 
 __all__ = ["XnavEnv", "NativeEnv", "ENV_IDS", "Policy"]

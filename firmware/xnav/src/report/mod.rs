@@ -10,7 +10,8 @@
 //! A damaged log is drawn as far as it reads (the page says where it ends); a figure
 //! that cannot be drawn is listed with the reason instead of stopping the report.
 //! stdout gets one JSON document naming what was written. Progress (ticks read, figures
-//! written) goes to stderr when it is a terminal, or always with `--progress`.
+//! written) goes to stderr: a spinner and then a bar with the time left on a terminal, plain
+//! lines with `--progress` when it is not one.
 
 mod data;
 mod draw;
@@ -63,10 +64,11 @@ pub const FIGURES: usize = 7;
 /// Where progress lines go.
 enum Sink {
     Off,
-    /// stderr; on a terminal one line is rewritten in place.
-    Stderr {
-        tty: bool,
-    },
+    /// stderr, plain lines (not a terminal, `--progress`).
+    Lines,
+    /// A terminal: an `indicatif` spinner while the log loads, then a bar over the figures
+    /// with the time left; the finished lines stay above.
+    Bar(Option<indicatif::ProgressBar>),
     /// Kept for tests.
     #[cfg(test)]
     Capture(Vec<String>),
@@ -84,16 +86,23 @@ pub fn progress_wanted(flag: bool, stderr_is_terminal: bool) -> bool {
     flag || stderr_is_terminal
 }
 
+fn styled(bar: indicatif::ProgressBar, template: &str) -> indicatif::ProgressBar {
+    let style = indicatif::ProgressStyle::with_template(template)
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> ");
+    bar.with_style(style)
+}
+
 impl Progress {
     /// Progress as the command line asks for it.
     pub fn for_args(args: &Args) -> Progress {
         use std::io::IsTerminal;
         let tty = std::io::stderr().is_terminal();
         Progress {
-            sink: if progress_wanted(args.progress, tty) {
-                Sink::Stderr { tty }
-            } else {
-                Sink::Off
+            sink: match (progress_wanted(args.progress, tty), tty) {
+                (false, _) => Sink::Off,
+                (true, true) => Sink::Bar(None),
+                (true, false) => Sink::Lines,
             },
             last: None,
         }
@@ -124,57 +133,85 @@ impl Progress {
         }
     }
 
-    fn emit(&mut self, line: String, final_line: bool) {
+    /// A line that stays (printed above a bar on a terminal).
+    fn emit(&mut self, line: String) {
         match &mut self.sink {
             Sink::Off => {}
-            Sink::Stderr { tty: true } => {
-                use std::io::Write;
-                let mut e = std::io::stderr().lock();
-                let _ = write!(e, "\r\x1b[2K{line}");
-                if final_line {
-                    let _ = writeln!(e);
-                }
-                let _ = e.flush();
-            }
-            Sink::Stderr { tty: false } => eprintln!("{line}"),
+            Sink::Lines => eprintln!("{line}"),
+            Sink::Bar(Some(b)) => b.println(line),
+            Sink::Bar(None) => eprintln!("{line}"),
             #[cfg(test)]
             Sink::Capture(v) => v.push(line),
         }
     }
 
-    /// `n` tick records read so far; printed at most every 0.2 s (1 s when not a terminal).
+    /// `n` tick records read so far: the spinner's count on a terminal, else a line at
+    /// most every second.
     fn ticks(&mut self, n: u64) {
+        if let Sink::Bar(bar) = &mut self.sink {
+            let b = bar.get_or_insert_with(|| {
+                let b = indicatif::ProgressBar::new_spinner();
+                b.enable_steady_tick(std::time::Duration::from_millis(200));
+                styled(
+                    b,
+                    "{spinner} xnav report: {pos} ticks read ({per_sec}, {elapsed})",
+                )
+            });
+            b.set_position(n);
+            return;
+        }
         if matches!(self.sink, Sink::Off) {
             return;
         }
-        let every = match self.sink {
-            Sink::Stderr { tty: true } => 0.2,
-            _ => 1.0,
-        };
         let now = std::time::Instant::now();
         if self
             .last
-            .is_some_and(|t| now.duration_since(t).as_secs_f64() < every)
+            .is_some_and(|t| now.duration_since(t).as_secs_f64() < 1.0)
         {
             return;
         }
         self.last = Some(now);
-        self.emit(format!("xnav report: {n} ticks read"), false);
+        self.emit(format!("xnav report: {n} ticks read"));
     }
 
     fn loaded(&mut self, ticks: usize, files: usize) {
-        self.emit(
-            format!("xnav report: {ticks} ticks read from {files} file(s)"),
-            true,
-        );
+        if let Sink::Bar(bar) = &mut self.sink {
+            if let Some(b) = bar.take() {
+                b.finish_and_clear();
+            }
+        }
+        self.emit(format!(
+            "xnav report: {ticks} ticks read from {files} file(s)"
+        ));
+        if let Sink::Bar(bar) = &mut self.sink {
+            *bar = Some(styled(
+                indicatif::ProgressBar::new(FIGURES as u64),
+                "xnav report: [{wide_bar}] {pos}/{len} figures, ETA {eta} {msg}",
+            ));
+        }
     }
 
     fn figure(&mut self, done: usize, id: &str, skipped: bool) {
         let what = if skipped { "skipped" } else { "written" };
-        self.emit(
-            format!("xnav report: {done}/{FIGURES} figures ({id} {what})"),
-            done == FIGURES,
-        );
+        let line = format!("xnav report: {done}/{FIGURES} figures ({id} {what})");
+        if let Sink::Bar(Some(b)) = &mut self.sink {
+            b.set_position(done as u64);
+            b.set_message(format!("({id} {what})"));
+            if done == FIGURES {
+                b.finish_and_clear();
+                eprintln!("{line}");
+            }
+            return;
+        }
+        self.emit(line);
+    }
+}
+
+impl Drop for Progress {
+    fn drop(&mut self) {
+        if let Sink::Bar(Some(b)) = &self.sink {
+            b.finish_and_clear();
+        }
     }
 }
 
