@@ -27,7 +27,8 @@ cargo test --workspace --features xnav/tract --test explain_bench_cli bench
 
 # The training env: build the pyo3 module into a throw-away venv and run its Gymnasium
 # smoke tests, the Stable-Baselines3 SubprocVecEnv test (SB3 brings torch: PyPI's wheel
-# with its CUDA libraries, ~3 GB, about a minute here; the CPU is all it uses) and the Ray
+# with its CUDA libraries, a 6 GB venv made in 2-5 min here; the CPU is all it uses), the
+# explainer's shap plots, the MCAP export read back with the mcap reader, and the Ray
 # path (sharded eval with the sim-harness binary the test build made, a Tune sweep) on a
 # local 2-CPU Ray instance. Debug profile: reuses the test build's dependencies. The venv
 # is remade when the list changes; XNAV_TEST_ENV=1 makes the tests of pinned packages fail
