@@ -25,6 +25,26 @@ cargo test --workspace
 # already, for the policy crate's own tests): only the xnav crate is compiled again.
 cargo test --workspace --features xnav/tract --test explain_bench_cli bench
 
+# Real autopilot firmware: the SITL tests fly xnavd against the ArduCopter SITL binary and
+# PX4 SITL (SIH) when they are at hand (XNAV_SITL_DIR, else ../shared/sitl beside the
+# repository); `cargo test --workspace` lists them as ignored. Both start at once (~2 min).
+SITL_DIR="${XNAV_SITL_DIR:-$(realpath -m ../shared/sitl)}"
+SITL_TESTS=()
+if [ -x "$SITL_DIR/arducopter" ] && [ -f "$SITL_DIR/copter.parm" ]; then
+    SITL_TESTS+=(sitl_arducopter)
+else
+    echo "test: SKIPPED sitl_arducopter: no ArduCopter SITL binary at $SITL_DIR/arducopter (set XNAV_SITL_DIR)"
+fi
+if [ -x "$SITL_DIR/px4/bin/px4" ] && [ -d "$SITL_DIR/px4/etc" ]; then
+    SITL_TESTS+=(sitl_px4)
+else
+    echo "test: SKIPPED sitl_px4: no PX4 SITL binary at $SITL_DIR/px4/bin/px4 (set XNAV_SITL_DIR)"
+fi
+if [ ${#SITL_TESTS[@]} -gt 0 ]; then
+    echo "test: real autopilot SITL (${SITL_TESTS[*]}) at $SECONDS s"
+    XNAV_SITL_DIR="$SITL_DIR" cargo test -p xnav-hil --test sitl -- --ignored --nocapture "${SITL_TESTS[@]}"
+fi
+
 # The training env: build the pyo3 module into a throw-away venv and run its Gymnasium
 # smoke tests, the Stable-Baselines3 SubprocVecEnv test (SB3 brings torch: PyPI's wheel
 # with its CUDA libraries, a 6 GB venv made in 2-5 min here; the CPU is all it uses), the

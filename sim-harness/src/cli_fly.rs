@@ -15,6 +15,8 @@
 //! success_radius_m = 2.0
 //! max_height_m = 12.0
 //! run_dir = "hil-run"     # per-episode files (see below); absent = none written
+//! model = "models/xnav-trees.onnx"  # the daemon's policy: a height-hold model's
+//!                         # hold_height_m becomes [world] flight_height_m (as in `eval`)
 //!
 //! [world]                 # sim_harness::world::WorldConfig
 //! kind = "stones"         # stones | trees | empty
@@ -218,6 +220,10 @@ pub struct FlyConfig {
     pub max_height_m: f32,
     /// Per-episode output files.
     pub run_dir: Option<PathBuf>,
+    /// The policy the daemon flies (relative to the fly config's directory): the world's
+    /// flight height (its start and goal height) follows the model's metadata, so a
+    /// height-hold model meets a goal at the height it holds.
+    pub model: Option<PathBuf>,
     /// `[world]`.
     pub world: WorldConfig,
     /// `[sim]`.
@@ -248,6 +254,7 @@ impl Default for FlyConfig {
             success_radius_m: 2.0,
             max_height_m: 12.0,
             run_dir: None,
+            model: None,
             world: WorldConfig::default(),
             sim: SimConfig::default(),
             camera: CameraConfig {
@@ -394,7 +401,7 @@ pub struct EpisodeModeChange {
 pub fn run(args: FlyArgs) -> Result<()> {
     let text = std::fs::read_to_string(&args.config)
         .with_context(|| format!("cannot read fly config {}", args.config.display()))?;
-    let cfg = FlyConfig::parse(&text)
+    let mut cfg = FlyConfig::parse(&text)
         .with_context(|| format!("bad fly config {}", args.config.display()))?;
     // `fly.toml` has the parent "" (not None): the current directory.
     let base_dir = args
@@ -403,6 +410,16 @@ pub fn run(args: FlyArgs) -> Result<()> {
         .filter(|p| !p.as_os_str().is_empty())
         .map(Path::to_path_buf)
         .unwrap_or_else(|| PathBuf::from("."));
+    if let Some(m) = &cfg.model {
+        let path = abs(&base_dir, m);
+        let policy = xnav_policy::Policy::load(&path)
+            .map_err(|e| anyhow::anyhow!("model {}: {e}", path.display()))?;
+        if let Some(h) = policy.meta().hold_height_m {
+            cfg.world.flight_height_m = h;
+        }
+        cfg.validate()
+            .with_context(|| format!("bad fly config {}", args.config.display()))?;
+    }
     if args.print_goal {
         let origin = cfg.external.as_ref().map_or([0.0; 3], |x| x.origin_ned);
         let mut out = std::io::stdout().lock();

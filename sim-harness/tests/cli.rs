@@ -266,3 +266,54 @@ fn eval_draws_a_bar_with_eta_on_a_terminal() {
     assert_eq!(stdout.lines().count(), 1, "stdout: {stdout:?}");
     assert_eq!(last_json(&out.stdout)["episodes"], 2);
 }
+
+#[test]
+fn fly_takes_the_flight_height_from_the_model() {
+    // External-pose mode: `--print-goal` gives the start the SITL vehicle takes off to.
+    let dir = tempfile::tempdir().unwrap();
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+    let goal_z = |model: Option<&str>| -> (f64, f64) {
+        let cfg = dir.path().join("fly.toml");
+        let model = model.map_or(String::new(), |m| {
+            format!("model = \"{}\"\n", models.join(m).display())
+        });
+        std::fs::write(
+            &cfg,
+            format!("{model}[world]\nkind = \"trees\"\n\n[external]\n\n[xnavd]\nmode = \"none\"\n"),
+        )
+        .unwrap();
+        let out = bin()
+            .args(["fly", "--print-goal", "--config"])
+            .arg(&cfg)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let g = last_json(&out.stdout);
+        (
+            g["start_local_ned"][2].as_f64().unwrap(),
+            g["ned"][2].as_f64().unwrap(),
+        )
+    };
+    // The world's default height; the 3-action model flies its own height.
+    assert_eq!(goal_z(None), (-2.0, -2.0));
+    assert_eq!(goal_z(Some("xnav-actor.onnx")), (-2.0, -2.0));
+    // The 2-action trees model holds 5 m: start and goal at 5 m.
+    assert_eq!(goal_z(Some("xnav-trees.onnx")), (-5.0, -5.0));
+    // A model that does not load is a clear error.
+    std::fs::write(
+        dir.path().join("fly.toml"),
+        "model = \"missing.onnx\"\n[external]\n\n[xnavd]\nmode = \"none\"\n",
+    )
+    .unwrap();
+    let out = bin()
+        .args(["fly", "--print-goal", "--config"])
+        .arg(dir.path().join("fly.toml"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("missing.onnx"));
+}

@@ -17,6 +17,7 @@ mod daemon;
 mod flight;
 mod floor;
 mod flown;
+pub mod sitl;
 
 pub use daemon::*;
 pub use flight::*;

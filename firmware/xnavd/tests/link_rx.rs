@@ -471,3 +471,51 @@ fn a_downward_distance_sensor_is_the_rangefinder_and_others_are_not() {
     let r = rx.snapshot().rangefinder.expect("rangefinder");
     assert_eq!(r.height_m(9, 200_000), None, "out of range says nothing");
 }
+
+/// 16 KB of ArduCopter SITL 4.7-dev's SERIAL0 (TCP) stream, cut at frame boundaries: 377
+/// frames, 171 of common-dialect messages and 206 of ArduPilot's own (AHRS2 67, SIMSTATE
+/// 66, ESC_TELEMETRY_1_TO_4 66, MEMINFO 7), whose payloads hold marker bytes.
+const ARDUCOPTER_STREAM: &[u8] = include_bytes!("vectors/arducopter-serial0.bin");
+
+#[test]
+fn an_ardupilot_stream_has_no_bad_crc_and_its_own_messages_count_as_unknown() {
+    for chunk in [1, 7, 512, 4096, ARDUCOPTER_STREAM.len()] {
+        let mut p = FrameParser::new();
+        let mut got = 0u64;
+        for c in ARDUCOPTER_STREAM.chunks(chunk) {
+            p.push(c, |_| got += 1);
+        }
+        let c = p.counters();
+        assert_eq!(
+            (got, c.frames, c.bad_crc),
+            (171, 171, 0),
+            "chunks of {chunk} bytes: {c:?}"
+        );
+        // Most unknown frames are counted once; a false marker inside one can wait for
+        // bytes until the next good frame, and unknown frames in between are then passed
+        // over uncounted (never a good one).
+        assert!(
+            (50..=206).contains(&c.unknown_msg),
+            "chunks of {chunk}: {c:?}"
+        );
+    }
+}
+
+#[test]
+fn a_frame_starting_inside_an_unknown_one_is_still_found() {
+    // An unknown message's frame cut short by a real heartbeat: the heartbeat is found,
+    // the unknown frame counted once, no bad CRC.
+    let good = frame(&hb_px4(6, 0, true), 1, 1, 0);
+    let mut unknown = good.clone();
+    unknown[1] = 40; // claims 40 payload bytes
+    unknown[7] = 178; // AHRS2: ArduPilot's dialect
+    unknown.truncate(14);
+    let mut stream = unknown;
+    stream.extend_from_slice(&good);
+    stream.extend_from_slice(&[0u8; 64]);
+    let mut p = FrameParser::new();
+    let mut got = 0;
+    p.push(&stream, |_| got += 1);
+    assert_eq!(got, 1);
+    assert_eq!((p.counters().unknown_msg, p.counters().bad_crc), (1, 0));
+}

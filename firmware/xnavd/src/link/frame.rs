@@ -8,6 +8,13 @@
 //! for bytes is abandoned as soon as a complete valid frame is seen to start inside it
 //! (frames never overlap), so a truncated frame does not hold back the ones after it. It
 //! never panics, never allocates after [`FrameParser::new`], and counts what it skips.
+//!
+//! A well-formed frame of a message the common dialect does not know (ArduPilot sends
+//! AHRS2, SIMSTATE, MEMINFO, ESC_TELEMETRY_1_TO_4, ... from its own dialect) cannot be
+//! CRC-checked without that message's CRC_EXTRA. It is counted once as unknown, and the
+//! marker bytes its payload happens to hold (0xFD/0xFE: about one a frame) are skipped as
+//! part of it, not counted as bad-CRC candidates; the scan still goes on byte by byte
+//! inside it, so a real frame that starts there is found.
 
 use mavlink::dialects::common::MavMessage;
 use mavlink::Message;
@@ -54,7 +61,8 @@ pub struct ParserCounters {
     pub bad_crc: u64,
     /// Candidates whose message id this dialect does not know (CRC cannot be checked).
     pub unknown_msg: u64,
-    /// Bytes skipped while looking for a start marker.
+    /// Bytes skipped while looking for a start marker (including the marker bytes inside
+    /// a frame of an unknown message).
     pub skipped_bytes: u64,
 }
 
@@ -63,6 +71,9 @@ pub struct FrameParser {
     buf: [u8; BUF_LEN],
     start: usize,
     end: usize,
+    /// End (in `buf`) of the last frame of an unknown message: candidates before it are
+    /// bytes of that frame.
+    unknown_end: usize,
     counters: ParserCounters,
 }
 
@@ -77,8 +88,8 @@ enum Candidate {
     Incomplete,
     /// Not a frame: drop the marker byte and rescan.
     Bad,
-    /// Well formed but the message id is unknown.
-    Unknown,
+    /// Well formed, `len` bytes long, but the message id is unknown.
+    Unknown(usize),
     /// A good frame of `len` bytes.
     Good(usize),
 }
@@ -90,6 +101,7 @@ impl FrameParser {
             buf: [0; BUF_LEN],
             start: 0,
             end: 0,
+            unknown_end: 0,
             counters: ParserCounters::default(),
         }
     }
@@ -103,6 +115,7 @@ impl FrameParser {
     pub fn reset(&mut self) {
         self.start = 0;
         self.end = 0;
+        self.unknown_end = 0;
     }
 
     /// Bytes held waiting for the rest of a frame.
@@ -117,6 +130,7 @@ impl FrameParser {
             if self.start > 0 {
                 self.buf.copy_within(self.start..self.end, 0);
                 self.end -= self.start;
+                self.unknown_end = self.unknown_end.saturating_sub(self.start);
                 self.start = 0;
             }
             // After a scan at most one incomplete frame (< MAX_FRAME_LEN bytes) remains,
@@ -134,33 +148,46 @@ impl FrameParser {
             let window = &self.buf[self.start..self.end];
             let Some(pos) = window.iter().position(|&b| b == STX_V2 || b == STX_V1) else {
                 self.counters.skipped_bytes += window.len() as u64;
+                self.unknown_end = self.unknown_end.saturating_sub(self.end);
                 self.start = 0;
                 self.end = 0;
                 return;
             };
             self.counters.skipped_bytes += pos as u64;
             self.start += pos;
+            // A marker byte inside a frame of an unknown message is that frame's byte.
+            let in_unknown = self.start < self.unknown_end;
             match self.candidate(self.start) {
                 Candidate::Incomplete => {
                     // A truncated frame (or a marker byte in garbage) claims more bytes
                     // than have arrived. Real frames never overlap, so if a complete, valid
                     // frame starts later in what we hold, the candidate is bogus: skip to
-                    // that frame now instead of holding everything behind it back.
+                    // that frame now instead of holding everything behind it back. (A
+                    // frame of an unknown message is no such proof: it cannot be checked.)
                     match self.later_good_frame() {
                         Some(at) => {
-                            self.counters.bad_crc += 1;
-                            self.counters.skipped_bytes += (at - self.start - 1) as u64;
+                            if in_unknown {
+                                self.counters.skipped_bytes += (at - self.start) as u64;
+                            } else {
+                                self.counters.bad_crc += 1;
+                                self.counters.skipped_bytes += (at - self.start - 1) as u64;
+                            }
                             self.start = at;
                         }
                         None => return,
                     }
                 }
+                Candidate::Bad | Candidate::Unknown(_) if in_unknown => {
+                    self.counters.skipped_bytes += 1;
+                    self.start += 1;
+                }
                 Candidate::Bad => {
                     self.counters.bad_crc += 1;
                     self.start += 1;
                 }
-                Candidate::Unknown => {
+                Candidate::Unknown(len) => {
                     self.counters.unknown_msg += 1;
+                    self.unknown_end = self.start + len;
                     self.start += 1;
                 }
                 Candidate::Good(len) => {
@@ -223,7 +250,7 @@ impl FrameParser {
         };
         let extra = MavMessage::extra_crc(msg_id);
         if extra == 0 && MavMessage::default_message_from_id(msg_id).is_none() {
-            return Candidate::Unknown;
+            return Candidate::Unknown(total);
         }
         let crc_at = header + payload_len;
         let crc = u16::from_le_bytes([b[crc_at], b[crc_at + 1]]);
