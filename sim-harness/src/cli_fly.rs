@@ -160,6 +160,9 @@ pub struct XnavdSection {
     /// start it again at once with the same config (like systemd's `Restart=`); its log
     /// goes on in the same file. Times in increasing order.
     pub restart_after_s: Vec<f64>,
+    /// Stop the daemon (SIGTERM, as `systemctl stop` does) this many seconds after it was
+    /// started, while the episode goes on: the autopilot sees what it does on its way out.
+    pub stop_after_s: Option<f64>,
 }
 
 impl Default for XnavdSection {
@@ -172,6 +175,7 @@ impl Default for XnavdSection {
             stop_timeout_s: 5.0,
             wrapper: Vec::new(),
             restart_after_s: Vec::new(),
+            stop_after_s: None,
         }
     }
 }
@@ -581,7 +585,19 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
         let started = Instant::now();
         let mut restarts = cfg.xnavd.restart_after_s.iter().copied().peekable();
         let mut restart_error = None;
+        let mut stop_after = cfg.xnavd.stop_after_s;
         let r = hil.run(duration, &mut || {
+            if stop_after.is_some_and(|t| started.elapsed().as_secs_f64() >= t) {
+                stop_after = None;
+                if let Some(d) = daemon.as_ref() {
+                    let pid = d.child.id();
+                    d.terminate();
+                    eprintln!(
+                        "fly: sent SIGTERM to xnavd (pid {pid}) {:.2} s after its start",
+                        started.elapsed().as_secs_f64()
+                    );
+                }
+            }
             if last.elapsed() >= Duration::from_secs(5) {
                 last = Instant::now();
                 eprintln!("fly: episode {} running", ep + 1);

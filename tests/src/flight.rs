@@ -14,6 +14,10 @@ pub enum LinkKind {
     Pty,
 }
 
+/// The RC channel of the pilot's hand-over switch in the HIL flights
+/// (`handshake.handover_switch_channel` in `deploy/xnavd-sim.toml`).
+pub const HANDOVER_CHANNEL: u8 = 8;
+
 /// One HIL flight to run.
 #[derive(Clone, Debug)]
 pub struct Flight {
@@ -57,9 +61,16 @@ pub struct Flight {
     pub relative: bool,
     /// Start armed and hovering at flight height (default); false: disarmed on the ground.
     pub start_airborne: bool,
+    /// With `start_airborne`: the pilot flips the hand-over switch (RC channel
+    /// [`HANDOVER_CHANNEL`], which `deploy/xnavd-sim.toml` names) this many seconds after
+    /// the daemon's first HEARTBEAT; `None`: nobody hands the vehicle over.
+    pub handover_at_s: Option<f64>,
     /// SIGKILL the daemon this many seconds after its start and start it again
     /// (`[xnavd] restart_after_s`).
     pub restart_after_s: Vec<f64>,
+    /// SIGTERM the daemon this many seconds after its start, while the episode goes on
+    /// (`[xnavd] stop_after_s`).
+    pub stop_after_s: Option<f64>,
 }
 
 impl Flight {
@@ -86,7 +97,9 @@ impl Flight {
             startup_timeout_s: 30.0,
             relative: false,
             start_airborne: true,
+            handover_at_s: Some(0.8),
             restart_after_s: Vec::new(),
+            stop_after_s: None,
             files: Vec::new(),
         }
     }
@@ -163,10 +176,17 @@ impl Flight {
             )
         };
         // One array of inline tables, at the top level (before any table header).
-        let events = if self.events.is_empty() {
+        let mut events = self.events.clone();
+        if let (true, Some(t)) = (self.start_airborne, self.handover_at_s) {
+            events.insert(
+                0,
+                format!("{{ at = {t:.3}, kind = \"rc_switch\", channel = {HANDOVER_CHANNEL}, pwm = 1900 }}"),
+            );
+        }
+        let events = if events.is_empty() {
             String::new()
         } else {
-            format!("events = [\n  {},\n]\n", self.events.join(",\n  "))
+            format!("events = [\n  {},\n]\n", events.join(",\n  "))
         };
         let fly = format!(
             "{events}episodes = 1\nstart_airborne = {airborne}\nseed = {seed}\nduration_s = {dur}\nstop_on_outcome = {stop}\nrun_dir = {run_dir:?}\n\
@@ -174,7 +194,7 @@ impl Flight {
              [camera]\nwidth = 212\nheight = 120\nrate_hz = {cam}\n\
              [link]\nemulator = {link:?}\ndepth = \"127.0.0.1:{depth_port}\"\n\
              [fc]\nflavour = {flavour:?}\n{fc_extra}\n{signing}\
-             [xnavd]\nmode = \"spawn\"\nbinary = {bin:?}\nconfig = {cfg:?}\nstartup_timeout_s = {st}\nstop_timeout_s = 10.0\nrestart_after_s = {restarts:?}\n{wrapper}",
+             [xnavd]\nmode = \"spawn\"\nbinary = {bin:?}\nconfig = {cfg:?}\nstartup_timeout_s = {st}\nstop_timeout_s = 10.0\nrestart_after_s = {restarts:?}\n{stop_after}{wrapper}",
             seed = self.seed,
             airborne = self.start_airborne,
             dur = self.duration_s,
@@ -196,6 +216,10 @@ impl Flight {
             },
             st = self.startup_timeout_s,
             restarts = self.restart_after_s,
+            stop_after = self
+                .stop_after_s
+                .map(|t| format!("stop_after_s = {t}\n"))
+                .unwrap_or_default(),
         );
         let fly_path = dir.join("fly.toml");
         std::fs::write(&fly_path, &fly).expect("write fly.toml");

@@ -48,6 +48,34 @@ impl NoReturn {
     }
 }
 
+/// The nearest return (m) in the central third of a row-major `width` x `height` frame of
+/// raw depth in `scale_m` units: what lies in the flight path ahead. The ground below a
+/// level camera enters the central third only beyond `height x 5.8` (its lower edge looks
+/// 9.7 deg down), so the stopping distance is judged on obstacles ahead, not on the ground
+/// passing underneath. `f32::INFINITY` without a return there (or a mis-sized frame).
+pub fn nearest_ahead_m(width: usize, height: usize, data: &[u16], scale_m: f32) -> f32 {
+    if width == 0 || height == 0 || width.checked_mul(height) != Some(data.len()) {
+        return f32::INFINITY;
+    }
+    let (cols, rows) = xnav_policy::preprocess::centre_third(width, height);
+    let mut nearest = u16::MAX;
+    for y in rows {
+        let row = &data[y * width + cols.start..y * width + cols.end];
+        // No return (0) as the largest value, so that the minimum vectorises.
+        let m = row
+            .iter()
+            .map(|&v| v.wrapping_sub(1))
+            .min()
+            .unwrap_or(u16::MAX);
+        nearest = nearest.min(m);
+    }
+    if nearest == u16::MAX {
+        f32::INFINITY
+    } else {
+        f32::from(nearest.wrapping_add(1)) * scale_m
+    }
+}
+
 /// What the watchdog saw this tick.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum WatchdogEvent {

@@ -27,6 +27,7 @@ use xnav_policy::{DepthImage, Explanation, Policy, StateVec, DEPTH_LEN};
 use crate::camera::{Watchdog, WatchdogHandle};
 use crate::engagement::{Engagement, Status};
 use crate::gcs::Gcs;
+use crate::handback::HandBackShare;
 use crate::handshake::Handshake;
 use crate::ports::{
     Clock, DepthSource, EngagementSink, ExactShapley, FlightLink, LoopHeartbeat, TickSink,
@@ -323,6 +324,8 @@ pub struct ControlLoop<C: Clock, D: DepthSource, L: FlightLink> {
     input_received_us: Option<u64>,
     input_frame_id: u32,
     depth_min_m: f32,
+    /// Nearest depth in the frame's central third (the flight path ahead).
+    depth_ahead_m: f32,
     depth_mean: f32,
     state: StateVec,
     expl: Box<Explanation>,
@@ -356,6 +359,8 @@ pub struct ControlLoop<C: Clock, D: DepthSource, L: FlightLink> {
     link_beat: BeatWatch,
     /// A warning for the GCS (STATUSTEXT), sent once the autopilot is heard.
     notice: Option<&'static str>,
+    /// Where the exit path reads what there is to hand back.
+    hand_back: Option<Arc<HandBackShare>>,
 }
 
 impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
@@ -401,6 +406,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             input_received_us: None,
             input_frame_id: 0,
             depth_min_m: f32::INFINITY,
+            depth_ahead_m: f32::INFINITY,
             depth_mean: 0.0,
             state: [0.0; 6],
             expl: Explanation::new(),
@@ -424,7 +430,14 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             camera_beat: BeatWatch::default(),
             link_beat: BeatWatch::default(),
             notice: None,
+            hand_back: None,
         }
+    }
+
+    /// Publish after every tick what a stopping daemon must hand back (see
+    /// [`crate::handback`]).
+    pub fn set_hand_back_share(&mut self, share: Arc<HandBackShare>) {
+        self.hand_back = Some(share);
     }
 
     /// Tell the GCS `text` once (STATUSTEXT, severity WARNING) when the autopilot is first
@@ -449,7 +462,9 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             home_ned: p.home_ned,
             goal_ned: p.goal_ned,
         });
-        self.saved_status = prior.map(|p| p.status).filter(|s| *s == Status::Released);
+        // The record is the previous run's, about a flight the handshake has yet to judge:
+        // this run writes its own (for this autopilot boot) whatever it says.
+        self.saved_status = None;
         self.handshake.set_prior(prior);
     }
 

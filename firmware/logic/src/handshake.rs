@@ -5,14 +5,26 @@
 //! does what the returned [`Step`] says — send the policy's setpoint, a zero-velocity
 //! setpoint, or nothing, plus at most one command.
 //!
-//! The sequence: wait for the autopilot's heartbeat (and, by default, for it to be armed
-//! and in the air) → stream zero-velocity setpoints for `prestream_s` (PX4 refuses OFFBOARD without a
-//! setpoint stream) → request the mode with `MAV_CMD_DO_SET_MODE` (or wait for the pilot
-//! to select it) → confirm from the HEARTBEAT's `custom_mode`, never from the ACK alone →
-//! navigate → at the goal hold position with zero setpoints, or hand over to the
-//! autopilot's LOITER/LAND. The supervisor's escalation to land or return goes through
+//! The sequence: wait for the autopilot's heartbeat (and, by default, for it to be armed,
+//! in the air and not in a failsafe) → wait for the pilot's hand-over → stream
+//! zero-velocity setpoints for `prestream_s` (PX4 refuses OFFBOARD without a setpoint
+//! stream) → wait for the pilot to select our mode, or (`engage = "request"`) request it
+//! with `MAV_CMD_DO_SET_MODE` while the vehicle is in one of `ready_modes` → confirm from
+//! the HEARTBEAT's `custom_mode`, never from the ACK alone →
+//! navigate → at the goal hold position with zero setpoints for `goal_hold_s` and then hand
+//! back, or hand over to the autopilot's LOITER/LAND at once. A hand-over the autopilot does
+//! not honour ends too: the next mode of `escalation`, then no more setpoints. The supervisor's escalation to land or return goes through
 //! [`Handshake::hand_over`] too, so that the mode change it asks for reads as ours
 //! (`failsafe_land` / `failsafe_rtl`, then `done`), never as a pilot override.
+//!
+//! The pilot's hand-over is something this daemon saw happen: the vehicle on the ground
+//! (the flight began under its eyes), the pilot switching into our mode or a ready mode,
+//! or the hand-over switch (`handover_switch_channel`) flipping high. A daemon that first
+//! hears an airborne vehicle (a restart, a companion reboot, a start during an RTL or a
+//! LAND) sends nothing (state `wait_handover`) until one of them happens; a heartbeat loss
+//! before control was taken asks for a new one. A pending request is dropped the moment
+//! the mode changes away from the one it was sent from, and no request is sent again in
+//! that flight. RTL, LAND and the failsafe modes can never be ready modes.
 //!
 //! Rules that protect the pilot: the moment the heartbeat shows another mode while we are
 //! in control, [`Step`] says "send nothing" in that same tick and the machine stays in
@@ -70,14 +82,74 @@ pub enum Flavour {
     Ardupilot,
 }
 
-/// How the vehicle gets into our mode.
+/// How the vehicle gets into our mode once the pilot has handed it over.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Engage {
-    /// Ask for it with `MAV_CMD_DO_SET_MODE` after the pre-stream.
+    /// Ask for it with `MAV_CMD_DO_SET_MODE` after the pre-stream, only while the vehicle is
+    /// in one of `ready_modes`.
     Request,
     /// Stream zero setpoints and wait for the pilot to switch the mode on the radio/GCS.
     WaitForPilot,
+}
+
+/// A mode the pilot hands the vehicle over from (`handshake.ready_modes`): with
+/// `engage = "request"` the mode is requested only while the vehicle is in one of these.
+/// RTL, LAND, TAKEOFF and the autopilots' failsafe modes have no name here: the daemon never
+/// takes the vehicle from them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReadyMode {
+    /// PX4 POSCTL.
+    Posctl,
+    /// PX4 ALTCTL.
+    Altctl,
+    /// PX4 AUTO.LOITER (Hold); ArduPilot LOITER.
+    Loiter,
+    /// ArduPilot POSHOLD.
+    Poshold,
+    /// ArduPilot ALT_HOLD.
+    AltHold,
+    /// ArduPilot BRAKE.
+    Brake,
+}
+
+impl ReadyMode {
+    fn matches(self, kind: Kind, custom_mode: u32) -> bool {
+        let main = px4::main_mode(custom_mode);
+        let sub = px4::sub_mode(custom_mode);
+        match (kind, self) {
+            (Kind::Px4, ReadyMode::Posctl) => main == px4::POSCTL,
+            (Kind::Px4, ReadyMode::Altctl) => main == px4::ALTCTL,
+            (Kind::Px4, ReadyMode::Loiter) => main == px4::AUTO && sub == px4::AUTO_LOITER,
+            (Kind::Ardupilot, ReadyMode::Loiter) => custom_mode == ardupilot::LOITER,
+            (Kind::Ardupilot, ReadyMode::Poshold) => custom_mode == ardupilot::POSHOLD,
+            (Kind::Ardupilot, ReadyMode::AltHold) => custom_mode == ardupilot::ALT_HOLD,
+            (Kind::Ardupilot, ReadyMode::Brake) => custom_mode == ardupilot::BRAKE,
+            _ => false,
+        }
+    }
+}
+
+/// The mode the vehicle is handed back in when the daemon stops while it flies
+/// (`handshake.hand_back`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum HandBack {
+    /// Position hold: PX4 AUTO.LOITER (Hold), ArduPilot LOITER.
+    Loiter,
+    /// Stop at once and hold: ArduPilot BRAKE; PX4 AUTO.LOITER (Hold brakes too).
+    Brake,
+}
+
+impl HandBack {
+    /// The hand-over target this names.
+    pub fn handover(self) -> Handover {
+        match self {
+            HandBack::Loiter => Handover::Loiter,
+            HandBack::Brake => Handover::Brake,
+        }
+    }
 }
 
 /// What to do once the goal is reached.
@@ -102,6 +174,19 @@ pub enum Handover {
     Land,
     /// Return to launch (PX4 AUTO.RTL, ArduPilot RTL).
     Return,
+    /// Stop and hold (ArduPilot BRAKE; PX4 AUTO.LOITER).
+    Brake,
+}
+
+impl Handover {
+    fn bit(self) -> u8 {
+        match self {
+            Handover::Loiter => 1,
+            Handover::Land => 2,
+            Handover::Return => 4,
+            Handover::Brake => 8,
+        }
+    }
 }
 
 impl AtGoal {
@@ -121,8 +206,26 @@ impl AtGoal {
 pub struct HandshakeConfig {
     /// Autopilot firmware: `auto`, `px4` or `ardupilot`.
     pub flavour: Flavour,
-    /// `request` the mode, or `wait_for_pilot` to select it.
+    /// `wait_for_pilot` (the pilot selects our mode) or `request` (the mode is asked for
+    /// while the vehicle is in one of `ready_modes`). Either way only after the pilot
+    /// handed over (see [`Handshake`]).
     pub engage: Engage,
+    /// Modes a request may be sent from (`engage = "request"`): `posctl`, `altctl`,
+    /// `loiter`, `poshold`, `alt_hold`, `brake`.
+    pub ready_modes: Vec<ReadyMode>,
+    /// An RC channel (1..18) whose switch, flipped high while this daemon watches, hands
+    /// the vehicle over; 0 = none.
+    pub handover_switch_channel: u8,
+    /// The switch counts as high at or above this pulse width (µs).
+    pub handover_switch_min_us: u16,
+    /// The mode the vehicle is handed back in when the daemon stops while flying it.
+    pub hand_back: HandBack,
+    /// How long a stopping daemon waits for the autopilot to confirm the hand-back (s).
+    pub hand_back_timeout_s: f32,
+    /// A bench (props off): `require_armed = false`, `require_airborne = false` and a
+    /// `limits.min_height_m` below 0.5 m are accepted, and no mode is ever requested (no
+    /// request to engage, no hand-over at the goal, no hand-back, no failsafe command).
+    pub bench_mode: bool,
     /// Zero-velocity setpoints streamed before the mode request (s, at least 1).
     pub prestream_s: f32,
     /// Time to wait for the heartbeat to confirm a mode request before repeating it (s).
@@ -145,6 +248,13 @@ pub struct HandshakeConfig {
     pub min_airborne_height_m: f32,
     /// At the goal: `hold`, `loiter` or `land`.
     pub at_goal: AtGoal,
+    /// With `at_goal = "hold"`: hold this long at the goal (s), then hand the vehicle back
+    /// (`hand_back`) rather than hover in our mode with nobody in charge.
+    pub goal_hold_s: f32,
+    /// A failsafe hand-over (land, return) the autopilot does not honour after
+    /// `mode_attempts` requests moves on to the next of these not yet tried; when none is
+    /// left, no more setpoints are sent (the autopilot's offboard-loss failsafe acts).
+    pub escalation: Vec<Handover>,
     /// Ask the autopilot (`MAV_CMD_SET_MESSAGE_INTERVAL`) for EXTENDED_SYS_STATE,
     /// LOCAL_POSITION_NED and ATTITUDE when they do not arrive (see [`crate::streams`]).
     pub request_messages: bool,
@@ -158,7 +268,13 @@ impl Default for HandshakeConfig {
     fn default() -> Self {
         Self {
             flavour: Flavour::Auto,
-            engage: Engage::Request,
+            engage: Engage::WaitForPilot,
+            ready_modes: Vec::new(),
+            handover_switch_channel: 0,
+            handover_switch_min_us: 1800,
+            hand_back: HandBack::Loiter,
+            hand_back_timeout_s: 2.0,
+            bench_mode: false,
             prestream_s: 1.0,
             mode_retry_s: 1.0,
             mode_attempts: 3,
@@ -167,6 +283,8 @@ impl Default for HandshakeConfig {
             require_airborne: true,
             min_airborne_height_m: 0.5,
             at_goal: AtGoal::Hold,
+            goal_hold_s: 10.0,
+            escalation: vec![Handover::Land],
             request_messages: true,
             state_dir: std::path::PathBuf::from("/run/xnavd"),
         }
@@ -196,6 +314,25 @@ impl HandshakeConfig {
             0.0,
             100.0,
         )?;
+        range("hand_back_timeout_s", self.hand_back_timeout_s, 0.5, 5.0)?;
+        range("goal_hold_s", self.goal_hold_s, 1.0, 3600.0)?;
+        if self.engage == Engage::Request && self.ready_modes.is_empty() {
+            anyhow::bail!(
+                "handshake.engage = \"request\" needs handshake.ready_modes: the modes the pilot hands over from (e.g. [\"loiter\"]); without them use engage = \"wait_for_pilot\""
+            );
+        }
+        if self.handover_switch_channel > 18 {
+            anyhow::bail!(
+                "handshake.handover_switch_channel: {} is outside 0..18 (0 = no switch)",
+                self.handover_switch_channel
+            );
+        }
+        if !(1000..=2200).contains(&self.handover_switch_min_us) {
+            anyhow::bail!(
+                "handshake.handover_switch_min_us: {} is outside 1000..2200",
+                self.handover_switch_min_us
+            );
+        }
         if !(1..=20).contains(&self.mode_attempts) {
             anyhow::bail!(
                 "handshake.mode_attempts: {} is outside 1..20",
@@ -241,17 +378,26 @@ enum State {
     Requesting {
         last_us: u64,
         tries: u32,
+        /// The mode the request was sent from: a change away from it drops the request.
+        from: u32,
     },
     WaitPilot,
+    /// Ready to fly, but nobody handed the vehicle over while this daemon watched.
+    WaitHandover,
     Navigate,
-    GoalHold,
+    GoalHold {
+        since_us: u64,
+    },
     /// Asked the autopilot to take over in `to`; holding still until it has. `at_goal`
-    /// false: a failsafe (the supervisor's escalation), repeated until honoured.
+    /// false: a failsafe (the supervisor's escalation, or the hand-back on exit), which
+    /// moves on along `escalation` when not honoured.
     Handover {
         to: Handover,
         last_us: u64,
         tries: u32,
         at_goal: bool,
+        /// Failsafe targets already asked for in vain (bit per [`Handover`]).
+        tried: u8,
     },
     Done,
     PilotOverride,
@@ -294,6 +440,15 @@ impl Kind {
         }
     }
 
+    /// A mode the autopilot flies by itself: PX4 AUTO (any sub mode), ArduPilot AUTO,
+    /// RTL, SMART_RTL, LAND.
+    fn in_autonomous_mode(self, hb: &HeartbeatInfo) -> bool {
+        match self {
+            Kind::Px4 => u32::from(px4::main_mode(hb.custom_mode)) == PX4_MAIN_AUTO,
+            Kind::Ardupilot => matches!(hb.custom_mode, 3 | APM_RTL | APM_LAND | 21),
+        }
+    }
+
     fn in_handover_mode(self, hb: &HeartbeatInfo, to: Handover) -> bool {
         if hb.base_mode & CUSTOM_MODE_ENABLED == 0 {
             return false;
@@ -304,6 +459,8 @@ impl Kind {
             (Kind::Px4, Handover::Loiter) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_LOITER,
             (Kind::Px4, Handover::Land) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_LAND,
             (Kind::Px4, Handover::Return) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_RTL,
+            (Kind::Px4, Handover::Brake) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_LOITER,
+            (Kind::Ardupilot, Handover::Brake) => hb.custom_mode == ardupilot::BRAKE,
             (Kind::Ardupilot, Handover::Loiter) => hb.custom_mode == APM_LOITER,
             (Kind::Ardupilot, Handover::Land) => hb.custom_mode == APM_LAND,
             (Kind::Ardupilot, Handover::Return) => hb.custom_mode == APM_RTL,
@@ -348,13 +505,13 @@ impl Kind {
                 MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH,
                 "failsafe: return to launch",
             ),
-            Handover::Loiter => self.request_handover(to),
+            Handover::Loiter | Handover::Brake => self.request_handover(to),
         }
     }
 
     fn request_handover(self, to: Handover) -> HandshakeCommand {
         match (self, to) {
-            (Kind::Px4, Handover::Loiter) => {
+            (Kind::Px4, Handover::Loiter | Handover::Brake) => {
                 Self::set_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER, "set mode AUTO.LOITER")
             }
             (Kind::Px4, Handover::Land) => {
@@ -366,7 +523,36 @@ impl Kind {
             (Kind::Ardupilot, Handover::Loiter) => Self::set_mode(APM_LOITER, 0, "set mode LOITER"),
             (Kind::Ardupilot, Handover::Land) => Self::set_mode(APM_LAND, 0, "set mode LAND"),
             (Kind::Ardupilot, Handover::Return) => Self::set_mode(APM_RTL, 0, "set mode RTL"),
+            (Kind::Ardupilot, Handover::Brake) => {
+                Self::set_mode(ardupilot::BRAKE, 0, "set mode BRAKE")
+            }
         }
+    }
+}
+
+impl Flavour {
+    fn kind(self) -> Option<Kind> {
+        match self {
+            Flavour::Px4 => Some(Kind::Px4),
+            Flavour::Ardupilot => Some(Kind::Ardupilot),
+            Flavour::Auto => None,
+        }
+    }
+
+    /// The command that hands the vehicle over to `to` on this (resolved) firmware: a mode
+    /// request, or for land and return their own commands. `None` for `auto`.
+    pub fn handover_command(self, to: Handover) -> Option<HandshakeCommand> {
+        self.kind().map(|k| k.request_failsafe(to))
+    }
+
+    /// Whether the heartbeat shows the vehicle in `to`'s mode on this firmware.
+    pub fn in_handover_mode(self, hb: &HeartbeatInfo, to: Handover) -> bool {
+        self.kind().is_some_and(|k| k.in_handover_mode(hb, to))
+    }
+
+    /// Whether the heartbeat shows the companion's mode (OFFBOARD / GUIDED).
+    pub fn in_control_mode(self, hb: &HeartbeatInfo) -> bool {
+        self.kind().is_some_and(|k| k.in_control_mode(hb))
     }
 }
 
@@ -384,6 +570,20 @@ pub struct Handshake {
     autopilot_boot_ms: Option<i64>,
     /// Control was resumed from a previous run (no mode request).
     resumed: bool,
+    /// The pilot has handed the vehicle over while this daemon watched: it saw the vehicle
+    /// on the ground (the flight began under its eyes), saw the pilot switch into our
+    /// mode or a ready mode, or saw the hand-over switch flip high. Cleared when the
+    /// autopilot's heartbeat is lost before control is taken.
+    handed_over: bool,
+    /// Why it was handed over (for the log).
+    handed_over_by: &'static str,
+    /// The last heartbeat's `custom_mode`, to see the pilot's switches.
+    last_mode: Option<u32>,
+    /// The hand-over switch as last seen (`None`: not seen yet).
+    switch_high: Option<bool>,
+    /// No more mode requests in this flight: the pilot changed the mode while one was
+    /// pending, or the autopilot refused them all.
+    requests_spent: bool,
 }
 
 impl Handshake {
@@ -397,7 +597,18 @@ impl Handshake {
             prior: None,
             autopilot_boot_ms: None,
             resumed: false,
+            handed_over: false,
+            handed_over_by: "",
+            last_mode: None,
+            switch_high: None,
+            requests_spent: false,
         }
+    }
+
+    /// Whether, and how, the pilot handed the vehicle over while this daemon watched
+    /// (`None` if not yet).
+    pub fn handed_over_by(&self) -> Option<&'static str> {
+        self.handed_over.then_some(self.handed_over_by)
     }
 
     /// What a previous run of the daemon recorded for this companion boot (see
@@ -406,7 +617,9 @@ impl Handshake {
     /// for the same autopilot boot, a `released` record ends here for good (state
     /// `released`: the mode is never requested again in this flight), and an `engaged`
     /// one resumes only if the vehicle is still armed, in the air and in our mode —
-    /// else `released` too. A record of another autopilot boot is ignored.
+    /// else `released` too. A record of another autopilot boot is no reason to do
+    /// anything: the machine starts as if there were none (and so waits for the pilot's
+    /// hand-over if the vehicle is already flying).
     pub fn set_prior(&mut self, prior: Option<Engagement>) {
         self.prior = prior;
     }
@@ -435,7 +648,7 @@ impl Handshake {
     pub fn in_control(&self) -> bool {
         matches!(
             self.state,
-            State::Navigate | State::GoalHold | State::Handover { .. }
+            State::Navigate | State::GoalHold { .. } | State::Handover { .. }
         )
     }
 
@@ -443,19 +656,46 @@ impl Handshake {
     /// after a long forced hold). Only while we are in control; returns the command to
     /// send now (`MAV_CMD_NAV_LAND` / `MAV_CMD_NAV_RETURN_TO_LAUNCH`, a mode request for
     /// loiter), repeated by [`Handshake::step`] every `mode_retry_s` until the heartbeat
-    /// confirms, with zero setpoints meanwhile. The state reads `failsafe_land` /
+    /// confirms, with zero setpoints meanwhile; after `mode_attempts` the next mode of
+    /// `escalation` is asked for, and when none is left the setpoints stop (state
+    /// `failsafe_stop`). The state reads `failsafe_land` /
     /// `failsafe_rtl` meanwhile and `done` after, so the autopilot leaving our mode at our
     /// request is never taken for a pilot override. `None` (nothing to send) if we are
     /// not in control or already handing over.
     pub fn hand_over(&mut self, now_us: u64, to: Handover) -> Option<HandshakeCommand> {
-        let kind = self.kind?;
+        let kind = self.kind.filter(|_| !self.cfg.bench_mode)?;
         match self.state {
-            State::Navigate | State::GoalHold => {
+            State::Navigate | State::GoalHold { .. } => {
                 self.state = State::Handover {
                     to,
                     last_us: now_us,
                     tries: 1,
                     at_goal: false,
+                    tried: 0,
+                };
+                Some(kind.request_failsafe(to))
+            }
+            _ => None,
+        }
+    }
+
+    /// Hand the vehicle back because the daemon stops (`handshake.hand_back`): while we
+    /// are in control, the state becomes a hand-over to that mode (zero setpoints, the
+    /// request repeated every `mode_retry_s` by [`Handshake::step`], `done` once the
+    /// heartbeat confirms) and the command to send now is returned. A hand-over already
+    /// under way (a failsafe's land or return) goes on as it is. `None` otherwise: a
+    /// vehicle we do not fly is never sent a mode request.
+    pub fn hand_back(&mut self, now_us: u64) -> Option<HandshakeCommand> {
+        let kind = self.kind.filter(|_| !self.cfg.bench_mode)?;
+        match self.state {
+            State::Navigate | State::GoalHold { .. } => {
+                let to = self.cfg.hand_back.handover();
+                self.state = State::Handover {
+                    to,
+                    last_us: now_us,
+                    tries: 1,
+                    at_goal: false,
+                    tried: 0,
                 };
                 Some(kind.request_failsafe(to))
             }
@@ -483,6 +723,14 @@ impl Handshake {
         }
     }
 
+    /// Where a hand-over under way goes (`None` if none is).
+    pub fn handover_target(&self) -> Option<Handover> {
+        match self.state {
+            State::Handover { to, .. } => Some(to),
+            _ => None,
+        }
+    }
+
     /// The resolved firmware, once the autopilot has been heard.
     pub fn flavour(&self) -> Option<Flavour> {
         self.kind.map(|k| match k {
@@ -495,17 +743,21 @@ impl Handshake {
         match self.state {
             State::WaitAutopilot if self.prior.is_some() => "check_restart",
             State::WaitAutopilot => {
-                let armed = snap
-                    .and_then(|s| s.heartbeat)
-                    .map(|h| h.base_mode & SAFETY_ARMED != 0);
+                let hb = snap.and_then(|s| s.heartbeat);
+                let armed = hb.map(|h| h.base_mode & SAFETY_ARMED != 0);
+                let failsafe =
+                    self.kind.is_some() && hb.is_some_and(|h| h.system_status > MAV_STATE_ACTIVE);
                 if self.kind.is_some() && armed == Some(false) && self.cfg.require_armed {
                     "wait_armed"
                 } else if self.kind.is_some() && self.cfg.require_airborne {
                     match snap.map(|s| self.airborne(self.now_us, s).0) {
                         Some(Some(false)) => "wait_airborne",
                         Some(None) => "airborne_unknown",
+                        _ if failsafe => "autopilot_failsafe",
                         _ => "wait_autopilot",
                     }
+                } else if failsafe {
+                    "autopilot_failsafe"
                 } else {
                     "wait_autopilot"
                 }
@@ -513,8 +765,9 @@ impl Handshake {
             State::Prestream { .. } => "prestream",
             State::Requesting { .. } => "request_mode",
             State::WaitPilot => "wait_pilot",
+            State::WaitHandover => "wait_handover",
             State::Navigate => "navigate",
-            State::GoalHold => "goal_hold",
+            State::GoalHold { .. } => "goal_hold",
             State::Handover { at_goal: true, .. } => "goal_handover",
             State::Handover {
                 at_goal: false,
@@ -635,7 +888,7 @@ impl Handshake {
         if hb.is_none() {
             let resume = match self.state {
                 State::Navigate => Some(Resume::Navigate),
-                State::GoalHold | State::Handover { .. } => Some(Resume::GoalHold),
+                State::GoalHold { .. } | State::Handover { .. } => Some(Resume::GoalHold),
                 State::Prestream { .. } | State::Requesting { .. } | State::WaitPilot => {
                     Some(Resume::Restart)
                 }
@@ -644,13 +897,26 @@ impl Handshake {
             if let Some(resume) = resume {
                 self.state = State::LinkLost { resume };
             }
+            if self.state == State::WaitHandover {
+                self.state = State::WaitAutopilot;
+            }
+            // What happened while we could not hear is unknown (an RTL, a pilot's switch):
+            // the hand-over is the pilot's to give again. (Before the first heartbeat
+            // there is nothing to lose: a switch flipped meanwhile counts.)
+            if self.last_mode.is_some() {
+                self.handed_over = false;
+                self.last_mode = None;
+            }
         }
+        self.observe_switch(now_us, snap);
 
         if let Some(hb) = hb {
             // Re-evaluated until the state settles (at most a few hops), so that e.g. a
             // pilot switching away is acted on in the very tick it is seen.
             // Unknown is not airborne: never take a vehicle that may be on the ground.
-            let grounded = self.cfg.require_airborne && self.airborne(now_us, snap).0 != Some(true);
+            let airborne = self.airborne(now_us, snap).0;
+            let grounded = self.cfg.require_airborne && airborne != Some(true);
+            self.observe_handover(&hb, airborne);
             for _ in 0..4 {
                 let before = self.state;
                 self.transition(now_us, &hb, grounded, at_goal, &mut command);
@@ -658,13 +924,18 @@ impl Handshake {
                     break;
                 }
             }
+            let autonomous = self
+                .kind
+                .is_some_and(|k| k.in_autonomous_mode(&hb) && !self.is_ready_mode(k, &hb));
             match self.state {
                 State::Navigate => may_navigate = true,
-                State::Prestream { .. }
-                | State::Requesting { .. }
-                | State::WaitPilot
-                | State::GoalHold
-                | State::Handover { .. } => stream_zero = true,
+                // Before control, nothing to a vehicle the autopilot flies by itself (an
+                // RTL, a LAND, a mission; a ready mode such as PX4 Hold excepted): it is
+                // not ours to hold.
+                State::Prestream { .. } | State::Requesting { .. } | State::WaitPilot => {
+                    stream_zero = !autonomous
+                }
+                State::GoalHold { .. } | State::Handover { .. } => stream_zero = true,
                 _ => {}
             }
         }
@@ -677,6 +948,77 @@ impl Handshake {
         }
     }
 
+    /// Watch the heartbeat for the pilot's hand-over: the vehicle on the ground, a switch
+    /// into our mode or a ready mode (the hand-over switch: [`Handshake::observe_switch`]).
+    fn observe_handover(&mut self, hb: &HeartbeatInfo, airborne: Option<bool>) {
+        let mode = hb.custom_mode;
+        let switched = self.last_mode.is_some_and(|m| m != mode);
+        self.last_mode = Some(mode);
+        let kind = self.kind.or_else(|| self.resolve(hb));
+        let mut by = None;
+        if !hb.armed() || airborne == Some(false) {
+            by = Some("watched from the ground");
+        }
+        if let Some(kind) = kind.filter(|_| switched) {
+            if kind.in_control_mode(hb) {
+                by = Some("the pilot switched to our mode");
+            } else if self.is_ready_mode(kind, hb) {
+                by = Some("the pilot switched to a ready mode");
+            }
+        }
+        if let Some(by) = by {
+            self.hand_over_by(by);
+        }
+    }
+
+    fn hand_over_by(&mut self, by: &'static str) {
+        if !self.handed_over || by != "watched from the ground" {
+            self.handed_over_by = by;
+        }
+        self.handed_over = true;
+    }
+
+    /// The hand-over switch, watched from the first RC_CHANNELS on (before the first
+    /// heartbeat too, so that its position before a flip is known).
+    fn observe_switch(&mut self, now_us: u64, snap: &VehicleSnapshot) {
+        let ch = self.cfg.handover_switch_channel;
+        if ch == 0 {
+            return;
+        }
+        let max_age = self.cfg.heartbeat_timeout_us();
+        let high = snap
+            .rc
+            .filter(|r| {
+                crate::vehicle::fresh(crate::vehicle::age_us(now_us, Some(r.stamp_us)), max_age)
+            })
+            .and_then(|r| r.channel_us(ch))
+            .map(|us| us >= self.cfg.handover_switch_min_us);
+        if let Some(high) = high {
+            if self.switch_high == Some(false) && high {
+                self.hand_over_by("the hand-over switch");
+            }
+            self.switch_high = Some(high);
+        }
+    }
+
+    fn is_ready_mode(&self, kind: Kind, hb: &HeartbeatInfo) -> bool {
+        hb.base_mode & CUSTOM_MODE_ENABLED != 0
+            && self
+                .cfg
+                .ready_modes
+                .iter()
+                .any(|m| m.matches(kind, hb.custom_mode))
+    }
+
+    /// A mode request may go out now: requesting is configured and not spent, and the
+    /// vehicle is in a mode the pilot hands over from.
+    fn may_request(&self, kind: Kind, hb: &HeartbeatInfo) -> bool {
+        self.cfg.engage == Engage::Request
+            && !self.cfg.bench_mode
+            && !self.requests_spent
+            && self.is_ready_mode(kind, hb)
+    }
+
     fn transition(
         &mut self,
         now_us: u64,
@@ -687,8 +1029,10 @@ impl Handshake {
     ) {
         let retry_us = (self.cfg.mode_retry_s as f64 * 1e6) as u64;
         let armed = hb.base_mode & SAFETY_ARMED != 0;
-        // May we start (or keep) engaging: armed and airborne as configured.
-        let ready = (armed || !self.cfg.require_armed) && !grounded;
+        // May we start (or keep) engaging: armed and airborne as configured, and the
+        // autopilot not in a failsafe (MAV_STATE_CRITICAL and worse).
+        let healthy = hb.system_status <= MAV_STATE_ACTIVE;
+        let ready = (armed || !self.cfg.require_armed) && !grounded && healthy;
         let Some(kind) = self.kind.or_else(|| self.resolve(hb)) else {
             if self.state == State::WaitAutopilot {
                 self.state = State::Refused;
@@ -721,6 +1065,20 @@ impl Handshake {
                     }
                 }
                 if ready {
+                    self.state = if self.handed_over {
+                        State::Prestream { since_us: now_us }
+                    } else {
+                        // Airborne in a mode nobody handed over to us while we watched
+                        // (a restart, a companion reboot, a start during an RTL): the
+                        // pilot's vehicle until the pilot says otherwise.
+                        State::WaitHandover
+                    };
+                }
+            }
+            State::WaitHandover => {
+                if !ready {
+                    self.state = State::WaitAutopilot;
+                } else if self.handed_over {
                     self.state = State::Prestream { since_us: now_us };
                 }
             }
@@ -732,31 +1090,45 @@ impl Handshake {
                 {
                     if ours {
                         self.state = State::Navigate;
-                    } else if self.cfg.engage == Engage::Request {
+                    } else if self.may_request(kind, hb) {
                         *command = Some(kind.request_control());
                         self.state = State::Requesting {
                             last_us: now_us,
                             tries: 1,
+                            from: hb.custom_mode,
                         };
                     } else {
                         self.state = State::WaitPilot;
                     }
                 }
             }
-            State::Requesting { last_us, tries } => {
+            State::Requesting {
+                last_us,
+                tries,
+                from,
+            } => {
                 if ours {
                     self.state = State::Navigate;
                 } else if !ready {
                     self.state = State::WaitAutopilot;
+                } else if hb.custom_mode != from {
+                    // The pilot (or the autopilot's failsafe) chose another mode while the
+                    // request was pending: the request is dropped and not sent again in
+                    // this flight, and the vehicle is theirs until they hand it over again.
+                    self.requests_spent = true;
+                    self.handed_over = false;
+                    self.state = State::WaitHandover;
                 } else if now_us.saturating_sub(last_us) >= retry_us {
                     if tries < self.cfg.mode_attempts {
                         *command = Some(kind.request_control());
                         self.state = State::Requesting {
                             last_us: now_us,
                             tries: tries + 1,
+                            from,
                         };
                     } else {
                         // The autopilot will not switch on request: leave it to the pilot.
+                        self.requests_spent = true;
                         self.state = State::WaitPilot;
                     }
                 }
@@ -766,14 +1138,21 @@ impl Handshake {
                     self.state = State::Navigate;
                 } else if !ready {
                     self.state = State::WaitAutopilot;
+                } else if self.may_request(kind, hb) {
+                    *command = Some(kind.request_control());
+                    self.state = State::Requesting {
+                        last_us: now_us,
+                        tries: 1,
+                        from: hb.custom_mode,
+                    };
                 }
             }
             State::Navigate => {
                 if !ours {
                     self.state = State::PilotOverride;
                 } else if at_goal {
-                    match self.cfg.at_goal.handover() {
-                        None => self.state = State::GoalHold,
+                    match self.cfg.at_goal.handover().filter(|_| !self.cfg.bench_mode) {
+                        None => self.state = State::GoalHold { since_us: now_us },
                         Some(to) => {
                             *command = Some(kind.request_handover(to));
                             self.state = State::Handover {
@@ -781,14 +1160,28 @@ impl Handshake {
                                 last_us: now_us,
                                 tries: 1,
                                 at_goal: true,
+                                tried: 0,
                             };
                         }
                     }
                 }
             }
-            State::GoalHold => {
+            State::GoalHold { since_us } => {
+                let hold_us = (self.cfg.goal_hold_s as f64 * 1e6) as u64;
                 if !ours {
                     self.state = State::PilotOverride;
+                } else if now_us.saturating_sub(since_us) >= hold_us && !self.cfg.bench_mode {
+                    // Held long enough: the autopilot's own position hold takes over,
+                    // rather than a hover in our mode with nobody in charge.
+                    let to = self.cfg.hand_back.handover();
+                    *command = Some(kind.request_handover(to));
+                    self.state = State::Handover {
+                        to,
+                        last_us: now_us,
+                        tries: 1,
+                        at_goal: true,
+                        tried: 0,
+                    };
                 }
             }
             State::Handover {
@@ -796,33 +1189,47 @@ impl Handshake {
                 last_us,
                 tries,
                 at_goal,
+                tried,
             } => {
                 if kind.in_handover_mode(hb, to) {
                     self.state = State::Done;
                 } else if !ours {
                     self.state = State::PilotOverride;
                 } else if now_us.saturating_sub(last_us) >= retry_us {
-                    if !at_goal {
-                        // A failsafe is not given up: the supervisor will not fly again,
-                        // so keep asking (zero setpoints meanwhile).
-                        *command = Some(kind.request_failsafe(to));
-                        self.state = State::Handover {
+                    let again = |command: &mut Option<HandshakeCommand>, to, tries, tried| {
+                        *command = Some(if at_goal {
+                            kind.request_handover(to)
+                        } else {
+                            kind.request_failsafe(to)
+                        });
+                        State::Handover {
                             to,
                             last_us: now_us,
-                            tries: tries.saturating_add(1),
+                            tries,
                             at_goal,
-                        };
-                    } else if tries < self.cfg.mode_attempts {
-                        *command = Some(kind.request_handover(to));
-                        self.state = State::Handover {
-                            to,
-                            last_us: now_us,
-                            tries: tries + 1,
-                            at_goal,
-                        };
+                            tried,
+                        }
+                    };
+                    if tries < self.cfg.mode_attempts {
+                        self.state = again(command, to, tries + 1, tried);
                     } else {
-                        // Not honoured: keep the vehicle still ourselves.
-                        self.state = State::GoalHold;
+                        // Not honoured: the next mode of the escalation chain (a failsafe),
+                        // and when none is left, no more setpoints, so that the autopilot's
+                        // own offboard-loss failsafe acts. Never an endless hover.
+                        let tried = tried | to.bit();
+                        let next = (!at_goal)
+                            .then(|| {
+                                self.cfg
+                                    .escalation
+                                    .iter()
+                                    .copied()
+                                    .find(|h| tried & h.bit() == 0)
+                            })
+                            .flatten();
+                        self.state = match next {
+                            Some(n) => again(command, n, 1, tried),
+                            None => State::Stopped,
+                        };
                     }
                 }
             }
@@ -830,7 +1237,7 @@ impl Handshake {
                 self.state = match resume {
                     Resume::Restart => State::WaitAutopilot,
                     Resume::Navigate if ours => State::Navigate,
-                    Resume::GoalHold if ours => State::GoalHold,
+                    Resume::GoalHold if ours => State::GoalHold { since_us: now_us },
                     // Back in another mode (the pilot, or the autopilot's own failsafe):
                     // that is the pilot's vehicle now.
                     _ => State::ControlLost,

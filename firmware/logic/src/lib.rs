@@ -18,6 +18,7 @@ pub mod camera;
 pub mod control;
 pub mod engagement;
 pub mod gcs;
+pub mod handback;
 pub mod handshake;
 pub mod ports;
 pub mod safety;

@@ -174,6 +174,10 @@ pub trait FlightLink {
     fn io_beats(&self) -> Option<u64> {
         None
     }
+
+    /// The `MAV_STATE` our own HEARTBEAT reports (the daemon's health for the GCS); must
+    /// not block or allocate.
+    fn set_status(&self, _status: u8) {}
 }
 
 /// The control loop's sign of life, shared with whoever watches it (the systemd watchdog

@@ -9,8 +9,11 @@
 //! 2. no depth frame, or one older than `depth_stale` → hold;
 //! 3. no telemetry, or older than `telemetry_stale` → hold;
 //! 4. outside the geofence (radius and altitude band around home) → hold;
-//! 5. clearance guard: nearest depth under `d_min` → no forward speed (turning and climbing
-//!    stay allowed, so the policy can get itself out);
+//! 5. clearance guard: the forward speed is held to what can still stop before the nearest
+//!    depth, keeping `d_min` (guard = v·t_lat + v²/2a + d_min, with the measured
+//!    frame-to-setpoint latency and the autopilot's braking deceleration); nearest depth
+//!    under `d_min` → no forward speed (turning and climbing stay allowed, so the policy can
+//!    get itself out);
 //! 6. clamp forward speed to `0..max_v_xy`, climb/descent and yaw rate to their limits;
 //!    at or below `min_height_m` above the ground, no descent (climbing stays allowed).
 //!
@@ -88,8 +91,39 @@ pub struct SafetyConfig {
     pub hold_limit_action: FailsafeAction,
     /// The fence, when enabled.
     pub geofence: Option<Geofence>,
-    /// Minimum clearance (m), when the guard is enabled.
-    pub clearance_m: Option<f32>,
+    /// The clearance guard, when enabled.
+    pub clearance: Option<ClearanceGuard>,
+}
+
+/// The clearance guard's numbers: what it takes to stop.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ClearanceGuard {
+    /// Clearance kept at standstill (m): nothing nearer, ever.
+    pub margin_m: f32,
+    /// The autopilot's braking deceleration (m/s²).
+    pub decel_m_s2: f32,
+    /// From the depth frame's exposure to the autopilot acting on the setpoint (s).
+    pub latency_s: f32,
+}
+
+impl ClearanceGuard {
+    /// Distance (m) an obstacle must be beyond to stop short of it, keeping `margin_m`,
+    /// from `v` m/s: v·t_lat + v²/(2a) + margin.
+    pub fn guard_m(&self, v: f32) -> f32 {
+        let v = v.max(0.0);
+        v * self.latency_s + v * v / (2.0 * self.decel_m_s2) + self.margin_m
+    }
+
+    /// The highest speed (m/s) that still stops before `d` m, keeping the margin (0 when
+    /// `d` is within the margin or not a number).
+    pub fn max_speed(&self, d: f32) -> f32 {
+        let s = d - self.margin_m;
+        if s.is_nan() || s <= 0.0 {
+            return 0.0;
+        }
+        let (a, t) = (self.decel_m_s2, self.latency_s);
+        (a * (-t + (t * t + 2.0 * s / a).sqrt())).max(0.0)
+    }
 }
 
 /// Which rule decided the setpoint.
@@ -175,6 +209,9 @@ pub struct Verdict {
     pub non_finite: Option<NonFiniteIn>,
     /// For holds: how long the forced hold has lasted (ms).
     pub hold_ms: f32,
+    /// For [`Rule::Clearance`] slowing rather than stopping: the speed allowed (m/s; NaN
+    /// when the forward speed is removed altogether).
+    pub capped_to: f32,
     /// The escalation that fired (`Land`/`Return` ask the autopilot; `Hold` keeps holding).
     pub escalated: Option<FailsafeAction>,
 }
@@ -187,6 +224,7 @@ impl Verdict {
             limit,
             non_finite: None,
             hold_ms: 0.0,
+            capped_to: f32::NAN,
             escalated: None,
         }
     }
@@ -197,6 +235,11 @@ impl Verdict {
         match self.rule {
             Rule::Nominal => Ok(()),
             Rule::Clamped => write!(w, "limited to the configured envelope"),
+            Rule::Clearance if self.capped_to.is_finite() => write!(
+                w,
+                "slowing to {:.1} m/s: obstacle at {:.1} m, within the stopping distance {:.1} m",
+                self.capped_to, self.value, self.limit
+            ),
             Rule::Clearance => write!(
                 w,
                 "no forward speed: obstacle at {:.1} m (minimum {:.1} m)",
@@ -352,6 +395,9 @@ pub struct SafetyInput<'a> {
     pub explanation_finite: bool,
     /// Nearest valid depth in the frame (m; infinity if none).
     pub depth_min_m: f32,
+    /// Nearest valid depth in the flight path ahead, the frame's central third (m;
+    /// infinity if none): what the vehicle must be able to stop before.
+    pub depth_ahead_m: f32,
     /// Height above the ground (m) for the minimum-height floor: the downward
     /// rangefinder's when there is one, else height above the local origin; NaN if
     /// unknown (then no descent at all while the floor is on: it cannot be checked).
@@ -562,11 +608,33 @@ impl Supervisor {
             vz_down: -up_c,
             yaw_rate: yaw_c,
         };
-        if let Some(d_min) = self.cfg.clearance_m {
+        if let Some(g) = self.cfg.clearance {
+            let d = i.depth_min_m;
             // NaN depth_min is not "clear": treat it like an obstacle at unknown range.
-            if i.depth_min_m.is_nan() || i.depth_min_m < d_min {
+            if d.is_nan() || d < g.margin_m {
                 sp.vx_fwd = 0.0;
-                v = Verdict::new(Rule::Clearance, i.depth_min_m, d_min);
+                v = Verdict::new(Rule::Clearance, d, g.margin_m);
+            } else {
+                // The stopping distance is judged against what lies ahead (the frame's
+                // central third); the whole frame's nearest decides the margin only, as
+                // the ground passes underneath.
+                let d = if i.depth_ahead_m.is_nan() {
+                    d
+                } else {
+                    i.depth_ahead_m.max(d)
+                };
+                // Stopping starts from the speed flown now, or the one commanded if higher.
+                let [vn, ve, _] = i.telemetry.vel_ned;
+                let flying = (vn * vn + ve * ve).sqrt();
+                let need = g.guard_m(flying.max(sp.vx_fwd));
+                if d < need {
+                    let cap = g.max_speed(d);
+                    if sp.vx_fwd > cap {
+                        sp.vx_fwd = cap;
+                        v = Verdict::new(Rule::Clearance, d, need);
+                        v.capped_to = cap;
+                    }
+                }
             }
         }
         (sp, v)

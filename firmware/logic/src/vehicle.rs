@@ -65,6 +65,26 @@ impl Rangefinder {
     }
 }
 
+/// The autopilot's last RC_CHANNELS: the pilot's radio as the autopilot sees it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RcChannels {
+    /// `chan1_raw` .. `chan18_raw` (µs; 0 or `u16::MAX` = not sent).
+    pub raw_us: [u16; 18],
+    /// Channels the radio has (`chancount`): a channel above it carries nothing.
+    pub count: u8,
+    /// When it arrived (the link's monotonic clock, µs).
+    pub stamp_us: u64,
+}
+
+impl RcChannels {
+    /// Channel `n` (1-based) in µs, if the radio has it and it carries a value.
+    pub fn channel_us(&self, n: u8) -> Option<u16> {
+        let i = usize::from(n).checked_sub(1)?;
+        let v = *self.raw_us.get(i)?;
+        (n <= self.count && v != 0 && v != u16::MAX).then_some(v)
+    }
+}
+
 /// The last COMMAND_ACK addressed to anyone, from the autopilot.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct CommandAck {
@@ -171,6 +191,8 @@ pub struct VehicleSnapshot {
     /// height above the ground itself, where the local position only knows the height
     /// above the take-off point.
     pub rangefinder: Option<Rangefinder>,
+    /// Last RC_CHANNELS (the pilot's hand-over switch).
+    pub rc: Option<RcChannels>,
     /// Last COMMAND_ACK.
     pub ack: Option<CommandAck>,
     /// Last STATUSTEXT.

@@ -7,8 +7,9 @@
 //! [`Config::validate`] checks ranges and cross-field rules, and its messages start with
 //! the dotted path of the bad field (`limits.max_v_xy: ...`).
 //!
-//! Relative paths (model, replay log, recorder directory, signing key) are taken relative
-//! to the directory of the config file, so a config and its model can travel together.
+//! Relative paths (model, replay log, recorder directory, engagement state directory,
+//! signing key) are taken relative to the directory of the config file, so a config and
+//! its model can travel together.
 //!
 //! `deploy/xnavd.example.toml` is the complete, commented example; a test below parses it,
 //! so it cannot drift from this file.
@@ -356,14 +357,25 @@ impl Default for GeofenceConfig {
     }
 }
 
-/// `[clearance]`: no forward speed while anything in the depth image is nearer than `d_min_m`.
+/// `[clearance]`: the forward speed is held to what stops short of the nearest depth,
+/// keeping `d_min_m` (guard = v·latency + v²/(2·brake_decel) + d_min_m); nothing nearer
+/// than `d_min_m`, ever.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ClearanceConfig {
     /// Apply the guard.
     pub enabled: bool,
-    /// Nearest allowed depth (m; the paper's crash distance is 1 m).
+    /// Clearance kept at standstill (m; the paper's crash distance is 1 m).
     pub d_min_m: f32,
+    /// The autopilot's braking deceleration (m/s²): PX4 `MPC_ACC_HOR`, ArduPilot
+    /// `LOIT_BRK_ACCEL` / `WPNAV_ACCEL`, or less.
+    pub brake_decel_m_s2: f32,
+    /// From the depth frame's exposure to the autopilot acting on the setpoint (s): the
+    /// frame-to-setpoint latency the HIL measures plus the autopilot's reaction.
+    pub latency_s: f32,
+    /// How far the camera sees obstacles reliably (m): the stopping distance at
+    /// `limits.max_v_xy` must fit within it.
+    pub sensor_range_m: f32,
 }
 
 impl Default for ClearanceConfig {
@@ -371,6 +383,20 @@ impl Default for ClearanceConfig {
         Self {
             enabled: true,
             d_min_m: 1.0,
+            brake_decel_m_s2: 2.5,
+            latency_s: 0.15,
+            sensor_range_m: 10.0,
+        }
+    }
+}
+
+impl ClearanceConfig {
+    /// The guard's numbers.
+    pub fn guard(&self) -> xnav_logic::safety::ClearanceGuard {
+        xnav_logic::safety::ClearanceGuard {
+            margin_m: self.d_min_m,
+            decel_m_s2: self.brake_decel_m_s2,
+            latency_s: self.latency_s,
         }
     }
 }
@@ -470,6 +496,7 @@ impl Config {
         fix(&mut self.model);
         fix(&mut self.depth.replay.path);
         fix(&mut self.recorder.dir);
+        fix(&mut self.handshake.state_dir);
         if let Some(s) = self.link.signing.as_mut() {
             fix(&mut s.key_file);
         }
@@ -586,6 +613,22 @@ impl Config {
             360.0,
         )?;
         range("limits.min_height_m", l.min_height_m, 0.0, 1000.0)?;
+        // Gates that only a bench (props off) may open, and then no mode is ever requested.
+        if !self.handshake.bench_mode {
+            let bench = "only with handshake.bench_mode = true (props off: no mode requests)";
+            if !self.handshake.require_armed {
+                bail!("handshake.require_armed: false is for a bench, {bench}");
+            }
+            if !self.handshake.require_airborne {
+                bail!("handshake.require_airborne: false is for a bench, {bench}");
+            }
+            if l.min_height_m < 0.5 {
+                bail!(
+                    "limits.min_height_m: {} m lets the vehicle descend into the ground; at least 0.5 m, or {bench}",
+                    l.min_height_m
+                );
+            }
+        }
 
         let f = &self.failsafe;
         if let Some(h) = self.depth.blank_frame_min_height_m {
@@ -593,12 +636,13 @@ impl Config {
                 bail!("depth.blank_frame_min_height_m: {h} m must be in (0, 1000]");
             }
         }
-        range_u32("failsafe.depth_stale_ms", f.depth_stale_ms, 10, 10_000)?;
+        // Older than a second is not "fresh" at flight speeds (4 m at 4 m/s).
+        range_u32("failsafe.depth_stale_ms", f.depth_stale_ms, 10, 1_000)?;
         range_u32(
             "failsafe.telemetry_stale_ms",
             f.telemetry_stale_ms,
             10,
-            10_000,
+            1_000,
         )?;
         range("failsafe.action_after_s", f.action_after_s, 0.1, 600.0)?;
         range("failsafe.hold_limit_s", f.hold_limit_s, 0.0, 600.0)?;
@@ -616,12 +660,7 @@ impl Config {
 
         let g = &self.geofence;
         range("geofence.radius_m", g.radius_m, 1.0, 100_000.0)?;
-        range(
-            "geofence.min_rel_alt_m",
-            g.min_rel_alt_m,
-            -10_000.0,
-            10_000.0,
-        )?;
+        range("geofence.min_rel_alt_m", g.min_rel_alt_m, -100.0, 10_000.0)?;
         range(
             "geofence.max_rel_alt_m",
             g.max_rel_alt_m,
@@ -647,6 +686,39 @@ impl Config {
         }
 
         range("clearance.d_min_m", self.clearance.d_min_m, 0.0, 50.0)?;
+        range(
+            "clearance.brake_decel_m_s2",
+            self.clearance.brake_decel_m_s2,
+            0.5,
+            10.0,
+        )?;
+        range("clearance.latency_s", self.clearance.latency_s, 0.02, 1.0)?;
+        range(
+            "clearance.sensor_range_m",
+            self.clearance.sensor_range_m,
+            1.0,
+            100.0,
+        )?;
+        if self.clearance.enabled {
+            if self.clearance.d_min_m < 0.3 {
+                bail!(
+                    "clearance.d_min_m: {} m with the guard enabled would let the vehicle touch what it sees (at least 0.3 m; or clearance.enabled = false)",
+                    self.clearance.d_min_m
+                );
+            }
+            let v = self.limits.max_v_xy;
+            let need = self.clearance.guard().guard_m(v);
+            if need > self.clearance.sensor_range_m {
+                bail!(
+                    "limits.max_v_xy: {v} m/s cannot stop within what the camera sees: {need:.1} m needed ({} s latency, braking at {} m/s², {} m clearance) > clearance.sensor_range_m {} m; the most is {:.1} m/s",
+                    self.clearance.latency_s,
+                    self.clearance.brake_decel_m_s2,
+                    self.clearance.d_min_m,
+                    self.clearance.sensor_range_m,
+                    self.clearance.guard().max_speed(self.clearance.sensor_range_m)
+                );
+            }
+        }
         if self.clearance.enabled
             && self.clearance.d_min_m > 0.0
             && self.depth.min_range_m >= self.clearance.d_min_m
@@ -746,7 +818,14 @@ impl Config {
                 "off".to_string()
             },
             if self.clearance.enabled {
-                format!("no forward speed under {} m", self.clearance.d_min_m)
+                format!(
+                    "{} m kept; stops from {} m/s within {:.1} m ({} s, {} m/s²)",
+                    self.clearance.d_min_m,
+                    self.limits.max_v_xy,
+                    self.clearance.guard().guard_m(self.limits.max_v_xy),
+                    self.clearance.latency_s,
+                    self.clearance.brake_decel_m_s2
+                )
             } else {
                 "off".to_string()
             },
@@ -779,7 +858,7 @@ impl Config {
                 min_rel_alt_m: cfg.geofence.min_rel_alt_m,
                 max_rel_alt_m: cfg.geofence.max_rel_alt_m,
             }),
-            clearance_m: cfg.clearance.enabled.then_some(cfg.clearance.d_min_m),
+            clearance: cfg.clearance.enabled.then(|| cfg.clearance.guard()),
         }
     }
 }

@@ -55,6 +55,10 @@ impl FlightLink for MavLink {
     fn io_beats(&self) -> Option<u64> {
         Some(self.rx.task_beats())
     }
+
+    fn set_status(&self, status: u8) {
+        self.tx.set_system_status(status)
+    }
 }
 
 #[cfg(test)]

@@ -8,6 +8,12 @@
 //! Exit codes: 0 clean shutdown / config OK; 1 start-up or run-time failure (model,
 //! camera, link, recorder, loop thread); 2 bad command line or bad config file.
 //!
+//! On every way out after the link is up (SIGTERM, SIGINT, the loop thread ending or
+//! panicking, a panic on any thread: a panic hook, before the deploy profile's abort) a
+//! daemon that flies the vehicle hands it back first ([`xnav_logic::handback`]): a
+//! zero-velocity setpoint, the `handshake.hand_back` mode requested, a STATUSTEXT, and a
+//! bounded wait for the heartbeat to confirm.
+//!
 //! Threads: the control loop on its own thread (`xnav-loop`), the MAVLink link on a small
 //! tokio runtime, the camera's producer thread, the recorder thread, and systemd's
 //! watchdog feeder when run under systemd. Logs go through `tracing`: to the systemd
@@ -35,6 +41,44 @@ use xnavd::handshake::Handshake;
 use xnavd::hw::{Clock, MavLink, MonotonicClock};
 use xnavd::recording::{Recorder, RecorderOptions};
 use xnavd::sdnotify::{spawn_watchdog_feeder, LoopHeartbeat, Notifier};
+
+use xnav_logic::handback::{hand_back, HandBackOutcome, HandBackShare};
+
+/// The way out: hands the vehicle back once, whoever asks first (the main thread after a
+/// signal, or the panic hook on whatever thread panicked).
+struct ExitPath {
+    link: MavLink,
+    share: Arc<HandBackShare>,
+    cfg: xnavd::handshake::HandshakeConfig,
+    done: AtomicBool,
+}
+
+impl ExitPath {
+    fn run(&self, why: &str) -> Option<HandBackOutcome> {
+        if self.done.swap(true, Ordering::SeqCst) {
+            return None;
+        }
+        let mut enc = self.link.tx.encoder();
+        let out = hand_back(
+            &MonotonicClock,
+            &self.link,
+            &mut enc,
+            &self.share,
+            &self.cfg,
+            why,
+        );
+        match out {
+            HandBackOutcome::Confirmed { after_ms } => tracing::info!(
+                "{why}: {} after {after_ms} ms ({:?})",
+                out.describe(),
+                self.cfg.hand_back
+            ),
+            HandBackOutcome::NotConfirmed => tracing::error!("{why}: {}", out.describe()),
+            _ => tracing::info!("{why}: {}", out.describe()),
+        }
+        Some(out)
+    }
+}
 
 /// The onboard navigation daemon: explained 60 Hz velocity control from depth images.
 #[derive(Parser, Debug)]
@@ -273,6 +317,25 @@ fn run(path: &Path) -> Result<(), Failure> {
     let clock = MonotonicClock;
     let (rx, tx) = xnavd::link::spawn(&cfg.link, rt.handle()).map_err(Failure::Run)?;
     let encoder = tx.encoder();
+    // From here on every way out hands the vehicle back, a panic on any thread included.
+    let hand_back_share = Arc::new(HandBackShare::default());
+    let exit = Arc::new(ExitPath {
+        link: MavLink {
+            rx: rx.clone(),
+            tx: tx.clone(),
+        },
+        share: hand_back_share.clone(),
+        cfg: cfg.handshake.clone(),
+        done: AtomicBool::new(false),
+    });
+    {
+        let exit = exit.clone();
+        let default_hook = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            default_hook(info);
+            exit.run("panic");
+        }));
+    }
     // A setpoint older than one tick when the link can take it is dropped, never flown.
     tx.set_setpoint_max_age_us((1e6 / cfg.control.rate_hz as f64).round() as u64);
     let watchdog = WatchdogHandle::default();
@@ -345,6 +408,7 @@ fn run(path: &Path) -> Result<(), Failure> {
     if recorder_off {
         control.set_notice("xnavd: no flight log (recorder unavailable)");
     }
+    control.set_hand_back_share(hand_back_share);
     // Engagement across restarts: a restarted daemon never takes back what was taken away.
     attach_engagement(&cfg, &mut control);
 
@@ -415,13 +479,21 @@ fn run(path: &Path) -> Result<(), Failure> {
             }
         }
     });
-    let why = signal.map_err(Failure::Run)?;
-    tracing::info!(
-        "{why}: stopping; no more setpoints (the autopilot's offboard-loss failsafe takes over)"
-    );
+    let why = match signal {
+        Ok(w) => w,
+        Err(e) => {
+            stop.store(true, Ordering::SeqCst);
+            let _ = loop_thread.join();
+            exit.run("fatal error");
+            return Err(Failure::Run(e));
+        }
+    };
+    tracing::info!("{why}: stopping; the loop ends, then the vehicle is handed back if we fly it");
     let _ = notifier.stopping();
     stop.store(true, Ordering::SeqCst);
     let joined = loop_thread.join();
+    // The loop sends nothing any more: hand back (a panicking loop's hook already did).
+    exit.run(why);
     if let Some(h) = exact_thread {
         let _ = h.join();
     }

@@ -31,8 +31,14 @@ impl Rig {
     }
 
     fn with_model(cfg: &Config, model: &std::path::Path) -> Self {
+        Rig::prepared(cfg, model, |_| {})
+    }
+
+    /// A rig whose loop `prepare` adjusts before its first tick.
+    fn prepared(cfg: &Config, model: &std::path::Path, prepare: impl FnOnce(&mut Loop)) -> Self {
         let clock = MockClock::at(1_000_000);
-        let lp = build_loop_with(cfg, clock.clone(), None, model);
+        let mut lp = build_loop_with(cfg, clock.clone(), None, model);
+        prepare(&mut lp);
         let ticker = Ticker::new(clock.now_us(), lp.period_us());
         let r = Rig {
             lp,
@@ -43,6 +49,12 @@ impl Rig {
             tel: hover,
         };
         r.lp.link().update(1_000_000, hover(0), PX4_POSCTL, 10_000);
+        // The loop sees the vehicle once before the pilot hands over (the switch is low in
+        // the first update): nothing is sent in that tick.
+        let mut r = r;
+        let info = r.ticker.wait(&r.clock);
+        let o = r.lp.tick(&info);
+        assert!(!o.sent, "sent before the hand-over ({})", o.mode);
         r
     }
 
@@ -89,7 +101,7 @@ impl Rig {
 
 #[test]
 fn handshake_streams_zero_then_requests_offboard_then_navigates() {
-    let cfg = Config::default();
+    let cfg = test_config();
     let mut r = Rig::new(&cfg);
     let first = r.tick();
     assert_eq!(first.mode, "prestream");
@@ -121,7 +133,7 @@ fn handshake_streams_zero_then_requests_offboard_then_navigates() {
 
 #[test]
 fn nominal_setpoints_are_body_velocity_within_limits() {
-    let mut cfg = Config::default();
+    let mut cfg = test_config();
     cfg.limits.max_v_xy = 1.0;
     cfg.limits.max_climb = 0.3;
     cfg.limits.max_descent = 0.2;
@@ -151,7 +163,7 @@ fn nominal_setpoints_are_body_velocity_within_limits() {
 
 #[test]
 fn a_stalled_camera_holds_within_100_ms_and_resumes() {
-    let mut r = Rig::navigating(&Config::default());
+    let mut r = Rig::navigating(&test_config());
     r.ticks(10);
     let stall = r.stall();
     stall.store(true, Ordering::Relaxed);
@@ -188,7 +200,7 @@ fn a_stalled_camera_holds_within_100_ms_and_resumes() {
 /// after `failsafe.thread_stall_ms`, and the loop holds until the thread runs again.
 #[test]
 fn a_stuck_camera_thread_holds_even_with_fresh_looking_frames() {
-    let mut cfg = Config::default();
+    let mut cfg = test_config();
     cfg.failsafe.thread_stall_ms = 500;
     let mut r = Rig::navigating(&cfg);
     r.ticks(10);
@@ -214,7 +226,7 @@ fn a_stuck_camera_thread_holds_even_with_fresh_looking_frames() {
 
 #[test]
 fn stale_telemetry_holds() {
-    let mut r = Rig::navigating(&Config::default());
+    let mut r = Rig::navigating(&test_config());
     r.tel_age_us = 250_000;
     let o = r.tick();
     assert_eq!(o.verdict.rule, Rule::TelemetryStale);
@@ -226,7 +238,7 @@ fn stale_telemetry_holds() {
 
 #[test]
 fn nan_telemetry_holds_and_never_reaches_the_wire() {
-    let mut r = Rig::navigating(&Config::default());
+    let mut r = Rig::navigating(&test_config());
     r.tel = |k| {
         let mut t = hover(k);
         t.vel_ned[0] = f32::NAN;
@@ -243,7 +255,7 @@ fn nan_telemetry_holds_and_never_reaches_the_wire() {
 #[test]
 fn frames_with_no_return_or_a_bad_size_are_not_flown_on() {
     for fault in [1u32, 2] {
-        let mut r = Rig::navigating(&Config::default());
+        let mut r = Rig::navigating(&test_config());
         r.ticks(5);
         r.lp.depth().fault.store(fault, Ordering::Relaxed);
         let o = r.ticks(8);
@@ -266,7 +278,7 @@ fn mostly_blank_frames_or_a_blank_centre_are_not_flown_on_below_the_blank_frame_
         t.pos_ned[2] = -6.0;
         t
     }
-    let mut cfg = Config::default();
+    let mut cfg = test_config();
     cfg.depth.blank_frame_min_height_m = Some(4.5);
     cfg.depth.max_no_return_fraction = 0.9;
     cfg.depth.max_no_return_fraction_centre = 0.9;
@@ -296,7 +308,7 @@ fn mostly_blank_frames_or_a_blank_centre_are_not_flown_on_below_the_blank_frame_
         assert_eq!(r.lp.counters().frames_rejected.load(Ordering::Relaxed), 0);
     }
     // The bounds are the configured ones: at 1 the mostly blank frame is flown on.
-    let mut loose = Config::default();
+    let mut loose = test_config();
     loose.depth.max_no_return_fraction = 1.0;
     loose.depth.max_no_return_fraction_centre = 1.0;
     let mut r = Rig::navigating(&loose);
@@ -309,7 +321,7 @@ fn mostly_blank_frames_or_a_blank_centre_are_not_flown_on_below_the_blank_frame_
 /// that range for the clearance guard, never open space.
 #[test]
 fn a_return_under_the_minimum_range_is_an_obstacle_at_that_range() {
-    let mut r = Rig::navigating(&Config::default());
+    let mut r = Rig::navigating(&test_config());
     let o = r.ticks(5);
     assert_ne!(
         o.verdict.rule,
@@ -336,18 +348,14 @@ fn blank_frames_are_open_space_only_above_the_configured_height() {
         t.pos_ned[2] = -6.0;
         t
     }
-    let mut cfg = Config::default();
+    let mut cfg = test_config();
     cfg.depth.blank_frame_min_height_m = Some(4.5);
     for (tel, setting, flown) in [
         (high as fn(u64) -> Telemetry, true, true),
         (hover, true, false),
         (high, false, false),
     ] {
-        let c = if setting {
-            cfg.clone()
-        } else {
-            Config::default()
-        };
+        let c = if setting { cfg.clone() } else { test_config() };
         let mut r = Rig::navigating(&c);
         r.tel = tel;
         r.ticks(5);
@@ -373,7 +381,7 @@ fn blank_frames_are_open_space_only_above_the_configured_height() {
     assert!(r.lp.counters().frames_rejected.load(Ordering::Relaxed) >= 8);
     let mut bad = Config {
         model: test_model(),
-        ..Config::default()
+        ..test_config()
     };
     bad.validate()
         .expect("the default config with the test model is valid");
@@ -384,7 +392,7 @@ fn blank_frames_are_open_space_only_above_the_configured_height() {
 
 #[test]
 fn pilot_override_stops_setpoints_in_the_same_tick_for_good() {
-    let mut r = Rig::navigating(&Config::default());
+    let mut r = Rig::navigating(&test_config());
     r.ticks(5);
     let before = r.lp.link().setpoints.get();
     let mut s = r.lp.link().snap.get();
@@ -404,7 +412,7 @@ fn pilot_override_stops_setpoints_in_the_same_tick_for_good() {
 
 #[test]
 fn a_long_stall_escalates_to_land_and_gives_control_away() {
-    let mut cfg = Config::default();
+    let mut cfg = test_config();
     cfg.failsafe.action = FailsafeAction::Land;
     cfg.failsafe.action_after_s = 1.0;
     let mut r = Rig::navigating(&cfg);
@@ -445,7 +453,7 @@ fn a_long_stall_escalates_to_land_and_gives_control_away() {
 
 #[test]
 fn a_long_stall_escalates_to_return_and_reads_as_failsafe_rtl() {
-    let mut cfg = Config::default();
+    let mut cfg = test_config();
     cfg.failsafe.action = FailsafeAction::Return;
     cfg.failsafe.action_after_s = 1.0;
     let mut r = Rig::navigating(&cfg);
@@ -471,7 +479,7 @@ fn a_long_stall_escalates_to_return_and_reads_as_failsafe_rtl() {
 
 #[test]
 fn outside_the_geofence_holds() {
-    let mut r = Rig::navigating(&Config::default());
+    let mut r = Rig::navigating(&test_config());
     r.tel = |k| {
         let mut t = hover(k);
         t.pos_ned = [150.0, 0.0, -2.0];
@@ -485,7 +493,7 @@ fn outside_the_geofence_holds() {
 
 #[test]
 fn reaching_the_goal_holds_position() {
-    let mut cfg = Config::default();
+    let mut cfg = test_config();
     cfg.goal.position = [1.0, 0.0, 0.0];
     cfg.goal.tolerance_m = 2.0;
     let mut r = Rig::navigating(&cfg);
@@ -498,7 +506,7 @@ fn reaching_the_goal_holds_position() {
 #[test]
 fn the_goal_counts_in_three_dimensions_as_in_the_harness() {
     // 1.5 m ahead but 1.8 m up: within 2 m horizontally, 2.34 m away in 3-D: not reached.
-    let mut cfg = Config::default();
+    let mut cfg = test_config();
     cfg.goal.position = [1.5, 0.0, 1.8];
     cfg.goal.tolerance_m = 2.0;
     let mut r = Rig::navigating(&cfg);
@@ -511,9 +519,18 @@ fn the_goal_counts_in_three_dimensions_as_in_the_harness() {
 #[test]
 fn stopping_the_loop_stops_the_setpoints() {
     // Real clock, the loop on its own thread, as the daemon runs it.
-    let cfg = Config::default();
+    let cfg = test_config();
     let clock = MonotonicClock;
-    let lp = build_loop(&cfg, clock, None);
+    let mut lp = build_loop(&cfg, clock, None);
+    // The loop sees the vehicle once before the pilot's hand-over switch flips.
+    lp.link().update(clock.now_us(), hover(0), PX4_OFFBOARD, 0);
+    let now = clock.now_us();
+    lp.tick(&xnavd::ticker::TickInfo {
+        index: 0,
+        deadline_us: now,
+        now_us: now,
+        missed: 0,
+    });
     lp.link().update(clock.now_us(), hover(0), PX4_OFFBOARD, 0);
     // FakeLink is not Sync; keep it on the loop thread: refresh the snapshot from a wrapper.
     let stop = Arc::new(AtomicBool::new(false));
@@ -534,7 +551,7 @@ fn stopping_the_loop_stops_the_setpoints() {
 fn a_two_action_model_flies_with_the_daemon_holding_its_height() {
     let model =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/test-actor-2a.onnx");
-    let mut cfg = Config::default();
+    let mut cfg = test_config();
     cfg.limits.max_climb = 2.0;
     cfg.limits.max_descent = 2.0;
     let mut r = Rig::navigating_with(&cfg, &model);
@@ -581,7 +598,7 @@ fn a_two_action_model_flies_with_the_daemon_holding_its_height() {
 fn the_minimum_height_stops_a_descent_over_rising_ground_seen_by_the_rangefinder() {
     let model =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/test-actor-2a.onnx");
-    let mut r = Rig::navigating_with(&Config::default(), &model);
+    let mut r = Rig::navigating_with(&test_config(), &model);
     // 0.3 m above the 2-action model's 5 m hold: it descends (0.3 m/s).
     r.tel = |k| Telemetry {
         pos_ned: [0.01 * k as f32, 0.0, -5.3],
@@ -618,7 +635,7 @@ fn the_minimum_height_stops_a_descent_over_rising_ground_seen_by_the_rangefinder
     assert!((o.setpoint.vz_down - 0.3).abs() < 1e-5, "{o:?}");
     // Without a rangefinder the local height counts: with the floor at 6 m, no descent
     // at 5.3 m; a fresh rangefinder reading of 8 m (a slope falling away) lets it descend.
-    let mut cfg = Config::default();
+    let mut cfg = test_config();
     cfg.limits.min_height_m = 6.0;
     let mut r = Rig::navigating_with(&cfg, &model);
     r.tel = |k| Telemetry {
@@ -641,4 +658,74 @@ fn the_minimum_height_stops_a_descent_over_rising_ground_seen_by_the_rangefinder
     r.lp.link().snap.set(s);
     let o = r.tick();
     assert!((o.setpoint.vz_down - 0.3).abs() < 1e-5, "{o:?}");
+}
+
+/// Collects what the loop posts for the engagement store.
+#[derive(Clone, Default)]
+struct Posts(Arc<std::sync::Mutex<Vec<xnavd::engagement::Engagement>>>);
+
+impl xnav_logic::ports::EngagementSink for Posts {
+    fn post(&self, e: xnavd::engagement::Engagement) -> bool {
+        self.0.lock().unwrap().push(e);
+        true
+    }
+}
+
+/// Regression (flown against ArduCopter SITL): a record of an earlier autopilot boot that
+/// said "released" made the next run keep "released" as its own last word, so it never
+/// wrote its own record, and a third run found only the stale one. Now every run writes
+/// its own: engaged, then released when the pilot takes over.
+#[test]
+fn a_stale_record_does_not_stop_this_run_from_writing_its_own() {
+    use xnavd::engagement::{Engagement, Status};
+    let posts = Posts::default();
+    let mut r = Rig::prepared(&test_config(), &test_model(), |lp| {
+        lp.set_engagement(
+            Some(posts.clone()),
+            Some(Engagement {
+                status: Status::Released,
+                autopilot_boot_ms: -10_000_000,
+                home_ned: [0.0; 3],
+                goal_ned: [0.0; 3],
+            }),
+            0,
+        )
+    });
+    for _ in 0..200 {
+        if r.tick().mode == "navigate" {
+            break;
+        }
+    }
+    r.ticks(5);
+    let mut s = r.lp.link().snap.get();
+    s.heartbeat.as_mut().unwrap().custom_mode = PX4_POSCTL;
+    r.lp.link().snap.set(s);
+    assert_eq!(r.tick().mode, "pilot_override");
+    r.ticks(3);
+    let got: Vec<_> = posts.0.lock().unwrap().iter().map(|e| e.status).collect();
+    assert_eq!(got, [Status::Engaged, Status::Released]);
+    let boot = posts.0.lock().unwrap()[1].autopilot_boot_ms;
+    assert!(
+        (boot - -10_000_000).abs() > 2_000,
+        "the record is about this autopilot boot"
+    );
+}
+
+/// Our HEARTBEAT's `system_status` follows the daemon: STANDBY before it flies, ACTIVE
+/// while it does, CRITICAL in a forced hold.
+#[test]
+fn the_companion_heartbeat_status_follows_the_daemon() {
+    let mut r = Rig::new(&test_config());
+    assert_eq!(r.lp.link().status.get(), 3, "STANDBY before the hand-over");
+    for _ in 0..200 {
+        if r.tick().mode == "navigate" {
+            break;
+        }
+    }
+    r.ticks(3);
+    assert_eq!(r.lp.link().status.get(), 4, "ACTIVE while navigating");
+    r.stall().store(true, Ordering::Relaxed);
+    let o = r.ticks(20);
+    assert!(o.verdict.rule.is_hold(), "{:?}", o.verdict.rule);
+    assert_eq!(r.lp.link().status.get(), 5, "CRITICAL in a forced hold");
 }

@@ -1,7 +1,7 @@
 //! The link parts of a flight, end to end over UDP: a fake autopilot (made with the
 //! mavlink crate, PX4 and ArduPilot flavours) against the real link task driven by the
 //! handshake at 60 Hz. Pre-stream before the mode request, the switch confirmed from the
-//! heartbeat, navigation setpoints, a pilot override that stops the setpoints within a
+//! heartbeat (after the pilot's hand-over switch), navigation setpoints, a pilot override that stops the setpoints within a
 //! tick, no fight for control afterwards; with signing, an impostor's heartbeat ignored.
 
 mod link_common;
@@ -15,7 +15,7 @@ use link_common::*;
 use mavlink::dialects::common::*;
 use mavlink::{MavHeader, MavlinkReader, SigningData};
 use xnav_proto::mav::OutFrame;
-use xnavd::handshake::{Flavour, Handshake, HandshakeConfig};
+use xnavd::handshake::{Engage, Flavour, Handshake, HandshakeConfig, ReadyMode};
 use xnavd::link::{self, mono_us, LinkConfig, SigningConfig};
 
 #[derive(Clone, Copy, PartialEq)]
@@ -91,6 +91,7 @@ impl Fc {
         let mut next_hb = Instant::now();
         let mut next_tel = Instant::now();
         let mut next_impostor = Instant::now();
+        let mut first_contact: Option<Instant> = None;
         let mut buf = [0u8; 2048];
         while !self.stop.load(Ordering::Relaxed) {
             let now = Instant::now();
@@ -151,6 +152,7 @@ impl Fc {
                 }
             }
             let Some(to) = daemon else { continue };
+            let since_contact = now - *first_contact.get_or_insert(now);
             // The pilot flips the switch: the heartbeat goes out immediately.
             if !overridden && switched_at.is_some_and(|t| now - t >= self.override_after) {
                 overridden = true;
@@ -178,6 +180,19 @@ impl Fc {
                     });
                     self.send(to, &ext, &mut seq);
                 }
+                // The pilot's hand-over switch (RC channel 8): low until 0.2 s after the
+                // companion showed up, then high.
+                let switch = if since_contact > Duration::from_millis(200) {
+                    1900
+                } else {
+                    1000
+                };
+                let rc = MavMessage::RC_CHANNELS(RC_CHANNELS_DATA {
+                    chan8_raw: switch,
+                    chancount: 8,
+                    ..RC_CHANNELS_DATA::default()
+                });
+                self.send(to, &rc, &mut seq);
             }
             // Someone without the key claims our mode is on, 20 times a second.
             if let Some(imp) = &self.impostor {
@@ -232,6 +247,9 @@ fn fly(kind: Kind, signed: bool) -> (Vec<Event>, Vec<(Instant, &'static str)>, l
     let (rx, tx) = link::spawn(&cfg, rt.handle()).expect("link");
     let mut hs = Handshake::new(&HandshakeConfig {
         flavour: Flavour::Auto,
+        engage: Engage::Request,
+        ready_modes: vec![ReadyMode::Posctl, ReadyMode::Loiter],
+        handover_switch_channel: 8,
         ..HandshakeConfig::default()
     });
     let mut enc = tx.encoder();
@@ -277,6 +295,7 @@ fn check(kind: Kind, signed: bool) {
         names,
         [
             "wait_autopilot",
+            "wait_handover",
             "prestream",
             "request_mode",
             "navigate",

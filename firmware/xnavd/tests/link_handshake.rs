@@ -2,8 +2,10 @@
 //! (not the ACK), pilot override, heartbeat loss, goal behaviours, refusals.
 
 use mavlink::dialects::common::MavCmd;
-use xnavd::handshake::{AtGoal, Engage, Flavour, Handover, Handshake, HandshakeConfig, Step};
-use xnavd::link::{CommandAck, ExtendedState, HeartbeatInfo, VehicleSnapshot};
+use xnavd::handshake::{
+    AtGoal, Engage, Flavour, Handover, Handshake, HandshakeConfig, ReadyMode, Step,
+};
+use xnavd::link::{CommandAck, ExtendedState, HeartbeatInfo, RcChannels, VehicleSnapshot};
 
 const TICK: u64 = 16_667; // 60 Hz, µs
 const PX4: u8 = 12;
@@ -22,7 +24,12 @@ struct Vehicle {
     /// system_status ACTIVE, already in `hb`, and a height 5 m above home); false leaves
     /// the landed state and position to the test.
     flying: bool,
+    /// The pilot's hand-over switch (RC channel [`SWITCH`]) is high.
+    switch_high: bool,
 }
+
+/// The hand-over switch's RC channel in these tests.
+const SWITCH: u8 = 8;
 
 impl Vehicle {
     fn new(autopilot: u8, custom_mode: u32, armed: bool) -> Self {
@@ -40,6 +47,7 @@ impl Vehicle {
             snap: VehicleSnapshot::default(),
             alive: true,
             flying: true,
+            switch_high: false,
         }
     }
 
@@ -51,6 +59,15 @@ impl Vehicle {
             self.hb.stamp_us = now;
             self.hb.count += 1;
             self.snap.heartbeat = Some(self.hb);
+        }
+        if self.alive {
+            let mut raw_us = [1500u16; 18];
+            raw_us[usize::from(SWITCH) - 1] = if self.switch_high { 1900 } else { 1000 };
+            self.snap.rc = Some(RcChannels {
+                raw_us,
+                count: 16,
+                stamp_us: now,
+            });
         }
         if self.alive && self.flying {
             if self.hb.autopilot == PX4 {
@@ -80,6 +97,10 @@ struct Run {
     hs: Handshake,
     now: u64,
     commands: Vec<(u64, MavCmd, [f32; 7])>,
+    /// Before the first tick the machine sees the vehicle once with the hand-over switch
+    /// low, then the pilot flips it high (false: nobody hands over).
+    hand_over: bool,
+    primed: bool,
 }
 
 impl Run {
@@ -89,10 +110,28 @@ impl Run {
             hs: Handshake::new(&cfg),
             now: 5_000_000,
             commands: Vec::new(),
+            hand_over: true,
+            primed: false,
+        }
+    }
+
+    /// A run in which nobody hands the vehicle over.
+    fn without_hand_over(cfg: HandshakeConfig) -> Self {
+        Self {
+            hand_over: false,
+            ..Self::new(cfg)
         }
     }
 
     fn tick(&mut self, v: &mut Vehicle, at_goal: bool) -> Step {
+        if self.hand_over && !self.primed {
+            self.primed = true;
+            v.switch_high = false;
+            if let Some(c) = self.hs.step(self.now, v.at(self.now), at_goal).command {
+                self.commands.push((self.now, c.command, c.params));
+            }
+            v.switch_high = true;
+        }
         self.now += TICK;
         let s = self.hs.step(self.now, v.at(self.now), at_goal);
         assert!(!(s.may_navigate && s.stream_zero), "both set: {s:?}");
@@ -115,10 +154,20 @@ impl Run {
     }
 }
 
+/// Requests from the pilot's position modes after the hand-over switch.
+fn base() -> HandshakeConfig {
+    HandshakeConfig {
+        engage: Engage::Request,
+        ready_modes: vec![ReadyMode::Posctl, ReadyMode::Loiter],
+        handover_switch_channel: SWITCH,
+        ..HandshakeConfig::default()
+    }
+}
+
 fn px4() -> HandshakeConfig {
     HandshakeConfig {
         flavour: Flavour::Px4,
-        ..HandshakeConfig::default()
+        ..base()
     }
 }
 
@@ -187,10 +236,7 @@ fn pilot_override_stops_commanding_in_the_same_tick_and_forever() {
         (APM, 4, 5, Flavour::Ardupilot),
     ] {
         let mut v = Vehicle::new(autopilot, ours, true);
-        let mut r = Run::new(HandshakeConfig {
-            flavour,
-            ..HandshakeConfig::default()
-        });
+        let mut r = Run::new(HandshakeConfig { flavour, ..base() });
         // Already in our mode after the pre-stream (e.g. the pilot switched first).
         r.until(&mut v, "navigate", 3.0);
         assert!(r.commands.is_empty());
@@ -221,7 +267,7 @@ fn ardupilot_requests_guided_and_lands_at_goal() {
     let mut r = Run::new(HandshakeConfig {
         flavour: Flavour::Auto,
         at_goal: AtGoal::Land,
-        ..HandshakeConfig::default()
+        ..base()
     });
     let s = r.until(&mut v, "request_mode", 2.0);
     assert_eq!(s.command.expect("guided").params[..2], [1.0, 4.0]);
@@ -292,7 +338,11 @@ fn failsafe_handover_reads_as_done_not_as_a_pilot_override() {
         (APM, 4, Handover::Land, land, "failsafe_land", 9),
     ] {
         let mut v = Vehicle::new(autopilot, ours, true);
-        let mut r = Run::new(HandshakeConfig::default());
+        // Enough attempts that the first mode is still asked for after 5 s.
+        let mut r = Run::new(HandshakeConfig {
+            mode_attempts: 20,
+            ..base()
+        });
         // Not in control yet: nothing to hand over.
         assert!(r.hs.hand_over(r.now, to).is_none());
         r.until(&mut v, "navigate", 3.0);
@@ -301,7 +351,7 @@ fn failsafe_handover_reads_as_done_not_as_a_pilot_override() {
         assert_eq!(r.hs.state(), name);
         assert!(r.hs.hand_over(r.now, to).is_none(), "already handing over");
         // Zero setpoints until the autopilot confirms; the request is repeated every
-        // mode_retry_s, and a failsafe is not given up after mode_attempts.
+        // mode_retry_s.
         let mut repeats = 0;
         for _ in 0..70 * 5 {
             let s = r.tick(&mut v, false);
@@ -318,6 +368,84 @@ fn failsafe_handover_reads_as_done_not_as_a_pilot_override() {
         assert_eq!(s.state, "done");
         assert!(!s.stream_zero && !s.may_navigate);
     }
+}
+
+/// A failsafe the autopilot does not honour moves on along the escalation chain, and then
+/// stops streaming so that the autopilot's own offboard-loss failsafe acts.
+#[test]
+fn a_refused_failsafe_escalates_then_stops_streaming() {
+    let mut v = Vehicle::new(APM, 4, true);
+    let mut r = Run::new(HandshakeConfig {
+        flavour: Flavour::Ardupilot,
+        ..base()
+    });
+    r.until(&mut v, "navigate", 3.0);
+    let c = r.hs.hand_over(r.now, Handover::Return).expect("in control");
+    assert_eq!(c.command, MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH);
+    let mut asked = vec![c.command];
+    let mut states = vec![];
+    for _ in 0..60 * 10 {
+        let s = r.tick(&mut v, false);
+        if states.last() != Some(&s.state) {
+            states.push(s.state);
+        }
+        if let Some(c) = s.command {
+            asked.push(c.command);
+        }
+        if s.state == "failsafe_stop" {
+            assert!(!s.stream_zero && !s.may_navigate && s.command.is_none());
+        }
+    }
+    let (rtl, land) = (
+        MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH,
+        MavCmd::MAV_CMD_NAV_LAND,
+    );
+    assert_eq!(asked, [rtl, rtl, rtl, land, land, land], "3 attempts each");
+    assert_eq!(states, ["failsafe_rtl", "failsafe_land", "failsafe_stop"]);
+}
+
+/// At the goal with `at_goal = "hold"`: held for `goal_hold_s`, then handed back; an
+/// autopilot that does not take it back gets no more setpoints.
+#[test]
+fn the_goal_hold_ends_in_a_hand_back() {
+    let mut v = Vehicle::new(PX4, px4_mode(6, 0), true);
+    let mut r = Run::new(HandshakeConfig {
+        goal_hold_s: 2.0,
+        ..px4()
+    });
+    r.until(&mut v, "navigate", 3.0);
+    let held_at = r.now;
+    assert_eq!(r.tick(&mut v, true).state, "goal_hold");
+    let s = loop {
+        let s = r.tick(&mut v, true);
+        if s.command.is_some() {
+            break s;
+        }
+        assert_eq!(s.state, "goal_hold");
+        assert!(s.stream_zero);
+    };
+    assert!(r.now - held_at >= 2_000_000);
+    assert_eq!(s.state, "goal_handover");
+    assert_eq!(
+        s.command.unwrap().params[..3],
+        [1.0, 4.0, 3.0],
+        "AUTO.LOITER"
+    );
+    v.switch(px4_mode(4, 3), r.now + 1);
+    assert_eq!(r.tick(&mut v, true).state, "done");
+    // Not taken back: after mode_attempts, silence.
+    let mut v = Vehicle::new(PX4, px4_mode(6, 0), true);
+    let mut r = Run::new(HandshakeConfig {
+        goal_hold_s: 1.0,
+        ..px4()
+    });
+    r.until(&mut v, "navigate", 3.0);
+    for _ in 0..60 * 6 {
+        r.tick(&mut v, true);
+    }
+    let s = r.tick(&mut v, true);
+    assert_eq!(s.state, "failsafe_stop");
+    assert!(!s.stream_zero && !s.may_navigate && s.command.is_none());
 }
 
 #[test]
@@ -352,16 +480,160 @@ fn heartbeat_loss_stops_then_resumes_only_in_our_mode() {
     }
 }
 
+/// A heartbeat loss before control was taken asks for a new hand-over: what happened while
+/// the autopilot was not heard (an RTL, the pilot's own switch) is unknown.
 #[test]
-fn heartbeat_loss_before_control_restarts_the_prestream() {
+fn heartbeat_loss_before_control_needs_a_new_hand_over() {
     let mut v = Vehicle::new(PX4, px4_mode(3, 0), true);
     let mut r = Run::new(px4());
-    r.tick(&mut v, false);
+    assert_eq!(r.tick(&mut v, false).state, "prestream");
     v.alive = false;
     r.until(&mut v, "link_lost", 5.0);
     v.alive = true;
     v.switch(px4_mode(3, 0), r.now + 1);
+    for _ in 0..300 {
+        let s = r.tick(&mut v, false);
+        assert_eq!(s.state, "wait_handover");
+        assert!(!s.stream_zero && !s.may_navigate && s.command.is_none());
+    }
+    // The pilot flips the switch again: low, then high.
+    v.switch_high = false;
+    assert_eq!(r.tick(&mut v, false).state, "wait_handover");
+    v.switch_high = true;
     assert_eq!(r.tick(&mut v, false).state, "prestream");
+}
+
+/// Nothing but the pilot's hand-over, seen by this daemon, engages an airborne vehicle:
+/// not our own mode found on arrival, not the pilot's position mode, never RTL or LAND.
+#[test]
+fn an_airborne_vehicle_nobody_handed_over_is_never_taken() {
+    for (autopilot, flavour, mode) in [
+        (PX4, Flavour::Px4, px4_mode(3, 0)),
+        (PX4, Flavour::Px4, px4_mode(6, 0)),
+        (PX4, Flavour::Px4, px4_mode(4, 5)),
+        (PX4, Flavour::Px4, px4_mode(4, 6)),
+        (APM, Flavour::Ardupilot, 5),
+        (APM, Flavour::Ardupilot, 4),
+        (APM, Flavour::Ardupilot, 6),
+        (APM, Flavour::Ardupilot, 9),
+    ] {
+        let mut v = Vehicle::new(autopilot, mode, true);
+        let mut r = Run::without_hand_over(HandshakeConfig { flavour, ..base() });
+        for _ in 0..600 {
+            let s = r.tick(&mut v, false);
+            assert_eq!(s.state, "wait_handover", "mode {mode:#x}");
+            assert!(!s.may_navigate && !s.stream_zero && s.command.is_none());
+        }
+        assert!(r.commands.is_empty());
+        assert_eq!(r.hs.handed_over_by(), None);
+    }
+    // ArduPilot: the pilot switches to ALT_HOLD and back to GUIDED: that is a hand-over.
+    let mut v = Vehicle::new(APM, 4, true);
+    let mut r = Run::without_hand_over(HandshakeConfig {
+        flavour: Flavour::Ardupilot,
+        ..base()
+    });
+    r.until(&mut v, "wait_handover", 1.0);
+    v.switch(2, r.now + 1);
+    assert_eq!(r.tick(&mut v, false).state, "wait_handover");
+    v.switch(4, r.now + 1);
+    assert_eq!(r.tick(&mut v, false).state, "prestream");
+    assert_eq!(
+        r.hs.handed_over_by(),
+        Some("the pilot switched to our mode")
+    );
+    r.until(&mut v, "navigate", 2.0);
+    assert!(r.commands.is_empty(), "the pilot chose GUIDED: no request");
+}
+
+/// A pending request is dropped the moment the mode changes away from the one it was sent
+/// from, and never sent again in this flight; the pilot's own switch still engages.
+#[test]
+fn a_pending_request_is_dropped_when_the_pilot_changes_the_mode() {
+    let mut v = Vehicle::new(PX4, px4_mode(3, 0), true); // POSCTL
+    let mut r = Run::new(px4());
+    r.until(&mut v, "request_mode", 2.0);
+    assert_eq!(r.commands.len(), 1);
+    v.switch(px4_mode(2, 0), r.now + 1); // ALTCTL
+    let s = r.tick(&mut v, false);
+    // The pilot's vehicle now: nothing at all, until it is handed over again.
+    assert_eq!(s.state, "wait_handover");
+    assert!(s.command.is_none() && !s.stream_zero && !s.may_navigate);
+    for _ in 0..300 {
+        let s = r.tick(&mut v, false);
+        assert!(s.command.is_none() && !s.stream_zero && !s.may_navigate);
+    }
+    // Back in a ready mode (a hand-over): streaming again, but no request (the pilot chose
+    // after the request).
+    v.switch(px4_mode(3, 0), r.now + 1);
+    for _ in 0..600 {
+        let s = r.tick(&mut v, false);
+        assert!(s.command.is_none() && !s.may_navigate, "{s:?}");
+    }
+    assert_eq!(r.hs.state(), "wait_pilot");
+    assert_eq!(r.commands.len(), 1, "never asked again");
+    v.switch(px4_mode(6, 0), r.now + 1);
+    assert!(r.tick(&mut v, false).may_navigate);
+}
+
+/// Handed over, but in RTL or LAND, or with the autopilot in a failsafe state: no request.
+#[test]
+fn never_requested_from_rtl_land_or_a_failsafe() {
+    for (autopilot, flavour, mode) in [
+        (PX4, Flavour::Px4, px4_mode(4, 5)),
+        (PX4, Flavour::Px4, px4_mode(4, 6)),
+        (APM, Flavour::Ardupilot, 6),
+        (APM, Flavour::Ardupilot, 9),
+    ] {
+        let mut v = Vehicle::new(autopilot, mode, true);
+        let mut r = Run::new(HandshakeConfig { flavour, ..base() });
+        for _ in 0..600 {
+            let s = r.tick(&mut v, false);
+            // Not even zero setpoints: the autopilot flies it by itself.
+            assert!(
+                s.command.is_none() && !s.may_navigate && !s.stream_zero,
+                "mode {mode:#x}: {s:?}"
+            );
+        }
+        assert!(r.commands.is_empty(), "mode {mode:#x}");
+    }
+    // MAV_STATE_CRITICAL (a failsafe) in the pilot's POSCTL: not even a pre-stream.
+    let mut v = Vehicle::new(PX4, px4_mode(3, 0), true);
+    v.hb.system_status = 5;
+    let mut r = Run::new(px4());
+    for _ in 0..600 {
+        let s = r.tick(&mut v, false);
+        assert_eq!(s.state, "autopilot_failsafe");
+        assert!(!s.stream_zero && !s.may_navigate && s.command.is_none());
+    }
+    v.hb.system_status = 4;
+    v.switch(px4_mode(3, 0), r.now + 1);
+    r.until(&mut v, "request_mode", 2.0);
+}
+
+#[test]
+fn ready_modes_are_checked() {
+    let e: Result<HandshakeConfig, _> = toml::from_str("ready_modes = [\"rtl\"]");
+    assert!(e.expect_err("rtl").to_string().contains("rtl"));
+    let e: Result<HandshakeConfig, _> = toml::from_str("ready_modes = [\"land\"]");
+    assert!(e.is_err());
+    let bad = HandshakeConfig {
+        engage: Engage::Request,
+        ..HandshakeConfig::default()
+    };
+    let e = bad
+        .validate()
+        .expect_err("request without ready modes")
+        .to_string();
+    assert!(e.contains("handshake.ready_modes"), "{e}");
+    let d = HandshakeConfig::default();
+    assert_eq!(
+        d.engage,
+        Engage::WaitForPilot,
+        "the pilot's switch by default"
+    );
+    assert!(d.ready_modes.is_empty());
+    d.validate().expect("defaults are valid");
 }
 
 #[test]
@@ -461,7 +733,7 @@ fn waits_until_airborne_when_the_landed_state_is_reported() {
 fn ardupilot_without_extended_sys_state_uses_heartbeat_status_and_height() {
     let apm = || HandshakeConfig {
         flavour: Flavour::Ardupilot,
-        ..HandshakeConfig::default()
+        ..base()
     };
     // Armed on the ground in GUIDED: STANDBY (land_complete), height 0.
     let mut v = Vehicle::new(APM, 4, true);
@@ -496,12 +768,16 @@ fn ardupilot_without_extended_sys_state_uses_heartbeat_status_and_height() {
     v.hb.system_status = 5;
     v.switch(4, r.now + 1);
     assert_eq!(r.tick(&mut v, false).state, "airborne_unknown");
-    // A requested EXTENDED_SYS_STATE decides over the heartbeat.
+    // A requested EXTENDED_SYS_STATE decides over the heartbeat on the landed state, but
+    // not on the failsafe: nothing is engaged while the autopilot reports CRITICAL.
     v.snap.extended = Some(ExtendedState {
         landed_state: 2,
         vtol_state: 0,
         stamp_us: r.now,
     });
+    assert_eq!(r.tick(&mut v, false).state, "autopilot_failsafe");
+    v.hb.system_status = 4;
+    v.switch(4, r.now + 1);
     assert_eq!(r.tick(&mut v, false).state, "prestream");
 }
 
@@ -511,7 +787,7 @@ fn wait_for_pilot_never_requests() {
     let mut r = Run::new(HandshakeConfig {
         flavour: Flavour::Ardupilot,
         engage: Engage::WaitForPilot,
-        ..HandshakeConfig::default()
+        ..base()
     });
     r.until(&mut v, "wait_pilot", 3.0);
     for _ in 0..600 {
@@ -525,7 +801,7 @@ fn wait_for_pilot_never_requests() {
 #[test]
 fn unknown_or_contradicting_autopilots_are_refused() {
     let mut v = Vehicle::new(8, 0, true); // MAV_AUTOPILOT_INVALID
-    let mut r = Run::new(HandshakeConfig::default());
+    let mut r = Run::new(base());
     assert_eq!(r.tick(&mut v, false).state, "unsupported_autopilot");
     let mut v = Vehicle::new(APM, 4, true);
     let mut r = Run::new(px4());
@@ -551,7 +827,7 @@ fn nothing_is_sent_before_the_autopilot_is_heard() {
 fn config_validation_names_the_field() {
     let bad = HandshakeConfig {
         prestream_s: 0.5,
-        ..HandshakeConfig::default()
+        ..base()
     };
     let e = bad.validate().expect_err("0.5 s pre-stream").to_string();
     assert!(e.contains("handshake.prestream_s"), "{e}");
@@ -612,4 +888,22 @@ fn a_previous_runs_engagement_decides_after_a_restart() {
     r.hs.set_autopilot_boot(Some(160_000));
     assert_eq!(r.tick(&mut v, false).state, "prestream");
     r.until(&mut v, "request_mode", 2.0);
+    // Regression (flown against ArduCopter SITL): a record of an earlier autopilot boot and
+    // a vehicle the pilot flies in LOITER. It is no reason to engage: without the pilot's
+    // hand-over nothing is sent and nothing requested.
+    for status in [Status::Released, Status::Engaged] {
+        let mut v = Vehicle::new(APM, 5, true);
+        let mut r = Run::without_hand_over(HandshakeConfig {
+            flavour: Flavour::Ardupilot,
+            ..base()
+        });
+        r.hs.set_prior(Some(rec(status)));
+        r.hs.set_autopilot_boot(Some(160_000));
+        for _ in 0..1500 {
+            let s = r.tick(&mut v, false);
+            assert_eq!(s.state, "wait_handover");
+            assert!(!s.stream_zero && !s.may_navigate && s.command.is_none());
+        }
+        assert!(r.commands.is_empty());
+    }
 }

@@ -322,6 +322,35 @@ fn unknown_message_ids_are_skipped_and_counted() {
     assert_eq!(rx.snapshot().counters.drop_unknown_msg, 1);
 }
 
+/// Regression (flown against ArduCopter SITL): messages of another dialect with frame
+/// markers in their payload are rescanned byte by byte (a real frame could hide there),
+/// and every marker inside counted as a bad CRC, ~2 600 a flight on a clean link. They are
+/// skipped bytes now; a bad CRC is a damaged frame.
+#[test]
+fn markers_inside_an_unknown_message_are_not_bad_crcs() {
+    let good = frame(&hb_px4(6, 0, true), 1, 1, 0);
+    // A v2 frame of message id 0x00AB12 (not in the dialect), 20 payload bytes full of
+    // v1 and v2 start markers, a CRC we cannot check.
+    let mut unknown = vec![0xFD, 20, 0, 0, 3, 1, 1, 0x12, 0xAB, 0x00];
+    for i in 0..20 {
+        unknown.push(if i % 2 == 0 { 0xFD } else { 0xFE });
+    }
+    unknown.extend_from_slice(&[0xFD, 0xFE]);
+    let mut stream = Vec::new();
+    for _ in 0..10 {
+        stream.extend_from_slice(&unknown);
+        stream.extend_from_slice(&good);
+    }
+    let mut rx = RxState::new((1, 1), None);
+    assert_eq!(rx.feed(&stream, 0), 10, "every heartbeat delivered");
+    let c = rx.snapshot().counters;
+    assert_eq!(c.drop_unknown_msg, 10);
+    assert_eq!(
+        c.drop_bad_crc, 0,
+        "markers inside a skipped frame are no frames"
+    );
+}
+
 #[test]
 fn signing_on_requires_valid_fresh_signatures() {
     let key = test_key();
@@ -518,4 +547,24 @@ fn a_frame_starting_inside_an_unknown_one_is_still_found() {
     p.push(&stream, |_| got += 1);
     assert_eq!(got, 1);
     assert_eq!((p.counters().unknown_msg, p.counters().bad_crc), (1, 0));
+}
+
+#[test]
+fn rc_channels_reach_the_snapshot() {
+    use mavlink::dialects::common::{MavMessage, RC_CHANNELS_DATA};
+    let rc = MavMessage::RC_CHANNELS(RC_CHANNELS_DATA {
+        time_boot_ms: 5,
+        chan1_raw: 1500,
+        chan8_raw: 1900,
+        chancount: 16,
+        rssi: 255,
+        ..RC_CHANNELS_DATA::default()
+    });
+    let mut rx = RxState::new((1, 1), None);
+    assert_eq!(rx.feed(&frame(&rc, 1, 1, 0), 7), 1);
+    let got = rx.snapshot().rc.expect("RC_CHANNELS decoded");
+    assert_eq!(got.channel_us(8), Some(1900));
+    assert_eq!(got.channel_us(1), Some(1500));
+    assert_eq!(got.channel_us(17), None, "beyond chancount");
+    assert_eq!(got.stamp_us, 7);
 }

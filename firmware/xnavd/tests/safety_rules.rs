@@ -51,6 +51,7 @@ impl Case {
             state: &self.state,
             explanation_finite: self.explanation_finite,
             depth_min_m: self.depth_min_m,
+            depth_ahead_m: self.depth_min_m,
             height_m: self.height_m,
         })
     }

@@ -83,7 +83,11 @@ fn safety_config() -> impl Strategy<Value = SafetyConfig> {
                     min_rel_alt_m: lo,
                     max_rel_alt_m: hi,
                 }),
-                clearance_m: clearance,
+                clearance: clearance.map(|d| xnavd::safety::ClearanceGuard {
+                    margin_m: d,
+                    decel_m_s2: 2.5,
+                    latency_s: 0.15,
+                }),
                 // The hold limit (setpoints stop) is flown in HIL; here holds last forever so
                 // every tick's setpoint is checked.
                 hold_limit_us: None,
@@ -222,6 +226,7 @@ proptest! {
                 state: &t.state,
                 explanation_finite: t.explanation_finite,
                 depth_min_m: t.depth_min_m,
+                depth_ahead_m: t.depth_min_m,
                 height_m: t.height_m,
             });
             let arr = sp.as_array();

@@ -9,7 +9,6 @@ use std::time::{Duration, Instant};
 use common::*;
 use xnav_proto::record::LogMeta;
 use xnav_proto::recorder::WriterOptions;
-use xnavd::config::Config;
 use xnavd::hw::{Clock, MonotonicClock};
 use xnavd::recording::{Recorder, RecorderOptions};
 use xnavd::ticker::TickInfo;
@@ -30,7 +29,7 @@ fn meta() -> LogMeta {
 
 #[test]
 fn tick_time_percentiles() {
-    let cfg = Config::default();
+    let cfg = test_config();
     let clock = MonotonicClock;
     let mut lp = build_loop(&cfg, clock, None);
     let n = 3_000u64;

@@ -12,7 +12,6 @@ use xnav_testkit::Allocs;
 
 use common::*;
 use xnav_proto::recorder::WriterOptions;
-use xnavd::config::Config;
 use xnavd::hw::{Clock, MockClock};
 use xnavd::recording::{Recorder, RecorderOptions};
 use xnavd::ticker::Ticker;
@@ -28,7 +27,7 @@ fn ten_thousand_full_ticks_allocate_nothing() {
     drop(probe);
     let mut total = Allocs::default();
 
-    let mut cfg = Config::default();
+    let mut cfg = test_config();
     cfg.recorder.input_decimation = 6;
     let dir = tempfile::tempdir().unwrap();
     let (recorder, rec_tx) = Recorder::start(

@@ -34,6 +34,12 @@ impl Daemon {
         Ok(())
     }
 
+    /// SIGTERM, without waiting.
+    pub(super) fn terminate(&self) {
+        let pid = nix::unistd::Pid::from_raw(self.child.id() as i32);
+        let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+    }
+
     /// SIGTERM, wait, SIGKILL; returns the exit code and the panics in its log.
     pub(super) fn stop(mut self, grace: Duration) -> (Option<i32>, u64) {
         let pid = nix::unistd::Pid::from_raw(self.child.id() as i32);
@@ -207,16 +213,21 @@ pub fn derive_daemon_config(
             crate::fc::Flavour::Ardupilot => "ardupilot",
         };
         hs.insert("flavour".into(), Value::String(fl.into()));
-        // The engagement state of this episode only, never the host's /run/xnavd.
-        hs.insert(
-            "state_dir".into(),
-            Value::String(
-                out_dir
-                    .join(format!("episode-{ep}.state"))
-                    .display()
-                    .to_string(),
-            ),
-        );
+        // The engagement state of this episode only, never the host's /run/xnavd; a base
+        // config that says `state_dir = ""` (kept nowhere, like a companion that rebooted
+        // and lost its tmpfs) keeps that.
+        let none = hs.get("state_dir").and_then(Value::as_str) == Some("");
+        if !none {
+            hs.insert(
+                "state_dir".into(),
+                Value::String(
+                    out_dir
+                        .join(format!("episode-{ep}.state"))
+                        .display()
+                        .to_string(),
+                ),
+            );
+        }
     }
     {
         let depth = table(&mut doc, "depth")?;

@@ -8,7 +8,7 @@ use std::collections::VecDeque;
 use mavlink::dialects::common::{
     MavAutopilot, MavLandedState, MavMessage, MavModeFlag, MavSeverity, MavState, MavType,
     MavVtolState, ALTITUDE_DATA, ATTITUDE_DATA, EXTENDED_SYS_STATE_DATA, HEARTBEAT_DATA,
-    LOCAL_POSITION_NED_DATA, STATUSTEXT_DATA,
+    LOCAL_POSITION_NED_DATA, RC_CHANNELS_DATA, STATUSTEXT_DATA,
 };
 use mavlink::Message as _;
 use rand::{Rng, SeedableRng};
@@ -126,6 +126,15 @@ impl Stream {
     }
 }
 
+/// RC_CHANNELS rate (Hz), as a radio's telemetry stream sends it.
+const RC_HZ: f64 = 5.0;
+
+/// The radio at rest: sticks centred (channels 1-4), every switch low.
+const RC_IDLE: [u16; 18] = [
+    1500, 1500, 1500, 1500, 1000, 1000, 1000, 1000, 1000, 1000, 1000, 1000, 1000, 1000, 1000, 1000,
+    0, 0,
+];
+
 /// Periodic message schedule.
 #[derive(Clone, Copy, Debug)]
 struct Periodic {
@@ -190,6 +199,10 @@ pub struct FcEmulator {
     hb: Periodic,
     tel: Periodic,
     ext: Periodic,
+    /// RC_CHANNELS schedule.
+    rc_stream: Periodic,
+    /// The pilot's radio: channel 1..18 pulse widths (µs; 0 = not sent).
+    rc: [u16; 18],
     pos_on: bool,
     att_on: bool,
     alt_on: bool,
@@ -256,6 +269,8 @@ impl FcEmulator {
             hb: Periodic::new(cfg.heartbeat_hz, 0.0),
             tel: Periodic::new(cfg.telemetry_hz, 0.0),
             ext: ext_schedule(&cfg, 0.0),
+            rc_stream: Periodic::new(RC_HZ, 0.0),
+            rc: RC_IDLE,
             pos_on: true,
             att_on: true,
             alt_on: true,

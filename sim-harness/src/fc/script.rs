@@ -39,6 +39,14 @@ pub enum EventKind {
         /// Mode name (see `modes::parse_mode_name`).
         mode: String,
     },
+    /// The pilot moves a switch on the radio: RC channel `channel` (1..18) reads `pwm` µs
+    /// in RC_CHANNELS from now on (e.g. the companion's hand-over switch).
+    RcSwitch {
+        /// Channel, 1..18.
+        channel: u8,
+        /// Pulse width (µs).
+        pwm: u16,
+    },
     /// A GCS arms the vehicle and commands a takeoff to `height_m` above home.
     ArmTakeoff {
         /// Takeoff height (m).
@@ -164,6 +172,14 @@ impl ScriptedEvent {
             | EventKind::CameraZero { duration_s: d } => {
                 if !(d.is_finite() && *d > 0.0) {
                     return bad("duration must be > 0 s");
+                }
+            }
+            EventKind::RcSwitch { channel, pwm } => {
+                if !(1..=18).contains(channel) {
+                    return bad("channel must be 1..18");
+                }
+                if !(800..=2200).contains(pwm) {
+                    return bad("pwm must be 800..2200 us");
                 }
             }
             EventKind::Arm | EventKind::Corrupt { .. } | EventKind::CameraGarbage { .. } => {}

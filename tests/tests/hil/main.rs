@@ -16,6 +16,7 @@
 mod aarch64;
 mod faults;
 mod gates;
+mod handover;
 mod limits;
 mod models;
 mod nominal;

@@ -39,6 +39,32 @@ struct Facts {
     autopilot_boot_ms: Option<i64>,
 }
 
+/// Our HEARTBEAT's `MAV_STATE`: EMERGENCY while a failsafe (land, return, stop) runs,
+/// CRITICAL while the supervisor forces a hold, STANDBY while the vehicle is not ours,
+/// ACTIVE while we fly it.
+fn health(mode: &str, verdict: Verdict) -> u8 {
+    const STANDBY: u8 = 3;
+    const ACTIVE: u8 = 4;
+    const CRITICAL: u8 = 5;
+    const EMERGENCY: u8 = 6;
+    if matches!(mode, "failsafe_land" | "failsafe_rtl" | "failsafe_stop")
+        || verdict.escalated.is_some_and(|a| a != FailsafeAction::Hold)
+    {
+        EMERGENCY
+    } else if matches!(
+        mode,
+        "navigate" | "goal_hold" | "goal_handover" | "handover"
+    ) {
+        if verdict.rule.is_hold() {
+            CRITICAL
+        } else {
+            ACTIVE
+        }
+    } else {
+        STANDBY
+    }
+}
+
 /// What the send stage did.
 #[derive(Clone, Copy, Debug)]
 struct Sent {
@@ -64,6 +90,8 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         let mode = self.escalate(facts.now, &decision, step.state);
         self.tell_gcs(facts.now, &decision, &snap);
         self.keep_engagement(mode, facts.autopilot_boot_ms);
+        self.publish_hand_back();
+        self.link.set_status(health(mode, decision.1));
         self.log_transitions(facts.now, mode, &decision, &snap);
         let (tick_us, overrun) = self.account_time(t0, info);
         self.record(&facts, &snap, &decision, sent, mode, tick_us, overrun);
@@ -156,6 +184,13 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
                         // Nearer than the sensor's minimum range: something right at the
                         // lens, an obstacle at that range, never open space.
                         self.depth_min_m = d.max(self.settings.min_range_m);
+                        self.depth_ahead_m = crate::camera::nearest_ahead_m(
+                            df.width,
+                            df.height,
+                            df.data,
+                            df.depth_scale_m,
+                        )
+                        .max(self.depth_min_m);
                         self.input_received_us = Some(f.received_us);
                         self.input_frame_id = f.frame_id;
                         self.depth_mean = self.input.iter().sum::<f32>() / DEPTH_LEN as f32;
@@ -298,6 +333,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             state: &self.state,
             explanation_finite,
             depth_min_m: self.depth_min_m,
+            depth_ahead_m: self.depth_ahead_m,
             height_m,
         });
         if verdict.rule != Rule::Nominal {
@@ -477,6 +513,20 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         }
     }
 
+    /// What a stopping daemon must hand back: the hand-over under way, or the configured
+    /// hand-back mode while we are in control; nothing otherwise.
+    fn publish_hand_back(&self) {
+        if let Some(share) = &self.hand_back {
+            let hs = &self.handshake;
+            let to = hs
+                .handover_target()
+                .or_else(|| hs.in_control().then(|| hs.config().hand_back.handover()));
+            // A bench never gets a mode request, on the way out neither.
+            let to = to.filter(|_| !hs.config().bench_mode);
+            share.publish(hs.flavour().zip(to));
+        }
+    }
+
     /// The engagement, kept across restarts: engaged while we navigate, released for good
     /// (in this flight) once control has gone, whoever took it.
     fn keep_engagement(&mut self, mode: &'static str, autopilot_boot_ms: Option<i64>) {
@@ -527,6 +577,20 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             if matches!(mode, "wait_airborne" | "airborne_unknown") {
                 let (_, why) = self.handshake.airborne(now, snap);
                 self.event(now, "engage_refused", format_args!("not engaging: {why}"));
+            }
+            if mode == "wait_handover" {
+                self.event(
+                    now,
+                    "engage_refused",
+                    format_args!(
+                        "not engaging: the vehicle flies and nobody handed it over while this daemon watched (waiting for the pilot: our mode, a ready mode or the hand-over switch)"
+                    ),
+                );
+            }
+            if mode == "prestream" {
+                if let Some(by) = self.handshake.handed_over_by() {
+                    self.event(now, "handover", format_args!("handed over: {by}"));
+                }
             }
         }
         if verdict.rule != self.prev_rule {

@@ -17,8 +17,9 @@ use xnav_proto::mav::{Encoder, OutFrame, SigningKey};
 const WRITE_TIMEOUT: Duration = Duration::from_secs(1);
 /// Read buffer: a few frames per wakeup.
 const READ_BUF: usize = 2048;
-/// udpin: a pinned autopilot silent this long may be re-pinned at a new endpoint (an
-/// autopilot or radio bridge restarted on another port); until then others are dropped.
+/// udpin with signing on: a pinned autopilot silent this long may be re-pinned at a new
+/// endpoint by a correctly signed frame (an autopilot or radio bridge restarted on another
+/// port); until then, and always without signing, others are dropped.
 const REPIN_AFTER_US: u64 = 10_000_000;
 /// The task beats at least this often while it serves a connection.
 pub(super) const BEAT_EVERY: Duration = Duration::from_millis(250);
@@ -276,10 +277,13 @@ impl LinkTask {
                     ) = (src, &mut conn)
                     {
                         // udpout listens to its configured peer only; a pin made at first
-                        // contact may move after a long silence.
+                        // contact may move after a long silence, and only with signing on
+                        // (then only a correctly signed frame can take the pin). Without
+                        // signing anyone could take it: it stays until xnavd is restarted.
                         let configured = matches!(self.address, Address::UdpOut(_));
                         let silent = now.saturating_sub(*last_from_peer_us) >= REPIN_AFTER_US;
-                        if src != *p && (configured || !silent) {
+                        let may_move = silent && self.signing.is_some();
+                        if src != *p && (configured || !may_move) {
                             let c = &mut rx.snapshot_mut().counters;
                             c.drop_other_endpoint += 1;
                             if c.drop_other_endpoint.is_power_of_two() {
@@ -348,8 +352,14 @@ impl LinkTask {
                     shared.snapshot.write(rx.snapshot());
                 }
                 Ev::Heartbeat => {
+                    let status = match shared.system_status.load(Ordering::Relaxed) {
+                        3 => MavState::MAV_STATE_STANDBY,
+                        5 => MavState::MAV_STATE_CRITICAL,
+                        6 => MavState::MAV_STATE_EMERGENCY,
+                        _ => MavState::MAV_STATE_ACTIVE,
+                    };
                     let hb = |enc: &mut Encoder, f: &mut OutFrame| {
-                        enc.heartbeat(MavState::MAV_STATE_ACTIVE, f);
+                        enc.heartbeat(status, f);
                         Stamp::Send
                     };
                     if let Err(why) = write_stamped(&mut conn, rx, shared, hb).await {

@@ -200,9 +200,12 @@ pub fn load_key(path: &Path) -> anyhow::Result<[u8; 32]> {
     Ok(key)
 }
 
+/// `MAV_STATE_ACTIVE`: what our HEARTBEAT says until the loop says otherwise.
+const MAV_STATE_ACTIVE: u8 = 4;
+
 /// What the link knows of the autopilot, as plain data (`xnav-logic`, which decides on it).
 pub use xnav_logic::vehicle::{
-    CommandAck, ExtendedState, HeartbeatInfo, LinkCounters, Rangefinder, StatusText,
+    CommandAck, ExtendedState, HeartbeatInfo, LinkCounters, Rangefinder, RcChannels, StatusText,
     VehicleSnapshot,
 };
 
@@ -239,6 +242,8 @@ struct Shared {
     setpoint_max_age_us: AtomicU64,
     setpoints_superseded: AtomicU64,
     setpoints_expired: AtomicU64,
+    /// `MAV_STATE` our HEARTBEAT reports, as the loop last set it.
+    system_status: std::sync::atomic::AtomicU8,
 }
 
 impl Shared {
@@ -400,6 +405,11 @@ impl LinkTx {
         false
     }
 
+    /// The `MAV_STATE` our HEARTBEAT reports from now on (one relaxed store).
+    pub fn set_system_status(&self, status: u8) {
+        self.shared.system_status.store(status, Ordering::Relaxed);
+    }
+
     /// The age limit of a setpoint at send time (µs): the loop's tick period.
     pub fn set_setpoint_max_age_us(&self, us: u64) {
         self.shared.setpoint_max_age_us.store(us, Ordering::Relaxed);
@@ -449,13 +459,25 @@ pub fn spawn(cfg: &LinkConfig, rt: &tokio::runtime::Handle) -> anyhow::Result<(L
         setpoint_max_age_us: AtomicU64::new(DEFAULT_SETPOINT_MAX_AGE_US),
         setpoints_superseded: AtomicU64::new(0),
         setpoints_expired: AtomicU64::new(0),
+        system_status: std::sync::atomic::AtomicU8::new(MAV_STATE_ACTIVE),
     });
     let guard = Arc::new(Guard(shared.clone()));
     if signing.is_none() {
-        tracing::warn!(
-            "MAVLink signing is OFF (no [link.signing]): any device on this link can send \
-             frames as the autopilot; provision a key on both sides (deploy/README.md)"
-        );
+        if matches!(address, Address::Serial { .. }) {
+            tracing::warn!(
+                "MAVLink signing is OFF (no [link.signing]): any device on this link can send \
+                 frames as the autopilot; provision a key on both sides (deploy/README.md)"
+            );
+        } else {
+            // A network link: anyone who can reach the port is heard, and behind a router
+            // everything shares one endpoint.
+            tracing::error!(
+                "MAVLink signing is OFF on a network link ({}): anyone who can reach it can \
+                 send frames as the autopilot and take the first pin; fly with \
+                 [link.signing] (deploy/README.md: signing on PX4 and ArduPilot)",
+                cfg.address
+            );
+        }
     }
     let task = io::LinkTask::new(cfg, address, signing);
     rt.spawn(task.run(shared.clone()));

@@ -8,13 +8,16 @@ use mavlink::dialects::common::{ATTITUDE_DATA, LOCAL_POSITION_NED_DATA, STATUSTE
 use mavlink::{MavlinkVersion, MessageData};
 
 use super::frame::{padded, FrameParser, RawFrame};
-use super::{CommandAck, ExtendedState, HeartbeatInfo, Rangefinder, StatusText, VehicleSnapshot};
+use super::{
+    CommandAck, ExtendedState, HeartbeatInfo, Rangefinder, RcChannels, StatusText, VehicleSnapshot,
+};
 use xnav_proto::mav::{compute_signature, signing_timestamp_now, NEW_STREAM_WINDOW, SIGNATURE_LEN};
 
 const MSG_HEARTBEAT: u32 = 0;
 const MSG_ATTITUDE: u32 = 30;
 const MSG_LOCAL_POSITION_NED: u32 = 32;
 const MSG_GLOBAL_POSITION_INT: u32 = 33;
+const MSG_RC_CHANNELS: u32 = 65;
 const MSG_COMMAND_ACK: u32 = 77;
 const MSG_DISTANCE_SENSOR: u32 = 132;
 /// `MAV_SENSOR_ROTATION_PITCH_270`: looking down.
@@ -230,6 +233,19 @@ impl Inner {
                         stamp_us: now_us,
                     });
                 }
+            }
+            // Raw layout: time_boot_ms u32, chan1..chan18_raw u16 (µs), chancount, rssi.
+            MSG_RC_CHANNELS => {
+                let p: [u8; 42] = padded(f.payload);
+                let mut raw_us = [0u16; 18];
+                for (i, v) in raw_us.iter_mut().enumerate() {
+                    *v = u16::from_le_bytes([p[4 + 2 * i], p[5 + 2 * i]]);
+                }
+                self.snap.rc = Some(RcChannels {
+                    raw_us,
+                    count: p[40],
+                    stamp_us: now_us,
+                });
             }
             // Raw layout: time_boot_ms u32, lat, lon, alt, relative_alt i32 (mm), ...
             MSG_GLOBAL_POSITION_INT => {

@@ -15,7 +15,7 @@ use xnavd::control::{loop_settings, ControlLoop};
 use xnavd::gcs::Gcs;
 use xnavd::handshake::Handshake;
 use xnavd::hw::{Clock, DepthSource, FlightLink, FrameBuf};
-use xnavd::link::{ExtendedState, HeartbeatInfo, VehicleSnapshot};
+use xnavd::link::{ExtendedState, HeartbeatInfo, RcChannels, VehicleSnapshot};
 use xnavd::recording::RecorderTx;
 
 /// `models/test-actor.onnx`.
@@ -192,6 +192,10 @@ pub struct FakeLink {
     pub other: Cell<u64>,
     pub accept: Cell<bool>,
     pub honour_mode_requests: Cell<bool>,
+    /// Calls to [`FakeLink::update`] so far.
+    pub updates: Cell<u32>,
+    /// The `MAV_STATE` the loop last set for our HEARTBEAT.
+    pub status: Cell<u8>,
 }
 
 impl FakeLink {
@@ -206,13 +210,26 @@ impl FakeLink {
             other: Cell::new(0),
             accept: Cell::new(true),
             honour_mode_requests: Cell::new(true),
+            updates: Cell::new(0),
+            status: Cell::new(0),
         }
     }
 
     /// Refresh the vehicle state at `now_us`: PX4 heartbeat in `custom_mode`, armed, in
-    /// the air (EXTENDED_SYS_STATE), and telemetry stamped `age_us` ago.
+    /// the air (EXTENDED_SYS_STATE), and telemetry stamped `age_us` ago. The pilot's
+    /// hand-over switch ([`HANDOVER_CHANNEL`]) reads low in the first update and high in
+    /// every later one: the pilot hands over once the loop has seen the vehicle.
     pub fn update(&self, now_us: u64, t: Telemetry, custom_mode: u32, telemetry_age_us: u64) {
+        let n = self.updates.get() + 1;
+        self.updates.set(n);
         let mut s = self.snap.get();
+        let mut raw_us = [1500u16; 18];
+        raw_us[usize::from(HANDOVER_CHANNEL) - 1] = if n > 1 { 1900 } else { 1000 };
+        s.rc = Some(RcChannels {
+            raw_us,
+            count: 16,
+            stamp_us: now_us,
+        });
         let count = s.heartbeat.map_or(0, |h| h.count) + 1;
         s.heartbeat = Some(HeartbeatInfo {
             custom_mode,
@@ -237,9 +254,12 @@ impl FakeLink {
         self.snap.set(s);
     }
 
-    /// The mode the heartbeat shows now.
+    /// The mode the heartbeat shows now (POSCTL before the first heartbeat: the pilot's).
     pub fn mode(&self) -> u32 {
-        self.snap.get().heartbeat.map_or(0, |h| h.custom_mode)
+        self.snap
+            .get()
+            .heartbeat
+            .map_or(PX4_POSCTL, |h| h.custom_mode)
     }
 }
 
@@ -252,6 +272,10 @@ impl Default for FakeLink {
 impl FlightLink for FakeLink {
     fn snapshot(&self) -> VehicleSnapshot {
         self.snap.get()
+    }
+
+    fn set_status(&self, status: u8) {
+        self.status.set(status);
     }
 
     fn try_send(&self, frame: &OutFrame) -> bool {
@@ -274,9 +298,12 @@ impl FlightLink for FakeLink {
                 let cmd = u16::from_le_bytes([p[28], p[29]]);
                 self.last_command_id.set(cmd);
                 if cmd == 176 && self.honour_mode_requests.get() {
+                    // PX4 numbers: main mode in param2, sub mode in param3.
+                    let f = |i: usize| f32::from_le_bytes([p[i], p[i + 1], p[i + 2], p[i + 3]]);
+                    let (main, sub) = (f(4) as u32, f(8) as u32);
                     let mut s = self.snap.get();
                     if let Some(h) = s.heartbeat.as_mut() {
-                        h.custom_mode = PX4_OFFBOARD;
+                        h.custom_mode = (main << 16) | (sub << 24);
                     }
                     self.snap.set(s);
                 }
@@ -285,6 +312,19 @@ impl FlightLink for FakeLink {
         }
         true
     }
+}
+
+/// The RC channel of the fake pilot's hand-over switch.
+pub const HANDOVER_CHANNEL: u8 = 8;
+
+/// The default configuration with the handshake the fake pilot expects: the mode is
+/// requested from POSCTL once the hand-over switch flips high.
+pub fn test_config() -> Config {
+    let mut c = Config::default();
+    c.handshake.engage = xnavd::handshake::Engage::Request;
+    c.handshake.ready_modes = vec![xnavd::handshake::ReadyMode::Posctl];
+    c.handshake.handover_switch_channel = HANDOVER_CHANNEL;
+    c
 }
 
 /// The loop as the daemon builds it, with fakes around it.

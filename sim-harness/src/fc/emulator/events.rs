@@ -30,6 +30,15 @@ impl FcEmulator {
                 }
                 self.set_mode(now, m, "pilot");
             }
+            EventKind::RcSwitch { channel, pwm } => {
+                self.note(
+                    now,
+                    "rc_switch",
+                    format!("pilot: RC channel {channel} to {pwm} us"),
+                );
+                self.rc[usize::from(*channel) - 1] = *pwm;
+                self.send_rc(now);
+            }
             EventKind::ArmTakeoff { height_m } => {
                 self.note(
                     now,
@@ -204,6 +213,9 @@ impl FcEmulator {
         }
         if ext_due {
             self.send_ext(s);
+        }
+        if self.rc_stream.due(now) {
+            self.send_rc(now);
         }
     }
 }

@@ -89,6 +89,35 @@ impl FcEmulator {
         }
     }
 
+    /// RC_CHANNELS: the pilot's radio (sticks centred, switches where the script put them).
+    pub(super) fn send_rc(&mut self, now: f64) {
+        let ms = ((now - self.boot_t).max(0.0) * 1000.0) as u32;
+        let c = self.rc;
+        self.push(&MavMessage::RC_CHANNELS(RC_CHANNELS_DATA {
+            time_boot_ms: ms,
+            chan1_raw: c[0],
+            chan2_raw: c[1],
+            chan3_raw: c[2],
+            chan4_raw: c[3],
+            chan5_raw: c[4],
+            chan6_raw: c[5],
+            chan7_raw: c[6],
+            chan8_raw: c[7],
+            chan9_raw: c[8],
+            chan10_raw: c[9],
+            chan11_raw: c[10],
+            chan12_raw: c[11],
+            chan13_raw: c[12],
+            chan14_raw: c[13],
+            chan15_raw: c[14],
+            chan16_raw: c[15],
+            chan17_raw: c[16],
+            chan18_raw: c[17],
+            chancount: 16,
+            rssi: 255,
+        }));
+    }
+
     pub(super) fn send_ext(&mut self, s: &VehicleState) {
         let landed = if !self.armed || s.on_ground {
             MavLandedState::MAV_LANDED_STATE_ON_GROUND
