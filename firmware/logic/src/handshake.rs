@@ -933,7 +933,15 @@ impl Handshake {
                 // RTL, a LAND, a mission; a ready mode such as PX4 Hold excepted): it is
                 // not ours to hold.
                 State::Prestream { .. } | State::Requesting { .. } | State::WaitPilot => {
-                    stream_zero = !autonomous
+                    stream_zero = !autonomous;
+                    // The pre-stream counts only while it is sent (PX4 wants a second of
+                    // it before OFFBOARD): it starts over after an autonomous phase such
+                    // as the take-off.
+                    if autonomous {
+                        if let State::Prestream { .. } = self.state {
+                            self.state = State::Prestream { since_us: now_us };
+                        }
+                    }
                 }
                 State::GoalHold { .. } | State::Handover { .. } => stream_zero = true,
                 _ => {}
