@@ -15,6 +15,8 @@
 //! success_radius_m = 2.0
 //! max_height_m = 12.0
 //! run_dir = "hil-run"     # per-episode files (see below); absent = none written
+//! model = "models/xnav-trees.onnx"  # the daemon's policy: a height-hold model's
+//!                         # hold_height_m becomes [world] flight_height_m (as in `eval`)
 //!
 //! [world]                 # sim_harness::world::WorldConfig
 //! kind = "stones"         # stones | trees | empty
@@ -158,6 +160,9 @@ pub struct XnavdSection {
     /// start it again at once with the same config (like systemd's `Restart=`); its log
     /// goes on in the same file. Times in increasing order.
     pub restart_after_s: Vec<f64>,
+    /// Stop the daemon (SIGTERM, as `systemctl stop` does) this many seconds after it was
+    /// started, while the episode goes on: the autopilot sees what it does on its way out.
+    pub stop_after_s: Option<f64>,
 }
 
 impl Default for XnavdSection {
@@ -170,6 +175,7 @@ impl Default for XnavdSection {
             stop_timeout_s: 5.0,
             wrapper: Vec::new(),
             restart_after_s: Vec::new(),
+            stop_after_s: None,
         }
     }
 }
@@ -218,6 +224,10 @@ pub struct FlyConfig {
     pub max_height_m: f32,
     /// Per-episode output files.
     pub run_dir: Option<PathBuf>,
+    /// The policy the daemon flies (relative to the fly config's directory): the world's
+    /// flight height (its start and goal height) follows the model's metadata, so a
+    /// height-hold model meets a goal at the height it holds.
+    pub model: Option<PathBuf>,
     /// `[world]`.
     pub world: WorldConfig,
     /// `[sim]`.
@@ -248,6 +258,7 @@ impl Default for FlyConfig {
             success_radius_m: 2.0,
             max_height_m: 12.0,
             run_dir: None,
+            model: None,
             world: WorldConfig::default(),
             sim: SimConfig::default(),
             camera: CameraConfig {
@@ -394,7 +405,7 @@ pub struct EpisodeModeChange {
 pub fn run(args: FlyArgs) -> Result<()> {
     let text = std::fs::read_to_string(&args.config)
         .with_context(|| format!("cannot read fly config {}", args.config.display()))?;
-    let cfg = FlyConfig::parse(&text)
+    let mut cfg = FlyConfig::parse(&text)
         .with_context(|| format!("bad fly config {}", args.config.display()))?;
     // `fly.toml` has the parent "" (not None): the current directory.
     let base_dir = args
@@ -403,6 +414,16 @@ pub fn run(args: FlyArgs) -> Result<()> {
         .filter(|p| !p.as_os_str().is_empty())
         .map(Path::to_path_buf)
         .unwrap_or_else(|| PathBuf::from("."));
+    if let Some(m) = &cfg.model {
+        let path = abs(&base_dir, m);
+        let policy = xnav_policy::Policy::load(&path)
+            .map_err(|e| anyhow::anyhow!("model {}: {e}", path.display()))?;
+        if let Some(h) = policy.meta().hold_height_m {
+            cfg.world.flight_height_m = h;
+        }
+        cfg.validate()
+            .with_context(|| format!("bad fly config {}", args.config.display()))?;
+    }
     if args.print_goal {
         let origin = cfg.external.as_ref().map_or([0.0; 3], |x| x.origin_ned);
         let mut out = std::io::stdout().lock();
@@ -564,7 +585,19 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
         let started = Instant::now();
         let mut restarts = cfg.xnavd.restart_after_s.iter().copied().peekable();
         let mut restart_error = None;
+        let mut stop_after = cfg.xnavd.stop_after_s;
         let r = hil.run(duration, &mut || {
+            if stop_after.is_some_and(|t| started.elapsed().as_secs_f64() >= t) {
+                stop_after = None;
+                if let Some(d) = daemon.as_ref() {
+                    let pid = d.child.id();
+                    d.terminate();
+                    eprintln!(
+                        "fly: sent SIGTERM to xnavd (pid {pid}) {:.2} s after its start",
+                        started.elapsed().as_secs_f64()
+                    );
+                }
+            }
             if last.elapsed() >= Duration::from_secs(5) {
                 last = Instant::now();
                 eprintln!("fly: episode {} running", ep + 1);

@@ -51,6 +51,11 @@ fn eval_summary_plot_and_record() {
         stderr.contains("[eval] 2/2 seed 6"),
         "progress on stderr: {stderr}"
     );
+    // Not a terminal: plain lines, no bar and no control characters.
+    assert!(
+        !stderr.contains(['\r', '\x1b']) && !stderr.contains("ETA"),
+        "plain progress lines off a terminal: {stderr:?}"
+    );
     let j = last_json(&out.stdout);
     let n = |k: &str| {
         j[k].as_f64()
@@ -210,4 +215,105 @@ fn eval_flies_a_two_action_model_with_height_hold_ceiling_and_depth_ablation() {
         }
     }
     assert!(ticks > 0);
+}
+
+/// On a terminal, stderr gets a bar with the time left (the episode lines above it), and
+/// stdout still holds exactly the one JSON summary line.
+#[test]
+fn eval_draws_a_bar_with_eta_on_a_terminal() {
+    use std::io::Read as _;
+    let pty = nix::pty::openpty(None, None).expect("openpty");
+    let mut master = std::fs::File::from(pty.master);
+    let reader = std::thread::spawn(move || {
+        let mut all = Vec::new();
+        let mut buf = [0u8; 4096];
+        // EIO once the child (the only holder of the slave) has gone.
+        while let Ok(n) = master.read(&mut buf) {
+            if n == 0 {
+                break;
+            }
+            all.extend_from_slice(&buf[..n]);
+        }
+        String::from_utf8_lossy(&all).into_owned()
+    });
+    let mut cmd = bin();
+    cmd.args([
+        "eval",
+        "--episodes",
+        "2",
+        "--seed",
+        "5",
+        "--density",
+        "0",
+        "--model",
+    ])
+    .arg(model())
+    .stderr(std::process::Stdio::from(std::fs::File::from(pty.slave)))
+    .stdout(std::process::Stdio::piped());
+    let out = cmd.output().unwrap();
+    drop(cmd);
+    let tty = reader.join().unwrap();
+    assert!(out.status.success(), "{tty}");
+    assert!(
+        tty.contains("[eval] 2/2 seed 6"),
+        "episode lines on the terminal: {tty:?}"
+    );
+    assert!(
+        tty.contains("ETA") && tty.contains("episodes"),
+        "a bar: {tty:?}"
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(stdout.lines().count(), 1, "stdout: {stdout:?}");
+    assert_eq!(last_json(&out.stdout)["episodes"], 2);
+}
+
+#[test]
+fn fly_takes_the_flight_height_from_the_model() {
+    // External-pose mode: `--print-goal` gives the start the SITL vehicle takes off to.
+    let dir = tempfile::tempdir().unwrap();
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+    let goal_z = |model: Option<&str>| -> (f64, f64) {
+        let cfg = dir.path().join("fly.toml");
+        let model = model.map_or(String::new(), |m| {
+            format!("model = \"{}\"\n", models.join(m).display())
+        });
+        std::fs::write(
+            &cfg,
+            format!("{model}[world]\nkind = \"trees\"\n\n[external]\n\n[xnavd]\nmode = \"none\"\n"),
+        )
+        .unwrap();
+        let out = bin()
+            .args(["fly", "--print-goal", "--config"])
+            .arg(&cfg)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let g = last_json(&out.stdout);
+        (
+            g["start_local_ned"][2].as_f64().unwrap(),
+            g["ned"][2].as_f64().unwrap(),
+        )
+    };
+    // The world's default height; the 3-action model flies its own height.
+    assert_eq!(goal_z(None), (-2.0, -2.0));
+    assert_eq!(goal_z(Some("xnav-actor.onnx")), (-2.0, -2.0));
+    // The 2-action trees model holds 5 m: start and goal at 5 m.
+    assert_eq!(goal_z(Some("xnav-trees.onnx")), (-5.0, -5.0));
+    // A model that does not load is a clear error.
+    std::fs::write(
+        dir.path().join("fly.toml"),
+        "model = \"missing.onnx\"\n[external]\n\n[xnavd]\nmode = \"none\"\n",
+    )
+    .unwrap();
+    let out = bin()
+        .args(["fly", "--print-goal", "--config"])
+        .arg(dir.path().join("fly.toml"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("missing.onnx"));
 }

@@ -322,6 +322,35 @@ fn unknown_message_ids_are_skipped_and_counted() {
     assert_eq!(rx.snapshot().counters.drop_unknown_msg, 1);
 }
 
+/// Regression (flown against ArduCopter SITL): messages of another dialect with frame
+/// markers in their payload are rescanned byte by byte (a real frame could hide there),
+/// and every marker inside counted as a bad CRC, ~2 600 a flight on a clean link. They are
+/// skipped bytes now; a bad CRC is a damaged frame.
+#[test]
+fn markers_inside_an_unknown_message_are_not_bad_crcs() {
+    let good = frame(&hb_px4(6, 0, true), 1, 1, 0);
+    // A v2 frame of message id 0x00AB12 (not in the dialect), 20 payload bytes full of
+    // v1 and v2 start markers, a CRC we cannot check.
+    let mut unknown = vec![0xFD, 20, 0, 0, 3, 1, 1, 0x12, 0xAB, 0x00];
+    for i in 0..20 {
+        unknown.push(if i % 2 == 0 { 0xFD } else { 0xFE });
+    }
+    unknown.extend_from_slice(&[0xFD, 0xFE]);
+    let mut stream = Vec::new();
+    for _ in 0..10 {
+        stream.extend_from_slice(&unknown);
+        stream.extend_from_slice(&good);
+    }
+    let mut rx = RxState::new((1, 1), None);
+    assert_eq!(rx.feed(&stream, 0), 10, "every heartbeat delivered");
+    let c = rx.snapshot().counters;
+    assert_eq!(c.drop_unknown_msg, 10);
+    assert_eq!(
+        c.drop_bad_crc, 0,
+        "markers inside a skipped frame are no frames"
+    );
+}
+
 #[test]
 fn signing_on_requires_valid_fresh_signatures() {
     let key = test_key();
@@ -470,4 +499,72 @@ fn a_downward_distance_sensor_is_the_rangefinder_and_others_are_not() {
     rx.feed(&frame(&far, 1, 1, 2), 9);
     let r = rx.snapshot().rangefinder.expect("rangefinder");
     assert_eq!(r.height_m(9, 200_000), None, "out of range says nothing");
+}
+
+/// 16 KB of ArduCopter SITL 4.7-dev's SERIAL0 (TCP) stream, cut at frame boundaries: 377
+/// frames, 171 of common-dialect messages and 206 of ArduPilot's own (AHRS2 67, SIMSTATE
+/// 66, ESC_TELEMETRY_1_TO_4 66, MEMINFO 7), whose payloads hold marker bytes.
+const ARDUCOPTER_STREAM: &[u8] = include_bytes!("vectors/arducopter-serial0.bin");
+
+#[test]
+fn an_ardupilot_stream_has_no_bad_crc_and_its_own_messages_count_as_unknown() {
+    for chunk in [1, 7, 512, 4096, ARDUCOPTER_STREAM.len()] {
+        let mut p = FrameParser::new();
+        let mut got = 0u64;
+        for c in ARDUCOPTER_STREAM.chunks(chunk) {
+            p.push(c, |_| got += 1);
+        }
+        let c = p.counters();
+        assert_eq!(
+            (got, c.frames, c.bad_crc),
+            (171, 171, 0),
+            "chunks of {chunk} bytes: {c:?}"
+        );
+        // Most unknown frames are counted once; a false marker inside one can wait for
+        // bytes until the next good frame, and unknown frames in between are then passed
+        // over uncounted (never a good one).
+        assert!(
+            (50..=206).contains(&c.unknown_msg),
+            "chunks of {chunk}: {c:?}"
+        );
+    }
+}
+
+#[test]
+fn a_frame_starting_inside_an_unknown_one_is_still_found() {
+    // An unknown message's frame cut short by a real heartbeat: the heartbeat is found,
+    // the unknown frame counted once, no bad CRC.
+    let good = frame(&hb_px4(6, 0, true), 1, 1, 0);
+    let mut unknown = good.clone();
+    unknown[1] = 40; // claims 40 payload bytes
+    unknown[7] = 178; // AHRS2: ArduPilot's dialect
+    unknown.truncate(14);
+    let mut stream = unknown;
+    stream.extend_from_slice(&good);
+    stream.extend_from_slice(&[0u8; 64]);
+    let mut p = FrameParser::new();
+    let mut got = 0;
+    p.push(&stream, |_| got += 1);
+    assert_eq!(got, 1);
+    assert_eq!((p.counters().unknown_msg, p.counters().bad_crc), (1, 0));
+}
+
+#[test]
+fn rc_channels_reach_the_snapshot() {
+    use mavlink::dialects::common::{MavMessage, RC_CHANNELS_DATA};
+    let rc = MavMessage::RC_CHANNELS(RC_CHANNELS_DATA {
+        time_boot_ms: 5,
+        chan1_raw: 1500,
+        chan8_raw: 1900,
+        chancount: 16,
+        rssi: 255,
+        ..RC_CHANNELS_DATA::default()
+    });
+    let mut rx = RxState::new((1, 1), None);
+    assert_eq!(rx.feed(&frame(&rc, 1, 1, 0), 7), 1);
+    let got = rx.snapshot().rc.expect("RC_CHANNELS decoded");
+    assert_eq!(got.channel_us(8), Some(1900));
+    assert_eq!(got.channel_us(1), Some(1500));
+    assert_eq!(got.channel_us(17), None, "beyond chancount");
+    assert_eq!(got.stamp_us, 7);
 }
