@@ -85,7 +85,7 @@ pub struct Td3Args {
     pub critic_width: usize,
     /// Reward of a crash or leaving the area instead of the equation's continuous part
     /// (off by default: the paper's reward).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub terminal_penalty: Option<f32>,
     /// TD3+BC anchor weight to the starting actor (0 = plain TD3).
     #[arg(long, default_value_t = 0.0)]
