@@ -14,8 +14,8 @@ Tune's results hold each trial's learning curve. The sweep itself is the Tuner's
 a result depends on the training seed is what such a sweep is for.
 
 Why CEM and not the paper's TD3: a trial here must fit in seconds to minutes on a CPU
-worker, and the env is what is being scaled; a TD3 trial (`models/train/td3_head.py`,
-needs torch) plugs into the same `trial` function.
+worker, and the env is what is being scaled; a TD3 trial (`xnav-train td3`, a command
+line per trial) plugs into the same `trial` function.
 
 Last stdout line: JSON with each trial's training seed, spread, curve (per iteration:
 `train_return`, `val_success_rate`, `val_crash_rate`) and final parameters, and the

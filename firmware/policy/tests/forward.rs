@@ -373,10 +373,20 @@ fn a_trunk_on_the_right_is_explained_by_the_right_half_features_and_its_own_pixe
     let mut e = Explanation::new();
     p.explain(&d, &state, &mut e);
     let yaw = 1; // 2-action model: [v_xy, yaw_rate]
-    assert!(e.action[yaw] < e.reference_action[yaw] - 0.05, "turns left: {:?}", e.action);
+    assert!(
+        e.action[yaw] < e.reference_action[yaw] - 0.05,
+        "turns left: {:?}",
+        e.action
+    );
     let right: f32 = e.head_shap[yaw][..4].iter().map(|v| v.abs()).sum();
-    let left: f32 = e.head_shap[yaw][4..CNN_FEATURES].iter().map(|v| v.abs()).sum();
-    assert!(right > 4.0 * left, "yaw attribution: right-half features {right}, left-half {left}");
+    let left: f32 = e.head_shap[yaw][4..CNN_FEATURES]
+        .iter()
+        .map(|v| v.abs())
+        .sum();
+    assert!(
+        right > 4.0 * left,
+        "yaw attribution: right-half features {right}, left-half {left}"
+    );
     let cam = &e.shap_cam[yaw];
     let (mut on, mut all) = (0.0f32, 0.0f32);
     let mut best = (0.0f32, 0usize);
@@ -390,6 +400,13 @@ fn a_trunk_on_the_right_is_explained_by_the_right_half_features_and_its_own_pixe
             best = (v.abs(), col);
         }
     }
-    assert!((15..19).contains(&best.1), "SHAP-CAM peak in column {} of 25", best.1);
-    assert!(on > 0.6 * all, "SHAP-CAM on the trunk's columns: {on} of {all}");
+    assert!(
+        (15..19).contains(&best.1),
+        "SHAP-CAM peak in column {} of 25",
+        best.1
+    );
+    assert!(
+        on > 0.6 * all,
+        "SHAP-CAM on the trunk's columns: {on} of {all}"
+    );
 }

@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use sim_harness::episode::{EpisodeConfig, Env};
+use sim_harness::episode::{Env, EpisodeConfig};
 use sim_harness::eval::{EvalArgs, Summary};
 use sim_harness::world::WorldKind;
 
@@ -56,8 +56,13 @@ impl Task {
     pub fn episode_config(self, ceiling: Option<f32>) -> EpisodeConfig {
         let mut cfg = EpisodeConfig::default();
         cfg.world.kind = self.world();
-        let meta = crate::export::meta_for(self.actions(), self.hold_height_m(), &[0.0; xnav_policy::DEPTH_LEN], Default::default())
-            .expect("the task's own metadata is valid");
+        let meta = crate::export::meta_for(
+            self.actions(),
+            self.hold_height_m(),
+            &[0.0; xnav_policy::DEPTH_LEN],
+            Default::default(),
+        )
+        .expect("the task's own metadata is valid");
         let mut cfg = cfg.with_model_meta(&meta);
         if let Some(c) = ceiling {
             cfg.max_height_m = c;
@@ -87,7 +92,14 @@ struct EvalCli {
 
 /// Fly `model` with `sim-harness eval`'s code (the firmware's policy engine) on `episodes`
 /// seeds from `seed`.
-pub fn judge(model: &Path, task: Task, seed: u64, episodes: u32, ceiling: Option<f32>, jobs: u32) -> Result<Summary> {
+pub fn judge(
+    model: &Path,
+    task: Task,
+    seed: u64,
+    episodes: u32,
+    ceiling: Option<f32>,
+    jobs: u32,
+) -> Result<Summary> {
     let mut argv: Vec<String> = vec![
         "eval".into(),
         "--model".into(),
@@ -200,11 +212,19 @@ pub struct CurvePoint {
 
 /// Write the curve as CSV and PNG (`curve.csv`, `curve.png` in `dir`).
 pub fn write_curve(dir: &Path, title: &str, pts: &[CurvePoint]) -> Result<()> {
-    let mut csv = String::from("point,env_steps,grad_steps,train_metric,success,crash,other,wall_s\n");
+    let mut csv =
+        String::from("point,env_steps,grad_steps,train_metric,success,crash,other,wall_s\n");
     for p in pts {
         csv += &format!(
             "{},{},{},{:.6},{:.4},{:.4},{:.4},{:.1}\n",
-            p.point, p.env_steps, p.grad_steps, p.train_metric, p.success, p.crash, p.other, p.wall_s
+            p.point,
+            p.env_steps,
+            p.grad_steps,
+            p.train_metric,
+            p.success,
+            p.crash,
+            p.other,
+            p.wall_s
         );
     }
     std::fs::write(dir.join("curve.csv"), csv).context("curve.csv")?;
@@ -217,7 +237,10 @@ static FONT: &[u8] = include_bytes!("../../../firmware/xnav/assets/fonts/DejaVuS
 fn plot_curve(path: &Path, title: &str, pts: &[CurvePoint]) -> Result<()> {
     use plotters::prelude::*;
     static FONT_OK: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    let ok = *FONT_OK.get_or_init(|| plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, FONT).is_ok());
+    let ok = *FONT_OK.get_or_init(|| {
+        plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, FONT)
+            .is_ok()
+    });
     anyhow::ensure!(ok, "the bundled font could not be loaded");
     let root = BitMapBackend::new(path, (900, 500)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -242,12 +265,18 @@ fn plot_curve(path: &Path, title: &str, pts: &[CurvePoint]) -> Result<()> {
     ];
     for (name, color, f) in series {
         chart
-            .draw_series(LineSeries::new(pts.iter().map(|p| (p.env_steps as f64, 100.0 * f(p))), &color))
+            .draw_series(LineSeries::new(
+                pts.iter().map(|p| (p.env_steps as f64, 100.0 * f(p))),
+                &color,
+            ))
             .map_err(|e| anyhow::anyhow!("{e}"))?
             .label(name)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
         chart
-            .draw_series(pts.iter().map(|p| Circle::new((p.env_steps as f64, 100.0 * f(p)), 3, color.filled())))
+            .draw_series(
+                pts.iter()
+                    .map(|p| Circle::new((p.env_steps as f64, 100.0 * f(p)), 3, color.filled())),
+            )
             .map_err(|e| anyhow::anyhow!("{e}"))?;
     }
     chart
@@ -260,9 +289,14 @@ fn plot_curve(path: &Path, title: &str, pts: &[CurvePoint]) -> Result<()> {
     Ok(())
 }
 
-/// The commit the trainer was built from (with `-dirty` when the tree had changes), as
-/// the repository says it now.
+/// The commit the trainer ran from (with `-dirty` when the tree had changes), read once
+/// when a run starts, so every file of a run names the same commit.
 pub fn git_commit() -> String {
+    static AT_START: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    AT_START.get_or_init(git_commit_now).clone()
+}
+
+fn git_commit_now() -> String {
     let run = |args: &[&str]| {
         std::process::Command::new("git")
             .args(args)
@@ -272,7 +306,8 @@ pub fn git_commit() -> String {
             .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
     };
     let head = run(&["rev-parse", "HEAD"]).unwrap_or_else(|| "unknown".into());
-    let dirty = run(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
+    let dirty =
+        run(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
     if dirty {
         format!("{head}-dirty")
     } else {

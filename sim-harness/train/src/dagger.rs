@@ -39,13 +39,20 @@ impl Dataset {
     }
     /// Add one sample.
     pub fn push(&mut self, depth: &[f32], state: &[f32; 6], target: [f32; 3]) {
-        self.depth.extend(depth.iter().map(|v| (v.clamp(0.0, 1.0) * 65535.0).round() as u16));
+        self.depth.extend(
+            depth
+                .iter()
+                .map(|v| (v.clamp(0.0, 1.0) * 65535.0).round() as u16),
+        );
         self.state.push(*state);
         self.target.push(target);
     }
     /// Depth of sample `i` into `out`.
     pub fn depth_into(&self, i: usize, out: &mut [f32]) {
-        for (o, q) in out.iter_mut().zip(&self.depth[i * DEPTH_LEN..(i + 1) * DEPTH_LEN]) {
+        for (o, q) in out
+            .iter_mut()
+            .zip(&self.depth[i * DEPTH_LEN..(i + 1) * DEPTH_LEN])
+        {
             *o = *q as f32 / 65535.0;
         }
     }
@@ -140,7 +147,8 @@ pub fn fit(
     let mut tail_n = 0usize;
     let mut ge = vec![0.0f32; actor.enc.len()];
     let mut gh = vec![0.0f32; actor.head.p.len()];
-    let mut workers: Vec<(EncCache, crate::net::MlpCache, Vec<f32>, Vec<f32>, Vec<f32>)> = (0..threads)
+    let mut workers: Vec<(EncCache, crate::net::MlpCache, Vec<f32>, Vec<f32>, Vec<f32>)> = (0
+        ..threads)
         .map(|_| {
             (
                 EncCache::default(),
@@ -185,7 +193,9 @@ pub fn fit(
                     })
                 })
                 .collect();
-            hs.into_iter().map(|h| h.join().unwrap_or(f64::NAN)).collect()
+            hs.into_iter()
+                .map(|h| h.join().unwrap_or(f64::NAN))
+                .collect()
         });
         ge.fill(0.0);
         gh.fill(0.0);
@@ -269,7 +279,10 @@ fn beta_of(round: u32) -> f32 {
 }
 
 /// Provenance shared by every file a run writes.
-pub fn provenance(stage: &str, extra: serde_json::Value) -> serde_json::Map<String, serde_json::Value> {
+pub fn provenance(
+    stage: &str,
+    extra: serde_json::Value,
+) -> serde_json::Map<String, serde_json::Value> {
     let mut m = serde_json::Map::new();
     m.insert("trainer".into(), format!("xnav-train {stage}").into());
     m.insert("command".into(), common::command_line().into());
@@ -282,7 +295,12 @@ pub fn provenance(stage: &str, extra: serde_json::Value) -> serde_json::Map<Stri
 }
 
 /// Export `actor` for `task` with provenance.
-pub fn export_actor(path: &Path, actor: &Actor, task: Task, prov: serde_json::Map<String, serde_json::Value>) -> Result<()> {
+pub fn export_actor(
+    path: &Path,
+    actor: &Actor,
+    task: Task,
+    prov: serde_json::Map<String, serde_json::Value>,
+) -> Result<()> {
     let env = task.env(None)?;
     let reference = env.reference_depth().map_err(anyhow::Error::msg)?;
     let meta = export::meta_for(task.actions(), task.hold_height_m(), &reference[..], prov)?;
@@ -293,8 +311,10 @@ pub fn export_actor(path: &Path, actor: &Actor, task: Task, prov: serde_json::Ma
 pub fn run(a: &DaggerArgs) -> Result<PathBuf> {
     let out = common::out_dir(&a.out)?;
     let tp: TeacherParams = match &a.teacher {
-        Some(p) => serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?)
-            .with_context(|| format!("bad teacher params {}", p.display()))?,
+        Some(p) => serde_json::from_str(
+            &std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?,
+        )
+        .with_context(|| format!("bad teacher params {}", p.display()))?,
         None => TeacherParams::default(),
     };
     let mut teacher = Teacher::new(tp.clone(), a.task.actions());
@@ -302,7 +322,10 @@ pub fn run(a: &DaggerArgs) -> Result<PathBuf> {
     let mut env = a.task.env(ceiling)?;
     let mut rng = ChaCha8Rng::seed_from_u64(a.seed);
     let mut actor = Actor::new(a.task.actions(), signed_halves_gain(), &mut rng);
-    let mut opt = (Adam::new(actor.enc.len(), a.lr), Adam::new(actor.head.p.len(), a.lr));
+    let mut opt = (
+        Adam::new(actor.enc.len(), a.lr),
+        Adam::new(actor.head.p.len(), a.lr),
+    );
     let fs = FitSettings {
         batch: a.batch,
         lr: a.lr,
@@ -314,10 +337,17 @@ pub fn run(a: &DaggerArgs) -> Result<PathBuf> {
     let t0 = Instant::now();
     let (mut env_steps, mut grad_steps) = (0u64, 0u64);
     let total_grad = a.fit_steps0 + a.fit_steps * a.rounds as usize;
-    let mut prog = Progress::new(&format!("dagger {} seed {}", a.task.world_name(), a.seed), total_grad as u64);
+    let mut prog = Progress::new(
+        &format!("dagger {} seed {}", a.task.world_name(), a.seed),
+        total_grad as u64,
+    );
     let mut best: Option<(f64, f64, u32)> = None;
     use std::io::Write as _;
-    writeln!(log, "{}", serde_json::json!({"event": "start", "command": common::command_line(), "commit": common::git_commit(), "teacher": tp}))?;
+    writeln!(
+        log,
+        "{}",
+        serde_json::json!({"event": "start", "command": common::command_line(), "commit": common::git_commit(), "teacher": tp})
+    )?;
     for round in 0..=a.rounds {
         let beta = beta_of(round);
         let (mut succ, mut crash) = (0u32, 0u32);
@@ -325,13 +355,25 @@ pub fn run(a: &DaggerArgs) -> Result<PathBuf> {
         for e in 0..a.episodes {
             let seed = a.train_seed0 + round as u64 * 10_000 + e as u64;
             let student = (round > 0).then_some(&actor);
-            let r = rollout(&mut env, seed, &mut teacher, student, Driver::Mixed { beta }, &mut rng, Some(&mut data))?;
+            let r = rollout(
+                &mut env,
+                seed,
+                &mut teacher,
+                student,
+                Driver::Mixed { beta },
+                &mut rng,
+                Some(&mut data),
+            )?;
             env_steps += r.steps as u64;
             succ += (r.outcome == Some(Outcome::Success)) as u32;
             crash += (r.outcome == Some(Outcome::Crash)) as u32;
         }
         let roll_s = tr.elapsed().as_secs_f64();
-        let steps = if round == 0 { a.fit_steps0 } else { a.fit_steps };
+        let steps = if round == 0 {
+            a.fit_steps0
+        } else {
+            a.fit_steps
+        };
         let tf = Instant::now();
         let loss = fit(&mut actor, &mut opt, &data, steps, &fs, &mut rng, &mut prog);
         grad_steps += steps as u64;
@@ -342,7 +384,10 @@ pub fn run(a: &DaggerArgs) -> Result<PathBuf> {
             serde_json::json!({"task": a.task, "seed": a.seed, "round": round, "train_seeds": format!("{}+r*10000+e, e<{}", a.train_seed0, a.episodes), "validation_seeds": format!("{}..{}", a.val_seed0, a.val_seed0 + a.val_episodes as u64 - 1), "env_steps": env_steps, "grad_steps": grad_steps}),
         );
         export_actor(&onnx, &actor, a.task, prov)?;
-        std::fs::write(out.join(format!("round{round}.json")), export::checkpoint_json(&actor).to_string())?;
+        std::fs::write(
+            out.join(format!("round{round}.json")),
+            export::checkpoint_json(&actor).to_string(),
+        )?;
         let tv = Instant::now();
         let v = common::judge(&onnx, a.task, a.val_seed0, a.val_episodes, ceiling, 1)?;
         let val_s = tv.elapsed().as_secs_f64();
@@ -370,7 +415,16 @@ pub fn run(a: &DaggerArgs) -> Result<PathBuf> {
             v.episodes - v.success - v.crash
         );
         curve.push(point);
-        common::write_curve(&out, &format!("DAgger {} seed {} (validation {} episodes)", a.task.world_name(), a.seed, a.val_episodes), &curve)?;
+        common::write_curve(
+            &out,
+            &format!(
+                "DAgger {} seed {} (validation {} episodes)",
+                a.task.world_name(),
+                a.seed,
+                a.val_episodes
+            ),
+            &curve,
+        )?;
         let key = (v.success_rate, -v.crash_rate, round);
         if best.is_none_or(|b| (key.0, key.1) > (b.0, b.1)) {
             best = Some(key);
@@ -380,8 +434,15 @@ pub fn run(a: &DaggerArgs) -> Result<PathBuf> {
     let sel = out.join("best.onnx");
     std::fs::copy(out.join(format!("round{br}.onnx")), &sel)?;
     std::fs::copy(out.join(format!("round{br}.json")), out.join("best.json"))?;
-    writeln!(log, "{}", serde_json::json!({"event": "selected", "round": br, "success": bs, "crash": -bc, "wall_s": t0.elapsed().as_secs_f64()}))?;
-    eprintln!("selected round {br}: validation success {bs:.3} crash {:.3}", -bc);
+    writeln!(
+        log,
+        "{}",
+        serde_json::json!({"event": "selected", "round": br, "success": bs, "crash": -bc, "wall_s": t0.elapsed().as_secs_f64()})
+    )?;
+    eprintln!(
+        "selected round {br}: validation success {bs:.3} crash {:.3}",
+        -bc
+    );
     Ok(sel)
 }
 
@@ -406,13 +467,27 @@ pub struct TeacherArgs {
 }
 
 /// Fly the planner alone; returns (success, crash, episodes).
-pub fn fly_teacher(task: Task, tp: &TeacherParams, seed0: u64, episodes: u32, ceiling: Option<f32>) -> Result<(u32, u32, u32, u64)> {
+pub fn fly_teacher(
+    task: Task,
+    tp: &TeacherParams,
+    seed0: u64,
+    episodes: u32,
+    ceiling: Option<f32>,
+) -> Result<(u32, u32, u32, u64)> {
     let mut teacher = Teacher::new(tp.clone(), task.actions());
     let mut env = task.env(ceiling)?;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let (mut s, mut c, mut steps) = (0, 0, 0u64);
     for e in 0..episodes {
-        let r = rollout(&mut env, seed0 + e as u64, &mut teacher, None, Driver::Mixed { beta: 1.0 }, &mut rng, None)?;
+        let r = rollout(
+            &mut env,
+            seed0 + e as u64,
+            &mut teacher,
+            None,
+            Driver::Mixed { beta: 1.0 },
+            &mut rng,
+            None,
+        )?;
         s += (r.outcome == Some(Outcome::Success)) as u32;
         c += (r.outcome == Some(Outcome::Crash)) as u32;
         steps += r.steps as u64;
@@ -454,7 +529,16 @@ pub struct SearchArgs {
     pub out: PathBuf,
 }
 
-const SEARCHED: [&str; 8] = ["k_avoid", "k_goal", "goal_gate", "k_tie", "cruise", "brake", "range_m", "stop_m"];
+const SEARCHED: [&str; 8] = [
+    "k_avoid",
+    "k_goal",
+    "goal_gate",
+    "k_tie",
+    "cruise",
+    "brake",
+    "range_m",
+    "stop_m",
+];
 
 fn get(p: &TeacherParams, k: &str) -> f32 {
     match k {
@@ -495,7 +579,10 @@ pub fn search(a: &SearchArgs) -> Result<TeacherParams> {
         mean.levels_m = vec![-1.1, 0.0, 1.1];
     }
     let ceiling = a.ceiling.or(a.task.default_ceiling());
-    let mut sd: Vec<f32> = SEARCHED.iter().map(|k| 0.25 * get(&mean, k).abs().max(0.2)).collect();
+    let mut sd: Vec<f32> = SEARCHED
+        .iter()
+        .map(|k| 0.25 * get(&mean, k).abs().max(0.2))
+        .collect();
     let mut rng = ChaCha8Rng::seed_from_u64(a.seed);
     let mut best = (f64::NEG_INFINITY, mean.clone());
     let mut prog = Progress::new("teacher search", (a.iters * a.pop) as u64);
@@ -527,7 +614,12 @@ pub fn search(a: &SearchArgs) -> Result<TeacherParams> {
         if scored[0].0 > best.0 {
             best = (scored[0].0, scored[0].1.clone());
         }
-        eprintln!("\niter {it}: best {:.3} elite mean {:.3} {}", scored[0].0, elite.iter().map(|e| e.0).sum::<f64>() / elite.len() as f64, serde_json::to_string(&mean)?);
+        eprintln!(
+            "\niter {it}: best {:.3} elite mean {:.3} {}",
+            scored[0].0,
+            elite.iter().map(|e| e.0).sum::<f64>() / elite.len() as f64,
+            serde_json::to_string(&mean)?
+        );
     }
     std::fs::write(&a.out, serde_json::to_string_pretty(&best.1)?)?;
     Ok(best.1)

@@ -87,7 +87,10 @@ pub fn meta_for(
     reference_depth: &[f32],
     provenance: serde_json::Map<String, serde_json::Value>,
 ) -> Result<ModelMeta> {
-    anyhow::ensure!(ActionSet::from_len(actions).is_some(), "2 or 3 actions, not {actions}");
+    anyhow::ensure!(
+        ActionSet::from_len(actions).is_some(),
+        "2 or 3 actions, not {actions}"
+    );
     let mut meta = ModelMeta::assumed_for_plain(ActionSet::Full);
     if actions == 2 {
         meta.actions.remove(1);
@@ -104,13 +107,23 @@ pub fn meta_for(
 pub fn actor_model(actor: &Actor, meta: &ModelMeta) -> Result<ModelProto> {
     let mut nodes = Vec::new();
     let mut inits = vec![ftensor("depth_gain", &[1, 1, 80, 100], &actor.gain)];
-    nodes.push(node("Mul", "depth_gain_mul", &["depth", "depth_gain"], &["gained"], vec![]));
+    nodes.push(node(
+        "Mul",
+        "depth_gain_mul",
+        &["depth", "depth_gain"],
+        &["gained"],
+        vec![],
+    ));
     let mut cur = "gained".to_string();
     for l in 0..3 {
         let (wo, bo, cin) = conv_offsets(l);
         let wn = format!("cnn.block{}.conv.weight", l + 1);
         let bn = format!("cnn.block{}.conv.bias", l + 1);
-        inits.push(ftensor(&wn, &[CH as i64, cin as i64, 3, 3], &actor.enc[wo..bo]));
+        inits.push(ftensor(
+            &wn,
+            &[CH as i64, cin as i64, 3, 3],
+            &actor.enc[wo..bo],
+        ));
         inits.push(ftensor(&bn, &[CH as i64], &actor.enc[bo..bo + CH]));
         let (z, a, p) = (format!("conv{l}"), format!("relu{l}"), format!("pool{l}"));
         nodes.push(node(
@@ -126,7 +139,13 @@ pub fn actor_model(actor: &Actor, meta: &ModelMeta) -> Result<ModelProto> {
                 ints("strides", &[1, 1]),
             ],
         ));
-        nodes.push(node("Relu", &format!("cnn.block{}.relu", l + 1), &[&z], &[&a], vec![]));
+        nodes.push(node(
+            "Relu",
+            &format!("cnn.block{}.relu", l + 1),
+            &[&z],
+            &[&a],
+            vec![],
+        ));
         nodes.push(node(
             "MaxPool",
             &format!("cnn.block{}.pool", l + 1),
@@ -141,9 +160,27 @@ pub fn actor_model(actor: &Actor, meta: &ModelMeta) -> Result<ModelProto> {
         ));
         cur = p;
     }
-    nodes.push(node("GlobalAveragePool", "cnn.gap", &[&cur], &["gap"], vec![]));
-    nodes.push(node("Flatten", "cnn.flatten", &["gap"], &["cnn"], vec![int("axis", 1)]));
-    nodes.push(node("Concat", "concat", &["cnn", "state"], &["h0"], vec![int("axis", 1)]));
+    nodes.push(node(
+        "GlobalAveragePool",
+        "cnn.gap",
+        &[&cur],
+        &["gap"],
+        vec![],
+    ));
+    nodes.push(node(
+        "Flatten",
+        "cnn.flatten",
+        &["gap"],
+        &["cnn"],
+        vec![int("axis", 1)],
+    ));
+    nodes.push(node(
+        "Concat",
+        "concat",
+        &["cnn", "state"],
+        &["h0"],
+        vec![int("axis", 1)],
+    ));
     let head = &actor.head;
     let nl = head.sizes.len() - 1;
     let mut cur = "h0".to_string();
@@ -176,9 +213,19 @@ pub fn actor_model(actor: &Actor, meta: &ModelMeta) -> Result<ModelProto> {
                 int("transB", 1),
             ],
         ));
-        let out = if l + 1 < nl { format!("h{}", l + 1) } else { "action".into() };
+        let out = if l + 1 < nl {
+            format!("h{}", l + 1)
+        } else {
+            "action".into()
+        };
         let op = if l + 1 < nl { "Relu" } else { "Tanh" };
-        nodes.push(node(op, &format!("head.act{}", l + 1), &[&u], &[&out], vec![]));
+        nodes.push(node(
+            op,
+            &format!("head.act{}", l + 1),
+            &[&u],
+            &[&out],
+            vec![],
+        ));
         cur = out;
     }
     let meta_json = serde_json::to_string(meta).context("metadata to JSON")?;
@@ -212,7 +259,8 @@ pub fn write_onnx(path: &Path, actor: &Actor, meta: &ModelMeta) -> Result<()> {
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).ok();
     }
-    std::fs::write(path, m.encode_to_vec()).with_context(|| format!("cannot write {}", path.display()))
+    std::fs::write(path, m.encode_to_vec())
+        .with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// The actor's weights as JSON (a checkpoint the trainer reads back).
@@ -229,12 +277,16 @@ pub fn checkpoint_json(actor: &Actor) -> serde_json::Value {
 
 /// Read a checkpoint written by [`checkpoint_json`].
 pub fn actor_from_checkpoint(path: &Path) -> Result<Actor> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("bad checkpoint {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("bad checkpoint {}", path.display()))?;
     let f = |k: &str| -> Result<Vec<f32>> {
-        serde_json::from_value(v[k].clone()).with_context(|| format!("{}: field {k}", path.display()))
+        serde_json::from_value(v[k].clone())
+            .with_context(|| format!("{}: field {k}", path.display()))
     };
-    let sizes: Vec<usize> = serde_json::from_value(v["head_sizes"].clone()).context("head_sizes")?;
+    let sizes: Vec<usize> =
+        serde_json::from_value(v["head_sizes"].clone()).context("head_sizes")?;
     let actor = Actor {
         gain: f("gain")?,
         enc: f("enc")?,
@@ -244,7 +296,15 @@ pub fn actor_from_checkpoint(path: &Path) -> Result<Actor> {
             p: f("head")?,
         },
     };
-    anyhow::ensure!(actor.enc.len() == crate::net::ENC_PARAMS, "{}: encoder size", path.display());
-    anyhow::ensure!(actor.gain.len() == xnav_policy::DEPTH_LEN, "{}: gain size", path.display());
+    anyhow::ensure!(
+        actor.enc.len() == crate::net::ENC_PARAMS,
+        "{}: encoder size",
+        path.display()
+    );
+    anyhow::ensure!(
+        actor.gain.len() == xnav_policy::DEPTH_LEN,
+        "{}: gain size",
+        path.display()
+    );
     Ok(actor)
 }

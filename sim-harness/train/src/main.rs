@@ -4,7 +4,10 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "xnav-train", about = "Train the paper's actor in the harness: DAgger from a privileged planner, then TD3")]
+#[command(
+    name = "xnav-train",
+    about = "Train the paper's actor in the harness: DAgger from a privileged planner, then TD3"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -33,7 +36,8 @@ fn main() -> Result<()> {
             };
             let t0 = std::time::Instant::now();
             let ceiling = a.ceiling.or(a.task.default_ceiling());
-            let (s, c, n, steps) = xnav_train::dagger::fly_teacher(a.task, &tp, a.seed, a.episodes, ceiling)?;
+            let (s, c, n, steps) =
+                xnav_train::dagger::fly_teacher(a.task, &tp, a.seed, a.episodes, ceiling)?;
             println!(
                 "{}",
                 serde_json::json!({"episodes": n, "success": s, "crash": c, "success_rate": s as f64 / n as f64, "crash_rate": c as f64 / n as f64, "env_steps": steps, "steps_per_s": steps as f64 / t0.elapsed().as_secs_f64()})
@@ -49,7 +53,10 @@ fn main() -> Result<()> {
         }
         Cmd::Select(a) => {
             let best = xnav_train::select::run(&a)?;
-            println!("{}", serde_json::json!({"selected": best, "installed": a.out}));
+            println!(
+                "{}",
+                serde_json::json!({"selected": best, "installed": a.out})
+            );
         }
         Cmd::Td3(a) => {
             let best = xnav_train::td3::run(&a)?;

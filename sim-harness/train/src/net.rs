@@ -85,8 +85,10 @@ fn padded_len(cin: usize, h: usize, w: usize) -> usize {
 impl Default for EncCache {
     fn default() -> Self {
         let cins = [1, CH, CH];
-        let inp: [Vec<f32>; 3] = std::array::from_fn(|l| vec![0.0; padded_len(cins[l], SIZES[l].0, SIZES[l].1)]);
-        let z: [Vec<f32>; 3] = std::array::from_fn(|l| vec![0.0; CH * SIZES[l].0 * (SIZES[l].1 + 2)]);
+        let inp: [Vec<f32>; 3] =
+            std::array::from_fn(|l| vec![0.0; padded_len(cins[l], SIZES[l].0, SIZES[l].1)]);
+        let z: [Vec<f32>; 3] =
+            std::array::from_fn(|l| vec![0.0; CH * SIZES[l].0 * (SIZES[l].1 + 2)]);
         let idx = std::array::from_fn(|l| {
             let (ph, pw) = pooled(SIZES[l].0, SIZES[l].1);
             vec![0u32; CH * ph * pw]
@@ -200,7 +202,16 @@ fn conv_bwd(
 /// goes to `out` at `(c, i, j) -> c * plane + (i + pad) * stride + j + pad`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn relu_pool(z: &[f32], h: usize, w: usize, out: &mut [f32], plane: usize, stride: usize, pad: usize, idx: &mut [u32]) {
+fn relu_pool(
+    z: &[f32],
+    h: usize,
+    w: usize,
+    out: &mut [f32],
+    plane: usize,
+    stride: usize,
+    pad: usize,
+    idx: &mut [u32],
+) {
     let (ph, pw) = pooled(h, w);
     let s = w + 2;
     for c in 0..CH {
@@ -259,14 +270,26 @@ fn enc_forward_impl(params: &[f32], gain: &[f32], depth: &[f32], c: &mut EncCach
     let s0 = DEPTH_W + 2;
     for r in 0..DEPTH_H {
         let row = &mut c.inp[0][(r + 1) * s0 + 1..(r + 1) * s0 + 1 + DEPTH_W];
-        for ((x, d), g) in row.iter_mut().zip(&depth[r * DEPTH_W..]).zip(&gain[r * DEPTH_W..]) {
+        for ((x, d), g) in row
+            .iter_mut()
+            .zip(&depth[r * DEPTH_W..])
+            .zip(&gain[r * DEPTH_W..])
+        {
             *x = d * g;
         }
     }
     for l in 0..3 {
         let (h, w) = SIZES[l];
         let (wo, bo, cin) = conv_offsets(l);
-        conv_fwd(&c.inp[l], cin, h, w, &params[wo..bo], &params[bo..bo + CH], &mut c.z[l]);
+        conv_fwd(
+            &c.inp[l],
+            cin,
+            h,
+            w,
+            &params[wo..bo],
+            &params[bo..bo + CH],
+            &mut c.z[l],
+        );
         let (plane, stride, pad) = pool_target(l);
         if l < 2 {
             let (lo, hi) = c.inp.split_at_mut(l + 1);
@@ -278,7 +301,9 @@ fn enc_forward_impl(params: &[f32], gain: &[f32], depth: &[f32], c: &mut EncCach
     }
     let n = (LAST.0 * LAST.1) as f32;
     for k in 0..CH {
-        let s: f32 = c.p3[k * LAST.0 * LAST.1..(k + 1) * LAST.0 * LAST.1].iter().sum();
+        let s: f32 = c.p3[k * LAST.0 * LAST.1..(k + 1) * LAST.0 * LAST.1]
+            .iter()
+            .sum();
         c.feat[k] = s / n;
     }
 }
@@ -313,7 +338,11 @@ fn enc_backward_impl(params: &[f32], dfeat: &[f32; FEATURES], c: &mut EncCache, 
         let (gw, gb) = grad.split_at_mut(bo);
         let gw = &mut gw[wo..];
         let gb = &mut gb[..CH];
-        let din = if l > 0 { Some(&mut c.dinp[l][..]) } else { None };
+        let din = if l > 0 {
+            Some(&mut c.dinp[l][..])
+        } else {
+            None
+        };
         conv_bwd(&c.inp[l], cin, h, w, &params[wo..bo], &c.dz[l], gw, gb, din);
     }
 }
@@ -326,7 +355,12 @@ unsafe fn enc_forward_avx2(params: &[f32], gain: &[f32], depth: &[f32], c: &mut 
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn enc_backward_avx2(params: &[f32], dfeat: &[f32; FEATURES], c: &mut EncCache, grad: &mut [f32]) {
+unsafe fn enc_backward_avx2(
+    params: &[f32],
+    dfeat: &[f32; FEATURES],
+    c: &mut EncCache,
+    grad: &mut [f32],
+) {
     enc_backward_impl(params, dfeat, c, grad)
 }
 
@@ -442,11 +476,21 @@ impl Mlp {
 
     /// Backward of the last forward on `c` for d(loss)/d(output) `dout`: adds the parameter
     /// gradient to `grad` and, if given, writes d(loss)/d(input) to `dx`.
-    pub fn backward(&self, c: &mut MlpCache, dout: &[f32], grad: &mut [f32], dx: Option<&mut [f32]>) {
+    pub fn backward(
+        &self,
+        c: &mut MlpCache,
+        dout: &[f32],
+        grad: &mut [f32],
+        dx: Option<&mut [f32]>,
+    ) {
         let nl = self.sizes.len() - 1;
         for (k, d) in c.delta[nl].iter_mut().enumerate() {
             let y = c.act[nl][k];
-            *d = if self.out_tanh { dout[k] * (1.0 - y * y) } else { dout[k] };
+            *d = if self.out_tanh {
+                dout[k] * (1.0 - y * y)
+            } else {
+                dout[k]
+            };
         }
         for l in (0..nl).rev() {
             let (wo, bo) = self.offsets(l);
@@ -455,7 +499,11 @@ impl Mlp {
             let delta = &dh[0];
             for o in 0..fo {
                 grad[bo + o] += delta[o];
-                axpy(&mut grad[wo + o * fi..wo + (o + 1) * fi], delta[o], &c.act[l]);
+                axpy(
+                    &mut grad[wo + o * fi..wo + (o + 1) * fi],
+                    delta[o],
+                    &c.act[l],
+                );
             }
             if l > 0 || dx.is_some() {
                 let din = &mut dl[l];
@@ -549,7 +597,13 @@ impl Actor {
     }
 
     /// The action for one input.
-    pub fn act(&self, depth: &[f32], state: &[f32], ec: &mut EncCache, hc: &mut MlpCache) -> Vec<f32> {
+    pub fn act(
+        &self,
+        depth: &[f32],
+        state: &[f32],
+        ec: &mut EncCache,
+        hc: &mut MlpCache,
+    ) -> Vec<f32> {
         enc_forward(&self.enc, &self.gain, depth, ec);
         let h = Actor::head_input(&ec.feat, state);
         self.head.forward(&h, hc).to_vec()
@@ -672,10 +726,15 @@ mod speed {
     fn time_per_sample() {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let a = Actor::new(3, signed_halves_gain(), &mut rng);
-        let d: Vec<f32> = (0..DEPTH_LEN).map(|i| ((i * 7919) % 1000) as f32 / 1000.0).collect();
+        let d: Vec<f32> = (0..DEPTH_LEN)
+            .map(|i| ((i * 7919) % 1000) as f32 / 1000.0)
+            .collect();
         let mut c = EncCache::default();
         let mut g = vec![0.0; ENC_PARAMS];
-        let n: usize = std::env::var("XNAV_SPEED_N").ok().and_then(|v| v.parse().ok()).unwrap_or(400);
+        let n: usize = std::env::var("XNAV_SPEED_N")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(400);
         let t = std::time::Instant::now();
         for _ in 0..n {
             enc_forward(&a.enc, &a.gain, &d, &mut c);

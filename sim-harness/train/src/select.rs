@@ -46,10 +46,22 @@ pub fn run(a: &SelectArgs) -> Result<PathBuf> {
     } else {
         a.ceilings
             .iter()
-            .map(|c| if c == "none" { Ok(None) } else { c.parse::<f32>().map(Some).with_context(|| format!("--ceilings {c}")) })
+            .map(|c| {
+                if c == "none" {
+                    Ok(None)
+                } else {
+                    c.parse::<f32>()
+                        .map(Some)
+                        .with_context(|| format!("--ceilings {c}"))
+                }
+            })
             .collect::<Result<_>>()?
     };
-    let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&a.log).with_context(|| format!("{}", a.log.display()))?;
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&a.log)
+        .with_context(|| format!("{}", a.log.display()))?;
     let mut best: Option<((u32, i64), PathBuf)> = None;
     for c in &a.candidates {
         let (mut succ, mut crash) = (0u32, 0u32);
@@ -57,8 +69,20 @@ pub fn run(a: &SelectArgs) -> Result<PathBuf> {
             let s = common::judge(c, a.task, a.seed0, a.episodes, *ceil, a.jobs)?;
             succ += s.success;
             crash += s.crash;
-            writeln!(log, "{}", serde_json::json!({"candidate": c, "ceiling": ceil, "seeds": format!("{}..{}", a.seed0, a.seed0 + a.episodes as u64 - 1), "summary": common::summary_json(&s)}))?;
-            eprintln!("{}: ceiling {:?}: {}/{}/{} of {}", c.display(), ceil, s.success, s.crash, s.episodes - s.success - s.crash, s.episodes);
+            writeln!(
+                log,
+                "{}",
+                serde_json::json!({"candidate": c, "ceiling": ceil, "seeds": format!("{}..{}", a.seed0, a.seed0 + a.episodes as u64 - 1), "summary": common::summary_json(&s)})
+            )?;
+            eprintln!(
+                "{}: ceiling {:?}: {}/{}/{} of {}",
+                c.display(),
+                ceil,
+                s.success,
+                s.crash,
+                s.episodes - s.success - s.crash,
+                s.episodes
+            );
         }
         let key = (succ, -(crash as i64));
         if best.as_ref().is_none_or(|(k, _)| key > *k) {
@@ -67,6 +91,10 @@ pub fn run(a: &SelectArgs) -> Result<PathBuf> {
     }
     let (_, win) = best.context("no candidate")?;
     std::fs::copy(&win, &a.out).with_context(|| format!("cannot write {}", a.out.display()))?;
-    writeln!(log, "{}", serde_json::json!({"selected": win, "installed": a.out}))?;
+    writeln!(
+        log,
+        "{}",
+        serde_json::json!({"selected": win, "installed": a.out})
+    )?;
     Ok(win)
 }

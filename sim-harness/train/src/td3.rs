@@ -24,7 +24,10 @@ use xnav_policy::DEPTH_LEN;
 use crate::common::{self, CurvePoint, Progress, Task};
 use crate::dagger::{export_actor, provenance};
 use crate::export;
-use crate::net::{enc_backward, enc_forward, signed_halves_gain, Actor, Adam, EncCache, Mlp, MlpCache, ENC_PARAMS, FEATURES};
+use crate::net::{
+    enc_backward, enc_forward, signed_halves_gain, Actor, Adam, EncCache, Mlp, MlpCache,
+    ENC_PARAMS, FEATURES,
+};
 
 const HEAD_IN: usize = FEATURES + 6;
 
@@ -165,7 +168,18 @@ impl Replay {
         }
     }
     #[allow(clippy::too_many_arguments)]
-    fn push(&mut self, d: &[f32], h: &[f32; HEAD_IN], s: &[f32; 6], a: [f32; 3], r: f32, nd: &[f32], nh: &[f32; HEAD_IN], ns: &[f32; 6], done: bool) {
+    fn push(
+        &mut self,
+        d: &[f32],
+        h: &[f32; HEAD_IN],
+        s: &[f32; 6],
+        a: [f32; 3],
+        r: f32,
+        nd: &[f32],
+        nh: &[f32; HEAD_IN],
+        ns: &[f32; 6],
+        done: bool,
+    ) {
         let i = self.at;
         if self.pixels {
             quant(&mut self.depth[i * DEPTH_LEN..(i + 1) * DEPTH_LEN], d);
@@ -213,7 +227,11 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
         Some(p) => export::actor_from_checkpoint(p)?,
         None => Actor::new(n_act, signed_halves_gain(), &mut rng),
     };
-    anyhow::ensure!(actor.actions() == n_act, "checkpoint has {} actions, task {n_act}", actor.actions());
+    anyhow::ensure!(
+        actor.actions() == n_act,
+        "checkpoint has {} actions, task {n_act}",
+        actor.actions()
+    );
     let start_head = actor.head.clone();
     let cw = a.critic_width;
     let mut critics = [
@@ -223,7 +241,10 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
     let mut t_critics = critics.clone();
     let mut t_head = actor.head.clone();
     let mut t_enc = actor.enc.clone();
-    let mut opt_q = [Adam::new(critics[0].p.len(), a.lr), Adam::new(critics[1].p.len(), a.lr)];
+    let mut opt_q = [
+        Adam::new(critics[0].p.len(), a.lr),
+        Adam::new(critics[1].p.len(), a.lr),
+    ];
     let mut opt_a = Adam::new(actor.head.p.len(), a.lr);
     let mut opt_e = Adam::new(ENC_PARAMS, a.lr);
     let mut replay = Replay::new(a.buffer, scratch);
@@ -245,7 +266,11 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
     let mut env = a.task.env(ceiling)?;
     let mut log = std::fs::File::create(out.join("log.jsonl")).context("log.jsonl")?;
     use std::io::Write as _;
-    writeln!(log, "{}", serde_json::json!({"event": "start", "command": common::command_line(), "commit": common::git_commit(), "scratch": scratch}))?;
+    writeln!(
+        log,
+        "{}",
+        serde_json::json!({"event": "start", "command": common::command_line(), "commit": common::git_commit(), "scratch": scratch})
+    )?;
     let t0 = Instant::now();
     let mut curve: Vec<CurvePoint> = Vec::new();
     let mut best: Option<(f64, f64, u64)> = None;
@@ -258,9 +283,20 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
     let mut recent: Vec<f64> = Vec::new();
     let mut grad_steps = 0u64;
     let mut updates = 0u64;
-    let mut prog = Progress::new(&format!("td3 {} seed {}{}", a.task.world_name(), a.seed, if scratch { " scratch" } else { "" }), a.steps);
+    let mut prog = Progress::new(
+        &format!(
+            "td3 {} seed {}{}",
+            a.task.world_name(),
+            a.seed,
+            if scratch { " scratch" } else { "" }
+        ),
+        a.steps,
+    );
     let mut q_mean_abs = 1.0f32;
-    let validate = |actor: &Actor, steps: u64, tag: &str| -> Result<(std::path::PathBuf, sim_harness::eval::Summary)> {
+    let validate = |actor: &Actor,
+                    steps: u64,
+                    tag: &str|
+     -> Result<(std::path::PathBuf, sim_harness::eval::Summary)> {
         let onnx = out.join(format!("actor_{tag}.onnx"));
         let prov = provenance(
             "td3",
@@ -272,18 +308,44 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
     };
     if !scratch {
         let (onnx, v) = validate(&actor, 0, "0")?;
-        writeln!(log, "{}", serde_json::json!({"event": "validation", "env_steps": 0, "validation": common::summary_json(&v)}))?;
-        eprintln!("start: validation {}/{}/{} of {}", v.success, v.crash, v.episodes - v.success - v.crash, v.episodes);
-        curve.push(CurvePoint { point: 0, env_steps: 0, grad_steps: 0, train_metric: 0.0, success: v.success_rate, crash: v.crash_rate, other: common::other_rate(&v), wall_s: t0.elapsed().as_secs_f64() });
+        writeln!(
+            log,
+            "{}",
+            serde_json::json!({"event": "validation", "env_steps": 0, "validation": common::summary_json(&v)})
+        )?;
+        eprintln!(
+            "start: validation {}/{}/{} of {}",
+            v.success,
+            v.crash,
+            v.episodes - v.success - v.crash,
+            v.episodes
+        );
+        curve.push(CurvePoint {
+            point: 0,
+            env_steps: 0,
+            grad_steps: 0,
+            train_metric: 0.0,
+            success: v.success_rate,
+            crash: v.crash_rate,
+            other: common::other_rate(&v),
+            wall_s: t0.elapsed().as_secs_f64(),
+        });
         best = Some((v.success_rate, -v.crash_rate, 0));
         std::fs::copy(&onnx, out.join("best.onnx"))?;
-        std::fs::write(out.join("best.json"), export::checkpoint_json(&actor).to_string())?;
+        std::fs::write(
+            out.join("best.json"),
+            export::checkpoint_json(&actor).to_string(),
+        )?;
     }
     for step in 0..a.steps {
         if let Some(m) = a.max_wall_s {
             if t0.elapsed().as_secs_f64() > m {
                 eprintln!("\nstopped at {step} env steps: wall-time limit {m} s");
-                writeln!(log, "{}", serde_json::json!({"event": "wall_limit", "env_steps": step}))?;
+                writeln!(
+                    log,
+                    "{}",
+                    serde_json::json!({"event": "wall_limit", "env_steps": step})
+                )?;
                 break;
             }
         }
@@ -304,7 +366,9 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
         }
         let tr = env.step(act).map_err(anyhow::Error::msg)?;
         let mut r = tr.reward;
-        if let (Some(p), Some(Outcome::Crash | Outcome::OutOfArea)) = (a.terminal_penalty, tr.info.outcome) {
+        if let (Some(p), Some(Outcome::Crash | Outcome::OutOfArea)) =
+            (a.terminal_penalty, tr.info.outcome)
+        {
             r = p;
         }
         ep_reward += r as f64;
@@ -314,7 +378,17 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
             enc_forward(&actor.enc, &actor.gain, &tr.obs.depth[..], &mut ec_next);
             Actor::head_input(&ec_next.feat, &tr.obs.state)
         };
-        replay.push(&obs.depth[..], &h, &obs.state, act, r, &tr.obs.depth[..], &nh, &tr.obs.state, tr.terminated);
+        replay.push(
+            &obs.depth[..],
+            &h,
+            &obs.state,
+            act,
+            r,
+            &tr.obs.depth[..],
+            &nh,
+            &tr.obs.state,
+            tr.terminated,
+        );
         if tr.terminated || tr.truncated {
             episode += 1;
             recent.push(ep_reward);
@@ -322,7 +396,9 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
                 recent.remove(0);
             }
             ep_reward = 0.0;
-            obs = env.reset(a.train_seed0 + episode).map_err(anyhow::Error::msg)?;
+            obs = env
+                .reset(a.train_seed0 + episode)
+                .map_err(anyhow::Error::msg)?;
         } else {
             obs = tr.obs;
         }
@@ -331,7 +407,8 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
             grad_steps += 1;
             let idx: Vec<usize> = (0..a.batch).map(|_| rng.gen_range(0..replay.n)).collect();
             let chunk = a.batch.div_ceil(threads);
-            let (actor_r, critics_r, t_critics_r, t_head_r, t_enc_r, replay_r) = (&actor, &critics, &t_critics, &t_head, &t_enc, &replay);
+            let (actor_r, critics_r, t_critics_r, t_head_r, t_enc_r, replay_r) =
+                (&actor, &critics, &t_critics, &t_head, &t_enc, &replay);
             // critic step: y = r + gamma (1 - done) min_i Q'_i(s', pi'(s') + noise)
             std::thread::scope(|sc| {
                 for (w, ids) in workers.iter_mut().zip(idx.chunks(chunk)) {
@@ -342,10 +419,17 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
                         w.feats.clear();
                         for &i in ids {
                             let (hcur, hnext) = if replay_r.pixels {
-                                dequant(&mut w.dbuf, &replay_r.next_depth[i * DEPTH_LEN..(i + 1) * DEPTH_LEN]);
+                                dequant(
+                                    &mut w.dbuf,
+                                    &replay_r.next_depth[i * DEPTH_LEN..(i + 1) * DEPTH_LEN],
+                                );
                                 enc_forward(t_enc_r, &actor_r.gain, &w.dbuf, &mut w.ec_next);
-                                let hn = Actor::head_input(&w.ec_next.feat, &replay_r.next_state[i]);
-                                dequant(&mut w.dbuf, &replay_r.depth[i * DEPTH_LEN..(i + 1) * DEPTH_LEN]);
+                                let hn =
+                                    Actor::head_input(&w.ec_next.feat, &replay_r.next_state[i]);
+                                dequant(
+                                    &mut w.dbuf,
+                                    &replay_r.depth[i * DEPTH_LEN..(i + 1) * DEPTH_LEN],
+                                );
                                 enc_forward(&actor_r.enc, &actor_r.gain, &w.dbuf, &mut w.ec);
                                 (Actor::head_input(&w.ec.feat, &replay_r.state[i]), hn)
                             } else {
@@ -360,17 +444,31 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
                                 let noise = (a.target_noise * z).clamp(-a.noise_clip, a.noise_clip);
                                 qin[HEAD_IN + k] = (an[k] + noise).clamp(-1.0, 1.0);
                             }
-                            let q1 = t_critics_r[0].forward(&qin[..HEAD_IN + n_act], &mut w.qc[0])[0];
-                            let q2 = t_critics_r[1].forward(&qin[..HEAD_IN + n_act], &mut w.qc[1])[0];
-                            let y = replay_r.reward[i] + if replay_r.done[i] { 0.0 } else { a.gamma * q1.min(q2) };
+                            let q1 =
+                                t_critics_r[0].forward(&qin[..HEAD_IN + n_act], &mut w.qc[0])[0];
+                            let q2 =
+                                t_critics_r[1].forward(&qin[..HEAD_IN + n_act], &mut w.qc[1])[0];
+                            let y = replay_r.reward[i]
+                                + if replay_r.done[i] {
+                                    0.0
+                                } else {
+                                    a.gamma * q1.min(q2)
+                                };
                             qin[..HEAD_IN].copy_from_slice(&hcur);
-                            qin[HEAD_IN..HEAD_IN + n_act].copy_from_slice(&replay_r.action[i][..n_act]);
+                            qin[HEAD_IN..HEAD_IN + n_act]
+                                .copy_from_slice(&replay_r.action[i][..n_act]);
                             let mut dh_total = [0.0f32; HEAD_IN + 3];
                             for c in 0..2 {
-                                let q = critics_r[c].forward(&qin[..HEAD_IN + n_act], &mut w.qc[c])[0];
+                                let q =
+                                    critics_r[c].forward(&qin[..HEAD_IN + n_act], &mut w.qc[c])[0];
                                 let dq = [2.0 * (q - y) / a.batch as f32];
                                 let mut dx = [0.0f32; HEAD_IN + 3];
-                                critics_r[c].backward(&mut w.qc[c], &dq, &mut w.g_q[c], Some(&mut dx[..HEAD_IN + n_act]));
+                                critics_r[c].backward(
+                                    &mut w.qc[c],
+                                    &dq,
+                                    &mut w.g_q[c],
+                                    Some(&mut dx[..HEAD_IN + n_act]),
+                                );
                                 for k in 0..FEATURES {
                                     dh_total[k] += dx[k];
                                 }
@@ -403,7 +501,8 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
                 opt_e.step(&mut actor.enc, &g);
             }
             // actor step (delayed): maximise Q1(s, pi(s)) [+ BC anchor]
-            let actor_moves = grad_steps % a.policy_delay == 0 && step >= a.learning_starts + a.critic_warmup;
+            let actor_moves =
+                grad_steps % a.policy_delay == 0 && step >= a.learning_starts + a.critic_warmup;
             if actor_moves {
                 updates += 1;
                 let (critic0, head_r, start_r) = (&critics[0], &actor.head, &start_head);
@@ -420,18 +519,29 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
                                     let mut qin = [0.0f32; HEAD_IN + 3];
                                     qin[..HEAD_IN].copy_from_slice(&f);
                                     qin[HEAD_IN..HEAD_IN + n_act].copy_from_slice(&y[..n_act]);
-                                    let q = critic0.forward(&qin[..HEAD_IN + n_act], &mut w.qc[0])[0];
+                                    let q =
+                                        critic0.forward(&qin[..HEAD_IN + n_act], &mut w.qc[0])[0];
                                     qsum += q.abs();
                                     let mut dx = [0.0f32; HEAD_IN + 3];
                                     let mut scratch_g = vec![0.0f32; critic0.p.len()];
-                                    let scale = if a.bc_weight > 0.0 { 1.0 / q_mean_abs.max(1e-3) } else { 1.0 };
-                                    critic0.backward(&mut w.qc[0], &[-scale / a.batch as f32], &mut scratch_g, Some(&mut dx[..HEAD_IN + n_act]));
+                                    let scale = if a.bc_weight > 0.0 {
+                                        1.0 / q_mean_abs.max(1e-3)
+                                    } else {
+                                        1.0
+                                    };
+                                    critic0.backward(
+                                        &mut w.qc[0],
+                                        &[-scale / a.batch as f32],
+                                        &mut scratch_g,
+                                        Some(&mut dx[..HEAD_IN + n_act]),
+                                    );
                                     let mut da = [0.0f32; 3];
                                     da[..n_act].copy_from_slice(&dx[HEAD_IN..HEAD_IN + n_act]);
                                     if a.bc_weight > 0.0 {
                                         let y0 = start_r.forward(&f, &mut sc0).to_vec();
                                         for k in 0..n_act {
-                                            da[k] += a.bc_weight * 2.0 * (y[k] - y0[k]) / (a.batch * n_act) as f32;
+                                            da[k] += a.bc_weight * 2.0 * (y[k] - y0[k])
+                                                / (a.batch * n_act) as f32;
                                         }
                                     }
                                     head_r.backward(&mut w.ac, &da[..n_act], &mut w.g_actor, None);
@@ -459,12 +569,19 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
                 }
             }
         }
-        let mean_r = if recent.is_empty() { 0.0 } else { recent.iter().sum::<f64>() / recent.len() as f64 };
+        let mean_r = if recent.is_empty() {
+            0.0
+        } else {
+            recent.iter().sum::<f64>() / recent.len() as f64
+        };
         prog.inc(1, &format!("ep {episode} reward(20) {mean_r:.1}"));
         let done_all = step + 1 == a.steps;
         if (step + 1) % a.val_every == 0 || done_all {
             let (onnx, v) = validate(&actor, step + 1, &format!("{}", step + 1))?;
-            std::fs::write(out.join(format!("actor_{}.json", step + 1)), export::checkpoint_json(&actor).to_string())?;
+            std::fs::write(
+                out.join(format!("actor_{}.json", step + 1)),
+                export::checkpoint_json(&actor).to_string(),
+            )?;
             let p = CurvePoint {
                 point: curve.len() as u32,
                 env_steps: step + 1,
@@ -475,20 +592,51 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
                 other: common::other_rate(&v),
                 wall_s: t0.elapsed().as_secs_f64(),
             };
-            writeln!(log, "{}", serde_json::json!({"event": "validation", "env_steps": step + 1, "grad_steps": grad_steps, "actor_updates": updates, "episodes": episode, "mean_reward_20": mean_r, "validation": common::summary_json(&v), "wall_s": p.wall_s}))?;
-            eprintln!("\n{} env steps: validation {}/{}/{} of {}, reward(20) {mean_r:.1}", step + 1, v.success, v.crash, v.episodes - v.success - v.crash, v.episodes);
+            writeln!(
+                log,
+                "{}",
+                serde_json::json!({"event": "validation", "env_steps": step + 1, "grad_steps": grad_steps, "actor_updates": updates, "episodes": episode, "mean_reward_20": mean_r, "validation": common::summary_json(&v), "wall_s": p.wall_s})
+            )?;
+            eprintln!(
+                "\n{} env steps: validation {}/{}/{} of {}, reward(20) {mean_r:.1}",
+                step + 1,
+                v.success,
+                v.crash,
+                v.episodes - v.success - v.crash,
+                v.episodes
+            );
             curve.push(p);
-            common::write_curve(&out, &format!("TD3 {} seed {}{}", a.task.world_name(), a.seed, if scratch { " from scratch" } else { " fine-tune" }), &curve)?;
+            common::write_curve(
+                &out,
+                &format!(
+                    "TD3 {} seed {}{}",
+                    a.task.world_name(),
+                    a.seed,
+                    if scratch {
+                        " from scratch"
+                    } else {
+                        " fine-tune"
+                    }
+                ),
+                &curve,
+            )?;
             let key = (v.success_rate, -v.crash_rate, step + 1);
             if best.is_none_or(|b| (key.0, key.1) > (b.0, b.1)) {
                 best = Some(key);
                 std::fs::copy(&onnx, out.join("best.onnx"))?;
-                std::fs::write(out.join("best.json"), export::checkpoint_json(&actor).to_string())?;
+                std::fs::write(
+                    out.join("best.json"),
+                    export::checkpoint_json(&actor).to_string(),
+                )?;
             }
         }
     }
     if let Some((s, c, at)) = best {
-        writeln!(log, "{}", serde_json::json!({"event": "selected", "env_steps": at, "success": s, "crash": -c, "wall_s": t0.elapsed().as_secs_f64()}))?;
+        writeln!(
+            log,
+            "{}",
+            serde_json::json!({"event": "selected", "env_steps": at, "success": s, "crash": -c, "wall_s": t0.elapsed().as_secs_f64()})
+        )?;
     }
     Ok(out.join("best.onnx"))
 }

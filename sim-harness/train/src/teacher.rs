@@ -176,7 +176,12 @@ impl Teacher {
                     }
                     (center[0], center[1], rr.sqrt())
                 }
-                sim_harness::geom::Obstacle::Cylinder { center_ne, radius, z_top, z_bottom } => {
+                sim_harness::geom::Obstacle::Cylinder {
+                    center_ne,
+                    radius,
+                    z_top,
+                    z_bottom,
+                } => {
                     if s.pos.z < z_top - w || s.pos.z > z_bottom + w {
                         return;
                     }
@@ -208,7 +213,8 @@ impl Teacher {
         let prev_world = self.prev_heading;
         let mut front = p.range_m;
         for k in 0..n {
-            let th = (-p.gap_fan_deg + 2.0 * p.gap_fan_deg * k as f32 / (n - 1) as f32).to_radians();
+            let th =
+                (-p.gap_fan_deg + 2.0 * p.gap_fan_deg * k as f32 / (n - 1) as f32).to_radians();
             let free = self.corridor(sim, th);
             if k == n / 2 {
                 front = free;
@@ -226,7 +232,8 @@ impl Teacher {
         self.prev_heading = Some(wrap_pi(s.yaw + th));
         let yaw = (p.k_yaw * th).clamp(-1.0, 1.0);
         let clear = ((front - p.stop_m) / (p.slow_m - p.stop_m).max(1e-3)).clamp(0.0, 1.0);
-        let speed = (p.cruise * (1.0 - p.brake * (1.0 - clear)) * (1.0 - p.turn_slow * yaw.abs())).clamp(0.05, 1.0);
+        let speed = (p.cruise * (1.0 - p.brake * (1.0 - clear)) * (1.0 - p.turn_slow * yaw.abs()))
+            .clamp(0.05, 1.0);
         (2.0 * speed - 1.0, yaw)
     }
 

@@ -50,7 +50,10 @@ fn the_firmware_flies_what_the_trainer_trained() {
                 worst = worst.max((want[k] - got[k]).abs());
             }
         }
-        assert!(worst < 1e-4, "{task:?}: trainer and firmware differ by {worst}");
+        assert!(
+            worst < 1e-4,
+            "{task:?}: trainer and firmware differ by {worst}"
+        );
         let meta = p.meta();
         if task == Task::Trees {
             assert_eq!(meta.hold_height_m, Some(5.0));

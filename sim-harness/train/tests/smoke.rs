@@ -37,7 +37,11 @@ fn every_stage_runs_and_writes_a_file_the_firmware_flies() {
     };
     xnav_policy::Policy::load(&xnav_train::td3::run(&t).unwrap()).unwrap();
     let curve = std::fs::read_to_string(dir.path().join("ft/curve.csv")).unwrap();
-    assert_eq!(curve.lines().count(), 4, "header + start + 2 points: {curve}");
+    assert_eq!(
+        curve.lines().count(),
+        4,
+        "header + start + 2 points: {curve}"
+    );
 
     let Cli::Td3(t) = parse(&format!(
         "td3 --task stones --steps 200 --learning-starts 100 --batch 8 --critic-width 32 --train-every 4 --val-every 200 --val-episodes 1 --out {d}/scratch"
