@@ -4,6 +4,9 @@
 //! The fixed signed-halves depth gain in front of conv 1 is the one architectural prior.
 //! Each stage writes ONNX files the firmware flies, with provenance, and a held-out curve.
 
+// Numeric kernels over fixed layouts read as the maths does, with explicit indices.
+#![allow(clippy::needless_range_loop, clippy::type_complexity, clippy::too_many_arguments)]
+
 pub mod common;
 pub mod dagger;
 pub mod export;
