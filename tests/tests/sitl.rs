@@ -133,7 +133,10 @@ fn sitl_arducopter() {
     arducopter_files().unwrap_or_else(|e| panic!("{e}"));
     let dir = fresh_dir("sitl-arducopter");
     let (telemetry, gcs_port, depth) = (free_udp_port(), free_udp_port(), free_udp_port());
-    let model = workspace_root().join("models/xnav-actor.onnx");
+    // The hand-wired stones fixture: these flights judge the daemon against real autopilot
+    // firmware, so the policy is one whose avoidance is known (the learned file's success
+    // rate is `models/EVAL.md`'s business, not the link's).
+    let model = workspace_root().join("models/fixtures/side-stones.onnx");
     let (cam_cfg, goal) = camera_config(&dir, "camera-1", 0, telemetry, depth, 150.0, true);
     let height = -ned(&goal["start_local_ned"])[2];
     let goal_ned = ned(&goal["ned"]);
@@ -304,7 +307,10 @@ fn sitl_px4() {
     px4_files().unwrap_or_else(|e| panic!("{e}"));
     let dir = fresh_dir("sitl-px4");
     let (telemetry, gcs_port, depth) = (free_udp_port(), free_udp_port(), free_udp_port());
-    let model = workspace_root().join("models/xnav-actor.onnx");
+    // The hand-wired stones fixture: these flights judge the daemon against real autopilot
+    // firmware, so the policy is one whose avoidance is known (the learned file's success
+    // rate is `models/EVAL.md`'s business, not the link's).
+    let model = workspace_root().join("models/fixtures/side-stones.onnx");
     let (cam_cfg, goal) = camera_config(&dir, "camera-1", PX4_SEED, telemetry, depth, 120.0, true);
     let height = -ned(&goal["start_local_ned"])[2];
     let goal_ned = ned(&goal["ned"]);

@@ -5,7 +5,11 @@
 //! Each stage writes ONNX files the firmware flies, with provenance, and a held-out curve.
 
 // Numeric kernels over fixed layouts read as the maths does, with explicit indices.
-#![allow(clippy::needless_range_loop, clippy::type_complexity, clippy::too_many_arguments)]
+#![allow(
+    clippy::needless_range_loop,
+    clippy::type_complexity,
+    clippy::too_many_arguments
+)]
 
 pub mod common;
 pub mod dagger;
