@@ -514,7 +514,8 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
                                 w.g_actor.fill(0.0);
                                 let mut qsum = 0.0f32;
                                 let mut sc0 = start_r.cache();
-                                for f in w.feats.clone() {
+                                for i in 0..w.feats.len() {
+                                    let f = w.feats[i];
                                     let y = head_r.forward(&f, &mut w.ac).to_vec();
                                     let mut qin = [0.0f32; HEAD_IN + 3];
                                     qin[..HEAD_IN].copy_from_slice(&f);
@@ -523,7 +524,6 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
                                         critic0.forward(&qin[..HEAD_IN + n_act], &mut w.qc[0])[0];
                                     qsum += q.abs();
                                     let mut dx = [0.0f32; HEAD_IN + 3];
-                                    let mut scratch_g = vec![0.0f32; critic0.p.len()];
                                     let scale = if a.bc_weight > 0.0 {
                                         1.0 / q_mean_abs.max(1e-3)
                                     } else {
@@ -532,7 +532,9 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
                                     critic0.backward(
                                         &mut w.qc[0],
                                         &[-scale / a.batch as f32],
-                                        &mut scratch_g,
+                                        // only dQ/da is wanted: the critic's own gradient
+                                        // buffer (already applied) takes the rest
+                                        &mut w.g_q[0],
                                         Some(&mut dx[..HEAD_IN + n_act]),
                                     );
                                     let mut da = [0.0f32; 3];
