@@ -44,7 +44,11 @@ fuzz_target!(|data: &[u8]| {
     if let Some(g) = s.geofence {
         assert!(g.radius_m.is_finite() && g.min_rel_alt_m < g.max_rel_alt_m);
     }
-    if let Some(d) = s.clearance_m {
-        assert!(d.is_finite() && d >= 0.0);
+    if let Some(c) = s.clearance {
+        assert!(c.margin_m.is_finite() && c.margin_m >= 0.0);
+        assert!(c.decel_m_s2.is_finite() && c.decel_m_s2 > 0.0);
+        assert!(c.latency_s.is_finite() && c.latency_s > 0.0);
+        let g = c.guard_m(l.max_v_xy);
+        assert!(g.is_finite() && g >= c.margin_m, "guard {g} at max_v_xy");
     }
 });
