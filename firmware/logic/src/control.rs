@@ -321,6 +321,8 @@ pub struct ControlLoop<C: Clock, D: DepthSource, L: FlightLink> {
     start_us: u64,
     depth_max_m: f32,
     input: Box<DepthImage>,
+    /// Where the age of the frame in `input` counts from ([`FrameBuf::age_origin_us`]:
+    /// its exposure where the backend gives it, else its receipt).
     input_received_us: Option<u64>,
     input_frame_id: u32,
     depth_min_m: f32,

@@ -81,6 +81,10 @@ pub struct FrameBuf {
     pub received_us: u64,
     /// The sensor's own time stamp (µs, its clock), for the log only.
     pub sensor_us: u64,
+    /// When the sensor exposed the frame, on the daemon's [`Clock`] (µs), where the backend
+    /// can tell (RealSense: the frame time stamp in the host-clock domain); `None` where it
+    /// cannot (the harness camera's stamp is sim time), and ages count from `received_us`.
+    pub captured_us: Option<u64>,
     /// Columns.
     pub width: usize,
     /// Rows.
@@ -98,11 +102,20 @@ impl FrameBuf {
             frame_id: 0,
             received_us: 0,
             sensor_us: 0,
+            captured_us: None,
             width: 0,
             height: 0,
             depth_scale_m: 0.001,
             pixels: vec![0; MAX_FRAME_PIXELS].into_boxed_slice(),
         }
+    }
+
+    /// The instant the frame's age counts from: its exposure where the backend gave it
+    /// (never later than its receipt), else its receipt. Staleness is a property of what
+    /// the sensor saw, not of when the daemon got to it.
+    pub fn age_origin_us(&self) -> u64 {
+        self.captured_us
+            .map_or(self.received_us, |c| c.min(self.received_us))
     }
 
     /// The frame as the preprocessor takes it. A buffer whose dimensions do not fit gives a

@@ -160,6 +160,11 @@ pub struct LinkCounters {
     pub setpoints_superseded: u64,
     /// Setpoints dropped by the writer because they were older than one tick period.
     pub setpoints_expired: u64,
+    /// Queued frames (commands, GCS text) dropped older than `link.command_max_age_ms`.
+    pub commands_expired: u64,
+    /// Times the serial writer held frames back because the bytes already on their way to
+    /// the wire reached `link.serial_backlog_ms`.
+    pub tx_deferred: u64,
 }
 
 /// Everything the loop needs from the autopilot, copied out in one piece.

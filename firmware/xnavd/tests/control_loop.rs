@@ -195,6 +195,26 @@ fn a_stalled_camera_holds_within_100_ms_and_resumes() {
     assert_ne!(o.verdict.rule, Rule::DepthStale);
 }
 
+/// Depth age counts from the exposure where the backend reports it: frames that reach the
+/// daemon 5 ms after their receipt stamp but were exposed 150 ms earlier are stale (limit
+/// 100 ms) and held on, as the same frames without an exposure time are not.
+#[test]
+fn depth_age_counts_from_the_exposure_where_the_backend_gives_it() {
+    let mut r = Rig::navigating(&test_config());
+    let o = r.ticks(10);
+    assert_ne!(o.verdict.rule, Rule::DepthStale);
+    let lag = r.lp.depth().capture_lag_us.clone();
+    lag.store(150_000, Ordering::Relaxed);
+    let o = r.ticks(3);
+    assert_eq!(o.verdict.rule, Rule::DepthStale, "{}", r.lp.sentence());
+    let sp = r.lp.link().last_setpoint.get().unwrap();
+    assert_eq!((sp.vx, sp.vz, sp.yaw_rate), (0.0, 0.0, 0.0));
+    // Exposed 40 ms before the receipt: fresh again.
+    lag.store(40_000, Ordering::Relaxed);
+    let o = r.ticks(3);
+    assert_ne!(o.verdict.rule, Rule::DepthStale, "{}", r.lp.sentence());
+}
+
 /// A camera thread stuck in a driver call (its heartbeat counter stops) is noticed even
 /// while its slot still hands out frames that look fresh: the depth counts as stale
 /// after `failsafe.thread_stall_ms`, and the loop holds until the thread runs again.

@@ -990,15 +990,94 @@ fn setpoint_age_on_arrival_over_a_57600_baud_serial_link() {
             pct(&mut ages, 100.0),
         );
         eprintln!(
-            "57600 baud, {what}: {sent} setpoints made, {arrived} arrived; age on arrival p50 {p50:.1} ms, p99 {p99:.1} ms, max {max:.1} ms; {} superseded, {} dropped older than a tick, {} other frames dropped (queue full)",
-            c.setpoints_superseded, c.setpoints_expired, c.tx_dropped_full
+            "57600 baud, {what}: {sent} setpoints made, {arrived} arrived; age on arrival p50 {p50:.1} ms, p99 {p99:.1} ms, max {max:.1} ms; {} superseded, {} dropped older than a tick, {} other frames refused (queue full), {} dropped older than command_max_age_ms, {} writes held back by the backlog bound",
+            c.setpoints_superseded, c.setpoints_expired, c.tx_dropped_full, c.commands_expired, c.tx_deferred
         );
-        // Within the link's capacity a setpoint is never more than a few frame times old
-        // (loose for a loaded machine). Over it, the bytes wait in the tty's kernel buffer,
-        // which no check in user space sees: the number above is the measurement.
-        if gcs_hz <= 40 {
-            assert!(p99 < 200.0, "{what}: p99 age {p99:.0} ms");
+        // The writer keeps at most `serial_backlog_ms` (50 ms) of bytes on their way, so a
+        // setpoint is never more than that plus its own frame time and the reader's pacing
+        // old on arrival, within the link's capacity or over it (loose for a loaded
+        // machine: the limit is four times the bound).
+        assert!(p99 < 200.0, "{what}: p99 age {p99:.0} ms");
+        if gcs_hz > 40 {
+            assert!(
+                c.tx_deferred > 0 && c.commands_expired + c.tx_dropped_full > 0,
+                "{what}: over capacity and nothing held back or dropped: {c:?}"
+            );
         }
+    }
+}
+
+/// Every queued frame carries its hand-over time: one the link cannot carry within
+/// `command_max_age_ms` is dropped and counted, never written late. A 1 200-baud serial
+/// path (120 bytes/s, the writer's backlog bound keeps the rest queued) with 30 frames
+/// queued at once: each takes ~0.25 s on the line, so most expire in the queue; every one
+/// that is written leaves the queue within the limit.
+#[test]
+fn queued_frames_past_their_age_limit_are_dropped_not_sent() {
+    let rt = runtime();
+    let mut p = pty();
+    let c = LinkConfig {
+        command_max_age_ms: 100,
+        heartbeat_hz: 0.2,
+        ..cfg(format!("serial:{}:1200", p.path.display()))
+    };
+    let (rx, tx) = link::spawn(&c, rt.handle()).expect("spawn");
+    wait_for(&rx, "serial connected", 3.0, |s| s.connected);
+    // Let the first heartbeat's bytes drain from the backlog model.
+    let _ = pty_read(&mut p, 0.6);
+    let mut enc = tx.encoder();
+    let mut f = OutFrame::new();
+    let queued_at = Instant::now();
+    let n = 30;
+    for i in 0..n {
+        enc.named_value_float("age_test", i as f32, 0, &mut f);
+        assert!(tx.try_send(&f), "frame {i} refused");
+    }
+    let mut arrived: Vec<(f32, Duration)> = Vec::new();
+    let mut acc = Vec::new();
+    let end = Instant::now() + Duration::from_secs(3);
+    let mut buf = [0u8; 256];
+    while Instant::now() < end {
+        match p.master.read(&mut buf) {
+            Ok(k) if k > 0 => {
+                let at = queued_at.elapsed();
+                acc.extend_from_slice(&buf[..k]);
+                let before = arrived.len();
+                let all: Vec<f32> = read_all(&acc)
+                    .into_iter()
+                    .filter_map(|(_, m)| match m {
+                        MavMessage::NAMED_VALUE_FLOAT(d) => Some(d.value),
+                        _ => None,
+                    })
+                    .collect();
+                for v in &all[before..] {
+                    arrived.push((*v, at));
+                }
+            }
+            _ => std::thread::sleep(Duration::from_millis(2)),
+        }
+    }
+    let counters = rx.snapshot().counters;
+    eprintln!(
+        "1200 baud, {n} frames queued at once, limit 100 ms: {} written ({:?}), {} expired",
+        arrived.len(),
+        arrived,
+        counters.commands_expired
+    );
+    assert!(!arrived.is_empty(), "nothing was written");
+    assert_eq!(
+        arrived.len() as u64 + counters.commands_expired,
+        n as u64,
+        "every frame is either written or counted as expired"
+    );
+    assert!(counters.commands_expired >= 25, "{counters:?}");
+    // A pty has no baud rate: a frame appears as soon as the writer writes it, so its
+    // arrival is when it left the queue (plus this reader's 2 ms polling).
+    for (v, at) in &arrived {
+        assert!(
+            *at < Duration::from_millis(150),
+            "frame {v} written {at:?} after it was queued (limit 100 ms)"
+        );
     }
 }
 

@@ -191,7 +191,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
                             df.depth_scale_m,
                         )
                         .max(self.depth_min_m);
-                        self.input_received_us = Some(f.received_us);
+                        self.input_received_us = Some(f.age_origin_us());
                         self.input_frame_id = f.frame_id;
                         self.depth_mean = self.input.iter().sum::<f32>() / DEPTH_LEN as f32;
                     }

@@ -123,6 +123,37 @@ pub fn copy_z16(
     Ok(())
 }
 
+/// Longest exposure-to-dequeue delay believed (ms): a host-clock stamp further back than
+/// this, or in the future, says the clocks disagree (a wall-clock step), not that the frame
+/// is that old; the frame then ages from its receipt.
+pub const MAX_CAPTURE_DELAY_MS: f64 = 1000.0;
+
+/// The frame's exposure on the daemon's clock (µs), from librealsense's frame time stamp.
+///
+/// Only a stamp in a host-clock domain (`GLOBAL_TIME`: the camera's clock mapped to the
+/// host's, the default on a D435; `SYSTEM_TIME`: the host's arrival time) is comparable
+/// with the host: its distance from the wall clock now (`wall_now_ms`), taken at the
+/// receipt (`received_us`, our monotonic clock), is how long ago the frame was exposed. A
+/// `HARDWARE_CLOCK` stamp (`host_domain = false`) is the camera's own and gives `None`, as
+/// does a delay outside 0..[`MAX_CAPTURE_DELAY_MS`] (a jitter of up to 2 ms into the future
+/// is taken as 0).
+pub fn capture_on_our_clock(
+    stamp_ms: f64,
+    host_domain: bool,
+    wall_now_ms: f64,
+    received_us: u64,
+) -> Option<u64> {
+    if !host_domain || !stamp_ms.is_finite() || stamp_ms <= 0.0 {
+        return None;
+    }
+    let delay_ms = wall_now_ms - stamp_ms;
+    if !(-2.0..=MAX_CAPTURE_DELAY_MS).contains(&delay_ms) {
+        return None;
+    }
+    let delay_us = (delay_ms.max(0.0) * 1000.0) as u64;
+    Some(received_us.saturating_sub(delay_us))
+}
+
 #[cfg(feature = "realsense")]
 pub use device::{spawn, RealsenseError};
 
@@ -138,7 +169,7 @@ mod device {
     use realsense_rust::context::Context;
     use realsense_rust::device::Device;
     use realsense_rust::frame::DepthFrame;
-    use realsense_rust::kind::{Rs2CameraInfo, Rs2Format, Rs2StreamKind};
+    use realsense_rust::kind::{Rs2CameraInfo, Rs2Format, Rs2StreamKind, Rs2TimestampDomain};
     use realsense_rust::pipeline::{ActivePipeline, FrameWaitError, InactivePipeline};
     use realsense_rust::prelude::FrameEx;
 
@@ -490,6 +521,19 @@ mod device {
                                 buf.frame_id = frame_id;
                                 buf.received_us = clock.now_us();
                                 let ts = frame.timestamp();
+                                let wall_now_ms = std::time::SystemTime::now()
+                                    .duration_since(std::time::UNIX_EPOCH)
+                                    .map_or(0.0, |d| d.as_secs_f64() * 1000.0);
+                                buf.captured_us = super::capture_on_our_clock(
+                                    ts,
+                                    matches!(
+                                        frame.timestamp_domain(),
+                                        Rs2TimestampDomain::GlobalTime
+                                            | Rs2TimestampDomain::SystemTime
+                                    ),
+                                    wall_now_ms,
+                                    buf.received_us,
+                                );
                                 buf.sensor_us = if ts.is_finite() && ts > 0.0 {
                                     (ts * 1000.0) as u64
                                 } else {
@@ -597,6 +641,40 @@ mod device {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn exposure_time_is_taken_from_a_host_clock_stamp_only() {
+        let wall = 1_766_000_000_000.0;
+        // Exposed 33 ms before the receipt: the age counts from there.
+        assert_eq!(
+            capture_on_our_clock(wall - 33.0, true, wall, 5_000_000),
+            Some(4_967_000)
+        );
+        // The camera's own clock: not comparable, ages count from the receipt.
+        assert_eq!(
+            capture_on_our_clock(wall - 33.0, false, wall, 5_000_000),
+            None
+        );
+        // A stamp in the future (beyond jitter) or far back: the clocks disagree.
+        assert_eq!(
+            capture_on_our_clock(wall + 50.0, true, wall, 5_000_000),
+            None
+        );
+        assert_eq!(
+            capture_on_our_clock(wall - 5_000.0, true, wall, 5_000_000),
+            None
+        );
+        assert_eq!(
+            capture_on_our_clock(wall + 1.0, true, wall, 5_000_000),
+            Some(5_000_000)
+        );
+        assert_eq!(capture_on_our_clock(f64::NAN, true, wall, 5_000_000), None);
+        // Early in the process: never below zero.
+        assert_eq!(
+            capture_on_our_clock(wall - 500.0, true, wall, 1_000),
+            Some(0)
+        );
+    }
 
     fn z16_bytes(values: &[u16], width: usize, stride: usize) -> Vec<u8> {
         let mut out = Vec::new();

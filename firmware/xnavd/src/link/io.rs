@@ -9,7 +9,7 @@ use mavlink::dialects::common::MavState;
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream, UdpSocket};
 
-use super::{mono_us, Address, LinkConfig, RxState, Shared};
+use super::{expire, mono_us, Address, LinkConfig, RxState, Shared};
 use xnav_proto::mav::{Encoder, OutFrame, SigningKey};
 
 /// A write that takes longer than this means the link is stuck (serial flow control,
@@ -61,6 +61,79 @@ pub(super) struct LinkTask {
     heartbeat: Duration,
     reconnect: Duration,
     signing: Option<SigningKey>,
+    backlog_us: u64,
+}
+
+/// Bytes a signature adds to a MAVLink 2 frame.
+const SIGNATURE_LEN: usize = 13;
+
+/// The serial writer's bound on the bytes on their way to the wire: a model of the UART
+/// draining at the configured baud (10 bits a byte, 8N1), raised to what the kernel says
+/// is still in the tty's output queue (`TIOCOUTQ`) where the driver reports it (a pty
+/// reports 0; the model alone then bounds it). Frames that would exceed the bound wait in
+/// the queue instead, where their age is checked.
+pub(super) struct Backlog {
+    bytes_per_us: f64,
+    budget: f64,
+    queued: f64,
+    at_us: u64,
+    fd: Option<std::os::fd::RawFd>,
+}
+
+impl Backlog {
+    /// `baud` on the line, at most `budget_us` of bytes outstanding, `fd` to ask the kernel.
+    pub(super) fn new(baud: u32, budget_us: u64, fd: Option<std::os::fd::RawFd>) -> Self {
+        let bytes_per_us = f64::from(baud.max(1)) / 10.0 / 1e6;
+        Self {
+            bytes_per_us,
+            budget: budget_us as f64 * bytes_per_us,
+            queued: 0.0,
+            at_us: mono_us(),
+            fd,
+        }
+    }
+
+    /// Bytes outstanding at `now_us`.
+    pub(super) fn outstanding(&mut self, now_us: u64) -> f64 {
+        let dt = now_us.saturating_sub(self.at_us) as f64;
+        self.queued = (self.queued - dt * self.bytes_per_us).max(0.0);
+        self.at_us = now_us.max(self.at_us);
+        let mut kernel: libc::c_int = 0;
+        if let Some(fd) = self.fd {
+            // SAFETY: TIOCOUTQ writes one c_int through the pointer; `fd` is the open tty
+            // of the connection this backlog belongs to (both live in `serve`).
+            if unsafe { libc::ioctl(fd, libc::TIOCOUTQ, &mut kernel) } != 0 {
+                kernel = 0;
+            }
+        }
+        self.queued.max(f64::from(kernel.max(0)))
+    }
+
+    /// Whether a frame of `bytes` may be written now: a setpoint while less than the bound
+    /// is outstanding, anything else only if it keeps the outstanding bytes within half of
+    /// it (room for the next setpoint), or onto an idle line (a frame longer than the bound
+    /// on a slow line still goes, one at a time).
+    pub(super) fn room(&mut self, now_us: u64, bytes: usize, setpoint: bool) -> bool {
+        let out = self.outstanding(now_us);
+        if setpoint {
+            out < self.budget
+        } else {
+            out + bytes as f64 <= self.budget / 2.0 || out < 1.0
+        }
+    }
+
+    /// `bytes` were handed to the tty at `now_us`.
+    pub(super) fn wrote(&mut self, now_us: u64, bytes: usize) {
+        self.outstanding(now_us);
+        self.queued += bytes as f64;
+    }
+
+    /// How long until `bytes` more of another kind than a setpoint fit (µs, at least 1 ms).
+    pub(super) fn wait_us(&mut self, now_us: u64, bytes: usize) -> u64 {
+        let out = self.outstanding(now_us);
+        let over = (out + bytes as f64 - self.budget / 2.0).min(out);
+        ((over.max(0.0) / self.bytes_per_us) as u64).max(1000)
+    }
 }
 
 impl LinkTask {
@@ -72,6 +145,7 @@ impl LinkTask {
             heartbeat: Duration::from_secs_f32(1.0 / cfg.heartbeat_hz),
             reconnect: Duration::from_secs_f32(cfg.reconnect_s),
             signing,
+            backlog_us: u64::from(cfg.serial_backlog_ms) * 1000,
         }
     }
 
@@ -84,7 +158,7 @@ impl LinkTask {
                 return;
             }
             match self.connect(&shared).await {
-                Ok(conn) => {
+                Ok((conn, backlog)) => {
                     if ever_connected {
                         rx.snapshot_mut().counters.reconnects += 1;
                     }
@@ -96,7 +170,7 @@ impl LinkTask {
                     let stale = drain(&shared);
                     rx.snapshot_mut().counters.tx_failed += stale;
                     shared.snapshot.write(rx.snapshot());
-                    let end = self.serve(conn, &mut rx, &shared).await;
+                    let end = self.serve(conn, backlog, &mut rx, &shared).await;
                     // The socket is going: setpoints take the slot again.
                     shared.lane().udp = None;
                     rx.snapshot_mut().connected = false;
@@ -132,19 +206,27 @@ impl LinkTask {
         }
     }
 
-    async fn connect(&self, shared: &Shared) -> std::io::Result<Conn> {
+    async fn connect(&self, shared: &Shared) -> std::io::Result<(Conn, Option<Backlog>)> {
+        if let Address::Serial { path, baud } = &self.address {
+            use std::os::fd::AsRawFd as _;
+            use tokio_serial::SerialPortBuilderExt;
+            let port = tokio_serial::new(path.to_string_lossy(), *baud)
+                .data_bits(tokio_serial::DataBits::Eight)
+                .parity(tokio_serial::Parity::None)
+                .stop_bits(tokio_serial::StopBits::One)
+                .flow_control(tokio_serial::FlowControl::None)
+                .open_native_async()
+                .map_err(std::io::Error::other)?;
+            let backlog = Backlog::new(*baud, self.backlog_us, Some(port.as_raw_fd()));
+            return Ok((Conn::Stream(Box::new(port)), Some(backlog)));
+        }
+        Ok((self.connect_conn(shared).await?, None))
+    }
+
+    async fn connect_conn(&self, shared: &Shared) -> std::io::Result<Conn> {
         match &self.address {
-            Address::Serial { path, baud } => {
-                use tokio_serial::SerialPortBuilderExt;
-                let port = tokio_serial::new(path.to_string_lossy(), *baud)
-                    .data_bits(tokio_serial::DataBits::Eight)
-                    .parity(tokio_serial::Parity::None)
-                    .stop_bits(tokio_serial::StopBits::One)
-                    .flow_control(tokio_serial::FlowControl::None)
-                    .open_native_async()
-                    .map_err(std::io::Error::other)?;
-                Ok(Conn::Stream(Box::new(port)))
-            }
+            // Opened by `connect`, with its backlog.
+            Address::Serial { .. } => Err(std::io::Error::other("serial opens in connect")),
             Address::TcpOut(hostport) => {
                 let s = tokio::time::timeout(Duration::from_secs(5), TcpStream::connect(hostport))
                     .await
@@ -207,8 +289,21 @@ impl LinkTask {
         }
     }
 
-    async fn serve(&self, mut conn: Conn, rx: &mut RxState, shared: &Shared) -> End {
+    async fn serve(
+        &self,
+        mut conn: Conn,
+        mut backlog: Option<Backlog>,
+        rx: &mut RxState,
+        shared: &Shared,
+    ) -> End {
         let mut buf = [0u8; READ_BUF];
+        // Serial: when frames wait for the backlog to drain, when to try again.
+        let mut retry: Option<tokio::time::Instant> = None;
+        let sig = if self.signing.is_some() {
+            SIGNATURE_LEN
+        } else {
+            0
+        };
         open_lane(&conn, shared);
         let mut hb = tokio::time::interval(self.heartbeat);
         hb.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -227,10 +322,12 @@ impl LinkTask {
                 Beat,
                 Closed,
             }
+            let retry_at = retry.unwrap_or_else(tokio::time::Instant::now);
             let ev = match &mut conn {
                 Conn::Stream(s) => tokio::select! {
                     r = s.read(&mut buf) => Ev::Read(r.map(|n| (n, None))),
                     _ = shared.wake.notified() => Ev::Write,
+                    _ = tokio::time::sleep_until(retry_at), if retry.is_some() => Ev::Write,
                     _ = hb.tick() => Ev::Heartbeat,
                     _ = beat.tick() => Ev::Beat,
                     _ = shared.closed_wake.notified() => Ev::Closed,
@@ -358,8 +455,12 @@ impl LinkTask {
                         6 => MavState::MAV_STATE_EMERGENCY,
                         _ => MavState::MAV_STATE_ACTIVE,
                     };
+                    let bl = &mut backlog;
                     let hb = |enc: &mut Encoder, f: &mut OutFrame| {
                         enc.heartbeat(status, f);
+                        if let Some(b) = bl.as_mut() {
+                            b.wrote(mono_us(), f.as_bytes().len());
+                        }
                         Stamp::Send
                     };
                     if let Err(why) = write_stamped(&mut conn, rx, shared, hb).await {
@@ -368,10 +469,20 @@ impl LinkTask {
                     shared.snapshot.write(rx.snapshot());
                 }
                 Ev::Write => {
+                    retry = None;
+                    let mut held = false;
                     // The setpoint first, if it is still fresh: latest wins, old ones go.
                     // Taken under the lane's lock, so one the loop sends itself meanwhile
-                    // (newer) never goes out before it.
+                    // (newer) never goes out before it. On serial it waits in the slot
+                    // while the backlog is at its bound (and expires there).
+                    let bl = &mut backlog;
                     let setpoint = |enc: &mut Encoder, f: &mut OutFrame| {
+                        if let Some(b) = bl.as_mut() {
+                            if !b.room(mono_us(), 0, true) {
+                                held = shared.has_setpoint();
+                                return Stamp::Skip;
+                            }
+                        }
                         let Some((sp, t)) = shared.take_setpoint() else {
                             return Stamp::Skip;
                         };
@@ -387,6 +498,9 @@ impl LinkTask {
                         }
                         *f = sp;
                         if enc.finalize(f) {
+                            if let Some(b) = bl.as_mut() {
+                                b.wrote(mono_us(), f.as_bytes().len());
+                            }
                             Stamp::Send
                         } else {
                             Stamp::Failed
@@ -396,22 +510,53 @@ impl LinkTask {
                         return End::Lost(why);
                     }
                     loop {
-                        let queued = |enc: &mut Encoder, f: &mut OutFrame| match pop(shared) {
-                            None => Stamp::Skip,
-                            Some(q) => {
-                                *f = q;
-                                if enc.finalize(f) {
-                                    Stamp::Send
+                        let mut wait = None;
+                        let bl = &mut backlog;
+                        let queued = |enc: &mut Encoder, f: &mut OutFrame| {
+                            let next = pop_fresh(shared, |q| {
+                                let Some(b) = bl.as_mut() else {
+                                    return true;
+                                };
+                                let now = mono_us();
+                                let bytes = q.as_bytes().len() + sig;
+                                if b.room(now, bytes, false) {
+                                    true
                                 } else {
-                                    Stamp::Failed
+                                    wait = Some(b.wait_us(now, bytes));
+                                    false
+                                }
+                            });
+                            match next {
+                                None => Stamp::Skip,
+                                Some(q) => {
+                                    *f = q;
+                                    if enc.finalize(f) {
+                                        if let Some(b) = bl.as_mut() {
+                                            b.wrote(mono_us(), f.as_bytes().len());
+                                        }
+                                        Stamp::Send
+                                    } else {
+                                        Stamp::Failed
+                                    }
                                 }
                             }
                         };
-                        match write_stamped(&mut conn, rx, shared, queued).await {
+                        let r = write_stamped(&mut conn, rx, shared, queued).await;
+                        if let Some(us) = wait {
+                            shared.tx_deferred.fetch_add(1, Ordering::Relaxed);
+                            retry = Some(tokio::time::Instant::now() + Duration::from_micros(us));
+                        }
+                        match r {
                             Ok(Stamp::Skip) => break,
                             Ok(_) => {}
                             Err(why) => return End::Lost(why),
                         }
+                    }
+                    if held {
+                        shared.tx_deferred.fetch_add(1, Ordering::Relaxed);
+                        // Try again once a setpoint's worth has drained.
+                        let at = tokio::time::Instant::now() + Duration::from_millis(2);
+                        retry = Some(retry.map_or(at, |r| r.min(at)));
                     }
                     shared.snapshot.write(rx.snapshot());
                 }
@@ -448,7 +593,22 @@ fn pop(shared: &Shared) -> Option<OutFrame> {
         .queue
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
-    q.pop_front()
+    q.pop_front().map(|(f, _)| f)
+}
+
+/// The oldest queued frame still within its age limit (older ones are dropped and
+/// counted on the way), if `fits` lets it go now; otherwise it stays queued.
+fn pop_fresh(shared: &Shared, fits: impl FnOnce(&OutFrame) -> bool) -> Option<OutFrame> {
+    let mut q = shared
+        .queue
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    expire(&mut q, mono_us(), shared);
+    let (front, _) = q.front()?;
+    if !fits(front) {
+        return None;
+    }
+    q.pop_front().map(|(f, _)| f)
 }
 
 /// Throw away everything queued (the setpoint slot too); returns how many frames.

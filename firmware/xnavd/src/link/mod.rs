@@ -47,6 +47,11 @@ pub const TX_QUEUE_LEN: usize = 32;
 const MSG_SET_POSITION_TARGET_LOCAL_NED: u32 = 84;
 /// One tick at 60 Hz: the default age limit of a setpoint at send time.
 pub const DEFAULT_SETPOINT_MAX_AGE_US: u64 = 16_667;
+/// Default `link.command_max_age_ms`: shorter than the handshake's mode retry (1 s), so a
+/// retried request never goes out beside the late first one.
+pub const DEFAULT_COMMAND_MAX_AGE_MS: u32 = 500;
+/// Default `link.serial_backlog_ms`: three ticks at 60 Hz.
+pub const DEFAULT_SERIAL_BACKLOG_MS: u32 = 50;
 
 /// Microseconds on the process-wide monotonic clock: the time base of every stamp in a
 /// [`VehicleSnapshot`] (its epoch is the first call in the process).
@@ -79,6 +84,17 @@ pub struct LinkConfig {
     pub reconnect_s: f32,
     /// MAVLink 2 message signing; absent = off.
     pub signing: Option<SigningConfig>,
+    /// A queued frame (mode request, command, GCS text; not the setpoint, which has its
+    /// own one-tick limit) older than this when the writer gets to it is dropped, counted
+    /// (`commands_expired`) and logged: a command the link could not carry in time is no
+    /// longer the daemon's intent.
+    pub command_max_age_ms: u32,
+    /// Serial links: at most this many milliseconds of bytes (at the configured baud, 10
+    /// bits a byte) wait on their way to the wire. A setpoint is written only while less
+    /// than this is outstanding, other frames only while they keep it within half of it;
+    /// the rest wait in the queue (where their age limit applies) instead of in the tty's
+    /// kernel buffer, where nothing sees them age.
+    pub serial_backlog_ms: u32,
 }
 
 impl Default for LinkConfig {
@@ -92,6 +108,8 @@ impl Default for LinkConfig {
             heartbeat_hz: 1.0,
             reconnect_s: 1.0,
             signing: None,
+            command_max_age_ms: DEFAULT_COMMAND_MAX_AGE_MS,
+            serial_backlog_ms: DEFAULT_SERIAL_BACKLOG_MS,
         }
     }
 }
@@ -136,6 +154,18 @@ impl LinkConfig {
         }
         if !(self.reconnect_s.is_finite() && (0.05..=60.0).contains(&self.reconnect_s)) {
             anyhow::bail!("link.reconnect_s: {} is outside 0.05..60", self.reconnect_s);
+        }
+        if !(20..=5000).contains(&self.command_max_age_ms) {
+            anyhow::bail!(
+                "link.command_max_age_ms: {} is outside 20..5000",
+                self.command_max_age_ms
+            );
+        }
+        if !(5..=1000).contains(&self.serial_backlog_ms) {
+            anyhow::bail!(
+                "link.serial_backlog_ms: {} is outside 5..1000",
+                self.serial_backlog_ms
+            );
         }
         if let Some(s) = &self.signing {
             load_key(&s.key_file).context("link.signing.key_file")?;
@@ -200,6 +230,34 @@ pub fn load_key(path: &Path) -> anyhow::Result<[u8; 32]> {
     Ok(key)
 }
 
+/// Drop the queued frames at the head of `q` that are older than the limit at `now_us`
+/// (counted into `commands_expired`, logged at powers of two); how many.
+fn expire(
+    q: &mut heapless::Deque<(OutFrame, u64), TX_QUEUE_LEN>,
+    now_us: u64,
+    shared: &Shared,
+) -> u64 {
+    let mut n = 0;
+    while let Some((f, t)) = q.front() {
+        let age = now_us.saturating_sub(*t);
+        if age <= shared.command_max_age_us {
+            break;
+        }
+        let id = f.msg_id().unwrap_or(u32::MAX);
+        q.pop_front();
+        n += 1;
+        let total = shared.commands_expired.fetch_add(1, Ordering::Relaxed) + 1;
+        if total.is_power_of_two() {
+            tracing::warn!(
+                "{total} queued frames dropped older than link.command_max_age_ms (the last: \
+                 message {id}, {} ms old)",
+                age / 1000
+            );
+        }
+    }
+    n
+}
+
 /// `MAV_STATE_ACTIVE`: what our HEARTBEAT says until the loop says otherwise.
 const MAV_STATE_ACTIVE: u8 = 4;
 
@@ -229,9 +287,15 @@ struct Shared {
     tx_direct: AtomicU64,
     tx_direct_failed: AtomicU64,
     snapshot: slot::LatestSlot<VehicleSnapshot>,
-    queue: Mutex<heapless::Deque<OutFrame, TX_QUEUE_LEN>>,
+    /// Queued frames with the [`mono_us`] they were handed over at.
+    queue: Mutex<heapless::Deque<(OutFrame, u64), TX_QUEUE_LEN>>,
     wake: tokio::sync::Notify,
     tx_dropped_full: AtomicU64,
+    /// A queued frame older than this (µs) when the writer gets to it is dropped.
+    command_max_age_us: u64,
+    commands_expired: AtomicU64,
+    /// Frames the serial writer held back because the backlog was at its bound.
+    tx_deferred: AtomicU64,
     closed: std::sync::atomic::AtomicBool,
     closed_wake: tokio::sync::Notify,
     /// The link task's heartbeat: bumped at least every [`io::BEAT_EVERY`] while it serves.
@@ -253,6 +317,14 @@ impl Shared {
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
             .take()
+    }
+
+    /// Whether a setpoint waits in the slot.
+    fn has_setpoint(&self) -> bool {
+        self.setpoint
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .is_some()
     }
 
     /// The lane, waited for (the link task: it holds it only to stamp and send one frame).
@@ -292,6 +364,8 @@ impl LinkRx {
         s.counters.tx_dropped_full = self.shared.tx_dropped_full.load(Ordering::Relaxed);
         s.counters.setpoints_superseded = self.shared.setpoints_superseded.load(Ordering::Relaxed);
         s.counters.setpoints_expired = self.shared.setpoints_expired.load(Ordering::Relaxed);
+        s.counters.commands_expired = self.shared.commands_expired.load(Ordering::Relaxed);
+        s.counters.tx_deferred = self.shared.tx_deferred.load(Ordering::Relaxed);
         let direct = self.shared.tx_direct.load(Ordering::Relaxed);
         let failed = self.shared.tx_direct_failed.load(Ordering::Relaxed);
         s.counters.tx_frames += direct - failed;
@@ -315,8 +389,10 @@ pub struct LinkTx {
 }
 
 impl LinkTx {
-    /// Queue `frame` for writing. Never blocks: if the queue is full (or momentarily
-    /// contended) the frame is dropped, counted, and `false` returned.
+    /// Queue `frame` for writing, stamped with its hand-over time. Never blocks: if the
+    /// queue is full of frames still within `link.command_max_age_ms` (or momentarily
+    /// contended) the new frame is refused, counted, and `false` returned; expired ones at
+    /// its head are dropped (counted) to make room first.
     ///
     /// The writer re-stamps the frame (sequence number, CRC, signature) before writing. A
     /// setpoint on a UDP link whose peer is known is stamped and sent here, on the
@@ -332,7 +408,11 @@ impl LinkTx {
         // Both sides hold this lock only to copy one frame; spin briefly rather than park.
         for _ in 0..64 {
             if let Ok(mut q) = self.shared.queue.try_lock() {
-                let ok = q.push_back(*frame).is_ok();
+                let now = mono_us();
+                if q.is_full() {
+                    expire(&mut q, now, &self.shared);
+                }
+                let ok = q.push_back((*frame, now)).is_ok();
                 drop(q);
                 if ok {
                     self.shared.wake.notify_one();
@@ -452,6 +532,9 @@ pub fn spawn(cfg: &LinkConfig, rt: &tokio::runtime::Handle) -> anyhow::Result<(L
         queue: Mutex::new(heapless::Deque::new()),
         wake: tokio::sync::Notify::new(),
         tx_dropped_full: AtomicU64::new(0),
+        command_max_age_us: u64::from(cfg.command_max_age_ms) * 1000,
+        commands_expired: AtomicU64::new(0),
+        tx_deferred: AtomicU64::new(0),
         closed: std::sync::atomic::AtomicBool::new(false),
         closed_wake: tokio::sync::Notify::new(),
         beats: AtomicU64::new(0),

@@ -45,6 +45,9 @@ pub struct FakeCamera<C: Clock> {
     /// The producer thread's heartbeat stops (a thread stuck in a driver call) while the
     /// slot keeps handing out fresh-looking frames.
     pub beat_stuck: Arc<AtomicBool>,
+    /// Non-zero: the backend reports the exposure this long before the receipt
+    /// (`FrameBuf::captured_us`), as the RealSense backend does from its frame metadata.
+    pub capture_lag_us: Arc<AtomicU64>,
     beats: u64,
     painted: Option<u32>,
 }
@@ -62,6 +65,7 @@ impl<C: Clock> FakeCamera<C> {
             delay_us: Arc::new(AtomicU64::new(5_000)),
             fault: Arc::new(AtomicU32::new(0)),
             beat_stuck: Arc::new(AtomicBool::new(false)),
+            capture_lag_us: Arc::new(AtomicU64::new(0)),
             beats: 0,
             painted: None,
         }
@@ -125,6 +129,8 @@ impl<C: Clock> DepthSource for FakeCamera<C> {
                 .clock
                 .now_us()
                 .saturating_sub(self.delay_us.load(Ordering::Relaxed));
+            let lag = self.capture_lag_us.load(Ordering::Relaxed);
+            self.frame.captured_us = (lag > 0).then(|| self.frame.received_us.saturating_sub(lag));
             self.paint();
         }
         (self.frame.frame_id > 0).then_some(&self.frame)
