@@ -959,6 +959,16 @@ impl Gcs {
         self.log.lock().unwrap().local.map(|l| l.1)
     }
 
+    /// The STATUSTEXTs the autopilot sent since `from`, each with when it was heard.
+    pub fn texts_timed_since(&self, from: f64) -> Vec<(f64, String)> {
+        let l = self.log.lock().unwrap();
+        l.texts
+            .iter()
+            .filter(|(t, _)| *t >= from)
+            .cloned()
+            .collect()
+    }
+
     /// The STATUSTEXTs the autopilot sent since `from`.
     pub fn texts_since(&self, from: f64) -> Vec<String> {
         let l = self.log.lock().unwrap();

@@ -15,7 +15,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-use mavlink::dialects::common::MavCmd;
+use mavlink::dialects::common::{MavCmd, MavMessage};
 use xnav_hil::sitl::*;
 use xnav_hil::{free_udp_port, runs_dir, workspace_root};
 use xnav_proto::modes::{ardupilot, px4};
@@ -286,8 +286,11 @@ fn sitl_arducopter() {
     );
 
     // The clean link's counters at the daemon's exit: every frame it could not check is
-    // a message it does not know, none is a bad CRC.
+    // a message it does not know, none is a bad CRC. Stopped while it does not fly the
+    // vehicle, it sends no mode request and no setpoint.
+    let t_term2 = now_s();
     let st = d2.terminate(Duration::from_secs(10));
+    assert_silent(&tap, "SIGTERM while released", t_term2, now_s());
     let stderr = std::fs::read_to_string(&log).unwrap_or_default();
     assert!(st.is_some_and(|s| s.success()), "xnavd exit {st:?}");
     let (bad, unknown) = link_counters(&stderr).expect("the link counters line");
@@ -296,6 +299,46 @@ fn sitl_arducopter() {
     assert!(
         unknown > 0,
         "ArduCopter's own messages (AHRS2, SIMSTATE, ...) not counted as unknown"
+    );
+
+    // A fresh companion (an empty state directory) with the vehicle in the pilot's LOITER:
+    // it waits; the pilot hands over (GUIDED) and it flies back towards the start; then
+    // SIGTERM mid-flight: the vehicle ends in the hand-back mode (LOITER).
+    let start_ned = ned(&goal["start_local_ned"]);
+    let (cfg3, log3) = fresh_companion("ardupilot", &dir, "companion-3", &tap, 1, depth, start_ned);
+    let d3 = Daemon::start(&cfg3, &log3);
+    sleep_s(4.0);
+    assert_silent(
+        &tap,
+        "a fresh companion, airborne in the pilot's LOITER",
+        d3.started,
+        now_s(),
+    );
+    let t_g = now_s();
+    assert_eq!(
+        gcs.command(MavCmd::MAV_CMD_DO_SET_MODE, guided, Duration::from_secs(5)),
+        Some(0),
+        "GUIDED refused"
+    );
+    let first3 = wait_for(Duration::from_secs(10), || {
+        tap.setpoints_between(t_g, f64::MAX).first().cloned()
+    })
+    .expect("no setpoint within 10 s of the pilot's GUIDED");
+    eprintln!(
+        "sitl: the pilot's GUIDED: first setpoint after {:.2} s",
+        first3.t - t_g
+    );
+    sleep_s(3.0);
+    let t_fly = now_s();
+    let n = tap.setpoints_between(t_fly - 2.0, t_fly).len();
+    assert!(n > 40, "only {n} setpoints in 2 s of flight before SIGTERM");
+    check_sigterm_hand_back(
+        &tap,
+        &gcs,
+        d3,
+        "SIGTERM mid-flight (ArduCopter, hand-back LOITER)",
+        |_, cm| cm == ardupilot::LOITER,
+        2.0,
     );
     describe_link(&tap, "ArduCopter -> xnavd", t0, now_s());
     drop(ap);
@@ -334,6 +377,51 @@ fn sitl_px4() {
     gcs.wait_heartbeat(t0, Duration::from_secs(15), |_| true)
         .expect("no HEARTBEAT from PX4 on the GCS link");
     px.shell(&["param", "set", "MIS_TAKEOFF_ALT", &format!("{height}")]);
+    // The offboard-loss failsafe as deploy/README.md sets it up.
+    px.shell(&["param", "set", "COM_OF_LOSS_T", &format!("{PX4_OF_LOSS_T}")]);
+    for p in ["COM_OBL_RC_ACT", "COM_OF_LOSS_T"] {
+        let out = px.shell(&["param", "show", p]);
+        let line = out.lines().find(|l| l.contains(p)).unwrap_or("?");
+        eprintln!("sitl: PX4 {}", line.trim());
+    }
+
+    // PX4 boots in AUTO.LOITER (Hold); asked for OFFBOARD while disarmed with nobody
+    // streaming setpoints, it switches: the emulator copies both.
+    let boot = gcs.last().expect("a heartbeat");
+    eprintln!(
+        "sitl: PX4 boot mode: custom_mode {:#010x} (main {}, sub {})",
+        boot.custom_mode,
+        px4::main_mode(boot.custom_mode),
+        px4::sub_mode(boot.custom_mode)
+    );
+    assert_eq!(
+        (
+            px4::main_mode(boot.custom_mode),
+            px4::sub_mode(boot.custom_mode)
+        ),
+        (px4::AUTO, px4::AUTO_LOITER),
+        "PX4's boot mode"
+    );
+    let offboard_disarmed = gcs.command(
+        MavCmd::MAV_CMD_DO_SET_MODE,
+        [1.0, px4::OFFBOARD as f32, 0.0, 0.0, 0.0, 0.0, 0.0],
+        Duration::from_secs(3),
+    );
+    sleep_s(1.5);
+    let after = gcs.last().expect("a heartbeat");
+    eprintln!(
+        "sitl: OFFBOARD without a setpoint stream (disarmed): MAV_RESULT {offboard_disarmed:?}, then custom_mode {:#010x}; STATUSTEXT {:?}",
+        after.custom_mode,
+        gcs.texts_since(t0)
+    );
+    // Disarmed, PX4 takes the mode (arming in it is what it refuses); the emulator does
+    // the same.
+    assert_eq!(
+        offboard_disarmed,
+        Some(0),
+        "OFFBOARD while disarmed refused"
+    );
+    assert_eq!(px4::main_mode(after.custom_mode), px4::OFFBOARD);
 
     // Disarmed on the ground, then armed in AUTO.LOITER (Hold).
     sleep_s(5.0);
@@ -441,9 +529,157 @@ fn sitl_px4() {
         d2.started,
         now_s(),
     );
+    let t_term2 = now_s();
     let st = d2.terminate(Duration::from_secs(10));
     assert!(st.is_some_and(|s| s.success()), "xnavd exit {st:?}");
+    assert_silent(&tap, "SIGTERM while released", t_term2, now_s());
+
+    // A fresh companion (an empty state directory) with the vehicle in the pilot's
+    // AUTO.LOITER: it waits; the pilot hands over (POSCTL, then AUTO.LOITER, a ready
+    // mode), it asks for OFFBOARD and flies back towards the start; then SIGTERM
+    // mid-flight: the vehicle ends in the hand-back mode (AUTO.LOITER).
+    gcs.hold_manual_control();
+    let start_ned = ned(&goal["start_local_ned"]);
+    let sys = px.system_id();
+    let (cfg3, log3) = fresh_companion("px4", &dir, "companion-3", &tap, sys, depth, start_ned);
+    let d3 = Daemon::start(&cfg3, &log3);
+    sleep_s(4.0);
+    assert_silent(
+        &tap,
+        "a fresh companion, airborne in the pilot's AUTO.LOITER",
+        d3.started,
+        now_s(),
+    );
+    px4_hand_over(&tap, &gcs, hold);
+    sleep_s(3.0);
+    let n = tap.setpoints_between(now_s() - 2.0, now_s()).len();
+    assert!(n > 40, "only {n} setpoints in 2 s of flight before SIGTERM");
+    let in_loiter = |b: u8, cm: u32| {
+        b & 1 != 0 && px4::main_mode(cm) == px4::AUTO && px4::sub_mode(cm) == px4::AUTO_LOITER
+    };
+    check_sigterm_hand_back(
+        &tap,
+        &gcs,
+        d3,
+        "SIGTERM mid-flight (PX4, hand-back AUTO.LOITER)",
+        in_loiter,
+        2.0,
+    );
+
+    // Setpoints stop (SIGKILL mid-flight): PX4's own offboard-loss failsafe takes over
+    // after COM_OF_LOSS_T. The ground station asks for HEARTBEAT at 10 Hz on its own link
+    // to time the mode change (the daemon's link keeps PX4's 1 Hz).
+    let hb10 = gcs.command(
+        MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+        [0.0, 100_000.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        Duration::from_secs(3),
+    );
+    eprintln!("sitl: HEARTBEAT at 10 Hz on the GCS link: MAV_RESULT {hb10:?}");
+    let (cfg4, log4) = fresh_companion("px4", &dir, "companion-4", &tap, sys, depth, start_ned);
+    let d4 = Daemon::start(&cfg4, &log4);
+    sleep_s(4.0);
+    px4_hand_over(&tap, &gcs, hold);
+    sleep_s(3.0);
+    let t_kill = now_s();
+    d4.kill();
+    let last = tap
+        .setpoints_between(t_kill - 1.0, t_kill + 0.5)
+        .last()
+        .cloned()
+        .expect("setpoints before the SIGKILL");
+    let fs = gcs
+        .wait_heartbeat(last.t, Duration::from_secs(10), |h| {
+            px4::main_mode(h.custom_mode) != px4::OFFBOARD
+        })
+        .expect("PX4 stayed in OFFBOARD after the setpoints stopped");
+    let delay = fs.t - last.t;
+    let failsafe_text = gcs
+        .texts_timed_since(t_kill)
+        .into_iter()
+        .find(|(_, t)| t.contains("Failsafe"))
+        .map(|(t, _)| t - last.t);
+    eprintln!(
+        "sitl: setpoints stopped (SIGKILL): PX4's \"Failsafe activated\" {:.0} ms after the last setpoint",
+        failsafe_text.unwrap_or(f64::NAN) * 1e3
+    );
+    let period = heartbeat_period(&gcs, last.t - 3.0, fs.t);
+    eprintln!(
+        "sitl: setpoints stopped (SIGKILL): PX4 left OFFBOARD for custom_mode {:#010x} (main {}, sub {}) {:.0} ms after the last setpoint (COM_OF_LOSS_T {PX4_OF_LOSS_T} s; GCS heartbeat period {:.0} ms); its STATUSTEXT: {:?}",
+        fs.custom_mode,
+        px4::main_mode(fs.custom_mode),
+        px4::sub_mode(fs.custom_mode),
+        delay * 1e3,
+        period * 1e3,
+        gcs.texts_since(t_kill)
+    );
+    let fs_mode = (
+        px4::main_mode(fs.custom_mode),
+        px4::sub_mode(fs.custom_mode),
+    );
+    assert!(
+        fs_mode == (px4::AUTO, px4::AUTO_LOITER) || fs_mode.0 == px4::POSCTL,
+        "the offboard-loss failsafe chose {fs_mode:?}, not Hold or Position"
+    );
+    assert!(
+        delay >= f64::from(PX4_OF_LOSS_T) - 0.1 && delay <= f64::from(PX4_OF_LOSS_T) + 0.5 + period,
+        "PX4's failsafe {delay:.2} s after the last setpoint (COM_OF_LOSS_T {PX4_OF_LOSS_T} s)"
+    );
     describe_link(&tap, "PX4 -> xnavd", t0, now_s());
+}
+
+/// PX4's COM_OF_LOSS_T in these flights: deploy/README.md's recommendation.
+const PX4_OF_LOSS_T: f32 = 0.5;
+
+/// The pilot hands a flying PX4 over to a daemon that waits: POSCTL, then AUTO.LOITER (a
+/// ready mode); the daemon pre-streams and asks for OFFBOARD, which shows in the heartbeat.
+fn px4_hand_over(tap: &Tap, gcs: &Gcs, hold: [f32; 7]) {
+    let t_p = now_s();
+    assert_eq!(
+        gcs.command(
+            MavCmd::MAV_CMD_DO_SET_MODE,
+            [1.0, px4::POSCTL as f32, 0.0, 0.0, 0.0, 0.0, 0.0],
+            Duration::from_secs(5)
+        ),
+        Some(0),
+        "POSCTL refused: {:?}",
+        gcs.texts_since(t_p)
+    );
+    // The daemon must see POSCTL in a heartbeat on its own link (1 Hz) before the switch
+    // back counts as one.
+    wait_link_heartbeat(tap, t_p, Duration::from_secs(3), |_, cm| {
+        px4::main_mode(cm) == px4::POSCTL
+    })
+    .expect("POSCTL in the heartbeat on the daemon's link");
+    let t_l = now_s();
+    assert_eq!(
+        gcs.command(MavCmd::MAV_CMD_DO_SET_MODE, hold, Duration::from_secs(5)),
+        Some(0),
+        "AUTO.LOITER refused"
+    );
+    let off = gcs
+        .wait_heartbeat(t_l, Duration::from_secs(15), |h| {
+            px4::main_mode(h.custom_mode) == px4::OFFBOARD
+        })
+        .expect("OFFBOARD never showed after the pilot's hand-over");
+    let first = tap.setpoints_between(t_l, f64::MAX).first().map(|s| s.t);
+    eprintln!(
+        "sitl: the pilot's hand-over (POSCTL -> AUTO.LOITER): first setpoint after {:.2} s, OFFBOARD showed after {:.2} s",
+        first.map_or(f64::NAN, |t| t - t_l),
+        off.t - t_l
+    );
+}
+
+/// The median gap between the GCS's heartbeats in `[from, to)` (s).
+fn heartbeat_period(gcs: &Gcs, from: f64, to: f64) -> f64 {
+    let t: Vec<f64> = gcs
+        .heartbeats()
+        .iter()
+        .map(|h| h.t)
+        .filter(|t| *t >= from && *t < to)
+        .collect();
+    let mut gaps: Vec<f64> = t.windows(2).map(|w| w[1] - w[0]).collect();
+    gaps.sort_by(f64::total_cmp);
+    gaps.get(gaps.len() / 2).copied().unwrap_or(1.0)
 }
 
 /// What the autopilot sent the daemon in `[from, to)`: message rates, and each HEARTBEAT
@@ -488,4 +724,143 @@ fn describe_link(tap: &Tap, what: &str, from: f64, to: f64) {
         "sitl: {what}: rates (Hz) over {span:.1} s: {}",
         r.join(", ")
     );
+}
+
+/// The first HEARTBEAT the autopilot sent the daemon at or after `from` that satisfies
+/// `pred` (as the daemon's own link heard it), waiting at most `timeout`.
+fn wait_link_heartbeat(
+    tap: &Tap,
+    from: f64,
+    timeout: Duration,
+    pred: impl Fn(u8, u32) -> bool,
+) -> Option<f64> {
+    wait_for(timeout, || {
+        tap.heard_between(from, f64::MAX)
+            .iter()
+            .find_map(|s| match &s.msg {
+                MavMessage::HEARTBEAT(h) if pred(h.base_mode.bits(), h.custom_mode) => Some(s.t),
+                _ => None,
+            })
+    })
+}
+
+/// The first COMMAND_ACK of DO_SET_MODE the autopilot sent the daemon at or after `from`:
+/// (when, MAV_RESULT).
+fn set_mode_ack(tap: &Tap, from: f64) -> Option<(f64, u8)> {
+    tap.heard_between(from, f64::MAX)
+        .iter()
+        .find_map(|s| match &s.msg {
+            MavMessage::COMMAND_ACK(a) if a.command == MavCmd::MAV_CMD_DO_SET_MODE => {
+                Some((s.t, a.result as u8))
+            }
+            _ => None,
+        })
+}
+
+/// A fresh companion (its own, empty state directory) started while the vehicle flies in
+/// the pilot's hands: the daemon config for it under `dir/name`.
+fn fresh_companion(
+    ap: &str,
+    dir: &Path,
+    name: &str,
+    tap: &Tap,
+    system_id: u8,
+    depth: u16,
+    goal_ned: [f64; 3],
+) -> (std::path::PathBuf, std::path::PathBuf) {
+    let d = dir.join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("companion dir");
+    let model = workspace_root().join("models/fixtures/side-stones.onnx");
+    let cfg = daemon_config(
+        ap,
+        &d,
+        &tap.daemon_address,
+        system_id,
+        depth,
+        goal_ned,
+        &model,
+    );
+    (cfg, d.join("xnavd.err"))
+}
+
+/// SIGTERM while the daemon flies the vehicle: it hands the vehicle back. Checks, on the
+/// wire and in the autopilot's own heartbeat: a mode request and a STATUSTEXT went out,
+/// the autopilot acknowledged the request, its heartbeat (on the daemon's link and the
+/// ground station's) shows the hand-back mode within `max_s` of the signal, the daemon
+/// exits cleanly, and no setpoint follows the heartbeat that showed it (beyond
+/// [`MODE_GRACE_S`]) or the exit. Returns (ACK, daemon-link heartbeat, GCS heartbeat)
+/// seconds after the signal.
+fn check_sigterm_hand_back(
+    tap: &Tap,
+    gcs: &Gcs,
+    mut d: Daemon,
+    what: &str,
+    in_mode: impl Fn(u8, u32) -> bool + Copy,
+    max_s: f64,
+) -> (f64, f64, f64) {
+    let t_term = now_s();
+    d.proc.signal("TERM");
+    // Poll the three events together so that each is timed on its own.
+    let (mut link, mut seen, mut exit) = (None, None, None);
+    while now_s() - t_term < 10.0 && (link.is_none() || seen.is_none() || exit.is_none()) {
+        if link.is_none() {
+            link = wait_link_heartbeat(tap, t_term, Duration::ZERO, in_mode);
+        }
+        if seen.is_none() {
+            seen = gcs.wait_heartbeat(t_term, Duration::ZERO, |h| {
+                in_mode(h.base_mode, h.custom_mode)
+            });
+        }
+        if exit.is_none() {
+            exit = d.proc.try_wait().map(|st| (now_s(), st));
+        }
+        sleep_s(0.01);
+    }
+    let (t_exit, st) = match exit {
+        Some((t, st)) => (t, Some(st)),
+        None => (now_s(), None),
+    };
+    let stderr = d.stderr();
+    let link = link.unwrap_or_else(|| {
+        panic!(
+            "{what}: the hand-back mode never showed in the autopilot's heartbeat; the daemon said: {}",
+            stderr.lines().rev().take(15).collect::<Vec<_>>().join("\n")
+        )
+    });
+    let seen = seen.expect("the hand-back mode in the GCS's heartbeat").t;
+    assert!(st.is_some_and(|s| s.success()), "{what}: xnavd exit {st:?}");
+    let sent = tap.sent_between(t_term, t_exit + 0.01);
+    let requests: Vec<_> = sent.iter().filter_map(Sent::mode_request).collect();
+    let texts: Vec<String> = sent.iter().filter_map(Sent::statustext).collect();
+    eprintln!("sitl: {what}: mode requests {requests:?}, STATUSTEXT {texts:?}");
+    assert!(!requests.is_empty(), "{what}: no mode request went out");
+    assert!(
+        texts.iter().any(|t| t.contains("requested")),
+        "{what}: no hand-back STATUSTEXT: {texts:?}"
+    );
+    let (t_ack, result) = set_mode_ack(tap, t_term).expect("a COMMAND_ACK for DO_SET_MODE");
+    assert_eq!(result, 0, "{what}: the hand-back request was refused");
+    sleep_s(2.0);
+    let after = (link + MODE_GRACE_S).max(t_exit);
+    let late = tap.setpoints_between(after, now_s());
+    assert!(
+        late.is_empty(),
+        "{what}: {} setpoints after the hand-back showed (and the daemon exited)",
+        late.len()
+    );
+    let zero = tap.setpoints_between(t_term, after).len();
+    let (ack_s, link_s, gcs_s) = (t_ack - t_term, link - t_term, seen - t_term);
+    eprintln!(
+        "sitl: {what}: ACK {:.0} ms, heartbeat on the daemon's link {:.0} ms, on the GCS link {:.0} ms after SIGTERM; exit after {:.0} ms; {zero} zero setpoints meanwhile, 0 after",
+        ack_s * 1e3,
+        link_s * 1e3,
+        gcs_s * 1e3,
+        (t_exit - t_term) * 1e3
+    );
+    assert!(
+        link_s <= max_s && gcs_s <= max_s,
+        "{what}: the hand-back mode showed only {link_s:.2} s / {gcs_s:.2} s after SIGTERM (at most {max_s} s)"
+    );
+    (ack_s, link_s, gcs_s)
 }
