@@ -652,6 +652,11 @@ impl Handshake {
         )
     }
 
+    /// True while a hand-over to the autopilot (failsafe, goal, hand-back) is under way.
+    pub fn handing_over(&self) -> bool {
+        matches!(self.state, State::Handover { .. })
+    }
+
     /// Hand the vehicle to the autopilot in mode `to` (a safety failsafe: land or return
     /// after a long forced hold). Only while we are in control; returns the command to
     /// send now (`MAV_CMD_NAV_LAND` / `MAV_CMD_NAV_RETURN_TO_LAUNCH`, a mode request for

@@ -41,8 +41,11 @@ pub enum FailsafeAction {
     Land,
     /// Ask the autopilot to return to launch (`MAV_CMD_NAV_RETURN_TO_LAUNCH`) and stop commanding.
     Return,
-    /// Stop sending setpoints for good, so the autopilot's own offboard-loss failsafe acts
-    /// (PX4 `COM_OF_LOSS_T` / `COM_OBL_RC_ACT`; ArduPilot GUIDED brakes after `GUID_TIMEOUT`).
+    /// Hand the vehicle back to the autopilot's own position hold (`handshake.hand_back`:
+    /// LOITER, or BRAKE on ArduPilot), then stop sending setpoints for good; a hand-back the
+    /// autopilot refuses escalates along `handshake.escalation`, then the setpoints stop and
+    /// its own offboard-loss failsafe acts (PX4 `COM_OF_LOSS_T` / `COM_OBL_RC_ACT`;
+    /// ArduPilot `GUID_TIMEOUT`).
     Stop,
 }
 

@@ -311,7 +311,8 @@ pub struct FailsafeConfig {
     /// `hold_limit_action`: zero setpoints streamed forever would keep the autopilot's
     /// own offboard-loss failsafe from ever acting.
     pub hold_limit_s: f32,
-    /// `stop` (stop streaming: the autopilot's failsafe acts), `land` or `return`.
+    /// `stop` (hand back in `handshake.hand_back`, then no more setpoints), `land` or
+    /// `return`.
     pub hold_limit_action: FailsafeAction,
     /// An input thread (camera producer, MAVLink link task) whose heartbeat counter has
     /// not moved for this long (ms) is stuck: logged, its input counts as stale.

@@ -471,6 +471,83 @@ fn a_long_stall_escalates_to_land_and_gives_control_away() {
     assert_eq!(o.mode, "done");
 }
 
+/// A failsafe hold that reaches its limit with `hold_limit_action = "stop"` hands the
+/// vehicle back (`handshake.hand_back`: AUTO.LOITER on PX4), as at the goal: zero setpoints
+/// until the autopilot has it, then none, never again; not a hover in our mode with nobody
+/// in charge. An autopilot that does not take it back gets the escalation chain, then
+/// silence.
+#[test]
+fn the_hold_limit_stop_ends_in_a_hand_back() {
+    let mut cfg = test_config();
+    cfg.failsafe.action = FailsafeAction::Hold;
+    cfg.failsafe.action_after_s = 1.0;
+    cfg.failsafe.hold_limit_s = 1.0;
+    cfg.failsafe.hold_limit_action = FailsafeAction::Stop;
+    let mut r = Rig::navigating(&cfg);
+    r.stall().store(true, Ordering::Relaxed);
+    let cmds = r.lp.link().commands.get();
+    let mut stopped = None;
+    for i in 0..300 {
+        let o = r.tick();
+        if o.verdict.rule == Rule::FailsafeStop {
+            stopped = Some((i, o));
+            break;
+        }
+    }
+    let (i, o) = stopped.expect("the hold limit acted");
+    // 1 s of depth-stale hold, then 1 s of failsafe hold (60 Hz ticks, some slack).
+    assert!((110..=135).contains(&i), "stopped after {i} ticks");
+    assert_eq!(o.mode, "handover", "a hand-back, not silence in OFFBOARD");
+    assert_eq!(r.lp.link().commands.get(), cmds + 1);
+    assert_eq!(
+        r.lp.link().last_command_id.get(),
+        176,
+        "MAV_CMD_DO_SET_MODE"
+    );
+    assert_eq!(r.lp.link().mode(), (4 << 16) | (3 << 24), "AUTO.LOITER");
+    // The autopilot has it: done, and no setpoint from now on, camera back or not.
+    let o = r.tick();
+    assert_eq!(o.mode, "done");
+    assert!(!o.sent);
+    let sent = r.lp.link().setpoints.get();
+    r.stall().store(false, Ordering::Relaxed);
+    let o = r.ticks(120);
+    assert_eq!(o.mode, "done");
+    assert_eq!(r.lp.link().setpoints.get(), sent);
+    assert!(
+        r.lp.link().commands.get() <= cmds + 1,
+        "no request after done"
+    );
+
+    // Not taken back: zero setpoints while the hand-back is asked for, then the
+    // escalation chain, then silence.
+    let mut r = Rig::navigating(&cfg);
+    r.lp.link().honour_mode_requests.set(false);
+    r.stall().store(true, Ordering::Relaxed);
+    let mut modes: Vec<&str> = Vec::new();
+    let mut last = None;
+    for _ in 0..60 * 30 {
+        let o = r.tick();
+        if o.verdict.rule == Rule::FailsafeStop && o.mode == "handover" {
+            assert!(o.sent, "zero setpoints while the hand-back is asked for");
+            assert_eq!(o.setpoint.as_array(), [0.0; 3]);
+        }
+        if modes.last() != Some(&o.mode) {
+            modes.push(o.mode);
+        }
+        last = Some(o);
+    }
+    let last = last.unwrap();
+    assert_eq!(last.mode, "failsafe_stop", "{modes:?}");
+    assert!(!last.sent);
+    let i = modes
+        .iter()
+        .position(|m| *m == "handover")
+        .expect("hand-back");
+    assert_eq!(modes.last(), Some(&"failsafe_stop"), "{modes:?}");
+    assert!(!modes[i..].contains(&"navigate"), "{modes:?}");
+}
+
 #[test]
 fn a_long_stall_escalates_to_return_and_reads_as_failsafe_rtl() {
     let mut cfg = test_config();

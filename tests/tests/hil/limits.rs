@@ -5,8 +5,10 @@ use xnav_hil::Flight;
 use crate::{assert_holds, models};
 
 /// A failsafe `hold` that streamed zero setpoints forever kept PX4's offboard-loss
-/// failsafe from ever acting. Now it lasts `failsafe.hold_limit_s`, then the setpoints stop
-/// (`hold_limit_action = "stop"`) and the autopilot takes over.
+/// failsafe from ever acting. Now it lasts `failsafe.hold_limit_s`, then
+/// `hold_limit_action = "stop"` hands the vehicle back (`handshake.hand_back`: AUTO.LOITER),
+/// as at the goal, and the setpoints end: the autopilot holds position by itself, nobody
+/// hovers in OFFBOARD without a commander.
 #[test]
 fn px4_failsafe_hold_ends_after_its_limit_and_the_autopilot_takes_over() {
     let mut fl = Flight::new("limit_failsafe_hold", models::seeker(), 60.0);
@@ -29,8 +31,8 @@ fn px4_failsafe_hold_ends_after_its_limit_and_the_autopilot_takes_over() {
         40,
     );
     assert!(f.ticks().any(|t| t.safety == "failsafe_hold"));
-    // ...then nothing: 3 s into the stall (1 s + 2 s), and never again, not even when the
-    // camera is back at 13 s.
+    // ...then the hand-back, 3 s into the stall (1 s + 2 s), and nothing after it, not
+    // even when the camera is back at 13 s.
     let last = f.setpoints.last().expect("setpoints").t;
     assert!(
         (s0 + 2.8..s0 + 3.5).contains(&last),
@@ -38,20 +40,33 @@ fn px4_failsafe_hold_ends_after_its_limit_and_the_autopilot_takes_over() {
         last - s0
     );
     assert!(f.events_named("failsafe_stop").next().is_some());
-    assert!(f.ticks().any(|t| t.mode == "failsafe_stop"));
+    assert!(f.ticks().any(|t| t.safety == "failsafe_stop"));
     assert!(f.events_named("pilot_override").next().is_none());
-    // PX4's own offboard-loss failsafe acted (COM_OF_LOSS_T 1 s after the last setpoint).
-    let fs = f
+    let hold = f
         .modes
         .iter()
-        .find(|m| m.cause == "failsafe")
-        .expect("the autopilot's offboard-loss failsafe");
-    assert!(fs.t > last, "{fs:?}");
+        .find(|m| m.t > s0 && m.to == "AUTO.LOITER")
+        .unwrap_or_else(|| panic!("no hand-back to AUTO.LOITER: {:?}", f.modes));
+    assert_eq!(hold.cause, "command", "{hold:?}");
+    assert!(
+        (s0 + 2.8..s0 + 3.6).contains(&hold.t),
+        "hand-back {:.2} s into the stall",
+        hold.t - s0
+    );
+    // The autopilot stays in its own hold: no failsafe of its own, no mode after ours.
+    assert!(
+        f.modes
+            .iter()
+            .all(|m| m.t <= hold.t || m.cause != "command"),
+        "{:?}",
+        f.modes
+    );
+    assert!(f.ticks().any(|t| t.mode == "done"));
     f.note(&format!(
-        "failsafe hold limit: setpoints stopped {:.2} s into the stall, autopilot failsafe ({}) {:.2} s later",
-        last - s0,
-        fs.to,
-        fs.t - last
+        "failsafe hold limit: hand-back to {} {:.2} s into the stall, last setpoint {:.2} s",
+        hold.to,
+        hold.t - s0,
+        last - s0
     ));
 }
 

@@ -368,8 +368,9 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             );
         }
         let out = if verdict.rule == Rule::FailsafeStop {
-            // Stopped for good: silence, so the autopilot's own failsafe acts.
-            None
+            // Zero setpoints while the hand-back is under way, then silence, so that a
+            // refused one ends in the autopilot's own failsafe.
+            (step.stream_zero || step.may_navigate).then_some(Setpoint::HOLD)
         } else if step.may_navigate {
             Some(setpoint)
         } else if step.stream_zero {
@@ -447,16 +448,38 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         mode: &'static str,
     ) -> &'static str {
         let mut mode = mode;
-        if verdict.escalated == Some(FailsafeAction::Stop) && self.handshake.stop_streaming() {
-            mode = self.handshake.state();
-            self.event(
-                now,
-                "failsafe_stop",
-                format_args!(
-                    "no more setpoints after {:.1} s of forced hold: the autopilot's offboard-loss failsafe takes over",
-                    verdict.hold_ms / 1000.0
-                ),
-            );
+        if verdict.escalated == Some(FailsafeAction::Stop) {
+            // The end of a failsafe hold: the vehicle goes back to the autopilot's own
+            // position hold (`handshake.hand_back`), as at the goal, never an endless
+            // hover in our mode; a refused hand-back escalates like any hand-over and,
+            // with nothing left to ask for, the setpoints stop.
+            if let Some(cmd) = self.handshake.hand_back(now) {
+                mode = self.handshake.state();
+                self.encoder
+                    .command_long(cmd.command, cmd.params, 0, &mut self.frame);
+                let ok = self.link.try_send(&self.frame);
+                let to = self.handshake.config().hand_back;
+                self.event(
+                    now,
+                    "failsafe_stop",
+                    format_args!(
+                        "hand-back ({:?}) requested after {:.1} s of forced hold ({}); the setpoints end once the autopilot has it",
+                        to,
+                        verdict.hold_ms / 1000.0,
+                        if ok { "sent" } else { "link queue full" }
+                    ),
+                );
+            } else if !self.handshake.handing_over() && self.handshake.stop_streaming() {
+                mode = self.handshake.state();
+                self.event(
+                    now,
+                    "failsafe_stop",
+                    format_args!(
+                        "no more setpoints after {:.1} s of forced hold: the autopilot's offboard-loss failsafe takes over",
+                        verdict.hold_ms / 1000.0
+                    ),
+                );
+            }
         }
         if let Some(action @ (FailsafeAction::Land | FailsafeAction::Return)) = verdict.escalated {
             let (to, name, what) = match action {
