@@ -412,7 +412,8 @@ fn run(path: &Path) -> Result<(), Failure> {
     // Engagement across restarts: a restarted daemon never takes back what was taken away.
     attach_engagement(&cfg, &mut control);
 
-    // systemd: ready once the loop runs; the watchdog is fed only while it ticks.
+    // systemd: ready once the loop runs; the watchdog is fed only while it ticks and the
+    // link task beats.
     let notifier = Arc::new(Notifier::from_env().unwrap_or_else(|e| {
         tracing::warn!("systemd notification socket unusable: {e}");
         Notifier::inactive()
@@ -420,7 +421,8 @@ fn run(path: &Path) -> Result<(), Failure> {
     control.set_watchdog_handle(watchdog);
     let heartbeat = Arc::new(LoopHeartbeat::new());
     control.set_heartbeat(heartbeat.clone());
-    let feeder = spawn_watchdog_feeder(notifier.clone(), heartbeat)
+    let link_probe = Box::new(control.link().rx.beat_probe());
+    let feeder = spawn_watchdog_feeder(notifier.clone(), heartbeat, link_probe)
         .context("starting the systemd watchdog feeder")
         .map_err(Failure::Run)?;
     let counters = control.counters();

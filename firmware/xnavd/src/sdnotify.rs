@@ -208,16 +208,27 @@ impl Drop for WatchdogFeeder {
     }
 }
 
-/// Start feeding systemd's watchdog from `heartbeat`, if systemd asked for a watchdog.
+/// A counter another thread or task bumps while it is alive (the MAVLink link task's beats).
+pub type BeatProbe = Box<dyn Fn() -> u64 + Send>;
+
+/// The shortest time a [`BeatProbe`] may stand still and still count as alive: three beats
+/// of the link task (it beats every 250 ms, connected or not).
+pub const PROBE_GRACE_MIN: Duration = Duration::from_millis(750);
+
+/// Start feeding systemd's watchdog from `heartbeat` and `link`, if systemd asked for a
+/// watchdog.
 ///
 /// Returns `Ok(None)` when there is no watchdog (not under systemd, or no `WatchdogSec=`).
-/// Every quarter interval the thread sends `WATCHDOG=1` if, and only if, the heartbeat moved
-/// since the last look, so two missed looks still leave half an interval of margin and a
-/// stalled loop is caught within one interval. A failed send is logged, not fatal: systemd
-/// then restarts us, which is the point.
+/// Every quarter interval the thread sends `WATCHDOG=1` if, and only if, the loop's heartbeat
+/// moved since the last look *and* `link` (the link task's beat counter) moved within the
+/// last half interval (at least [`PROBE_GRACE_MIN`]): a loop that ticks on while the task
+/// that carries its setpoints is dead or stuck is no service, and systemd restarts it. Two
+/// missed looks still leave half an interval of margin; a stalled loop is caught within one
+/// interval. A failed send is logged, not fatal: systemd then restarts us, which is the point.
 pub fn spawn_watchdog_feeder(
     notifier: Arc<Notifier>,
     heartbeat: Arc<LoopHeartbeat>,
+    link: BeatProbe,
 ) -> io::Result<Option<WatchdogFeeder>> {
     let Some(interval) = notifier.watchdog_interval() else {
         return Ok(None);
@@ -229,17 +240,41 @@ pub fn spawn_watchdog_feeder(
         .name("xnavd-watchdog".into())
         .spawn(move || {
             let mut seen = heartbeat.ticks();
+            let grace = (interval / 2).max(PROBE_GRACE_MIN);
+            let mut link_seen = link();
+            let mut link_moved = std::time::Instant::now();
+            let mut link_said = false;
             let mut warned = false;
             while !stop_thread.load(Ordering::Relaxed) {
                 std::thread::park_timeout(period);
                 if stop_thread.load(Ordering::Relaxed) {
                     break;
                 }
+                let l = link();
+                if l != link_seen {
+                    link_seen = l;
+                    link_moved = std::time::Instant::now();
+                    if link_said {
+                        tracing::info!("MAVLink link task beating again: feeding the watchdog");
+                        link_said = false;
+                    }
+                }
                 let now = heartbeat.ticks();
                 if now == seen {
                     continue; // the loop did not tick: let the watchdog run down
                 }
                 seen = now;
+                if link_moved.elapsed() > grace {
+                    // The link task is dead or stuck: let the watchdog run down.
+                    if !link_said {
+                        tracing::error!(
+                            "MAVLink link task silent for {:?}: no longer feeding the systemd watchdog (a restart follows)",
+                            link_moved.elapsed()
+                        );
+                        link_said = true;
+                    }
+                    continue;
+                }
                 match notifier.watchdog_ping() {
                     Ok(()) => warned = false,
                     Err(e) if !warned => {
@@ -320,7 +355,9 @@ mod tests {
         n.stopping().unwrap();
         n.watchdog_ping().unwrap();
         let hb = Arc::new(LoopHeartbeat::new());
-        assert!(spawn_watchdog_feeder(Arc::new(n), hb).unwrap().is_none());
+        assert!(spawn_watchdog_feeder(Arc::new(n), hb, Box::new(|| 0))
+            .unwrap()
+            .is_none());
     }
 
     #[test]
@@ -361,12 +398,19 @@ mod tests {
     }
 
     #[test]
-    fn feeder_pings_while_the_loop_beats_and_stops_when_it_stalls() {
+    fn feeder_pings_while_the_loop_and_the_link_task_beat_and_stops_when_either_stalls() {
         let (_dir, path, sock) = listener();
         let interval = Duration::from_millis(200);
         let n = Arc::new(Notifier::connect(path.as_os_str(), Some(interval)).unwrap());
         let hb = Arc::new(LoopHeartbeat::new());
-        let feeder = spawn_watchdog_feeder(n, hb.clone()).unwrap().unwrap();
+        let link = Arc::new(AtomicU64::new(0));
+        let probe = {
+            let link = link.clone();
+            Box::new(move || link.load(Ordering::Relaxed))
+        };
+        let feeder = spawn_watchdog_feeder(n, hb.clone(), probe)
+            .unwrap()
+            .unwrap();
         assert_eq!(feeder.period(), Duration::from_millis(50));
 
         // No tick yet: no ping within two intervals.
@@ -384,6 +428,7 @@ mod tests {
         sock.set_nonblocking(true).unwrap();
         while pings < 4 && start.elapsed() < Duration::from_secs(10) {
             hb.beat();
+            link.fetch_add(1, Ordering::Relaxed);
             std::thread::sleep(Duration::from_millis(10));
             while let Ok(n) = sock.recv(&mut buf) {
                 assert_eq!(&buf[..n], b"WATCHDOG=1\n");
@@ -403,6 +448,36 @@ mod tests {
         assert!(late <= 1, "{late} pings after the loop stalled");
         sock.set_read_timeout(Some(2 * interval)).unwrap();
         assert!(sock.recv(&mut buf).is_err(), "pinged for a stalled loop");
+
+        // The loop ticks again but the link task is dead: pings stop within the grace
+        // (750 ms here), and none come for two intervals after it, the loop beating on.
+        let t = Instant::now();
+        sock.set_nonblocking(true).unwrap();
+        let mut last_ping = None;
+        while t.elapsed() < PROBE_GRACE_MIN + Duration::from_millis(800) {
+            hb.beat();
+            std::thread::sleep(Duration::from_millis(10));
+            while sock.recv(&mut buf).is_ok() {
+                last_ping = Some(t.elapsed());
+            }
+        }
+        let quiet_from = PROBE_GRACE_MIN + Duration::from_millis(100);
+        assert!(
+            last_ping.is_none_or(|p| p < quiet_from),
+            "pinged {last_ping:?} after the link task stopped (grace {PROBE_GRACE_MIN:?})"
+        );
+        // The link task beats again: pings come back.
+        let t = Instant::now();
+        let mut back = 0;
+        while back < 2 && t.elapsed() < Duration::from_secs(10) {
+            hb.beat();
+            link.fetch_add(1, Ordering::Relaxed);
+            std::thread::sleep(Duration::from_millis(10));
+            while sock.recv(&mut buf).is_ok() {
+                back += 1;
+            }
+        }
+        assert!(back >= 2, "no pings after the link task came back");
 
         // Dropping the feeder joins its thread promptly (it is parked, not sleeping blind).
         let t = Instant::now();

@@ -1168,3 +1168,35 @@ fn signed_udp_frames_reach_the_wire_in_stamp_order() {
         "{direct} setpoints left from the caller's thread"
     );
 }
+
+/// The link task beats while it waits to reconnect (here: a TCP peer that refuses, retried
+/// every 5 s), so the systemd watchdog feeder, which stops feeding when the beats stop, does
+/// not restart the daemon for an absent autopilot, only for a dead or stuck task.
+#[test]
+fn the_link_task_beats_while_it_waits_to_reconnect() {
+    let rt = runtime();
+    let port = {
+        let l = TcpListener::bind("127.0.0.1:0").expect("bind");
+        l.local_addr().expect("addr").port()
+    };
+    let c = LinkConfig {
+        reconnect_s: 5.0,
+        ..cfg(format!("tcpout:127.0.0.1:{port}"))
+    };
+    let (rx, _tx) = link::spawn(&c, rt.handle()).expect("spawn");
+    let probe = rx.beat_probe();
+    std::thread::sleep(Duration::from_millis(300));
+    let b0 = probe();
+    std::thread::sleep(Duration::from_millis(1200));
+    let b1 = probe();
+    assert!(!rx.snapshot().connected);
+    assert!(
+        b1 >= b0 + 3,
+        "{} beats in 1.2 s while waiting to reconnect",
+        b1 - b0
+    );
+    drop(rx);
+    drop(_tx);
+    std::thread::sleep(Duration::from_millis(100));
+    assert_eq!(probe(), 0, "the probe does not keep the link alive");
+}

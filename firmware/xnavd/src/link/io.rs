@@ -157,7 +157,8 @@ impl LinkTask {
             if shared.closed.load(Ordering::SeqCst) {
                 return;
             }
-            match self.connect(&shared).await {
+            shared.beats.fetch_add(1, Ordering::Relaxed);
+            match beating(&shared, self.connect(&shared)).await {
                 Ok((conn, backlog)) => {
                     if ever_connected {
                         rx.snapshot_mut().counters.reconnects += 1;
@@ -199,10 +200,13 @@ impl LinkTask {
                 rx.snapshot_mut().counters.tx_failed += stale;
                 shared.snapshot.write(rx.snapshot());
             }
-            tokio::select! {
-                _ = tokio::time::sleep(self.reconnect) => {}
-                _ = shared.closed_wake.notified() => {}
-            }
+            beating(&shared, async {
+                tokio::select! {
+                    _ = tokio::time::sleep(self.reconnect) => {}
+                    _ = shared.closed_wake.notified() => {}
+                }
+            })
+            .await;
         }
     }
 
@@ -560,6 +564,21 @@ impl LinkTask {
                     }
                     shared.snapshot.write(rx.snapshot());
                 }
+            }
+        }
+    }
+}
+
+/// Run `fut`, beating every [`BEAT_EVERY`] meanwhile: the task is alive while it waits to
+/// connect or reconnect (an unplugged autopilot is no reason for the watchdog to restart us).
+async fn beating<T>(shared: &Shared, fut: impl std::future::Future<Output = T>) -> T {
+    tokio::pin!(fut);
+    let mut beat = tokio::time::interval(BEAT_EVERY);
+    loop {
+        tokio::select! {
+            r = &mut fut => return r,
+            _ = beat.tick() => {
+                shared.beats.fetch_add(1, Ordering::Relaxed);
             }
         }
     }

@@ -358,6 +358,16 @@ impl LinkRx {
         self.shared.beats.load(Ordering::Relaxed)
     }
 
+    /// The link task's beat counter, read without keeping the link open (the systemd
+    /// watchdog feeder's probe; 0 once the link is gone).
+    pub fn beat_probe(&self) -> impl Fn() -> u64 + Send + 'static {
+        let weak = Arc::downgrade(&self.shared);
+        move || {
+            weak.upgrade()
+                .map_or(0, |s| s.beats.load(Ordering::Relaxed))
+        }
+    }
+
     /// A copy of the newest vehicle state. Never blocks on I/O and never allocates.
     pub fn snapshot(&self) -> VehicleSnapshot {
         let mut s = self.shared.snapshot.read();
