@@ -2,28 +2,29 @@
 //! a PX4-like quadrotor, a fast ray-cast depth camera, the paper's episodes, and the
 //! commands that fly the firmware's own policy code in it.
 //!
-//! Layers, bottom up:
-//! - [`geom`], [`world`]: worlds from a seed (stones, trees), as analytic primitives in NED.
-//! - [`physics`]: the world mirrored into rapier (ground cuboid, obstacle colliders, a
-//!   kinematic vehicle body) for contacts and reference ray casts.
-//! - [`vehicle`]: PX4-like velocity/position control with acceleration, jerk, tilt and
-//!   yaw-rate limits and a first-order lag.
-//! - [`sim`]: vehicle + rapier + crash rules + integer sim time; [`clock`]: lockstep time.
-//! - [`camera`]: the D435 stand-in (z16 frames, the network input via the firmware's
+//! Four rooms, one role each:
+//! - [`sim`]: the simulator. [`sim::geom`], [`sim::world`]: worlds from a seed (stones,
+//!   trees), as analytic primitives in NED; [`sim::physics`]: the world mirrored into
+//!   rapier (ground cuboid, obstacle colliders, a kinematic vehicle body) for contacts and
+//!   reference ray casts; [`sim::vehicle`]: PX4-like velocity/position control with
+//!   acceleration, jerk, tilt and yaw-rate limits and a first-order lag; [`sim::Sim`]:
+//!   vehicle + rapier + crash rules + integer sim time; [`sim::clock`]: lockstep time;
+//!   [`sim::camera`]: the D435 stand-in (z16 frames, the network input via the firmware's
 //!   preprocessing, optional noise), fast analytic caster checked against rapier's.
-//! - [`episode`]: the paper's rules, reward and metrics, and the lockstep [`episode::Env`].
-//! - [`eval`], [`bench`], [`plot`], [`progress`]: the `eval` and `bench` commands, episode
-//!   pictures and the progress bar;
-//!   [`cli_fly`]: the `fly` command (real-time HIL); [`fc`], [`stream`], [`realtime`]: the
-//!   MAVLink flight-controller emulator, camera streaming and the real-time driver.
+//! - [`env`]: the paper's episodes. Rules, reward and metrics, the lockstep [`env::Env`],
+//!   and the commands on top of it: [`env::eval`], [`env::bench`], with episode pictures
+//!   ([`env::plot`]) and the progress bar ([`env::progress`]).
+//! - [`fc`]: the MAVLink flight-controller emulator (PX4 or ArduPilot flavour).
+//! - [`fly`]: the `fly` command (real-time HIL against the real daemon): its config, the
+//!   real-time drivers ([`fly::realtime`]) and the camera stream ([`fly::stream`]).
 //!
 //! Frames: everything is local NED (x north, y east, z down; the ground top is z = 0, so a
 //! height is `-z`), the body is FRD, the camera optical frame is x right, y down, z forward.
 //!
-//! # Training and evaluation: the lockstep [`episode::Env`]
+//! # Training and evaluation: the lockstep [`env::Env`]
 //!
 //! ```
-//! use sim_harness::episode::{EpisodeConfig, Env};
+//! use sim_harness::env::{EpisodeConfig, Env};
 //!
 //! let mut env = Env::new(EpisodeConfig::default()).unwrap(); // the paper's setup
 //! let obs = env.reset(42).unwrap(); // world and goal from seed 42
@@ -34,13 +35,13 @@
 //! assert_eq!(env.metrics().steps, 1);
 //! ```
 //!
-//! # Building on the simulation: [`sim::Sim`] and [`camera::DepthCamera`]
+//! # Building on the simulation: [`sim::Sim`] and [`sim::camera::DepthCamera`]
 //!
 //! ```
-//! use sim_harness::camera::{CameraConfig, DepthCamera};
+//! use sim_harness::sim::camera::{CameraConfig, DepthCamera};
 //! use sim_harness::sim::{Sim, SimConfig};
-//! use sim_harness::vehicle::{Command, Frame};
-//! use sim_harness::world::{World, WorldConfig};
+//! use sim_harness::sim::vehicle::{Command, Frame};
+//! use sim_harness::sim::world::{World, WorldConfig};
 //!
 //! let world = World::generate(&WorldConfig::default(), 7).unwrap();
 //! let mut sim = Sim::new(SimConfig::default(), world, false).unwrap(); // hovering at start
@@ -54,20 +55,7 @@
 //! ```
 #![warn(missing_docs)]
 
-pub mod bench;
-pub mod camera;
-pub mod cli_fly;
-pub mod clock;
-pub mod episode;
-pub mod eval;
-pub mod geom;
-pub mod physics;
-pub mod plot;
-pub mod progress;
-pub mod sim;
-pub mod vehicle;
-pub mod world;
-
+pub mod env;
 pub mod fc;
-pub mod realtime;
-pub mod stream;
+pub mod fly;
+pub mod sim;

@@ -4,7 +4,8 @@
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use sim_harness::{bench, cli_fly, eval};
+use sim_harness::env::{bench, eval};
+use sim_harness::fly;
 
 #[derive(Parser)]
 #[command(
@@ -24,7 +25,7 @@ enum Cmd {
     /// Measure physics, camera and episode speed; one JSON line.
     Bench(bench::BenchArgs),
     /// Real-time HIL with the real xnavd; last stdout line = JSON summary.
-    Fly(cli_fly::FlyArgs),
+    Fly(fly::FlyArgs),
 }
 
 fn main() -> ExitCode {
@@ -32,7 +33,7 @@ fn main() -> ExitCode {
     let res = match cli.cmd {
         Cmd::Eval(a) => eval::run(&a).map(|_| ()),
         Cmd::Bench(a) => bench::run(&a).map(|_| ()),
-        Cmd::Fly(a) => cli_fly::run(a),
+        Cmd::Fly(a) => fly::run(a),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

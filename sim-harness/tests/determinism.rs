@@ -1,11 +1,11 @@
 //! Same seed, same everything: two lockstep runs give bit-identical trajectories,
 //! frames and observations (compared with `to_bits()`), and a different seed does not.
 
-use sim_harness::camera::{CameraConfig, DepthCamera};
-use sim_harness::episode::{Env, EpisodeConfig};
+use sim_harness::env::{Env, EpisodeConfig};
+use sim_harness::sim::camera::{CameraConfig, DepthCamera};
+use sim_harness::sim::vehicle::{Command, Frame};
+use sim_harness::sim::world::{World, WorldConfig, WorldKind};
 use sim_harness::sim::{Sim, SimConfig};
-use sim_harness::vehicle::{Command, Frame};
-use sim_harness::world::{World, WorldConfig, WorldKind};
 
 /// Everything a run produced, as raw bits.
 fn sim_run(seed: u64, kind: WorldKind) -> Vec<u32> {
@@ -19,7 +19,7 @@ fn sim_run(seed: u64, kind: WorldKind) -> Vec<u32> {
     )
     .unwrap();
     let cam_cfg = CameraConfig {
-        noise: sim_harness::camera::NoiseConfig {
+        noise: sim_harness::sim::camera::NoiseConfig {
             enabled: true,
             ..Default::default()
         },

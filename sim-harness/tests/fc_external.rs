@@ -14,12 +14,12 @@ use mavlink::dialects::common::{
     LOCAL_POSITION_NED_DATA,
 };
 use mavlink::MavHeader;
-use sim_harness::camera::CameraConfig;
-use sim_harness::episode::Outcome;
-use sim_harness::geom::Obstacle;
-use sim_harness::realtime::{ExternalPose, ExternalPoseConfig};
+use sim_harness::env::Outcome;
+use sim_harness::fly::realtime::{ExternalPose, ExternalPoseConfig};
+use sim_harness::sim::camera::CameraConfig;
+use sim_harness::sim::geom::Obstacle;
+use sim_harness::sim::world::{World, WorldConfig, WorldKind};
 use sim_harness::sim::{CrashKind, SimConfig};
-use sim_harness::world::{World, WorldConfig, WorldKind};
 use xnav_proto::camera::{FrameAssembler, MAX_DATAGRAM};
 
 #[test]

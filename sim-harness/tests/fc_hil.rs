@@ -17,12 +17,12 @@ use mavlink::dialects::common::{
     PositionTargetTypemask, COMMAND_LONG_DATA, HEARTBEAT_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA,
 };
 use mavlink::{MavHeader, MavlinkReader, MavlinkVersion};
-use sim_harness::camera::CameraConfig;
-use sim_harness::episode::Outcome;
+use sim_harness::env::Outcome;
 use sim_harness::fc::{FcConfig, Flavour};
-use sim_harness::realtime::{Hil, HilConfig};
+use sim_harness::fly::realtime::{Hil, HilConfig};
+use sim_harness::sim::camera::CameraConfig;
+use sim_harness::sim::world::{World, WorldConfig, WorldKind};
 use sim_harness::sim::SimConfig;
-use sim_harness::world::{World, WorldConfig, WorldKind};
 use xnav_proto::camera::{FrameAssembler, MAX_DATAGRAM};
 
 #[derive(Default, Clone, Copy)]

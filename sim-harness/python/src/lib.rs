@@ -1,4 +1,4 @@
-//! `xnav._native`: the harness's lockstep [`sim_harness::episode::Env`] for Python.
+//! `xnav._native`: the harness's lockstep [`sim_harness::env::Env`] for Python.
 //!
 //! and the firmware's policy engine for the `xnav` Python package.
 //!
@@ -12,7 +12,7 @@ use numpy::{IntoPyArray, PyReadonlyArrayDyn};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
-use sim_harness::episode::{Env, EpisodeConfig, Obs};
+use sim_harness::env::{Env, EpisodeConfig, Obs};
 
 fn obs_bytes<'py>(py: Python<'py>, obs: &Obs) -> (Bound<'py, PyBytes>, Vec<f32>) {
     let mut bytes = Vec::with_capacity(obs.depth.len() * 4);
@@ -157,7 +157,7 @@ impl NativeEnv {
             .env
             .sim()
             .ok_or_else(|| PyRuntimeError::new_err("env: call reset() first"))?;
-        let img = sim_harness::plot::render_view(
+        let img = sim_harness::env::plot::render_view(
             &self.env.obs().depth[..],
             sim.world(),
             self.env.trajectory(),

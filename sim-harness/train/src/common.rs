@@ -8,9 +8,9 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use sim_harness::episode::{Env, EpisodeConfig};
-use sim_harness::eval::{EvalArgs, Summary};
-use sim_harness::world::WorldKind;
+use sim_harness::env::eval::{EvalArgs, Summary};
+use sim_harness::env::{Env, EpisodeConfig};
+use sim_harness::sim::world::WorldKind;
 
 /// A training task: world, action set and the heights that go with it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
@@ -118,7 +118,7 @@ pub fn judge(
         argv.push(c.to_string());
     }
     let cli = EvalCli::try_parse_from(argv).context("eval arguments")?;
-    sim_harness::eval::evaluate(&cli.args)
+    sim_harness::env::eval::evaluate(&cli.args)
 }
 
 /// A progress line with an ETA on stderr: redrawn in place on a terminal, one line per

@@ -11,7 +11,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use sim_harness::episode::{Env, Outcome};
+use sim_harness::env::{Env, Outcome};
 use xnav_policy::DEPTH_LEN;
 
 use crate::common::{self, CurvePoint, Progress, Task};

@@ -18,7 +18,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use sim_harness::episode::Outcome;
+use sim_harness::env::Outcome;
 use xnav_policy::DEPTH_LEN;
 
 use crate::common::{self, CurvePoint, Progress, Task};
@@ -296,7 +296,7 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
     let validate = |actor: &Actor,
                     steps: u64,
                     tag: &str|
-     -> Result<(std::path::PathBuf, sim_harness::eval::Summary)> {
+     -> Result<(std::path::PathBuf, sim_harness::env::eval::Summary)> {
         let onnx = out.join(format!("actor_{tag}.onnx"));
         let prov = provenance(
             "td3",

@@ -9,8 +9,8 @@
 //! the goal and descends to it over the last metres.
 
 use serde::{Deserialize, Serialize};
+use sim_harness::sim::world::wrap_pi;
 use sim_harness::sim::Sim;
-use sim_harness::world::wrap_pi;
 
 /// The planner's gains (tuned by `xnav-train teacher-search` on training seeds).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -168,7 +168,7 @@ impl Teacher {
         let obs = world.obstacles();
         world.for_each_near(s.pos.x - r, s.pos.x + r, s.pos.y - r, s.pos.y + r, |i| {
             let (cn, ce, rad) = match obs[i as usize] {
-                sim_harness::geom::Obstacle::Sphere { center, radius } => {
+                sim_harness::sim::geom::Obstacle::Sphere { center, radius } => {
                     let dz = center[2] - s.pos.z;
                     let rr = (radius + w).powi(2) - dz * dz;
                     if rr <= 0.0 {
@@ -176,7 +176,7 @@ impl Teacher {
                     }
                     (center[0], center[1], rr.sqrt())
                 }
-                sim_harness::geom::Obstacle::Cylinder {
+                sim_harness::sim::geom::Obstacle::Cylinder {
                     center_ne,
                     radius,
                     z_top,
@@ -187,7 +187,7 @@ impl Teacher {
                     }
                     (center_ne[0], center_ne[1], radius + w)
                 }
-                sim_harness::geom::Obstacle::Box { .. } => return,
+                sim_harness::sim::geom::Obstacle::Box { .. } => return,
             };
             let (pn, pe) = (cn - s.pos.x, ce - s.pos.y);
             let along = pn * dn + pe * de;

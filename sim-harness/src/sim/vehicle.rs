@@ -16,7 +16,7 @@
 use rapier3d::glamx::{EulerRot, Mat3, Quat, Vec3};
 use serde::{Deserialize, Serialize};
 
-use crate::world::wrap_pi;
+use crate::sim::world::wrap_pi;
 
 /// Gravity (m/s^2), NED: +z.
 pub const G: f32 = 9.81;

@@ -8,12 +8,12 @@ use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Quat, Vec3};
 use serde::Serialize;
 
-use crate::camera::{CameraConfig, DepthCamera};
-use crate::episode::{Env, EpisodeConfig};
-use crate::physics::Physics;
+use crate::env::{Env, EpisodeConfig};
+use crate::sim::camera::{CameraConfig, DepthCamera};
+use crate::sim::physics::Physics;
+use crate::sim::vehicle::{Command, Frame};
+use crate::sim::world::{World, WorldConfig};
 use crate::sim::{Sim, SimConfig};
-use crate::vehicle::{Command, Frame};
-use crate::world::{World, WorldConfig};
 
 /// Flags of `sim-harness bench`.
 #[derive(Clone, Debug, clap::Args)]
@@ -64,7 +64,7 @@ fn timed(seconds: f64, mut f: impl FnMut()) -> f64 {
 
 /// Camera poses a flight would have: random places in the area at flight height,
 /// random heading, a little pitch and roll.
-fn poses(cfg: &CameraConfig, n: usize, seed: u64) -> Vec<crate::camera::CameraPose> {
+fn poses(cfg: &CameraConfig, n: usize, seed: u64) -> Vec<crate::sim::camera::CameraPose> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..n)
         .map(|_| {

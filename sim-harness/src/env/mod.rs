@@ -9,17 +9,22 @@
 //! frame through [`xnav_policy::preprocess::depth_to_input`], and telemetry through
 //! [`xnav_policy::features::state_features`], with the model's own scaling.
 
+pub mod bench;
+pub mod eval;
+pub mod plot;
+pub mod progress;
+
 use serde::{Deserialize, Serialize};
 use xnav_policy::{
     ActionSet, ActionSpec, Command as PolicyCommand, DepthImage, ModelMeta, StateScale, StateVec,
     DEPTH_LEN, MAX_ACTIONS,
 };
 
-use crate::camera::{reference_depth, CameraConfig, DepthCamera};
-use crate::clock::Ticker;
+use crate::sim::camera::{reference_depth, CameraConfig, DepthCamera};
+use crate::sim::clock::Ticker;
+use crate::sim::vehicle::{Command, Frame};
+use crate::sim::world::{World, WorldConfig};
 use crate::sim::{Crash, Sim, SimConfig};
-use crate::vehicle::{Command, Frame};
-use crate::world::{World, WorldConfig};
 
 /// How an episode ended.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -1018,8 +1023,8 @@ mod tests {
         assert!("blank".parse::<DepthAblation>().is_err());
     }
 
-    use crate::geom::Obstacle;
-    use crate::world::{WorldDesc, WorldKind};
+    use crate::sim::geom::Obstacle;
+    use crate::sim::world::{WorldDesc, WorldKind};
     use xnav_policy::HOLD_VZ_MAX;
 
     /// An empty world, start heading north, goal where asked, obstacles as given.

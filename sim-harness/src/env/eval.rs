@@ -21,9 +21,9 @@ use xnav_policy::{Explanation, Policy};
 use xnav_proto::record::{LogMeta, Record, TickRecord, MODE_NAVIGATE};
 use xnav_proto::recorder::{Writer, WriterOptions};
 
-use crate::episode::{DepthAblation, Env, EpisodeConfig, EpisodeMetrics, Outcome};
+use crate::env::{DepthAblation, Env, EpisodeConfig, EpisodeMetrics, Outcome};
+use crate::sim::world::{WorldConfig, WorldKind};
 use crate::sim::CrashKind;
-use crate::world::{WorldConfig, WorldKind};
 
 /// Flags of `sim-harness eval`.
 #[derive(Clone, Debug, clap::Args)]
@@ -142,7 +142,7 @@ impl Summary {
             min_obstacle_m: metrics
                 .iter()
                 .map(|m| m.min_obstacle_m as f64)
-                .fold(crate::episode::OBSTACLE_QUERY_M as f64, f64::min),
+                .fold(crate::env::OBSTACLE_QUERY_M as f64, f64::min),
             steps_per_s: if wall_s > 0.0 {
                 steps as f64 / wall_s
             } else {
@@ -317,7 +317,7 @@ fn fly_episode(
     }
     if let (Some(dir), Some(sim)) = (&ctx.args.plot, env.sim()) {
         let f = dir.join(format!("episode-{:04}-seed-{seed}.png", i));
-        crate::plot::write_png(&f, sim.world(), env.trajectory(), metrics.outcome)
+        crate::env::plot::write_png(&f, sim.world(), env.trajectory(), metrics.outcome)
             .map_err(anyhow::Error::msg)?;
     }
     Ok(EpisodeOut {
@@ -393,7 +393,7 @@ pub fn evaluate(args: &EvalArgs) -> Result<Summary> {
     let (mut steps, mut tick, mut near, mut near_led) = (0u64, 0u64, 0u64, 0u64);
     let mut record_errors: u64 = 0;
     let mut first_policy = Some(policy);
-    let progress = crate::progress::Progress::new(args.episodes as u64, "episodes");
+    let progress = crate::env::progress::Progress::new(args.episodes as u64, "episodes");
     let result: Result<()> = std::thread::scope(|scope| {
         for j in 0..jobs {
             let tx = tx.clone();

@@ -4,16 +4,23 @@
 //!
 //! Time is an integer count of microseconds: lockstep runs advance it exactly, with no
 //! floating-point drift, and a real-time driver paces the same calls with a wall clock
-//! ([`crate::clock::SimClock`]).
+//! ([`crate::sim::clock::SimClock`]).
 //!
-//! [`DepthCamera`]: crate::camera::DepthCamera
+//! [`DepthCamera`]: crate::sim::camera::DepthCamera
+
+pub mod camera;
+pub mod clock;
+pub mod geom;
+pub mod physics;
+pub mod vehicle;
+pub mod world;
 
 use serde::{Deserialize, Serialize};
 
-use crate::camera::{CameraConfig, CameraPose};
-use crate::physics::Physics;
-use crate::vehicle::{Command, CommandError, Touchdown, Vehicle, VehicleParams, VehicleState};
-use crate::world::World;
+use crate::sim::camera::{CameraConfig, CameraPose};
+use crate::sim::physics::Physics;
+use crate::sim::vehicle::{Command, CommandError, Touchdown, Vehicle, VehicleParams, VehicleState};
+use crate::sim::world::World;
 
 /// Physics settings and crash rules.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -297,9 +304,9 @@ impl Sim {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geom::Obstacle;
-    use crate::vehicle::Frame;
-    use crate::world::{WorldConfig, WorldKind};
+    use crate::sim::geom::Obstacle;
+    use crate::sim::vehicle::Frame;
+    use crate::sim::world::{WorldConfig, WorldKind};
 
     fn world_with(obstacles: Vec<Obstacle>) -> World {
         let mut d = World::generate(

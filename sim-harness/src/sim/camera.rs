@@ -19,10 +19,10 @@ use serde::{Deserialize, Serialize};
 use xnav_policy::preprocess::{depth_to_input, DepthFrame, PreprocessError};
 use xnav_policy::DepthImage;
 
-use crate::geom::{ray_sphere, slab, Prim};
-use crate::physics::Physics;
-use crate::vehicle::VehicleState;
-use crate::world::World;
+use crate::sim::geom::{ray_sphere, slab, Prim};
+use crate::sim::physics::Physics;
+use crate::sim::vehicle::VehicleState;
+use crate::sim::world::World;
 
 /// Depth noise of a real stereo camera. Off by default (training observations are clean
 /// unless asked); deterministic per seed when on.
@@ -614,8 +614,8 @@ pub fn reference_depth(
     depth_max_m: f32,
 ) -> Result<Box<DepthImage>, String> {
     let world = World::generate(
-        &crate::world::WorldConfig {
-            kind: crate::world::WorldKind::Empty,
+        &crate::sim::world::WorldConfig {
+            kind: crate::sim::world::WorldKind::Empty,
             flight_height_m: height_m,
             ..Default::default()
         },
@@ -636,7 +636,7 @@ pub fn reference_depth(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::world::{WorldConfig, WorldKind};
+    use crate::sim::world::{WorldConfig, WorldKind};
     use rand::Rng;
 
     fn level(h: f32, yaw: f32) -> CameraPose {
@@ -734,7 +734,7 @@ mod tests {
     /// primitives, no culling): that catches any culling or projection bug.
     #[test]
     fn fast_caster_agrees_with_rapier_cast_ray() {
-        use crate::geom::Obstacle;
+        use crate::sim::geom::Obstacle;
         use rapier3d::prelude::{QueryFilter, Ray};
         let same = |a: f32, b: f32, tol: f32| match (a.is_finite(), b.is_finite()) {
             (true, true) => (a - b).abs() <= tol,

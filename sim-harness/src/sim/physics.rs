@@ -9,8 +9,8 @@ use rapier3d::glamx::{Quat, Vec3};
 use rapier3d::math::Pose;
 use rapier3d::prelude::*;
 
-use crate::geom::Obstacle;
-use crate::world::{World, GROUND_THICKNESS_M};
+use crate::sim::geom::Obstacle;
+use crate::sim::world::{World, GROUND_THICKNESS_M};
 
 /// `user_data` of the ground collider (obstacles carry their index).
 pub const GROUND_USER_DATA: u128 = u128::MAX;
@@ -191,7 +191,7 @@ fn collider_of(o: &Obstacle) -> ColliderBuilder {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::world::{WorldConfig, WorldKind};
+    use crate::sim::world::{WorldConfig, WorldKind};
 
     fn empty() -> World {
         World::generate(

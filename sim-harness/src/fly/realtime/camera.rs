@@ -43,7 +43,7 @@ impl CameraThread {
     ) -> Result<Self> {
         let mut cam = DepthCamera::new(cfg.clone()).map_err(anyhow::Error::msg)?;
         let mut streamer = DepthStreamer::new(dest).context("camera stream socket")?;
-        let period_us = crate::clock::period_us(cfg.rate_hz).map_err(anyhow::Error::msg)?;
+        let period_us = crate::sim::clock::period_us(cfg.rate_hz).map_err(anyhow::Error::msg)?;
         let shared = Arc::new(CameraShared {
             pose: Mutex::new(None),
             faults: CameraFaults::default(),

@@ -251,7 +251,7 @@ impl ExternalPose {
                         if let Some((p, v)) = pos {
                             let q = Quat::from_euler(EulerRot::ZYX, a.yaw, a.pitch, a.roll);
                             let p = Vec3::from_array(p) + origin;
-                            let s = crate::vehicle::VehicleState {
+                            let s = crate::sim::vehicle::VehicleState {
                                 pos: p,
                                 vel: Vec3::from_array(v),
                                 acc: Vec3::ZERO,

@@ -3,8 +3,8 @@
 //!
 //! Everything is in the local NED frame of the world (x north, y east, z down; the ground
 //! top is the plane z = 0, so heights are `-z`). The same primitives are mirrored into
-//! rapier colliders ([`crate::physics`]) for collisions; the fast depth camera
-//! ([`crate::camera`]) intersects them directly. The ray queries use rapier's "solid"
+//! rapier colliders ([`crate::sim::physics`]) for collisions; the fast depth camera
+//! ([`crate::sim::camera`]) intersects them directly. The ray queries use rapier's "solid"
 //! semantics: a ray starting inside a shape hits at t = 0.
 
 use rapier3d::glamx::{Mat3, Quat, Vec3};

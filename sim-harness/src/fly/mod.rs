@@ -18,13 +18,13 @@
 //! model = "models/xnav-trees.onnx"  # the daemon's policy: a height-hold model's
 //!                         # hold_height_m becomes [world] flight_height_m (as in `eval`)
 //!
-//! [world]                 # sim_harness::world::WorldConfig
+//! [world]                 # sim_harness::sim::world::WorldConfig
 //! kind = "stones"         # stones | trees | empty
 //! density = 1.0
 //!
 //! [sim]                   # sim_harness::sim::SimConfig (vehicle dynamics, crash rules)
 //!
-//! [camera]                # sim_harness::camera::CameraConfig
+//! [camera]                # sim_harness::sim::camera::CameraConfig
 //! width = 212
 //! height = 120
 //! rate_hz = 30.0
@@ -79,16 +79,18 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
-use crate::camera::CameraConfig;
-use crate::episode::EpisodeMetrics;
-use crate::eval::Summary;
+use crate::env::eval::Summary;
+use crate::env::EpisodeMetrics;
 use crate::fc::record::ModeChange;
 use crate::fc::{FcConfig, LinkAddr, ScriptedEvent};
-use crate::realtime::{ExternalPose, ExternalPoseConfig, Hil, HilConfig, Percentiles};
+use crate::fly::realtime::{ExternalPose, ExternalPoseConfig, Hil, HilConfig, Percentiles};
+use crate::sim::camera::CameraConfig;
+use crate::sim::world::{World, WorldConfig};
 use crate::sim::SimConfig;
-use crate::world::{World, WorldConfig};
 
 mod daemon;
+pub mod realtime;
+pub mod stream;
 
 pub use daemon::derive_daemon_config;
 use daemon::{abs, spawn_daemon};
@@ -430,7 +432,7 @@ pub fn run(args: FlyArgs) -> Result<()> {
         for ep in 0..cfg.episodes {
             let seed = cfg.seed + ep as u64;
             let world = World::generate(&cfg.world, seed).map_err(anyhow::Error::msg)?;
-            let mut v = serde_json::to_value(crate::realtime::GoalFrames::of(&world, origin))?;
+            let mut v = serde_json::to_value(crate::fly::realtime::GoalFrames::of(&world, origin))?;
             v["episode"] = ep.into();
             v["seed"] = seed.into();
             writeln!(out, "{v}")?;
@@ -503,7 +505,7 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
         let duration = Duration::from_secs_f64(cfg.duration_s);
         eprintln!("fly: episode {}/{} seed {seed}", ep + 1, cfg.episodes);
         if let Some(x) = &cfg.external {
-            let g = crate::realtime::GoalFrames::of(&world, x.origin_ned);
+            let g = crate::fly::realtime::GoalFrames::of(&world, x.origin_ned);
             let v = |a: [f32; 3]| format!("[{:.2}, {:.2}, {:.2}]", a[0], a[1], a[2]);
             eprintln!(
                 "fly: seed {seed}: start at local NED {} (world - origin), yaw {:.1} deg; goal world NED {}, local NED {}\n\
@@ -728,7 +730,7 @@ pub fn fly(cfg: &FlyConfig, base_dir: &Path) -> Result<FlySummary> {
 fn flight_log_latency(
     dir: &Path,
     hil: &Hil,
-    r: &crate::realtime::HilResult,
+    r: &crate::fly::realtime::HilResult,
 ) -> (Vec<f64>, Vec<f64>) {
     let Ok(log) = xnav_proto::recorder::read_log(dir) else {
         return (Vec::new(), Vec::new());
@@ -748,7 +750,7 @@ fn flight_log_latency(
             .iter()
             .map(|s| (arrival(s), s.time_boot_ms))
             .collect();
-        crate::realtime::latency_from_flight_log(&ticks, &sp, &r.frames_sent, sync).0
+        crate::fly::realtime::latency_from_flight_log(&ticks, &sp, &r.frames_sent, sync).0
     };
     (with(&|s| s.socket_t.unwrap_or(s.t)), with(&|s| s.t))
 }

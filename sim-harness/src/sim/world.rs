@@ -2,8 +2,8 @@
 //! reproducible (ChaCha8 from the seed, a fixed draw order, no hash maps, no threads).
 //!
 //! A world is plain geometry ([`Obstacle`]s in local NED, ground top at z = 0) plus the
-//! episode's start and goal. It knows nothing about rapier: [`crate::physics`] mirrors it
-//! into colliders, [`crate::camera`] renders it, and a 2D grid here answers "what is near
+//! episode's start and goal. It knows nothing about rapier: [`crate::sim::physics`] mirrors it
+//! into colliders, [`crate::sim::camera`] renders it, and a 2D grid here answers "what is near
 //! this point" for the camera's culling and the nearest-obstacle distance.
 
 use rand::{Rng, SeedableRng};
@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Quat, Vec3};
 use serde::{Deserialize, Serialize};
 
-use crate::geom::{Aabb, Obstacle, Prim};
+use crate::sim::geom::{Aabb, Obstacle, Prim};
 
 /// Which obstacle field to generate.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]

@@ -1,11 +1,11 @@
 //! Real time: the simulation advancing with the wall clock, for HIL against the real
-//! daemon — beside [`crate::clock::LockstepClock`], which jumps.
+//! daemon — beside [`crate::sim::clock::LockstepClock`], which jumps.
 //!
 //! Two drivers:
 //! - [`Hil`]: the harness is the whole vehicle. The FC emulator ([`crate::fc`]) speaks
 //!   MAVLink to the daemon and flies [`Sim`] through its velocity interface; physics runs at
 //!   its own rate, telemetry at 50 Hz, and a camera thread renders the world at camera rate
-//!   and streams it ([`crate::stream`]).
+//!   and streams it ([`crate::fly::stream`]).
 //! - [`ExternalPose`]: a real autopilot in SITL (PX4 or ArduPilot) flies; the harness is only
 //!   the camera. It follows that autopilot's LOCAL_POSITION_NED + ATTITUDE, renders depth
 //!   from there into the same world, streams it, and judges collisions.
@@ -24,18 +24,18 @@ use anyhow::{bail, Context, Result};
 use rapier3d::glamx::{EulerRot, Quat, Vec3};
 use serde::Serialize;
 
-use crate::camera::{CameraConfig, CameraPose, DepthCamera};
-use crate::clock::SimClock;
-use crate::episode::{EpisodeMetrics, Outcome, OBSTACLE_QUERY_M};
+use crate::env::{EpisodeMetrics, Outcome, OBSTACLE_QUERY_M};
 use crate::fc::codec::{Parser, RxFrame};
 use crate::fc::link::{Link, LinkAddr, LinkIoStats};
 use crate::fc::{
     EventKind, FcConfig, FcEmulator, FcSummary, ScriptedEvent, VehicleCommand, VehicleState,
 };
+use crate::fly::stream::{DepthStreamer, StreamStats};
+use crate::sim::camera::{CameraConfig, CameraPose, DepthCamera};
+use crate::sim::clock::SimClock;
+use crate::sim::vehicle::{Command, Frame};
+use crate::sim::world::World;
 use crate::sim::{Sim, SimConfig};
-use crate::stream::{DepthStreamer, StreamStats};
-use crate::vehicle::{Command, Frame};
-use crate::world::World;
 
 /// Sim time = wall time since the clock was made.
 #[derive(Clone, Copy, Debug)]
@@ -94,7 +94,7 @@ impl SimClock for RealtimeClock {
 }
 
 /// The emulator's view of the simulated vehicle.
-pub fn fc_state(s: &crate::vehicle::VehicleState) -> VehicleState {
+pub fn fc_state(s: &crate::sim::vehicle::VehicleState) -> VehicleState {
     let e = s.euler();
     VehicleState {
         pos: s.pos.to_array().map(f64::from),
@@ -246,7 +246,7 @@ mod tests {
 
     #[test]
     fn goal_in_the_daemons_frames() {
-        use crate::world::WorldConfig;
+        use crate::sim::world::WorldConfig;
         let w = World::generate(&WorldConfig::default(), 5).unwrap();
         let g = GoalFrames::of(&w, [1.0, 2.0, 0.0]);
         let d = w.goal() - w.start();

@@ -13,9 +13,9 @@ use image::{Rgb, RgbImage};
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 
-use crate::episode::{Outcome, TrajPoint};
-use crate::geom::Obstacle;
-use crate::world::World;
+use crate::env::{Outcome, TrajPoint};
+use crate::sim::geom::Obstacle;
+use crate::sim::world::World;
 
 /// Pixels per metre of the map.
 pub const PX_PER_M: f32 = 4.0;
@@ -38,7 +38,7 @@ const ROCK: RGBColor = RGBColor(115, 115, 123);
 const AXES_PX: (u32, u32, u32, u32) = (64, 48, 30, 16);
 
 /// DejaVu Sans, the font of the xnav tool's figures, bundled: text on any machine.
-static FONT: &[u8] = include_bytes!("../../firmware/xnav/assets/fonts/DejaVuSans.ttf");
+static FONT: &[u8] = include_bytes!("../../../firmware/xnav/assets/fonts/DejaVuSans.ttf");
 const FAMILY: &str = "sans-serif";
 
 fn init_font() -> Result<(), String> {
@@ -96,7 +96,7 @@ fn height_map(world: &World) -> RgbImage {
         let bb = prim.aabb();
         let (x0, y0) = cv.px(bb.max.x, bb.min.y);
         let (x1, y1) = cv.px(bb.min.x, bb.max.y);
-        let canopy = matches!(obs, Obstacle::Sphere { center, .. } if world.desc().config.kind == crate::world::WorldKind::Trees && center[2] < -1.0);
+        let canopy = matches!(obs, Obstacle::Sphere { center, .. } if world.desc().config.kind == crate::sim::world::WorldKind::Trees && center[2] < -1.0);
         // Does it reach the flight height (within 1 m, the crash distance)?
         let reaches = -bb.max.z <= fh + 1.0 && -bb.min.z >= fh - 1.0;
         for y in (y0.floor().max(0.0) as u32)..(y1.ceil().min(size as f32) as u32) {
@@ -371,7 +371,7 @@ pub fn write_png(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::world::WorldConfig;
+    use crate::sim::world::WorldConfig;
 
     #[test]
     fn picture_shows_obstacles_path_and_goal() {
