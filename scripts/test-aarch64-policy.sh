@@ -3,7 +3,7 @@
 # allocations) built for aarch64 and run under qemu-aarch64: the Jetson's arithmetic (NEON
 # `mul_add` through the generic kernels; the x86-64 AVX2 kernels are not in that build).
 # Not part of the README's test command: a cold aarch64 dev build of tract takes ~8 min here
-# and the tests ~4 min under qemu. Run it after changing firmware/policy/src/kernels.rs or
+# and the tests ~4 min under qemu. Run it after changing firmware/policy/src/kernels/ or
 # engine.rs.
 #
 # Needs what scripts/setup.sh installs (cargo-zigbuild, zig, the rust target, qemu-user,
