@@ -1,6 +1,8 @@
 //! The daemon side of `sim-harness fly`: its config derived from the base one for each
 //! episode, the process spawned with its log, stopped and reaped.
 
+use std::process::{Child, Command, Stdio};
+
 use super::*;
 
 pub(super) fn abs(base: &Path, p: &Path) -> PathBuf {
