@@ -25,6 +25,20 @@ cargo test --workspace
 # already, for the policy crate's own tests): only the xnav crate is compiled again.
 cargo test --workspace --features xnav/tract --test explain_bench_cli bench
 
+# The aarch64 deploy binary flown under qemu-aarch64 (a HIL test that `cargo test
+# --workspace` lists as ignored): when the deploy checks built it and qemu and an arm64
+# libc are here.
+AARCH64_SYSROOT="${XNAV_AARCH64_SYSROOT:-/usr/aarch64-linux-gnu}"
+if [ -z "${XNAV_AARCH64_XNAVD:-}" ]; then
+    echo "test: SKIPPED aarch64 HIL flight: no aarch64 deploy binary was built (see the deploy checks above)"
+elif ! command -v qemu-aarch64 >/dev/null; then
+    echo "test: SKIPPED aarch64 HIL flight: qemu-aarch64 is not on PATH (qemu-user)"
+elif [ ! -e "$AARCH64_SYSROOT/lib/ld-linux-aarch64.so.1" ]; then
+    echo "test: SKIPPED aarch64 HIL flight: no arm64 libc in $AARCH64_SYSROOT (libc6-arm64-cross)"
+else
+    cargo test --workspace --test hil -- --ignored aarch64::
+fi
+
 # Real autopilot firmware: the SITL tests fly xnavd against the ArduCopter SITL binary and
 # PX4 SITL (SIH) when they are at hand (XNAV_SITL_DIR, else ../shared/sitl beside the
 # repository); `cargo test --workspace` lists them as ignored. Both start at once (~2 min).

@@ -1,5 +1,7 @@
-//! The aarch64 deploy binary (what ships to the Jetson) flown under `qemu-aarch64`:
-//! `scripts/test.sh` exports `XNAV_AARCH64_XNAVD` when it built one.
+//! The aarch64 deploy binary (what ships to the Jetson) flown under `qemu-aarch64`.
+//! Ignored by default: `scripts/test.sh` builds the binary, exports `XNAV_AARCH64_XNAVD` and
+//! runs this with `--ignored` when qemu and an arm64 libc are there (it says SKIPPED and why
+//! otherwise). Asked for and missing one of those, the test fails saying which.
 
 use std::path::{Path, PathBuf};
 
@@ -7,50 +9,39 @@ use xnav_hil::Flight;
 
 use crate::{assert_holds, models, resumed_at};
 
-/// The binary and qemu, or why the test cannot run (said on stderr, nothing claimed).
-fn setup(test: &str) -> Option<(PathBuf, Vec<String>)> {
-    let Some(bin) = std::env::var_os("XNAV_AARCH64_XNAVD").map(PathBuf::from) else {
-        eprintln!(
-            "SKIPPED {test}: XNAV_AARCH64_XNAVD is not set (scripts/test.sh sets it after building the aarch64 deploy binary); the aarch64 binary was NOT flown"
-        );
-        return None;
-    };
-    if !bin.is_file() {
-        eprintln!(
-            "SKIPPED {test}: XNAV_AARCH64_XNAVD={} is not a file; the aarch64 binary was NOT flown",
-            bin.display()
-        );
-        return None;
-    }
-    let qemu = std::env::var_os("PATH").and_then(|p| {
-        std::env::split_paths(&p)
-            .map(|d| d.join("qemu-aarch64"))
-            .find(|q| q.is_file())
-    });
-    let Some(qemu) = qemu else {
-        eprintln!("SKIPPED {test}: qemu-aarch64 is not on PATH; the aarch64 binary was NOT flown");
-        return None;
-    };
+/// The binary and the qemu wrapper; a missing one fails the test with what to set.
+fn setup() -> (PathBuf, Vec<String>) {
+    let bin = std::env::var_os("XNAV_AARCH64_XNAVD")
+        .map(PathBuf::from)
+        .expect("XNAV_AARCH64_XNAVD is not set: the aarch64 deploy binary to fly (scripts/test.sh sets it after building it)");
+    assert!(
+        bin.is_file(),
+        "XNAV_AARCH64_XNAVD={} is not a file",
+        bin.display()
+    );
+    let qemu = std::env::var_os("PATH")
+        .and_then(|p| {
+            std::env::split_paths(&p)
+                .map(|d| d.join("qemu-aarch64"))
+                .find(|q| q.is_file())
+        })
+        .expect("qemu-aarch64 is not on PATH (qemu-user)");
     // The arm64 C library qemu runs the dynamically linked binary with.
     let sysroot =
         std::env::var("XNAV_AARCH64_SYSROOT").unwrap_or_else(|_| "/usr/aarch64-linux-gnu".into());
-    if !Path::new(&sysroot)
-        .join("lib/ld-linux-aarch64.so.1")
-        .exists()
-    {
-        eprintln!(
-            "SKIPPED {test}: no arm64 libc in {sysroot} (libc6-arm64-cross; or set XNAV_AARCH64_SYSROOT); the aarch64 binary was NOT flown"
-        );
-        return None;
-    }
-    Some((bin, vec![qemu.display().to_string(), "-L".into(), sysroot]))
+    assert!(
+        Path::new(&sysroot)
+            .join("lib/ld-linux-aarch64.so.1")
+            .exists(),
+        "no arm64 libc in {sysroot} (libc6-arm64-cross; or set XNAV_AARCH64_SYSROOT)"
+    );
+    (bin, vec![qemu.display().to_string(), "-L".into(), sysroot])
 }
 
 #[test]
+#[ignore = "needs the aarch64 deploy binary (XNAV_AARCH64_XNAVD) and qemu-aarch64: scripts/test.sh runs it"]
 fn aarch64_xnavd_under_qemu_flies_px4_udp_and_holds_on_a_camera_stall() {
-    let Some((bin, qemu)) = setup("aarch64_xnavd_under_qemu") else {
-        return;
-    };
+    let (bin, qemu) = setup();
     let mut fl = Flight::new("aarch64_px4_udp", models::seeker(), 15.0);
     fl.seed = 17;
     fl.duration_s = 30.0;

@@ -8,7 +8,9 @@
 //!
 //! One test binary, so cargo runs the flights in parallel (one per test thread). Episodes
 //! are 10-30 s; the whole file adds well under 4 minutes to `cargo test --workspace` on a
-//! 2-core machine. The 10-minute soak runs only with `XNAV_HIL_SOAK=1`.
+//! 2-core machine. The 10-minute soak, the latency runs and the aarch64 flight are ignored
+//! (`cargo test` lists them so); `--ignored` flies them, `scripts/test.sh` the aarch64 one
+//! when it built the deploy binary.
 //!
 //! Times: the harness clock starts before the daemon; the script (and so every `at` below)
 //! starts at the daemon's first HEARTBEAT, `Flown::at` converts.

@@ -212,8 +212,14 @@ pub fn test_actor() -> PathBuf {
     xnav_hil::workspace_root().join("models/test-actor.onnx")
 }
 
-/// The trained model, if one has been exported.
-pub fn trained() -> Option<PathBuf> {
+/// The shipped trained model (`models/xnav-actor.onnx`, in the repository): missing is a
+/// failure, not a reason to fly nothing.
+pub fn trained() -> PathBuf {
     let p = xnav_hil::workspace_root().join("models/xnav-actor.onnx");
-    p.is_file().then_some(p)
+    assert!(
+        p.is_file(),
+        "{} is missing: the trained model is part of the repository",
+        p.display()
+    );
+    p
 }

@@ -358,12 +358,7 @@ pub fn link_counters(log: &str) -> Option<std::collections::BTreeMap<String, u64
 
 #[test]
 fn trained_model_in_stones_reports_its_outcome() {
-    let Some(model) = models::trained() else {
-        eprintln!(
-            "SKIPPED trained_model_in_stones: no models/xnav-actor.onnx (only the random-weight test model exists); nothing was flown"
-        );
-        return;
-    };
+    let model = models::trained();
     let mut fl = Flight::new("trained_stones", &model, 20.0);
     fl.world = "kind = \"stones\"\ndensity = 1.0\ngoal_distance_m = 20.0".into();
     fl.duration_s = 30.0;

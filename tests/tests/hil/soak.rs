@@ -1,5 +1,5 @@
-//! The 10-minute soak at 60 Hz (only with `XNAV_HIL_SOAK=1`; `XNAV_HIL_SOAK_S` shortens
-//! it): frame-to-setpoint latency p50/p99 and the loop's deadline misses over a long
+//! The 10-minute soak at 60 Hz (ignored by default: `cargo test -p xnav-hil --test hil --
+//! --ignored soak`; `XNAV_HIL_SOAK_S` shortens it): frame-to-setpoint latency p50/p99 and the loop's deadline misses over a long
 //! flight in stones, with the invariants of every flight.
 
 use std::time::Duration;
@@ -9,11 +9,8 @@ use xnav_hil::Flight;
 use crate::models;
 
 #[test]
+#[ignore = "the 10-minute soak: run it with --ignored soak (XNAV_HIL_SOAK_S shortens it)"]
 fn soak_ten_minutes_at_60_hz() {
-    if std::env::var("XNAV_HIL_SOAK").as_deref() != Ok("1") {
-        eprintln!("SKIPPED soak: set XNAV_HIL_SOAK=1 to fly the 10-minute soak; nothing was flown");
-        return;
-    }
     let secs: f64 = std::env::var("XNAV_HIL_SOAK_S")
         .ok()
         .and_then(|s| s.parse().ok())
@@ -61,22 +58,19 @@ fn soak_ten_minutes_at_60_hz() {
     assert!(lat["p99"].as_f64().is_some_and(|p| p < 100.0), "{lat}");
 }
 
-/// Frame-to-setpoint latency of the frame-driven tick (only with `XNAV_HIL_LATENCY=1`;
+/// Frame-to-setpoint latency of the frame-driven tick (ignored by default;
 /// `XNAV_HIL_LATENCY_S` seconds per camera rate, default 60): 30 and 60 Hz cameras, the
 /// daemon's default `control.rate_hz` (60) for the first and 90 for the second (the rate
 /// is a cap and must sit above the camera's), the goal seeker in stones. Run it with the
-/// release binaries: `cargo test --release -p xnav-hil -- --nocapture latency`;
+/// release binaries: `cargo test --release -p xnav-hil -- --ignored --nocapture latency`;
 /// `XNAV_HIL_REALTIME_PRIORITY=N` flies the daemon with `control.realtime_priority = N`
 /// (SCHED_FIFO; needs root or an RLIMIT_RTPRIO of N); `XNAV_HIL_CPU_WAKE_LATENCY_US=N`
 /// with `control.cpu_wake_latency_us = N`. Before each flight the machine's own floor for
 /// the same path is measured for 10 s ([`xnav_hil::machine_floor`]: two wake-ups and the
 /// tick's work, nothing else) and reported beside the flight's figures.
 #[test]
+#[ignore = "two minutes of flights per run, best with release binaries: run it with --ignored latency"]
 fn latency_frame_driven_30_and_60_hz_camera() {
-    if std::env::var("XNAV_HIL_LATENCY").as_deref() != Ok("1") {
-        eprintln!("SKIPPED latency: set XNAV_HIL_LATENCY=1 to fly it; nothing was flown");
-        return;
-    }
     let secs: f64 = std::env::var("XNAV_HIL_LATENCY_S")
         .ok()
         .and_then(|s| s.parse().ok())
