@@ -363,6 +363,8 @@ pub struct ControlLoop<C: Clock, D: DepthSource, L: FlightLink> {
     notice: Option<&'static str>,
     /// Where the exit path reads what there is to hand back.
     hand_back: Option<Arc<HandBackShare>>,
+    /// See [`ControlLoop::set_model_hash`].
+    model_hash: u64,
 }
 
 impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
@@ -433,6 +435,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             link_beat: BeatWatch::default(),
             notice: None,
             hand_back: None,
+            model_hash: 0,
         }
     }
 
@@ -446,6 +449,13 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
     /// heard, and record it as a `notice` event: e.g. that the flight log is off.
     pub fn set_notice(&mut self, text: &'static str) {
         self.notice = Some(text);
+    }
+
+    /// The hash of the model this loop flies (the first 8 bytes of its file's SHA-256),
+    /// written into the engagement record; a record of another model is never resumed.
+    pub fn set_model_hash(&mut self, hash: u64) {
+        self.model_hash = hash;
+        self.handshake.set_model_hash(hash);
     }
 
     /// Keep the engagement across restarts: changes are posted to `tx`; `prior` is what a

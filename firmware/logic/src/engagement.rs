@@ -30,6 +30,10 @@ pub struct Engagement {
     pub home_ned: [f32; 3],
     /// The goal (NED, m), so a resumed daemon flies to the same one.
     pub goal_ned: [f32; 3],
+    /// The model that flew: the first 8 bytes of its file's SHA-256 (big-endian; 0 =
+    /// unknown). A resume with another model is refused: what was engaged was that policy.
+    #[serde(default)]
+    pub model_hash: u64,
 }
 
 impl Engagement {

@@ -570,6 +570,9 @@ pub struct Handshake {
     autopilot_boot_ms: Option<i64>,
     /// Control was resumed from a previous run (no mode request).
     resumed: bool,
+    /// The flying model's hash ([`Engagement::model_hash`]); a record of another is never
+    /// resumed.
+    model_hash: u64,
     /// The pilot has handed the vehicle over while this daemon watched: it saw the vehicle
     /// on the ground (the flight began under its eyes), saw the pilot switch into our
     /// mode or a ready mode, or saw the hand-over switch flip high. Cleared when the
@@ -597,6 +600,7 @@ impl Handshake {
             prior: None,
             autopilot_boot_ms: None,
             resumed: false,
+            model_hash: 0,
             handed_over: false,
             handed_over_by: "",
             last_mode: None,
@@ -611,13 +615,19 @@ impl Handshake {
         self.handed_over.then_some(self.handed_over_by)
     }
 
+    /// The hash of the model this run flies ([`Engagement::model_hash`]).
+    pub fn set_model_hash(&mut self, hash: u64) {
+        self.model_hash = hash;
+    }
+
     /// What a previous run of the daemon recorded for this companion boot (see
     /// the daemon's engagement store). Until the autopilot's boot instant is known
     /// ([`Handshake::set_autopilot_boot`]) nothing is engaged (state `check_restart`); then,
     /// for the same autopilot boot, a `released` record ends here for good (state
     /// `released`: the mode is never requested again in this flight), and an `engaged`
-    /// one resumes only if the vehicle is still armed, in the air and in our mode —
-    /// else `released` too. A record of another autopilot boot is no reason to do
+    /// one resumes only if the vehicle is still armed, in the air and in our mode, and
+    /// this run flies the model the record names ([`Handshake::set_model_hash`]) — else
+    /// `released` too. A record of another autopilot boot is no reason to do
     /// anything: the machine starts as if there were none (and so waits for the pilot's
     /// hand-over if the vehicle is already flying).
     pub fn set_prior(&mut self, prior: Option<Engagement>) {
@@ -1068,7 +1078,10 @@ impl Handshake {
                     };
                     self.prior = None;
                     if p.same_boot(boot) {
-                        if p.status == Status::Engaged && ours && ready {
+                        // Resumed only with the model that was engaged: another policy
+                        // was never handed the vehicle.
+                        let same_model = p.model_hash != 0 && p.model_hash == self.model_hash;
+                        if p.status == Status::Engaged && ours && ready && same_model {
                             self.resumed = true;
                             self.state = State::Navigate;
                         } else {

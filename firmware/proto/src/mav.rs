@@ -223,6 +223,12 @@ impl SigningKey {
         ts
     }
 
+    /// The timestamp of the last signed frame (0 before the first): what a restart must
+    /// start above.
+    pub fn last_timestamp(&self) -> u64 {
+        self.last_timestamp
+    }
+
     /// Force the next timestamp to be at least `ts + 1` (tests, and a peer clock ahead of ours).
     pub fn advance_to(&mut self, ts: u64) {
         self.last_timestamp = self.last_timestamp.max(ts);
@@ -315,6 +321,11 @@ impl Encoder {
     /// True if this encoder signs its frames.
     pub fn is_signing(&self) -> bool {
         self.signing.is_some()
+    }
+
+    /// The signing timestamp of the last frame signed, if this encoder signs.
+    pub fn signing_last_timestamp(&self) -> Option<u64> {
+        self.signing.as_ref().map(SigningKey::last_timestamp)
     }
 
     /// Frame `data` (any message of the common dialect) into `out`.

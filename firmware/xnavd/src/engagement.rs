@@ -35,6 +35,21 @@ pub struct EngagementStore {
     autopilot: (u8, u8),
 }
 
+/// The SHA-256 of a file (the model: what the engagement record and the logs name).
+pub fn file_sha256(path: &Path) -> anyhow::Result<[u8; 32]> {
+    use sha2::Digest as _;
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    Ok(sha2::Sha256::digest(&bytes).into())
+}
+
+/// [`Engagement::model_hash`] of a SHA-256: its first 8 bytes, big-endian (never 0, which
+/// means unknown).
+pub fn model_hash(sha256: &[u8; 32]) -> u64 {
+    let mut b = [0u8; 8];
+    b.copy_from_slice(&sha256[..8]);
+    u64::from_be_bytes(b).max(1)
+}
+
 /// The companion's boot id (changes at every boot of the Jetson).
 pub fn boot_id() -> anyhow::Result<String> {
     let s = std::fs::read_to_string("/proc/sys/kernel/random/boot_id")
@@ -161,6 +176,7 @@ mod tests {
             autopilot_boot_ms: boot,
             home_ned: [1.0, 2.0, -3.0],
             goal_ned: [70.0, 2.0, -3.0],
+            model_hash: 0x1234,
         }
     }
 
@@ -186,6 +202,24 @@ mod tests {
         use std::os::unix::fs::PermissionsExt as _;
         let mode = std::fs::metadata(&d).unwrap().permissions().mode() & 0o777;
         assert_eq!(mode, 0o700);
+    }
+
+    #[test]
+    fn the_model_hash_is_the_files_sha256_prefix() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("m.onnx");
+        std::fs::write(&f, b"abc").unwrap();
+        let h = file_sha256(&f).unwrap();
+        // SHA-256("abc"), FIPS 180-2's example.
+        assert_eq!(h[..4], [0xba, 0x78, 0x16, 0xbf]);
+        assert_eq!(model_hash(&h), 0xba78_16bf_8f01_cfea);
+        assert_eq!(model_hash(&[0; 32]), 1, "never the 'unknown' 0");
+        // A record without the field (an older writer) reads as unknown.
+        let r: Engagement = serde_json::from_str(
+            r#"{"status":"engaged","autopilot_boot_ms":5,"home_ned":[0,0,0],"goal_ned":[0,0,0]}"#,
+        )
+        .unwrap();
+        assert_eq!(r.model_hash, 0);
     }
 
     #[test]

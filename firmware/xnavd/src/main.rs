@@ -211,6 +211,7 @@ fn open_realsense(
 fn attach_engagement<C: xnavd::hw::Clock, D: xnavd::hw::DepthSource, L: xnavd::hw::FlightLink>(
     cfg: &Config,
     control: &mut ControlLoop<C, D, L>,
+    model_hash: u64,
 ) {
     let dir = &cfg.handshake.state_dir;
     if dir.as_os_str().is_empty() {
@@ -237,12 +238,24 @@ fn attach_engagement<C: xnavd::hw::Clock, D: xnavd::hw::DepthSource, L: xnavd::h
                 ),
                 None => tracing::info!("engagement state: {}", store.path().display()),
             }
+            if let Some(p) = prior.filter(|p| p.model_hash != model_hash) {
+                tracing::error!(
+                    "{}: the previous run flew another model (hash {:016x}, this one {model_hash:016x}): it is never resumed with this one",
+                    store.path().display(),
+                    p.model_hash
+                );
+            }
             control.set_engagement(Some(tx), prior, offset);
         }
         Err(e) => tracing::error!(
             "engagement state unavailable ({e:#}): a restarted xnavd may take the vehicle again after the pilot took it"
         ),
     }
+}
+
+/// Lower-case hexadecimal.
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// `SIGXFSZ` (file size limit exceeded): 25 on Linux x86_64 and aarch64.
@@ -275,10 +288,14 @@ fn run(path: &Path) -> Result<(), Failure> {
             g.len()
         ),
     };
+    let model_sha256 = xnavd::engagement::file_sha256(&cfg.model)
+        .with_context(|| format!("model: {}", cfg.model.display()))
+        .map_err(Failure::Run)?;
     tracing::info!(
-        "model loaded: {} ({kernels:?} kernels, {} actions{gain})",
+        "model loaded: {} ({kernels:?} kernels, {} actions{gain}), sha256 {}",
         cfg.model.display(),
-        policy.action_set().len()
+        policy.action_set().len(),
+        hex(&model_sha256)
     );
 
     // Before any thread starts, for the daemon's whole life (released when it exits).
@@ -354,7 +371,13 @@ fn run(path: &Path) -> Result<(), Failure> {
             writer: "xnavd".into(),
             version: env!("CARGO_PKG_VERSION").into(),
             model_path: cfg.model.display().to_string(),
-            model_meta: serde_json::to_value(policy.meta()).unwrap_or_default(),
+            model_meta: {
+                let mut m = serde_json::to_value(policy.meta()).unwrap_or_default();
+                if let Some(o) = m.as_object_mut() {
+                    o.insert("file_sha256".into(), hex(&model_sha256).into());
+                }
+                m
+            },
             rate_hz: cfg.control.rate_hz,
             input_decimation: cfg.recorder.input_decimation,
             start_unix_us,
@@ -409,8 +432,10 @@ fn run(path: &Path) -> Result<(), Failure> {
         control.set_notice("xnavd: no flight log (recorder unavailable)");
     }
     control.set_hand_back_share(hand_back_share);
+    let model_hash = xnavd::engagement::model_hash(&model_sha256);
+    control.set_model_hash(model_hash);
     // Engagement across restarts: a restarted daemon never takes back what was taken away.
-    attach_engagement(&cfg, &mut control);
+    attach_engagement(&cfg, &mut control, model_hash);
 
     // systemd: ready once the loop runs; the watchdog is fed only while it ticks and the
     // link task beats.

@@ -784,6 +784,7 @@ fn a_stale_record_does_not_stop_this_run_from_writing_its_own() {
                 autopilot_boot_ms: -10_000_000,
                 home_ned: [0.0; 3],
                 goal_ned: [0.0; 3],
+                model_hash: 0,
             }),
             0,
         )

@@ -227,6 +227,7 @@ fn fly(kind: Kind, signed: bool) -> (Vec<Event>, Vec<(Instant, &'static str)>, l
         let private = <std::fs::Permissions as std::os::unix::fs::PermissionsExt>::from_mode(0o600);
         std::fs::set_permissions(&p, private).expect("chmod");
         cfg.signing = Some(SigningConfig {
+            timestamp_file: p.with_extension("mark"),
             key_file: p,
             link_id: 1,
         });

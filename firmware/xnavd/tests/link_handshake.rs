@@ -847,11 +847,13 @@ fn a_previous_runs_engagement_decides_after_a_restart() {
         autopilot_boot_ms: 100_000,
         home_ned: [0.0; 3],
         goal_ned: [70.0, 0.0, -5.0],
+        model_hash: 0xfeed,
     };
     // Released earlier in this flight: never engaged again, whatever the mode.
     for mode in [px4_mode(3, 0), px4_mode(6, 0)] {
         let mut v = Vehicle::new(PX4, mode, true);
         let mut r = Run::new(px4());
+        r.hs.set_model_hash(0xfeed);
         r.hs.set_prior(Some(rec(Status::Released)));
         // Until the autopilot's boot instant is known: nothing at all.
         for _ in 0..60 {
@@ -870,14 +872,34 @@ fn a_previous_runs_engagement_decides_after_a_restart() {
     // Engaged and still in OFFBOARD, armed, in the air: resumed without a request.
     let mut v = Vehicle::new(PX4, px4_mode(6, 0), true);
     let mut r = Run::new(px4());
+    r.hs.set_model_hash(0xfeed);
     r.hs.set_prior(Some(rec(Status::Engaged)));
     r.hs.set_autopilot_boot(Some(99_000));
     let s = r.tick(&mut v, false);
     assert_eq!(s.state, "navigate");
     assert!(s.may_navigate && r.hs.resumed() && r.commands.is_empty());
+    // Engaged the same way, but this run flies another model: never resumed (released:
+    // no request, no setpoint), and so is a record that names no model.
+    for (this, recorded) in [(0xbeef, 0xfeed), (0xfeed, 0)] {
+        let mut v = Vehicle::new(PX4, px4_mode(6, 0), true);
+        let mut r = Run::new(px4());
+        r.hs.set_model_hash(this);
+        r.hs.set_prior(Some(Engagement {
+            model_hash: recorded,
+            ..rec(Status::Engaged)
+        }));
+        r.hs.set_autopilot_boot(Some(99_000));
+        for _ in 0..120 {
+            let s = r.tick(&mut v, false);
+            assert_eq!(s.state, "released");
+            assert!(!s.stream_zero && !s.may_navigate && s.command.is_none());
+        }
+        assert!(!r.hs.resumed() && r.commands.is_empty());
+    }
     // Engaged, but the autopilot's failsafe left OFFBOARD meanwhile: released.
     let mut v = Vehicle::new(PX4, px4_mode(4, 3), true);
     let mut r = Run::new(px4());
+    r.hs.set_model_hash(0xfeed);
     r.hs.set_prior(Some(rec(Status::Engaged)));
     r.hs.set_autopilot_boot(Some(100_000));
     assert_eq!(r.tick(&mut v, false).state, "released");

@@ -267,6 +267,7 @@ fn signing_end_to_end_and_a_wrongly_signed_peer_is_ignored() {
         c.signing = Some(SigningConfig {
             key_file: key_file(&dir, &key, hex),
             link_id: 2,
+            timestamp_file: dir.path().join("signing-timestamp"),
         });
         let (rx, tx) = link::spawn(&c, rt.handle()).expect("spawn");
         // Everything we send is signed with the key (the crate verifies it).
@@ -342,6 +343,7 @@ fn bad_configs_are_refused_with_the_field_named() {
     c.signing = Some(SigningConfig {
         key_file: short,
         link_id: 0,
+        timestamp_file: dir.path().join("signing-timestamp"),
     });
     let e = format!(
         "{:#}",
@@ -354,6 +356,7 @@ fn bad_configs_are_refused_with_the_field_named() {
     c.signing = Some(SigningConfig {
         key_file: dir.path().join("missing"),
         link_id: 0,
+        timestamp_file: dir.path().join("signing-timestamp"),
     });
     assert!(link::spawn(&c, rt.handle()).is_err());
     let mut c = cfg("udpin:0.0.0.0:0".into());
@@ -644,6 +647,7 @@ fn a_readable_or_all_zero_signing_key_is_refused() {
         c.signing = Some(SigningConfig {
             key_file: p.clone(),
             link_id: 0,
+            timestamp_file: dir.path().join("signing-timestamp"),
         });
         c.validate().expect("a private key file is accepted");
         for mode in [0o640, 0o604, 0o644] {
@@ -660,6 +664,7 @@ fn a_readable_or_all_zero_signing_key_is_refused() {
         c.signing = Some(SigningConfig {
             key_file: zero.clone(),
             link_id: 0,
+            timestamp_file: dir.path().join("signing-timestamp"),
         });
         let e = format!("{:#}", c.validate().expect_err("zero key accepted"));
         assert!(
@@ -1096,6 +1101,7 @@ fn signed_udp_frames_reach_the_wire_in_stamp_order() {
     c.signing = Some(SigningConfig {
         key_file: key_file(&dir, &key, false),
         link_id: 3,
+        timestamp_file: dir.path().join("signing-timestamp"),
     });
     let (rx, tx) = link::spawn(&c, rt.handle()).expect("spawn");
     wait_for(&rx, "link up", 2.0, |s| s.connected);
@@ -1199,4 +1205,62 @@ fn the_link_task_beats_while_it_waits_to_reconnect() {
     drop(_tx);
     std::thread::sleep(Duration::from_millis(100));
     assert_eq!(probe(), 0, "the probe does not keep the link alive");
+}
+
+/// Signing timestamps only grow across restarts: a run starts above the high-water mark
+/// the last one stored (here an hour ahead of the wall clock, as after a reboot without RTC
+/// the clock is an hour behind), and stores its own mark a lease ahead of what it uses.
+#[test]
+fn signing_timestamps_start_above_the_stored_mark_across_restarts() {
+    let rt = runtime();
+    let dir = tempfile::tempdir().expect("tmp");
+    let key = test_key();
+    let mark = dir.path().join("signing-timestamp");
+    let ahead = xnav_proto::mav::signing_timestamp_now() + 360_000_000;
+    std::fs::write(&mark, format!("{ahead}\n")).expect("mark");
+    let fc = UdpSocket::bind("127.0.0.1:0").expect("bind");
+    let mut c = cfg(format!("udpout:{}", fc.local_addr().expect("addr")));
+    c.heartbeat_hz = 10.0;
+    c.signing = Some(SigningConfig {
+        key_file: key_file(&dir, &key, false),
+        link_id: 4,
+        timestamp_file: mark.clone(),
+    });
+    let stamps = |fc: &UdpSocket| -> Vec<u64> {
+        fc.set_read_timeout(Some(Duration::from_millis(500)))
+            .expect("timeout");
+        let mut buf = [0u8; 600];
+        let mut out = Vec::new();
+        while out.len() < 3 {
+            let n = fc.recv(&mut buf).expect("a signed heartbeat");
+            let d = &buf[..n];
+            let mut ts = [0u8; 8];
+            ts[..6].copy_from_slice(&d[n - 12..n - 6]);
+            out.push(u64::from_le_bytes(ts));
+        }
+        out
+    };
+    let (rx, tx) = link::spawn(&c, rt.handle()).expect("spawn");
+    let first = stamps(&fc);
+    assert!(
+        first[0] > ahead,
+        "first timestamp {} <= mark {ahead}",
+        first[0]
+    );
+    let stored: u64 = std::fs::read_to_string(&mark)
+        .expect("mark")
+        .trim()
+        .parse()
+        .expect("number");
+    assert!(
+        stored > first[2],
+        "the stored mark {stored} is ahead of what was used"
+    );
+    drop((rx, tx));
+    std::thread::sleep(Duration::from_millis(200));
+    // The next run (the same wall clock, still behind): above this run's mark.
+    let (_rx, _tx) = link::spawn(&c, rt.handle()).expect("spawn again");
+    let _ = fc.recv(&mut [0u8; 600]);
+    let second = stamps(&fc);
+    assert!(second[0] > stored, "{} <= {stored}", second[0]);
 }

@@ -207,6 +207,16 @@ pub fn derive_daemon_config(
             t.insert("link_id".into(), Value::Integer(s.link_id as i64));
             link.insert("signing".into(), Value::Table(t));
         }
+        // The signing timestamps' mark of this episode, never the host's /var/lib/xnav.
+        if let Some(sg) = link.get_mut("signing").and_then(Value::as_table_mut) {
+            if !sg.contains_key("timestamp_file") {
+                let mark = out_dir.join(format!("episode-{ep}.signing-timestamp"));
+                sg.insert(
+                    "timestamp_file".into(),
+                    Value::String(mark.display().to_string()),
+                );
+            }
+        }
     }
     {
         let hs = table(&mut doc, "handshake")?;

@@ -572,6 +572,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
                     autopilot_boot_ms: boot,
                     home_ned: a.0,
                     goal_ned: a.1,
+                    model_hash: self.model_hash,
                 }) {
                     self.saved_status = Some(st);
                 }

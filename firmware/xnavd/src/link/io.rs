@@ -62,6 +62,8 @@ pub(super) struct LinkTask {
     reconnect: Duration,
     signing: Option<SigningKey>,
     backlog_us: u64,
+    /// Signing on: where the timestamps' high-water mark is kept.
+    mark_file: Option<std::path::PathBuf>,
 }
 
 /// Bytes a signature adds to a MAVLink 2 frame.
@@ -137,7 +139,12 @@ impl Backlog {
 }
 
 impl LinkTask {
-    pub(super) fn new(cfg: &LinkConfig, address: Address, signing: Option<SigningKey>) -> Self {
+    pub(super) fn new(
+        cfg: &LinkConfig,
+        address: Address,
+        signing: Option<SigningKey>,
+        mark_file: Option<std::path::PathBuf>,
+    ) -> Self {
         Self {
             address,
             autopilot: cfg.autopilot(),
@@ -146,6 +153,7 @@ impl LinkTask {
             reconnect: Duration::from_secs_f32(cfg.reconnect_s),
             signing,
             backlog_us: u64::from(cfg.serial_backlog_ms) * 1000,
+            mark_file,
         }
     }
 
@@ -153,6 +161,10 @@ impl LinkTask {
         let mut rx = RxState::new(self.autopilot, self.signing.as_ref().map(|k| *k.secret()));
         let mut ever_connected = false;
         let mut failures: u64 = 0;
+        let mut keeper = self.mark_file.as_ref().map(|_| {
+            let used = shared.lane().enc.signing_last_timestamp().unwrap_or(0);
+            super::mark::Keeper::new(used, super::mark::wall_offset_us())
+        });
         loop {
             if shared.closed.load(Ordering::SeqCst) {
                 return;
@@ -171,7 +183,9 @@ impl LinkTask {
                     let stale = drain(&shared);
                     rx.snapshot_mut().counters.tx_failed += stale;
                     shared.snapshot.write(rx.snapshot());
-                    let end = self.serve(conn, backlog, &mut rx, &shared).await;
+                    let end = self
+                        .serve(conn, backlog, &mut rx, &shared, keeper.as_mut())
+                        .await;
                     // The socket is going: setpoints take the slot again.
                     shared.lane().udp = None;
                     rx.snapshot_mut().connected = false;
@@ -299,6 +313,7 @@ impl LinkTask {
         mut backlog: Option<Backlog>,
         rx: &mut RxState,
         shared: &Shared,
+        mut keeper: Option<&mut super::mark::Keeper>,
     ) -> End {
         let mut buf = [0u8; READ_BUF];
         // Serial: when frames wait for the backlog to drain, when to try again.
@@ -471,6 +486,9 @@ impl LinkTask {
                         return End::Lost(why);
                     }
                     shared.snapshot.write(rx.snapshot());
+                    if let (Some(k), Some(file)) = (keeper.as_deref_mut(), &self.mark_file) {
+                        self.keep_mark(k, file, shared);
+                    }
                 }
                 Ev::Write => {
                     retry = None;
@@ -565,6 +583,24 @@ impl LinkTask {
                     shared.snapshot.write(rx.snapshot());
                 }
             }
+        }
+    }
+}
+
+impl LinkTask {
+    /// Once a heartbeat: renew the stored signing mark if due, and log a wall-clock step.
+    fn keep_mark(&self, k: &mut super::mark::Keeper, file: &std::path::Path, shared: &Shared) {
+        if let Some(step) = k.clock_step(super::mark::wall_offset_us()) {
+            tracing::warn!(
+                "the wall clock jumped {} by {:.3} s: signing timestamps stay monotonic (they never go back), but check NTP/RTC",
+                if step < 0 { "back" } else { "forward" },
+                step.unsigned_abs() as f64 / 1e6
+            );
+        }
+        let used = shared.lane().enc.signing_last_timestamp().unwrap_or(0);
+        if let Some(m) = k.due(used) {
+            let r = super::mark::write(file, m);
+            k.stored(m, r, file);
         }
     }
 }

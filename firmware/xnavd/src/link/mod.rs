@@ -23,6 +23,7 @@
 mod address;
 pub mod frame;
 mod io;
+pub mod mark;
 mod rx;
 mod slot;
 
@@ -130,6 +131,17 @@ pub struct SigningConfig {
     /// The link id written into our signatures (0..255); one per physical link.
     #[serde(default)]
     pub link_id: u8,
+    /// Where the signing timestamps' high-water mark is kept across restarts and reboots
+    /// (MAVLink 2 signing demands timestamps that only grow; a Jetson without RTC or NTP
+    /// starts its wall clock back in the past, and its frames would be dropped as replays).
+    /// xnavd starts above the stored mark and keeps it [`mark::LEASE`] ahead of what it has
+    /// used. A directory that survives reboots: the unit's `StateDirectory`.
+    #[serde(default = "default_timestamp_file")]
+    pub timestamp_file: PathBuf,
+}
+
+fn default_timestamp_file() -> PathBuf {
+    PathBuf::from("/var/lib/xnav/signing-timestamp")
 }
 
 impl LinkConfig {
@@ -523,8 +535,12 @@ impl LinkTx {
 pub fn spawn(cfg: &LinkConfig, rt: &tokio::runtime::Handle) -> anyhow::Result<(LinkRx, LinkTx)> {
     cfg.validate()?;
     let address = cfg.parsed_address()?;
-    let signing = cfg.signing_key()?;
+    let mut signing = cfg.signing_key()?;
     mono_us();
+    let mark_file = cfg.signing.as_ref().map(|s| s.timestamp_file.clone());
+    if let (Some(key), Some(file)) = (signing.as_mut(), &mark_file) {
+        mark::start_above(key, file);
+    }
     let shared = Arc::new(Shared {
         // The one encoder that stamps everything we write: one sequence, one signing clock.
         lane: Mutex::new(Lane {
@@ -572,7 +588,7 @@ pub fn spawn(cfg: &LinkConfig, rt: &tokio::runtime::Handle) -> anyhow::Result<(L
             );
         }
     }
-    let task = io::LinkTask::new(cfg, address, signing);
+    let task = io::LinkTask::new(cfg, address, signing, mark_file);
     rt.spawn(task.run(shared.clone()));
     Ok((
         LinkRx {
