@@ -162,6 +162,9 @@ pub struct LinkCounters {
     pub setpoints_expired: u64,
     /// Queued frames (commands, GCS text) dropped older than `link.command_max_age_ms`.
     pub commands_expired: u64,
+    /// `tcpin`: peers that connected while another was served, named in the log and closed
+    /// at once (only one peer owns the link).
+    pub tcp_peers_refused: u64,
     /// Times the serial writer held frames back because the bytes already on their way to
     /// the wire reached `link.serial_backlog_ms`.
     pub tx_deferred: u64,

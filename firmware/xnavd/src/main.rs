@@ -549,7 +549,7 @@ fn run(path: &Path) -> Result<(), Failure> {
     );
     let lc = control.link().rx.snapshot().counters;
     tracing::info!(
-        "link: {} frames received, {} accepted; dropped {} bad CRC, {} unsigned, {} bad signature, {} replayed, {} from other systems, {} from other UDP endpoints, {} unknown, {} unparsable; {} bytes skipped; {} sent, {} send failures, {} reconnects; setpoints: {} written by the loop's own thread, {} superseded by a newer one, {} dropped older than a tick; {} queued frames dropped older than link.command_max_age_ms, {} writes held back by the serial backlog bound",
+        "link: {} frames received, {} accepted; dropped {} bad CRC, {} unsigned, {} bad signature, {} replayed, {} from other systems, {} from other UDP endpoints, {} unknown, {} unparsable; {} bytes skipped; {} sent, {} send failures, {} reconnects; setpoints: {} written by the loop's own thread, {} superseded by a newer one, {} dropped older than a tick; {} queued frames dropped older than link.command_max_age_ms, {} writes held back by the serial backlog bound, {} second TCP peers refused",
         lc.rx_frames,
         lc.rx_accepted,
         lc.drop_bad_crc,
@@ -569,6 +569,7 @@ fn run(path: &Path) -> Result<(), Failure> {
         lc.setpoints_expired,
         lc.commands_expired,
         lc.tx_deferred,
+        lc.tcp_peers_refused,
     );
     // The loop (and with it the link handles, the camera and the recorder's queue) goes
     // first; then the recorder drains and closes the log.

@@ -402,6 +402,9 @@ fn tcp_reconnects_after_the_peer_closes() {
     }
 }
 
+/// `tcpin` serves one peer: a second one that connects meanwhile is accepted only to be
+/// named in the log and counted (`tcp_peers_refused`), then closed at once; nothing it sends
+/// is heard. Once the first has gone, the next peer is served.
 #[test]
 fn tcpin_serves_one_peer_at_a_time_and_listens_again() {
     let rt = runtime();
@@ -430,10 +433,25 @@ fn tcpin_serves_one_peer_at_a_time_and_listens_again() {
         wait_for(&rx, "heartbeat over tcpin", 2.0, |s| {
             s.connected && s.heartbeat.is_some_and(|h| h.count == u32::from(round) + 1)
         });
-        // While one peer is connected a second one is refused.
-        assert!(
-            std::net::TcpStream::connect(("127.0.0.1", port)).is_err(),
-            "a second peer got in"
+        // While one peer is connected a second one is refused: closed at once, unheard.
+        if let Ok(mut intruder) = std::net::TcpStream::connect(("127.0.0.1", port)) {
+            let _ = intruder.write_all(&frame(&hb_apm(9, true), 1, 1, 0));
+            intruder
+                .set_read_timeout(Some(Duration::from_secs(2)))
+                .expect("t");
+            let mut b = [0u8; 64];
+            assert!(
+                matches!(intruder.read(&mut b), Ok(0) | Err(_)),
+                "a second peer was served"
+            );
+        }
+        let s2 = wait_for(&rx, "second peer refused", 2.0, |s| {
+            s.counters.tcp_peers_refused == u64::from(round) + 1
+        });
+        assert_eq!(
+            s2.heartbeat.map(|h| h.custom_mode),
+            Some(4),
+            "the second peer's heartbeat (mode 9) was heard"
         );
         s.set_read_timeout(Some(Duration::from_millis(1500)))
             .expect("t");

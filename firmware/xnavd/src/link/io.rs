@@ -66,6 +66,10 @@ pub(super) struct LinkTask {
     mark_file: Option<std::path::PathBuf>,
 }
 
+/// A connection as `connect` opened it: the connection, the serial backlog bound, and on
+/// `tcpin` the listener (kept open to name and refuse a second peer) with the served peer.
+type Opened = (Conn, Option<Backlog>, Option<(TcpListener, SocketAddr)>);
+
 /// Bytes a signature adds to a MAVLink 2 frame.
 const SIGNATURE_LEN: usize = 13;
 
@@ -171,7 +175,7 @@ impl LinkTask {
             }
             shared.beats.fetch_add(1, Ordering::Relaxed);
             match beating(&shared, self.connect(&shared)).await {
-                Ok((conn, backlog)) => {
+                Ok((conn, backlog, listener)) => {
                     if ever_connected {
                         rx.snapshot_mut().counters.reconnects += 1;
                     }
@@ -184,7 +188,7 @@ impl LinkTask {
                     rx.snapshot_mut().counters.tx_failed += stale;
                     shared.snapshot.write(rx.snapshot());
                     let end = self
-                        .serve(conn, backlog, &mut rx, &shared, keeper.as_mut())
+                        .serve(conn, backlog, listener, &mut rx, &shared, keeper.as_mut())
                         .await;
                     // The socket is going: setpoints take the slot again.
                     shared.lane().udp = None;
@@ -224,7 +228,23 @@ impl LinkTask {
         }
     }
 
-    async fn connect(&self, shared: &Shared) -> std::io::Result<(Conn, Option<Backlog>)> {
+    async fn connect(&self, shared: &Shared) -> std::io::Result<Opened> {
+        if let Address::TcpIn(addr) = &self.address {
+            // One peer: the listener stays open while it is served, so that a second one is
+            // accepted only to be named (logged, counted) and closed at once.
+            let listener = TcpListener::bind(addr).await?;
+            tracing::info!(address = %self.address, "waiting for a TCP peer");
+            let (s, from) = tokio::select! {
+                r = listener.accept() => r?,
+                _ = shared.closed_wake.notified() => {
+                    shared.closed_wake.notify_one();
+                    return Err(std::io::Error::other("link closed"));
+                }
+            };
+            tracing::info!(address = %self.address, "TCP peer {from} connected");
+            s.set_nodelay(true)?;
+            return Ok((Conn::Stream(Box::new(s)), None, Some((listener, from))));
+        }
         if let Address::Serial { path, baud } = &self.address {
             use std::os::fd::AsRawFd as _;
             use tokio_serial::SerialPortBuilderExt;
@@ -236,12 +256,12 @@ impl LinkTask {
                 .open_native_async()
                 .map_err(std::io::Error::other)?;
             let backlog = Backlog::new(*baud, self.backlog_us, Some(port.as_raw_fd()));
-            return Ok((Conn::Stream(Box::new(port)), Some(backlog)));
+            return Ok((Conn::Stream(Box::new(port)), Some(backlog), None));
         }
-        Ok((self.connect_conn(shared).await?, None))
+        Ok((self.connect_conn().await?, None, None))
     }
 
-    async fn connect_conn(&self, shared: &Shared) -> std::io::Result<Conn> {
+    async fn connect_conn(&self) -> std::io::Result<Conn> {
         match &self.address {
             // Opened by `connect`, with its backlog.
             Address::Serial { .. } => Err(std::io::Error::other("serial opens in connect")),
@@ -252,22 +272,8 @@ impl LinkTask {
                 s.set_nodelay(true)?;
                 Ok(Conn::Stream(Box::new(s)))
             }
-            Address::TcpIn(addr) => {
-                // One peer: the listener lives only until it has accepted, so a second
-                // client is refused while the first is connected.
-                let listener = TcpListener::bind(addr).await?;
-                tracing::info!(address = %self.address, "waiting for a TCP peer");
-                let (s, from) = tokio::select! {
-                    r = listener.accept() => r?,
-                    _ = shared.closed_wake.notified() => {
-                        shared.closed_wake.notify_one();
-                        return Err(std::io::Error::other("link closed"));
-                    }
-                };
-                tracing::info!(address = %self.address, "TCP peer {from} connected");
-                s.set_nodelay(true)?;
-                Ok(Conn::Stream(Box::new(s)))
-            }
+            // Opened by `connect`, with its listener.
+            Address::TcpIn(_) => Err(std::io::Error::other("tcpin opens in connect")),
             Address::UdpBcast(bcast) => Ok(Conn::Udp {
                 sock: broadcast_socket(bcast.port())?,
                 peer: Some(*bcast),
@@ -311,6 +317,7 @@ impl LinkTask {
         &self,
         mut conn: Conn,
         mut backlog: Option<Backlog>,
+        listener: Option<(TcpListener, SocketAddr)>,
         rx: &mut RxState,
         shared: &Shared,
         mut keeper: Option<&mut super::mark::Keeper>,
@@ -340,11 +347,13 @@ impl LinkTask {
                 Heartbeat,
                 Beat,
                 Closed,
+                Intruder(std::io::Result<(TcpStream, SocketAddr)>),
             }
             let retry_at = retry.unwrap_or_else(tokio::time::Instant::now);
             let ev = match &mut conn {
                 Conn::Stream(s) => tokio::select! {
                     r = s.read(&mut buf) => Ev::Read(r.map(|n| (n, None))),
+                    r = async { listener.as_ref().expect("guarded").0.accept().await }, if listener.is_some() => Ev::Intruder(r),
                     _ = shared.wake.notified() => Ev::Write,
                     _ = tokio::time::sleep_until(retry_at), if retry.is_some() => Ev::Write,
                     _ = hb.tick() => Ev::Heartbeat,
@@ -361,6 +370,23 @@ impl LinkTask {
             };
             match ev {
                 Ev::Closed => return End::Closed,
+                Ev::Intruder(Ok((s, from))) => {
+                    drop(s);
+                    let c = &mut rx.snapshot_mut().counters;
+                    c.tcp_peers_refused += 1;
+                    let served = listener.as_ref().map(|(_, p)| *p);
+                    tracing::warn!(
+                        address = %self.address,
+                        "refused a second TCP peer {from} ({} so far): the link is {}'s",
+                        c.tcp_peers_refused,
+                        served.map_or_else(|| "?".to_string(), |p| p.to_string())
+                    );
+                    shared.snapshot.write(rx.snapshot());
+                }
+                Ev::Intruder(Err(e)) => {
+                    tracing::debug!("tcpin accept: {e}");
+                    tokio::time::sleep(Duration::from_millis(10)).await;
+                }
                 Ev::Beat => {}
                 Ev::Read(Err(e)) => {
                     if let Conn::Udp { .. } = conn {
