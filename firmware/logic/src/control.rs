@@ -299,6 +299,29 @@ pub struct TickOutcome {
     pub tick_us: u32,
 }
 
+/// What a control loop is made of, handed over once to [`ControlLoop::new`]: its settings,
+/// the ports it drives (clock, camera, link) and the parts it owns.
+pub struct LoopParts<C: Clock, D: DepthSource, L: FlightLink> {
+    /// Rates, limits and the safety rules.
+    pub settings: LoopSettings,
+    /// The time source every tick reads.
+    pub clock: C,
+    /// The depth frames.
+    pub depth: D,
+    /// The autopilot link.
+    pub link: L,
+    /// The actor network and its explanation.
+    pub policy: Policy,
+    /// Frames the loop stamps and sends itself.
+    pub encoder: Encoder,
+    /// The mode handshake with the autopilot.
+    pub handshake: Handshake,
+    /// The ground station's explanations.
+    pub gcs: Gcs,
+    /// Where each tick's record goes (the flight recorder), if anywhere.
+    pub recorder: Option<Box<dyn TickSink>>,
+}
+
 /// The control loop with everything it owns.
 pub struct ControlLoop<C: Clock, D: DepthSource, L: FlightLink> {
     settings: LoopSettings,
@@ -369,18 +392,18 @@ pub struct ControlLoop<C: Clock, D: DepthSource, L: FlightLink> {
 
 impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
     /// Assemble the loop; allocates everything the ticks will use.
-    #[allow(clippy::too_many_arguments)]
-    pub fn new(
-        settings: LoopSettings,
-        clock: C,
-        depth: D,
-        link: L,
-        policy: Policy,
-        encoder: Encoder,
-        handshake: Handshake,
-        gcs: Gcs,
-        recorder: Option<impl TickSink + 'static>,
-    ) -> Self {
+    pub fn new(parts: LoopParts<C, D, L>) -> Self {
+        let LoopParts {
+            settings,
+            clock,
+            depth,
+            link,
+            policy,
+            encoder,
+            handshake,
+            gcs,
+            recorder,
+        } = parts;
         let now = clock.now_us();
         let period_us = (1e6 / settings.rate_hz as f64).round().max(1.0) as u64;
         let depth_max_m = policy.meta().depth_max_m;
@@ -399,7 +422,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
             encoder,
             handshake,
             gcs,
-            recorder: recorder.map(|r| Box::new(r) as Box<dyn TickSink>),
+            recorder,
             heartbeat: None,
             counters: Arc::new(LoopCounters::default()),
             hist: TickHistogram::new(),

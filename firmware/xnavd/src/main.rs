@@ -34,7 +34,7 @@ use xnav_proto::record::LogMeta;
 use xnav_proto::recorder::WriterOptions;
 
 use xnavd::config::{Config, DepthKind};
-use xnavd::control::ControlLoop;
+use xnavd::control::{ControlLoop, LoopParts};
 use xnavd::depth::{self, SlotSource, WatchdogHandle};
 use xnavd::gcs::Gcs;
 use xnavd::handshake::Handshake;
@@ -416,17 +416,17 @@ fn run(path: &Path) -> Result<(), Failure> {
 
     let exact_explainer =
         (cfg.control.exact_head_shapley_hz > 0.0).then(|| policy.exact_head_shapley());
-    let mut control = ControlLoop::new(
-        xnavd::control::loop_settings(&cfg),
+    let mut control = ControlLoop::new(LoopParts {
+        settings: xnavd::control::loop_settings(&cfg),
         clock,
         depth,
-        MavLink { rx, tx },
+        link: MavLink { rx, tx },
         policy,
         encoder,
-        Handshake::new(&cfg.handshake),
-        Gcs::new(&cfg.gcs),
-        Some(rec_tx),
-    );
+        handshake: Handshake::new(&cfg.handshake),
+        gcs: Gcs::new(&cfg.gcs),
+        recorder: Some(Box::new(rec_tx)),
+    });
 
     if recorder_off {
         control.set_notice("xnavd: no flight log (recorder unavailable)");

@@ -65,6 +65,15 @@ fn health(mode: &str, verdict: Verdict) -> u8 {
     }
 }
 
+/// What this tick would fly and why: the supervisor's setpoint and its verdict.
+#[derive(Clone, Copy, Debug)]
+struct Decision {
+    /// The setpoint after the supervisor (the policy's command, or its override).
+    setpoint: Setpoint,
+    /// The rule that chose it.
+    verdict: Verdict,
+}
+
 /// What the send stage did.
 #[derive(Clone, Copy, Debug)]
 struct Sent {
@@ -91,7 +100,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         self.tell_gcs(facts.now, &decision, &snap);
         self.keep_engagement(mode, facts.autopilot_boot_ms);
         self.publish_hand_back();
-        self.link.set_status(health(mode, decision.1));
+        self.link.set_status(health(mode, decision.verdict));
         self.log_transitions(facts.now, mode, &decision, &snap);
         let (tick_us, overrun) = self.account_time(t0, info);
         self.record(&facts, &snap, &decision, sent, mode, tick_us, overrun);
@@ -102,7 +111,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         TickOutcome {
             sent: sent.sent,
             setpoint: sent.out.unwrap_or(Setpoint::HOLD),
-            verdict: decision.1,
+            verdict: decision.verdict,
             mode,
             tick_us,
         }
@@ -287,12 +296,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
     }
 
     /// Policy, explanation and supervisor: the setpoint this tick would fly and why.
-    fn decide(
-        &mut self,
-        facts: &Facts,
-        snap: &VehicleSnapshot,
-        step: &Step,
-    ) -> (Setpoint, Verdict) {
+    fn decide(&mut self, facts: &Facts, snap: &VehicleSnapshot, step: &Step) -> Decision {
         let now = facts.now;
         let tel = snap.telemetry;
         // Before anchoring the goal moves with the vehicle (the policy still runs and
@@ -339,7 +343,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         if verdict.rule != Rule::Nominal {
             self.counters.overrides.fetch_add(1, Ordering::Relaxed);
         }
-        (setpoint, verdict)
+        Decision { setpoint, verdict }
     }
 
     /// The setpoint, fresh, encoded into our buffer and handed over once; the handshake's
@@ -350,7 +354,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         facts: &Facts,
         snap: &VehicleSnapshot,
         step: &Step,
-        &(setpoint, verdict): &(Setpoint, Verdict),
+        &Decision { setpoint, verdict }: &Decision,
     ) -> Sent {
         let now = facts.now;
         // Our `time_boot_ms`: the loop's clock in ms (as the GCS explainer stamps its own).
@@ -444,7 +448,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
     fn escalate(
         &mut self,
         now: u64,
-        &(_, verdict): &(Setpoint, Verdict),
+        &Decision { verdict, .. }: &Decision,
         mode: &'static str,
     ) -> &'static str {
         let mut mode = mode;
@@ -506,7 +510,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
     }
 
     /// The explanation to the GCS, and a pending notice once the autopilot is heard.
-    fn tell_gcs(&mut self, now: u64, &(_, verdict): &(Setpoint, Verdict), snap: &VehicleSnapshot) {
+    fn tell_gcs(&mut self, now: u64, &Decision { verdict, .. }: &Decision, snap: &VehicleSnapshot) {
         compose_sentence(&verdict, &self.expl.text, &mut self.sentence);
         {
             let link = &self.link;
@@ -586,7 +590,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         &mut self,
         now: u64,
         mode: &'static str,
-        &(_, verdict): &(Setpoint, Verdict),
+        &Decision { verdict, .. }: &Decision,
         snap: &VehicleSnapshot,
     ) {
         if mode != self.prev_mode {
@@ -709,7 +713,7 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         &mut self,
         facts: &Facts,
         snap: &VehicleSnapshot,
-        &(_, verdict): &(Setpoint, Verdict),
+        &Decision { verdict, .. }: &Decision,
         sent: Sent,
         mode: &'static str,
         tick_us: u32,

@@ -8,10 +8,11 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::Arc;
 
+use xnav_logic::ports::TickSink;
 use xnav_policy::{Policy, Telemetry};
 use xnav_proto::mav::{Encoder, OutFrame};
 use xnavd::config::Config;
-use xnavd::control::{loop_settings, ControlLoop};
+use xnavd::control::{loop_settings, ControlLoop, LoopParts};
 use xnavd::gcs::Gcs;
 use xnavd::handshake::Handshake;
 use xnavd::hw::{Clock, DepthSource, FlightLink, FrameBuf};
@@ -350,17 +351,17 @@ pub fn build_loop_with<C: Clock + Clone>(
     model: &std::path::Path,
 ) -> ControlLoop<C, FakeCamera<C>, FakeLink> {
     let policy = Policy::load(model).expect("test model loads");
-    ControlLoop::new(
-        loop_settings(cfg),
-        clock.clone(),
-        FakeCamera::new(clock),
-        FakeLink::new(),
+    ControlLoop::new(LoopParts {
+        settings: loop_settings(cfg),
+        clock: clock.clone(),
+        depth: FakeCamera::new(clock),
+        link: FakeLink::new(),
         policy,
-        Encoder::new(1, 191, (1, 1), None),
-        Handshake::new(&cfg.handshake),
-        Gcs::new(&cfg.gcs),
-        recorder,
-    )
+        encoder: Encoder::new(1, 191, (1, 1), None),
+        handshake: Handshake::new(&cfg.handshake),
+        gcs: Gcs::new(&cfg.gcs),
+        recorder: recorder.map(|r| Box::new(r) as Box<dyn TickSink>),
+    })
 }
 
 /// Hovering 2 m up, heading north, slowly turning.
