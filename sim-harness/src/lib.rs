@@ -11,7 +11,7 @@
 //!   vehicle + rapier + crash rules + integer sim time; [`sim::clock`]: lockstep time;
 //!   [`sim::camera`]: the D435 stand-in (z16 frames, the network input via the firmware's
 //!   preprocessing, optional noise), fast analytic caster checked against rapier's.
-//! - [`env`]: the paper's episodes. Rules, reward and metrics, the lockstep [`env::Env`],
+//! - [`env`](mod@env): the paper's episodes. Rules, reward and metrics, the lockstep [`env::Env`],
 //!   and the commands on top of it: [`env::eval`], [`env::bench`], with episode pictures
 //!   ([`env::plot`]) and the progress bar ([`env::progress`]).
 //! - [`fc`]: the MAVLink flight-controller emulator (PX4 or ArduPilot flavour).

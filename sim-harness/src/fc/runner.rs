@@ -1,6 +1,6 @@
 //! The emulator on its own thread in real time, flying any [`SimVehicle`] — for tests of a
 //! companion (ours or another) that need the autopilot but not the world or the camera.
-//! The full HIL loop with world and camera is [`crate::realtime::Hil`].
+//! The full HIL loop with world and camera is [`crate::fly::realtime::Hil`].
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
