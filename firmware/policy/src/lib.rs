@@ -11,6 +11,7 @@ pub mod features;
 mod kernels;
 pub mod model;
 mod onnx;
+pub mod onnx_build;
 pub mod onnx_pb;
 pub mod preprocess;
 pub mod text;

@@ -8,21 +8,11 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 
 use prost::Message;
+use xnav_policy::onnx_build::float_values;
 use xnav_policy::onnx_pb::ModelProto;
 
 fn models() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models")
-}
-
-fn floats(t: &xnav_policy::onnx_pb::TensorProto) -> Vec<f32> {
-    if !t.raw_data.is_empty() {
-        t.raw_data
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect()
-    } else {
-        t.float_data.clone()
-    }
 }
 
 fn weights(file: &str) -> (HashMap<String, Vec<f32>>, String) {
@@ -32,7 +22,7 @@ fn weights(file: &str) -> (HashMap<String, Vec<f32>>, String) {
     let w = g
         .initializer
         .iter()
-        .map(|t| (t.name.clone(), floats(t)))
+        .map(|t| (t.name.clone(), float_values(t)))
         .collect();
     let meta = m
         .metadata_props

@@ -35,10 +35,7 @@ pub(super) fn tensor_const(t: &TensorProto) -> Result<Const, String> {
                     t.raw_data.len()
                 ));
             }
-            t.raw_data
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect()
+            crate::onnx_build::float_values(t)
         } else {
             t.float_data.clone()
         };
