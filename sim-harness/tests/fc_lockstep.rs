@@ -170,7 +170,7 @@ fn px4() -> FcConfig {
 fn px4_offboard_needs_more_than_2_hz_for_more_than_1_s() {
     let mut b = Bench::new(px4(), vec![]);
     b.run(1.0);
-    assert_eq!(b.hb_mode(), (3, 0), "boots in POSCTL");
+    assert_eq!(b.hb_mode(), (4, 3), "boots in AUTO.LOITER");
     assert_eq!(b.set_offboard(), MavResult::MAV_RESULT_TEMPORARILY_REJECTED);
     assert!(b
         .texts()
@@ -185,13 +185,10 @@ fn px4_offboard_needs_more_than_2_hz_for_more_than_1_s() {
     b.stream(2.5, 0.4, 0.0);
     b.setpoint(0.0, 0.0, 0.0);
     assert_eq!(b.set_offboard(), MavResult::MAV_RESULT_ACCEPTED);
-    b.run(0.01);
-    assert_eq!(
-        b.hb_mode(),
-        (6, 0),
-        "the HEARTBEAT confirms OFFBOARD at once"
-    );
     assert_eq!(b.fc.mode(), Mode::Offboard);
+    // PX4 confirms it in its next 1 Hz HEARTBEAT, not at once.
+    b.run(1.0);
+    assert_eq!(b.hb_mode(), (6, 0), "the next HEARTBEAT confirms OFFBOARD");
 }
 
 #[test]
@@ -244,6 +241,9 @@ fn offboard_loss_holds_after_com_of_loss_t_and_land_is_configurable() {
             "still OFFBOARD 0.9 s after the last setpoint"
         );
         b.run(0.2);
+        assert_ne!(b.fc.mode(), Mode::Offboard, "failsafe 1.1 s after");
+        // PX4 tells it in its next 1 Hz heartbeat, not at once.
+        b.run(1.0);
         assert_eq!(b.hb_mode(), mode);
         let change = b.fc.record().modes.last().unwrap().clone();
         assert_eq!(change.cause, "failsafe");
@@ -570,7 +570,7 @@ fn reboot_silences_then_returns_with_fresh_state() {
     b.stream(20.0, 1.8, 0.0); // t 3.1 .. 4.9: down
     assert_eq!(b.rx.len(), n, "nothing at all while rebooting");
     b.run(0.3);
-    assert_eq!(b.hb_mode(), (3, 0), "back in POSCTL, not OFFBOARD");
+    assert_eq!(b.hb_mode(), (4, 3), "back in AUTO.LOITER, not OFFBOARD");
     let tb =
         b.rx.iter()
             .rev()
@@ -618,7 +618,10 @@ fn link_drop_and_telemetry_stall_and_corruption() {
     let is_hb = |m: &MavMessage| matches!(m, MavMessage::HEARTBEAT(_));
     assert_eq!(count(&b, 1.01, 1.99, &is_pos), 0, "telemetry stalled");
     assert!(count(&b, 0.9, 2.1, &is_hb) >= 1, "heartbeat goes on");
-    assert!(count(&b, 2.1, 2.9, &is_pos) > 35, "and telemetry resumes");
+    assert!(
+        count(&b, 2.1, 2.9, &is_pos) > 20,
+        "and telemetry resumes (30 Hz)"
+    );
     assert_eq!(count(&b, 3.01, 3.99, &|_| true), 0, "link down: nothing");
     assert!(b.fc.record().counters.frames_suppressed > 0);
     assert_eq!(b.fc.record().counters.frames_corrupted, 20);
@@ -819,4 +822,121 @@ fn ardupilot_sends_extended_sys_state_only_on_request_and_standby_on_the_ground(
     let mut b = Bench::new(px4(), vec![]);
     b.run(1.0);
     assert!(ext(&b, 0) >= 4);
+}
+
+/// What the real PX4 SITL (release/1.18, SIH) showed `tests/tests/sitl.rs`, copied into the
+/// emulator: it boots in AUTO.LOITER; disarmed it takes OFFBOARD with no setpoint stream
+/// (armed it refuses); SET_MESSAGE_INTERVAL for HEARTBEAT answers FAILED.
+#[test]
+fn px4_boots_in_auto_loiter_and_takes_offboard_while_disarmed() {
+    let mut b = Bench::new(px4(), vec![]);
+    b.fc = FcEmulator::new(px4(), vec![]).unwrap(); // booted, disarmed
+    b.veh = KinematicVehicle::on_ground(0.0, 0.0, 0.0);
+    b.run(1.1);
+    assert_eq!(b.fc.mode(), Mode::Hold);
+    assert_eq!(b.hb_mode(), (4, 3), "AUTO.LOITER in the boot heartbeat");
+    assert_eq!(
+        b.command(MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, 0.0, 100_000.0, 0.0),
+        MavResult::MAV_RESULT_FAILED,
+        "HEARTBEAT's interval"
+    );
+    assert_eq!(b.set_offboard(), MavResult::MAV_RESULT_ACCEPTED, "disarmed");
+    assert_eq!(b.fc.mode(), Mode::Offboard);
+    // Armed in the air with no stream: refused.
+    let mut b = Bench::new(px4(), vec![]);
+    b.run(0.5);
+    assert_eq!(
+        b.fc.mode(),
+        Mode::Hold,
+        "airborne after take-off: AUTO.LOITER"
+    );
+    assert_eq!(b.set_offboard(), MavResult::MAV_RESULT_TEMPORARILY_REJECTED);
+}
+
+/// PX4 sends its HEARTBEAT only in its 1 Hz slot, also after a mode change; ArduPilot
+/// sends one at once on every mode change (the real SITLs: PX4's AUTO.LOITER showed
+/// ~1 s after the switch on one link, ArduCopter's LOITER 37 ms after it on both).
+#[test]
+fn heartbeat_on_mode_change_as_each_autopilot_does() {
+    for (flavour, hold, burst) in [(Flavour::Px4, 4.0, false), (Flavour::Ardupilot, 17.0, true)] {
+        let mut b = Bench::new(FcConfig::for_flavour(flavour), vec![]);
+        b.run(1.3); // heartbeats at 0 and 1 s
+        let from = b.rx.len();
+        let t_switch = b.t;
+        let (p2, p3) = match flavour {
+            Flavour::Px4 => (hold, 3.0),
+            Flavour::Ardupilot => (hold, 0.0),
+        };
+        // PX4: first POSCTL so that AUTO.LOITER is a change; ArduPilot: LOITER to BRAKE.
+        if flavour == Flavour::Px4 {
+            assert_eq!(
+                b.command(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 3.0, 0.0),
+                MavResult::MAV_RESULT_ACCEPTED
+            );
+        }
+        assert_eq!(
+            b.command(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, p2, p3),
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        b.run(0.3);
+        let hb_soon = b.rx[from..]
+            .iter()
+            .any(|(t, m)| matches!(m, MavMessage::HEARTBEAT(_)) && *t < t_switch + 0.3);
+        assert_eq!(hb_soon, burst, "{flavour:?}: a heartbeat at once");
+        b.run(1.0);
+        let next = b.rx[from..]
+            .iter()
+            .find(|(_, m)| matches!(m, MavMessage::HEARTBEAT(_)))
+            .map(|(t, _)| t - t_switch)
+            .expect("the next heartbeat");
+        assert!(next < 1.0, "{flavour:?}: the next heartbeat {next} s later");
+    }
+}
+
+/// PX4's onboard link streams ATTITUDE at ~100 Hz, LOCAL_POSITION_NED at ~30 Hz, ALTITUDE
+/// at 10 Hz, EXTENDED_SYS_STATE at 5 Hz, HEARTBEAT at 1 Hz (measured on the real SITL:
+/// 97.9, 29.7, 9.9, 5.0, 1.0).
+#[test]
+fn px4_streams_at_the_real_onboard_link_rates() {
+    let mut b = Bench::new(px4(), vec![]);
+    b.run(0.5);
+    let from = b.rx.len();
+    b.run(10.0);
+    let count = |f: fn(&MavMessage) -> bool| b.rx[from..].iter().filter(|(_, m)| f(m)).count();
+    let att = count(|m| matches!(m, MavMessage::ATTITUDE(_)));
+    let pos = count(|m| matches!(m, MavMessage::LOCAL_POSITION_NED(_)));
+    let alt = count(|m| matches!(m, MavMessage::ALTITUDE(_)));
+    let ext = count(|m| matches!(m, MavMessage::EXTENDED_SYS_STATE(_)));
+    let hb = count(|m| matches!(m, MavMessage::HEARTBEAT(_)));
+    assert!((990..=1010).contains(&att), "ATTITUDE {att} in 10 s");
+    assert!(
+        (295..=305).contains(&pos),
+        "LOCAL_POSITION_NED {pos} in 10 s"
+    );
+    assert!((99..=101).contains(&alt), "ALTITUDE {alt} in 10 s");
+    assert!((49..=51).contains(&ext), "EXTENDED_SYS_STATE {ext} in 10 s");
+    assert!((9..=11).contains(&hb), "HEARTBEAT {hb} in 10 s");
+    // A rate asked for moves only that message.
+    assert_eq!(
+        b.command(MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, 32.0, 20_000.0, 0.0),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
+    let from = b.rx.len();
+    b.run(2.0);
+    let pos = b.rx[from..]
+        .iter()
+        .filter(|(_, m)| matches!(m, MavMessage::LOCAL_POSITION_NED(_)))
+        .count();
+    let alt = b.rx[from..]
+        .iter()
+        .filter(|(_, m)| matches!(m, MavMessage::ALTITUDE(_)))
+        .count();
+    assert!(
+        (98..=102).contains(&pos),
+        "LOCAL_POSITION_NED at 50 Hz: {pos} in 2 s"
+    );
+    assert!(
+        (19..=21).contains(&alt),
+        "ALTITUDE still 10 Hz: {alt} in 2 s"
+    );
 }

@@ -317,8 +317,8 @@ fn px4_handshake(emu: EmulatorHandle, mut c: Client) {
     c.send(&companion_heartbeat()); // UDP: tells the emulator where we are
     assert_eq!(
         c.heartbeat_mode(Duration::from_secs(3)),
-        Some((3, 0)),
-        "POSCTL"
+        Some((4, 3)),
+        "PX4 boots in AUTO.LOITER"
     );
     assert_eq!(
         c.command(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 6.0),
@@ -352,8 +352,9 @@ fn px4_handshake(emu: EmulatorHandle, mut c: Client) {
         .wait_mode(4, Duration::from_secs(3))
         .expect("offboard-loss failsafe");
     let dt = at.duration_since(stopped).as_secs_f64();
+    // COM_OF_LOSS_T (1 s), then PX4's next 1 Hz HEARTBEAT tells it.
     assert!(
-        (0.9..1.6).contains(&dt),
+        (0.9..2.3).contains(&dt),
         "failsafe {dt:.3} s after the last setpoint"
     );
     assert!(c.wait(Duration::from_secs(1), |m| match m {
@@ -374,7 +375,7 @@ fn px4_handshake(emu: EmulatorHandle, mut c: Client) {
         .iter()
         .filter(|(_, m)| matches!(m, MavMessage::ATTITUDE(_)))
         .count();
-    assert!(telemetry > 100, "50 Hz attitude: {telemetry}");
+    assert!(telemetry > 100, "100 Hz attitude: {telemetry}");
     emu.stop().unwrap();
 }
 
@@ -415,7 +416,7 @@ fn pilot_takeover_over_udp_is_seen_in_the_next_heartbeat() {
         c.command(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 6.0),
         Some(MavResult::MAV_RESULT_ACCEPTED)
     );
-    assert!(c.wait_mode(6, Duration::from_secs(1)).is_some());
+    assert!(c.wait_mode(6, Duration::from_secs(2)).is_some());
     // A compliant companion: stop the moment the HEARTBEAT says the pilot has it.
     assert!(
         c.wait_mode(3, Duration::from_secs(3)).is_some(),
@@ -546,7 +547,7 @@ fn signed_link_accepts_the_key_and_ignores_everyone_else() {
     // The right key: our heartbeats are read (they are signed), commands answered.
     let mut good = Client::udp(addr, Some(signing(key)));
     good.send(&companion_heartbeat());
-    assert_eq!(good.heartbeat_mode(Duration::from_secs(3)), Some((3, 0)));
+    assert_eq!(good.heartbeat_mode(Duration::from_secs(3)), Some((4, 3)));
     assert_eq!(
         good.command(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 3.0),
         Some(MavResult::MAV_RESULT_ACCEPTED)

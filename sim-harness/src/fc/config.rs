@@ -100,13 +100,19 @@ pub struct FcConfig {
     pub stream_min_duration_s: f64,
     /// HEARTBEAT rate (Hz).
     pub heartbeat_hz: f64,
-    /// LOCAL_POSITION_NED, ATTITUDE and ALTITUDE rate (Hz).
-    pub telemetry_hz: f64,
+    /// LOCAL_POSITION_NED rate (Hz); also ATTITUDE's and ALTITUDE's where those are not
+    /// set. Absent: the flavour's own (PX4's onboard link: 30 Hz; ArduPilot: 50 Hz, what
+    /// its `MAVn_POSITION` streams are set to for a companion).
+    pub telemetry_hz: Option<f64>,
+    /// ATTITUDE rate (Hz). Absent: PX4's onboard link 100 Hz, ArduPilot `telemetry_hz`.
+    pub attitude_hz: Option<f64>,
+    /// ALTITUDE rate (Hz). Absent: PX4's onboard link 10 Hz, ArduPilot `telemetry_hz`.
+    pub altitude_hz: Option<f64>,
     /// EXTENDED_SYS_STATE rate (Hz).
     pub ext_state_hz: f64,
-    /// Send a HEARTBEAT immediately when the mode changes (keeps the "pilot took over"
-    /// detection window short; a real autopilot waits for its 1 Hz slot).
-    pub heartbeat_on_mode_change: bool,
+    /// Send a HEARTBEAT at once when the mode changes. Absent: as the real autopilot does
+    /// (ArduPilot does, on every link; PX4 waits for its 1 Hz slot).
+    pub heartbeat_on_mode_change: Option<bool>,
     /// Setpoints that arrive later than this after the first HEARTBEAT announcing a pilot
     /// takeover count as unsafe (transit + one daemon tick + scheduling jitter).
     pub pilot_grace_s: f64,
@@ -142,9 +148,11 @@ impl Default for FcConfig {
             stream_max_gap_s: 0.5,
             stream_min_duration_s: 1.0,
             heartbeat_hz: 1.0,
-            telemetry_hz: 50.0,
+            telemetry_hz: None,
+            attitude_hz: None,
+            altitude_hz: None,
             ext_state_hz: 5.0,
-            heartbeat_on_mode_change: true,
+            heartbeat_on_mode_change: None,
             pilot_grace_s: 0.2,
             takeoff_height_m: 2.5,
             home_amsl_m: 488.0,
@@ -182,7 +190,9 @@ impl FcConfig {
         pos("stream_max_gap_s", self.stream_max_gap_s)?;
         pos("stream_min_duration_s", self.stream_min_duration_s)?;
         pos("heartbeat_hz", self.heartbeat_hz)?;
-        pos("telemetry_hz", self.telemetry_hz)?;
+        pos("telemetry_hz", self.position_hz())?;
+        pos("attitude_hz", self.attitude_rate_hz())?;
+        pos("altitude_hz", self.altitude_rate_hz())?;
         pos("ext_state_hz", self.ext_state_hz)?;
         pos("takeoff_height_m", self.takeoff_height_m)?;
         pos("takeoff_speed", self.takeoff_speed)?;
@@ -223,6 +233,42 @@ impl FcConfig {
             SigningKey::from_hex(&s.key_hex, s.link_id).map_err(|e| format!("fc.signing.{e}"))?;
         }
         Ok(())
+    }
+
+    /// LOCAL_POSITION_NED rate (Hz): `telemetry_hz` or the flavour's (PX4's onboard link
+    /// streams it at 30 Hz).
+    pub fn position_hz(&self) -> f64 {
+        self.telemetry_hz.unwrap_or(match self.flavour {
+            Flavour::Px4 => 30.0,
+            Flavour::Ardupilot => 50.0,
+        })
+    }
+
+    /// ATTITUDE rate (Hz): `attitude_hz`, else PX4's onboard link's 100 Hz, ArduPilot's
+    /// position rate.
+    pub fn attitude_rate_hz(&self) -> f64 {
+        self.attitude_hz
+            .unwrap_or(match (self.flavour, self.telemetry_hz) {
+                (Flavour::Px4, None) => 100.0,
+                _ => self.position_hz(),
+            })
+    }
+
+    /// ALTITUDE rate (Hz): `altitude_hz`, else PX4's onboard link's 10 Hz, ArduPilot's
+    /// position rate.
+    pub fn altitude_rate_hz(&self) -> f64 {
+        self.altitude_hz
+            .unwrap_or(match (self.flavour, self.telemetry_hz) {
+                (Flavour::Px4, None) => 10.0,
+                _ => self.position_hz(),
+            })
+    }
+
+    /// Whether a mode change sends a HEARTBEAT at once (`heartbeat_on_mode_change`, else
+    /// ArduPilot yes, PX4 no).
+    pub fn heartbeat_on_mode_change(&self) -> bool {
+        self.heartbeat_on_mode_change
+            .unwrap_or(self.flavour == Flavour::Ardupilot)
     }
 
     /// Signing key, if signing is on (validated by [`FcConfig::validate`]).

@@ -197,7 +197,12 @@ pub struct FcEmulator {
     companion: Option<(u8, u8)>,
     // schedules
     hb: Periodic,
+    /// LOCAL_POSITION_NED schedule.
     tel: Periodic,
+    /// ATTITUDE schedule.
+    att_s: Periodic,
+    /// ALTITUDE schedule.
+    alt_s: Periodic,
     ext: Periodic,
     /// RC_CHANNELS schedule.
     rc_stream: Periodic,
@@ -267,7 +272,9 @@ impl FcEmulator {
             guided_stopped: false,
             companion: None,
             hb: Periodic::new(cfg.heartbeat_hz, 0.0),
-            tel: Periodic::new(cfg.telemetry_hz, 0.0),
+            tel: Periodic::new(cfg.position_hz(), 0.0),
+            att_s: Periodic::new(cfg.attitude_rate_hz(), 0.0),
+            alt_s: Periodic::new(cfg.altitude_rate_hz(), 0.0),
             ext: ext_schedule(&cfg, 0.0),
             rc_stream: Periodic::new(RC_HZ, 0.0),
             rc: RC_IDLE,
@@ -301,8 +308,9 @@ impl FcEmulator {
         }
     }
 
-    /// Start armed and hovering in the pilot's position mode (a HIL run begins after the
-    /// pilot took off, as on a real flight).
+    /// Start armed and hovering in the mode a take-off leaves the vehicle in (a HIL run
+    /// begins after the pilot took off, as on a real flight): PX4 AUTO.LOITER (its
+    /// AUTO.TAKEOFF ends there), ArduPilot the pilot's LOITER.
     pub fn start_airborne(&mut self) {
         self.armed = true;
         self.mode = boot_mode(self.cfg.flavour);

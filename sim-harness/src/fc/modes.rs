@@ -147,9 +147,13 @@ impl Mode {
     }
 }
 
-/// The mode a (re)booted autopilot starts in: the pilot's position mode.
-pub fn boot_mode(_flavour: Flavour) -> Mode {
-    Mode::Posctl
+/// The mode a (re)booted autopilot starts in: PX4 in AUTO.LOITER (Hold, as its SITL and
+/// a vehicle without a mode switch do), ArduPilot in the pilot's position mode.
+pub fn boot_mode(flavour: Flavour) -> Mode {
+    match flavour {
+        Flavour::Px4 => Mode::Hold,
+        Flavour::Ardupilot => Mode::Posctl,
+    }
 }
 
 /// Parse a mode name as written in a config ("posctl", "loiter", "offboard", "guided", ...).

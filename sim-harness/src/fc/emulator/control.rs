@@ -119,7 +119,7 @@ impl FcEmulator {
         });
         let text = format!("Mode: {to} ({cause})");
         self.status(MavSeverity::MAV_SEVERITY_INFO, &text);
-        if self.cfg.heartbeat_on_mode_change {
+        if self.cfg.heartbeat_on_mode_change() {
             self.send_heartbeat(now);
         }
     }

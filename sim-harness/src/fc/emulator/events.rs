@@ -130,7 +130,9 @@ impl FcEmulator {
         self.parser.reset();
         self.enc.reset();
         self.hb = Periodic::new(self.cfg.heartbeat_hz, now);
-        self.tel = Periodic::new(self.cfg.telemetry_hz, now);
+        self.tel = Periodic::new(self.cfg.position_hz(), now);
+        self.att_s = Periodic::new(self.cfg.attitude_rate_hz(), now);
+        self.alt_s = Periodic::new(self.cfg.altitude_rate_hz(), now);
         self.ext = ext_schedule(&self.cfg, now);
         self.pos_on = true;
         self.att_on = true;
@@ -206,10 +208,10 @@ impl FcEmulator {
         if self.hb.due(now) {
             self.send_heartbeat(now);
         }
-        let tel_due = self.tel.due(now);
+        let due = [self.tel.due(now), self.att_s.due(now), self.alt_s.due(now)];
         let ext_due = self.ext.due(now);
-        if self.tel_stall_until.is_none() && tel_due {
-            self.send_telemetry(now, s);
+        if self.tel_stall_until.is_none() && due.contains(&true) {
+            self.send_telemetry_parts(now, s, due);
         }
         if ext_due {
             self.send_ext(s);

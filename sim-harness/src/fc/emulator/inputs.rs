@@ -342,23 +342,33 @@ impl FcEmulator {
             match id {
                 MSG_HEARTBEAT => self.cfg.heartbeat_hz,
                 MSG_EXTENDED_SYS_STATE => self.cfg.ext_state_hz,
-                _ => self.cfg.telemetry_hz,
+                MSG_ATTITUDE => self.cfg.attitude_rate_hz(),
+                MSG_ALTITUDE => self.cfg.altitude_rate_hz(),
+                _ => self.cfg.position_hz(),
             }
         } else {
             1e6 / p2 as f64
         };
         match id {
-            // Position, attitude and altitude share one schedule; turning one off keeps the
-            // schedule for the others.
+            // Position, attitude and altitude each on a schedule of its own.
             MSG_LOCAL_POSITION_NED | MSG_ATTITUDE | MSG_ALTITUDE => {
                 let on = hz > 0.0;
-                match id {
-                    MSG_LOCAL_POSITION_NED => self.pos_on = on,
-                    MSG_ATTITUDE => self.att_on = on,
-                    _ => self.alt_on = on,
-                }
+                let sched = match id {
+                    MSG_LOCAL_POSITION_NED => {
+                        self.pos_on = on;
+                        &mut self.tel
+                    }
+                    MSG_ATTITUDE => {
+                        self.att_on = on;
+                        &mut self.att_s
+                    }
+                    _ => {
+                        self.alt_on = on;
+                        &mut self.alt_s
+                    }
+                };
                 if on {
-                    self.tel.interval = 1.0 / hz.min(500.0);
+                    sched.interval = 1.0 / hz.min(500.0);
                 }
                 result::ACCEPTED
             }
@@ -366,7 +376,12 @@ impl FcEmulator {
                 self.ext.interval = if hz > 0.0 { 1.0 / hz.min(100.0) } else { 0.0 };
                 result::ACCEPTED
             }
-            MSG_HEARTBEAT => result::DENIED,
+            // PX4 answers FAILED (its HEARTBEAT is not a stream it reschedules);
+            // ArduPilot refuses.
+            MSG_HEARTBEAT => match self.cfg.flavour {
+                Flavour::Px4 => result::FAILED,
+                Flavour::Ardupilot => result::DENIED,
+            },
             _ => result::UNSUPPORTED,
         }
     }
@@ -392,8 +407,10 @@ impl FcEmulator {
                 "companion asked for the companion mode while the pilot had control".into(),
             );
         }
+        // PX4 checks the setpoint stream only when armed: disarmed it takes OFFBOARD.
         if mode == Mode::Offboard
             && self.cfg.flavour == Flavour::Px4
+            && self.armed
             && !self.offboard_available(now)
         {
             self.status(

@@ -49,8 +49,13 @@ impl FcEmulator {
     }
 
     pub(super) fn send_telemetry(&mut self, now: f64, s: &VehicleState) {
+        self.send_telemetry_parts(now, s, [true; 3]);
+    }
+
+    /// LOCAL_POSITION_NED, ATTITUDE, ALTITUDE: those of `parts` that are due (and on).
+    pub(super) fn send_telemetry_parts(&mut self, now: f64, s: &VehicleState, parts: [bool; 3]) {
         let ms = ((now - self.boot_t).max(0.0) * 1000.0) as u32;
-        if self.pos_on {
+        if self.pos_on && parts[0] {
             if !self.is_down(now) && !self.link_is_down(now) {
                 self.last_pos_t = Some(now);
             }
@@ -64,7 +69,7 @@ impl FcEmulator {
                 vz: s.vel[2] as f32,
             }));
         }
-        if self.att_on {
+        if self.att_on && parts[1] {
             self.push(&MavMessage::ATTITUDE(ATTITUDE_DATA {
                 time_boot_ms: ms,
                 roll: s.rpy[0] as f32,
@@ -75,7 +80,7 @@ impl FcEmulator {
                 yawspeed: s.rates[2] as f32,
             }));
         }
-        if self.alt_on {
+        if self.alt_on && parts[2] {
             let rel = -s.pos[2] as f32;
             self.push(&MavMessage::ALTITUDE(ALTITUDE_DATA {
                 time_usec: ((now - self.boot_t).max(0.0) * 1e6) as u64,
