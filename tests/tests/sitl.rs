@@ -379,6 +379,7 @@ fn sitl_px4() {
     px.shell(&["param", "set", "MIS_TAKEOFF_ALT", &format!("{height}")]);
     // The offboard-loss failsafe as deploy/README.md sets it up.
     px.shell(&["param", "set", "COM_OF_LOSS_T", &format!("{PX4_OF_LOSS_T}")]);
+    px.shell(&["param", "set", "COM_OBL_RC_ACT", "5"]);
     for p in ["COM_OBL_RC_ACT", "COM_OF_LOSS_T"] {
         let out = px.shell(&["param", "show", p]);
         let line = out.lines().find(|l| l.contains(p)).unwrap_or("?");
@@ -567,14 +568,20 @@ fn sitl_px4() {
     );
 
     // Setpoints stop (SIGKILL mid-flight): PX4's own offboard-loss failsafe takes over
-    // after COM_OF_LOSS_T. The ground station asks for HEARTBEAT at 10 Hz on its own link
-    // to time the mode change (the daemon's link keeps PX4's 1 Hz).
+    // after COM_OF_LOSS_T (COM_OBL_RC_ACT = Hold, as deploy/README.md sets it). Its
+    // "Failsafe activated" STATUSTEXT times it; the heartbeat (1 Hz: PX4 answers FAILED to
+    // a faster HEARTBEAT interval, the emulator copies that) shows the mode.
     let hb10 = gcs.command(
         MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
         [0.0, 100_000.0, 0.0, 0.0, 0.0, 0.0, 0.0],
         Duration::from_secs(3),
     );
-    eprintln!("sitl: HEARTBEAT at 10 Hz on the GCS link: MAV_RESULT {hb10:?}");
+    eprintln!("sitl: HEARTBEAT at 10 Hz asked for on the GCS link: MAV_RESULT {hb10:?}");
+    assert_eq!(
+        hb10,
+        Some(4),
+        "PX4's answer to a HEARTBEAT interval (MAV_RESULT_FAILED)"
+    );
     let (cfg4, log4) = fresh_companion("px4", &dir, "companion-4", &tap, sys, depth, start_ned);
     let d4 = Daemon::start(&cfg4, &log4);
     sleep_s(4.0);
@@ -616,13 +623,20 @@ fn sitl_px4() {
         px4::main_mode(fs.custom_mode),
         px4::sub_mode(fs.custom_mode),
     );
-    assert!(
-        fs_mode == (px4::AUTO, px4::AUTO_LOITER) || fs_mode.0 == px4::POSCTL,
-        "the offboard-loss failsafe chose {fs_mode:?}, not Hold or Position"
+    assert_eq!(
+        fs_mode,
+        (px4::AUTO, px4::AUTO_LOITER),
+        "the offboard-loss failsafe (COM_OBL_RC_ACT = 5, Hold) chose another mode"
     );
+    let loss_t = f64::from(PX4_OF_LOSS_T);
     assert!(
-        delay >= f64::from(PX4_OF_LOSS_T) - 0.1 && delay <= f64::from(PX4_OF_LOSS_T) + 0.5 + period,
-        "PX4's failsafe {delay:.2} s after the last setpoint (COM_OF_LOSS_T {PX4_OF_LOSS_T} s)"
+        delay >= loss_t - 0.05 && delay <= loss_t + 0.5 + period,
+        "PX4's failsafe showed {delay:.2} s after the last setpoint (COM_OF_LOSS_T {loss_t} s)"
+    );
+    let text = failsafe_text.expect("PX4's \"Failsafe activated\" STATUSTEXT");
+    assert!(
+        text >= loss_t - 0.05 && text <= loss_t + 0.5,
+        "PX4's failsafe {text:.2} s after the last setpoint (COM_OF_LOSS_T {loss_t} s)"
     );
     describe_link(&tap, "PX4 -> xnavd", t0, now_s());
 }

@@ -143,6 +143,18 @@ pub struct ModeChange {
     pub to: Cow<'static, str>,
     /// Who: "command", "set_mode", "pilot", "failsafe", "reboot", "takeoff_done", "rtl", "script".
     pub cause: Cow<'static, str>,
+    /// When the first HEARTBEAT showing the new mode went out (s): the earliest a companion
+    /// can know of the change (PX4 tells it only in its next 1 Hz heartbeat).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub announced_t: Option<f64>,
+}
+
+impl ModeChange {
+    /// When a companion could first know of the change: the announcing HEARTBEAT, else the
+    /// change itself.
+    pub fn known_at(&self) -> f64 {
+        self.announced_t.unwrap_or(self.t)
+    }
 }
 
 /// A command and our answer.

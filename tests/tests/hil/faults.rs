@@ -136,7 +136,8 @@ fn camera_stall_resume_zero_frames_garbage_then_long_stall_lands() {
         .find(|m| m.to == "AUTO.LAND" || m.to == "LAND")
         .expect("vehicle switched to LAND");
     assert_eq!(landed.cause, "command");
-    let late: Vec<_> = f.setpoints_in(landed.t + 0.1, f64::INFINITY);
+    // Counted from the heartbeat that showed LAND: PX4 tells a mode change only then.
+    let late: Vec<_> = f.setpoints_in(landed.known_at() + 0.1, f64::INFINITY);
     assert!(
         late.is_empty(),
         "{} setpoints after the vehicle switched to LAND (first at {:.3})",
@@ -272,9 +273,19 @@ fn pilot_override_stops_setpoints_within_a_tick_and_never_regrabs() {
         moving > 60,
         "only {moving} moving setpoints before the override"
     );
-    // After the vehicle's heartbeat announced the pilot: at most what was already in
-    // flight plus one tick.
-    let after: Vec<_> = f.setpoints.iter().filter(|s| s.pilot_in_control).collect();
+    // After the vehicle's heartbeat announced the pilot (PX4's next 1 Hz heartbeat, not
+    // the switch itself): at most what was already in flight plus one tick.
+    let p = f
+        .modes
+        .iter()
+        .find(|m| m.cause == "pilot" && m.t >= p - 0.01)
+        .expect("the pilot's POSCTL")
+        .known_at();
+    let after: Vec<_> = f
+        .setpoints
+        .iter()
+        .filter(|s| s.pilot_in_control && s.since_pilot_notice_s.is_some())
+        .collect();
     let worst = after
         .iter()
         .filter_map(|s| s.since_pilot_notice_s)

@@ -52,7 +52,7 @@ fn px4_sigterm_mid_flight_hands_the_vehicle_back_in_hold() {
         after.iter().all(|(_, s)| s.is_hold()),
         "a moving setpoint after the hand-back request"
     );
-    let late = f.setpoints_in(hold.t + 0.3, f64::INFINITY);
+    let late = f.setpoints_in(hold.known_at() + 0.3, f64::INFINITY);
     assert!(late.is_empty(), "{} setpoints after the hold", late.len());
     assert!(
         hold.t - req.t < 0.5,
@@ -130,12 +130,13 @@ fn px4_a_pending_request_answered_with_another_mode_is_dropped() {
     let f = fl.fly();
     eprintln!("{}", f.describe());
     f.assert_invariants();
+    // From the heartbeat that showed the pilot's mode: PX4 tells a switch only then.
     let pilot = f
         .modes
         .iter()
         .find(|m| m.cause == "pilot")
         .expect("the pilot's ALTCTL")
-        .t;
+        .known_at();
     let req: Vec<_> = f
         .commands
         .iter()
@@ -191,7 +192,7 @@ fn px4_companion_reboot_while_airborne_does_not_retake_the_vehicle() {
         .iter()
         .find(|m| m.cause == "pilot")
         .expect("the pilot's POSCTL")
-        .t;
+        .known_at();
     let req_after: Vec<_> = f
         .commands
         .iter()

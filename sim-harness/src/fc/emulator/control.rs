@@ -116,6 +116,7 @@ impl FcEmulator {
             from: from.into(),
             to: to.into(),
             cause: cause.into(),
+            announced_t: None,
         });
         let text = format!("Mode: {to} ({cause})");
         self.status(MavSeverity::MAV_SEVERITY_INFO, &text);

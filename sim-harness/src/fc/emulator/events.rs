@@ -119,6 +119,7 @@ impl FcEmulator {
             from: from.into(),
             to: self.mode_name().into(),
             cause: "reboot".into(),
+            announced_t: None,
         });
         // Fresh state: no stream, no setpoint, no pilot flag, schedules and counters restart.
         self.pilot = false;

@@ -43,8 +43,13 @@ impl FcEmulator {
 
     pub(super) fn send_heartbeat(&mut self, now: f64) {
         let msg = self.heartbeat_msg(None);
-        if self.push(&msg) && self.pilot && self.pilot_notice.is_none() {
-            self.pilot_notice = Some(now);
+        if self.push(&msg) {
+            if self.pilot && self.pilot_notice.is_none() {
+                self.pilot_notice = Some(now);
+            }
+            if let Some(m) = self.rec.modes.last_mut() {
+                m.announced_t.get_or_insert(now);
+            }
         }
     }
 
