@@ -91,7 +91,8 @@ fn px4_restart_after_a_pilot_override_never_requests_the_mode_again() {
         .iter()
         .find(|m| m.cause == "pilot")
         .expect("the pilot's mode change")
-        .t;
+        // From the heartbeat that showed it: PX4 tells a switch only then.
+        .known_at();
     // Before the override the first daemon flew (one OFFBOARD, by command).
     assert!(
         f.modes

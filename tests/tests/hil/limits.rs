@@ -31,11 +31,12 @@ fn px4_failsafe_hold_ends_after_its_limit_and_the_autopilot_takes_over() {
         40,
     );
     assert!(f.ticks().any(|t| t.safety == "failsafe_hold"));
-    // ...then the hand-back, 3 s into the stall (1 s + 2 s), and nothing after it, not
-    // even when the camera is back at 13 s.
+    // ...then the hand-back, 3 s into the stall (1 s + 2 s), zero setpoints until PX4's
+    // next 1 Hz heartbeat confirms it, and nothing after it, not even when the camera is
+    // back at 13 s.
     let last = f.setpoints.last().expect("setpoints").t;
     assert!(
-        (s0 + 2.8..s0 + 3.5).contains(&last),
+        (s0 + 2.8..s0 + 4.6).contains(&last),
         "last setpoint {:.2} s into the stall (want ~3.0)",
         last - s0
     );
