@@ -19,7 +19,7 @@ use super::codec::{
     COMMAND_INT_ID, COMMAND_LONG_ID, MAX_FRAME, SET_POSITION_TARGET_LOCAL_NED_ID,
 };
 use super::config::{FcConfig, LossAction};
-use super::modes::{boot_mode, parse_mode_name, Flavour, Mode};
+use super::modes::{airborne_mode, boot_mode, parse_mode_name, Flavour, Mode};
 use super::record::{
     CommandRecord, FcSummary, FlightRecord, ModeChange, Note, SetpointRecord, UnsafeReason, Verdict,
 };
@@ -313,7 +313,7 @@ impl FcEmulator {
     /// AUTO.TAKEOFF ends there), ArduPilot the pilot's LOITER.
     pub fn start_airborne(&mut self) {
         self.armed = true;
-        self.mode = boot_mode(self.cfg.flavour);
+        self.mode = airborne_mode(self.cfg.flavour);
         self.hold = None;
     }
 

@@ -147,9 +147,18 @@ impl Mode {
     }
 }
 
-/// The mode a (re)booted autopilot starts in: PX4 in AUTO.LOITER (Hold, as its SITL and
-/// a vehicle without a mode switch do), ArduPilot in the pilot's position mode.
+/// The mode a (re)booted autopilot starts in, as the real SITLs do: PX4 in AUTO.LOITER
+/// (Hold), ArduCopter in STABILIZE.
 pub fn boot_mode(flavour: Flavour) -> Mode {
+    match flavour {
+        Flavour::Px4 => Mode::Hold,
+        Flavour::Ardupilot => Mode::Manual,
+    }
+}
+
+/// The mode a vehicle is in after the pilot's take-off: PX4's AUTO.TAKEOFF ends in
+/// AUTO.LOITER; on ArduPilot the pilot's LOITER.
+pub fn airborne_mode(flavour: Flavour) -> Mode {
     match flavour {
         Flavour::Px4 => Mode::Hold,
         Flavour::Ardupilot => Mode::Posctl,

@@ -249,7 +249,7 @@ fn ardupilot_udp_link_drop_then_reboot_never_regrabs() {
         back - d1
     ));
 
-    // Reboot: silent 3 s, back in LOITER; the daemon must not ask for GUIDED again nor
+    // Reboot: silent 3 s, back in STABILIZE; the daemon must not ask for GUIDED again nor
     // send setpoints into the pilot's mode.
     let (r0, r1) = (f.at(23.0), f.at(26.0));
     let boot = f
@@ -257,7 +257,8 @@ fn ardupilot_udp_link_drop_then_reboot_never_regrabs() {
         .iter()
         .find(|m| m.cause == "reboot")
         .expect("reboot mode change");
-    assert_eq!(boot.to, "LOITER");
+    // ArduCopter boots in STABILIZE (its SITL does).
+    assert_eq!(boot.to, "STABILIZE");
     assert!((boot.t - r1).abs() < 0.2, "rebooted at {:.2}", boot.t);
     assert!(
         !f.commands
@@ -271,7 +272,7 @@ fn ardupilot_udp_link_drop_then_reboot_never_regrabs() {
     let after: Vec<_> = f.setpoints_in(boot.t, f64::INFINITY);
     assert!(
         after.is_empty(),
-        "{} setpoints after the autopilot came back in LOITER (first at {:.3})",
+        "{} setpoints after the autopilot came back in STABILIZE (first at {:.3})",
         after.len(),
         after[0].1.t
     );
