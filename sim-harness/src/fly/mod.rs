@@ -11,7 +11,7 @@
 //! duration_s = 120.0      # per episode (wall = sim time)
 //! stop_on_outcome = true  # end an episode at success / crash / out of area
 //! physics_hz = 250.0
-//! start_airborne = true   # armed, hovering at flight height in POSCTL/LOITER
+//! start_airborne = true   # armed, hovering at flight height in PX4 AUTO.LOITER / ArduPilot LOITER
 //! success_radius_m = 2.0
 //! max_height_m = 12.0
 //! run_dir = "hil-run"     # per-episode files (see below); absent = none written
