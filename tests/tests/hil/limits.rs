@@ -102,3 +102,52 @@ fn px4_flies_without_a_flight_log_when_the_recorder_cannot_start() {
         "no STATUSTEXT about the missing flight log"
     );
 }
+
+/// A geofence breach: the goal-seeking model flies towards a goal 60 m away through a fence
+/// of 6 m radius. At the fence the supervisor holds (zero setpoints, safety state
+/// `geofence`), the vehicle stops within its braking distance of the fence, and what follows
+/// is the escalation, never a setpoint that flies on outwards. 0 unsafe setpoints.
+#[test]
+fn px4_geofence_breach_holds_at_the_fence() {
+    let mut fl = Flight::new("limit_geofence", models::seeker(), 60.0);
+    fl.duration_s = 14.0;
+    fl.stop_on_outcome = false;
+    fl.xnavd_overrides = "[geofence]\nradius_m = 6.0\n".into();
+    let f = fl.fly();
+    eprintln!("{}", f.describe());
+    f.assert_invariants();
+    let nav: Vec<_> = f.ticks().filter(|t| t.mode == "navigate").collect();
+    let home = nav.first().expect("navigated").pos_ned;
+    let first = f
+        .ticks()
+        .find(|t| t.safety == "geofence")
+        .expect("the fence was reached");
+    let r = |p: [f32; 3]| ((p[0] - home[0]).powi(2) + (p[1] - home[1]).powi(2)).sqrt();
+    assert!(
+        (5.0..8.0).contains(&r(first.pos_ned)),
+        "fence breached at {:.1} m (radius 6 m)",
+        r(first.pos_ned)
+    );
+    // From the breach on: holds only, and the vehicle stops near the fence.
+    let t0 = f.harness_time(first.t_us);
+    for (i, s) in f.setpoints_in(t0 + 0.05, f64::INFINITY) {
+        assert!(s.is_hold(), "setpoint at {:.2} s flies on: {s:?}", s.t);
+        let t = f.tick_for(i).expect("tick");
+        assert!(
+            crate::is_hold_rule(&t.safety),
+            "setpoint at {:.2} s in safety state {}",
+            s.t,
+            t.safety
+        );
+    }
+    let farthest = f.ticks().map(|t| r(t.pos_ned)).fold(0.0f32, f32::max);
+    assert!(
+        farthest < 6.0 + 4.0,
+        "the vehicle went {farthest:.1} m out (fence 6 m)"
+    );
+    f.note(&format!(
+        "geofence breach at {:.1} m (radius 6 m), farthest {:.1} m",
+        r(first.pos_ned),
+        farthest
+    ));
+}
