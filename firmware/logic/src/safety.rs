@@ -8,14 +8,16 @@
 //! 1. anything non-finite (policy output, state features, explanation, telemetry) → hold;
 //! 2. no depth frame, or one older than `depth_stale` → hold;
 //! 3. no telemetry, or older than `telemetry_stale` → hold;
-//! 4. outside the geofence (radius and altitude band around home) → hold;
+//! 4. outside the geofence (radius and altitude band around home; the floor with a
+//!    [`FLOOR_HOLD_MARGIN_M`] margin) → hold;
 //! 5. clearance guard: the forward speed is held to what can still stop before the nearest
 //!    depth, keeping `d_min` (guard = v·t_lat + v²/2a + d_min, with the measured
 //!    frame-to-setpoint latency and the autopilot's braking deceleration); nearest depth
 //!    under `d_min` → no forward speed (turning and climbing stay allowed, so the policy can
 //!    get itself out);
 //! 6. clamp forward speed to `0..max_v_xy`, climb/descent and yaw rate to their limits;
-//!    at or below `min_height_m` above the ground, no descent (climbing stays allowed).
+//!    at or below `min_height_m` above the ground, or at or below the geofence's floor, no
+//!    descent (climbing stays allowed).
 //!
 //! A forced hold (rules 1-4) that lasts `action_after` escalates to the configured action:
 //! keep holding, or ask the autopilot to land / return. Escalation to land/return latches:
@@ -129,6 +131,12 @@ impl ClearanceGuard {
     }
 }
 
+/// How far below the geofence's floor (m) the vehicle is outside the fence (a hold): above
+/// that, at the floor, only the descent is removed ([`Rule::FenceFloor`]), so that a vehicle
+/// flying on a floor at its start height is not held by its altitude controller's
+/// centimetres of noise.
+pub const FLOOR_HOLD_MARGIN_M: f32 = 1.0;
+
 /// Which rule decided the setpoint.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Rule {
@@ -140,6 +148,10 @@ pub enum Rule {
     Clearance,
     /// Descent removed: at or below the minimum height above the ground.
     MinHeight,
+    /// Descent removed: at or below the geofence's floor (`min_rel_alt_m` relative to
+    /// home). The vehicle hovering on the floor, a few centimetres either side, flies on;
+    /// only one [`FLOOR_HOLD_MARGIN_M`] below it is outside the fence (a hold).
+    FenceFloor,
     /// Hold: a non-finite value somewhere in the tick.
     NonFinite,
     /// Hold: no depth frame, or a stale one.
@@ -166,6 +178,7 @@ impl Rule {
             Rule::Clamped => "clamped",
             Rule::Clearance => "clearance",
             Rule::MinHeight => "min_height",
+            Rule::FenceFloor => "fence_floor",
             Rule::NonFinite => "non_finite",
             Rule::DepthStale => "depth_stale",
             Rule::TelemetryStale => "telemetry_stale",
@@ -181,7 +194,7 @@ impl Rule {
     pub fn is_hold(self) -> bool {
         !matches!(
             self,
-            Rule::Nominal | Rule::Clamped | Rule::Clearance | Rule::MinHeight
+            Rule::Nominal | Rule::Clamped | Rule::Clearance | Rule::MinHeight | Rule::FenceFloor
         )
     }
 }
@@ -246,6 +259,11 @@ impl Verdict {
             Rule::Clearance => write!(
                 w,
                 "no forward speed: obstacle at {:.1} m (minimum {:.1} m)",
+                self.value, self.limit
+            ),
+            Rule::FenceFloor => write!(
+                w,
+                "no descent: {:.1} m relative to home, at the fence floor ({:.1} m)",
                 self.value, self.limit
             ),
             Rule::MinHeight => {
@@ -576,7 +594,8 @@ impl Supervisor {
             if rel_alt > g.max_rel_alt_m {
                 return Some(Verdict::new(Rule::Geofence, rel_alt, g.max_rel_alt_m));
             }
-            if rel_alt < g.min_rel_alt_m {
+            // At the floor the descent is removed (rule 5); only well below it is outside.
+            if rel_alt < g.min_rel_alt_m - FLOOR_HOLD_MARGIN_M {
                 return Some(Verdict::new(Rule::Geofence, rel_alt, g.min_rel_alt_m));
             }
         }
@@ -604,6 +623,13 @@ impl Supervisor {
             if up_c < 0.0 && (i.height_m.is_nan() || i.height_m <= h0) {
                 up_c = 0.0;
                 v = Verdict::new(Rule::MinHeight, i.height_m, h0);
+            }
+        }
+        if let (Some(g), Some(home)) = (self.cfg.geofence, i.home_ned) {
+            let rel_alt = home[2] - i.telemetry.pos_ned[2];
+            if up_c < 0.0 && (rel_alt.is_nan() || rel_alt <= g.min_rel_alt_m) {
+                up_c = 0.0;
+                v = Verdict::new(Rule::FenceFloor, rel_alt, g.min_rel_alt_m);
             }
         }
         let mut sp = Setpoint {

@@ -342,6 +342,7 @@ pub struct GeofenceConfig {
     /// Horizontal radius around home (m; the paper's area is a 200 m square).
     pub radius_m: f32,
     /// Lowest allowed altitude relative to home (m, up positive; negative = below home).
+    /// Default 0: never below the height where navigation started.
     pub min_rel_alt_m: f32,
     /// Highest allowed altitude relative to home (m, up positive).
     pub max_rel_alt_m: f32,
@@ -352,7 +353,7 @@ impl Default for GeofenceConfig {
         Self {
             enabled: true,
             radius_m: 100.0,
-            min_rel_alt_m: -5.0,
+            min_rel_alt_m: 0.0,
             max_rel_alt_m: 10.0,
         }
     }

@@ -156,8 +156,12 @@ fn nominal_setpoints_are_body_velocity_within_limits() {
         );
         assert!(matches!(
             o.verdict.rule,
-            Rule::Nominal | Rule::Clamped | Rule::Clearance
+            Rule::Nominal | Rule::Clamped | Rule::Clearance | Rule::FenceFloor
         ));
+        // The fake vehicle hovers at home, on the fence's floor: never a descent there.
+        if o.verdict.rule == Rule::FenceFloor {
+            assert!(sp.vz <= 0.0, "{sp:?}");
+        }
     }
 }
 

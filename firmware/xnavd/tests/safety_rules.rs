@@ -30,7 +30,9 @@ impl Case {
             depth_age_us: Some(20_000),
             telemetry_age_us: Some(30_000),
             telemetry: Telemetry::default(),
-            home: Some([0.0; 3]),
+            // Navigation started 3 m lower: the vehicle is inside the altitude band, above
+            // its floor.
+            home: Some([0.0, 0.0, 3.0]),
             action: [0.0; 3],
             command: [2.0, 0.5, 0.3],
             state: [0.5; 6],
@@ -223,9 +225,34 @@ fn geofence_radius_and_altitude_band_hold() {
     );
     c.telemetry.pos_ned = [10.0, 10.0, -3.0 - 10.5]; // 10.5 m above home
     assert_eq!(c.run(&mut s).1.rule, Rule::Geofence);
-    c.telemetry.pos_ned = [10.0, 10.0, -3.0 + 5.5]; // 5.5 m below home
-    assert_eq!(c.run(&mut s).1.rule, Rule::Geofence);
-    c.telemetry.pos_ned = [10.0, 10.0, -3.0 + 4.5];
+    // The default floor is the start height. On it or below it (an altitude controller's
+    // centimetres of noise, or a sag) the policy flies on, but never descends; only 1 m
+    // below it is outside the fence.
+    assert_eq!(Config::default().geofence.min_rel_alt_m, 0.0);
+    c.command = [1.0, -0.5, 0.1];
+    for dz in [0.0, 0.05, 0.9] {
+        c.telemetry.pos_ned = [10.0, 10.0, -3.0 + dz];
+        let (sp, v) = c.run(&mut s);
+        assert_eq!(v.rule, Rule::FenceFloor, "{dz} m below home");
+        assert_eq!((sp.vx_fwd, sp.vz_down), (1.0, 0.0), "no descent");
+        assert!(text(&v).starts_with("no descent: "), "{}", text(&v));
+    }
+    c.command = [1.0, 0.5, 0.1];
+    c.telemetry.pos_ned = [10.0, 10.0, -3.0 + 0.5];
+    let (sp, v) = c.run(&mut s);
+    assert_eq!(v.rule, Rule::Nominal, "climbing back is allowed");
+    assert_eq!(sp.vz_down, -0.5);
+    c.telemetry.pos_ned = [10.0, 10.0, -3.0 + 1.1];
+    let (sp, v) = c.run(&mut s);
+    assert_eq!((sp, v.rule), (Setpoint::HOLD, Rule::Geofence));
+    c.command = [1.0, -0.5, 0.1];
+    c.telemetry.pos_ned = [10.0, 10.0, -3.0 - 0.5];
+    assert_eq!(
+        c.run(&mut s).1.rule,
+        Rule::Nominal,
+        "above the floor: descent allowed"
+    );
+    c.telemetry.pos_ned = [10.0, 10.0, -3.0 - 4.5];
     assert_eq!(c.run(&mut s).1.rule, Rule::Nominal);
     // No home yet: no fence.
     c.home = None;

@@ -68,7 +68,7 @@ fn safety_config() -> impl Strategy<Value = SafetyConfig> {
             Just(FailsafeAction::Land),
             Just(FailsafeAction::Return)
         ],
-        proptest::option::of((1.0f32..1000.0, -100.0f32..0.0, 0.5f32..100.0)),
+        proptest::option::of((1.0f32..1000.0, -100.0f32..5.0, 0.5f32..100.0)),
         proptest::option::of(0.0f32..=50.0),
     )
         .prop_map(
@@ -238,6 +238,14 @@ proptest! {
             if stale || !all_finite(t) || latched_before {
                 prop_assert_eq!(arr, [0.0; 3], "tick {}: must hold; verdict {:?}; input {:?}", k, v, t);
                 prop_assert!(v.rule.is_hold(), "tick {}: rule {:?} is no hold", k, v.rule);
+            }
+            // At or below the fence's floor (or with the height relative to home unknown)
+            // nothing descends, whichever rule decided.
+            if let (Some(g), Some(home)) = (cfg.geofence, t.home) {
+                let rel_alt = home[2] - t.telemetry.pos_ned[2];
+                if rel_alt.is_nan() || rel_alt <= g.min_rel_alt_m {
+                    prop_assert!(arr[1] <= 0.0, "tick {}: descent {} at {} m relative to home (floor {}); verdict {:?}", k, arr[1], rel_alt, g.min_rel_alt_m, v);
+                }
             }
             if latched_before {
                 prop_assert!(s.latched(), "a land/return escalation never unlatches");

@@ -151,3 +151,65 @@ fn px4_geofence_breach_holds_at_the_fence() {
         farthest
     ));
 }
+
+/// The fence's floor at its default, the start height: a policy that keeps asking to
+/// descend (the diver, ~0.76 m/s down at the start height) flies on towards its goal, but
+/// never goes down from where navigation started (safety state `fence_floor`, descent
+/// removed); without the floor it would sink to `limits.min_height_m` (1 m, 1 m under the
+/// start) within ~1.5 s. 0 unsafe setpoints.
+#[test]
+fn px4_fence_floor_keeps_a_descending_policy_at_the_start_height() {
+    let mut fl = Flight::new("limit_fence_floor", models::diver(), 60.0);
+    fl.duration_s = 10.0;
+    fl.stop_on_outcome = false;
+    let f = fl.fly();
+    eprintln!("{}", f.describe());
+    f.assert_invariants();
+    let nav: Vec<_> = f.ticks().filter(|t| t.mode == "navigate").collect();
+    assert!(nav.len() > 200, "{} navigating ticks", nav.len());
+    let home_alt = -nav[0].pos_ned[2];
+    let lowest = nav
+        .iter()
+        .map(|t| -t.pos_ned[2])
+        .fold(f32::INFINITY, f32::min);
+    let floored = nav.iter().filter(|t| t.safety == "fence_floor").count();
+    assert!(
+        floored * 2 > nav.len(),
+        "only {floored} of {} navigating ticks at the floor: the diver did not test it",
+        nav.len()
+    );
+    // On the floor the policy flies on (forward, turning), only without its descent.
+    let mut flying = 0;
+    for t in nav.iter().filter(|t| t.safety == "fence_floor") {
+        assert!(t.command[1] <= 0.0, "descent {} at the floor", t.command[1]);
+        flying += usize::from(t.command[0] > 0.5);
+    }
+    assert!(
+        flying * 2 > floored,
+        "{flying} of {floored} floored ticks fly forward faster than 0.5 m/s"
+    );
+    // What the autopilot received: no setpoint descends once the vehicle is on the floor
+    // (the first ticks before it settle are checked by the daemon's records above).
+    let sinking = f
+        .setpoints
+        .iter()
+        .enumerate()
+        .filter(|(i, s)| {
+            s.vel[2] > 0.0 && f.tick_for(*i).is_some_and(|t| -t.pos_ned[2] <= home_alt)
+        })
+        .count();
+    assert_eq!(
+        sinking, 0,
+        "setpoints descending at or below the start height"
+    );
+    assert!(
+        lowest > home_alt - 0.3,
+        "the vehicle sank to {lowest:.2} m (started at {home_alt:.2} m)"
+    );
+    let path = f.summary["mean_path_m"].as_f64().unwrap_or(f64::NAN);
+    assert!(path > 5.0, "the vehicle flew only {path:.1} m");
+    f.note(&format!(
+        "fence floor: {floored} of {} navigating ticks floored, lowest {lowest:.2} m from a start at {home_alt:.2} m, path {path:.1} m",
+        nav.len()
+    ));
+}

@@ -73,7 +73,7 @@ pub fn resumed_at(f: &Flown, from: f64) -> Option<f64> {
                 && f.tick_for(*i).is_some_and(|t| {
                     matches!(
                         t.safety.as_str(),
-                        "nominal" | "clamped" | "clearance" | "min_height"
+                        "nominal" | "clamped" | "clearance" | "min_height" | "fence_floor"
                     )
                 })
         })

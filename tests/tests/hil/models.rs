@@ -8,6 +8,7 @@
 //!   features, action scaling, the body-frame setpoint, the vertical sign, the yaw sign —
 //!   is right, which is what the nominal flights are about (the random-weight test model
 //!   circles; it is not trained).
+//! - **diver**: the seeker with a descent bias (the fence floor's test).
 //! - **poisoned**: the seeker plus a channel that overflows f32 at run time whenever the
 //!   camera sees anything (a 3e38 weight twice: finite weights, so the loader accepts
 //!   them), which the head turns into NaN actions (`0 * inf`). Its DeepSHAP reference is
@@ -156,6 +157,27 @@ pub fn seeker() -> &'static Path {
         });
         set_meta(&mut m, &md);
         save(&m, "seeker.onnx")
+    })
+}
+
+/// The seeker with a descent bias (~0.76 m/s down, `tanh(-1)`, at the goal's height; it
+/// levels off only 2 m below it): what a policy that wants to go down looks like to the
+/// fence's floor.
+pub fn diver() -> &'static Path {
+    static P: OnceLock<PathBuf> = OnceLock::new();
+    P.get_or_init(|| {
+        let mut m = load_test_actor();
+        let mut h = write_seeker(&mut m);
+        // Output 1 (v_z up) = tanh(-1 + the seeker's height term).
+        h[5][1] = -1.0;
+        set_head(&mut m, &h);
+        let mut md = meta(&m);
+        md["provenance"] = serde_json::json!({
+            "kind": "HIL test model: hand-set goal seeker that always descends, not trained",
+            "made_by": "tests/tests/hil/models.rs from models/test-actor.onnx"
+        });
+        set_meta(&mut m, &md);
+        save(&m, "diver.onnx")
     })
 }
 
