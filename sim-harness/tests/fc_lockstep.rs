@@ -16,6 +16,7 @@ use sim_harness::fc::{
     FcConfig, FcEmulator, Flavour, KinematicVehicle, LossAction, Mode, SigningSettings,
     UnsafeReason, VehicleIo, Verdict,
 };
+use xnav_proto::mav::msg;
 
 /// A companion (sys 1, comp 191) talking to the emulator in lockstep.
 struct Bench {
@@ -421,7 +422,7 @@ fn malformed_frames_and_unknown_commands_are_counted_never_fatal() {
     p[28..30].copy_from_slice(&31_999u16.to_le_bytes());
     p[30] = 1;
     p[31] = 1;
-    let n = b.enc.encode_payload(76, &p, None, &mut buf);
+    let n = b.enc.encode_payload(msg::COMMAND_LONG, &p, None, &mut buf);
     b.fc.receive(b.t, &buf[..n], true);
     assert_eq!(
         b.command(MavCmd::MAV_CMD_DO_SET_SERVO, 1.0, 1500.0, 0.0),

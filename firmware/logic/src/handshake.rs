@@ -32,42 +32,28 @@
 //! heartbeat is lost, nothing is sent until it returns; if it returns in another mode,
 //! control is considered lost for good too.
 
-use mavlink::dialects::common::MavCmd;
+use mavlink::dialects::common::{MavAutopilot, MavCmd, MavLandedState, MavModeFlag, MavState};
 use serde::{Deserialize, Serialize};
+use xnav_proto::modes::{ardupilot, px4};
 
 use crate::engagement::{Engagement, Status};
 use crate::vehicle::{HeartbeatInfo, VehicleSnapshot};
 
 /// `MAV_AUTOPILOT_PX4`.
-pub const AUTOPILOT_PX4: u8 = 12;
+pub const AUTOPILOT_PX4: u8 = MavAutopilot::MAV_AUTOPILOT_PX4 as u8;
 /// `MAV_AUTOPILOT_ARDUPILOTMEGA`.
-pub const AUTOPILOT_ARDUPILOT: u8 = 3;
-/// `MAV_MODE_FLAG_CUSTOM_MODE_ENABLED`.
-const CUSTOM_MODE_ENABLED: u8 = 1;
-/// `MAV_MODE_FLAG_SAFETY_ARMED`.
-const SAFETY_ARMED: u8 = 128;
-/// `MAV_LANDED_STATE_ON_GROUND`, `_IN_AIR`, `_TAKEOFF`, `_LANDING`.
-const LANDED_STATE_ON_GROUND: u8 = 1;
-const LANDED_STATE_IN_AIR: u8 = 2;
-const LANDED_STATE_TAKEOFF: u8 = 3;
-const LANDED_STATE_LANDING: u8 = 4;
+pub const AUTOPILOT_ARDUPILOT: u8 = MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA as u8;
+const CUSTOM_MODE_ENABLED: u8 = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits();
+const SAFETY_ARMED: u8 = MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED.bits();
+const LANDED_STATE_ON_GROUND: u8 = MavLandedState::MAV_LANDED_STATE_ON_GROUND as u8;
+const LANDED_STATE_IN_AIR: u8 = MavLandedState::MAV_LANDED_STATE_IN_AIR as u8;
+const LANDED_STATE_TAKEOFF: u8 = MavLandedState::MAV_LANDED_STATE_TAKEOFF as u8;
+const LANDED_STATE_LANDING: u8 = MavLandedState::MAV_LANDED_STATE_LANDING as u8;
 /// `MAV_STATE_STANDBY` / `MAV_STATE_ACTIVE`: ArduCopter reports STANDBY while its
 /// `land_complete` flag is set (on the ground, armed or not) and ACTIVE once flying
 /// (`GCS_MAVLINK_Copter::vehicle_system_status`); PX4 reports ACTIVE whenever armed.
-const MAV_STATE_STANDBY: u8 = 3;
-const MAV_STATE_ACTIVE: u8 = 4;
-
-/// PX4 main modes and AUTO sub modes; ArduCopter flight modes (shared with the harness).
-use xnav_proto::modes::{ardupilot, px4};
-const PX4_MAIN_AUTO: u32 = px4::AUTO as u32;
-const PX4_MAIN_OFFBOARD: u32 = px4::OFFBOARD as u32;
-const PX4_AUTO_LOITER: u32 = px4::AUTO_LOITER as u32;
-const PX4_AUTO_RTL: u32 = px4::AUTO_RTL as u32;
-const PX4_AUTO_LAND: u32 = px4::AUTO_LAND as u32;
-const APM_GUIDED: u32 = ardupilot::GUIDED;
-const APM_LOITER: u32 = ardupilot::LOITER;
-const APM_RTL: u32 = ardupilot::RTL;
-const APM_LAND: u32 = ardupilot::LAND;
+const MAV_STATE_STANDBY: u8 = MavState::MAV_STATE_STANDBY as u8;
+const MAV_STATE_ACTIVE: u8 = MavState::MAV_STATE_ACTIVE as u8;
 
 /// Which autopilot firmware; decides the mode numbers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -435,8 +421,8 @@ impl Kind {
             return false;
         }
         match self {
-            Kind::Px4 => u32::from(px4::main_mode(hb.custom_mode)) == PX4_MAIN_OFFBOARD,
-            Kind::Ardupilot => hb.custom_mode == APM_GUIDED,
+            Kind::Px4 => px4::main_mode(hb.custom_mode) == px4::OFFBOARD,
+            Kind::Ardupilot => hb.custom_mode == ardupilot::GUIDED,
         }
     }
 
@@ -444,8 +430,11 @@ impl Kind {
     /// RTL, SMART_RTL, LAND.
     fn in_autonomous_mode(self, hb: &HeartbeatInfo) -> bool {
         match self {
-            Kind::Px4 => u32::from(px4::main_mode(hb.custom_mode)) == PX4_MAIN_AUTO,
-            Kind::Ardupilot => matches!(hb.custom_mode, 3 | APM_RTL | APM_LAND | 21),
+            Kind::Px4 => px4::main_mode(hb.custom_mode) == px4::AUTO,
+            Kind::Ardupilot => matches!(
+                hb.custom_mode,
+                ardupilot::AUTO | ardupilot::RTL | ardupilot::LAND | ardupilot::SMART_RTL
+            ),
         }
     }
 
@@ -453,17 +442,17 @@ impl Kind {
         if hb.base_mode & CUSTOM_MODE_ENABLED == 0 {
             return false;
         }
-        let main = u32::from(px4::main_mode(hb.custom_mode));
-        let sub = u32::from(px4::sub_mode(hb.custom_mode));
+        let main = px4::main_mode(hb.custom_mode);
+        let sub = px4::sub_mode(hb.custom_mode);
         match (self, to) {
-            (Kind::Px4, Handover::Loiter) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_LOITER,
-            (Kind::Px4, Handover::Land) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_LAND,
-            (Kind::Px4, Handover::Return) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_RTL,
-            (Kind::Px4, Handover::Brake) => main == PX4_MAIN_AUTO && sub == PX4_AUTO_LOITER,
+            (Kind::Px4, Handover::Loiter) => main == px4::AUTO && sub == px4::AUTO_LOITER,
+            (Kind::Px4, Handover::Land) => main == px4::AUTO && sub == px4::AUTO_LAND,
+            (Kind::Px4, Handover::Return) => main == px4::AUTO && sub == px4::AUTO_RTL,
+            (Kind::Px4, Handover::Brake) => main == px4::AUTO && sub == px4::AUTO_LOITER,
             (Kind::Ardupilot, Handover::Brake) => hb.custom_mode == ardupilot::BRAKE,
-            (Kind::Ardupilot, Handover::Loiter) => hb.custom_mode == APM_LOITER,
-            (Kind::Ardupilot, Handover::Land) => hb.custom_mode == APM_LAND,
-            (Kind::Ardupilot, Handover::Return) => hb.custom_mode == APM_RTL,
+            (Kind::Ardupilot, Handover::Loiter) => hb.custom_mode == ardupilot::LOITER,
+            (Kind::Ardupilot, Handover::Land) => hb.custom_mode == ardupilot::LAND,
+            (Kind::Ardupilot, Handover::Return) => hb.custom_mode == ardupilot::RTL,
         }
     }
 
@@ -485,8 +474,8 @@ impl Kind {
 
     fn request_control(self) -> HandshakeCommand {
         match self {
-            Kind::Px4 => Self::set_mode(PX4_MAIN_OFFBOARD, 0, "set mode OFFBOARD"),
-            Kind::Ardupilot => Self::set_mode(APM_GUIDED, 0, "set mode GUIDED"),
+            Kind::Px4 => Self::set_mode(px4::OFFBOARD.into(), 0, "set mode OFFBOARD"),
+            Kind::Ardupilot => Self::set_mode(ardupilot::GUIDED, 0, "set mode GUIDED"),
         }
     }
 
@@ -511,18 +500,28 @@ impl Kind {
 
     fn request_handover(self, to: Handover) -> HandshakeCommand {
         match (self, to) {
-            (Kind::Px4, Handover::Loiter | Handover::Brake) => {
-                Self::set_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER, "set mode AUTO.LOITER")
-            }
-            (Kind::Px4, Handover::Land) => {
-                Self::set_mode(PX4_MAIN_AUTO, PX4_AUTO_LAND, "set mode AUTO.LAND")
-            }
+            (Kind::Px4, Handover::Loiter | Handover::Brake) => Self::set_mode(
+                px4::AUTO.into(),
+                px4::AUTO_LOITER.into(),
+                "set mode AUTO.LOITER",
+            ),
+            (Kind::Px4, Handover::Land) => Self::set_mode(
+                px4::AUTO.into(),
+                px4::AUTO_LAND.into(),
+                "set mode AUTO.LAND",
+            ),
             (Kind::Px4, Handover::Return) => {
-                Self::set_mode(PX4_MAIN_AUTO, PX4_AUTO_RTL, "set mode AUTO.RTL")
+                Self::set_mode(px4::AUTO.into(), px4::AUTO_RTL.into(), "set mode AUTO.RTL")
             }
-            (Kind::Ardupilot, Handover::Loiter) => Self::set_mode(APM_LOITER, 0, "set mode LOITER"),
-            (Kind::Ardupilot, Handover::Land) => Self::set_mode(APM_LAND, 0, "set mode LAND"),
-            (Kind::Ardupilot, Handover::Return) => Self::set_mode(APM_RTL, 0, "set mode RTL"),
+            (Kind::Ardupilot, Handover::Loiter) => {
+                Self::set_mode(ardupilot::LOITER, 0, "set mode LOITER")
+            }
+            (Kind::Ardupilot, Handover::Land) => {
+                Self::set_mode(ardupilot::LAND, 0, "set mode LAND")
+            }
+            (Kind::Ardupilot, Handover::Return) => {
+                Self::set_mode(ardupilot::RTL, 0, "set mode RTL")
+            }
             (Kind::Ardupilot, Handover::Brake) => {
                 Self::set_mode(ardupilot::BRAKE, 0, "set mode BRAKE")
             }

@@ -15,6 +15,8 @@
 
 use mavlink::dialects::common::MavCmd;
 
+use xnav_proto::mav::msg;
+
 use crate::handshake::HandshakeCommand;
 use crate::vehicle::VehicleSnapshot;
 
@@ -85,13 +87,6 @@ pub struct StreamRequests {
     first_heartbeat_us: Option<u64>,
 }
 
-/// MAVLink message ids.
-pub const MSG_ATTITUDE: u32 = 30;
-/// LOCAL_POSITION_NED.
-pub const MSG_LOCAL_POSITION_NED: u32 = 32;
-/// EXTENDED_SYS_STATE.
-pub const MSG_EXTENDED_SYS_STATE: u32 = 245;
-
 impl StreamRequests {
     /// Request EXTENDED_SYS_STATE (2 Hz), LOCAL_POSITION_NED and ATTITUDE (30 Hz) when
     /// missing, while the autopilot is alive (HEARTBEAT no older than
@@ -108,9 +103,9 @@ impl StreamRequests {
         };
         Self {
             wanted: [
-                w(MSG_EXTENDED_SYS_STATE, "EXTENDED_SYS_STATE", 2.0),
-                w(MSG_LOCAL_POSITION_NED, "LOCAL_POSITION_NED", 30.0),
-                w(MSG_ATTITUDE, "ATTITUDE", 30.0),
+                w(msg::EXTENDED_SYS_STATE, "EXTENDED_SYS_STATE", 2.0),
+                w(msg::LOCAL_POSITION_NED, "LOCAL_POSITION_NED", 30.0),
+                w(msg::ATTITUDE, "ATTITUDE", 30.0),
             ],
             enabled,
             heartbeat_timeout_us,
@@ -128,9 +123,9 @@ impl StreamRequests {
 
     fn last_seen(snap: &VehicleSnapshot, msg_id: u32) -> Option<u64> {
         match msg_id {
-            MSG_EXTENDED_SYS_STATE => snap.extended.map(|e| e.stamp_us),
-            MSG_LOCAL_POSITION_NED => snap.position_us,
-            MSG_ATTITUDE => snap.attitude_us,
+            msg::EXTENDED_SYS_STATE => snap.extended.map(|e| e.stamp_us),
+            msg::LOCAL_POSITION_NED => snap.position_us,
+            msg::ATTITUDE => snap.attitude_us,
             _ => None,
         }
     }
@@ -276,7 +271,7 @@ mod tests {
             }]
         );
         assert_eq!(
-            r.requests(MSG_LOCAL_POSITION_NED),
+            r.requests(msg::LOCAL_POSITION_NED),
             0,
             "position arrived all along"
         );

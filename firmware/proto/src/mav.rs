@@ -15,11 +15,14 @@
 //! one sequence and one signing clock without sharing state.
 
 use mavlink::dialects::common::{
-    MavAutopilot, MavCmd, MavFrame, MavMessage, MavModeFlag, MavSeverity, MavState, MavType,
-    PositionTargetTypemask, COMMAND_LONG_DATA, DEBUG_FLOAT_ARRAY_DATA, HEARTBEAT_DATA,
+    MavAutopilot, MavCmd, MavComponent, MavFrame, MavMessage, MavModeFlag, MavSeverity, MavState,
+    MavType, PositionTargetTypemask, COMMAND_LONG_DATA, DEBUG_FLOAT_ARRAY_DATA, HEARTBEAT_DATA,
     NAMED_VALUE_FLOAT_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA, STATUSTEXT_DATA,
 };
 use mavlink::{MAVLinkV2MessageRaw, MavlinkVersion, Message, MessageData};
+
+pub mod cmd;
+pub mod msg;
 
 /// Largest MAVLink 2 frame: 10 header + 255 payload + 2 CRC + 13 signature bytes.
 pub const MAX_FRAME_LEN: usize = 280;
@@ -41,9 +44,14 @@ pub const NEW_STREAM_WINDOW: u64 = 60 * 100_000;
 /// acceleration (bits 6-8) and yaw (bit 10); use vx, vy, vz and yaw rate.
 pub const TYPE_MASK_VELOCITY_YAW_RATE: u16 = 0x05C7;
 /// `MAV_COMP_ID_ONBOARD_COMPUTER`: the component id a companion computer uses.
-pub const COMP_ID_ONBOARD_COMPUTER: u8 = 191;
+pub const COMP_ID_ONBOARD_COMPUTER: u8 = MavComponent::MAV_COMP_ID_ONBOARD_COMPUTER as u8;
 /// `MAV_FRAME_BODY_NED` (8): x forward, y right, z down, relative to the vehicle heading.
-pub const FRAME_BODY_NED: u8 = 8;
+// MAVLink marks it superseded by BODY_FRD (12), but frame 8 is the one both PX4 offboard
+// and ArduPilot GUIDED take for body-frame velocity.
+#[allow(deprecated)]
+pub const FRAME_BODY_NED: u8 = MavFrame::MAV_FRAME_BODY_NED as u8;
+/// `MAV_FRAME_LOCAL_NED` (1): north, east, down from the autopilot's origin.
+pub const FRAME_LOCAL_NED: u8 = MavFrame::MAV_FRAME_LOCAL_NED as u8;
 /// STATUSTEXT text field length.
 pub const STATUSTEXT_LEN: usize = 50;
 /// NAMED_VALUE_FLOAT / DEBUG_FLOAT_ARRAY name field length.

@@ -50,6 +50,8 @@ pub mod ardupilot {
     pub const STABILIZE: u32 = 0;
     /// ALT_HOLD.
     pub const ALT_HOLD: u32 = 2;
+    /// AUTO: a mission.
+    pub const AUTO: u32 = 3;
     /// GUIDED: the companion flies.
     pub const GUIDED: u32 = 4;
     /// LOITER.
@@ -62,6 +64,8 @@ pub mod ardupilot {
     pub const POSHOLD: u32 = 16;
     /// BRAKE.
     pub const BRAKE: u32 = 17;
+    /// SMART_RTL.
+    pub const SMART_RTL: u32 = 21;
 }
 
 #[cfg(test)]

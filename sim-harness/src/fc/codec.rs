@@ -6,13 +6,10 @@
 //! to be observable. Payload (de)serialisation, CRC and the signature hash are the crate's;
 //! the wire constants, the key format and the encoder are the daemon's (`xnav_proto::mav`).
 
-use mavlink::dialects::common::{
-    MavMessage, COMMAND_ACK_DATA, COMMAND_INT_DATA, COMMAND_LONG_DATA,
-    SET_POSITION_TARGET_LOCAL_NED_DATA,
-};
-use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message, MessageData};
+use mavlink::dialects::common::MavMessage;
+use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message};
 use serde::Serialize;
-use xnav_proto::mav::{self, OutFrame, IFLAG_SIGNED, NEW_STREAM_WINDOW, STX_V1, STX_V2};
+use xnav_proto::mav::{self, msg, OutFrame, IFLAG_SIGNED, NEW_STREAM_WINDOW, STX_V1, STX_V2};
 
 /// Buffer size for one MAVLink frame (the crate's raw-frame size: at least the largest
 /// frame on the wire, [`mav::MAX_FRAME_LEN`]).
@@ -327,18 +324,10 @@ impl Parser {
 
 /// Messages the emulator decodes from the raw payload itself.
 pub const RAW_DECODED: [u32; 3] = [
-    COMMAND_INT_ID,
-    COMMAND_LONG_ID,
-    SET_POSITION_TARGET_LOCAL_NED_ID,
+    msg::COMMAND_INT,
+    msg::COMMAND_LONG,
+    msg::SET_POSITION_TARGET_LOCAL_NED,
 ];
-/// Message id of COMMAND_INT.
-pub const COMMAND_INT_ID: u32 = COMMAND_INT_DATA::ID;
-/// Message id of COMMAND_LONG.
-pub const COMMAND_LONG_ID: u32 = COMMAND_LONG_DATA::ID;
-/// Message id of COMMAND_ACK.
-pub const COMMAND_ACK_ID: u32 = COMMAND_ACK_DATA::ID;
-/// Message id of SET_POSITION_TARGET_LOCAL_NED (decoded by hand, see [`RawLocalSetpoint`]).
-pub const SET_POSITION_TARGET_LOCAL_NED_ID: u32 = SET_POSITION_TARGET_LOCAL_NED_DATA::ID;
 
 // A short-lived return value, moved once per frame: boxing the frame would cost an
 // allocation per frame for nothing.

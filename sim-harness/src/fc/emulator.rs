@@ -7,17 +7,14 @@ use std::collections::VecDeque;
 
 use mavlink::dialects::common::{
     MavAutopilot, MavLandedState, MavMessage, MavModeFlag, MavSeverity, MavState, MavType,
-    MavVtolState, ALTITUDE_DATA, ATTITUDE_DATA, EXTENDED_SYS_STATE_DATA, HEARTBEAT_DATA,
-    LOCAL_POSITION_NED_DATA, RC_CHANNELS_DATA, STATUSTEXT_DATA,
+    MavVtolState, PositionTargetTypemask, ALTITUDE_DATA, ATTITUDE_DATA, EXTENDED_SYS_STATE_DATA,
+    HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, RC_CHANNELS_DATA, STATUSTEXT_DATA,
 };
 use mavlink::Message as _;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::codec::{
-    Encoder, Parser, RawCommand, RawLocalSetpoint, RxFrame, SigningKey, COMMAND_ACK_ID,
-    COMMAND_INT_ID, COMMAND_LONG_ID, MAX_FRAME, SET_POSITION_TARGET_LOCAL_NED_ID,
-};
+use super::codec::{Encoder, Parser, RawCommand, RawLocalSetpoint, RxFrame, SigningKey, MAX_FRAME};
 use super::config::{FcConfig, LossAction};
 use super::modes::{airborne_mode, boot_mode, parse_mode_name, Flavour, Mode};
 use super::record::{
@@ -25,61 +22,44 @@ use super::record::{
 };
 use super::script::{CorruptKind, EventKind, ScriptedEvent, SpoofSigning};
 use super::vehicle::{wrap_pi, VehicleCommand, VehicleState};
+use xnav_proto::mav::msg;
 
 /// MAV_CMD ids the emulator understands.
-pub mod cmd {
-    /// MAV_CMD_NAV_RETURN_TO_LAUNCH.
-    pub const NAV_RETURN_TO_LAUNCH: u16 = 20;
-    /// MAV_CMD_NAV_LAND.
-    pub const NAV_LAND: u16 = 21;
-    /// MAV_CMD_NAV_TAKEOFF.
-    pub const NAV_TAKEOFF: u16 = 22;
-    /// MAV_CMD_DO_SET_MODE.
-    pub const DO_SET_MODE: u16 = 176;
-    /// MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN.
-    pub const PREFLIGHT_REBOOT_SHUTDOWN: u16 = 246;
-    /// MAV_CMD_COMPONENT_ARM_DISARM.
-    pub const COMPONENT_ARM_DISARM: u16 = 400;
-    /// MAV_CMD_SET_MESSAGE_INTERVAL.
-    pub const SET_MESSAGE_INTERVAL: u16 = 511;
-    /// MAV_CMD_REQUEST_MESSAGE.
-    pub const REQUEST_MESSAGE: u16 = 512;
-}
+pub use xnav_proto::mav::cmd;
 
-/// MAV_RESULT values.
+/// MAV_RESULT values, from the dialect.
 pub mod result {
+    use mavlink::dialects::common::MavResult;
+
     /// Done.
-    pub const ACCEPTED: u8 = 0;
+    pub const ACCEPTED: u8 = MavResult::MAV_RESULT_ACCEPTED as u8;
     /// Valid but not now.
-    pub const TEMPORARILY_REJECTED: u8 = 1;
+    pub const TEMPORARILY_REJECTED: u8 = MavResult::MAV_RESULT_TEMPORARILY_REJECTED as u8;
     /// Invalid / not allowed.
-    pub const DENIED: u8 = 2;
+    pub const DENIED: u8 = MavResult::MAV_RESULT_DENIED as u8;
     /// Unknown command.
-    pub const UNSUPPORTED: u8 = 3;
+    pub const UNSUPPORTED: u8 = MavResult::MAV_RESULT_UNSUPPORTED as u8;
     /// Failed.
-    pub const FAILED: u8 = 4;
+    pub const FAILED: u8 = MavResult::MAV_RESULT_FAILED as u8;
 }
 
 /// The magic number that forces disarming in the air (MAV_CMD_COMPONENT_ARM_DISARM param2).
 const FORCE_MAGIC: f32 = 21196.0;
-/// MAV_TYPE_ONBOARD_CONTROLLER.
-const MAV_TYPE_ONBOARD_CONTROLLER: u32 = 18;
-/// Message ids we stream.
-const MSG_HEARTBEAT: u32 = 0;
-const MSG_ATTITUDE: u32 = 30;
-const MSG_LOCAL_POSITION_NED: u32 = 32;
-const MSG_ALTITUDE: u32 = 141;
-const MSG_EXTENDED_SYS_STATE: u32 = 245;
 /// Mask bits of SET_POSITION_TARGET_LOCAL_NED (set = ignore).
-const M_POS: u16 = 0x0007;
-const M_VEL: u16 = 0x0038;
-const M_ACC: u16 = 0x01C0;
-const M_FORCE: u16 = 0x0200;
-const M_YAW: u16 = 0x0400;
-const M_YAW_RATE: u16 = 0x0800;
+const M_POS: u16 = PositionTargetTypemask::POSITION_TARGET_TYPEMASK_X_IGNORE.bits()
+    | PositionTargetTypemask::POSITION_TARGET_TYPEMASK_Y_IGNORE.bits()
+    | PositionTargetTypemask::POSITION_TARGET_TYPEMASK_Z_IGNORE.bits();
+const M_VEL: u16 = PositionTargetTypemask::POSITION_TARGET_TYPEMASK_VX_IGNORE.bits()
+    | PositionTargetTypemask::POSITION_TARGET_TYPEMASK_VY_IGNORE.bits()
+    | PositionTargetTypemask::POSITION_TARGET_TYPEMASK_VZ_IGNORE.bits();
+const M_ACC: u16 = PositionTargetTypemask::POSITION_TARGET_TYPEMASK_AX_IGNORE.bits()
+    | PositionTargetTypemask::POSITION_TARGET_TYPEMASK_AY_IGNORE.bits()
+    | PositionTargetTypemask::POSITION_TARGET_TYPEMASK_AZ_IGNORE.bits();
+const M_FORCE: u16 = PositionTargetTypemask::POSITION_TARGET_TYPEMASK_FORCE_SET.bits();
+const M_YAW: u16 = PositionTargetTypemask::POSITION_TARGET_TYPEMASK_YAW_IGNORE.bits();
+const M_YAW_RATE: u16 = PositionTargetTypemask::POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE.bits();
 /// Frames a companion may use.
-const FRAME_LOCAL_NED: u8 = 1;
-use xnav_proto::mav::FRAME_BODY_NED;
+use xnav_proto::mav::{FRAME_BODY_NED, FRAME_LOCAL_NED};
 
 mod control;
 mod events;

@@ -2,12 +2,9 @@
 //! over, and navigation has resumed, before the next), the ones that end navigation last.
 
 use xnav_hil::Flight;
+use xnav_proto::mav::cmd::{DO_SET_MODE, NAV_LAND};
 
 use crate::{assert_holds, first_after, models, resumed_at};
-
-/// MAV_CMD_DO_SET_MODE, MAV_CMD_NAV_LAND.
-const DO_SET_MODE: u16 = 176;
-const NAV_LAND: u16 = 21;
 
 /// Safety states of a supervisor hold on stale depth (escalated or not).
 const DEPTH_HOLD: &[&str] = &["depth_stale", "failsafe_land", "failsafe_hold"];

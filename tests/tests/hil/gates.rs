@@ -2,11 +2,9 @@
 //! takes one back that the pilot took away, across a restart of the daemon.
 
 use xnav_hil::Flight;
+use xnav_proto::mav::cmd::{DO_SET_MODE, SET_MESSAGE_INTERVAL};
 
 use crate::models;
-
-/// MAV_CMD_SET_MESSAGE_INTERVAL.
-const SET_MESSAGE_INTERVAL: u16 = 511;
 
 /// Regression: ArduCopter streams no EXTENDED_SYS_STATE, and without a landed state the
 /// airborne check did not block, so an armed copter standing in GUIDED was engaged.
@@ -65,9 +63,6 @@ fn ardupilot_armed_on_the_ground_in_guided_is_never_engaged() {
         refused[0].detail
     ));
 }
-
-/// MAV_CMD_DO_SET_MODE.
-const DO_SET_MODE: u16 = 176;
 
 /// The pilot takes over; then the daemon crashes and is started again (systemd's
 /// `Restart=`): the new daemon finds the engagement state of this flight and never asks

@@ -4,11 +4,9 @@
 //! back (Hold) when it is stopped mid-flight.
 
 use xnav_hil::Flight;
+use xnav_proto::mav::cmd::DO_SET_MODE;
 
 use crate::models;
-
-/// MAV_CMD_DO_SET_MODE.
-const DO_SET_MODE: u16 = 176;
 
 /// `systemctl stop` mid-flight: a zero setpoint, AUTO.LOITER requested and confirmed by
 /// the autopilot, then silence; the daemon exits 0.

@@ -1,11 +1,9 @@
 //! Nominal flights to a near goal in an empty world: the plumbing, not the policy's skill.
 
 use xnav_hil::{Flight, Flown, LinkKind};
+use xnav_proto::mav::cmd::DO_SET_MODE;
 
 use crate::models;
-
-/// MAV_CMD_DO_SET_MODE.
-const DO_SET_MODE: u16 = 176;
 
 /// The handshake as the vehicle saw it: zero setpoints streamed >= 1 s before the one mode
 /// request (param1 1 = custom mode, param2 = `custom`), the mode confirmed, then setpoints

@@ -38,14 +38,12 @@ use serde::{Deserialize, Serialize};
 pub use address::Address;
 pub use rx::{heading_rate, RxState, Verdict};
 
-use xnav_proto::mav::{Encoder, OutFrame, SigningKey, COMP_ID_ONBOARD_COMPUTER};
+use xnav_proto::mav::{msg, Encoder, OutFrame, SigningKey, COMP_ID_ONBOARD_COMPUTER};
 
 /// Frames the writer queue holds; the loop sends ~2 per tick at 60 Hz, so this is
 /// several ticks of slack before anything is dropped.
 pub const TX_QUEUE_LEN: usize = 32;
 
-/// `SET_POSITION_TARGET_LOCAL_NED`: the frames that take the latest-wins slot.
-const MSG_SET_POSITION_TARGET_LOCAL_NED: u32 = 84;
 /// One tick at 60 Hz: the default age limit of a setpoint at send time.
 pub const DEFAULT_SETPOINT_MAX_AGE_US: u64 = 16_667;
 /// Default `link.command_max_age_ms`: shorter than the handshake's mode retry (1 s), so a
@@ -424,7 +422,7 @@ impl LinkTx {
         if frame.is_empty() {
             return false;
         }
-        if frame.msg_id() == Some(MSG_SET_POSITION_TARGET_LOCAL_NED) {
+        if frame.msg_id() == Some(msg::SET_POSITION_TARGET_LOCAL_NED) {
             return self.put_setpoint(frame);
         }
         // Both sides hold this lock only to copy one frame; spin briefly rather than park.

@@ -4,26 +4,21 @@
 //! autopilot id filter, signature and replay checks, and decoding of the messages the
 //! daemon uses.
 
-use mavlink::dialects::common::{ATTITUDE_DATA, LOCAL_POSITION_NED_DATA, STATUSTEXT_DATA};
+use mavlink::dialects::common::{
+    MavSensorOrientation, ATTITUDE_DATA, LOCAL_POSITION_NED_DATA, STATUSTEXT_DATA,
+};
 use mavlink::{MavlinkVersion, MessageData};
 
 use super::frame::{padded, FrameParser, RawFrame};
 use super::{
     CommandAck, ExtendedState, HeartbeatInfo, Rangefinder, RcChannels, StatusText, VehicleSnapshot,
 };
-use xnav_proto::mav::{compute_signature, signing_timestamp_now, NEW_STREAM_WINDOW, SIGNATURE_LEN};
+use xnav_proto::mav::{
+    compute_signature, msg, signing_timestamp_now, NEW_STREAM_WINDOW, SIGNATURE_LEN,
+};
 
-const MSG_HEARTBEAT: u32 = 0;
-const MSG_ATTITUDE: u32 = 30;
-const MSG_LOCAL_POSITION_NED: u32 = 32;
-const MSG_GLOBAL_POSITION_INT: u32 = 33;
-const MSG_RC_CHANNELS: u32 = 65;
-const MSG_COMMAND_ACK: u32 = 77;
-const MSG_DISTANCE_SENSOR: u32 = 132;
 /// `MAV_SENSOR_ROTATION_PITCH_270`: looking down.
-const SENSOR_PITCH_270: u8 = 25;
-const MSG_EXTENDED_SYS_STATE: u32 = 245;
-const MSG_STATUSTEXT: u32 = 253;
+const SENSOR_PITCH_270: u8 = MavSensorOrientation::MAV_SENSOR_ROTATION_PITCH_270 as u8;
 
 /// What a frame turned out to be (for tests and logs).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -188,7 +183,7 @@ impl Inner {
             // HEARTBEAT, COMMAND_ACK and EXTENDED_SYS_STATE are read from the raw payload
             // (fixed layouts): an enum value newer than our dialect (a new MAV_TYPE,
             // MAV_RESULT, ...) must not make the autopilot look silent.
-            MSG_HEARTBEAT => {
+            msg::HEARTBEAT => {
                 let p: [u8; 9] = padded(f.payload);
                 let count = self.snap.heartbeat.map_or(0, |h| h.count).wrapping_add(1);
                 self.snap.heartbeat = Some(HeartbeatInfo {
@@ -201,7 +196,7 @@ impl Inner {
                     count,
                 });
             }
-            MSG_COMMAND_ACK => {
+            msg::COMMAND_ACK => {
                 let p: [u8; 10] = padded(f.payload);
                 let count = self.snap.ack.map_or(0, |a| a.count).wrapping_add(1);
                 self.snap.ack = Some(CommandAck {
@@ -212,7 +207,7 @@ impl Inner {
                     count,
                 });
             }
-            MSG_EXTENDED_SYS_STATE => {
+            msg::EXTENDED_SYS_STATE => {
                 let p: [u8; 2] = padded(f.payload);
                 self.snap.extended = Some(ExtendedState {
                     vtol_state: p[0],
@@ -222,7 +217,7 @@ impl Inner {
             }
             // Raw layout too: time_boot_ms u32, min/max/current distance u16 (cm), type,
             // id, orientation, covariance. Only a downward sensor is a height.
-            MSG_DISTANCE_SENSOR => {
+            msg::DISTANCE_SENSOR => {
                 let p: [u8; 14] = padded(f.payload);
                 if p[12] == SENSOR_PITCH_270 {
                     let cm = |i: usize| f32::from(u16::from_le_bytes([p[i], p[i + 1]])) / 100.0;
@@ -235,7 +230,7 @@ impl Inner {
                 }
             }
             // Raw layout: time_boot_ms u32, chan1..chan18_raw u16 (µs), chancount, rssi.
-            MSG_RC_CHANNELS => {
+            msg::RC_CHANNELS => {
                 let p: [u8; 42] = padded(f.payload);
                 let mut raw_us = [0u16; 18];
                 for (i, v) in raw_us.iter_mut().enumerate() {
@@ -248,13 +243,13 @@ impl Inner {
                 });
             }
             // Raw layout: time_boot_ms u32, lat, lon, alt, relative_alt i32 (mm), ...
-            MSG_GLOBAL_POSITION_INT => {
+            msg::GLOBAL_POSITION_INT => {
                 let p: [u8; 28] = padded(f.payload);
                 let mm = i32::from_le_bytes([p[16], p[17], p[18], p[19]]);
                 self.snap.relative_alt_m = mm as f32 / 1000.0;
                 self.snap.global_position_us = Some(now_us);
             }
-            MSG_LOCAL_POSITION_NED => {
+            msg::LOCAL_POSITION_NED => {
                 let Ok(m) = LOCAL_POSITION_NED_DATA::deser(version, f.payload) else {
                     return false;
                 };
@@ -268,7 +263,7 @@ impl Inner {
                 self.snap.position_us = Some(now_us);
                 self.update_telemetry_stamp();
             }
-            MSG_ATTITUDE => {
+            msg::ATTITUDE => {
                 let Ok(m) = ATTITUDE_DATA::deser(version, f.payload) else {
                     return false;
                 };
@@ -291,7 +286,7 @@ impl Inner {
                 self.snap.attitude_us = Some(now_us);
                 self.update_telemetry_stamp();
             }
-            MSG_STATUSTEXT => {
+            msg::STATUSTEXT => {
                 let Ok(m) = STATUSTEXT_DATA::deser(version, f.payload) else {
                     return false;
                 };

@@ -10,7 +10,8 @@ use std::sync::Arc;
 
 use xnav_logic::ports::TickSink;
 use xnav_policy::{Policy, Telemetry};
-use xnav_proto::mav::{Encoder, OutFrame};
+use xnav_proto::mav::{msg, Encoder, OutFrame};
+use xnav_proto::modes::px4;
 use xnavd::config::Config;
 use xnavd::control::{loop_settings, ControlLoop, LoopParts};
 use xnavd::gcs::Gcs;
@@ -25,9 +26,9 @@ pub fn test_model() -> PathBuf {
 }
 
 /// PX4 OFFBOARD in `custom_mode` (main mode 6 in byte 2).
-pub const PX4_OFFBOARD: u32 = 6 << 16;
+pub const PX4_OFFBOARD: u32 = px4::custom_mode(px4::OFFBOARD, 0);
 /// PX4 POSCTL.
-pub const PX4_POSCTL: u32 = 3 << 16;
+pub const PX4_POSCTL: u32 = px4::custom_mode(px4::POSCTL, 0);
 
 /// A camera that delivers a new 848x480 frame on every `latest()` unless stalled, stamped
 /// `delay_us` before the clock's now. The picture: ground in the lower half, an obstacle
@@ -166,10 +167,10 @@ pub struct SentSetpoint {
     pub yaw_rate: f32,
 }
 
-/// Decode a SET_POSITION_TARGET_LOCAL_NED (id 84) MAVLink 2 frame (trailing zeros of the
+/// Decode a SET_POSITION_TARGET_LOCAL_NED MAVLink 2 frame (trailing zeros of the
 /// payload are truncated on the wire).
 pub fn decode_setpoint(f: &OutFrame) -> Option<SentSetpoint> {
-    if f.msg_id() != Some(84) {
+    if f.msg_id() != Some(msg::SET_POSITION_TARGET_LOCAL_NED) {
         return None;
     }
     let b = f.as_bytes();

@@ -10,28 +10,28 @@ impl FcEmulator {
         let name = match &f.msg {
             Some(m) => m.message_name(),
             None => match f.msg_id {
-                COMMAND_INT_ID => "COMMAND_INT",
-                COMMAND_LONG_ID => "COMMAND_LONG",
+                msg::COMMAND_INT => "COMMAND_INT",
+                msg::COMMAND_LONG => "COMMAND_LONG",
                 _ => "SET_POSITION_TARGET_LOCAL_NED",
             },
         };
         *self.rec.counters.received_by_name.entry(name).or_insert(0) += 1;
         match f.msg_id {
-            SET_POSITION_TARGET_LOCAL_NED_ID => {
+            msg::SET_POSITION_TARGET_LOCAL_NED => {
                 let sp = RawLocalSetpoint::from_payload(&f.payload);
                 self.handle_setpoint(now, &sp);
             }
-            COMMAND_LONG_ID => {
+            msg::COMMAND_LONG => {
                 let c = RawCommand::from_long(&f.payload);
                 self.handle_command(now, &c, &f);
             }
-            COMMAND_INT_ID => {
+            msg::COMMAND_INT => {
                 let c = RawCommand::from_int(&f.payload);
                 self.handle_command(now, &c, &f);
             }
             _ => match f.msg {
                 Some(MavMessage::HEARTBEAT(hb))
-                    if hb.mavtype as u32 == MAV_TYPE_ONBOARD_CONTROLLER =>
+                    if hb.mavtype == MavType::MAV_TYPE_ONBOARD_CONTROLLER =>
                 {
                     self.rec.counters.companion_heartbeats += 1;
                     self.companion = Some((f.header.system_id as u8, f.header.component_id));
@@ -340,10 +340,10 @@ impl FcEmulator {
             0.0
         } else if p2 == 0.0 {
             match id {
-                MSG_HEARTBEAT => self.cfg.heartbeat_hz,
-                MSG_EXTENDED_SYS_STATE => self.cfg.ext_state_hz,
-                MSG_ATTITUDE => self.cfg.attitude_rate_hz(),
-                MSG_ALTITUDE => self.cfg.altitude_rate_hz(),
+                msg::HEARTBEAT => self.cfg.heartbeat_hz,
+                msg::EXTENDED_SYS_STATE => self.cfg.ext_state_hz,
+                msg::ATTITUDE => self.cfg.attitude_rate_hz(),
+                msg::ALTITUDE => self.cfg.altitude_rate_hz(),
                 _ => self.cfg.position_hz(),
             }
         } else {
@@ -351,14 +351,14 @@ impl FcEmulator {
         };
         match id {
             // Position, attitude and altitude each on a schedule of its own.
-            MSG_LOCAL_POSITION_NED | MSG_ATTITUDE | MSG_ALTITUDE => {
+            msg::LOCAL_POSITION_NED | msg::ATTITUDE | msg::ALTITUDE => {
                 let on = hz > 0.0;
                 let sched = match id {
-                    MSG_LOCAL_POSITION_NED => {
+                    msg::LOCAL_POSITION_NED => {
                         self.pos_on = on;
                         &mut self.tel
                     }
-                    MSG_ATTITUDE => {
+                    msg::ATTITUDE => {
                         self.att_on = on;
                         &mut self.att_s
                     }
@@ -372,13 +372,13 @@ impl FcEmulator {
                 }
                 result::ACCEPTED
             }
-            MSG_EXTENDED_SYS_STATE => {
+            msg::EXTENDED_SYS_STATE => {
                 self.ext.interval = if hz > 0.0 { 1.0 / hz.min(100.0) } else { 0.0 };
                 result::ACCEPTED
             }
             // PX4 answers FAILED (its HEARTBEAT is not a stream it reschedules);
             // ArduPilot refuses.
-            MSG_HEARTBEAT => match self.cfg.flavour {
+            msg::HEARTBEAT => match self.cfg.flavour {
                 Flavour::Px4 => result::FAILED,
                 Flavour::Ardupilot => result::DENIED,
             },
@@ -389,9 +389,9 @@ impl FcEmulator {
     pub(super) fn cmd_request_message(&mut self, now: f64, p1: f32) -> u8 {
         let s = self.last_state;
         match p1 as u32 {
-            MSG_HEARTBEAT => self.send_heartbeat(now),
-            MSG_EXTENDED_SYS_STATE => self.send_ext(&s),
-            MSG_LOCAL_POSITION_NED | MSG_ATTITUDE | MSG_ALTITUDE => self.send_telemetry(now, &s),
+            msg::HEARTBEAT => self.send_heartbeat(now),
+            msg::EXTENDED_SYS_STATE => self.send_ext(&s),
+            msg::LOCAL_POSITION_NED | msg::ATTITUDE | msg::ALTITUDE => self.send_telemetry(now, &s),
             _ => return result::UNSUPPORTED,
         }
         result::ACCEPTED
@@ -439,6 +439,6 @@ impl FcEmulator {
         p[2] = res;
         p[8] = f.header.system_id as u8;
         p[9] = f.header.component_id;
-        self.send_payload(COMMAND_ACK_ID, &p);
+        self.send_payload(msg::COMMAND_ACK, &p);
     }
 }
