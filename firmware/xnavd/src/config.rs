@@ -111,16 +111,23 @@ pub struct DepthConfig {
     /// this height looks the same as open sky.
     pub blank_frame_min_height_m: Option<f32>,
     /// A frame in which more than this fraction of the pixels have no return is not flown
-    /// on below `blank_frame_min_height_m` (0..1): a mostly blank frame is a covered,
-    /// fogged or sun-blinded lens as often as open space, and the policy would read it as
-    /// open space. 1 (the default) turns the check off (only an all-blank frame is refused
-    /// then): a level camera over open ground sees no return above the horizon and beyond
-    /// its range, so mostly blank frames are normal in flight; set a bound (e.g. 0.9) for
-    /// a camera pitched down at the ground.
+    /// on below `blank_frame_min_height_m` (0..1; 1 = off): a mostly blank frame is a
+    /// covered, fogged or sun-blinded lens as often as open space, and the policy would
+    /// read it as open space. A level camera over open ground sees no return above the
+    /// horizon and beyond its range, so normal frames are mostly blank too; the default
+    /// 0.99 lies above every normal frame measured in the harness (its D435 stand-in at
+    /// 212 x 120 with the D435-like noise of `models/eval/camera-noise.json`, 40 episodes
+    /// each: stones model at 3-4.5 m max 0.912, trees model at its 5 m hold max 0.988 (p99
+    /// 0.961), empty ground at 5 m max 0.962), below a covered lens (no return: 1.0). Up
+    /// where the ground leaves the range (level D435, 10 m: from ~5.3 m) normal frames pass
+    /// 0.99 and are held like blank ones, unless `blank_frame_min_height_m` says from where
+    /// blank is open space. A camera pitched down at the ground can use 0.9.
     pub max_no_return_fraction: f32,
     /// The same bound for the central third of the image (the middle cell of a 3x3 grid):
     /// what is straight ahead matters most, and a smudge there hides an obstacle while
-    /// the rest of the frame still looks fine.
+    /// the rest of the frame still looks fine. 1 (the default) = off: for a level camera
+    /// the centre third is open space beyond the range, entirely without a return, in 69-100 %
+    /// of normal frames (the same measurement), so no bound below 1 tells a smudge from it.
     pub max_no_return_fraction_centre: f32,
     /// The sensor's minimum range (m; D435 ~0.2-0.3 m). A return nearer than this is not
     /// a trustworthy distance but something right in front of the lens: the clearance
@@ -137,7 +144,7 @@ impl Default for DepthConfig {
             realsense: RealsenseConfig::default(),
             watchdog_ms: 1000,
             blank_frame_min_height_m: None,
-            max_no_return_fraction: 1.0,
+            max_no_return_fraction: 0.99,
             max_no_return_fraction_centre: 1.0,
             min_range_m: 0.2,
         }

@@ -96,10 +96,16 @@ pub enum EventKind {
         /// Seconds.
         duration_s: f64,
     },
-    /// The camera sends all-zero ("no return anywhere") frames for `duration_s`.
+    /// The camera sends all-zero ("no return anywhere") frames for `duration_s`; with
+    /// `keep` > 0 mostly blank ones instead (a covered, fogged or sun-blinded lens that
+    /// still returns a few pixels): each pixel keeps its rendered depth with probability
+    /// `keep`, the rest read 0.
     CameraZero {
         /// Seconds.
         duration_s: f64,
+        /// Share of the pixels that still return (0..1; 0 = all blank).
+        #[serde(default)]
+        keep: f64,
     },
     /// The camera stream carries `count` malformed datagrams.
     CameraGarbage {
@@ -169,9 +175,14 @@ impl ScriptedEvent {
             | EventKind::LinkDrop { duration_s: d }
             | EventKind::TelemetryStall { duration_s: d }
             | EventKind::CameraStall { duration_s: d }
-            | EventKind::CameraZero { duration_s: d } => {
+            | EventKind::CameraZero { duration_s: d, .. } => {
                 if !(d.is_finite() && *d > 0.0) {
                     return bad("duration must be > 0 s");
+                }
+                if let EventKind::CameraZero { keep, .. } = &self.kind {
+                    if !(0.0..1.0).contains(keep) {
+                        return bad("keep must be in [0, 1)");
+                    }
                 }
             }
             EventKind::RcSwitch { channel, pwm } => {

@@ -223,6 +223,20 @@ mod tests {
     }
 
     #[test]
+    fn mostly_blank_frames_keep_about_the_asked_share_of_returns() {
+        let mut f = vec![1000u16; 212 * 120];
+        camera::blank_most(&mut f, 20_000, 7);
+        let kept = f.iter().filter(|&&v| v != 0).count() as f64 / f.len() as f64;
+        assert!((0.015..0.025).contains(&kept), "kept {kept}");
+        // Another frame, other pixels; a pixel without a return stays without.
+        let mut g = vec![1000u16; 212 * 120];
+        g[0] = 0;
+        camera::blank_most(&mut g, 20_000, 8);
+        assert_ne!(f, g);
+        assert_eq!(g[0], 0);
+    }
+
+    #[test]
     fn heartbeat_flavour_and_take_over() {
         let px4 = |armed: bool, main: u32| HeartbeatSeen {
             autopilot: 12,

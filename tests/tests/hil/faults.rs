@@ -416,3 +416,44 @@ fn recorder_file_limit_costs_records_not_the_flight() {
     assert!(f.tick_count() > 10, "the log kept what fitted");
     f.note(&format!("{closed} ({bytes} bytes on disk)"));
 }
+
+/// Mostly blank frames at the shipped defaults (a covered or fogged lens: each pixel keeps
+/// its rendered depth with probability 1 %, so ~0.35 % still return at 2 m): more of the
+/// frame without a return than
+/// `depth.max_no_return_fraction` allows, so they are rejected like all-blank ones, the
+/// depth goes stale and the loop holds for as long as they last; real frames back, it flies
+/// on. Only `blank_frame_min_height_m` comes from the sim config (4.5 m; this flight is at
+/// 2 m), the fractions are the defaults. 0 unsafe setpoints.
+#[test]
+fn mostly_blank_frames_at_the_defaults_are_not_flown_on() {
+    let mut fl = Flight::new("blank_frames", models::seeker(), 45.0);
+    fl.seed = 9;
+    fl.duration_s = 10.0;
+    fl.stop_on_outcome = false;
+    let fl = fl.event(r#"{ at = 4.0, kind = "camera_zero", duration_s = 2.0, keep = 0.01 }"#);
+    let f = fl.fly();
+    eprintln!("{}", f.describe());
+    f.assert_invariants();
+    let b0 = f.at(4.0);
+    let b1 = b0 + 2.0;
+    assert!(
+        resumed_at(&f, b0 - 2.0).is_some_and(|t| t < b0),
+        "the vehicle was not navigating before the blank frames"
+    );
+    // Rejected frames still drive ticks: ~50 in the 1.8 s.
+    assert_holds(&f, "mostly blank frames", b0 + 0.2, b1, DEPTH_HOLD, 40);
+    assert!(
+        f.events_named("frame_rejected").next().is_some(),
+        "no frame_rejected event in the flight log"
+    );
+    let back = resumed_at(&f, b1).expect("navigation resumes after the blank frames");
+    assert!(
+        back - b1 < 0.4,
+        "resumed {:.3} s after the blank frames",
+        back - b1
+    );
+    f.note(&format!(
+        "mostly blank frames (1 % of pixels kept): held for their 2 s, moving again {:.0} ms after",
+        (back - b1) * 1e3
+    ));
+}

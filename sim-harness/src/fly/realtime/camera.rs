@@ -8,6 +8,8 @@ use super::*;
 pub(super) struct CameraFaults {
     pub(super) stall_until_us: AtomicU64,
     pub(super) zero_until_us: AtomicU64,
+    /// While zeroing: the share of pixels that keep their depth, in millionths.
+    pub(super) zero_keep_ppm: AtomicU32,
     pub(super) garbage: AtomicU32,
 }
 
@@ -98,7 +100,13 @@ impl CameraThread {
                     }
                     let t0 = Instant::now();
                     let frame: &[u16] = if t < sh.faults.zero_until_us.load(Ordering::Relaxed) {
-                        zero.fill(0);
+                        let keep = sh.faults.zero_keep_ppm.load(Ordering::Relaxed);
+                        if keep == 0 {
+                            zero.fill(0);
+                        } else {
+                            zero.copy_from_slice(cam.render(&world, &pose));
+                            blank_most(&mut zero, keep, k);
+                        }
                         &zero
                     } else {
                         cam.render(&world, &pose)
@@ -135,9 +143,12 @@ impl CameraThread {
             EventKind::CameraStall { duration_s } => f
                 .stall_until_us
                 .store(now_us + (duration_s * 1e6) as u64, Ordering::Relaxed),
-            EventKind::CameraZero { duration_s } => f
-                .zero_until_us
-                .store(now_us + (duration_s * 1e6) as u64, Ordering::Relaxed),
+            EventKind::CameraZero { duration_s, keep } => {
+                f.zero_keep_ppm
+                    .store((keep * 1e6).round() as u32, Ordering::Relaxed);
+                f.zero_until_us
+                    .store(now_us + (duration_s * 1e6) as u64, Ordering::Relaxed)
+            }
             EventKind::CameraGarbage { count } => {
                 f.garbage.fetch_add(*count, Ordering::Relaxed);
             }
@@ -157,6 +168,20 @@ impl CameraThread {
 impl Drop for CameraThread {
     fn drop(&mut self) {
         self.finish();
+    }
+}
+
+/// Zero every pixel of `frame` but about `keep_ppm` millionths of them, chosen afresh for
+/// each frame `k` (a hash of pixel index and frame: reproducible, no generator state).
+pub(super) fn blank_most(frame: &mut [u16], keep_ppm: u32, k: u64) {
+    for (i, px) in frame.iter_mut().enumerate() {
+        let mut x = (i as u64) ^ k.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+        x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        x ^= x >> 31;
+        if x % 1_000_000 >= u64::from(keep_ppm) {
+            *px = 0;
+        }
     }
 }
 
