@@ -408,14 +408,37 @@ enum Resume {
     GoalHold,
 }
 
-/// The mode numbers of one autopilot firmware.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Kind {
-    Px4,
-    Ardupilot,
+/// The autopilot firmware once resolved: whose mode numbers to send and expect.
+use xnav_proto::modes::Autopilot as Kind;
+
+/// The mode numbers of one autopilot firmware, as the handshake reads and requests them.
+trait ModeNumbers: Copy {
+    fn in_control_mode(self, hb: &HeartbeatInfo) -> bool;
+    fn in_autonomous_mode(self, hb: &HeartbeatInfo) -> bool;
+    fn in_handover_mode(self, hb: &HeartbeatInfo, to: Handover) -> bool;
+    fn request_control(self) -> HandshakeCommand;
+    fn request_failsafe(self, to: Handover) -> HandshakeCommand;
+    fn request_handover(self, to: Handover) -> HandshakeCommand;
 }
 
-impl Kind {
+/// `MAV_CMD_DO_SET_MODE` to custom mode `main` / `sub`.
+fn set_mode(main: u32, sub: u32, what: &'static str) -> HandshakeCommand {
+    HandshakeCommand {
+        command: MavCmd::MAV_CMD_DO_SET_MODE,
+        params: [
+            f32::from(CUSTOM_MODE_ENABLED),
+            main as f32,
+            sub as f32,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        ],
+        what,
+    }
+}
+
+impl ModeNumbers for Kind {
     fn in_control_mode(self, hb: &HeartbeatInfo) -> bool {
         if hb.base_mode & CUSTOM_MODE_ENABLED == 0 {
             return false;
@@ -456,26 +479,10 @@ impl Kind {
         }
     }
 
-    fn set_mode(main: u32, sub: u32, what: &'static str) -> HandshakeCommand {
-        HandshakeCommand {
-            command: MavCmd::MAV_CMD_DO_SET_MODE,
-            params: [
-                f32::from(CUSTOM_MODE_ENABLED),
-                main as f32,
-                sub as f32,
-                0.0,
-                0.0,
-                0.0,
-                0.0,
-            ],
-            what,
-        }
-    }
-
     fn request_control(self) -> HandshakeCommand {
         match self {
-            Kind::Px4 => Self::set_mode(px4::OFFBOARD.into(), 0, "set mode OFFBOARD"),
-            Kind::Ardupilot => Self::set_mode(ardupilot::GUIDED, 0, "set mode GUIDED"),
+            Kind::Px4 => set_mode(px4::OFFBOARD.into(), 0, "set mode OFFBOARD"),
+            Kind::Ardupilot => set_mode(ardupilot::GUIDED, 0, "set mode GUIDED"),
         }
     }
 
@@ -500,31 +507,25 @@ impl Kind {
 
     fn request_handover(self, to: Handover) -> HandshakeCommand {
         match (self, to) {
-            (Kind::Px4, Handover::Loiter | Handover::Brake) => Self::set_mode(
+            (Kind::Px4, Handover::Loiter | Handover::Brake) => set_mode(
                 px4::AUTO.into(),
                 px4::AUTO_LOITER.into(),
                 "set mode AUTO.LOITER",
             ),
-            (Kind::Px4, Handover::Land) => Self::set_mode(
+            (Kind::Px4, Handover::Land) => set_mode(
                 px4::AUTO.into(),
                 px4::AUTO_LAND.into(),
                 "set mode AUTO.LAND",
             ),
             (Kind::Px4, Handover::Return) => {
-                Self::set_mode(px4::AUTO.into(), px4::AUTO_RTL.into(), "set mode AUTO.RTL")
+                set_mode(px4::AUTO.into(), px4::AUTO_RTL.into(), "set mode AUTO.RTL")
             }
             (Kind::Ardupilot, Handover::Loiter) => {
-                Self::set_mode(ardupilot::LOITER, 0, "set mode LOITER")
+                set_mode(ardupilot::LOITER, 0, "set mode LOITER")
             }
-            (Kind::Ardupilot, Handover::Land) => {
-                Self::set_mode(ardupilot::LAND, 0, "set mode LAND")
-            }
-            (Kind::Ardupilot, Handover::Return) => {
-                Self::set_mode(ardupilot::RTL, 0, "set mode RTL")
-            }
-            (Kind::Ardupilot, Handover::Brake) => {
-                Self::set_mode(ardupilot::BRAKE, 0, "set mode BRAKE")
-            }
+            (Kind::Ardupilot, Handover::Land) => set_mode(ardupilot::LAND, 0, "set mode LAND"),
+            (Kind::Ardupilot, Handover::Return) => set_mode(ardupilot::RTL, 0, "set mode RTL"),
+            (Kind::Ardupilot, Handover::Brake) => set_mode(ardupilot::BRAKE, 0, "set mode BRAKE"),
         }
     }
 }

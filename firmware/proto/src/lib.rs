@@ -10,5 +10,7 @@ pub mod camera;
 pub mod fc;
 pub mod mav;
 pub mod modes;
+#[cfg(feature = "net")]
+pub mod net;
 pub mod record;
 pub mod recorder;

@@ -22,6 +22,7 @@ use mavlink::dialects::common::{
 use mavlink::{MAVLinkV2MessageRaw, MavlinkVersion, Message, MessageData};
 
 pub mod cmd;
+pub mod frame;
 pub mod msg;
 
 /// Largest MAVLink 2 frame: 10 header + 255 payload + 2 CRC + 13 signature bytes.

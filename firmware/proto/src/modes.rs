@@ -5,6 +5,21 @@
 //! PX4 packs the main mode into byte 2 of `custom_mode` and the AUTO sub mode into byte 3;
 //! ArduPilot Copter uses a plain mode number.
 
+use serde::{Deserialize, Serialize};
+
+/// Which autopilot firmware is at the other end: decides the mode numbers (the daemon's
+/// handshake, once resolved) and what the harness's emulator pretends to be.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Autopilot {
+    /// PX4: OFFBOARD mode, offboard-loss failsafe, streaming required before switching
+    /// (the emulator's default).
+    #[default]
+    Px4,
+    /// ArduPilot Copter: GUIDED mode, velocity commands expire after GUID_TIMEOUT.
+    Ardupilot,
+}
+
 /// PX4 main modes (byte 2 of `custom_mode`) and AUTO sub modes (byte 3).
 pub mod px4 {
     /// MANUAL.

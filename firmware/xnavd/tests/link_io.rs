@@ -467,17 +467,7 @@ fn tcpin_serves_one_peer_at_a_time_and_listens_again() {
 
 /// A socket on `0.0.0.0:port` that shares the port, as a GCS listening for broadcasts.
 fn shared_port_socket(port: u16) -> UdpSocket {
-    let s = socket2::Socket::new(
-        socket2::Domain::IPV4,
-        socket2::Type::DGRAM,
-        Some(socket2::Protocol::UDP),
-    )
-    .expect("socket");
-    s.set_reuse_address(true).expect("reuse");
-    s.set_broadcast(true).expect("broadcast");
-    s.bind(&std::net::SocketAddr::from(([0, 0, 0, 0], port)).into())
-        .expect("bind");
-    s.into()
+    xnav_proto::net::broadcast_socket(port).expect("socket")
 }
 
 #[test]

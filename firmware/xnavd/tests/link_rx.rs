@@ -5,7 +5,7 @@
 mod link_common;
 
 use link_common::*;
-use xnavd::link::frame::FrameParser;
+use xnav_proto::mav::frame::FrameParser;
 use xnavd::link::{RxState, Verdict};
 
 fn hex(s: &str) -> Vec<u8> {

@@ -1,23 +1,22 @@
-//! MAVLink 2 framing for the emulator: a stream parser that counts every way a frame can be
-//! bad (instead of silently resyncing like a library reader), and an encoder that signs.
+//! MAVLink 2 for the emulator: a stream parser that counts every way a frame can be bad
+//! (instead of silently resyncing like a library reader), and an encoder that signs.
 //!
-//! Why our own framing loop on top of the `mavlink` crate: the HIL suite asserts *how many*
-//! corrupted, unsigned or wrongly signed frames the vehicle saw, so each rejection reason has
-//! to be observable. Payload (de)serialisation, CRC and the signature hash are the crate's;
-//! the wire constants, the key format and the encoder are the daemon's (`xnav_proto::mav`).
+//! The HIL suite asserts *how many* corrupted, unsigned or wrongly signed frames the vehicle
+//! saw, so each rejection reason has to be observable. The frame scanner, the wire
+//! constants, the key format and the encoder are the daemon's (`xnav_proto::mav`); payload
+//! (de)serialisation, CRC and the signature hash are the `mavlink` crate's.
 
 use mavlink::dialects::common::MavMessage;
-use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message};
+use mavlink::{MavHeader, MavlinkVersion, Message};
 use serde::Serialize;
-use xnav_proto::mav::{self, msg, OutFrame, IFLAG_SIGNED, NEW_STREAM_WINDOW, STX_V1, STX_V2};
+use xnav_proto::mav::frame::{FrameParser, RawFrame};
+use xnav_proto::mav::{self, msg, OutFrame, NEW_STREAM_WINDOW};
 
 /// Buffer size for one MAVLink frame (the crate's raw-frame size: at least the largest
 /// frame on the wire, [`mav::MAX_FRAME_LEN`]).
 pub const MAX_FRAME: usize = mavlink::consts::MAX_FRAME_SIZE;
 /// v2 signature trailer length (link id, 48-bit timestamp, 48-bit hash).
 const SIG_LEN: usize = mav::SIGNATURE_LEN;
-/// Bytes held while waiting for the rest of a frame (a few frames' worth).
-const BUF_CAP: usize = 4 * MAX_FRAME;
 
 /// A MAVLink 2 signing key with the link id we sign with.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -59,11 +58,10 @@ pub struct RxStats {
     pub frames: u64,
     /// Bytes skipped while hunting for a start byte or after a rejected frame header.
     pub garbage_bytes: u64,
-    /// Frames whose CRC did not match (includes message ids we do not know: their CRC extra
-    /// is unknown, so they cannot be validated, exactly as on a real autopilot).
+    /// Frame candidates with a bad CRC or impossible header flags, and frames of message
+    /// ids we do not know (their CRC extra is unknown, so they cannot be validated, exactly
+    /// as on a real autopilot).
     pub bad_crc: u64,
-    /// v2 frames with incompatibility flags we do not understand.
-    pub bad_flags: u64,
     /// Frames whose payload did not decode (e.g. an enum value out of range).
     pub bad_payload: u64,
     /// Frames cut short at the end of a datagram.
@@ -86,7 +84,6 @@ impl RxStats {
     /// Frames rejected for any reason: the number the "malformed frames counted" tests watch.
     pub fn rejected(&self) -> u64 {
         self.bad_crc
-            + self.bad_flags
             + self.bad_payload
             + self.truncated
             + self.unsigned_rejected
@@ -114,162 +111,120 @@ pub struct RxFrame {
 }
 
 /// Stream parser: feed bytes (a UDP datagram or a chunk read from a serial port), get frames.
+///
+/// Framing, resync and CRC are the daemon's own scanner ([`FrameParser`]); on top of it
+/// this checks signatures and replays as an autopilot does, decodes, and counts each
+/// reason a frame was refused.
 pub struct Parser {
-    buf: Vec<u8>,
+    frames: FrameParser,
+    check: Check,
+    /// Counters.
+    pub stats: RxStats,
+}
+
+/// What happens to a CRC-checked frame: the signing policy and its streams.
+struct Check {
     verify: Option<VerifyPolicy>,
     /// Newest signature timestamp per (link id, system, component).
     streams: Vec<((u8, u32, u8), u64)>,
     newest_ts: u64,
-    /// Counters.
-    pub stats: RxStats,
+    /// The counters this layer keeps (the framing ones come from the scanner).
+    stats: RxStats,
 }
 
 impl Parser {
     /// A parser; with `verify`, signatures are checked.
     pub fn new(verify: Option<VerifyPolicy>) -> Self {
         Self {
-            buf: Vec::with_capacity(BUF_CAP),
-            verify,
-            streams: Vec::new(),
-            newest_ts: 0,
+            frames: FrameParser::new(),
+            check: Check {
+                verify,
+                streams: Vec::new(),
+                newest_ts: 0,
+                stats: RxStats::default(),
+            },
             stats: RxStats::default(),
         }
     }
 
     /// Forget partial frames and signing streams (a rebooted autopilot starts afresh).
     pub fn reset(&mut self) {
-        self.buf.clear();
-        self.streams.clear();
-        self.newest_ts = 0;
+        self.frames.reset();
+        self.check.streams.clear();
+        self.check.newest_ts = 0;
     }
 
     /// Feed a byte-stream chunk (serial): a partial frame at the end waits for the next chunk.
     pub fn push_stream(&mut self, bytes: &[u8], out: &mut impl FnMut(RxFrame)) {
-        self.stats.bytes += bytes.len() as u64;
-        // A peer that never completes a frame must not grow us without bound.
-        if self.buf.len() + bytes.len() > BUF_CAP {
-            let drop = (self.buf.len() + bytes.len() - BUF_CAP).min(self.buf.len());
-            self.stats.garbage_bytes += drop as u64;
-            self.buf.drain(..drop);
-        }
-        self.buf.extend_from_slice(bytes);
-        let consumed = self.scan(out, false);
-        self.buf.drain(..consumed);
-        // Still too much (one giant chunk): keep only the tail.
-        if self.buf.len() > BUF_CAP {
-            let drop = self.buf.len() - BUF_CAP;
-            self.stats.garbage_bytes += drop as u64;
-            self.buf.drain(..drop);
-        }
+        let check = &mut self.check;
+        self.frames.push(bytes, |raw| {
+            if let Some(f) = check.accept(&raw) {
+                out(f);
+            }
+        });
+        self.sync();
     }
 
     /// Feed one whole datagram (UDP): a frame cut off at its end is counted as truncated.
     pub fn push_datagram(&mut self, bytes: &[u8], out: &mut impl FnMut(RxFrame)) {
-        self.stats.bytes += bytes.len() as u64;
-        self.buf.clear();
-        self.buf.extend_from_slice(bytes);
-        self.scan(out, true);
-        self.buf.clear();
+        self.frames.reset();
+        self.push_stream(bytes, out);
+        let left = self.frames.pending() as u64;
+        if left > 0 {
+            self.check.stats.truncated += 1;
+            self.check.stats.garbage_bytes += left;
+        }
+        self.frames.reset();
+        self.sync();
     }
 
-    /// Scan `self.buf`; returns bytes consumed.
-    fn scan(&mut self, out: &mut impl FnMut(RxFrame), datagram: bool) -> usize {
-        let mut i = 0;
-        let n = self.buf.len();
-        while i < n {
-            let stx = self.buf[i];
-            if stx != STX_V2 && stx != STX_V1 {
-                self.stats.garbage_bytes += 1;
-                i += 1;
-                continue;
-            }
-            match self.try_frame(i) {
-                Step::NeedMore => {
-                    if datagram {
-                        self.stats.truncated += 1;
-                        self.stats.garbage_bytes += (n - i) as u64;
-                        return n;
-                    }
-                    return i;
-                }
-                Step::Reject => {
-                    // Resync one byte past the start byte, like the reference C parser.
-                    self.stats.garbage_bytes += 1;
-                    i += 1;
-                }
-                Step::Frame(len, frame) => {
-                    i += len;
-                    if let Some(f) = frame {
-                        out(f);
-                    }
-                }
-            }
-        }
-        n
-    }
-
-    /// Try to take a frame starting at `at`.
-    fn try_frame(&mut self, at: usize) -> Step {
-        let b = &self.buf[at..];
-        let v2 = b[0] == STX_V2;
-        let hdr = if v2 { 10 } else { 6 };
-        if b.len() < hdr {
-            return Step::NeedMore;
-        }
-        let plen = b[1] as usize;
-        let iflags = if v2 { b[2] } else { 0 };
-        if v2 && iflags & !IFLAG_SIGNED != 0 {
-            self.stats.bad_flags += 1;
-            return Step::Reject;
-        }
-        let signed = iflags & IFLAG_SIGNED != 0;
-        let total = hdr + plen + 2 + if signed { SIG_LEN } else { 0 };
-        if b.len() < total {
-            return Step::NeedMore;
-        }
-        let (sys, comp, seq, msg_id) = if v2 {
-            (b[5], b[6], b[4], u32::from_le_bytes([b[7], b[8], b[9], 0]))
-        } else {
-            (b[3], b[4], b[2], b[5] as u32)
+    /// The scanner's counters and this layer's, as one set.
+    fn sync(&mut self) {
+        let c = self.frames.counters();
+        self.stats = RxStats {
+            bytes: c.bytes,
+            // A refused candidate's start byte is skipped too.
+            garbage_bytes: self.check.stats.garbage_bytes + c.skipped_bytes + c.bad_crc,
+            bad_crc: c.bad_crc + c.unknown_msg,
+            ..self.check.stats
         };
-        let crc_extra = MavMessage::extra_crc(msg_id);
-        let crc = mavlink::calculate_crc(&b[1..hdr + plen], crc_extra);
-        let got = u16::from_le_bytes([b[hdr + plen], b[hdr + plen + 1]]);
-        if crc != got || MavMessage::default_message_from_id(msg_id).is_none() {
-            self.stats.bad_crc += 1;
-            return Step::Reject;
-        }
-        // A valid frame from here on: whatever happens next, consume all of it.
-        let frame_bytes = &b[..total];
-        let mut sig_ok = false;
-        if !v2 {
+    }
+}
+
+impl Check {
+    /// The frame if it passes the signing policy and decodes; else counted and `None`.
+    fn accept(&mut self, raw: &RawFrame<'_>) -> Option<RxFrame> {
+        let sys = raw.system_id;
+        let comp = raw.component_id;
+        if raw.version == 1 {
             self.stats.v1_frames += 1;
         }
+        let mut sig_ok = false;
         if let Some(policy) = &self.verify {
-            if signed {
-                let mut raw = [0u8; MAX_FRAME];
-                raw[..total].copy_from_slice(frame_bytes);
-                let raw = MAVLinkV2MessageRaw::from_bytes_unparsed(raw);
-                let mut sig = [0u8; 6];
-                raw.calculate_signature(&policy.key.secret, &mut sig);
-                if sig != raw.signature_value() {
+            if raw.signed {
+                let b = raw.bytes;
+                let n = b.len();
+                let sig = mav::compute_signature(&policy.key.secret, b);
+                if sig.is_none_or(|sig| sig[..] != b[n - 6..]) {
                     self.stats.bad_signature += 1;
-                    return Step::Frame(total, None);
+                    return None;
                 }
-                let ts = raw.signature_timestamp();
-                let key = (raw.signature_link_id(), sys as u32, comp);
+                let mut ts = [0u8; 8];
+                ts[..6].copy_from_slice(&b[n - 12..n - 6]);
+                let ts = u64::from_le_bytes(ts);
+                let key = (b[n - SIG_LEN], u32::from(sys), comp);
                 match self.streams.iter_mut().find(|(k, _)| *k == key) {
                     Some((_, last)) => {
                         if ts <= *last {
                             self.stats.replayed += 1;
-                            return Step::Frame(total, None);
+                            return None;
                         }
                         *last = ts;
                     }
                     None => {
                         if ts + NEW_STREAM_WINDOW < self.newest_ts {
                             self.stats.replayed += 1;
-                            return Step::Frame(total, None);
+                            return None;
                         }
                         if self.streams.len() < 64 {
                             self.streams.push((key, ts));
@@ -283,42 +238,37 @@ impl Parser {
                 self.stats.unsigned += 1;
                 if !policy.allow_unsigned {
                     self.stats.unsigned_rejected += 1;
-                    return Step::Frame(total, None);
+                    return None;
                 }
             }
         }
-        let payload = &frame_bytes[hdr..hdr + plen];
-        let version = if v2 {
+        let version = if raw.version == 2 {
             MavlinkVersion::V2
         } else {
             MavlinkVersion::V1
         };
-        let header = MavHeader {
-            system_id: sys as u32,
-            component_id: comp,
-            sequence: seq,
-        };
-        let msg = match MavMessage::parse(version, msg_id, payload) {
+        let msg = match MavMessage::parse(version, raw.msg_id, raw.payload) {
             Ok(m) => Some(m),
             // Commands and setpoints are decoded by the emulator from the raw payload, so a
             // command id or frame the dialect does not know is still answered / counted.
-            Err(_) if RAW_DECODED.contains(&msg_id) => None,
+            Err(_) if RAW_DECODED.contains(&raw.msg_id) => None,
             Err(_) => {
                 self.stats.bad_payload += 1;
-                return Step::Frame(total, None);
+                return None;
             }
         };
         self.stats.frames += 1;
-        Step::Frame(
-            total,
-            Some(RxFrame {
-                header,
-                msg_id,
-                msg,
-                payload: payload.to_vec(),
-                signed: sig_ok,
-            }),
-        )
+        Some(RxFrame {
+            header: MavHeader {
+                system_id: u32::from(sys),
+                component_id: comp,
+                sequence: raw.sequence,
+            },
+            msg_id: raw.msg_id,
+            msg,
+            payload: raw.payload.to_vec(),
+            signed: sig_ok,
+        })
     }
 }
 
@@ -328,15 +278,6 @@ pub const RAW_DECODED: [u32; 3] = [
     msg::COMMAND_LONG,
     msg::SET_POSITION_TARGET_LOCAL_NED,
 ];
-
-// A short-lived return value, moved once per frame: boxing the frame would cost an
-// allocation per frame for nothing.
-#[allow(clippy::large_enum_variant)]
-enum Step {
-    NeedMore,
-    Reject,
-    Frame(usize, Option<RxFrame>),
-}
 
 /// SET_POSITION_TARGET_LOCAL_NED exactly as it was on the wire: the frame as a raw number (so
 /// an unsupported frame can be counted instead of failing to decode) and every float.

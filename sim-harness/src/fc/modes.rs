@@ -7,16 +7,8 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Which autopilot the emulator pretends to be.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum Flavour {
-    /// PX4: OFFBOARD mode, offboard-loss failsafe, streaming required before switching.
-    #[default]
-    Px4,
-    /// ArduPilot Copter: GUIDED mode, velocity commands expire after GUID_TIMEOUT.
-    Ardupilot,
-}
+/// Which autopilot the emulator pretends to be (the daemon's type, one for both ends).
+pub use xnav_proto::modes::Autopilot as Flavour;
 
 /// Flight modes the emulator flies (a superset of what the companion needs).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

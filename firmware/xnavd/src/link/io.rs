@@ -10,6 +10,7 @@ use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream, UdpSocket};
 
 use super::{expire, mono_us, Address, LinkConfig, RxState, Shared};
+use xnav_proto::mav::frame::frame_source;
 use xnav_proto::mav::{Encoder, OutFrame, SigningKey};
 
 /// A write that takes longer than this means the link is stuck (serial flow control,
@@ -400,7 +401,7 @@ impl LinkTask {
                 Ev::Read(Ok((0, None))) => return End::Lost("closed by the other end".into()),
                 Ev::Read(Ok((n, src))) => {
                     if matches!(self.address, Address::UdpBcast(_))
-                        && frame_from(&buf[..n]) == Some(self.ids)
+                        && frame_source(&buf[..n]) == Some(self.ids)
                     {
                         // Our own broadcast, looped back by the host: not the autopilot.
                         continue;
@@ -646,27 +647,11 @@ async fn beating<T>(shared: &Shared, fut: impl std::future::Future<Output = T>) 
     }
 }
 
-/// A UDP socket on `0.0.0.0:port` that may send to broadcast addresses and shares the
-/// port with other listeners on the host (SO_REUSEADDR), so a GCS or bridge on the same
-/// machine still hears the broadcasts.
+/// `udpbcast`: the shared broadcast socket, non-blocking for tokio.
 fn broadcast_socket(port: u16) -> std::io::Result<UdpSocket> {
-    use socket2::{Domain, Protocol, Socket, Type};
-    let s = Socket::new(Domain::IPV4, Type::DGRAM, Some(Protocol::UDP))?;
-    s.set_reuse_address(true)?;
-    s.set_broadcast(true)?;
+    let s = xnav_proto::net::broadcast_socket(port)?;
     s.set_nonblocking(true)?;
-    let any: SocketAddr = SocketAddr::from(([0, 0, 0, 0], port));
-    s.bind(&any.into())?;
-    UdpSocket::from_std(s.into())
-}
-
-/// (system id, component id) of the MAVLink frame a datagram starts with.
-fn frame_from(d: &[u8]) -> Option<(u8, u8)> {
-    match d {
-        [0xFD, _, _, _, _, sys, comp, ..] => Some((*sys, *comp)),
-        [0xFE, _, _, sys, comp, ..] => Some((*sys, *comp)),
-        _ => None,
-    }
+    UdpSocket::from_std(s)
 }
 
 fn pop(shared: &Shared) -> Option<OutFrame> {

@@ -21,7 +21,6 @@
 //! incoming frames are dropped and counted.
 
 mod address;
-pub mod frame;
 mod io;
 pub mod mark;
 mod rx;

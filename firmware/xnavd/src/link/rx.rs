@@ -9,10 +9,10 @@ use mavlink::dialects::common::{
 };
 use mavlink::{MavlinkVersion, MessageData};
 
-use super::frame::{padded, FrameParser, RawFrame};
 use super::{
     CommandAck, ExtendedState, HeartbeatInfo, Rangefinder, RcChannels, StatusText, VehicleSnapshot,
 };
+use xnav_proto::mav::frame::{padded, FrameParser, RawFrame};
 use xnav_proto::mav::{
     compute_signature, msg, signing_timestamp_now, NEW_STREAM_WINDOW, SIGNATURE_LEN,
 };

@@ -1,4 +1,5 @@
-//! A byte-stream MAVLink v1/v2 frame scanner that survives anything the wire can do.
+//! A byte-stream MAVLink v1/v2 frame scanner that survives anything the wire can do: the
+//! one both the daemon's receive side and the harness's emulator read their link with.
 //!
 //! Serial links lose, flip and insert bytes; UDP datagrams can be truncated; a peer can
 //! send garbage. [`FrameParser`] looks for a start marker, checks the header, waits for
@@ -19,15 +20,15 @@
 use mavlink::dialects::common::MavMessage;
 use mavlink::Message;
 
-use xnav_proto::mav::{mavlink_crc, IFLAG_SIGNED, MAX_FRAME_LEN, SIGNATURE_LEN, STX_V1, STX_V2};
+use super::{
+    mavlink_crc, IFLAG_SIGNED, MAX_FRAME_LEN, SIGNATURE_LEN, STX_V1, STX_V2, V2_HEADER_LEN,
+};
 
 /// Internal buffer: enough for several maximum-size frames, so a read never has to wait
 /// for space.
 const BUF_LEN: usize = 4 * MAX_FRAME_LEN;
 /// MAVLink 1 header length including the STX byte.
 const V1_HEADER_LEN: usize = 6;
-/// MAVLink 2 header length including the STX byte.
-const V2_HEADER_LEN: usize = 10;
 
 /// One CRC-checked frame, borrowed from the parser's buffer.
 #[derive(Clone, Copy, Debug)]
@@ -288,6 +289,16 @@ fn decode_header(bytes: &[u8]) -> RawFrame<'_> {
             signed: false,
             bytes,
         }
+    }
+}
+
+/// (system id, component id) of the MAVLink frame `d` starts with: whose a datagram is
+/// (a `udpin` peer, a looped-back broadcast) without parsing it.
+pub fn frame_source(d: &[u8]) -> Option<(u8, u8)> {
+    match d {
+        [STX_V2, _, _, _, _, sys, comp, ..] => Some((*sys, *comp)),
+        [STX_V1, _, _, sys, comp, ..] => Some((*sys, *comp)),
+        _ => None,
     }
 }
 
