@@ -2,10 +2,10 @@
 //! (not the ACK), pilot override, heartbeat loss, goal behaviours, refusals.
 
 use mavlink::dialects::common::MavCmd;
-use xnavd::handshake::{
+use xnav_logic::handshake::{
     AtGoal, Engage, Flavour, Handover, Handshake, HandshakeConfig, ReadyMode, Step,
 };
-use xnavd::link::{CommandAck, ExtendedState, HeartbeatInfo, RcChannels, VehicleSnapshot};
+use xnav_logic::vehicle::{CommandAck, ExtendedState, HeartbeatInfo, RcChannels, VehicleSnapshot};
 
 const TICK: u64 = 16_667; // 60 Hz, µs
 const PX4: u8 = 12;
@@ -841,7 +841,7 @@ fn config_validation_names_the_field() {
 /// A restarted daemon and what the previous run left for this flight.
 #[test]
 fn a_previous_runs_engagement_decides_after_a_restart() {
-    use xnavd::engagement::{Engagement, Status};
+    use xnav_logic::engagement::{Engagement, Status};
     let rec = |status| Engagement {
         status,
         autopilot_boot_ms: 100_000,

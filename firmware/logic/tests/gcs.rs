@@ -1,13 +1,21 @@
 //! Explanations to the GCS: STATUSTEXT on change (rate-limited, chunked), SHAP values as
 //! NAMED_VALUE_FLOAT or DEBUG_FLOAT_ARRAY at the configured rate, no allocation.
 
-mod link_common;
-
-use link_common::read_all;
 use mavlink::dialects::common::MavMessage;
+use mavlink::{MavHeader, MavlinkReader};
+use xnav_logic::gcs::{Gcs, GcsConfig, ShapOutput, NAMED_VALUE_NAMES};
 use xnav_policy::ActionSet;
 use xnav_proto::mav::{Encoder, OutFrame};
-use xnavd::gcs::{Gcs, GcsConfig, ShapOutput, NAMED_VALUE_NAMES};
+
+/// Every MAVLink 2 message in `bytes`, read by the `mavlink` crate's own reader.
+fn read_all(bytes: &[u8]) -> Vec<(MavHeader, MavMessage)> {
+    let mut r = MavlinkReader::new(bytes);
+    let mut out = Vec::new();
+    while let Ok(m) = r.read_message::<MavMessage>(mavlink::MavlinkVersion::V2) {
+        out.push(m);
+    }
+    out
+}
 
 #[global_allocator]
 static A: xnav_testkit::CountingAlloc = xnav_testkit::CountingAlloc;
