@@ -20,10 +20,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context as _};
 use serde::{Deserialize, Serialize};
 
-use crate::gcs::GcsConfig;
-use crate::handshake::HandshakeConfig;
 use crate::link::LinkConfig;
-use crate::safety::{Geofence, Limits, SafetyConfig};
+use xnav_logic::gcs::GcsConfig;
+use xnav_logic::handshake::HandshakeConfig;
+use xnav_logic::safety::{Geofence, Limits, SafetyConfig};
 
 /// The whole file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -1,7 +1,8 @@
 //! The onboard daemon's library: everything `xnavd` is, testable without a vehicle.
 //!
-//! Logic ([`ticker`], [`control`]'s tick; [`safety`], [`handshake`], [`streams`] and
-//! [`gcs`] live in `xnav-logic`, which cannot reach I/O; MAVLink encoding is
+//! Logic ([`ticker`], [`control`]'s tick; [`xnav_logic::safety`], [`xnav_logic::handshake`],
+//! [`xnav_logic::streams`] and [`xnav_logic::gcs`] live in `xnav-logic`, which cannot reach
+//! I/O and is imported by its own name; MAVLink encoding is
 //! `xnav_proto::mav`, shared with the harness) is written against the small traits in
 //! [`hw`] and plain data; the I/O lives beside it ([`link`] on tokio, [`depth`] producer
 //! threads, the [`recording`] thread) and meets the 60 Hz loop only through the
@@ -21,6 +22,3 @@ pub mod sched;
 pub mod sdnotify;
 pub mod slots;
 pub mod ticker;
-
-/// The decisions without I/O, from `xnav-logic` (re-exported under their old paths).
-pub use xnav_logic::{gcs, handshake, safety, streams};

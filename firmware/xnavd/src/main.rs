@@ -33,11 +33,11 @@ use xnav_policy::Policy;
 use xnav_proto::record::LogMeta;
 use xnav_proto::recorder::WriterOptions;
 
+use xnav_logic::gcs::Gcs;
+use xnav_logic::handshake::Handshake;
 use xnavd::config::{Config, DepthKind};
 use xnavd::control::{ControlLoop, LoopParts};
 use xnavd::depth::{self, SlotSource, WatchdogHandle};
-use xnavd::gcs::Gcs;
-use xnavd::handshake::Handshake;
 use xnavd::hw::{Clock, MavLink, MonotonicClock};
 use xnavd::recording::{Recorder, RecorderOptions};
 use xnavd::sdnotify::{spawn_watchdog_feeder, LoopHeartbeat, Notifier};
@@ -49,7 +49,7 @@ use xnav_logic::handback::{hand_back, HandBackOutcome, HandBackShare};
 struct ExitPath {
     link: MavLink,
     share: Arc<HandBackShare>,
-    cfg: xnavd::handshake::HandshakeConfig,
+    cfg: xnav_logic::handshake::HandshakeConfig,
     done: AtomicBool,
 }
 

@@ -7,11 +7,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use common::*;
+use xnav_logic::safety::Rule;
 use xnav_policy::Telemetry;
 use xnavd::config::{Config, FailsafeAction};
 use xnavd::control::{ControlLoop, TickOutcome};
 use xnavd::hw::{Clock, MockClock, MonotonicClock};
-use xnavd::safety::Rule;
 use xnavd::ticker::Ticker;
 
 type Loop = ControlLoop<MockClock, FakeCamera<MockClock>, FakeLink>;

@@ -14,8 +14,8 @@ use std::time::{Duration, Instant};
 use link_common::*;
 use mavlink::dialects::common::*;
 use mavlink::{MavHeader, MavlinkReader, SigningData};
+use xnav_logic::handshake::{Engage, Flavour, Handshake, HandshakeConfig, ReadyMode};
 use xnav_proto::mav::OutFrame;
-use xnavd::handshake::{Engage, Flavour, Handshake, HandshakeConfig, ReadyMode};
 use xnavd::link::{self, mono_us, LinkConfig, SigningConfig};
 
 #[derive(Clone, Copy, PartialEq)]

@@ -1,9 +1,9 @@
 //! The safety supervisor's rules, one by one, with the daemon's configuration (the
 //! supervisor lives in `xnav-logic`; its settings come from `xnavd::config`).
 
+use xnav_logic::safety::*;
 use xnav_policy::{StateVec, Telemetry};
 use xnavd::config::{Config, FailsafeAction};
-use xnavd::safety::*;
 
 fn cfg() -> SafetyConfig {
     Config::default().safety_config()

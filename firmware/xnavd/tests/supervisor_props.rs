@@ -11,10 +11,12 @@ mod common;
 
 use common::*;
 use proptest::prelude::*;
+use xnav_logic::safety::{
+    Geofence, Limits, SafetyConfig, SafetyInput, Setpoint, Supervisor, Verdict,
+};
 use xnav_policy::{Telemetry, MAX_ACTIONS};
 use xnavd::config::{Config, FailsafeAction};
 use xnavd::hw::{Clock, MockClock};
-use xnavd::safety::{Geofence, Limits, SafetyConfig, SafetyInput, Setpoint, Supervisor, Verdict};
 use xnavd::ticker::Ticker;
 
 /// Any float, with the values that break arithmetic much more often than uniform bits
@@ -83,7 +85,7 @@ fn safety_config() -> impl Strategy<Value = SafetyConfig> {
                     min_rel_alt_m: lo,
                     max_rel_alt_m: hi,
                 }),
-                clearance: clearance.map(|d| xnavd::safety::ClearanceGuard {
+                clearance: clearance.map(|d| xnav_logic::safety::ClearanceGuard {
                     margin_m: d,
                     decel_m_s2: 2.5,
                     latency_s: 0.15,

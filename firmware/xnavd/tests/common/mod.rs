@@ -8,14 +8,14 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::Arc;
 
+use xnav_logic::gcs::Gcs;
+use xnav_logic::handshake::Handshake;
 use xnav_logic::ports::TickSink;
 use xnav_policy::{Policy, Telemetry};
 use xnav_proto::mav::{msg, Encoder, OutFrame};
 use xnav_proto::modes::px4;
 use xnavd::config::Config;
 use xnavd::control::{loop_settings, ControlLoop, LoopParts};
-use xnavd::gcs::Gcs;
-use xnavd::handshake::Handshake;
 use xnavd::hw::{Clock, DepthSource, FlightLink, FrameBuf};
 use xnavd::link::{ExtendedState, HeartbeatInfo, RcChannels, VehicleSnapshot};
 use xnavd::recording::RecorderTx;
@@ -329,8 +329,8 @@ pub const HANDOVER_CHANNEL: u8 = 8;
 /// requested from POSCTL once the hand-over switch flips high.
 pub fn test_config() -> Config {
     let mut c = Config::default();
-    c.handshake.engage = xnavd::handshake::Engage::Request;
-    c.handshake.ready_modes = vec![xnavd::handshake::ReadyMode::Posctl];
+    c.handshake.engage = xnav_logic::handshake::Engage::Request;
+    c.handshake.ready_modes = vec![xnav_logic::handshake::ReadyMode::Posctl];
     c.handshake.handover_switch_channel = HANDOVER_CHANNEL;
     c
 }
