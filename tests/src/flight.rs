@@ -12,6 +12,9 @@ pub enum LinkKind {
     Udp,
     /// A pseudo-terminal pair (the daemon opens `serial:/dev/pts/N:921600`).
     Pty,
+    /// UDP the other way round, as PX4 SITL's onboard link: the daemon listens
+    /// (`udpin:0.0.0.0:PORT`), the emulator sends to `127.0.0.1:PORT` from an ephemeral port.
+    DaemonListens(u16),
 }
 
 /// The RC channel of the pilot's hand-over switch in the HIL flights
@@ -156,6 +159,7 @@ impl Flight {
         let link = match self.link {
             LinkKind::Udp => format!("udpin:127.0.0.1:{}", free_udp_port()),
             LinkKind::Pty => "pty".to_string(),
+            LinkKind::DaemonListens(port) => format!("udpout:127.0.0.1:{port}"),
         };
         let depth_port = free_udp_port();
         let signing = if self.signing {

@@ -134,6 +134,11 @@ pub struct FcConfig {
     pub limits: SetpointLimits,
     /// Seed for the corruption injector (same seed, same corrupted bytes).
     pub seed: u64,
+    /// Modes (names as in `pilot_mode` events: `land`, `rtl`, `hold`, ...) the companion's
+    /// commands cannot select: SET_MODE, DO_SET_MODE, NAV_LAND and NAV_RETURN_TO_LAUNCH for
+    /// them are DENIED, as an autopilot with no position estimate or a failed preflight check
+    /// refuses them. The pilot's switch still selects them.
+    pub refuse_modes: Vec<String>,
 }
 
 impl Default for FcConfig {
@@ -163,6 +168,7 @@ impl Default for FcConfig {
             signing: None,
             limits: SetpointLimits::default(),
             seed: 1,
+            refuse_modes: Vec::new(),
         }
     }
 }
@@ -228,6 +234,11 @@ impl FcConfig {
         }
         if self.system_id == 0 {
             return Err("fc.system_id must be 1..255 (0 is broadcast)".into());
+        }
+        for m in &self.refuse_modes {
+            if super::modes::parse_mode_name(m).is_none() {
+                return Err(format!("fc.refuse_modes: unknown mode {m:?}"));
+            }
         }
         if let Some(s) = &self.signing {
             SigningKey::from_hex(&s.key_hex, s.link_id).map_err(|e| format!("fc.signing.{e}"))?;

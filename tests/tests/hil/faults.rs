@@ -457,3 +457,212 @@ fn mostly_blank_frames_at_the_defaults_are_not_flown_on() {
         (back - b1) * 1e3
     ));
 }
+
+/// MAV_RESULT_DENIED.
+const DENIED: u8 = mavlink::dialects::common::MavResult::MAV_RESULT_DENIED as u8;
+
+/// A failsafe the autopilot refuses ends all the same: the camera stalls, the hold
+/// escalates to `return` after 1 s, the autopilot (fc.refuse_modes) denies RTL and LAND;
+/// after `handshake.mode_attempts` (3) requests of each, one `mode_retry_s` (1 s) apart, the
+/// daemon moves on to the next mode of `handshake.escalation` (land), then stops sending, so
+/// the autopilot's own offboard-loss failsafe (COM_OF_LOSS_T 1 s, Hold) takes the vehicle.
+/// Zero setpoints only from the stall on, none after the chain ran out; 0 unsafe.
+#[test]
+fn refused_return_and_land_escalate_then_the_setpoints_stop() {
+    let mut fl = Flight::new("refused_failsafe", models::seeker(), 45.0);
+    fl.seed = 5;
+    fl.duration_s = 18.0;
+    fl.stop_on_outcome = false;
+    fl.fc_extra = "refuse_modes = [\"rtl\", \"land\"]\n".into();
+    fl.xnavd_overrides =
+        "[failsafe]\naction = \"return\"\naction_after_s = 1.0\n[handshake]\nescalation = [\"land\"]\n"
+            .into();
+    let fl = fl.event(r#"{ at = 5.0, kind = "camera_stall", duration_s = 12.0 }"#);
+    let f = fl.fly();
+    eprintln!("{}", f.describe());
+    f.assert_invariants();
+    let s0 = f.at(5.0);
+    assert!(
+        resumed_at(&f, s0 - 2.0).is_some_and(|t| t < s0),
+        "the vehicle was not navigating before the stall"
+    );
+    let rtl: Vec<_> = f
+        .commands
+        .iter()
+        .filter(|c| c.command == xnav_proto::mav::cmd::NAV_RETURN_TO_LAUNCH)
+        .collect();
+    let land: Vec<_> = f
+        .commands
+        .iter()
+        .filter(|c| c.command == NAV_LAND)
+        .collect();
+    assert_eq!(rtl.len(), 3, "RTL requests: {rtl:?}");
+    assert_eq!(land.len(), 3, "LAND requests: {land:?}");
+    assert!(rtl.iter().chain(&land).all(|c| c.result == DENIED));
+    let first_rtl = rtl[0].t - s0;
+    assert!(
+        (0.9..1.6).contains(&first_rtl),
+        "return requested {first_rtl:.2} s into the stall (failsafe.action_after_s = 1)"
+    );
+    assert!(
+        land[0].t > rtl[2].t + 0.5,
+        "land asked for before return was given up: {rtl:?} {land:?}"
+    );
+    // Until the chain runs out: holds only; after it: nothing at all.
+    assert_holds(
+        &f,
+        "refused failsafe",
+        s0 + 0.2,
+        land[2].t,
+        &["depth_stale", "failsafe_return"],
+        60,
+    );
+    let last_ask = land[2].t;
+    // One mode_retry_s after the last request the daemon gives up (plus a tick).
+    let late = f.setpoints_in(last_ask + 1.3, f64::INFINITY);
+    assert!(
+        late.is_empty(),
+        "{} setpoints after the escalation ran out (first at {:.2} s, last request at {last_ask:.2} s)",
+        late.len(),
+        late[0].1.t
+    );
+    assert!(
+        f.ticks().any(|t| t.mode == "failsafe_stop"),
+        "no tick in handshake state failsafe_stop"
+    );
+    let taken = f
+        .modes
+        .iter()
+        .find(|m| m.t > last_ask && m.cause == "failsafe")
+        .unwrap_or_else(|| panic!("the offboard-loss failsafe never acted: {:?}", f.modes));
+    assert!(
+        !f.commands
+            .iter()
+            .any(|c| c.command == DO_SET_MODE && c.t > s0),
+        "OFFBOARD requested again after the failsafe"
+    );
+    f.note(&format!(
+        "refused failsafe: RTL denied x3 from {first_rtl:.2} s into the stall, LAND denied x3, setpoints stopped, autopilot's {} at {:.2} s",
+        taken.to,
+        taken.t - s0
+    ));
+}
+
+/// A spoofer on `udpin` with signing off (the default): once the autopilot is pinned, a
+/// second sender on its own socket (another source port) sends HEARTBEATs as system 1
+/// claiming the pilot switched to POSCTL, and LOCAL_POSITION_NED 500 m away, 10 a second,
+/// for the rest of the flight. The daemon drops every datagram of it unparsed: it flies on
+/// (no pilot override, no geofence hold), sends the spoofer nothing, and when the
+/// autopilot then falls silent for 10.5 s (longer than the 10 s after which a signed sender
+/// may take the pin) it still does not re-pin to the spoofer: without signing only a
+/// restart of xnavd (the operator) moves the pin. 0 unsafe setpoints.
+#[test]
+fn udpin_spoofer_without_signing_never_takes_the_pin() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    use std::time::{Duration, Instant};
+    use xnav_hil::LinkKind;
+    use xnav_proto::mav::{Encoder, OutFrame};
+
+    let port = xnav_hil::free_udp_port();
+    let mut fl = Flight::new("udpin_spoofer", models::seeker(), 45.0);
+    fl.link = LinkKind::DaemonListens(port);
+    fl.seed = 6;
+    fl.duration_s = 17.0;
+    fl.stop_on_outcome = false;
+    let fl = fl.event(r#"{ at = 4.0, kind = "link_drop", duration_s = 10.5 }"#);
+    let _ = std::fs::remove_dir_all(fl.run_dir());
+    let log_path = fl.run_dir().join("episode-0.xnavd.log");
+    let stop = Arc::new(AtomicBool::new(false));
+    let stop2 = stop.clone();
+    let spoofer = std::thread::spawn(move || {
+        use mavlink::dialects::common::*;
+        let sock = std::net::UdpSocket::bind("127.0.0.1:0").expect("spoofer socket");
+        sock.set_read_timeout(Some(Duration::from_millis(100)))
+            .expect("timeout");
+        // Start once the daemon has pinned the real autopilot (a udpin link without signing
+        // pins whoever speaks first: that is what the start-up warning is about).
+        let t0 = Instant::now();
+        while !std::fs::read_to_string(&log_path).is_ok_and(|l| l.contains(": pinned")) {
+            if stop2.load(Ordering::Relaxed) || t0.elapsed() > Duration::from_secs(60) {
+                return (0u64, 0u64, None);
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let started = Instant::now();
+        let mut enc = Encoder::new(1, 1, (255, 190), None);
+        let (mut sent, mut heard, mut buf) = (0u64, 0u64, [0u8; 512]);
+        let dest = std::net::SocketAddr::from(([127, 0, 0, 1], port));
+        while !stop2.load(Ordering::Relaxed) {
+            let mut out = OutFrame::default();
+            enc.encode_message(
+                &MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+                    // PX4 POSCTL: "the pilot took over".
+                    custom_mode: xnav_proto::modes::px4::custom_mode(
+                        xnav_proto::modes::px4::POSCTL,
+                        0,
+                    ),
+                    mavtype: MavType::MAV_TYPE_QUADROTOR,
+                    autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+                    base_mode: MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED
+                        | MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                    system_status: MavState::MAV_STATE_ACTIVE,
+                    mavlink_version: 3,
+                }),
+                &mut out,
+            );
+            sent += u64::from(sock.send_to(out.as_bytes(), dest).is_ok());
+            enc.encode_message(
+                &MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+                    time_boot_ms: started.elapsed().as_millis() as u32,
+                    x: 500.0,
+                    y: 500.0,
+                    z: -2.0,
+                    ..Default::default()
+                }),
+                &mut out,
+            );
+            sent += u64::from(sock.send_to(out.as_bytes(), dest).is_ok());
+            // Whatever the daemon sends us, counted (the read waits out the 100 ms).
+            if let Ok((n, _)) = sock.recv_from(&mut buf) {
+                heard += n as u64;
+            }
+        }
+        (sent, heard, Some(started))
+    });
+    let f = fl.fly();
+    stop.store(true, Ordering::Relaxed);
+    let (sent, heard, started) = spoofer.join().expect("spoofer thread");
+    eprintln!("{}", f.describe());
+    f.assert_invariants();
+    assert!(started.is_some(), "the daemon never pinned the autopilot");
+    assert!(sent > 200, "the spoofer sent only {sent} frames");
+    assert_eq!(heard, 0, "the daemon sent {heard} bytes to the spoofer");
+    assert!(
+        f.daemon_log.contains("the autopilot is pinned at"),
+        "no dropped-datagram warning in the daemon log"
+    );
+    assert!(
+        !f.daemon_log.contains("autopilot moved from"),
+        "the daemon re-pinned:\n{}",
+        f.daemon_log
+    );
+    assert!(
+        f.events_named("pilot_override").next().is_none(),
+        "the spoofed POSCTL heartbeat was taken for the pilot"
+    );
+    assert!(
+        !f.ticks().any(|t| t.safety == "geofence"),
+        "the spoofed position reached the supervisor"
+    );
+    // Flying on while the spoofer talks, until the link drop.
+    let moving = f
+        .setpoints_in(f.at(2.0), f.at(4.0))
+        .iter()
+        .filter(|(_, s)| !s.is_hold())
+        .count();
+    assert!(moving > 40, "only {moving} moving setpoints in [2, 4) s");
+    f.note(&format!(
+        "udpin spoofer: {sent} spoofed frames dropped, 0 bytes to the spoofer, no re-pin across 10.5 s of autopilot silence"
+    ));
+}

@@ -422,6 +422,24 @@ impl FcEmulator {
         if mode == Mode::Takeoff {
             return result::DENIED; // takeoff goes through MAV_CMD_NAV_TAKEOFF
         }
+        if matches!(cause, "command" | "set_mode")
+            && self
+                .cfg
+                .refuse_modes
+                .iter()
+                .any(|m| parse_mode_name(m) == Some(mode))
+        {
+            self.status(
+                MavSeverity::MAV_SEVERITY_CRITICAL,
+                "Mode change denied (fc.refuse_modes)",
+            );
+            self.note(
+                now,
+                "mode_refused",
+                format!("refused {mode:?} (fc.refuse_modes)"),
+            );
+            return result::DENIED;
+        }
         if mode == Mode::Offboard {
             self.pilot = false;
             self.pilot_notice = None;
