@@ -5,9 +5,82 @@ use super::graph::*;
 use super::*;
 use crate::kernels::{wino_weights, WINO_POS};
 
-/// Match the whole graph against the paper actor and extract its weights.
+/// Match the whole graph against the paper actor and extract its weights: the inputs and
+/// the output, the optional depth gain, three conv blocks, the global average pool, the
+/// concat with the state, the three linear layers; a node left over is refused.
 pub(super) fn match_actor(g: &pb::GraphProto) -> Result<Box<Weights>, String> {
     let mut w = Walk::new(g)?;
+    let (depth_in, state_in, set) = match_io(g)?;
+    let mut cur = depth_in.name.clone();
+    let depth_gain = match_depth_gain(&mut w, &mut cur)?;
+    let mut conv_w: Vec<Vec<f32>> = Vec::new();
+    let mut conv_b: Vec<Vec<f32>> = Vec::new();
+    let sizes = [
+        (DEPTH_H, DEPTH_W),
+        (DEPTH_H / 2, DEPTH_W / 2),
+        (CAM_H, CAM_W),
+    ];
+    for (block, &(h, wd)) in sizes.iter().enumerate() {
+        let (wt, b) = conv_block(&mut w, &mut cur, block, h, wd)?;
+        conv_w.push(wt);
+        conv_b.push(b);
+    }
+    let concat = pool_to_concat(&mut w, &mut cur)?;
+    let scur = state_path(&mut w, state_in, concat)?;
+    let axis = attr_i(concat, "axis", 1);
+    if !(axis == 1 || axis == -1) || concat.input != [cur.clone(), scur] {
+        return Err(format!(
+            "other graph shape: {} must join [CNN features, state] on axis 1 (found inputs {:?}, axis {axis})",
+            desc(concat),
+            concat.input
+        ));
+    }
+    cur = first_out(concat)?;
+    let mut fc_w: Vec<Vec<f32>> = Vec::new();
+    let mut fc_b: Vec<Vec<f32>> = Vec::new();
+    for (i, (fin, fout)) in [
+        (HEAD_INPUTS, HIDDEN1),
+        (HIDDEN1, HIDDEN2),
+        (HIDDEN2, set.len()),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let (wt, b) = linear(&mut w, &mut cur, fin, fout, i + 1)?;
+        fc_w.push(wt);
+        fc_b.push(b);
+        let n = w.next(&mut cur, if i < 2 { "Relu" } else { "Tanh" })?;
+        expect_op(
+            n,
+            &[if i < 2 { "Relu" } else { "Tanh" }],
+            if i < 2 { "a ReLU" } else { "the output Tanh" },
+        )?;
+        cur = first_out(n)?;
+    }
+    // Trailing Identity nodes up to the graph output.
+    if cur != g.output[0].name {
+        let n = w.next(&mut cur, "the graph output")?;
+        return Err(format!(
+            "other graph shape: {} after the output Tanh",
+            desc(n)
+        ));
+    }
+    if let Some(i) = w.used.iter().position(|u| !u) {
+        return Err(format!(
+            "other graph shape: {} is not part of the paper actor",
+            desc(w.nodes[i])
+        ));
+    }
+    Ok(pack_weights(
+        &conv_w, &conv_b, &fc_w, &fc_b, depth_gain, set,
+    ))
+}
+
+/// The graph's data inputs (depth, state: by name when the exporter kept them, else by
+/// rank) and its one output, whose width says the action set.
+fn match_io(
+    g: &pb::GraphProto,
+) -> Result<(&pb::ValueInfoProto, &pb::ValueInfoProto, ActionSet), String> {
     let inits: std::collections::HashSet<&str> =
         g.initializer.iter().map(|t| t.name.as_str()).collect();
     let inputs: Vec<&pb::ValueInfoProto> = g
@@ -22,7 +95,6 @@ pub(super) fn match_actor(g: &pb::GraphProto) -> Result<Box<Weights>, String> {
             inputs.len()
         ));
     }
-    // By name when the exporter kept them, else by rank.
     let (depth_in, state_in) = {
         let by_name = |n: &str| inputs.iter().find(|i| i.name == n).copied();
         match (by_name("depth"), by_name("state")) {
@@ -70,105 +142,110 @@ pub(super) fn match_actor(g: &pb::GraphProto) -> Result<Box<Weights>, String> {
         }
     };
     check_io(&g.output[0], &[1, set.len() as i64], "output")?;
+    Ok((depth_in, state_in, set))
+}
 
-    let mut cur = depth_in.name.clone();
-    let depth_gain = match_depth_gain(&mut w, &mut cur)?;
-    let mut conv_w: Vec<Vec<f32>> = Vec::new();
-    let mut conv_b: Vec<Vec<f32>> = Vec::new();
-    let sizes = [
-        (DEPTH_H, DEPTH_W),
-        (DEPTH_H / 2, DEPTH_W / 2),
-        (CAM_H, CAM_W),
-    ];
-    for (block, &(h, wd)) in sizes.iter().enumerate() {
-        let cin = if block == 0 { 1 } else { C };
-        let n = w.next(&mut cur, &format!("conv {}", block + 1))?;
-        expect_op(
-            n,
-            &["Conv"],
-            &format!("conv {} (3x3, 8 channels)", block + 1),
-        )?;
-        let ks = attr_ints(n, "kernel_shape").unwrap_or_else(|| vec![3, 3]);
-        let pads = attr_ints(n, "pads").unwrap_or_else(|| vec![0, 0, 0, 0]);
-        let strides = attr_ints(n, "strides").unwrap_or_else(|| vec![1, 1]);
-        let dil = attr_ints(n, "dilations").unwrap_or_else(|| vec![1, 1]);
-        let group = attr_i(n, "group", 1);
-        let auto_pad = attr(n, "auto_pad")
-            .map(|a| String::from_utf8_lossy(&a.s).into_owned())
-            .unwrap_or_default();
-        let pad_ok = pads == [1, 1, 1, 1]
-            || ((auto_pad == "SAME_UPPER" || auto_pad == "SAME_LOWER")
-                && pads.iter().all(|&p| p == 0));
-        if ks != [3, 3] || !pad_ok || strides != [1, 1] || dil != [1, 1] || group != 1 {
-            return Err(format!(
-                "other graph shape: {} has kernel {ks:?} pads {pads:?} strides {strides:?} dilations {dil:?} group {group}, expected 3x3, pad 1, stride 1",
-                desc(n)
-            ));
-        }
-        if n.input.first() != Some(&cur) {
-            return Err(format!(
-                "other graph shape: {} does not take {cur:?} as data",
-                desc(n)
-            ));
-        }
-        conv_w.push(w.floats(n, 1, "weight", &[C, cin, 3, 3])?);
-        conv_b.push(if n.input.get(2).is_some_and(|s| !s.is_empty()) {
-            w.floats(n, 2, "bias", &[C])?
-        } else {
-            vec![0.0; C]
-        });
-        cur = first_out(n)?;
-        let n = w.next(&mut cur, "Relu")?;
-        expect_op(n, &["Relu"], &format!("the ReLU of conv {}", block + 1))?;
-        cur = first_out(n)?;
-        let n = w.next(&mut cur, "MaxPool")?;
-        expect_op(
-            n,
-            &["MaxPool"],
-            &format!("max-pool {} (2x2 stride 2)", block + 1),
-        )?;
-        let ks = attr_ints(n, "kernel_shape").unwrap_or_default();
-        let strides = attr_ints(n, "strides").unwrap_or_else(|| vec![1, 1]);
-        let pads = attr_ints(n, "pads").unwrap_or_else(|| vec![0, 0, 0, 0]);
-        let dil = attr_ints(n, "dilations").unwrap_or_else(|| vec![1, 1]);
-        let ceil = attr_i(n, "ceil_mode", 0);
-        let auto_pad = attr(n, "auto_pad")
-            .map(|a| String::from_utf8_lossy(&a.s).into_owned())
-            .unwrap_or_default();
-        if ks != [2, 2]
-            || strides != [2, 2]
-            || pads.iter().any(|&p| p != 0)
-            || dil != [1, 1]
-            || !(auto_pad.is_empty() || auto_pad == "NOTSET")
-        {
-            return Err(format!(
-                "other graph shape: {} has kernel {ks:?} strides {strides:?} pads {pads:?}, expected 2x2 stride 2 no padding",
-                desc(n)
-            ));
-        }
-        // Output size must be the ceil one (equal to floor when the size is even).
-        let out = |s: usize| if ceil != 0 { s.div_ceil(2) } else { s / 2 };
-        if out(h) != h.div_ceil(2) || out(wd) != wd.div_ceil(2) {
-            return Err(format!(
-                "other graph shape: {} pools {h}x{wd} to {}x{} (ceil_mode {ceil}), the paper actor pools to {}x{} (ceil_mode 1)",
-                desc(n),
-                out(h),
-                out(wd),
-                h.div_ceil(2),
-                wd.div_ceil(2)
-            ));
-        }
-        if n.output.len() > 1 && n.output[1..].iter().any(|o| !o.is_empty()) {
-            return Err(format!(
-                "other graph shape: {} also outputs indices",
-                desc(n)
-            ));
-        }
-        cur = first_out(n)?;
+/// Conv block `block` (0-based) on an `h` x `wd` input: a 3x3 'same' Conv with 8 output
+/// channels, its ReLU and a 2x2 stride-2 ceil-mode MaxPool; returns the conv's weight
+/// (ONNX `[out][in][ky][kx]`) and bias (zeros when the file has none).
+fn conv_block(
+    w: &mut Walk<'_>,
+    cur: &mut String,
+    block: usize,
+    h: usize,
+    wd: usize,
+) -> Result<(Vec<f32>, Vec<f32>), String> {
+    let cin = if block == 0 { 1 } else { C };
+    let n = w.next(cur, &format!("conv {}", block + 1))?;
+    expect_op(
+        n,
+        &["Conv"],
+        &format!("conv {} (3x3, 8 channels)", block + 1),
+    )?;
+    let ks = attr_ints(n, "kernel_shape").unwrap_or_else(|| vec![3, 3]);
+    let pads = attr_ints(n, "pads").unwrap_or_else(|| vec![0, 0, 0, 0]);
+    let strides = attr_ints(n, "strides").unwrap_or_else(|| vec![1, 1]);
+    let dil = attr_ints(n, "dilations").unwrap_or_else(|| vec![1, 1]);
+    let group = attr_i(n, "group", 1);
+    let auto_pad = attr(n, "auto_pad")
+        .map(|a| String::from_utf8_lossy(&a.s).into_owned())
+        .unwrap_or_default();
+    let pad_ok = pads == [1, 1, 1, 1]
+        || ((auto_pad == "SAME_UPPER" || auto_pad == "SAME_LOWER") && pads.iter().all(|&p| p == 0));
+    if ks != [3, 3] || !pad_ok || strides != [1, 1] || dil != [1, 1] || group != 1 {
+        return Err(format!(
+            "other graph shape: {} has kernel {ks:?} pads {pads:?} strides {strides:?} dilations {dil:?} group {group}, expected 3x3, pad 1, stride 1",
+            desc(n)
+        ));
     }
+    if n.input.first() != Some(&*cur) {
+        return Err(format!(
+            "other graph shape: {} does not take {cur:?} as data",
+            desc(n)
+        ));
+    }
+    let weight = w.floats(n, 1, "weight", &[C, cin, 3, 3])?;
+    let bias = if n.input.get(2).is_some_and(|s| !s.is_empty()) {
+        w.floats(n, 2, "bias", &[C])?
+    } else {
+        vec![0.0; C]
+    };
+    *cur = first_out(n)?;
+    let n = w.next(cur, "Relu")?;
+    expect_op(n, &["Relu"], &format!("the ReLU of conv {}", block + 1))?;
+    *cur = first_out(n)?;
+    let n = w.next(cur, "MaxPool")?;
+    expect_op(
+        n,
+        &["MaxPool"],
+        &format!("max-pool {} (2x2 stride 2)", block + 1),
+    )?;
+    let ks = attr_ints(n, "kernel_shape").unwrap_or_default();
+    let strides = attr_ints(n, "strides").unwrap_or_else(|| vec![1, 1]);
+    let pads = attr_ints(n, "pads").unwrap_or_else(|| vec![0, 0, 0, 0]);
+    let dil = attr_ints(n, "dilations").unwrap_or_else(|| vec![1, 1]);
+    let ceil = attr_i(n, "ceil_mode", 0);
+    let auto_pad = attr(n, "auto_pad")
+        .map(|a| String::from_utf8_lossy(&a.s).into_owned())
+        .unwrap_or_default();
+    if ks != [2, 2]
+        || strides != [2, 2]
+        || pads.iter().any(|&p| p != 0)
+        || dil != [1, 1]
+        || !(auto_pad.is_empty() || auto_pad == "NOTSET")
+    {
+        return Err(format!(
+            "other graph shape: {} has kernel {ks:?} strides {strides:?} pads {pads:?}, expected 2x2 stride 2 no padding",
+            desc(n)
+        ));
+    }
+    // Output size must be the ceil one (equal to floor when the size is even).
+    let out = |s: usize| if ceil != 0 { s.div_ceil(2) } else { s / 2 };
+    if out(h) != h.div_ceil(2) || out(wd) != wd.div_ceil(2) {
+        return Err(format!(
+            "other graph shape: {} pools {h}x{wd} to {}x{} (ceil_mode {ceil}), the paper actor pools to {}x{} (ceil_mode 1)",
+            desc(n),
+            out(h),
+            out(wd),
+            h.div_ceil(2),
+            wd.div_ceil(2)
+        ));
+    }
+    if n.output.len() > 1 && n.output[1..].iter().any(|o| !o.is_empty()) {
+        return Err(format!(
+            "other graph shape: {} also outputs indices",
+            desc(n)
+        ));
+    }
+    *cur = first_out(n)?;
+    Ok((weight, bias))
+}
 
-    // Global average pool: GlobalAveragePool, or ReduceMean over H, W; then flatten to [1, 8].
-    let n = w.next(&mut cur, "global average pool")?;
+/// The global average pool (GlobalAveragePool, a global AveragePool or ReduceMean over H,
+/// W) and the shape-only nodes after it, up to the Concat it feeds, which is returned; the
+/// features must reach it as `[1, 8]`.
+fn pool_to_concat<'a>(w: &mut Walk<'a>, cur: &mut String) -> Result<&'a NodeProto, String> {
+    let n = w.next(cur, "global average pool")?;
     expect_op(
         n,
         &["GlobalAveragePool", "ReduceMean", "AveragePool"],
@@ -215,20 +292,28 @@ pub(super) fn match_actor(g: &pb::GraphProto) -> Result<Box<Weights>, String> {
             }
         }
     };
-    cur = first_out(n)?;
-    let mut n = w.next(&mut cur, "Concat")?;
+    *cur = first_out(n)?;
+    let mut n = w.next(cur, "Concat")?;
     while n.op_type != "Concat" {
-        shape = reshape_like(&w, n, &shape)?;
-        cur = first_out(n)?;
-        n = w.next(&mut cur, "Concat")?;
+        shape = reshape_like(w, n, &shape)?;
+        *cur = first_out(n)?;
+        n = w.next(cur, "Concat")?;
     }
     if shape != [1, C as i64] {
         return Err(format!(
             "other graph shape: the CNN features reach the concat as {shape:?}, expected [1, 8]"
         ));
     }
-    let concat = n;
-    // The state path: the state input, through shape-only nodes, into the same Concat.
+    Ok(n)
+}
+
+/// The state path: from the state input through shape-only nodes into `concat`, arriving
+/// as `[1, 6]`; returns the tensor name that enters the concat.
+fn state_path(
+    w: &mut Walk<'_>,
+    state_in: &pb::ValueInfoProto,
+    concat: &NodeProto,
+) -> Result<String, String> {
     let mut scur = state_in.name.clone();
     let mut sshape = vec![1i64, STATE_LEN as i64];
     loop {
@@ -252,7 +337,7 @@ pub(super) fn match_actor(g: &pb::GraphProto) -> Result<Box<Weights>, String> {
         }
         w.used[*i] = true;
         if sn.op_type != "Identity" {
-            sshape = reshape_like(&w, sn, &sshape)?;
+            sshape = reshape_like(w, sn, &sshape)?;
         }
         scur = first_out(sn)?;
     }
@@ -261,52 +346,19 @@ pub(super) fn match_actor(g: &pb::GraphProto) -> Result<Box<Weights>, String> {
             "other graph shape: the state reaches the concat as {sshape:?}, expected [1, 6]"
         ));
     }
-    let axis = attr_i(concat, "axis", 1);
-    if !(axis == 1 || axis == -1) || concat.input != [cur.clone(), scur.clone()] {
-        return Err(format!(
-            "other graph shape: {} must join [CNN features, state] on axis 1 (found inputs {:?}, axis {axis})",
-            desc(concat),
-            concat.input
-        ));
-    }
-    cur = first_out(concat)?;
+    Ok(scur)
+}
 
-    let mut fc_w: Vec<Vec<f32>> = Vec::new();
-    let mut fc_b: Vec<Vec<f32>> = Vec::new();
-    for (i, (fin, fout)) in [
-        (HEAD_INPUTS, HIDDEN1),
-        (HIDDEN1, HIDDEN2),
-        (HIDDEN2, set.len()),
-    ]
-    .into_iter()
-    .enumerate()
-    {
-        let (wt, b) = linear(&mut w, &mut cur, fin, fout, i + 1)?;
-        fc_w.push(wt);
-        fc_b.push(b);
-        let n = w.next(&mut cur, if i < 2 { "Relu" } else { "Tanh" })?;
-        expect_op(
-            n,
-            &[if i < 2 { "Relu" } else { "Tanh" }],
-            if i < 2 { "a ReLU" } else { "the output Tanh" },
-        )?;
-        cur = first_out(n)?;
-    }
-    // Trailing Identity nodes up to the graph output.
-    if cur != g.output[0].name {
-        let n = w.next(&mut cur, "the graph output")?;
-        return Err(format!(
-            "other graph shape: {} after the output Tanh",
-            desc(n)
-        ));
-    }
-    if let Some(i) = w.used.iter().position(|u| !u) {
-        return Err(format!(
-            "other graph shape: {} is not part of the paper actor",
-            desc(w.nodes[i])
-        ));
-    }
-
+/// The matched weights in the kernels' layout (conv taps first, Winograd transforms of
+/// conv 2 and 3, linear rows as PyTorch's `[out][in]`).
+fn pack_weights(
+    conv_w: &[Vec<f32>],
+    conv_b: &[Vec<f32>],
+    fc_w: &[Vec<f32>],
+    fc_b: &[Vec<f32>],
+    depth_gain: Option<Box<DepthImage>>,
+    set: ActionSet,
+) -> Box<Weights> {
     let mut out = Box::new(Weights {
         conv1_w: [[0.0; C]; TAPS],
         conv1_b: [0.0; C],
@@ -354,7 +406,7 @@ pub(super) fn match_actor(g: &pb::GraphProto) -> Result<Box<Weights>, String> {
     out.fc1_b.copy_from_slice(&fc_b[0]);
     out.fc2_b.copy_from_slice(&fc_b[1]);
     out.fc3_b[..set.len()].copy_from_slice(&fc_b[2]);
-    Ok(out)
+    out
 }
 
 /// Shape-only nodes allowed between the pooled features and the concat (and on the state
