@@ -11,8 +11,9 @@
 //! 4. outside the geofence (radius and altitude band around home; the floor with a
 //!    [`FLOOR_HOLD_MARGIN_M`] margin) → hold;
 //! 5. clearance guard: the forward speed is held to what can still stop before the nearest
-//!    depth, keeping `d_min` (guard = v·t_lat + v²/2a + d_min, with the measured
-//!    frame-to-setpoint latency and the autopilot's braking deceleration); nearest depth
+//!    depth, keeping `d_min` (guard = v·(t_lat + lag) + v²/2a + d_min, with the measured
+//!    frame-to-setpoint latency, the autopilot's velocity-loop lag and its braking
+//!    deceleration); nearest depth
 //!    under `d_min` → no forward speed (turning and climbing stay allowed, so the policy can
 //!    get itself out);
 //! 6. clamp forward speed to `0..max_v_xy`, climb/descent and yaw rate to their limits;
@@ -109,24 +110,44 @@ pub struct ClearanceGuard {
     pub decel_m_s2: f32,
     /// From the depth frame's exposure to the autopilot acting on the setpoint (s).
     pub latency_s: f32,
+    /// The autopilot's velocity-loop time constant (s): a loop that brakes in proportion
+    /// to its speed error trails a falling command by about `lag_s` times its
+    /// deceleration, and flies `v * lag_s` more after a zero command.
+    pub lag_s: f32,
 }
 
 impl ClearanceGuard {
     /// Distance (m) an obstacle must be beyond to stop short of it, keeping `margin_m`,
-    /// from `v` m/s: v·t_lat + v²/(2a) + margin.
+    /// from `v` m/s: v·(t_lat + lag) + v²/(2a) + margin.
     pub fn guard_m(&self, v: f32) -> f32 {
         let v = v.max(0.0);
-        v * self.latency_s + v * v / (2.0 * self.decel_m_s2) + self.margin_m
+        v * (self.latency_s + self.lag_s) + v * v / (2.0 * self.decel_m_s2) + self.margin_m
     }
 
-    /// The highest speed (m/s) that still stops before `d` m, keeping the margin (0 when
-    /// `d` is within the margin or not a number).
+    /// The highest speed (m/s) whose guard distance is within `d` m (0 when `d` is within
+    /// the margin or not a number).
     pub fn max_speed(&self, d: f32) -> f32 {
-        let s = d - self.margin_m;
+        self.speed_within(d - self.margin_m, self.latency_s + self.lag_s)
+    }
+
+    /// The forward speed (m/s) to command `d` m from an obstacle while flying `flying`
+    /// m/s: what still stops, with the latency and the braking deceleration, within what is
+    /// left after the velocity loop's lag has been flown out (`d - flying * lag_s`). With
+    /// the loop's own time constant as `lag_s` the approach to the margin has no
+    /// overshoot (both poles of the closed loop are real), where the cap from `d` alone
+    /// lets a proportional loop trail it into the margin.
+    pub fn cap(&self, d: f32, flying: f32) -> f32 {
+        let s = d - self.margin_m - flying.max(0.0) * self.lag_s;
+        self.speed_within(s, self.latency_s)
+    }
+
+    /// The speed that stops within `s` m after `t` s at constant speed, braking at the
+    /// deceleration (0 when `s` is not positive or not a number).
+    fn speed_within(&self, s: f32, t: f32) -> f32 {
         if s.is_nan() || s <= 0.0 {
             return 0.0;
         }
-        let (a, t) = (self.decel_m_s2, self.latency_s);
+        let a = self.decel_m_s2;
         (a * (-t + (t * t + 2.0 * s / a).sqrt())).max(0.0)
     }
 }
@@ -657,7 +678,7 @@ impl Supervisor {
                 let flying = (vn * vn + ve * ve).sqrt();
                 let need = g.guard_m(flying.max(sp.vx_fwd));
                 if d < need {
-                    let cap = g.max_speed(d);
+                    let cap = g.cap(d, flying);
                     if sp.vx_fwd > cap {
                         sp.vx_fwd = cap;
                         v = Verdict::new(Rule::Clearance, d, need);
@@ -673,6 +694,72 @@ impl Supervisor {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Distance to a wall at which a vehicle stops, flying at it at 4 m/s under the guard:
+    /// 30 Hz ticks (the camera's rate), each command acted on one tick later, and a
+    /// velocity loop that brakes in proportion to its error (1.8/s, PX4's
+    /// `MPC_XY_VEL_P_ACC`), at most at 3 m/s².
+    fn closest_approach(lag_s: f32) -> f32 {
+        let g = ClearanceGuard {
+            margin_m: 1.0,
+            decel_m_s2: 2.5,
+            latency_s: 0.15,
+            lag_s,
+        };
+        let (mut x, mut v, dt) = (20.0f32, 4.0f32, 0.001f32);
+        let (mut closest, mut pending, mut cmd) = (x, 4.0f32, 4.0f32);
+        for step in 0..20_000 {
+            if step % 33 == 0 {
+                cmd = pending;
+                pending = if x < g.guard_m(v.max(4.0)) {
+                    g.cap(x, v).min(4.0)
+                } else {
+                    4.0
+                };
+            }
+            v += (1.8 * (cmd - v)).clamp(-3.0, 3.0) * dt;
+            x -= v * dt;
+            closest = closest.min(x);
+        }
+        closest
+    }
+
+    #[test]
+    fn the_guard_allows_for_the_velocity_loops_lag() {
+        // Settles at the margin (the clearance kept) without passing it.
+        let with = closest_approach(1.0 / 1.8);
+        assert!(
+            with > 0.995,
+            "stopped {with:.4} m from the wall, margin 1 m"
+        );
+        assert!(
+            with < 1.2,
+            "stopped {with:.3} m from the wall: needlessly far"
+        );
+        // The cap from the distance alone lets the loop trail it into the wall (-0.34 m).
+        let without = closest_approach(0.0);
+        assert!(without < 0.5, "without the lag: {without:.3} m");
+    }
+
+    #[test]
+    fn guard_distance_and_max_speed_agree() {
+        let g = ClearanceGuard {
+            margin_m: 1.0,
+            decel_m_s2: 2.5,
+            latency_s: 0.15,
+            lag_s: 0.56,
+        };
+        // 4 m/s: 4 * 0.71 + 16 / 5 + 1 = 7.04 m.
+        assert!((g.guard_m(4.0) - 7.04).abs() < 1e-4);
+        for v in [0.5f32, 1.0, 2.0, 4.0, 8.0] {
+            assert!((g.max_speed(g.guard_m(v)) - v).abs() < 1e-3, "{v} m/s");
+            // Flying at the cap's own speed at its guard distance: the cap is that speed.
+            assert!((g.cap(g.guard_m(v), v) - v).abs() < 1e-3, "{v} m/s");
+        }
+        assert_eq!(g.cap(1.0, 0.0), 0.0);
+        assert_eq!(g.cap(f32::NAN, 1.0), 0.0);
+        assert_eq!(g.max_speed(0.5), 0.0);
+    }
 
     #[test]
     fn composed_sentence_keeps_the_policy_sentence_after_the_marker() {

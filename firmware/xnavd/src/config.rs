@@ -367,8 +367,8 @@ impl Default for GeofenceConfig {
 }
 
 /// `[clearance]`: the forward speed is held to what stops short of the nearest depth,
-/// keeping `d_min_m` (guard = v·latency + v²/(2·brake_decel) + d_min_m); nothing nearer
-/// than `d_min_m`, ever.
+/// keeping `d_min_m` (guard = v·(latency + velocity_lag) + v²/(2·brake_decel) + d_min_m);
+/// nothing nearer than `d_min_m`, ever.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ClearanceConfig {
@@ -382,6 +382,12 @@ pub struct ClearanceConfig {
     /// From the depth frame's exposure to the autopilot acting on the setpoint (s): the
     /// frame-to-setpoint latency the HIL measures plus the autopilot's reaction.
     pub latency_s: f32,
+    /// The autopilot's velocity-loop time constant (s): 1 / PX4 `MPC_XY_VEL_P_ACC`
+    /// (default 1.8: 0.56 s), 1 / ArduPilot `PSC_VELXY_P` (default 2: 0.5 s). A loop that
+    /// brakes in proportion to its speed error trails the guard's falling speed cap; the
+    /// guard allows for it (without, a blind 3.9 m/s run at a wall in the harness reached
+    /// the crash distance).
+    pub velocity_lag_s: f32,
     /// How far the camera sees obstacles reliably (m): the stopping distance at
     /// `limits.max_v_xy` must fit within it.
     pub sensor_range_m: f32,
@@ -394,6 +400,7 @@ impl Default for ClearanceConfig {
             d_min_m: 1.0,
             brake_decel_m_s2: 2.5,
             latency_s: 0.15,
+            velocity_lag_s: 0.56,
             sensor_range_m: 10.0,
         }
     }
@@ -406,6 +413,7 @@ impl ClearanceConfig {
             margin_m: self.d_min_m,
             decel_m_s2: self.brake_decel_m_s2,
             latency_s: self.latency_s,
+            lag_s: self.velocity_lag_s,
         }
     }
 }
@@ -703,6 +711,12 @@ impl Config {
         )?;
         range("clearance.latency_s", self.clearance.latency_s, 0.02, 1.0)?;
         range(
+            "clearance.velocity_lag_s",
+            self.clearance.velocity_lag_s,
+            0.0,
+            2.0,
+        )?;
+        range(
             "clearance.sensor_range_m",
             self.clearance.sensor_range_m,
             1.0,
@@ -719,8 +733,9 @@ impl Config {
             let need = self.clearance.guard().guard_m(v);
             if need > self.clearance.sensor_range_m {
                 bail!(
-                    "limits.max_v_xy: {v} m/s cannot stop within what the camera sees: {need:.1} m needed ({} s latency, braking at {} m/s², {} m clearance) > clearance.sensor_range_m {} m; the most is {:.1} m/s",
+                    "limits.max_v_xy: {v} m/s cannot stop within what the camera sees: {need:.1} m needed ({} s latency, {} s velocity lag, braking at {} m/s², {} m clearance) > clearance.sensor_range_m {} m; the most is {:.1} m/s",
                     self.clearance.latency_s,
+                    self.clearance.velocity_lag_s,
                     self.clearance.brake_decel_m_s2,
                     self.clearance.d_min_m,
                     self.clearance.sensor_range_m,
@@ -828,11 +843,12 @@ impl Config {
             },
             if self.clearance.enabled {
                 format!(
-                    "{} m kept; stops from {} m/s within {:.1} m ({} s, {} m/s²)",
+                    "{} m kept; stops from {} m/s within {:.1} m ({} s, lag {} s, {} m/s²)",
                     self.clearance.d_min_m,
                     self.limits.max_v_xy,
                     self.clearance.guard().guard_m(self.limits.max_v_xy),
                     self.clearance.latency_s,
+                    self.clearance.velocity_lag_s,
                     self.clearance.brake_decel_m_s2
                 )
             } else {

@@ -89,6 +89,7 @@ fn safety_config() -> impl Strategy<Value = SafetyConfig> {
                     margin_m: d,
                     decel_m_s2: 2.5,
                     latency_s: 0.15,
+                    lag_s: 0.56,
                 }),
                 // The hold limit (setpoints stop) is flown in HIL; here holds last forever so
                 // every tick's setpoint is checked.

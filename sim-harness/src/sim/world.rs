@@ -24,6 +24,9 @@ pub enum WorldKind {
     Trees,
     /// Ground only: the DeepSHAP reference view, and tests.
     Empty,
+    /// One wall across the straight line from start to goal, halfway (12 m wide, 8 m
+    /// tall, 0.4 m thick, standing on the ground): what a braking test flies into.
+    Wall,
 }
 
 impl WorldKind {
@@ -33,6 +36,7 @@ impl WorldKind {
             WorldKind::Stones => "stones",
             WorldKind::Trees => "trees",
             WorldKind::Empty => "empty",
+            WorldKind::Wall => "wall",
         }
     }
 }
@@ -44,8 +48,9 @@ impl std::str::FromStr for WorldKind {
             "stones" => Ok(WorldKind::Stones),
             "trees" => Ok(WorldKind::Trees),
             "empty" => Ok(WorldKind::Empty),
+            "wall" => Ok(WorldKind::Wall),
             _ => Err(format!(
-                "unknown world {s:?}: expected stones, trees or empty"
+                "unknown world {s:?}: expected stones, trees, empty or wall"
             )),
         }
     }
@@ -200,7 +205,7 @@ impl World {
         let base = match config.kind {
             WorldKind::Stones => 1.0,
             WorldKind::Trees => 0.6,
-            WorldKind::Empty => 0.0,
+            WorldKind::Empty | WorldKind::Wall => 0.0,
         };
         let count = ((base * config.density * area / 100.0).round() as usize).min(MAX_OBSTACLES);
         let half = 0.5 * config.size_m;
@@ -217,13 +222,21 @@ impl World {
                 let made: Vec<Obstacle> = match config.kind {
                     WorldKind::Stones => vec![stone(&mut rng, n, e)],
                     WorldKind::Trees => tree(&mut rng, n, e).to_vec(),
-                    WorldKind::Empty => Vec::new(),
+                    WorldKind::Empty | WorldKind::Wall => Vec::new(),
                 };
                 if made.iter().all(clear) {
                     obstacles.extend(made);
                     break;
                 }
             }
+        }
+        if config.kind == WorldKind::Wall {
+            let mid = 0.5 * (start + goal);
+            obstacles.push(Obstacle::Box {
+                center: [mid.x, mid.y, -WALL_HALF_M[2]],
+                half_extents: WALL_HALF_M,
+                rotation: Quat::from_rotation_z(bearing).to_array(),
+            });
         }
         let desc = WorldDesc {
             seed,
@@ -396,6 +409,9 @@ fn tree(rng: &mut ChaCha8Rng, n: f32, e: f32) -> [Obstacle; 2] {
         },
     ]
 }
+
+/// Half extents of the [`WorldKind::Wall`] box: along the path, across it, up (m).
+const WALL_HALF_M: [f32; 3] = [0.2, 6.0, 4.0];
 
 /// Wrap an angle to (-pi, pi].
 pub fn wrap_pi(a: f32) -> f32 {

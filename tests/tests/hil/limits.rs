@@ -213,3 +213,70 @@ fn px4_fence_floor_keeps_a_descending_policy_at_the_start_height() {
         nav.len()
     ));
 }
+
+/// The braking test: the blind sprinter (CNN zeroed, ~3.9 m/s straight at the goal) flies
+/// at a 12 m wide wall across its path 25 m out. The wall comes into the camera's 10 m
+/// range at full speed; the clearance guard (guard = v·t_lat + v²/2a + d_min) slows it
+/// down and stops it short: the closest approach stays outside the harness's crash
+/// distance (1 m) and within 0.2 m of the clearance kept, no contact. 0 unsafe setpoints.
+///
+/// The emulator's velocity loop (PX4 `MPC_XY_VEL_P_ACC` 1.8/s) brakes in proportion to
+/// its error, so the flown speed trails a falling cap; the guard takes its cap from the
+/// distance left after `clearance.velocity_lag_s` of flight (without that allowance, the
+/// same run reached the crash distance: closest 0.9965 m).
+#[test]
+fn px4_braking_at_full_speed_stops_short_of_a_wall() {
+    let mut fl = Flight::new("limit_braking", models::sprinter(), 50.0);
+    fl.world = "kind = \"wall\"\ngoal_distance_m = 50.0\nrandom_start_yaw = true".into();
+    fl.duration_s = 16.0;
+    fl.stop_on_outcome = true;
+    let f = fl.fly();
+    eprintln!("{}", f.describe());
+    f.assert_invariants();
+    assert_ne!(f.outcome(), "crash", "{}", f.describe());
+    let nav: Vec<_> = f.ticks().filter(|t| t.mode == "navigate").collect();
+    let speed = |t: &&xnav_proto::record::TickRecord| t.vel_ned[0].hypot(t.vel_ned[1]);
+    // The wall: the guard acting with the wall in the frame's centre, inside the range.
+    let at_wall = nav
+        .iter()
+        .rposition(|t| t.safety != "clearance")
+        .map(|i| i + 1)
+        .filter(|&i| i < nav.len())
+        .expect("the clearance guard never acted at the wall");
+    let top = nav[..at_wall].iter().map(speed).fold(0.0f32, f32::max);
+    assert!(
+        top > 3.5,
+        "only {top:.2} m/s before the guard acted at the wall: not a full-speed test"
+    );
+    // Where braking began: the first guard tick after the fastest one.
+    let fastest = nav[..at_wall]
+        .iter()
+        .enumerate()
+        .fold(
+            (0, 0.0f32),
+            |b, (i, t)| {
+                if speed(t) > b.1 {
+                    (i, speed(t))
+                } else {
+                    b
+                }
+            },
+        )
+        .0;
+    let first_guard = nav[fastest..]
+        .iter()
+        .position(|t| t.safety == "clearance")
+        .map_or(at_wall, |i| fastest + i);
+    let closest = f.summary["min_obstacle_m"].as_f64().unwrap_or(f64::NAN);
+    assert!(
+        closest > 1.0,
+        "closest approach to the wall {closest:.3} m (crash distance 1 m)"
+    );
+    // Stopped: the last second at the wall has no forward speed left.
+    let last = nav.last().expect("navigated");
+    assert!(speed(last) < 0.3, "still moving at {:.2} m/s", speed(last));
+    f.note(&format!(
+        "braking: {top:.2} m/s when the guard began to brake (nearest depth in the frame {:.1} m), closest approach {closest:.3} m (crash distance 1 m)",
+        nav[first_guard].depth_min_m
+    ));
+}

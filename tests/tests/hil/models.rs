@@ -9,6 +9,7 @@
 //!   is right, which is what the nominal flights are about (the random-weight test model
 //!   circles; it is not trained).
 //! - **diver**: the seeker with a descent bias (the fence floor's test).
+//! - **sprinter**: the seeker at full speed, blind (the braking test).
 //! - **poisoned**: the seeker plus a channel that overflows f32 at run time whenever the
 //!   camera sees anything (a 3e38 weight twice: finite weights, so the loader accepts
 //!   them), which the head turns into NaN actions (`0 * inf`). Its DeepSHAP reference is
@@ -178,6 +179,31 @@ pub fn diver() -> &'static Path {
         });
         set_meta(&mut m, &md);
         save(&m, "diver.onnx")
+    })
+}
+
+/// The seeker at full speed and blind (CNN zeroed): it turns towards the goal on the spot,
+/// then flies at ~3.9 m/s (`v_xy` 0..4) straight at it, whatever is in the way; only the
+/// supervisor's clearance guard can stop it (the braking test).
+pub fn sprinter() -> &'static Path {
+    static P: OnceLock<PathBuf> = OnceLock::new();
+    P.get_or_init(|| {
+        let mut m = load_test_actor();
+        let mut h = write_seeker(&mut m);
+        // v_xy = 4 (tanh(o0) + 1) / 2, o0 = 3 - 40 |xi| / 2pi: 3.98 m/s aimed, ~1.4 m/s at
+        // 30 deg off, nothing beyond ~50 deg.
+        let at3 = |o: usize, i: usize| o * FC3.1 + i;
+        h[4][at3(0, 4)] = 3.0;
+        h[4][at3(0, 0)] = -40.0;
+        h[4][at3(0, 1)] = -40.0;
+        set_head(&mut m, &h);
+        let mut md = meta(&m);
+        md["provenance"] = serde_json::json!({
+            "kind": "HIL test model: hand-set blind goal seeker at full speed, not trained",
+            "made_by": "tests/tests/hil/models.rs from models/test-actor.onnx"
+        });
+        set_meta(&mut m, &md);
+        save(&m, "sprinter.onnx")
     })
 }
 

@@ -174,3 +174,25 @@ fn wrap_pi_range() {
         assert!((k - k.round()).abs() < 1e-4, "{a} -> {w}");
     }
 }
+
+#[test]
+fn wall_world_stands_one_wall_across_the_path_halfway() {
+    let cfg = WorldConfig {
+        kind: WorldKind::Wall,
+        goal_distance_m: 40.0,
+        ..Default::default()
+    };
+    let w = World::generate(&cfg, 3).unwrap();
+    assert_eq!(w.obstacles().len(), 1);
+    assert_eq!("wall".parse::<WorldKind>(), Ok(WorldKind::Wall));
+    let p = &w.prims()[0];
+    let (s, g) = (w.start(), w.goal());
+    // In the way: the point halfway is inside it, start and goal are 20 m - 0.2 m from it.
+    assert!(p.distance(0.5 * (s + g)) <= 0.0);
+    for end in [s, g] {
+        assert!((p.distance(end) - 19.8).abs() < 1e-3, "{}", p.distance(end));
+    }
+    // 6 m to either side of the path, the way is clear.
+    let across = (g - s).normalize().cross(Vec3::Z);
+    assert!(p.distance(0.5 * (s + g) + 6.5 * across) > 0.4);
+}
