@@ -85,7 +85,7 @@ fn hil_px4_companion_flies_to_the_goal_with_camera_and_latency() {
     let hint = hil.daemon_link_address();
     let port: u16 = hint.rsplit(':').next().unwrap().parse().unwrap();
     let fc_addr: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
-    let run = std::thread::spawn(move || hil.run(Duration::from_secs(40), &mut || false).unwrap());
+    let run = std::thread::spawn(move || hil.run(Duration::from_secs(40), &mut |_| false).unwrap());
 
     // The camera side of the companion.
     let done = Arc::new(AtomicBool::new(false));

@@ -48,6 +48,9 @@ pub struct Flight {
     pub xnavd_overrides: String,
     /// Extra `[fc]` keys (TOML lines).
     pub fc_extra: String,
+    /// Extra `[camera]` keys (TOML lines), e.g. `max_m = 7.1` for a camera that sees less
+    /// far than the daemon's `clearance.sensor_range_m` says.
+    pub camera_extra: String,
     /// The model the daemon loads.
     pub model: PathBuf,
     /// The daemon binary (default: this profile's `xnavd`).
@@ -74,6 +77,8 @@ pub struct Flight {
     /// SIGTERM the daemon this many seconds after its start, while the episode goes on
     /// (`[xnavd] stop_after_s`).
     pub stop_after_s: Option<f64>,
+    /// Extra `[xnavd]` keys of the fly config (TOML lines), e.g. `watchdog_s = 2.0`.
+    pub xnavd_extra: String,
 }
 
 impl Flight {
@@ -94,6 +99,7 @@ impl Flight {
             events: Vec::new(),
             xnavd_overrides: String::new(),
             fc_extra: String::new(),
+            camera_extra: String::new(),
             model: model.to_path_buf(),
             xnavd: None,
             wrapper: Vec::new(),
@@ -103,6 +109,7 @@ impl Flight {
             handover_at_s: Some(0.8),
             restart_after_s: Vec::new(),
             stop_after_s: None,
+            xnavd_extra: String::new(),
             files: Vec::new(),
         }
     }
@@ -195,10 +202,10 @@ impl Flight {
         let fly = format!(
             "{events}episodes = 1\nstart_airborne = {airborne}\nseed = {seed}\nduration_s = {dur}\nstop_on_outcome = {stop}\nrun_dir = {run_dir:?}\n\
              [world]\n{world}\n\
-             [camera]\nwidth = 212\nheight = 120\nrate_hz = {cam}\n\
+             [camera]\nwidth = 212\nheight = 120\nrate_hz = {cam}\n{camera_extra}\n\
              [link]\nemulator = {link:?}\ndepth = \"127.0.0.1:{depth_port}\"\n\
              [fc]\nflavour = {flavour:?}\n{fc_extra}\n{signing}\
-             [xnavd]\nmode = \"spawn\"\nbinary = {bin:?}\nconfig = {cfg:?}\nstartup_timeout_s = {st}\nstop_timeout_s = 10.0\nrestart_after_s = {restarts:?}\n{stop_after}{wrapper}",
+             [xnavd]\nmode = \"spawn\"\nbinary = {bin:?}\nconfig = {cfg:?}\nstartup_timeout_s = {st}\nstop_timeout_s = 10.0\nrestart_after_s = {restarts:?}\n{stop_after}{wrapper}{xnavd_extra}\n",
             seed = self.seed,
             airborne = self.start_airborne,
             dur = self.duration_s,
@@ -210,6 +217,7 @@ impl Flight {
             },
             world = self.world,
             cam = self.camera_hz,
+            camera_extra = self.camera_extra,
             flavour = self.flavour,
             fc_extra = self.fc_extra,
             bin = self.xnavd.clone().unwrap_or(xnavd).display().to_string(),
@@ -220,6 +228,7 @@ impl Flight {
             },
             st = self.startup_timeout_s,
             restarts = self.restart_after_s,
+            xnavd_extra = self.xnavd_extra,
             stop_after = self
                 .stop_after_s
                 .map(|t| format!("stop_after_s = {t}\n"))

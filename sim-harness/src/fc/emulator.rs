@@ -275,6 +275,11 @@ impl FcEmulator {
         })
     }
 
+    /// A note from outside the emulator into its record (the harness's watchdog), at `t`.
+    pub fn add_note(&mut self, t: f64, kind: &'static str, detail: String) {
+        self.note(t, kind, detail);
+    }
+
     /// A depth frame left the harness at `t` (for the stale-depth judge).
     pub fn note_depth_frame(&mut self, t: f64) {
         self.last_depth_t = Some(self.last_depth_t.map_or(t, |l| l.max(t)));

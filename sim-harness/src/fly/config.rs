@@ -69,6 +69,16 @@ pub struct XnavdSection {
     /// Stop the daemon (SIGTERM, as `systemctl stop` does) this many seconds after it was
     /// started, while the episode goes on: the autopilot sees what it does on its way out.
     pub stop_after_s: Option<f64>,
+    /// Play systemd's watchdog (`WatchdogSec=` of `deploy/xnavd.service`): the daemon gets
+    /// `NOTIFY_SOCKET` and `WATCHDOG_USEC`; once it has fed the watchdog (or said
+    /// `READY=1`), a silence this long ends in SIGABRT (systemd's `WatchdogSignal=`) and a
+    /// new start after `restart_delay_s`. Checked ten times a second. Absent: no watchdog.
+    pub watchdog_s: Option<f64>,
+    /// Seconds from a watchdog kill to the new start (`RestartSec=`).
+    pub restart_delay_s: f64,
+    /// Environment of the daemon's first start only (fault injection such as
+    /// `XNAVD_FAULT_LINK_STALL_S`): a restarted daemon is the healthy one.
+    pub first_start_env: std::collections::BTreeMap<String, String>,
 }
 
 impl Default for XnavdSection {
@@ -82,6 +92,9 @@ impl Default for XnavdSection {
             wrapper: Vec::new(),
             restart_after_s: Vec::new(),
             stop_after_s: None,
+            watchdog_s: None,
+            restart_delay_s: 1.0,
+            first_start_env: Default::default(),
         }
     }
 }
@@ -229,6 +242,22 @@ impl FlyConfig {
         }
         if self.xnavd.mode == XnavdMode::Spawn && self.xnavd.config.is_none() {
             bail!("xnavd.config: the daemon's base config is needed to spawn it (or set xnavd.mode = \"running\")");
+        }
+        if let Some(w) = self.xnavd.watchdog_s {
+            if !(w.is_finite() && (0.1..=600.0).contains(&w)) {
+                bail!("xnavd.watchdog_s must be 0.1..600 s, got {w}");
+            }
+            if self.xnavd.mode != XnavdMode::Spawn {
+                bail!("xnavd.watchdog_s: only a spawned daemon can be watched and restarted");
+            }
+        }
+        if !(self.xnavd.restart_delay_s.is_finite()
+            && (0.0..=60.0).contains(&self.xnavd.restart_delay_s))
+        {
+            bail!(
+                "xnavd.restart_delay_s must be 0..60 s, got {}",
+                self.xnavd.restart_delay_s
+            );
         }
         Ok(())
     }

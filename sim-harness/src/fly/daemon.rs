@@ -18,6 +18,8 @@ pub(super) struct Daemon {
     pub(super) log: Option<PathBuf>,
     /// How it was started, to start it again.
     pub(super) argv: Vec<std::ffi::OsString>,
+    /// Environment of every start (the watchdog's `NOTIFY_SOCKET`, `WATCHDOG_USEC`).
+    pub(super) env: Vec<(String, String)>,
 }
 
 impl Daemon {
@@ -28,12 +30,31 @@ impl Daemon {
         let (prog, args) = self.argv.split_first().context("daemon argv")?;
         self.child = Command::new(prog)
             .args(args)
+            .envs(self.env.iter().map(|(k, v)| (k, v)))
             .stdin(Stdio::null())
             .stdout(logf.try_clone()?)
             .stderr(logf)
             .spawn()
             .context("cannot start xnavd again")?;
         Ok(())
+    }
+
+    /// SIGABRT (systemd's `WatchdogSignal=`), then reap it; SIGKILL if it is still there
+    /// after `grace`.
+    pub(super) fn abort(&mut self, grace: Duration) -> Option<std::process::ExitStatus> {
+        let pid = nix::unistd::Pid::from_raw(self.child.id() as i32);
+        let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGABRT);
+        let t0 = Instant::now();
+        loop {
+            match self.child.try_wait() {
+                Ok(Some(st)) => return Some(st),
+                Ok(None) if t0.elapsed() < grace => std::thread::sleep(Duration::from_millis(10)),
+                _ => {
+                    let _ = self.child.kill();
+                    return self.child.wait().ok();
+                }
+            }
+        }
     }
 
     /// SIGTERM, without waiting.
@@ -74,6 +95,7 @@ pub(super) fn spawn_daemon(
     ep: u32,
     hil: &Hil,
     link_address: &str,
+    env: Vec<(String, String)>,
 ) -> Result<Daemon> {
     let base_cfg = abs(base_dir, cfg.xnavd.config.as_ref().context("xnavd.config")?);
     let text = std::fs::read_to_string(&base_cfg)
@@ -113,6 +135,8 @@ pub(super) fn spawn_daemon(
     let child = cmd
         .arg("--config")
         .arg(&path)
+        .envs(env.iter().map(|(k, v)| (k, v)))
+        .envs(&cfg.xnavd.first_start_env)
         .stdin(Stdio::null())
         .stdout(logf.try_clone()?)
         .stderr(logf)
@@ -132,6 +156,7 @@ pub(super) fn spawn_daemon(
         child,
         log: Some(log),
         argv,
+        env,
     })
 }
 

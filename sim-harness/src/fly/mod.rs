@@ -46,6 +46,11 @@
 //! startup_timeout_s = 20.0
 //! stop_timeout_s = 5.0
 //! wrapper = []           # argv prefix, e.g. ["qemu-aarch64"] or ["prlimit", "--fsize=1000000"]
+//! # restart_after_s = [8.0]   # SIGKILL and start again (a crash under Restart=)
+//! # stop_after_s = 10.0       # SIGTERM mid-episode (systemctl stop)
+//! # watchdog_s = 2.0          # systemd's WatchdogSec: SIGABRT and restart when the pings stop
+//! # restart_delay_s = 1.0     # RestartSec after a watchdog kill
+//! # first_start_env = { XNAVD_FAULT_LINK_STALL_S = "4" }   # the first start only
 //!
 //! [external]              # present = external-pose mode (a SITL autopilot flies; no emulator)
 //! link = "udpin:0.0.0.0:14556"   # the default: clear of QGC (14550) and MAVProxy (14550/14551)
@@ -78,7 +83,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 
 use crate::fly::realtime::{
-    ExternalPose, ExternalPoseConfig, ExternalResult, Hil, HilConfig, HilResult,
+    ExternalPose, ExternalPoseConfig, ExternalResult, Hil, HilConfig, HilResult, NoteSink,
 };
 use crate::sim::world::World;
 
@@ -87,6 +92,7 @@ mod daemon;
 pub mod realtime;
 pub mod stream;
 mod summary;
+mod watchdog;
 
 pub use config::{ExternalSection, FlyConfig, LinkSection, XnavdMode, XnavdSection};
 pub use daemon::derive_daemon_config;
@@ -95,6 +101,7 @@ pub use summary::{EpisodeModeChange, FlySummary};
 use config::resolve;
 use daemon::{abs, spawn_daemon, Daemon};
 use summary::Tally;
+use watchdog::{Watchdog, WatchdogState};
 
 /// Flags of `sim-harness fly`.
 #[derive(Clone, Debug, clap::Args)]
@@ -268,6 +275,19 @@ fn fly_hil(e: &Episode, world: World, tally: &mut Tally) -> Result<()> {
     let mut hil = Hil::new(world, e.seed, hil_config(cfg, e.depth_dest)?)?;
     let daemon_addr = hil.daemon_link_address();
     eprintln!("fly: emulator link ready; the daemon's [link] address = {daemon_addr}");
+    let watchdog = match cfg.xnavd.watchdog_s {
+        // Short: a unix socket's path holds at most 107 bytes.
+        Some(w) => Some(Watchdog::bind(
+            &std::env::temp_dir().join(format!("xnav-fly-{}-{}.notify", std::process::id(), e.ep)),
+            Duration::from_secs_f64(w),
+        )?),
+        None => None,
+    };
+    let env: Vec<(String, String)> = watchdog
+        .iter()
+        .flat_map(|w| w.env())
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
     let daemon = match cfg.xnavd.mode {
         XnavdMode::Spawn => Some(spawn_daemon(
             cfg,
@@ -276,11 +296,12 @@ fn fly_hil(e: &Episode, world: World, tally: &mut Tally) -> Result<()> {
             e.ep,
             &hil,
             &daemon_addr,
+            env,
         )?),
         _ => None,
     };
-    let mut supervisor = Supervisor::new(daemon, &cfg.xnavd, e.ep);
-    let r: HilResult = hil.run(e.duration, &mut || supervisor.poll())?;
+    let mut supervisor = Supervisor::new(daemon, &cfg.xnavd, e.ep, watchdog);
+    let r: HilResult = hil.run(e.duration, &mut |note| supervisor.poll(note))?;
     let (code, panics) = supervisor.finish(Duration::from_secs_f64(cfg.xnavd.stop_timeout_s))?;
     if cfg.xnavd.mode != XnavdMode::None && r.companion_seen_at_s.is_none() {
         eprintln!(
@@ -333,10 +354,14 @@ fn hil_config(cfg: &FlyConfig, depth_dest: SocketAddr) -> Result<HilConfig> {
 }
 
 /// The spawned daemon during an episode, polled by the real-time loop: the scripted
-/// SIGTERM (`stop_after_s`) and kill-and-restarts (`restart_after_s`), a progress line every
-/// 5 s, and its early exit noticed.
+/// SIGTERM (`stop_after_s`) and kill-and-restarts (`restart_after_s`), systemd's watchdog
+/// (`watchdog_s`), a progress line every 5 s, and its early exit noticed.
 struct Supervisor {
     daemon: Option<Daemon>,
+    watchdog: Option<Watchdog>,
+    restart_delay: Duration,
+    /// After a watchdog kill: when to start the daemon again.
+    restart_at: Option<Instant>,
     ep: u32,
     started: Instant,
     last_progress: Instant,
@@ -347,10 +372,13 @@ struct Supervisor {
 }
 
 impl Supervisor {
-    fn new(daemon: Option<Daemon>, x: &XnavdSection, ep: u32) -> Self {
+    fn new(daemon: Option<Daemon>, x: &XnavdSection, ep: u32, watchdog: Option<Watchdog>) -> Self {
         let now = Instant::now();
         Self {
             daemon,
+            watchdog,
+            restart_delay: Duration::from_secs_f64(x.restart_delay_s),
+            restart_at: None,
             ep,
             started: now,
             last_progress: now,
@@ -361,8 +389,9 @@ impl Supervisor {
         }
     }
 
-    /// One poll from the real-time loop; true ends the episode (a restart failed).
-    fn poll(&mut self) -> bool {
+    /// One poll from the real-time loop; true ends the episode (a restart failed). What the
+    /// watchdog did goes to `note` (kind, detail), the emulator's record at its clock.
+    fn poll(&mut self, note: &mut NoteSink<'_>) -> bool {
         if self
             .stop_after
             .is_some_and(|t| self.started.elapsed().as_secs_f64() >= t)
@@ -404,13 +433,56 @@ impl Supervisor {
                 }
             }
         }
-        if let Some(d) = self.daemon.as_mut() {
+        if self.watch(note) {
+            return true;
+        }
+        if let (Some(d), None) = (self.daemon.as_mut(), self.restart_at) {
             if let Ok(Some(st)) = d.child.try_wait() {
                 if !self.dead {
                     eprintln!("fly: xnavd exited early: {st}");
                 }
                 self.dead = true;
             }
+        }
+        false
+    }
+
+    /// systemd's watchdog: kill a daemon that stopped feeding it, start it again after the
+    /// restart delay. True when the new start failed.
+    fn watch(&mut self, note: &mut NoteSink<'_>) -> bool {
+        let (Some(w), Some(d)) = (self.watchdog.as_mut(), self.daemon.as_mut()) else {
+            return false;
+        };
+        let now = Instant::now();
+        if let Some(at) = self.restart_at {
+            if now >= at {
+                self.restart_at = None;
+                w.restarted();
+                if let Err(e) = d.restart() {
+                    self.restart_error = Some(e);
+                    return true;
+                }
+                self.dead = false;
+                eprintln!("fly: watchdog: restarted xnavd (pid {})", d.child.id());
+                note("xnavd_restarted", format!("pid {}", d.child.id()));
+            }
+        } else if w.poll(now) == WatchdogState::Expired {
+            let silent = w.silent_for(now).as_secs_f64();
+            let pid = d.child.id();
+            let st = d.abort(Duration::from_secs(5));
+            let st = st.map_or("not reaped".to_string(), |s| s.to_string());
+            eprintln!(
+                "fly: watchdog: no WATCHDOG=1 from xnavd (pid {pid}) for {silent:.2} s; SIGABRT: {st}; restarting in {:?}",
+                self.restart_delay
+            );
+            note(
+                "watchdog_kill",
+                format!(
+                    "no WATCHDOG=1 for {silent:.3} s after {} pings; SIGABRT to pid {pid}: {st}",
+                    w.pings()
+                ),
+            );
+            self.restart_at = Some(now + self.restart_delay);
         }
         false
     }

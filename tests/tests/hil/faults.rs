@@ -666,3 +666,90 @@ fn udpin_spoofer_without_signing_never_takes_the_pin() {
         "udpin spoofer: {sent} spoofed frames dropped, 0 bytes to the spoofer, no re-pin across 10.5 s of autopilot silence"
     ));
 }
+
+/// A hung link task under systemd's watchdog, played by the harness with the shipped
+/// unit's numbers (`WatchdogSec=2s`, `RestartSec=1s`, SIGABRT): 4 s after the link comes
+/// up the task hangs (`XNAVD_FAULT_LINK_STALL_S`, a debug-build fault hook), no more
+/// telemetry is read and no heartbeat leaves. The control loop goes on ticking, so only a
+/// watchdog fed by the loop *and* the link task notices: its pings stop, the watchdog
+/// kills the daemon 2-3.5 s after the hang. Meanwhile the loop, blind to the vehicle,
+/// holds. The autopilot's offboard-loss failsafe takes the vehicle; the restarted daemon
+/// (healthy, same companion boot) finds it in a mode it did not ask for and leaves it
+/// alone: no mode request, no setpoint. 0 unsafe setpoints throughout.
+#[test]
+fn hung_link_task_ends_in_a_watchdog_restart_that_leaves_the_failsafe_alone() {
+    let mut fl = Flight::new("link_task_hang", models::seeker(), 60.0);
+    fl.seed = 23;
+    fl.duration_s = 14.0;
+    fl.stop_on_outcome = false;
+    fl.xnavd_extra = "watchdog_s = 2.0\nrestart_delay_s = 1.0\n\
+                      first_start_env = { XNAVD_FAULT_LINK_STALL_S = \"4\" }"
+        .into();
+    let f = fl.fly();
+    eprintln!("{}", f.describe());
+    f.assert_invariants();
+    assert!(
+        f.daemon_log.contains("the link task hangs"),
+        "the fault was not injected (a release build ignores XNAVD_FAULT_LINK_STALL_S)"
+    );
+    let note = |kind: &str| {
+        f.notes.iter().find(|n| n.kind == kind).unwrap_or_else(|| {
+            panic!(
+                "no {kind} note: {:?}",
+                f.notes.iter().map(|n| &n.kind).collect::<Vec<_>>()
+            )
+        })
+    };
+    let kill = note("watchdog_kill");
+    let restart = note("xnavd_restarted");
+    // The link came up about when the daemon's first HEARTBEAT arrived (script time 0).
+    let hang = f.at(4.0);
+    let after_hang = kill.t - hang;
+    assert!(
+        (1.9..3.6).contains(&after_hang),
+        "watchdog kill {after_hang:.2} s after the hang ({})",
+        kill.detail
+    );
+    assert!(
+        restart.t > kill.t + 0.9,
+        "restarted {:.2} s after the kill",
+        restart.t - kill.t
+    );
+    // Blind to the vehicle, the loop holds: no navigating setpoint from a second after the
+    // hang (the telemetry limit) until the kill.
+    let blind = f.setpoints_in(hang + 1.0, kill.t);
+    let flying: Vec<_> = blind.iter().filter(|(_, s)| !s.is_hold()).collect();
+    assert!(
+        flying.is_empty(),
+        "{} of {} setpoints between the hang and the kill were not holds (first at {:.3})",
+        flying.len(),
+        blind.len(),
+        flying.first().map_or(0.0, |(_, s)| s.t)
+    );
+    // The autopilot's failsafe, and the restarted daemon leaves it in charge.
+    let failsafe = f
+        .modes
+        .iter()
+        .find(|m| m.t > kill.t && m.cause == "failsafe")
+        .expect("the offboard-loss failsafe after the kill");
+    let after = f.setpoints_in(kill.t, f64::INFINITY);
+    assert!(
+        after.is_empty(),
+        "{} setpoints after the watchdog kill (first at {:.3})",
+        after.len(),
+        after[0].1.t
+    );
+    let asked = f
+        .commands
+        .iter()
+        .filter(|c| c.t > kill.t && c.command == DO_SET_MODE)
+        .count();
+    assert_eq!(asked, 0, "the restarted daemon asked for a mode");
+    f.note(&format!(
+        "hung link task: watchdog kill {after_hang:.2} s after the hang, {} holds while blind, failsafe {} {:.2} s after the kill, restart {:.2} s after it, 0 setpoints and 0 mode requests since",
+        blind.len(),
+        failsafe.to,
+        failsafe.t - kill.t,
+        restart.t - kill.t
+    ));
+}

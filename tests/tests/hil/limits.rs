@@ -218,7 +218,7 @@ fn px4_fence_floor_keeps_a_descending_policy_at_the_start_height() {
 /// at a 12 m wide wall across its path 25 m out. The wall comes into the camera's 10 m
 /// range at full speed; the clearance guard (guard = v·t_lat + v²/2a + d_min) slows it
 /// down and stops it short: the closest approach stays outside the harness's crash
-/// distance (1 m) and within 0.2 m of the clearance kept, no contact. 0 unsafe setpoints.
+/// distance (1 m), no contact. 0 unsafe setpoints.
 ///
 /// The emulator's velocity loop (PX4 `MPC_XY_VEL_P_ACC` 1.8/s) brakes in proportion to
 /// its error, so the flown speed trails a falling cap; the guard takes its cap from the
@@ -226,57 +226,63 @@ fn px4_fence_floor_keeps_a_descending_policy_at_the_start_height() {
 /// same run reached the crash distance: closest 0.9965 m).
 #[test]
 fn px4_braking_at_full_speed_stops_short_of_a_wall() {
-    let mut fl = Flight::new("limit_braking", models::sprinter(), 50.0);
+    brake_at_a_wall("limit_braking", "");
+}
+
+/// The sudden obstacle: the same full-speed run at the wall with a camera that sees only
+/// 7.1 m, just over the guard distance at 4 m/s (4 · (0.15 + 0.56) + 4² / (2 · 2.5) + 1 =
+/// 7.04 m at the defaults). The wall appears in the frame at the guard distance, at full
+/// speed, with no earlier warning; the guard still stops the vehicle outside the crash
+/// distance.
+#[test]
+fn px4_an_obstacle_appearing_at_the_guard_distance_is_not_hit() {
+    brake_at_a_wall("limit_sudden_wall", "max_m = 7.1\n");
+}
+
+/// Fly the sprinter at the wall with `camera_extra` (`[camera]` keys) and check that the
+/// guard first acts at full speed and stops it short of the wall: no crash, closest
+/// approach > 1 m, stopped.
+fn brake_at_a_wall(name: &str, camera_extra: &str) {
+    let mut fl = Flight::new(name, models::sprinter(), 50.0);
     fl.world = "kind = \"wall\"\ngoal_distance_m = 50.0\nrandom_start_yaw = true".into();
     fl.duration_s = 16.0;
     fl.stop_on_outcome = true;
+    fl.camera_extra = camera_extra.into();
     let f = fl.fly();
     eprintln!("{}", f.describe());
     f.assert_invariants();
     assert_ne!(f.outcome(), "crash", "{}", f.describe());
     let nav: Vec<_> = f.ticks().filter(|t| t.mode == "navigate").collect();
-    let speed = |t: &&xnav_proto::record::TickRecord| t.vel_ned[0].hypot(t.vel_ned[1]);
-    // The wall: the guard acting with the wall in the frame's centre, inside the range.
+    let speed = |t: &xnav_proto::record::TickRecord| t.vel_ned[0].hypot(t.vel_ned[1]);
+    // The guard acting at the wall: the last run of guard ticks, inside the range.
     let at_wall = nav
         .iter()
         .rposition(|t| t.safety != "clearance")
         .map(|i| i + 1)
         .filter(|&i| i < nav.len())
         .expect("the clearance guard never acted at the wall");
-    let top = nav[..at_wall].iter().map(speed).fold(0.0f32, f32::max);
+    // Where braking began: the guard's first tick after the fastest one.
+    let fastest = (0..at_wall)
+        .max_by(|&a, &b| speed(nav[a]).total_cmp(&speed(nav[b])))
+        .unwrap_or(0);
+    let first_guard = (fastest..at_wall)
+        .find(|&i| nav[i].safety == "clearance")
+        .unwrap_or(at_wall);
+    let top = speed(nav[fastest]);
+    let at_guard = speed(nav[first_guard]).max(speed(nav[first_guard.saturating_sub(1)]));
     assert!(
-        top > 3.5,
-        "only {top:.2} m/s before the guard acted at the wall: not a full-speed test"
+        top > 3.5 && at_guard > 3.5,
+        "{top:.2} m/s top, {at_guard:.2} m/s when the guard first acted: not a full-speed test"
     );
-    // Where braking began: the first guard tick after the fastest one.
-    let fastest = nav[..at_wall]
-        .iter()
-        .enumerate()
-        .fold(
-            (0, 0.0f32),
-            |b, (i, t)| {
-                if speed(t) > b.1 {
-                    (i, speed(t))
-                } else {
-                    b
-                }
-            },
-        )
-        .0;
-    let first_guard = nav[fastest..]
-        .iter()
-        .position(|t| t.safety == "clearance")
-        .map_or(at_wall, |i| fastest + i);
     let closest = f.summary["min_obstacle_m"].as_f64().unwrap_or(f64::NAN);
     assert!(
         closest > 1.0,
         "closest approach to the wall {closest:.3} m (crash distance 1 m)"
     );
-    // Stopped: the last second at the wall has no forward speed left.
+    // Stopped: no forward speed left at the wall.
     let last = nav.last().expect("navigated");
     assert!(speed(last) < 0.3, "still moving at {:.2} m/s", speed(last));
     f.note(&format!(
-        "braking: {top:.2} m/s when the guard began to brake (nearest depth in the frame {:.1} m), closest approach {closest:.3} m (crash distance 1 m)",
-        nav[first_guard].depth_min_m
+        "braking: {top:.2} m/s top, {at_guard:.2} m/s when the guard first acted, closest approach {closest:.3} m (crash distance 1 m)"
     ));
 }

@@ -65,6 +65,24 @@ pub(super) struct LinkTask {
     backlog_us: u64,
     /// Signing on: where the timestamps' high-water mark is kept.
     mark_file: Option<std::path::PathBuf>,
+    /// Fault injection ([`injected_stall`]): hang this long after each connection is up.
+    stall_after: Option<Duration>,
+}
+
+/// Fault injection for the HIL fault matrix, in debug builds only (a release build, the
+/// one deployed, always says `None`): `XNAVD_FAULT_LINK_STALL_S=N` makes the link task
+/// hang N s after each connection comes up, the way a task stuck in a blocking call or
+/// dead does: no reads, writes, heartbeats or beats. The watchdog feeder must then stop
+/// feeding systemd, whose watchdog restarts the daemon; nothing else can test that path.
+fn injected_stall() -> Option<Duration> {
+    if !cfg!(debug_assertions) {
+        return None;
+    }
+    let s: f64 = std::env::var("XNAVD_FAULT_LINK_STALL_S")
+        .ok()?
+        .parse()
+        .ok()?;
+    (s.is_finite() && s >= 0.0).then(|| Duration::from_secs_f64(s))
 }
 
 /// A connection as `connect` opened it: the connection, the serial backlog bound, and on
@@ -159,6 +177,7 @@ impl LinkTask {
             signing,
             backlog_us: u64::from(cfg.serial_backlog_ms) * 1000,
             mark_file,
+            stall_after: injected_stall(),
         }
     }
 
@@ -337,7 +356,12 @@ impl LinkTask {
         let mut last_drop_log = (0u64, 0u64);
         let mut beat = tokio::time::interval(BEAT_EVERY);
         beat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let stall_at = self.stall_after.map(|d| tokio::time::Instant::now() + d);
         loop {
+            if stall_at.is_some_and(|t| tokio::time::Instant::now() >= t) {
+                tracing::error!("fault injection (XNAVD_FAULT_LINK_STALL_S): the link task hangs");
+                std::future::pending::<()>().await;
+            }
             shared.beats.fetch_add(1, Ordering::Relaxed);
             if shared.closed.load(Ordering::SeqCst) {
                 return End::Closed;

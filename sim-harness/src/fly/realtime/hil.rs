@@ -33,6 +33,10 @@ pub struct HilConfig {
     pub wait_for_companion_s: Option<f64>,
 }
 
+/// Where the `stop` callback of [`Hil::run`] writes notes (kind, detail) into the
+/// emulator's record, at the emulator's clock: the harness's own actions on the daemon.
+pub type NoteSink<'a> = dyn FnMut(&'static str, String) + 'a;
+
 /// The result of one HIL run.
 #[derive(Clone, Debug, Serialize)]
 pub struct HilResult {
@@ -115,7 +119,11 @@ impl Hil {
     }
 
     /// Run until `duration`, an outcome (if configured), or `stop()` says so.
-    pub fn run(&mut self, duration: Duration, stop: &mut dyn FnMut() -> bool) -> Result<HilResult> {
+    pub fn run(
+        &mut self,
+        duration: Duration,
+        stop: &mut dyn FnMut(&mut NoteSink<'_>) -> bool,
+    ) -> Result<HilResult> {
         let clock = RealtimeClock::new();
         let world_copy =
             World::from_desc(self.sim.world().desc().clone()).map_err(anyhow::Error::msg)?;
@@ -239,7 +247,10 @@ impl Hil {
                     outcome =
                         Outcome::of(&self.sim, self.cfg.success_radius_m, self.cfg.max_height_m);
                 }
-                if (outcome.is_some() && self.cfg.stop_on_outcome) || stop() {
+                let fc = &mut self.fc;
+                if (outcome.is_some() && self.cfg.stop_on_outcome)
+                    || stop(&mut |kind, detail| fc.add_note(t, kind, detail))
+                {
                     break;
                 }
             }
