@@ -135,6 +135,67 @@ pub struct DepthConfig {
     pub min_range_m: f32,
 }
 
+impl DepthConfig {
+    /// Ranges of the depth keys and the chosen source's own settings.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let d = self;
+        range_u32("depth.watchdog_ms", d.watchdog_ms, 50, 60_000)?;
+        range(
+            "depth.max_no_return_fraction",
+            d.max_no_return_fraction,
+            0.0,
+            1.0,
+        )?;
+        range(
+            "depth.max_no_return_fraction_centre",
+            d.max_no_return_fraction_centre,
+            0.0,
+            1.0,
+        )?;
+        range("depth.min_range_m", d.min_range_m, 0.0, 5.0)?;
+        match d.source {
+            DepthKind::Sim => {
+                d.sim.bind.parse::<SocketAddr>().map_err(|e| {
+                    anyhow::anyhow!(
+                        "depth.sim.bind: {:?} is not a host:port UDP address ({e})",
+                        d.sim.bind
+                    )
+                })?;
+            }
+            DepthKind::Replay => {
+                if d.replay.path.as_os_str().is_empty() {
+                    bail!("depth.replay.path: source is \"replay\" but no log path is given");
+                }
+                if !d.replay.path.exists() {
+                    bail!(
+                        "depth.replay.path: {} does not exist",
+                        d.replay.path.display()
+                    );
+                }
+                range("depth.replay.speed", d.replay.speed, 0.01, 100.0)?;
+            }
+            DepthKind::Realsense => {
+                if !cfg!(feature = "realsense") {
+                    bail!(
+                        "depth.source: \"realsense\" needs xnavd built with the `realsense` \
+                         feature (cargo build --features realsense)"
+                    );
+                }
+                range_u32("depth.realsense.width", d.realsense.width, 16, 1280)?;
+                range_u32("depth.realsense.height", d.realsense.height, 16, 720)?;
+                range_u32("depth.realsense.fps", d.realsense.fps, 1, 300)?;
+            }
+        }
+
+        if let Some(h) = self.blank_frame_min_height_m {
+            if !(h.is_finite() && h > 0.0 && h <= 1000.0) {
+                bail!("depth.blank_frame_min_height_m: {h} m must be in (0, 1000]");
+            }
+        }
+        Ok(())
+    }
+}
+
 impl Default for DepthConfig {
     fn default() -> Self {
         Self {
@@ -249,6 +310,41 @@ pub struct ControlConfig {
     pub cpu_wake_latency_us: Option<u32>,
 }
 
+impl ControlConfig {
+    /// Rates and scheduling of the control loop.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        range("control.rate_hz", self.rate_hz, 5.0, 500.0)?;
+        range("control.fallback_hz", self.fallback_hz, 5.0, self.rate_hz)?;
+        range(
+            "control.exact_head_shapley_hz",
+            self.exact_head_shapley_hz,
+            0.0,
+            self.rate_hz,
+        )?;
+        if self.realtime_priority > 99 {
+            bail!(
+                "control.realtime_priority: {} is not a SCHED_FIFO priority (1-99, or 0 for normal scheduling)",
+                self.realtime_priority
+            );
+        }
+        if let Some(us) = self.cpu_wake_latency_us {
+            if us > 1_000_000 {
+                bail!(
+                    "control.cpu_wake_latency_us: {us} is over 1 s; leave it out to let the kernel choose"
+                );
+            }
+        }
+        range(
+            "control.overrun_log_interval_s",
+            self.overrun_log_interval_s,
+            0.1,
+            3600.0,
+        )?;
+
+        Ok(())
+    }
+}
+
 impl Default for ControlConfig {
     fn default() -> Self {
         Self {
@@ -282,6 +378,24 @@ pub struct LimitsConfig {
     /// rangefinder's (DISTANCE_SENSOR, PITCH_270) when the autopilot sends one, else the
     /// height above the local origin (`-z` of LOCAL_POSITION_NED, the take-off point).
     pub min_height_m: f32,
+}
+
+impl LimitsConfig {
+    /// Speed and height limits within what a small drone can fly.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let l = self;
+        range("limits.max_v_xy", l.max_v_xy, 0.0, 20.0)?;
+        range("limits.max_climb", l.max_climb, 0.0, 10.0)?;
+        range("limits.max_descent", l.max_descent, 0.0, 10.0)?;
+        range(
+            "limits.max_yaw_rate_deg_s",
+            l.max_yaw_rate_deg_s,
+            0.0,
+            360.0,
+        )?;
+        range("limits.min_height_m", l.min_height_m, 0.0, 1000.0)?;
+        Ok(())
+    }
 }
 
 impl Default for LimitsConfig {
@@ -326,6 +440,35 @@ pub struct FailsafeConfig {
     pub thread_stall_ms: u32,
 }
 
+impl FailsafeConfig {
+    /// Staleness limits (fresh means within a second, and within one control period at `rate_hz`) and what a hold ends in.
+    pub fn validate(&self, rate_hz: f32) -> anyhow::Result<()> {
+        let f = self;
+        // Older than a second is not "fresh" at flight speeds (4 m at 4 m/s).
+        range_u32("failsafe.depth_stale_ms", f.depth_stale_ms, 10, 1_000)?;
+        range_u32(
+            "failsafe.telemetry_stale_ms",
+            f.telemetry_stale_ms,
+            10,
+            1_000,
+        )?;
+        range("failsafe.action_after_s", f.action_after_s, 0.1, 600.0)?;
+        range("failsafe.hold_limit_s", f.hold_limit_s, 0.0, 600.0)?;
+        if f.hold_limit_action == FailsafeAction::Hold {
+            bail!("failsafe.hold_limit_action: \"hold\" is what the limit ends; use \"stop\", \"land\" or \"return\"");
+        }
+        range_u32("failsafe.thread_stall_ms", f.thread_stall_ms, 500, 60_000)?;
+        let period_ms = 1000.0 / rate_hz;
+        if (f.depth_stale_ms as f32) < period_ms {
+            bail!(
+                "failsafe.depth_stale_ms: {} ms is shorter than one control period ({period_ms:.1} ms)",
+                f.depth_stale_ms
+            );
+        }
+        Ok(())
+    }
+}
+
 impl Default for FailsafeConfig {
     fn default() -> Self {
         Self {
@@ -353,6 +496,29 @@ pub struct GeofenceConfig {
     pub min_rel_alt_m: f32,
     /// Highest allowed altitude relative to home (m, up positive).
     pub max_rel_alt_m: f32,
+}
+
+impl GeofenceConfig {
+    /// A fence with its floor below its ceiling.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let g = self;
+        range("geofence.radius_m", g.radius_m, 1.0, 100_000.0)?;
+        range("geofence.min_rel_alt_m", g.min_rel_alt_m, -100.0, 10_000.0)?;
+        range(
+            "geofence.max_rel_alt_m",
+            g.max_rel_alt_m,
+            -10_000.0,
+            10_000.0,
+        )?;
+        if g.min_rel_alt_m >= g.max_rel_alt_m {
+            bail!(
+                "geofence.min_rel_alt_m: {} must be below geofence.max_rel_alt_m ({})",
+                g.min_rel_alt_m,
+                g.max_rel_alt_m
+            );
+        }
+        Ok(())
+    }
 }
 
 impl Default for GeofenceConfig {
@@ -407,6 +573,51 @@ impl Default for ClearanceConfig {
 }
 
 impl ClearanceConfig {
+    /// The guard's numbers in range, and a guard that can stop within what the camera sees
+    /// at `limits.max_v_xy` and acts on returns nearer than the sensor's minimum range.
+    pub fn validate(&self, limits: &LimitsConfig, depth: &DepthConfig) -> anyhow::Result<()> {
+        range("clearance.d_min_m", self.d_min_m, 0.0, 50.0)?;
+        range(
+            "clearance.brake_decel_m_s2",
+            self.brake_decel_m_s2,
+            0.5,
+            10.0,
+        )?;
+        range("clearance.latency_s", self.latency_s, 0.02, 1.0)?;
+        range("clearance.velocity_lag_s", self.velocity_lag_s, 0.0, 2.0)?;
+        range("clearance.sensor_range_m", self.sensor_range_m, 1.0, 100.0)?;
+        if self.enabled {
+            if self.d_min_m < 0.3 {
+                bail!(
+                    "clearance.d_min_m: {} m with the guard enabled would let the vehicle touch what it sees (at least 0.3 m; or clearance.enabled = false)",
+                    self.d_min_m
+                );
+            }
+            let v = limits.max_v_xy;
+            let need = self.guard().guard_m(v);
+            if need > self.sensor_range_m {
+                bail!(
+                    "limits.max_v_xy: {v} m/s cannot stop within what the camera sees: {need:.1} m needed ({} s latency, {} s velocity lag, braking at {} m/s², {} m clearance) > clearance.sensor_range_m {} m; the most is {:.1} m/s",
+                    self.latency_s,
+                    self.velocity_lag_s,
+                    self.brake_decel_m_s2,
+                    self.d_min_m,
+                    self.sensor_range_m,
+                    self.guard().max_speed(self.sensor_range_m)
+                );
+            }
+        }
+        if self.enabled && self.d_min_m > 0.0 && depth.min_range_m >= self.d_min_m {
+            bail!(
+                "depth.min_range_m: {} m must be below clearance.d_min_m ({} m), or a return \
+                 nearer than the sensor's range would not stop the vehicle",
+                depth.min_range_m,
+                self.d_min_m
+            );
+        }
+        Ok(())
+    }
+
     /// The guard's numbers.
     pub fn guard(&self) -> xnav_logic::safety::ClearanceGuard {
         xnav_logic::safety::ClearanceGuard {
@@ -439,6 +650,28 @@ pub struct RecorderConfig {
     pub queue_len: u32,
     /// `fdatasync` at least this often (s): what a power loss can lose.
     pub sync_interval_s: f32,
+}
+
+impl RecorderConfig {
+    /// Sizes and rates of the flight log.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let r = self;
+        if r.enabled && r.dir.as_os_str().is_empty() {
+            bail!("recorder.dir: the recorder is enabled but no directory is given");
+        }
+        range_u32("recorder.input_decimation", r.input_decimation, 0, 100_000)?;
+        range_u32("recorder.max_file_mb", r.max_file_mb, 1, 1_000_000)?;
+        if r.max_total_mb != 0 && r.max_total_mb < r.max_file_mb.saturating_mul(2) {
+            bail!(
+                "recorder.max_total_mb: {} MiB leaves no room for two files of recorder.max_file_mb ({} MiB); 0 = no bound",
+                r.max_total_mb,
+                r.max_file_mb
+            );
+        }
+        range_u32("recorder.queue_len", r.queue_len, 2, 10_000)?;
+        range("recorder.sync_interval_s", r.sync_interval_s, 0.05, 60.0)?;
+        Ok(())
+    }
 }
 
 impl Default for RecorderConfig {
@@ -531,166 +764,25 @@ impl Config {
         self.link.validate()?;
         self.handshake.validate()?;
         self.gcs.validate()?;
+        self.depth.validate()?;
+        self.control.validate()?;
+        self.validate_goal()?;
+        self.limits.validate()?;
+        self.validate_bench_gates()?;
+        self.failsafe.validate(self.control.rate_hz)?;
+        self.geofence.validate()?;
+        self.clearance.validate(&self.limits, &self.depth)?;
+        self.recorder.validate()
+    }
 
-        let d = &self.depth;
-        range_u32("depth.watchdog_ms", d.watchdog_ms, 50, 60_000)?;
-        range(
-            "depth.max_no_return_fraction",
-            d.max_no_return_fraction,
-            0.0,
-            1.0,
-        )?;
-        range(
-            "depth.max_no_return_fraction_centre",
-            d.max_no_return_fraction_centre,
-            0.0,
-            1.0,
-        )?;
-        range("depth.min_range_m", d.min_range_m, 0.0, 5.0)?;
-        match d.source {
-            DepthKind::Sim => {
-                d.sim.bind.parse::<SocketAddr>().map_err(|e| {
-                    anyhow::anyhow!(
-                        "depth.sim.bind: {:?} is not a host:port UDP address ({e})",
-                        d.sim.bind
-                    )
-                })?;
-            }
-            DepthKind::Replay => {
-                if d.replay.path.as_os_str().is_empty() {
-                    bail!("depth.replay.path: source is \"replay\" but no log path is given");
-                }
-                if !d.replay.path.exists() {
-                    bail!(
-                        "depth.replay.path: {} does not exist",
-                        d.replay.path.display()
-                    );
-                }
-                range("depth.replay.speed", d.replay.speed, 0.01, 100.0)?;
-            }
-            DepthKind::Realsense => {
-                if !cfg!(feature = "realsense") {
-                    bail!(
-                        "depth.source: \"realsense\" needs xnavd built with the `realsense` \
-                         feature (cargo build --features realsense)"
-                    );
-                }
-                range_u32("depth.realsense.width", d.realsense.width, 16, 1280)?;
-                range_u32("depth.realsense.height", d.realsense.height, 16, 720)?;
-                range_u32("depth.realsense.fps", d.realsense.fps, 1, 300)?;
-            }
-        }
-
-        range("control.rate_hz", self.control.rate_hz, 5.0, 500.0)?;
-        range(
-            "control.fallback_hz",
-            self.control.fallback_hz,
-            5.0,
-            self.control.rate_hz,
-        )?;
-        range(
-            "control.exact_head_shapley_hz",
-            self.control.exact_head_shapley_hz,
-            0.0,
-            self.control.rate_hz,
-        )?;
-        if self.control.realtime_priority > 99 {
-            bail!(
-                "control.realtime_priority: {} is not a SCHED_FIFO priority (1-99, or 0 for normal scheduling)",
-                self.control.realtime_priority
-            );
-        }
-        if let Some(us) = self.control.cpu_wake_latency_us {
-            if us > 1_000_000 {
-                bail!(
-                    "control.cpu_wake_latency_us: {us} is over 1 s; leave it out to let the kernel choose"
-                );
-            }
-        }
-        range(
-            "control.overrun_log_interval_s",
-            self.control.overrun_log_interval_s,
-            0.1,
-            3600.0,
-        )?;
-
+    /// The goal's numbers, and a goal given relative to the start inside the fence.
+    fn validate_goal(&self) -> anyhow::Result<()> {
         for (i, v) in self.goal.position.iter().enumerate() {
             range(&format!("goal.position[{i}]"), *v, -10_000.0, 10_000.0)?;
         }
         range("goal.tolerance_m", self.goal.tolerance_m, 0.1, 100.0)?;
 
-        let l = &self.limits;
-        range("limits.max_v_xy", l.max_v_xy, 0.0, 20.0)?;
-        range("limits.max_climb", l.max_climb, 0.0, 10.0)?;
-        range("limits.max_descent", l.max_descent, 0.0, 10.0)?;
-        range(
-            "limits.max_yaw_rate_deg_s",
-            l.max_yaw_rate_deg_s,
-            0.0,
-            360.0,
-        )?;
-        range("limits.min_height_m", l.min_height_m, 0.0, 1000.0)?;
-        // Gates that only a bench (props off) may open, and then no mode is ever requested.
-        if !self.handshake.bench_mode {
-            let bench = "only with handshake.bench_mode = true (props off: no mode requests)";
-            if !self.handshake.require_armed {
-                bail!("handshake.require_armed: false is for a bench, {bench}");
-            }
-            if !self.handshake.require_airborne {
-                bail!("handshake.require_airborne: false is for a bench, {bench}");
-            }
-            if l.min_height_m < 0.5 {
-                bail!(
-                    "limits.min_height_m: {} m lets the vehicle descend into the ground; at least 0.5 m, or {bench}",
-                    l.min_height_m
-                );
-            }
-        }
-
-        let f = &self.failsafe;
-        if let Some(h) = self.depth.blank_frame_min_height_m {
-            if !(h.is_finite() && h > 0.0 && h <= 1000.0) {
-                bail!("depth.blank_frame_min_height_m: {h} m must be in (0, 1000]");
-            }
-        }
-        // Older than a second is not "fresh" at flight speeds (4 m at 4 m/s).
-        range_u32("failsafe.depth_stale_ms", f.depth_stale_ms, 10, 1_000)?;
-        range_u32(
-            "failsafe.telemetry_stale_ms",
-            f.telemetry_stale_ms,
-            10,
-            1_000,
-        )?;
-        range("failsafe.action_after_s", f.action_after_s, 0.1, 600.0)?;
-        range("failsafe.hold_limit_s", f.hold_limit_s, 0.0, 600.0)?;
-        if f.hold_limit_action == FailsafeAction::Hold {
-            bail!("failsafe.hold_limit_action: \"hold\" is what the limit ends; use \"stop\", \"land\" or \"return\"");
-        }
-        range_u32("failsafe.thread_stall_ms", f.thread_stall_ms, 500, 60_000)?;
-        let period_ms = 1000.0 / self.control.rate_hz;
-        if (f.depth_stale_ms as f32) < period_ms {
-            bail!(
-                "failsafe.depth_stale_ms: {} ms is shorter than one control period ({period_ms:.1} ms)",
-                f.depth_stale_ms
-            );
-        }
-
         let g = &self.geofence;
-        range("geofence.radius_m", g.radius_m, 1.0, 100_000.0)?;
-        range("geofence.min_rel_alt_m", g.min_rel_alt_m, -100.0, 10_000.0)?;
-        range(
-            "geofence.max_rel_alt_m",
-            g.max_rel_alt_m,
-            -10_000.0,
-            10_000.0,
-        )?;
-        if g.min_rel_alt_m >= g.max_rel_alt_m {
-            bail!(
-                "geofence.min_rel_alt_m: {} must be below geofence.max_rel_alt_m ({})",
-                g.min_rel_alt_m,
-                g.max_rel_alt_m
-            );
-        }
         if g.enabled && self.goal.frame != GoalFrame::Ned {
             let p = self.goal.position;
             let r = (p[0] * p[0] + p[1] * p[1]).sqrt();
@@ -701,75 +793,26 @@ impl Config {
                 );
             }
         }
+        Ok(())
+    }
 
-        range("clearance.d_min_m", self.clearance.d_min_m, 0.0, 50.0)?;
-        range(
-            "clearance.brake_decel_m_s2",
-            self.clearance.brake_decel_m_s2,
-            0.5,
-            10.0,
-        )?;
-        range("clearance.latency_s", self.clearance.latency_s, 0.02, 1.0)?;
-        range(
-            "clearance.velocity_lag_s",
-            self.clearance.velocity_lag_s,
-            0.0,
-            2.0,
-        )?;
-        range(
-            "clearance.sensor_range_m",
-            self.clearance.sensor_range_m,
-            1.0,
-            100.0,
-        )?;
-        if self.clearance.enabled {
-            if self.clearance.d_min_m < 0.3 {
-                bail!(
-                    "clearance.d_min_m: {} m with the guard enabled would let the vehicle touch what it sees (at least 0.3 m; or clearance.enabled = false)",
-                    self.clearance.d_min_m
-                );
+    /// Gates that only a bench (props off) may open, and then no mode is ever requested.
+    fn validate_bench_gates(&self) -> anyhow::Result<()> {
+        if !self.handshake.bench_mode {
+            let bench = "only with handshake.bench_mode = true (props off: no mode requests)";
+            if !self.handshake.require_armed {
+                bail!("handshake.require_armed: false is for a bench, {bench}");
             }
-            let v = self.limits.max_v_xy;
-            let need = self.clearance.guard().guard_m(v);
-            if need > self.clearance.sensor_range_m {
+            if !self.handshake.require_airborne {
+                bail!("handshake.require_airborne: false is for a bench, {bench}");
+            }
+            if self.limits.min_height_m < 0.5 {
                 bail!(
-                    "limits.max_v_xy: {v} m/s cannot stop within what the camera sees: {need:.1} m needed ({} s latency, {} s velocity lag, braking at {} m/s², {} m clearance) > clearance.sensor_range_m {} m; the most is {:.1} m/s",
-                    self.clearance.latency_s,
-                    self.clearance.velocity_lag_s,
-                    self.clearance.brake_decel_m_s2,
-                    self.clearance.d_min_m,
-                    self.clearance.sensor_range_m,
-                    self.clearance.guard().max_speed(self.clearance.sensor_range_m)
+                    "limits.min_height_m: {} m lets the vehicle descend into the ground; at least 0.5 m, or {bench}",
+                    self.limits.min_height_m
                 );
             }
         }
-        if self.clearance.enabled
-            && self.clearance.d_min_m > 0.0
-            && self.depth.min_range_m >= self.clearance.d_min_m
-        {
-            bail!(
-                "depth.min_range_m: {} m must be below clearance.d_min_m ({} m), or a return \
-                 nearer than the sensor's range would not stop the vehicle",
-                self.depth.min_range_m,
-                self.clearance.d_min_m
-            );
-        }
-
-        let r = &self.recorder;
-        if r.enabled && r.dir.as_os_str().is_empty() {
-            bail!("recorder.dir: the recorder is enabled but no directory is given");
-        }
-        range_u32("recorder.input_decimation", r.input_decimation, 0, 100_000)?;
-        range_u32("recorder.max_file_mb", r.max_file_mb, 1, 1_000_000)?;
-        if r.max_total_mb != 0 && r.max_total_mb < r.max_file_mb.saturating_mul(2) {
-            bail!(
-                "recorder.max_total_mb: {} MiB leaves no room for two files of recorder.max_file_mb ({} MiB); 0 = no bound",
-                r.max_total_mb,
-                r.max_file_mb
-            );
-        }
-        range_u32("recorder.queue_len", r.queue_len, 2, 10_000)?;
-        range("recorder.sync_interval_s", r.sync_interval_s, 0.05, 60.0)?;
         Ok(())
     }
 
