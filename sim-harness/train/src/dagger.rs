@@ -128,12 +128,18 @@ pub struct FitSettings {
     pub lr: f32,
     /// Worker threads for a batch.
     pub threads: usize,
+    /// Decay of the weights' exponential moving average kept beside the trained weights
+    /// (0 = none).
+    pub ema: f32,
 }
 
 /// `steps` Adam steps of MSE between the student's and the planner's actions on
-/// minibatches drawn uniformly from `data`. Returns the mean loss of the last tenth.
+/// minibatches drawn uniformly from `data`, moving `average` (when given) towards the
+/// weights after each step by `1 - s.ema`. Returns the mean loss of the last tenth.
+#[allow(clippy::too_many_arguments)]
 pub fn fit(
     actor: &mut Actor,
+    mut average: Option<&mut Actor>,
     opt: &mut (Adam, Adam),
     data: &Dataset,
     steps: usize,
@@ -209,6 +215,17 @@ pub fn fit(
         }
         opt.0.step(&mut actor.enc, &ge);
         opt.1.step(&mut actor.head.p, &gh);
+        if let Some(avg) = average.as_deref_mut() {
+            let tau = 1.0 - s.ema;
+            for (m, w) in avg
+                .enc
+                .iter_mut()
+                .zip(&actor.enc)
+                .chain(avg.head.p.iter_mut().zip(&actor.head.p))
+            {
+                *m += tau * (w - *m);
+            }
+        }
         let l = losses.iter().sum::<f64>() / (s.batch * n_act) as f64;
         if step * 10 >= steps * 9 {
             loss_tail += l;
@@ -267,6 +284,12 @@ pub struct DaggerArgs {
     /// Output directory: per-round ONNX, checkpoints, log, curve.
     #[arg(long)]
     pub out: PathBuf,
+    /// Fly, judge and export an exponential moving average of the weights (decay per
+    /// gradient step, e.g. 0.999) instead of the last step's weights: the student of one
+    /// fit is the average of its last ~1/(1 - decay) steps, which evens out how far one
+    /// minibatch moves it. 0 = the last step's weights.
+    #[arg(long, default_value_t = 0.0)]
+    pub ema: f32,
 }
 
 fn beta_of(round: u32) -> f32 {
@@ -326,11 +349,19 @@ pub fn run(a: &DaggerArgs) -> Result<PathBuf> {
         Adam::new(actor.enc.len(), a.lr),
         Adam::new(actor.head.p.len(), a.lr),
     );
+    anyhow::ensure!(
+        (0.0..1.0).contains(&a.ema),
+        "--ema {}: a decay in [0, 1)",
+        a.ema
+    );
     let fs = FitSettings {
         batch: a.batch,
         lr: a.lr,
         threads: a.threads,
+        ema: a.ema,
     };
+    // What is flown, judged and exported: the average when there is one.
+    let mut average = (a.ema > 0.0).then(|| actor.clone());
     let mut data = Dataset::default();
     let mut curve = Vec::new();
     let mut log = std::fs::File::create(out.join("log.jsonl")).context("log.jsonl")?;
@@ -354,7 +385,7 @@ pub fn run(a: &DaggerArgs) -> Result<PathBuf> {
         let tr = Instant::now();
         for e in 0..a.episodes {
             let seed = a.train_seed0 + round as u64 * 10_000 + e as u64;
-            let student = (round > 0).then_some(&actor);
+            let student = (round > 0).then_some(average.as_ref().unwrap_or(&actor));
             let r = rollout(
                 &mut env,
                 seed,
@@ -375,18 +406,28 @@ pub fn run(a: &DaggerArgs) -> Result<PathBuf> {
             a.fit_steps
         };
         let tf = Instant::now();
-        let loss = fit(&mut actor, &mut opt, &data, steps, &fs, &mut rng, &mut prog);
+        let loss = fit(
+            &mut actor,
+            average.as_mut(),
+            &mut opt,
+            &data,
+            steps,
+            &fs,
+            &mut rng,
+            &mut prog,
+        );
+        let flown = average.as_ref().unwrap_or(&actor);
         grad_steps += steps as u64;
         let fit_s = tf.elapsed().as_secs_f64();
         let onnx = out.join(format!("round{round}.onnx"));
         let prov = provenance(
             "dagger",
-            serde_json::json!({"task": a.task, "seed": a.seed, "round": round, "train_seeds": format!("{}+r*10000+e, e<{}", a.train_seed0, a.episodes), "validation_seeds": format!("{}..{}", a.val_seed0, a.val_seed0 + a.val_episodes as u64 - 1), "env_steps": env_steps, "grad_steps": grad_steps}),
+            serde_json::json!({"task": a.task, "seed": a.seed, "round": round, "train_seeds": format!("{}+r*10000+e, e<{}", a.train_seed0, a.episodes), "validation_seeds": format!("{}..{}", a.val_seed0, a.val_seed0 + a.val_episodes as u64 - 1), "env_steps": env_steps, "grad_steps": grad_steps, "weights_ema": a.ema}),
         );
-        export_actor(&onnx, &actor, a.task, prov)?;
+        export_actor(&onnx, flown, a.task, prov)?;
         std::fs::write(
             out.join(format!("round{round}.json")),
-            export::checkpoint_json(&actor).to_string(),
+            export::checkpoint_json(flown).to_string(),
         )?;
         let tv = Instant::now();
         let v = common::judge(&onnx, a.task, a.val_seed0, a.val_episodes, ceiling, 1)?;
