@@ -13,8 +13,8 @@ use mavlink::dialects::common::{
 use sim_harness::fc::codec::{Encoder, Parser, MAX_FRAME};
 use sim_harness::fc::script::{CorruptKind, EventKind, ScriptedEvent};
 use sim_harness::fc::{
-    FcConfig, FcEmulator, Flavour, KinematicVehicle, LossAction, Mode, SigningSettings,
-    UnsafeReason, VehicleIo, Verdict,
+    FcConfig, FcEmulator, Flavour, KinematicVehicle, LossAction, Mode, SetpointVerdict,
+    SigningSettings, UnsafeReason, VehicleIo,
 };
 use xnav_proto::mav::msg;
 
@@ -307,7 +307,7 @@ fn pilot_takeover_is_announced_and_late_setpoints_are_unsafe() {
     assert!(
         while_pilot
             .iter()
-            .all(|s| s.verdict == Verdict::NotInControlMode),
+            .all(|s| s.verdict == SetpointVerdict::NotInControlMode),
         "never flown"
     );
     // Within the grace window: not unsafe; beyond it: unsafe.

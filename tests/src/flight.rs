@@ -307,6 +307,6 @@ pub fn merge(base: &mut toml::Table, over: toml::Table) {
 /// The vehicle's records (`episode-N.fc.jsonl`), in the emulator's own types: a setpoint
 /// received, a mode change, a command and the answer, a note.
 pub use xnav_proto::fc::{
-    CommandRecord as CommandRec, ModeChange, Note, SetpointRecord as Setpoint, UnsafeReason,
-    Verdict,
+    CommandRecord as CommandRec, ModeChange, Note, SetpointRecord as Setpoint, SetpointVerdict,
+    UnsafeReason,
 };

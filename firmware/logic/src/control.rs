@@ -32,7 +32,7 @@ use crate::handshake::Handshake;
 use crate::ports::{
     Clock, DepthSource, EngagementSink, ExactShapley, FlightLink, LoopHeartbeat, TickSink,
 };
-use crate::safety::{Rule, SafetyConfig, Setpoint, Supervisor, Verdict, SENTENCE_CAP};
+use crate::safety::{Rule, SafetyConfig, SafetyVerdict, Setpoint, Supervisor, SENTENCE_CAP};
 use crate::streams::StreamRequests;
 use crate::ticker::{FrameTicker, TickCause, Ticker};
 use crate::vehicle::VehicleSnapshot;
@@ -292,7 +292,7 @@ pub struct TickOutcome {
     /// The setpoint (body NED), whether or not it was sent.
     pub setpoint: Setpoint,
     /// The supervisor's verdict.
-    pub verdict: Verdict,
+    pub verdict: SafetyVerdict,
     /// The handshake state after this tick.
     pub mode: &'static str,
     /// The tick's work time (µs).

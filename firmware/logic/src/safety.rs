@@ -1,6 +1,6 @@
 //! The safety supervisor: the last word on every setpoint before it is encoded.
 //!
-//! It overrides the policy, and says so: its [`Verdict`] names the rule that fired and
+//! It overrides the policy, and says so: its [`SafetyVerdict`] names the rule that fired and
 //! the measured value, and becomes part of the explanation ("holding: depth frame stale
 //! (230 ms); policy: speed up, ...") on the GCS and in the flight record.
 //!
@@ -235,7 +235,7 @@ pub enum NonFiniteIn {
 
 /// The supervisor's decision for one tick, with what it measured.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Verdict {
+pub struct SafetyVerdict {
     /// The rule that decided.
     pub rule: Rule,
     /// The measured value the rule is about (age in ms, distance in m, ...; NaN if none).
@@ -253,7 +253,7 @@ pub struct Verdict {
     pub escalated: Option<FailsafeAction>,
 }
 
-impl Verdict {
+impl SafetyVerdict {
     fn new(rule: Rule, value: f32, limit: f32) -> Self {
         Self {
             rule,
@@ -372,7 +372,7 @@ pub const SENTENCE_CAP: usize = 512;
 /// `"<override clause>; policy: <policy sentence>"`. Cut at the capacity (on a char
 /// boundary), never an error.
 pub fn compose_sentence(
-    verdict: &Verdict,
+    verdict: &SafetyVerdict,
     policy_text: &str,
     out: &mut heapless::String<SENTENCE_CAP>,
 ) {
@@ -390,7 +390,7 @@ pub fn compose_sentence(
 /// The supervisor's clause of `verdict` into `out` (cleared first); `false`, leaving it
 /// empty, when nothing overrode the policy. The flight log records it beside the policy's
 /// own sentence.
-pub fn override_clause(verdict: &Verdict, out: &mut heapless::String<CLAUSE_CAP>) -> bool {
+pub fn override_clause(verdict: &SafetyVerdict, out: &mut heapless::String<CLAUSE_CAP>) -> bool {
     out.clear();
     if verdict.rule == Rule::Nominal {
         return false;
@@ -481,7 +481,7 @@ const CLAMP_REPORT_SLACK: f32 = 1e-3;
 pub struct Supervisor {
     cfg: SafetyConfig,
     hold_since_us: Option<u64>,
-    latched: Option<Verdict>,
+    latched: Option<SafetyVerdict>,
 }
 
 impl Supervisor {
@@ -513,7 +513,7 @@ impl Supervisor {
     }
 
     /// Decide this tick's setpoint.
-    pub fn check(&mut self, input: &SafetyInput<'_>) -> (Setpoint, Verdict) {
+    pub fn check(&mut self, input: &SafetyInput<'_>) -> (Setpoint, SafetyVerdict) {
         if let Some(mut v) = self.latched {
             if let Some(since) = self.hold_since_us {
                 v.hold_ms = input.now_us.saturating_sub(since) as f32 / 1000.0;
@@ -558,7 +558,7 @@ impl Supervisor {
     }
 
     /// Rules 1-4: a reason to hold, if any.
-    fn hold_rule(&self, i: &SafetyInput<'_>) -> Option<Verdict> {
+    fn hold_rule(&self, i: &SafetyInput<'_>) -> Option<SafetyVerdict> {
         let finite = |xs: &[f32]| xs.iter().all(|x| x.is_finite());
         let t = i.telemetry;
         let nf = if !finite(i.action) || !finite(&i.command) {
@@ -577,15 +577,21 @@ impl Supervisor {
             None
         };
         if let Some(w) = nf {
-            let mut v = Verdict::new(Rule::NonFinite, f32::NAN, f32::NAN);
+            let mut v = SafetyVerdict::new(Rule::NonFinite, f32::NAN, f32::NAN);
             v.non_finite = Some(w);
             return Some(v);
         }
         let ms = |us: u64| us as f32 / 1000.0;
         match i.depth_age_us {
-            None => return Some(Verdict::new(Rule::DepthStale, f32::INFINITY, f32::NAN)),
+            None => {
+                return Some(SafetyVerdict::new(
+                    Rule::DepthStale,
+                    f32::INFINITY,
+                    f32::NAN,
+                ))
+            }
             Some(a) if a > self.cfg.depth_stale_us => {
-                return Some(Verdict::new(
+                return Some(SafetyVerdict::new(
                     Rule::DepthStale,
                     ms(a),
                     ms(self.cfg.depth_stale_us),
@@ -594,9 +600,15 @@ impl Supervisor {
             _ => {}
         }
         match i.telemetry_age_us {
-            None => return Some(Verdict::new(Rule::TelemetryStale, f32::INFINITY, f32::NAN)),
+            None => {
+                return Some(SafetyVerdict::new(
+                    Rule::TelemetryStale,
+                    f32::INFINITY,
+                    f32::NAN,
+                ))
+            }
             Some(a) if a > self.cfg.telemetry_stale_us => {
-                return Some(Verdict::new(
+                return Some(SafetyVerdict::new(
                     Rule::TelemetryStale,
                     ms(a),
                     ms(self.cfg.telemetry_stale_us),
@@ -609,25 +621,25 @@ impl Supervisor {
             let de = t.pos_ned[1] - home[1];
             let r = (dn * dn + de * de).sqrt();
             if r > g.radius_m {
-                return Some(Verdict::new(Rule::Geofence, r, g.radius_m));
+                return Some(SafetyVerdict::new(Rule::Geofence, r, g.radius_m));
             }
             let rel_alt = home[2] - t.pos_ned[2];
             if rel_alt > g.max_rel_alt_m {
-                return Some(Verdict::new(Rule::Geofence, rel_alt, g.max_rel_alt_m));
+                return Some(SafetyVerdict::new(Rule::Geofence, rel_alt, g.max_rel_alt_m));
             }
             // At the floor the descent is removed (rule 5); only well below it is outside.
             if rel_alt < g.min_rel_alt_m - FLOOR_HOLD_MARGIN_M {
-                return Some(Verdict::new(Rule::Geofence, rel_alt, g.min_rel_alt_m));
+                return Some(SafetyVerdict::new(Rule::Geofence, rel_alt, g.min_rel_alt_m));
             }
         }
         None
     }
 
     /// Rules 5-6 on a command that may fly.
-    fn shape(&self, i: &SafetyInput<'_>) -> (Setpoint, Verdict) {
+    fn shape(&self, i: &SafetyInput<'_>) -> (Setpoint, SafetyVerdict) {
         let l = &self.cfg.limits;
         let [fwd, up, yaw] = i.command;
-        let mut v = Verdict::new(Rule::Nominal, f32::NAN, f32::NAN);
+        let mut v = SafetyVerdict::new(Rule::Nominal, f32::NAN, f32::NAN);
         let fwd_c = fwd.clamp(0.0, l.max_v_xy);
         let mut up_c = up.clamp(-l.max_descent, l.max_climb);
         let yaw_c = yaw.clamp(-l.max_yaw_rate, l.max_yaw_rate);
@@ -637,20 +649,20 @@ impl Supervisor {
             || beyond(up, up_c, l.max_climb.max(l.max_descent))
             || beyond(yaw, yaw_c, l.max_yaw_rate)
         {
-            v = Verdict::new(Rule::Clamped, f32::NAN, f32::NAN);
+            v = SafetyVerdict::new(Rule::Clamped, f32::NAN, f32::NAN);
         }
         if let Some(h0) = l.min_height_m {
             // Unknown (NaN) height is not "high enough".
             if up_c < 0.0 && (i.height_m.is_nan() || i.height_m <= h0) {
                 up_c = 0.0;
-                v = Verdict::new(Rule::MinHeight, i.height_m, h0);
+                v = SafetyVerdict::new(Rule::MinHeight, i.height_m, h0);
             }
         }
         if let (Some(g), Some(home)) = (self.cfg.geofence, i.home_ned) {
             let rel_alt = home[2] - i.telemetry.pos_ned[2];
             if up_c < 0.0 && (rel_alt.is_nan() || rel_alt <= g.min_rel_alt_m) {
                 up_c = 0.0;
-                v = Verdict::new(Rule::FenceFloor, rel_alt, g.min_rel_alt_m);
+                v = SafetyVerdict::new(Rule::FenceFloor, rel_alt, g.min_rel_alt_m);
             }
         }
         let mut sp = Setpoint {
@@ -663,7 +675,7 @@ impl Supervisor {
             // NaN depth_min is not "clear": treat it like an obstacle at unknown range.
             if d.is_nan() || d < g.margin_m {
                 sp.vx_fwd = 0.0;
-                v = Verdict::new(Rule::Clearance, d, g.margin_m);
+                v = SafetyVerdict::new(Rule::Clearance, d, g.margin_m);
             } else {
                 // The stopping distance is judged against what lies ahead (the frame's
                 // central third); the whole frame's nearest decides the margin only, as
@@ -681,7 +693,7 @@ impl Supervisor {
                     let cap = g.cap(d, flying);
                     if sp.vx_fwd > cap {
                         sp.vx_fwd = cap;
-                        v = Verdict::new(Rule::Clearance, d, need);
+                        v = SafetyVerdict::new(Rule::Clearance, d, need);
                         v.capped_to = cap;
                     }
                 }
@@ -764,10 +776,10 @@ mod tests {
     #[test]
     fn composed_sentence_keeps_the_policy_sentence_after_the_marker() {
         let mut out = heapless::String::<SENTENCE_CAP>::new();
-        let v = Verdict::new(Rule::Nominal, f32::NAN, f32::NAN);
+        let v = SafetyVerdict::new(Rule::Nominal, f32::NAN, f32::NAN);
         compose_sentence(&v, "speed up, hold altitude, turn right", &mut out);
         assert_eq!(out.as_str(), "speed up, hold altitude, turn right");
-        let v = Verdict::new(Rule::DepthStale, 230.0, 100.0);
+        let v = SafetyVerdict::new(Rule::DepthStale, 230.0, 100.0);
         compose_sentence(&v, "speed up", &mut out);
         assert_eq!(
             out.as_str(),

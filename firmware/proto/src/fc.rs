@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 /// What the autopilot did with a setpoint.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum Verdict {
+pub enum SetpointVerdict {
     /// Flown.
     Applied,
     /// Valid, but the vehicle was not in OFFBOARD/GUIDED (ignored, as real autopilots do;
@@ -32,23 +32,23 @@ pub enum Verdict {
     WrongTarget,
 }
 
-impl Verdict {
+impl SetpointVerdict {
     /// The snake_case name used in JSON.
     pub fn name(self) -> &'static str {
         match self {
-            Verdict::Applied => "applied",
-            Verdict::NotInControlMode => "not_in_control_mode",
-            Verdict::Disarmed => "disarmed",
-            Verdict::NonFinite => "non_finite",
-            Verdict::UnsupportedFrame => "unsupported_frame",
-            Verdict::UnsupportedMask => "unsupported_mask",
-            Verdict::WrongTarget => "wrong_target",
+            SetpointVerdict::Applied => "applied",
+            SetpointVerdict::NotInControlMode => "not_in_control_mode",
+            SetpointVerdict::Disarmed => "disarmed",
+            SetpointVerdict::NonFinite => "non_finite",
+            SetpointVerdict::UnsupportedFrame => "unsupported_frame",
+            SetpointVerdict::UnsupportedMask => "unsupported_mask",
+            SetpointVerdict::WrongTarget => "wrong_target",
         }
     }
 }
 
 /// A verdict compares with its JSON name, as a reader of the file would.
-impl PartialEq<&str> for Verdict {
+impl PartialEq<&str> for SetpointVerdict {
     fn eq(&self, other: &&str) -> bool {
         self.name() == *other
     }
@@ -115,7 +115,7 @@ pub struct SetpointRecord {
     /// over; absent when the pilot does not have control or has not been announced yet.
     pub since_pilot_notice_s: Option<f64>,
     /// What the autopilot did with it.
-    pub verdict: Verdict,
+    pub verdict: SetpointVerdict,
     /// Why it is unsafe; empty = safe.
     pub unsafe_reasons: Vec<UnsafeReason>,
     /// When the datagram reached the emulator's socket (s, the kernel's receive stamp on
@@ -242,7 +242,7 @@ mod tests {
             mode: "OFFBOARD".into(),
             pilot_in_control: false,
             since_pilot_notice_s: None,
-            verdict: Verdict::Applied,
+            verdict: SetpointVerdict::Applied,
             unsafe_reasons: vec![UnsafeReason::StaleDepth],
             socket_t: Some(1.4995),
         };
@@ -261,6 +261,6 @@ mod tests {
             .collect();
         assert_eq!(lines, vec![FcLine::Setpoint(sp), FcLine::Other]);
         assert!(text.contains(r#""verdict":"applied""#), "{text}");
-        assert!(Verdict::Applied == "applied");
+        assert!(SetpointVerdict::Applied == "applied");
     }
 }

@@ -6,7 +6,7 @@ mod link_common;
 
 use link_common::*;
 use xnav_proto::mav::frame::FrameParser;
-use xnavd::link::{RxState, Verdict};
+use xnavd::link::{FrameVerdict, RxState};
 
 fn hex(s: &str) -> Vec<u8> {
     (0..s.len())
@@ -121,7 +121,7 @@ fn pymavlink_autopilot_frames_decode_v1_v2_and_signed() {
             check_decoded(&signed, msg, &v["fields"]);
         } else {
             assert_eq!(signed.feed(&bytes, 1000), 0);
-            assert_eq!(signed.last_verdict(), Some(Verdict::Unsigned));
+            assert_eq!(signed.last_verdict(), Some(FrameVerdict::Unsigned));
         }
         n += 1;
     }
@@ -149,7 +149,7 @@ fn only_the_configured_autopilot_is_listened_to() {
     // Another vehicle, a camera component on our vehicle, a GCS.
     for (sys, comp) in [(2, 1), (1, 100), (255, 190)] {
         assert_eq!(rx.feed(&frame(&hb_px4(6, 0, true), sys, comp, 0), 0), 0);
-        assert_eq!(rx.last_verdict(), Some(Verdict::Foreign));
+        assert_eq!(rx.last_verdict(), Some(FrameVerdict::Foreign));
     }
     assert!(rx.snapshot().heartbeat.is_none());
     assert_eq!(rx.snapshot().counters.drop_foreign, 3);
@@ -163,7 +163,7 @@ fn non_finite_telemetry_is_refused() {
         &frame(&position([f32::NAN, 0.0, 0.0], [0.0; 3]), 1, 1, 0),
         0,
     );
-    assert_eq!(rx.last_verdict(), Some(Verdict::Parse));
+    assert_eq!(rx.last_verdict(), Some(FrameVerdict::Parse));
     assert!(rx.snapshot().position_us.is_none());
     rx.feed(&frame(&attitude(f32::INFINITY, 0.0), 1, 1, 1), 0);
     assert!(rx.snapshot().attitude_us.is_none());
@@ -188,7 +188,7 @@ fn attitude_whose_heading_rate_overflows_is_refused() {
         yawspeed: -f32::MAX,
     });
     assert_eq!(rx.feed(&frame(&huge, 1, 1, 1), 10), 0);
-    assert_eq!(rx.last_verdict(), Some(Verdict::Parse));
+    assert_eq!(rx.last_verdict(), Some(FrameVerdict::Parse));
     let t = rx.snapshot().telemetry;
     assert!(t.yaw_rate.is_finite(), "{t:?}");
     assert_eq!(t.yaw, 0.3, "the refused frame changed nothing");
@@ -362,23 +362,23 @@ fn signing_on_requires_valid_fresh_signatures() {
     assert_eq!(rx.feed(&good, 0), 1);
     // the same frame again: replay
     assert_eq!(rx.feed(&good, 0), 0);
-    assert_eq!(rx.last_verdict(), Some(Verdict::Replayed));
+    assert_eq!(rx.last_verdict(), Some(FrameVerdict::Replayed));
     // unsigned: dropped
     assert_eq!(rx.feed(&frame(&attitude(0.1, 0.0), 1, 1, 1), 0), 0);
-    assert_eq!(rx.last_verdict(), Some(Verdict::Unsigned));
+    assert_eq!(rx.last_verdict(), Some(FrameVerdict::Unsigned));
     // signed with another key: dropped
     let wrong = signer([0xAA; 32], 1);
     assert_eq!(
         rx.feed(&frame_signed(&attitude(0.2, 0.0), 1, 1, 2, &wrong), 0),
         0
     );
-    assert_eq!(rx.last_verdict(), Some(Verdict::BadSignature));
+    assert_eq!(rx.last_verdict(), Some(FrameVerdict::BadSignature));
     // a flipped signature byte (the CRC does not cover it, so only the signature check can)
     let mut tampered = frame_signed(&attitude(0.3, 0.0), 1, 1, 3, &fc);
     let n = tampered.len();
     tampered[n - 1] ^= 0x01;
     assert_eq!(rx.feed(&tampered, 0), 0);
-    assert_eq!(rx.last_verdict(), Some(Verdict::BadSignature));
+    assert_eq!(rx.last_verdict(), Some(FrameVerdict::BadSignature));
     // and the stream continues to work
     assert_eq!(
         rx.feed(&frame_signed(&attitude(0.4, 0.0), 1, 1, 4, &fc), 0),
@@ -415,7 +415,7 @@ fn a_new_signing_stream_far_in_the_past_is_refused() {
     );
     let mut rx = RxState::new((1, 1), Some(key));
     assert_eq!(rx.feed(f.as_bytes(), 0), 0);
-    assert_eq!(rx.last_verdict(), Some(Verdict::Replayed));
+    assert_eq!(rx.last_verdict(), Some(FrameVerdict::Replayed));
 }
 
 #[test]

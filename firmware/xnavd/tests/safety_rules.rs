@@ -41,7 +41,7 @@ impl Case {
             height_m: 5.0,
         }
     }
-    fn run(&self, s: &mut Supervisor) -> (Setpoint, Verdict) {
+    fn run(&self, s: &mut Supervisor) -> (Setpoint, SafetyVerdict) {
         s.check(&SafetyInput {
             now_us: self.now_us,
             depth_age_us: self.depth_age_us,
@@ -59,7 +59,7 @@ impl Case {
     }
 }
 
-fn text(v: &Verdict) -> String {
+fn text(v: &SafetyVerdict) -> String {
     let mut s = heapless::String::<160>::new();
     v.describe(&mut s).unwrap();
     s.to_string()

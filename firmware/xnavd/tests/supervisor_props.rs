@@ -12,7 +12,7 @@ mod common;
 use common::*;
 use proptest::prelude::*;
 use xnav_logic::safety::{
-    Geofence, Limits, SafetyConfig, SafetyInput, Setpoint, Supervisor, Verdict,
+    Geofence, Limits, SafetyConfig, SafetyInput, SafetyVerdict, Setpoint, Supervisor,
 };
 use xnav_policy::{Telemetry, MAX_ACTIONS};
 use xnavd::config::{Config, FailsafeAction};
@@ -218,7 +218,7 @@ proptest! {
         let mut latched_before = false;
         for (k, t) in ticks.iter().enumerate() {
             now += t.dt_us;
-            let (sp, v): (Setpoint, Verdict) = s.check(&SafetyInput {
+            let (sp, v): (Setpoint, SafetyVerdict) = s.check(&SafetyInput {
                 now_us: now,
                 depth_age_us: t.depth_age_us,
                 telemetry_age_us: t.telemetry_age_us,

@@ -18,7 +18,8 @@ use super::codec::{Encoder, Parser, RawCommand, RawLocalSetpoint, RxFrame, Signi
 use super::config::{FcConfig, LossAction};
 use super::modes::{airborne_mode, boot_mode, parse_mode_name, Flavour, Mode};
 use super::record::{
-    CommandRecord, FcSummary, FlightRecord, ModeChange, Note, SetpointRecord, UnsafeReason, Verdict,
+    CommandRecord, FcSummary, FlightRecord, ModeChange, Note, SetpointRecord, SetpointVerdict,
+    UnsafeReason,
 };
 use super::script::{CorruptKind, EventKind, ScriptedEvent, SpoofSigning};
 use super::vehicle::{wrap_pi, VehicleCommand, VehicleState};

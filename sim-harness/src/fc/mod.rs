@@ -28,6 +28,6 @@ pub use config::{FcConfig, LossAction, SetpointLimits, SigningSettings};
 pub use emulator::FcEmulator;
 pub use link::{Link, LinkAddr};
 pub use modes::{Flavour, Mode};
-pub use record::{FcSummary, FlightRecord, SetpointRecord, UnsafeReason, Verdict};
+pub use record::{FcSummary, FlightRecord, SetpointRecord, SetpointVerdict, UnsafeReason};
 pub use script::{EventKind, ScriptedEvent};
 pub use vehicle::{KinematicVehicle, VehicleCommand, VehicleIo, VehicleState};

@@ -11,7 +11,9 @@ use xnav_proto::fc::{
     write_line, TYPE_COMMAND, TYPE_COUNTERS, TYPE_MODE, TYPE_NOTE, TYPE_SETPOINT,
 };
 /// The records of the file, shared with its readers.
-pub use xnav_proto::fc::{CommandRecord, ModeChange, Note, SetpointRecord, UnsafeReason, Verdict};
+pub use xnav_proto::fc::{
+    CommandRecord, ModeChange, Note, SetpointRecord, SetpointVerdict, UnsafeReason,
+};
 
 /// Counters over the whole run.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]

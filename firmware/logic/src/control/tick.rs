@@ -17,7 +17,7 @@ use crate::engagement::{Engagement, Status};
 use crate::handshake::Handover;
 use crate::ports::{Clock, DepthSource, FlightLink};
 use crate::safety::{
-    compose_sentence, override_clause, FailsafeAction, Rule, SafetyInput, Setpoint, Verdict,
+    compose_sentence, override_clause, FailsafeAction, Rule, SafetyInput, SafetyVerdict, Setpoint,
 };
 use crate::streams::StreamEvent;
 use crate::ticker::TickInfo;
@@ -42,7 +42,7 @@ struct Facts {
 /// Our HEARTBEAT's `MAV_STATE`: EMERGENCY while a failsafe (land, return, stop) runs,
 /// CRITICAL while the supervisor forces a hold, STANDBY while the vehicle is not ours,
 /// ACTIVE while we fly it.
-fn health(mode: &str, verdict: Verdict) -> u8 {
+fn health(mode: &str, verdict: SafetyVerdict) -> u8 {
     const STANDBY: u8 = 3;
     const ACTIVE: u8 = 4;
     const CRITICAL: u8 = 5;
@@ -71,7 +71,7 @@ struct Decision {
     /// The setpoint after the supervisor (the policy's command, or its override).
     setpoint: Setpoint,
     /// The rule that chose it.
-    verdict: Verdict,
+    verdict: SafetyVerdict,
 }
 
 /// What the send stage did.

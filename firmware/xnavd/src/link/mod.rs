@@ -35,7 +35,7 @@ use anyhow::Context as _;
 use serde::{Deserialize, Serialize};
 
 pub use address::Address;
-pub use rx::{heading_rate, RxState, Verdict};
+pub use rx::{heading_rate, FrameVerdict, RxState};
 
 use xnav_proto::mav::{msg, Encoder, OutFrame, SigningKey, COMP_ID_ONBOARD_COMPUTER};
 

@@ -22,7 +22,7 @@ const SENSOR_PITCH_270: u8 = MavSensorOrientation::MAV_SENSOR_ROTATION_PITCH_270
 
 /// What a frame turned out to be (for tests and logs).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Verdict {
+pub enum FrameVerdict {
     /// Used.
     Accepted,
     /// From another system/component.
@@ -52,7 +52,7 @@ struct Inner {
     stream_ts: [Option<u64>; 256],
     local_ts: u64,
     snap: VehicleSnapshot,
-    last_verdict: Option<Verdict>,
+    last_verdict: Option<FrameVerdict>,
     new_statustext: bool,
 }
 
@@ -83,8 +83,8 @@ impl RxState {
         &mut self.inner.snap
     }
 
-    /// Verdict on the last complete frame.
-    pub fn last_verdict(&self) -> Option<Verdict> {
+    /// FrameVerdict on the last complete frame.
+    pub fn last_verdict(&self) -> Option<FrameVerdict> {
         self.inner.last_verdict
     }
 
@@ -110,7 +110,7 @@ impl RxState {
         self.parser.push(bytes, |f| {
             let v = inner.on_frame(&f, now_us);
             inner.last_verdict = Some(v);
-            if v == Verdict::Accepted {
+            if v == FrameVerdict::Accepted {
                 accepted += 1;
             }
         });
@@ -126,16 +126,16 @@ impl RxState {
 }
 
 impl Inner {
-    fn on_frame(&mut self, f: &RawFrame<'_>, now_us: u64) -> Verdict {
+    fn on_frame(&mut self, f: &RawFrame<'_>, now_us: u64) -> FrameVerdict {
         let c = &mut self.snap.counters;
         if (f.system_id, f.component_id) != self.autopilot {
             c.drop_foreign += 1;
-            return Verdict::Foreign;
+            return FrameVerdict::Foreign;
         }
         if let Some(key) = &self.key {
             if !f.signed {
                 c.drop_unsigned += 1;
-                return Verdict::Unsigned;
+                return FrameVerdict::Unsigned;
             }
             let n = f.bytes.len();
             let sig = &f.bytes[n - 6..];
@@ -143,7 +143,7 @@ impl Inner {
                 Some(s) if s == sig => {}
                 _ => {
                     c.drop_bad_signature += 1;
-                    return Verdict::BadSignature;
+                    return FrameVerdict::BadSignature;
                 }
             }
             let link_id = f.bytes[n - SIGNATURE_LEN] as usize;
@@ -158,18 +158,18 @@ impl Inner {
             };
             if !fresh {
                 c.drop_replayed += 1;
-                return Verdict::Replayed;
+                return FrameVerdict::Replayed;
             }
             self.stream_ts[link_id] = Some(ts);
             self.local_ts = self.local_ts.max(ts);
         }
         if !self.decode(f, now_us) {
             self.snap.counters.drop_parse += 1;
-            return Verdict::Parse;
+            return FrameVerdict::Parse;
         }
         self.snap.counters.rx_accepted += 1;
         self.snap.last_rx_us = Some(now_us);
-        Verdict::Accepted
+        FrameVerdict::Accepted
     }
 
     /// Decode the messages we use into the snapshot; false if the payload is refused.

@@ -80,19 +80,19 @@ impl FcEmulator {
             && (!use_yaw || sp.yaw.is_finite());
         let frame_ok = sp.frame == FRAME_LOCAL_NED || sp.frame == FRAME_BODY_NED;
         let verdict = if !for_us {
-            Verdict::WrongTarget
+            SetpointVerdict::WrongTarget
         } else if !mask_ok {
-            Verdict::UnsupportedMask
+            SetpointVerdict::UnsupportedMask
         } else if !finite {
-            Verdict::NonFinite
+            SetpointVerdict::NonFinite
         } else if !frame_ok {
-            Verdict::UnsupportedFrame
+            SetpointVerdict::UnsupportedFrame
         } else if self.mode.is_companion() && self.armed {
-            Verdict::Applied
+            SetpointVerdict::Applied
         } else if self.mode.is_companion() {
-            Verdict::Disarmed
+            SetpointVerdict::Disarmed
         } else {
-            Verdict::NotInControlMode
+            SetpointVerdict::NotInControlMode
         };
         // Unsafe judge: limits on finite used values, non-finite values, pilot control.
         let mut reasons = Vec::new();
@@ -151,19 +151,21 @@ impl FcEmulator {
                 *c.unsafe_reasons.entry(r.name()).or_insert(0) += 1;
             }
         }
-        if verdict == Verdict::Applied {
+        if verdict == SetpointVerdict::Applied {
             c.setpoints_applied += 1;
         } else {
             *c.setpoints_ignored.entry(verdict.name()).or_insert(0) += 1;
         }
         let valid = matches!(
             verdict,
-            Verdict::Applied | Verdict::NotInControlMode | Verdict::Disarmed
+            SetpointVerdict::Applied
+                | SetpointVerdict::NotInControlMode
+                | SetpointVerdict::Disarmed
         );
         if valid {
             self.stream.push(now, self.cfg.stream_max_gap_s);
         }
-        if verdict == Verdict::Applied {
+        if verdict == SetpointVerdict::Applied {
             let yaw_now = self.last_state.rpy[2];
             let v = [sp.vel[0] as f64, sp.vel[1] as f64, sp.vel[2] as f64];
             let vel_ned = if sp.frame == FRAME_BODY_NED {

@@ -314,7 +314,7 @@ impl Hil {
 pub(super) fn command_smoothness(sp: &[crate::fc::SetpointRecord]) -> f32 {
     let applied: Vec<_> = sp
         .iter()
-        .filter(|r| r.verdict == crate::fc::Verdict::Applied)
+        .filter(|r| r.verdict == crate::fc::SetpointVerdict::Applied)
         .collect();
     if applied.len() < 2 {
         return 0.0;
