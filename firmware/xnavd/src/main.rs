@@ -268,6 +268,7 @@ fn unix_us() -> u64 {
         .unwrap_or(0)
 }
 
+/// The daemon's life, step by step: every step below is one named function.
 fn run(path: &Path) -> Result<(), Failure> {
     let cfg = load_config(path)?;
     tracing::info!(
@@ -278,195 +279,307 @@ fn run(path: &Path) -> Result<(), Failure> {
     for line in cfg.summary().lines() {
         tracing::info!("  {line}");
     }
-    let policy = load_policy(&cfg).map_err(Failure::Run)?;
-    let kernels = policy.kernels();
-    let gain = match policy.depth_gain() {
-        None => String::new(),
-        Some(g) => format!(
-            ", depth gain in front of conv 1 ({} of {} pixels zero)",
-            g.iter().filter(|v| **v == 0.0).count(),
-            g.len()
-        ),
-    };
-    let model_sha256 = xnavd::engagement::file_sha256(&cfg.model)
-        .with_context(|| format!("model: {}", cfg.model.display()))
-        .map_err(Failure::Run)?;
-    tracing::info!(
-        "model loaded: {} ({kernels:?} kernels, {} actions{gain}), sha256 {}",
-        cfg.model.display(),
-        policy.action_set().len(),
-        hex(&model_sha256)
-    );
-
+    let model = LoadedModel::load(&cfg).map_err(Failure::Run)?;
     // Before any thread starts, for the daemon's whole life (released when it exits).
-    let _cpu_wake = cfg.control.cpu_wake_latency_us.and_then(|us| {
-        let path = Path::new(xnavd::sched::PM_QOS_CPU_LATENCY);
-        match xnavd::sched::hold_cpu_wake_latency(path, us) {
-            Ok(h) => {
-                tracing::info!("CPU idle states held to a wake-up latency of at most {us} us");
-                Some(h)
-            }
-            Err(msg) => {
-                tracing::warn!("{msg}");
-                None
-            }
-        }
-    });
-
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .thread_name("xnav-io")
-        .enable_all()
-        .build()
-        .context("starting the I/O runtime")
-        .map_err(Failure::Run)?;
-
-    // A file-size limit (systemd's LimitFSIZE=, `ulimit -f`) must cost flight-log records,
-    // not the flight: without a handler, SIGXFSZ kills the process at the first write past
-    // the limit. With one installed, the write fails with EFBIG and the recorder counts it.
-    let _xfsz = rt
-        .block_on(async {
-            tokio::signal::unix::signal(tokio::signal::unix::SignalKind::from_raw(SIGXFSZ))
-        })
-        .context("installing the SIGXFSZ handler")
-        .map_err(Failure::Run)?;
-
-    let clock = MonotonicClock;
+    let _cpu_wake = hold_cpu_wake_latency(&cfg);
+    let rt = io_runtime().map_err(Failure::Run)?;
+    let _xfsz = survive_file_size_limit(&rt).map_err(Failure::Run)?;
     let (rx, tx) = xnavd::link::spawn(&cfg.link, rt.handle()).map_err(Failure::Run)?;
-    let encoder = tx.encoder();
     // From here on every way out hands the vehicle back, a panic on any thread included.
-    let hand_back_share = Arc::new(HandBackShare::default());
-    let exit = Arc::new(ExitPath {
-        link: MavLink {
-            rx: rx.clone(),
-            tx: tx.clone(),
-        },
-        share: hand_back_share.clone(),
-        cfg: cfg.handshake.clone(),
-        done: AtomicBool::new(false),
-    });
-    {
-        let exit = exit.clone();
-        let default_hook = std::panic::take_hook();
-        std::panic::set_hook(Box::new(move |info| {
-            default_hook(info);
-            exit.run("panic");
-        }));
-    }
+    let exit = install_exit_path(&cfg, &rx, &tx);
     // A setpoint older than one tick when the link can take it is dropped, never flown.
     tx.set_setpoint_max_age_us((1e6 / cfg.control.rate_hz as f64).round() as u64);
     let watchdog = WatchdogHandle::default();
     let depth = open_depth(
         &cfg,
-        policy.meta().depth_max_m,
-        Arc::new(clock),
+        model.policy.meta().depth_max_m,
+        Arc::new(MonotonicClock),
         watchdog.clone(),
     )
     .map_err(Failure::Run)?;
-
-    let start_unix_us = unix_us();
-    let mut recorder_off = false;
-    let (recorder, rec_tx) = if cfg.recorder.enabled {
-        let meta = LogMeta {
-            writer: "xnavd".into(),
-            version: env!("CARGO_PKG_VERSION").into(),
-            model_path: cfg.model.display().to_string(),
-            model_meta: {
-                let mut m = serde_json::to_value(policy.meta()).unwrap_or_default();
-                if let Some(o) = m.as_object_mut() {
-                    o.insert("file_sha256".into(), hex(&model_sha256).into());
-                }
-                m
-            },
-            rate_hz: cfg.control.rate_hz,
-            input_decimation: cfg.recorder.input_decimation,
-            start_unix_us,
-            world: None,
-            // `xnav replay` reads them to re-run bit for bit.
-            kernels: Some(kernels.name().into()),
-        };
-        let opts = RecorderOptions {
-            dir: cfg.recorder.dir.clone(),
-            prefix: format!("xnavd-{}", start_unix_us / 1_000_000),
-            queue_len: cfg.recorder.queue_len as usize,
-            writer: WriterOptions {
-                max_file_bytes: cfg.recorder.max_file_mb as u64 * 1024 * 1024,
-                sync_interval: Some(Duration::from_secs_f32(cfg.recorder.sync_interval_s)),
-            },
-            max_total_bytes: (cfg.recorder.max_total_mb > 0)
-                .then_some(cfg.recorder.max_total_mb as u64 * 1024 * 1024),
-        };
-        // A full or unwritable disk costs the flight log, never the flight.
-        match Recorder::start(opts, meta) {
-            Ok((r, t)) => {
-                tracing::info!("flight log: {}", r.path().display());
-                (r, t)
-            }
-            Err(e) => {
-                tracing::error!(
-                    "recorder: {e:#}; flying WITHOUT a flight log (events still go to this log)"
-                );
-                recorder_off = true;
-                Recorder::events_only().map_err(Failure::Run)?
-            }
-        }
-    } else {
-        Recorder::events_only().map_err(Failure::Run)?
-    };
-
+    let (recorder, rec_tx, recorder_off) = start_recorder(&cfg, &model).map_err(Failure::Run)?;
     let exact_explainer =
-        (cfg.control.exact_head_shapley_hz > 0.0).then(|| policy.exact_head_shapley());
-    let mut control = ControlLoop::new(LoopParts {
-        settings: xnavd::control::loop_settings(&cfg),
-        clock,
-        depth,
-        link: MavLink { rx, tx },
-        policy,
-        encoder,
-        handshake: Handshake::new(&cfg.handshake),
-        gcs: Gcs::new(&cfg.gcs),
-        recorder: Some(Box::new(rec_tx)),
-    });
-
+        (cfg.control.exact_head_shapley_hz > 0.0).then(|| model.policy.exact_head_shapley());
+    let mut control = assemble_loop(&cfg, model, depth, MavLink { rx, tx }, rec_tx, &exit);
     if recorder_off {
         control.set_notice("xnavd: no flight log (recorder unavailable)");
     }
-    control.set_hand_back_share(hand_back_share);
-    let model_hash = xnavd::engagement::model_hash(&model_sha256);
+    let notifier = systemd_notifier();
+    control.set_watchdog_handle(watchdog);
+    let feeder = start_watchdog_feeder(&mut control, &notifier).map_err(Failure::Run)?;
+    let counters = control.counters();
+    let stop = Arc::new(AtomicBool::new(false));
+    let exact_thread =
+        start_exact_explainer(&cfg, exact_explainer, &mut control, &stop).map_err(Failure::Run)?;
+    let loop_thread =
+        spawn_loop(control, cfg.control.realtime_priority, &stop).map_err(Failure::Run)?;
+    let _ = notifier.ready("control loop running");
+    tracing::info!("control loop running at {} Hz", cfg.control.rate_hz);
+
+    let why = match wait_for_stop(&rt, &loop_thread) {
+        Ok(w) => w,
+        Err(e) => {
+            stop.store(true, Ordering::SeqCst);
+            let _ = loop_thread.join();
+            exit.run("fatal error");
+            return Err(Failure::Run(e));
+        }
+    };
+    tracing::info!("{why}: stopping; the loop ends, then the vehicle is handed back if we fly it");
+    let _ = notifier.stopping();
+    stop.store(true, Ordering::SeqCst);
+    let joined = loop_thread.join();
+    // The loop sends nothing any more: hand back (a panicking loop's hook already did).
+    exit.run(why);
+    if let Some(h) = exact_thread {
+        let _ = h.join();
+    }
+    drop(feeder);
+    let control =
+        joined.map_err(|_| Failure::Run(anyhow::anyhow!("the control-loop thread panicked")))?;
+    log_loop_totals(&control, &counters);
+    // The loop (and with it the link handles, the camera and the recorder's queue) goes
+    // first; then the recorder drains and closes the log.
+    drop(control);
+    close_recorder(recorder);
+    rt.shutdown_timeout(Duration::from_millis(500));
+    if why == "loop ended" {
+        return Err(Failure::Run(anyhow::anyhow!(
+            "the control loop ended unexpectedly"
+        )));
+    }
+    Ok(())
+}
+
+/// The policy and the file's SHA-256, which the log, the flight log and the engagement
+/// record carry so that a resume never flies a different model.
+struct LoadedModel {
+    policy: Policy,
+    sha256: [u8; 32],
+}
+
+impl LoadedModel {
+    fn load(cfg: &Config) -> anyhow::Result<Self> {
+        let policy = load_policy(cfg)?;
+        let kernels = policy.kernels();
+        let gain = match policy.depth_gain() {
+            None => String::new(),
+            Some(g) => format!(
+                ", depth gain in front of conv 1 ({} of {} pixels zero)",
+                g.iter().filter(|v| **v == 0.0).count(),
+                g.len()
+            ),
+        };
+        let sha256 = xnavd::engagement::file_sha256(&cfg.model)
+            .with_context(|| format!("model: {}", cfg.model.display()))?;
+        tracing::info!(
+            "model loaded: {} ({kernels:?} kernels, {} actions{gain}), sha256 {}",
+            cfg.model.display(),
+            policy.action_set().len(),
+            hex(&sha256)
+        );
+        Ok(Self { policy, sha256 })
+    }
+}
+
+/// `control.cpu_wake_latency_us`: hold the CPU's idle states shallow (a warning when the
+/// kernel refuses; the loop then runs with the default wake-up latency).
+fn hold_cpu_wake_latency(cfg: &Config) -> Option<xnavd::sched::CpuWakeLatency> {
+    let us = cfg.control.cpu_wake_latency_us?;
+    let path = Path::new(xnavd::sched::PM_QOS_CPU_LATENCY);
+    match xnavd::sched::hold_cpu_wake_latency(path, us) {
+        Ok(h) => {
+            tracing::info!("CPU idle states held to a wake-up latency of at most {us} us");
+            Some(h)
+        }
+        Err(msg) => {
+            tracing::warn!("{msg}");
+            None
+        }
+    }
+}
+
+/// The small runtime the MAVLink link and the signal handlers run on.
+fn io_runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .thread_name("xnav-io")
+        .enable_all()
+        .build()
+        .context("starting the I/O runtime")
+}
+
+/// A file-size limit (systemd's LimitFSIZE=, `ulimit -f`) must cost flight-log records,
+/// not the flight: without a handler, SIGXFSZ kills the process at the first write past
+/// the limit. With one installed, the write fails with EFBIG and the recorder counts it.
+fn survive_file_size_limit(
+    rt: &tokio::runtime::Runtime,
+) -> anyhow::Result<tokio::signal::unix::Signal> {
+    rt.block_on(async {
+        tokio::signal::unix::signal(tokio::signal::unix::SignalKind::from_raw(SIGXFSZ))
+    })
+    .context("installing the SIGXFSZ handler")
+}
+
+/// The hand-back path, shared by the main thread and a panic hook on every thread.
+fn install_exit_path(
+    cfg: &Config,
+    rx: &xnavd::link::LinkRx,
+    tx: &xnavd::link::LinkTx,
+) -> Arc<ExitPath> {
+    let exit = Arc::new(ExitPath {
+        link: MavLink {
+            rx: rx.clone(),
+            tx: tx.clone(),
+        },
+        share: Arc::new(HandBackShare::default()),
+        cfg: cfg.handshake.clone(),
+        done: AtomicBool::new(false),
+    });
+    let hook_exit = exit.clone();
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        default_hook(info);
+        hook_exit.run("panic");
+    }));
+    exit
+}
+
+/// The flight log (`[recorder]`), or an events-only recorder when it is off or cannot
+/// start: a full or unwritable disk costs the flight log, never the flight. The flag says
+/// the log was wanted and is missing.
+fn start_recorder(
+    cfg: &Config,
+    model: &LoadedModel,
+) -> anyhow::Result<(Recorder, xnavd::recording::RecorderTx, bool)> {
+    if !cfg.recorder.enabled {
+        let (r, t) = Recorder::events_only()?;
+        return Ok((r, t, false));
+    }
+    let start_unix_us = unix_us();
+    let meta = LogMeta {
+        writer: "xnavd".into(),
+        version: env!("CARGO_PKG_VERSION").into(),
+        model_path: cfg.model.display().to_string(),
+        model_meta: {
+            let mut m = serde_json::to_value(model.policy.meta()).unwrap_or_default();
+            if let Some(o) = m.as_object_mut() {
+                o.insert("file_sha256".into(), hex(&model.sha256).into());
+            }
+            m
+        },
+        rate_hz: cfg.control.rate_hz,
+        input_decimation: cfg.recorder.input_decimation,
+        start_unix_us,
+        world: None,
+        // `xnav replay` reads them to re-run bit for bit.
+        kernels: Some(model.policy.kernels().name().into()),
+    };
+    let opts = RecorderOptions {
+        dir: cfg.recorder.dir.clone(),
+        prefix: format!("xnavd-{}", start_unix_us / 1_000_000),
+        queue_len: cfg.recorder.queue_len as usize,
+        writer: WriterOptions {
+            max_file_bytes: cfg.recorder.max_file_mb as u64 * 1024 * 1024,
+            sync_interval: Some(Duration::from_secs_f32(cfg.recorder.sync_interval_s)),
+        },
+        max_total_bytes: (cfg.recorder.max_total_mb > 0)
+            .then_some(cfg.recorder.max_total_mb as u64 * 1024 * 1024),
+    };
+    match Recorder::start(opts, meta) {
+        Ok((r, t)) => {
+            tracing::info!("flight log: {}", r.path().display());
+            Ok((r, t, false))
+        }
+        Err(e) => {
+            tracing::error!(
+                "recorder: {e:#}; flying WITHOUT a flight log (events still go to this log)"
+            );
+            let (r, t) = Recorder::events_only()?;
+            Ok((r, t, true))
+        }
+    }
+}
+
+/// The daemon's control loop.
+type DaemonLoop = ControlLoop<MonotonicClock, SlotSource, MavLink>;
+
+/// The control loop with its parts, the hand-back share, the model's hash and what a
+/// previous run left in the engagement store.
+fn assemble_loop(
+    cfg: &Config,
+    model: LoadedModel,
+    depth: SlotSource,
+    link: MavLink,
+    recorder: xnavd::recording::RecorderTx,
+    exit: &ExitPath,
+) -> DaemonLoop {
+    let encoder = link.tx.encoder();
+    let mut control = ControlLoop::new(LoopParts {
+        settings: xnavd::control::loop_settings(cfg),
+        clock: MonotonicClock,
+        depth,
+        link,
+        policy: model.policy,
+        encoder,
+        handshake: Handshake::new(&cfg.handshake),
+        gcs: Gcs::new(&cfg.gcs),
+        recorder: Some(Box::new(recorder)),
+    });
+    control.set_hand_back_share(exit.share.clone());
+    let model_hash = xnavd::engagement::model_hash(&model.sha256);
     control.set_model_hash(model_hash);
     // Engagement across restarts: a restarted daemon never takes back what was taken away.
-    attach_engagement(&cfg, &mut control, model_hash);
+    attach_engagement(cfg, &mut control, model_hash);
+    control
+}
 
-    // systemd: ready once the loop runs; the watchdog is fed only while it ticks and the
-    // link task beats.
-    let notifier = Arc::new(Notifier::from_env().unwrap_or_else(|e| {
+/// systemd's notification socket, or an inactive notifier outside systemd (or when the
+/// socket is unusable: said, then ignored).
+fn systemd_notifier() -> Arc<Notifier> {
+    Arc::new(Notifier::from_env().unwrap_or_else(|e| {
         tracing::warn!("systemd notification socket unusable: {e}");
         Notifier::inactive()
-    }));
-    control.set_watchdog_handle(watchdog);
+    }))
+}
+
+/// systemd's watchdog is fed only while the loop ticks and the link task beats.
+fn start_watchdog_feeder(
+    control: &mut DaemonLoop,
+    notifier: &Arc<Notifier>,
+) -> anyhow::Result<Option<xnavd::sdnotify::WatchdogFeeder>> {
     let heartbeat = Arc::new(LoopHeartbeat::new());
     control.set_heartbeat(heartbeat.clone());
     let link_probe = Box::new(control.link().rx.beat_probe());
-    let feeder = spawn_watchdog_feeder(notifier.clone(), heartbeat, link_probe)
+    spawn_watchdog_feeder(notifier.clone(), heartbeat, link_probe)
         .context("starting the systemd watchdog feeder")
-        .map_err(Failure::Run)?;
-    let counters = control.counters();
+}
 
-    let stop = Arc::new(AtomicBool::new(false));
-    let stop_loop = stop.clone();
-    let exact_thread = match exact_explainer {
-        Some(ex) => {
-            let (lane, handle) =
-                xnavd::exact::spawn(ex, cfg.control.exact_head_shapley_hz, stop.clone())
-                    .context("starting the exact head Shapley thread")
-                    .map_err(Failure::Run)?;
-            control.set_exact_lane(lane);
-            Some(handle)
-        }
-        None => None,
+/// `control.exact_head_shapley_hz`: exact head Shapley values on their own thread.
+fn start_exact_explainer(
+    cfg: &Config,
+    explainer: Option<xnav_policy::ExactHeadShapley>,
+    control: &mut DaemonLoop,
+    stop: &Arc<AtomicBool>,
+) -> anyhow::Result<Option<std::thread::JoinHandle<()>>> {
+    let Some(ex) = explainer else {
+        return Ok(None);
     };
-    let realtime_priority = cfg.control.realtime_priority;
-    let loop_thread = std::thread::Builder::new()
+    let (lane, handle) = xnavd::exact::spawn(ex, cfg.control.exact_head_shapley_hz, stop.clone())
+        .context("starting the exact head Shapley thread")?;
+    control.set_exact_lane(lane);
+    Ok(Some(handle))
+}
+
+/// The control loop on its own thread (under SCHED_FIFO when configured and allowed);
+/// it returns the loop when `stop` is set.
+fn spawn_loop(
+    control: DaemonLoop,
+    realtime_priority: u8,
+    stop: &Arc<AtomicBool>,
+) -> anyhow::Result<std::thread::JoinHandle<DaemonLoop>> {
+    let stop = stop.clone();
+    std::thread::Builder::new()
         .name("xnav-loop".into())
         .spawn(move || {
             match xnavd::sched::set_thread_fifo(realtime_priority) {
@@ -476,15 +589,18 @@ fn run(path: &Path) -> Result<(), Failure> {
                 Ok(false) => {}
                 Err(msg) => tracing::warn!("{msg}"),
             }
-            control.run(&stop_loop)
+            control.run(&stop)
         })
         .context("starting the control-loop thread")
-        .map_err(Failure::Run)?;
-    let _ = notifier.ready("control loop running");
-    tracing::info!("control loop running at {} Hz", cfg.control.rate_hz);
+}
 
-    // Wait for a signal, or for the loop thread to end on its own (a bug: it never should).
-    let signal = rt.block_on(async {
+/// Wait for SIGTERM or SIGINT, or for the loop thread to end on its own (a bug: it never
+/// should).
+fn wait_for_stop(
+    rt: &tokio::runtime::Runtime,
+    loop_thread: &std::thread::JoinHandle<DaemonLoop>,
+) -> anyhow::Result<&'static str> {
+    rt.block_on(async {
         use tokio::signal::unix::{signal, SignalKind};
         let (mut term, mut int) = match (
             signal(SignalKind::terminate()),
@@ -505,34 +621,11 @@ fn run(path: &Path) -> Result<(), Failure> {
                 }
             }
         }
-    });
-    let why = match signal {
-        Ok(w) => w,
-        Err(e) => {
-            stop.store(true, Ordering::SeqCst);
-            let _ = loop_thread.join();
-            exit.run("fatal error");
-            return Err(Failure::Run(e));
-        }
-    };
-    tracing::info!("{why}: stopping; the loop ends, then the vehicle is handed back if we fly it");
-    let _ = notifier.stopping();
-    stop.store(true, Ordering::SeqCst);
-    let joined = loop_thread.join();
-    // The loop sends nothing any more: hand back (a panicking loop's hook already did).
-    exit.run(why);
-    if let Some(h) = exact_thread {
-        let _ = h.join();
-    }
-    drop(feeder);
-    let control = match joined {
-        Ok(c) => c,
-        Err(_) => {
-            return Err(Failure::Run(anyhow::anyhow!(
-                "the control-loop thread panicked"
-            )))
-        }
-    };
+    })
+}
+
+/// The loop's and the link's totals, one line each, at the end of a run.
+fn log_loop_totals(control: &DaemonLoop, counters: &xnav_logic::control::LoopCounters) {
     let h = control.histogram();
     tracing::info!(
         "{} ticks: p50 {} us, p99 {} us, max {} us; {} overruns, {} deadlines skipped; {} setpoints sent, {} refused; {} overrides; {} fallback ticks without a new frame",
@@ -571,9 +664,10 @@ fn run(path: &Path) -> Result<(), Failure> {
         lc.tx_deferred,
         lc.tcp_peers_refused,
     );
-    // The loop (and with it the link handles, the camera and the recorder's queue) goes
-    // first; then the recorder drains and closes the log.
-    drop(control);
+}
+
+/// Drain the recorder's queue, close the flight log and say what it holds.
+fn close_recorder(recorder: Recorder) {
     let rs = recorder.stats().clone();
     let ws = recorder.finish();
     tracing::info!(
@@ -584,11 +678,4 @@ fn run(path: &Path) -> Result<(), Failure> {
         rs.ticks_dropped.load(Ordering::Relaxed),
         rs.records_failed.load(Ordering::Relaxed),
     );
-    rt.shutdown_timeout(Duration::from_millis(500));
-    if why == "loop ended" {
-        return Err(Failure::Run(anyhow::anyhow!(
-            "the control loop ended unexpectedly"
-        )));
-    }
-    Ok(())
 }
