@@ -13,7 +13,7 @@
 use std::sync::atomic::{AtomicU32, Ordering};
 
 use mavlink::dialects::common::MavSeverity;
-use xnav_proto::mav::{Encoder, OutFrame};
+use xnav_proto::mav::{Encoder, OutFrame, Setpoint};
 
 use crate::handshake::{Flavour, Handover, HandshakeConfig};
 use crate::ports::{Clock, FlightLink};
@@ -153,17 +153,15 @@ pub fn hand_back<C: Clock + ?Sized, L: FlightLink + ?Sized>(
     let deadline = t0 + (cfg.hand_back_timeout_s as f64 * 1e6) as u64;
     let retry_us = (cfg.mode_retry_s as f64 * 1e6) as u64;
     let hb_timeout = cfg.heartbeat_timeout_us();
-    let mut out = OutFrame::new();
-    let mut send_zero = |enc: &mut Encoder, now: u64| {
-        enc.setpoint_body(0.0, 0.0, 0.0, 0.0, (now / 1000) as u32, &mut out);
-        link.try_send(&out);
+    let send_zero = |now: u64| {
+        link.send_setpoint(&Setpoint::body(0.0, 0.0, 0.0, 0.0, (now / 1000) as u32));
     };
     let mut cmd_frame = OutFrame::new();
     let mut request = |enc: &mut Encoder| {
         enc.command_long(cmd.command, cmd.params, 0, &mut cmd_frame);
         link.try_send(&cmd_frame);
     };
-    send_zero(encoder, t0);
+    send_zero(t0);
     request(encoder);
     say(
         encoder,
@@ -200,7 +198,7 @@ pub fn hand_back<C: Clock + ?Sized, L: FlightLink + ?Sized>(
         if now >= deadline {
             break;
         }
-        send_zero(encoder, now);
+        send_zero(now);
         if now.saturating_sub(last_request) >= retry_us {
             request(encoder);
             last_request = now;

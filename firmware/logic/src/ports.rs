@@ -11,7 +11,7 @@ use std::sync::Arc;
 
 use xnav_policy::preprocess::DepthFrame;
 use xnav_policy::{HEAD_INPUTS, MAX_ACTIONS};
-use xnav_proto::mav::OutFrame;
+use xnav_proto::mav::{OutFrame, Setpoint};
 
 use crate::control::TickSnapshot;
 use crate::engagement::Engagement;
@@ -172,14 +172,19 @@ pub trait DepthSource: Send {
     }
 }
 
-/// The autopilot, as the control loop sees it: the newest vehicle state and a
-/// never-blocking hand-off for encoded frames. `xnavd::link` implements it over MAVLink
-/// (`LinkRx` + `LinkTx`); tests use a fake.
+/// The autopilot, as the control loop sees it: the newest vehicle state and two
+/// never-blocking hand-offs, one for the setpoint and one for every other frame.
+/// `xnavd::link` implements it over MAVLink (`LinkRx` + `LinkTx`); tests use a fake.
 pub trait FlightLink {
     /// A copy of the newest vehicle state; must not block or allocate.
     fn snapshot(&self) -> VehicleSnapshot;
-    /// Hand one encoded frame to the writer; `false` if it was refused (queue full).
-    /// Must not block or allocate. The frame is sent at most once.
+    /// Hand the tick's setpoint to the writer, which encodes, stamps and signs it once, as
+    /// it leaves. Setpoints never queue: the newest replaces one not yet written, so a slow
+    /// link never flies an old command. `false` if it was refused. Must not block or
+    /// allocate.
+    fn send_setpoint(&self, sp: &Setpoint) -> bool;
+    /// Hand one encoded frame (a command, a GCS message) to the writer; `false` if it was
+    /// refused (queue full). Must not block or allocate. The frame is sent at most once.
     fn try_send(&self, frame: &OutFrame) -> bool;
 
     /// The I/O task's heartbeat counter, if it has one (moves several times a second

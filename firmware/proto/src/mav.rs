@@ -2,17 +2,20 @@
 //! file format, timestamps and signature) and the encoder, used by the daemon and by the
 //! harness's flight-controller emulator alike, so the two cannot drift apart.
 //!
-//! Encoding goes into caller-owned buffers with no heap allocation, ever: the control loop
-//! encodes a setpoint every tick, so encoding must not allocate, lock or block. [`Encoder`] writes the MAVLink 2 framing itself (STX, header, the crate's
-//! `MessageData::ser` for the payload with its trailing-zero truncation, CRC-16/MCRF4XX
-//! with the message's CRC_EXTRA, and optionally the 13-byte signature) straight into an
-//! [`OutFrame`], a fixed 280-byte array: the largest MAVLink 2 frame.
+//! Encoding goes into caller-owned buffers with no heap allocation, ever: a setpoint is
+//! encoded every tick, on the control loop's thread when the link lets it, so encoding must
+//! not allocate, lock or block. [`Encoder`] writes the MAVLink 2 framing itself (STX,
+//! header, the crate's `MessageData::ser` for the payload with its trailing-zero
+//! truncation, CRC-16/MCRF4XX with the message's CRC_EXTRA, and optionally the 13-byte
+//! signature) straight into an [`OutFrame`], a fixed 280-byte array: the largest MAVLink 2
+//! frame.
 //!
 //! Sequence numbers and signing timestamps must be one monotonic stream per link. When
-//! frames go out through the daemon's link, its writer task re-stamps every
-//! frame with [`Encoder::finalize`] (its own sequence number, CRC, signature) right before
-//! writing, so any number of producers (the loop, the GCS explainer, the heartbeat) share
-//! one sequence and one signing clock without sharing state.
+//! frames go out through the daemon's link, its writer stamps every frame with its own
+//! encoder right before writing: a [`Setpoint`] is encoded there, once, and other frames
+//! are re-stamped with [`Encoder::finalize`] (its own sequence number, CRC, signature), so
+//! any number of producers (the loop, the GCS explainer, the heartbeat) share one sequence
+//! and one signing clock without sharing state.
 
 use mavlink::dialects::common::{
     MavAutopilot, MavCmd, MavComponent, MavFrame, MavMessage, MavModeFlag, MavSeverity, MavState,
@@ -142,6 +145,56 @@ impl OutFrame {
     /// True if the frame carries a MAVLink 2 signature.
     pub fn is_signed(&self) -> bool {
         self.len() >= V2_HEADER_LEN && self.buf[0] == STX_V2 && self.buf[2] & IFLAG_SIGNED != 0
+    }
+}
+
+/// A velocity + yaw-rate setpoint as the control loop means it, not yet a frame.
+///
+/// The loop hands this to the link, which encodes, stamps and signs it once, as it leaves
+/// ([`Encoder::setpoint`]): the link knows what it holds without reading bytes, and the
+/// frame's sequence number and signature timestamp are those of the moment it goes on the
+/// wire. Plain `Copy` data, so the latest-wins slot between loop and link is a small copy.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Setpoint {
+    /// Velocity along `frame`'s x axis (m/s; forward in `MAV_FRAME_BODY_NED`).
+    pub vx: f32,
+    /// Velocity along `frame`'s y axis (m/s; right in `MAV_FRAME_BODY_NED`).
+    pub vy: f32,
+    /// Velocity along `frame`'s z axis (m/s; down).
+    pub vz: f32,
+    /// Yaw rate (rad/s, positive clockwise seen from above).
+    pub yaw_rate: f32,
+    /// Our `time_boot_ms`, the loop's clock when it decided this setpoint: what lines the
+    /// autopilot's log up with ours.
+    pub time_boot_ms: u32,
+    /// The frame the velocity is in (`MAV_FRAME_BODY_NED` or `MAV_FRAME_LOCAL_NED`); the
+    /// `type_mask` is always [`TYPE_MASK_VELOCITY_YAW_RATE`]: velocity and yaw rate are all
+    /// this setpoint carries.
+    pub frame: MavFrame,
+}
+
+impl Setpoint {
+    /// A body-frame velocity + yaw-rate setpoint: `vx_fwd` forward, `vy_right` right,
+    /// `vz_down` down (m/s), `yaw_rate` rad/s positive clockwise seen from above.
+    pub const fn body(
+        vx_fwd: f32,
+        vy_right: f32,
+        vz_down: f32,
+        yaw_rate: f32,
+        time_boot_ms: u32,
+    ) -> Self {
+        // MAVLink marks MAV_FRAME_BODY_NED as superseded by BODY_FRD (12), but frame 8 is the
+        // one both PX4 offboard and ArduPilot GUIDED take for body-frame velocity.
+        #[allow(deprecated)]
+        let frame = MavFrame::MAV_FRAME_BODY_NED;
+        Self {
+            vx: vx_fwd,
+            vy: vy_right,
+            vz: vz_down,
+            yaw_rate,
+            time_boot_ms,
+            frame,
+        }
     }
 }
 
@@ -443,13 +496,36 @@ impl Encoder {
         true
     }
 
-    /// SET_POSITION_TARGET_LOCAL_NED: a body-frame velocity + yaw-rate setpoint
-    /// (`type_mask` 0x05C7, `MAV_FRAME_BODY_NED`), addressed to the autopilot.
+    /// SET_POSITION_TARGET_LOCAL_NED from `sp` (`type_mask` 0x05C7: velocity and yaw
+    /// rate), addressed to the autopilot: the one place a setpoint becomes bytes.
     ///
-    /// `vx_fwd` forward, `vy_right` right, `vz_down` down (m/s), `yaw_rate` rad/s positive
-    /// clockwise seen from above. Non-finite inputs are the caller's bug: the safety
-    /// supervisor guarantees finite values; here they are encoded as 0 so a NaN can never
-    /// reach the vehicle.
+    /// Non-finite inputs are the caller's bug: the safety supervisor guarantees finite
+    /// values; here they are encoded as 0 so a NaN can never reach the vehicle.
+    pub fn setpoint(&mut self, sp: &Setpoint, out: &mut OutFrame) {
+        let finite = |v: f32| if v.is_finite() { v } else { 0.0 };
+        let data = SET_POSITION_TARGET_LOCAL_NED_DATA {
+            time_boot_ms: sp.time_boot_ms,
+            target_system: self.target.0,
+            target_component: self.target.1,
+            coordinate_frame: sp.frame,
+            type_mask: PositionTargetTypemask::from_bits_retain(TYPE_MASK_VELOCITY_YAW_RATE),
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            vx: finite(sp.vx),
+            vy: finite(sp.vy),
+            vz: finite(sp.vz),
+            afx: 0.0,
+            afy: 0.0,
+            afz: 0.0,
+            yaw: 0.0,
+            yaw_rate: finite(sp.yaw_rate),
+        };
+        self.encode(&data, out);
+    }
+
+    /// A body-frame velocity + yaw-rate setpoint ([`Setpoint::body`]) encoded into `out`:
+    /// for peers and tests that build frames themselves.
     pub fn setpoint_body(
         &mut self,
         vx_fwd: f32,
@@ -459,30 +535,8 @@ impl Encoder {
         time_boot_ms: u32,
         out: &mut OutFrame,
     ) {
-        let finite = |v: f32| if v.is_finite() { v } else { 0.0 };
-        // MAVLink marks MAV_FRAME_BODY_NED as superseded by BODY_FRD (12), but frame 8 is the
-        // one both PX4 offboard and ArduPilot GUIDED take for body-frame velocity.
-        #[allow(deprecated)]
-        let frame = MavFrame::MAV_FRAME_BODY_NED;
-        let data = SET_POSITION_TARGET_LOCAL_NED_DATA {
-            time_boot_ms,
-            target_system: self.target.0,
-            target_component: self.target.1,
-            coordinate_frame: frame,
-            type_mask: PositionTargetTypemask::from_bits_retain(TYPE_MASK_VELOCITY_YAW_RATE),
-            x: 0.0,
-            y: 0.0,
-            z: 0.0,
-            vx: finite(vx_fwd),
-            vy: finite(vy_right),
-            vz: finite(vz_down),
-            afx: 0.0,
-            afy: 0.0,
-            afz: 0.0,
-            yaw: 0.0,
-            yaw_rate: finite(yaw_rate),
-        };
-        self.encode(&data, out);
+        let sp = Setpoint::body(vx_fwd, vy_right, vz_down, yaw_rate, time_boot_ms);
+        self.setpoint(&sp, out);
     }
 
     /// COMMAND_LONG `command` with `params` (param1..param7) to the autopilot.

@@ -9,7 +9,7 @@ pub use xnav_logic::ports::{
 };
 
 use crate::link::VehicleSnapshot;
-use xnav_proto::mav::OutFrame;
+use xnav_proto::mav::{OutFrame, Setpoint};
 
 /// The real clock: the process-wide monotonic time base [`crate::link::mono_us`], which
 /// the link also stamps telemetry with, so frame ages, telemetry ages and the handshake's
@@ -39,13 +39,17 @@ impl Clock for MonotonicClock {
 pub struct MavLink {
     /// Vehicle state.
     pub rx: crate::link::LinkRx,
-    /// Frame hand-off.
+    /// Setpoint and frame hand-off.
     pub tx: crate::link::LinkTx,
 }
 
 impl FlightLink for MavLink {
     fn snapshot(&self) -> VehicleSnapshot {
         self.rx.snapshot()
+    }
+
+    fn send_setpoint(&self, sp: &Setpoint) -> bool {
+        self.tx.send_setpoint(sp)
     }
 
     fn try_send(&self, frame: &OutFrame) -> bool {

@@ -9,7 +9,7 @@ use std::sync::Arc;
 use common::*;
 use xnav_logic::handback::{hand_back, HandBackOutcome, HandBackShare};
 use xnav_logic::ports::{Clock, FlightLink, MockClock};
-use xnav_proto::mav::{Encoder, OutFrame};
+use xnav_proto::mav::{Encoder, OutFrame, Setpoint};
 use xnavd::link::VehicleSnapshot;
 use xnavd::ticker::Ticker;
 
@@ -27,6 +27,9 @@ impl FlightLink for Live<'_> {
             h.stamp_us = self.clock.now_us();
         }
         s
+    }
+    fn send_setpoint(&self, sp: &Setpoint) -> bool {
+        self.link.send_setpoint(sp)
     }
     fn try_send(&self, frame: &OutFrame) -> bool {
         self.link.try_send(frame)

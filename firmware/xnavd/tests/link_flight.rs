@@ -15,7 +15,7 @@ use link_common::*;
 use mavlink::dialects::common::*;
 use mavlink::{MavHeader, MavlinkReader, SigningData};
 use xnav_logic::handshake::{Engage, Flavour, Handshake, HandshakeConfig, ReadyMode};
-use xnav_proto::mav::OutFrame;
+use xnav_proto::mav::{OutFrame, Setpoint};
 use xnavd::link::{self, mono_us, LinkConfig, SigningConfig};
 
 #[derive(Clone, Copy, PartialEq)]
@@ -267,11 +267,9 @@ fn fly(kind: Kind, signed: bool) -> (Vec<Event>, Vec<(Instant, &'static str)>, l
         }
         let t = (mono_us() / 1000) as u32;
         if step.may_navigate {
-            enc.setpoint_body(1.0, 0.0, 0.0, 0.0, t, &mut f);
-            assert!(tx.try_send(&f));
+            assert!(tx.send_setpoint(&Setpoint::body(1.0, 0.0, 0.0, 0.0, t)));
         } else if step.stream_zero {
-            enc.setpoint_body(0.0, 0.0, 0.0, 0.0, t, &mut f);
-            assert!(tx.try_send(&f));
+            assert!(tx.send_setpoint(&Setpoint::body(0.0, 0.0, 0.0, 0.0, t)));
         }
         if let Some(c) = step.command {
             enc.command_long(c.command, c.params, 0, &mut f);

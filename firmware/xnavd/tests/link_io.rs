@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use link_common::*;
 use mavlink::dialects::common::{MavCmd, MavMessage};
-use xnav_proto::mav::OutFrame;
+use xnav_proto::mav::{OutFrame, Setpoint};
 use xnavd::link::{self, LinkConfig, LinkRx, LinkTx, SigningConfig, VehicleSnapshot};
 
 // Counts per thread: the runtime's threads allocate freely.
@@ -70,10 +70,7 @@ fn udp_collect(
 }
 
 fn send_setpoint(tx: &LinkTx, vx: f32) -> bool {
-    let mut enc = tx.encoder();
-    let mut f = OutFrame::new();
-    enc.setpoint_body(vx, 0.0, 0.0, 0.0, 0, &mut f);
-    tx.try_send(&f)
+    tx.send_setpoint(&Setpoint::body(vx, 0.0, 0.0, 0.0, 0))
 }
 
 #[test]
@@ -173,7 +170,7 @@ fn udpin_learns_the_autopilot_and_measures_latency() {
     wait_for(&rx, "heartbeat", 2.0, |s| s.heartbeat.is_some());
     assert_eq!(rx.snapshot().counters.drop_foreign, 1);
 
-    // try_send -> datagram at the autopilot, over loopback.
+    // send_setpoint -> datagram at the autopilot, over loopback.
     fc.set_read_timeout(Some(Duration::from_millis(500)))
         .expect("timeout");
     let mut lat = Vec::new();
@@ -196,7 +193,7 @@ fn udpin_learns_the_autopilot_and_measures_latency() {
     lat.sort_unstable();
     let p50 = lat[lat.len() / 2];
     let p99 = lat[lat.len() * 99 / 100];
-    eprintln!("try_send -> autopilot socket over loopback: p50 {p50} µs, p99 {p99} µs");
+    eprintln!("send_setpoint -> autopilot socket over loopback: p50 {p50} µs, p99 {p99} µs");
     // Loose: CI machines are loaded; the number above is the measurement.
     assert!(p99 < 250_000, "p99 {p99} µs");
 }
@@ -616,15 +613,14 @@ fn try_send_never_blocks_and_counts_drops() {
         rt.handle(),
     )
     .expect("spawn");
-    let mut f = OutFrame::new();
-    tx.encoder().setpoint_body(1.0, 0.0, 0.0, 0.0, 0, &mut f);
+    let sp = Setpoint::body(1.0, 0.0, 0.0, 0.0, 0);
     let mut refused = 0u64;
     let _ = rx.snapshot();
     let before = xnav_testkit::thread_allocs().count;
     let t = Instant::now();
     let n = 20_000;
     for _ in 0..n {
-        if !tx.try_send(&f) {
+        if !tx.send_setpoint(&sp) {
             refused += 1;
         }
         std::hint::black_box(rx.snapshot());
@@ -633,11 +629,29 @@ fn try_send_never_blocks_and_counts_drops() {
     assert_eq!(
         xnav_testkit::thread_allocs().count - before,
         0,
-        "try_send/snapshot allocate nothing"
+        "send_setpoint/snapshot allocate nothing"
     );
-    eprintln!("try_send + snapshot: {per:.0} ns per pair, {refused} of {n} refused (queue full)");
+    eprintln!("send_setpoint + snapshot: {per:.0} ns per pair, {refused} of {n} refused");
     assert!(per < 20_000.0);
     assert_eq!(rx.snapshot().counters.tx_dropped_full, refused);
+    // Other frames take the bounded queue: refused when it is full, never an allocation.
+    let mut f = OutFrame::new();
+    tx.encoder()
+        .command_long(MavCmd::MAV_CMD_REQUEST_MESSAGE, [0.0; 7], 0, &mut f);
+    let mut queue_full = 0u64;
+    let before = xnav_testkit::thread_allocs().count;
+    for _ in 0..n {
+        if !tx.try_send(&f) {
+            queue_full += 1;
+        }
+    }
+    assert_eq!(
+        xnav_testkit::thread_allocs().count - before,
+        0,
+        "try_send allocates nothing"
+    );
+    eprintln!("try_send: {queue_full} of {n} refused (queue full)");
+    assert_eq!(rx.snapshot().counters.tx_dropped_full, refused + queue_full);
     // An empty frame is refused, not sent.
     assert!(!tx.try_send(&OutFrame::new()));
 }
@@ -734,7 +748,7 @@ fn udpin_pins_the_autopilot_and_drops_frames_from_other_endpoints() {
 }
 
 /// On UDP a setpoint leaves from the thread that hands it over: it is in the autopilot's
-/// socket when `try_send` returns, without waiting for the link task, and a burst arrives
+/// socket when `send_setpoint` returns, without waiting for the link task, and a burst arrives
 /// whole and in order, one sequence with the task's own frames.
 #[test]
 fn udp_setpoints_leave_from_the_callers_thread_in_order() {
@@ -914,8 +928,7 @@ fn serial_57600_ages(gcs_hz: u32, secs: f64) -> (Vec<f64>, usize, usize, link::L
                     std::thread::sleep(d);
                 }
                 sent_at.lock().unwrap().push(Instant::now());
-                enc.setpoint_body(i as f32, 0.0, 0.0, 0.0, 0, &mut f);
-                tx.try_send(&f);
+                tx.send_setpoint(&Setpoint::body(i as f32, 0.0, 0.0, 0.0, 0));
                 // GCS frames: `gcs_hz` per second, spread over the ticks.
                 let per_tick = (gcs_hz as f32 / 60.0 * (i + 1) as f32) as u32
                     - (gcs_hz as f32 / 60.0 * i as f32) as u32;

@@ -22,6 +22,7 @@ use crate::safety::{
 use crate::streams::StreamEvent;
 use crate::ticker::TickInfo;
 use crate::vehicle::VehicleSnapshot;
+use xnav_proto::mav;
 
 /// What the stages of one tick have established, handed from one to the next.
 #[derive(Clone, Copy, Debug)]
@@ -346,9 +347,9 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         Decision { setpoint, verdict }
     }
 
-    /// The setpoint, fresh, encoded into our buffer and handed over once; the handshake's
-    /// command; the stream requests for messages the autopilot does not send on its own
-    /// (ArduCopter: EXTENDED_SYS_STATE).
+    /// The setpoint, fresh, handed over once as a typed [`mav::Setpoint`] (the link
+    /// encodes it as it leaves); the handshake's command; the stream requests for messages
+    /// the autopilot does not send on its own (ArduCopter: EXTENDED_SYS_STATE).
     fn send(
         &mut self,
         facts: &Facts,
@@ -384,15 +385,8 @@ impl<C: Clock, D: DepthSource, L: FlightLink> ControlLoop<C, D, L> {
         };
         let mut sent = false;
         if let Some(sp) = out {
-            self.encoder.setpoint_body(
-                sp.vx_fwd,
-                0.0,
-                sp.vz_down,
-                sp.yaw_rate,
-                time_boot_ms,
-                &mut self.frame,
-            );
-            sent = self.link.try_send(&self.frame);
+            let sp = mav::Setpoint::body(sp.vx_fwd, 0.0, sp.vz_down, sp.yaw_rate, time_boot_ms);
+            sent = self.link.send_setpoint(&sp);
             if sent {
                 self.counters.setpoints_sent.fetch_add(1, Ordering::Relaxed);
             } else {

@@ -544,7 +544,8 @@ impl LinkTask {
                 Ev::Write => {
                     retry = None;
                     let mut held = false;
-                    // The setpoint first, if it is still fresh: latest wins, old ones go.
+                    // The setpoint first, if it is still fresh: latest wins, old ones go; it
+                    // is encoded here, as it leaves.
                     // Taken under the lane's lock, so one the loop sends itself meanwhile
                     // (newer) never goes out before it. On serial it waits in the slot
                     // while the backlog is at its bound (and expires there).
@@ -569,15 +570,11 @@ impl LinkTask {
                             }
                             return Stamp::Skip;
                         }
-                        *f = sp;
-                        if enc.finalize(f) {
-                            if let Some(b) = bl.as_mut() {
-                                b.wrote(mono_us(), f.as_bytes().len());
-                            }
-                            Stamp::Send
-                        } else {
-                            Stamp::Failed
+                        enc.setpoint(&sp, f);
+                        if let Some(b) = bl.as_mut() {
+                            b.wrote(mono_us(), f.as_bytes().len());
                         }
+                        Stamp::Send
                     };
                     if let Err(why) = write_stamped(&mut conn, rx, shared, setpoint).await {
                         return End::Lost(why);

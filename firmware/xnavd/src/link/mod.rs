@@ -2,13 +2,14 @@
 //! verifies and decodes the autopilot's frames into a [`VehicleSnapshot`], and writes
 //! our frames (setpoints, commands, GCS text, our own 1 Hz HEARTBEAT).
 //!
-//! The control loop touches it only through two allocation-free, non-blocking handles:
-//! [`LinkRx::snapshot`] (a `Copy` of the newest vehicle state) and [`LinkTx::try_send`]
-//! (copies a frame into a bounded, preallocated queue; a full queue drops and counts).
-//! Setpoints do not queue: on a UDP link they are stamped and sent from the loop's own
-//! thread (no hand-over to the task's wake-up), else they go into a one-frame slot where
-//! the newest wins, and the writer drops one that is older than one tick period when its
-//! turn comes (both counted), so a slow link never flies an old command.
+//! The control loop touches it only through allocation-free, non-blocking handles:
+//! [`LinkRx::snapshot`] (a `Copy` of the newest vehicle state), [`LinkTx::send_setpoint`]
+//! (the tick's typed [`Setpoint`]) and [`LinkTx::try_send`] (copies any other frame into a
+//! bounded, preallocated queue; a full queue drops and counts). Setpoints do not queue and
+//! are encoded, stamped and signed once, by whoever puts them on the wire: on a UDP link
+//! the loop's own thread (no hand-over to the task's wake-up), else the link task, from a
+//! one-setpoint slot where the newest wins and one older than one tick period when its
+//! turn comes is dropped (both counted), so a slow link never flies an old command.
 //!
 //! Addresses (see [`Address`]): `serial:/dev/ttyTHS1:921600`, `udpin:0.0.0.0:14540`,
 //! `udpout:127.0.0.1:14550`, `udpbcast:192.168.1.255:14550`, `tcpout:host:5760`,
@@ -37,7 +38,7 @@ use serde::{Deserialize, Serialize};
 pub use address::Address;
 pub use rx::{heading_rate, FrameVerdict, RxState};
 
-use xnav_proto::mav::{msg, Encoder, OutFrame, SigningKey, COMP_ID_ONBOARD_COMPUTER};
+use xnav_proto::mav::{Encoder, OutFrame, Setpoint, SigningKey, COMP_ID_ONBOARD_COMPUTER};
 
 /// Frames the writer queue holds; the loop sends ~2 per tick at 60 Hz, so this is
 /// several ticks of slack before anything is dropped.
@@ -309,8 +310,9 @@ struct Shared {
     closed_wake: tokio::sync::Notify,
     /// The link task's heartbeat: bumped at least every [`io::BEAT_EVERY`] while it serves.
     beats: AtomicU64,
-    /// The newest setpoint and when it was handed over ([`mono_us`]): latest wins.
-    setpoint: Mutex<Option<(OutFrame, u64)>>,
+    /// The newest setpoint not yet written and when it was handed over ([`mono_us`]):
+    /// latest wins; the writer encodes it as it leaves.
+    setpoint: Mutex<Option<(Setpoint, u64)>>,
     /// A setpoint older than this (µs) when the writer gets to it is dropped.
     setpoint_max_age_us: AtomicU64,
     setpoints_superseded: AtomicU64,
@@ -321,7 +323,7 @@ struct Shared {
 
 impl Shared {
     /// Take the setpoint out of the slot (the writer).
-    fn take_setpoint(&self) -> Option<(OutFrame, u64)> {
+    fn take_setpoint(&self) -> Option<(Setpoint, u64)> {
         self.setpoint
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
@@ -392,7 +394,8 @@ impl LinkRx {
         s
     }
 
-    /// Setpoints the loop's thread wrote to a UDP link itself (see [`LinkTx::try_send`]).
+    /// Setpoints the loop's thread wrote to a UDP link itself (see
+    /// [`LinkTx::send_setpoint`]).
     pub fn setpoints_written_directly(&self) -> u64 {
         self.shared.tx_direct.load(Ordering::Relaxed)
     }
@@ -408,21 +411,16 @@ pub struct LinkTx {
 }
 
 impl LinkTx {
-    /// Queue `frame` for writing, stamped with its hand-over time. Never blocks: if the
-    /// queue is full of frames still within `link.command_max_age_ms` (or momentarily
-    /// contended) the new frame is refused, counted, and `false` returned; expired ones at
-    /// its head are dropped (counted) to make room first.
+    /// Queue `frame` (a command, a GCS message; setpoints go through
+    /// [`LinkTx::send_setpoint`]) for writing, stamped with its hand-over time. Never
+    /// blocks: if the queue is full of frames still within `link.command_max_age_ms` (or
+    /// momentarily contended) the new frame is refused, counted, and `false` returned;
+    /// expired ones at its head are dropped (counted) to make room first.
     ///
-    /// The writer re-stamps the frame (sequence number, CRC, signature) before writing. A
-    /// setpoint on a UDP link whose peer is known is stamped and sent here, on the
-    /// caller's thread (a non-blocking `send_to`); when the socket would block or the
-    /// link task holds the lane, it takes the latest-wins slot as on any link.
+    /// The writer re-stamps the frame (sequence number, CRC, signature) before writing.
     pub fn try_send(&self, frame: &OutFrame) -> bool {
         if frame.is_empty() {
             return false;
-        }
-        if frame.msg_id() == Some(msg::SET_POSITION_TARGET_LOCAL_NED) {
-            return self.put_setpoint(frame);
         }
         // Both sides hold this lock only to copy one frame; spin briefly rather than park.
         for _ in 0..64 {
@@ -446,17 +444,44 @@ impl LinkTx {
         false
     }
 
-    /// A setpoint straight onto a UDP link from this thread: `None` when it must take the
-    /// slot instead (no UDP peer, the lane busy, the socket full).
-    fn send_setpoint_directly(&self, frame: &OutFrame) -> Option<bool> {
+    /// Hand over the tick's setpoint; it is encoded, stamped and signed once, by whoever
+    /// writes it. Never blocks. On a UDP link whose peer is known it is written here, on
+    /// the caller's thread (a non-blocking `send_to`); when the socket would block, the
+    /// link task holds the lane or there is no such link, it takes the latest-wins slot,
+    /// replacing (and counting) one not yet written. `false` only if the slot stayed
+    /// contended (counted as `tx_dropped_full`).
+    pub fn send_setpoint(&self, sp: &Setpoint) -> bool {
+        if let Some(sent) = self.send_setpoint_directly(sp) {
+            return sent;
+        }
+        let now = mono_us();
+        for _ in 0..64 {
+            if let Ok(mut slot) = self.shared.setpoint.try_lock() {
+                if slot.replace((*sp, now)).is_some() {
+                    self.shared
+                        .setpoints_superseded
+                        .fetch_add(1, Ordering::Relaxed);
+                }
+                drop(slot);
+                self.shared.wake.notify_one();
+                return true;
+            }
+            std::hint::spin_loop();
+        }
+        self.shared.tx_dropped_full.fetch_add(1, Ordering::Relaxed);
+        false
+    }
+
+    /// A setpoint encoded and sent straight onto a UDP link from this thread: `None` when
+    /// it must take the slot instead (no UDP peer, the lane busy, the socket full).
+    fn send_setpoint_directly(&self, sp: &Setpoint) -> Option<bool> {
         for _ in 0..64 {
             if let Ok(mut lane) = self.shared.lane.try_lock() {
                 let lane = &mut *lane;
                 let (sock, peer) = lane.udp.as_ref()?;
-                let mut f = *frame;
-                if !lane.enc.finalize(&mut f) {
-                    return None;
-                }
+                // Encoded under the lane's lock, so the wire order is the stamp order.
+                let mut f = OutFrame::new();
+                lane.enc.setpoint(sp, &mut f);
                 let ok = match sock.send_to(f.as_bytes(), peer) {
                     Ok(_) => true,
                     Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => return None,
@@ -478,30 +503,6 @@ impl LinkTx {
             std::hint::spin_loop();
         }
         None
-    }
-
-    /// Setpoints: onto the wire from here on UDP, else into the one-frame slot, replacing
-    /// (and counting) one not yet written.
-    fn put_setpoint(&self, frame: &OutFrame) -> bool {
-        if let Some(sent) = self.send_setpoint_directly(frame) {
-            return sent;
-        }
-        let now = mono_us();
-        for _ in 0..64 {
-            if let Ok(mut slot) = self.shared.setpoint.try_lock() {
-                if slot.replace((*frame, now)).is_some() {
-                    self.shared
-                        .setpoints_superseded
-                        .fetch_add(1, Ordering::Relaxed);
-                }
-                drop(slot);
-                self.shared.wake.notify_one();
-                return true;
-            }
-            std::hint::spin_loop();
-        }
-        self.shared.tx_dropped_full.fetch_add(1, Ordering::Relaxed);
-        false
     }
 
     /// The `MAV_STATE` our HEARTBEAT reports from now on (one relaxed store).

@@ -12,7 +12,7 @@ use xnav_logic::gcs::Gcs;
 use xnav_logic::handshake::Handshake;
 use xnav_logic::ports::TickSink;
 use xnav_policy::{Policy, Telemetry};
-use xnav_proto::mav::{msg, Encoder, OutFrame};
+use xnav_proto::mav::{msg, Encoder, OutFrame, Setpoint};
 use xnav_proto::modes::px4;
 use xnavd::config::Config;
 use xnavd::control::{loop_settings, ControlLoop, LoopParts};
@@ -286,16 +286,26 @@ impl FlightLink for FakeLink {
         self.status.set(status);
     }
 
+    fn send_setpoint(&self, sp: &Setpoint) -> bool {
+        if !self.accept.get() {
+            return false;
+        }
+        self.frames.set(self.frames.get() + 1);
+        self.setpoints.set(self.setpoints.get() + 1);
+        // What the autopilot would read: the setpoint as the link's writer encodes it.
+        let mut f = OutFrame::new();
+        Encoder::new(1, 191, (1, 1), None).setpoint(sp, &mut f);
+        self.last_setpoint.set(decode_setpoint(&f));
+        true
+    }
+
     fn try_send(&self, frame: &OutFrame) -> bool {
         if !self.accept.get() {
             return false;
         }
         self.frames.set(self.frames.get() + 1);
+        // A setpoint frame here would bypass the latest-wins slot: counted as `other`.
         match frame.msg_id() {
-            Some(84) => {
-                self.setpoints.set(self.setpoints.get() + 1);
-                self.last_setpoint.set(decode_setpoint(frame));
-            }
             Some(76) => {
                 self.commands.set(self.commands.get() + 1);
                 let b = frame.as_bytes();
