@@ -12,6 +12,7 @@
 //!   loss reaches only the head), the encoder-sharing of SAC-AE / DrQ: three separate
 //!   CNNs would cost three times the compute on this machine.
 
+use std::io::Write as _;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -203,6 +204,7 @@ fn polyak(target: &mut [f32], src: &[f32], tau: f32) {
     }
 }
 
+/// One worker thread's caches and gradient buffers for its share of a minibatch.
 struct Worker {
     ec: EncCache,
     ec_next: EncCache,
@@ -216,149 +218,299 @@ struct Worker {
     feats: Vec<[f32; HEAD_IN]>,
 }
 
-/// Run TD3; returns the best validated ONNX file.
-pub fn run(a: &Td3Args) -> Result<PathBuf> {
-    let out = common::out_dir(&a.out)?;
-    let n_act = a.task.actions();
-    let ceiling = a.ceiling.or(a.task.default_ceiling());
-    let mut rng = ChaCha8Rng::seed_from_u64(a.seed);
-    let scratch = a.init.is_none();
-    let mut actor = match &a.init {
-        Some(p) => export::actor_from_checkpoint(p)?,
-        None => Actor::new(n_act, signed_halves_gain(), &mut rng),
-    };
-    anyhow::ensure!(
-        actor.actions() == n_act,
-        "checkpoint has {} actions, task {n_act}",
-        actor.actions()
-    );
-    let start_head = actor.head.clone();
-    let cw = a.critic_width;
-    let mut critics = [
-        Mlp::new(&[HEAD_IN + n_act, cw, cw, 1], false, &mut rng),
-        Mlp::new(&[HEAD_IN + n_act, cw, cw, 1], false, &mut rng),
-    ];
-    let mut t_critics = critics.clone();
-    let mut t_head = actor.head.clone();
-    let mut t_enc = actor.enc.clone();
-    let mut opt_q = [
-        Adam::new(critics[0].p.len(), a.lr),
-        Adam::new(critics[1].p.len(), a.lr),
-    ];
-    let mut opt_a = Adam::new(actor.head.p.len(), a.lr);
-    let mut opt_e = Adam::new(ENC_PARAMS, a.lr);
-    let mut replay = Replay::new(a.buffer, scratch);
-    let threads = a.threads.max(1);
-    let mut workers: Vec<Worker> = (0..threads)
-        .map(|k| Worker {
-            ec: EncCache::default(),
-            ec_next: EncCache::default(),
-            ac: actor.head.cache(),
-            qc: [critics[0].cache(), critics[1].cache()],
-            dbuf: vec![0.0; DEPTH_LEN],
-            g_q: [vec![0.0; critics[0].p.len()], vec![0.0; critics[1].p.len()]],
-            g_enc: vec![0.0; ENC_PARAMS],
-            g_actor: vec![0.0; actor.head.p.len()],
-            rng: ChaCha8Rng::seed_from_u64(a.seed * 1000 + k as u64 + 1),
-            feats: Vec::new(),
-        })
-        .collect();
-    let mut env = a.task.env(ceiling)?;
-    let mut log = std::fs::File::create(out.join("log.jsonl")).context("log.jsonl")?;
-    use std::io::Write as _;
-    writeln!(
-        log,
-        "{}",
-        serde_json::json!({"event": "start", "command": common::command_line(), "commit": common::git_commit(), "scratch": scratch})
-    )?;
-    let t0 = Instant::now();
-    let mut curve: Vec<CurvePoint> = Vec::new();
-    let mut best: Option<(f64, f64, u64)> = None;
-    let mut ec = EncCache::default();
-    let mut ec_next = EncCache::default();
-    let mut hc = actor.head.cache();
-    let mut episode = 0u64;
-    let mut obs = env.reset(a.train_seed0).map_err(anyhow::Error::msg)?;
-    let mut ep_reward = 0.0f64;
-    let mut recent: Vec<f64> = Vec::new();
-    let mut grad_steps = 0u64;
-    let mut updates = 0u64;
-    let mut prog = Progress::new(
-        &format!(
-            "td3 {} seed {}{}",
-            a.task.world_name(),
-            a.seed,
-            if scratch { " scratch" } else { "" }
-        ),
-        a.steps,
-    );
-    let mut q_mean_abs = 1.0f32;
-    let validate = |actor: &Actor,
-                    steps: u64,
-                    tag: &str|
-     -> Result<(std::path::PathBuf, sim_harness::env::eval::Summary)> {
-        let onnx = out.join(format!("actor_{tag}.onnx"));
-        let prov = provenance(
-            "td3",
-            serde_json::json!({"task": a.task, "seed": a.seed, "scratch": scratch, "init": a.init, "env_steps": steps, "train_seeds": format!("{}+k", a.train_seed0), "validation_seeds": format!("{}..{}", a.val_seed0, a.val_seed0 + a.val_episodes as u64 - 1), "hyper": {"gamma": a.gamma, "lr": a.lr, "batch": a.batch, "tau": a.tau, "policy_delay": a.policy_delay, "target_noise": a.target_noise, "noise_clip": a.noise_clip, "sigma": a.sigma, "learning_starts": a.learning_starts, "buffer": a.buffer, "train_every": a.train_every, "terminal_penalty": a.terminal_penalty, "bc_weight": a.bc_weight, "critic_width": a.critic_width}}),
+/// What TD3 trains: the actor, twin critics on its features, their targets and
+/// optimisers, and the workers that share a minibatch.
+struct Learner {
+    actor: Actor,
+    /// The head the run started from (the TD3+BC anchor).
+    start_head: Mlp,
+    critics: [Mlp; 2],
+    t_critics: [Mlp; 2],
+    t_head: Mlp,
+    t_enc: Vec<f32>,
+    opt_q: [Adam; 2],
+    opt_a: Adam,
+    opt_e: Adam,
+    workers: Vec<Worker>,
+    /// Mean |Q| of the last actor step (the TD3+BC normaliser).
+    q_mean_abs: f32,
+    grad_steps: u64,
+    updates: u64,
+    /// From scratch: the encoder trains too and the replay keeps pixels.
+    scratch: bool,
+}
+
+impl Learner {
+    /// The actor from `--init` (or random), random critics, targets as copies.
+    fn new(a: &Td3Args, rng: &mut ChaCha8Rng) -> Result<Self> {
+        let n_act = a.task.actions();
+        let scratch = a.init.is_none();
+        let actor = match &a.init {
+            Some(p) => export::actor_from_checkpoint(p)?,
+            None => Actor::new(n_act, signed_halves_gain(), rng),
+        };
+        anyhow::ensure!(
+            actor.actions() == n_act,
+            "checkpoint has {} actions, task {n_act}",
+            actor.actions()
         );
-        export_actor(&onnx, actor, a.task, prov)?;
-        let s = common::judge(&onnx, a.task, a.val_seed0, a.val_episodes, ceiling, 1)?;
-        Ok((onnx, s))
-    };
-    if !scratch {
-        let (onnx, v) = validate(&actor, 0, "0")?;
-        writeln!(
-            log,
-            "{}",
-            serde_json::json!({"event": "validation", "env_steps": 0, "validation": common::summary_json(&v)})
-        )?;
-        eprintln!(
-            "start: validation {}/{}/{} of {}",
-            v.success,
-            v.crash,
-            v.episodes - v.success - v.crash,
-            v.episodes
-        );
-        curve.push(CurvePoint {
-            point: 0,
-            env_steps: 0,
+        let cw = a.critic_width;
+        let critics = [
+            Mlp::new(&[HEAD_IN + n_act, cw, cw, 1], false, rng),
+            Mlp::new(&[HEAD_IN + n_act, cw, cw, 1], false, rng),
+        ];
+        let workers = (0..a.threads.max(1))
+            .map(|k| Worker {
+                ec: EncCache::default(),
+                ec_next: EncCache::default(),
+                ac: actor.head.cache(),
+                qc: [critics[0].cache(), critics[1].cache()],
+                dbuf: vec![0.0; DEPTH_LEN],
+                g_q: [vec![0.0; critics[0].p.len()], vec![0.0; critics[1].p.len()]],
+                g_enc: vec![0.0; ENC_PARAMS],
+                g_actor: vec![0.0; actor.head.p.len()],
+                rng: ChaCha8Rng::seed_from_u64(a.seed * 1000 + k as u64 + 1),
+                feats: Vec::new(),
+            })
+            .collect();
+        Ok(Self {
+            start_head: actor.head.clone(),
+            t_critics: critics.clone(),
+            t_head: actor.head.clone(),
+            t_enc: actor.enc.clone(),
+            opt_q: [
+                Adam::new(critics[0].p.len(), a.lr),
+                Adam::new(critics[1].p.len(), a.lr),
+            ],
+            opt_a: Adam::new(actor.head.p.len(), a.lr),
+            opt_e: Adam::new(ENC_PARAMS, a.lr),
+            critics,
+            actor,
+            workers,
+            q_mean_abs: 1.0,
             grad_steps: 0,
-            train_metric: 0.0,
-            success: v.success_rate,
-            crash: v.crash_rate,
-            other: common::other_rate(&v),
-            wall_s: t0.elapsed().as_secs_f64(),
-        });
-        best = Some((v.success_rate, -v.crash_rate, 0));
-        std::fs::copy(&onnx, out.join("best.onnx"))?;
-        std::fs::write(
-            out.join("best.json"),
-            export::checkpoint_json(&actor).to_string(),
-        )?;
+            updates: 0,
+            scratch,
+        })
     }
-    for step in 0..a.steps {
-        if let Some(m) = a.max_wall_s {
-            if t0.elapsed().as_secs_f64() > m {
-                eprintln!("\nstopped at {step} env steps: wall-time limit {m} s");
-                writeln!(
-                    log,
-                    "{}",
-                    serde_json::json!({"event": "wall_limit", "env_steps": step})
-                )?;
-                break;
+
+    /// One gradient step of the critics on the minibatch `idx` (and of the shared encoder
+    /// from scratch), then, every `policy_delay` steps after the warm-up, one of the actor
+    /// and the targets.
+    fn learn(&mut self, a: &Td3Args, replay: &Replay, idx: &[usize], step: u64) {
+        self.grad_steps += 1;
+        self.critic_step(a, replay, idx);
+        if self.grad_steps % a.policy_delay == 0 && step >= a.learning_starts + a.critic_warmup {
+            self.updates += 1;
+            self.actor_step(a);
+            polyak(&mut self.t_head.p, &self.actor.head.p, a.tau);
+            for c in 0..2 {
+                polyak(&mut self.t_critics[c].p, &self.critics[c].p, a.tau);
+            }
+            if self.scratch {
+                polyak(&mut self.t_enc, &self.actor.enc, a.tau);
             }
         }
-        // act
-        enc_forward(&actor.enc, &actor.gain, &obs.depth[..], &mut ec);
-        let h = Actor::head_input(&ec.feat, &obs.state);
+    }
+
+    /// y = r + gamma (1 - done) min_i Q'_i(s', pi'(s') + noise); MSE of both critics to y.
+    fn critic_step(&mut self, a: &Td3Args, replay: &Replay, idx: &[usize]) {
+        let n_act = a.task.actions();
+        let chunk = a.batch.div_ceil(self.workers.len());
+        let (actor_r, critics_r, t_critics_r, t_head_r, t_enc_r, replay_r) = (
+            &self.actor,
+            &self.critics,
+            &self.t_critics,
+            &self.t_head,
+            &self.t_enc,
+            replay,
+        );
+        std::thread::scope(|sc| {
+            for (w, ids) in self.workers.iter_mut().zip(idx.chunks(chunk)) {
+                sc.spawn(move || {
+                    w.g_q[0].fill(0.0);
+                    w.g_q[1].fill(0.0);
+                    w.g_enc.fill(0.0);
+                    w.feats.clear();
+                    for &i in ids {
+                        let (hcur, hnext) = if replay_r.pixels {
+                            dequant(
+                                &mut w.dbuf,
+                                &replay_r.next_depth[i * DEPTH_LEN..(i + 1) * DEPTH_LEN],
+                            );
+                            enc_forward(t_enc_r, &actor_r.gain, &w.dbuf, &mut w.ec_next);
+                            let hn = Actor::head_input(&w.ec_next.feat, &replay_r.next_state[i]);
+                            dequant(
+                                &mut w.dbuf,
+                                &replay_r.depth[i * DEPTH_LEN..(i + 1) * DEPTH_LEN],
+                            );
+                            enc_forward(&actor_r.enc, &actor_r.gain, &w.dbuf, &mut w.ec);
+                            (Actor::head_input(&w.ec.feat, &replay_r.state[i]), hn)
+                        } else {
+                            (replay_r.h[i], replay_r.next_h[i])
+                        };
+                        w.feats.push(hcur);
+                        let an = t_head_r.forward(&hnext, &mut w.ac).to_vec();
+                        let mut qin = [0.0f32; HEAD_IN + 3];
+                        qin[..HEAD_IN].copy_from_slice(&hnext);
+                        for k in 0..n_act {
+                            let z: f32 = (0..12).map(|_| w.rng.gen::<f32>()).sum::<f32>() - 6.0;
+                            let noise = (a.target_noise * z).clamp(-a.noise_clip, a.noise_clip);
+                            qin[HEAD_IN + k] = (an[k] + noise).clamp(-1.0, 1.0);
+                        }
+                        let q1 = t_critics_r[0].forward(&qin[..HEAD_IN + n_act], &mut w.qc[0])[0];
+                        let q2 = t_critics_r[1].forward(&qin[..HEAD_IN + n_act], &mut w.qc[1])[0];
+                        let y = replay_r.reward[i]
+                            + if replay_r.done[i] {
+                                0.0
+                            } else {
+                                a.gamma * q1.min(q2)
+                            };
+                        qin[..HEAD_IN].copy_from_slice(&hcur);
+                        qin[HEAD_IN..HEAD_IN + n_act].copy_from_slice(&replay_r.action[i][..n_act]);
+                        let mut dh_total = [0.0f32; HEAD_IN + 3];
+                        for c in 0..2 {
+                            let q = critics_r[c].forward(&qin[..HEAD_IN + n_act], &mut w.qc[c])[0];
+                            let dq = [2.0 * (q - y) / a.batch as f32];
+                            let mut dx = [0.0f32; HEAD_IN + 3];
+                            critics_r[c].backward(
+                                &mut w.qc[c],
+                                &dq,
+                                &mut w.g_q[c],
+                                Some(&mut dx[..HEAD_IN + n_act]),
+                            );
+                            for k in 0..FEATURES {
+                                dh_total[k] += dx[k];
+                            }
+                        }
+                        if replay_r.pixels {
+                            let mut df = [0.0f32; FEATURES];
+                            df.copy_from_slice(&dh_total[..FEATURES]);
+                            enc_backward(&actor_r.enc, &df, &mut w.ec, &mut w.g_enc);
+                        }
+                    }
+                });
+            }
+        });
+        for c in 0..2 {
+            let mut g = vec![0.0f32; self.critics[c].p.len()];
+            for w in &self.workers {
+                for (x, y) in g.iter_mut().zip(&w.g_q[c]) {
+                    *x += y;
+                }
+            }
+            self.opt_q[c].step(&mut self.critics[c].p, &g);
+        }
+        if self.scratch {
+            let mut g = vec![0.0f32; ENC_PARAMS];
+            for w in &self.workers {
+                for (x, y) in g.iter_mut().zip(&w.g_enc) {
+                    *x += y;
+                }
+            }
+            self.opt_e.step(&mut self.actor.enc, &g);
+        }
+    }
+
+    /// Maximise Q1(s, pi(s)) over the minibatch's features [+ the BC anchor's pull].
+    fn actor_step(&mut self, a: &Td3Args) {
+        let n_act = a.task.actions();
+        let q_mean_abs = self.q_mean_abs;
+        let (critic0, head_r, start_r) = (&self.critics[0], &self.actor.head, &self.start_head);
+        let qs: Vec<f32> = std::thread::scope(|sc| {
+            let hs: Vec<_> = self
+                .workers
+                .iter_mut()
+                .map(|w| {
+                    sc.spawn(move || {
+                        w.g_actor.fill(0.0);
+                        let mut qsum = 0.0f32;
+                        let mut sc0 = start_r.cache();
+                        for i in 0..w.feats.len() {
+                            let f = w.feats[i];
+                            let y = head_r.forward(&f, &mut w.ac).to_vec();
+                            let mut qin = [0.0f32; HEAD_IN + 3];
+                            qin[..HEAD_IN].copy_from_slice(&f);
+                            qin[HEAD_IN..HEAD_IN + n_act].copy_from_slice(&y[..n_act]);
+                            let q = critic0.forward(&qin[..HEAD_IN + n_act], &mut w.qc[0])[0];
+                            qsum += q.abs();
+                            let mut dx = [0.0f32; HEAD_IN + 3];
+                            let scale = if a.bc_weight > 0.0 {
+                                1.0 / q_mean_abs.max(1e-3)
+                            } else {
+                                1.0
+                            };
+                            critic0.backward(
+                                &mut w.qc[0],
+                                &[-scale / a.batch as f32],
+                                // only dQ/da is wanted: the critic's own gradient
+                                // buffer (already applied) takes the rest
+                                &mut w.g_q[0],
+                                Some(&mut dx[..HEAD_IN + n_act]),
+                            );
+                            let mut da = [0.0f32; 3];
+                            da[..n_act].copy_from_slice(&dx[HEAD_IN..HEAD_IN + n_act]);
+                            if a.bc_weight > 0.0 {
+                                let y0 = start_r.forward(&f, &mut sc0).to_vec();
+                                for k in 0..n_act {
+                                    da[k] += a.bc_weight * 2.0 * (y[k] - y0[k])
+                                        / (a.batch * n_act) as f32;
+                                }
+                            }
+                            head_r.backward(&mut w.ac, &da[..n_act], &mut w.g_actor, None);
+                        }
+                        qsum
+                    })
+                })
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap_or(0.0)).collect()
+        });
+        self.q_mean_abs = qs.iter().sum::<f32>() / a.batch as f32;
+        let mut g = vec![0.0f32; self.actor.head.p.len()];
+        for w in &self.workers {
+            for (x, y) in g.iter_mut().zip(&w.g_actor) {
+                *x += y;
+            }
+        }
+        self.opt_a.step(&mut self.actor.head.p, &g);
+    }
+}
+
+/// The environment side of the run: the current observation, the episode count and the
+/// last 20 episodes' returns.
+struct Explorer {
+    obs: sim_harness::env::Obs,
+    ec: EncCache,
+    ec_next: EncCache,
+    hc: MlpCache,
+    episode: u64,
+    ep_reward: f64,
+    recent: Vec<f64>,
+}
+
+impl Explorer {
+    /// Act (random before `learning_starts` from scratch, else the actor plus Gaussian
+    /// noise), step the world, store the transition, reset at an episode's end.
+    fn step(
+        &mut self,
+        a: &Td3Args,
+        actor: &Actor,
+        env: &mut sim_harness::env::Env,
+        replay: &mut Replay,
+        rng: &mut ChaCha8Rng,
+        step: u64,
+    ) -> Result<()> {
+        let n_act = a.task.actions();
+        let scratch = a.init.is_none();
+        enc_forward(&actor.enc, &actor.gain, &self.obs.depth[..], &mut self.ec);
+        let h = Actor::head_input(&self.ec.feat, &self.obs.state);
         let mut act = [0.0f32; 3];
         if step < a.learning_starts && scratch {
             for v in act.iter_mut().take(n_act) {
                 *v = rng.gen_range(-1.0..1.0);
             }
         } else {
-            let y = actor.head.forward(&h, &mut hc);
+            let y = actor.head.forward(&h, &mut self.hc);
             for k in 0..n_act {
                 let z: f32 = (0..12).map(|_| rng.gen::<f32>()).sum::<f32>() - 6.0;
                 act[k] = (y[k] + a.sigma * z).clamp(-1.0, 1.0);
@@ -371,17 +523,22 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
         {
             r = p;
         }
-        ep_reward += r as f64;
+        self.ep_reward += r as f64;
         let nh = if scratch {
             [0.0; HEAD_IN]
         } else {
-            enc_forward(&actor.enc, &actor.gain, &tr.obs.depth[..], &mut ec_next);
-            Actor::head_input(&ec_next.feat, &tr.obs.state)
+            enc_forward(
+                &actor.enc,
+                &actor.gain,
+                &tr.obs.depth[..],
+                &mut self.ec_next,
+            );
+            Actor::head_input(&self.ec_next.feat, &tr.obs.state)
         };
         replay.push(
-            &obs.depth[..],
+            &self.obs.depth[..],
             &h,
-            &obs.state,
+            &self.obs.state,
             act,
             r,
             &tr.obs.depth[..],
@@ -390,255 +547,261 @@ pub fn run(a: &Td3Args) -> Result<PathBuf> {
             tr.terminated,
         );
         if tr.terminated || tr.truncated {
-            episode += 1;
-            recent.push(ep_reward);
-            if recent.len() > 20 {
-                recent.remove(0);
+            self.episode += 1;
+            self.recent.push(self.ep_reward);
+            if self.recent.len() > 20 {
+                self.recent.remove(0);
             }
-            ep_reward = 0.0;
-            obs = env
-                .reset(a.train_seed0 + episode)
+            self.ep_reward = 0.0;
+            self.obs = env
+                .reset(a.train_seed0 + self.episode)
                 .map_err(anyhow::Error::msg)?;
         } else {
-            obs = tr.obs;
+            self.obs = tr.obs;
         }
-        // learn
-        if step >= a.learning_starts && replay.n >= a.batch && step % a.train_every == 0 {
-            grad_steps += 1;
-            let idx: Vec<usize> = (0..a.batch).map(|_| rng.gen_range(0..replay.n)).collect();
-            let chunk = a.batch.div_ceil(threads);
-            let (actor_r, critics_r, t_critics_r, t_head_r, t_enc_r, replay_r) =
-                (&actor, &critics, &t_critics, &t_head, &t_enc, &replay);
-            // critic step: y = r + gamma (1 - done) min_i Q'_i(s', pi'(s') + noise)
-            std::thread::scope(|sc| {
-                for (w, ids) in workers.iter_mut().zip(idx.chunks(chunk)) {
-                    sc.spawn(move || {
-                        w.g_q[0].fill(0.0);
-                        w.g_q[1].fill(0.0);
-                        w.g_enc.fill(0.0);
-                        w.feats.clear();
-                        for &i in ids {
-                            let (hcur, hnext) = if replay_r.pixels {
-                                dequant(
-                                    &mut w.dbuf,
-                                    &replay_r.next_depth[i * DEPTH_LEN..(i + 1) * DEPTH_LEN],
-                                );
-                                enc_forward(t_enc_r, &actor_r.gain, &w.dbuf, &mut w.ec_next);
-                                let hn =
-                                    Actor::head_input(&w.ec_next.feat, &replay_r.next_state[i]);
-                                dequant(
-                                    &mut w.dbuf,
-                                    &replay_r.depth[i * DEPTH_LEN..(i + 1) * DEPTH_LEN],
-                                );
-                                enc_forward(&actor_r.enc, &actor_r.gain, &w.dbuf, &mut w.ec);
-                                (Actor::head_input(&w.ec.feat, &replay_r.state[i]), hn)
-                            } else {
-                                (replay_r.h[i], replay_r.next_h[i])
-                            };
-                            w.feats.push(hcur);
-                            let an = t_head_r.forward(&hnext, &mut w.ac).to_vec();
-                            let mut qin = [0.0f32; HEAD_IN + 3];
-                            qin[..HEAD_IN].copy_from_slice(&hnext);
-                            for k in 0..n_act {
-                                let z: f32 = (0..12).map(|_| w.rng.gen::<f32>()).sum::<f32>() - 6.0;
-                                let noise = (a.target_noise * z).clamp(-a.noise_clip, a.noise_clip);
-                                qin[HEAD_IN + k] = (an[k] + noise).clamp(-1.0, 1.0);
-                            }
-                            let q1 =
-                                t_critics_r[0].forward(&qin[..HEAD_IN + n_act], &mut w.qc[0])[0];
-                            let q2 =
-                                t_critics_r[1].forward(&qin[..HEAD_IN + n_act], &mut w.qc[1])[0];
-                            let y = replay_r.reward[i]
-                                + if replay_r.done[i] {
-                                    0.0
-                                } else {
-                                    a.gamma * q1.min(q2)
-                                };
-                            qin[..HEAD_IN].copy_from_slice(&hcur);
-                            qin[HEAD_IN..HEAD_IN + n_act]
-                                .copy_from_slice(&replay_r.action[i][..n_act]);
-                            let mut dh_total = [0.0f32; HEAD_IN + 3];
-                            for c in 0..2 {
-                                let q =
-                                    critics_r[c].forward(&qin[..HEAD_IN + n_act], &mut w.qc[c])[0];
-                                let dq = [2.0 * (q - y) / a.batch as f32];
-                                let mut dx = [0.0f32; HEAD_IN + 3];
-                                critics_r[c].backward(
-                                    &mut w.qc[c],
-                                    &dq,
-                                    &mut w.g_q[c],
-                                    Some(&mut dx[..HEAD_IN + n_act]),
-                                );
-                                for k in 0..FEATURES {
-                                    dh_total[k] += dx[k];
-                                }
-                            }
-                            if replay_r.pixels {
-                                let mut df = [0.0f32; FEATURES];
-                                df.copy_from_slice(&dh_total[..FEATURES]);
-                                enc_backward(&actor_r.enc, &df, &mut w.ec, &mut w.g_enc);
-                            }
-                        }
-                    });
-                }
-            });
-            for c in 0..2 {
-                let mut g = vec![0.0f32; critics[c].p.len()];
-                for w in &workers {
-                    for (x, y) in g.iter_mut().zip(&w.g_q[c]) {
-                        *x += y;
-                    }
-                }
-                opt_q[c].step(&mut critics[c].p, &g);
-            }
-            if scratch {
-                let mut g = vec![0.0f32; ENC_PARAMS];
-                for w in &workers {
-                    for (x, y) in g.iter_mut().zip(&w.g_enc) {
-                        *x += y;
-                    }
-                }
-                opt_e.step(&mut actor.enc, &g);
-            }
-            // actor step (delayed): maximise Q1(s, pi(s)) [+ BC anchor]
-            let actor_moves =
-                grad_steps % a.policy_delay == 0 && step >= a.learning_starts + a.critic_warmup;
-            if actor_moves {
-                updates += 1;
-                let (critic0, head_r, start_r) = (&critics[0], &actor.head, &start_head);
-                let qs: Vec<f32> = std::thread::scope(|sc| {
-                    let hs: Vec<_> = workers
-                        .iter_mut()
-                        .map(|w| {
-                            sc.spawn(move || {
-                                w.g_actor.fill(0.0);
-                                let mut qsum = 0.0f32;
-                                let mut sc0 = start_r.cache();
-                                for i in 0..w.feats.len() {
-                                    let f = w.feats[i];
-                                    let y = head_r.forward(&f, &mut w.ac).to_vec();
-                                    let mut qin = [0.0f32; HEAD_IN + 3];
-                                    qin[..HEAD_IN].copy_from_slice(&f);
-                                    qin[HEAD_IN..HEAD_IN + n_act].copy_from_slice(&y[..n_act]);
-                                    let q =
-                                        critic0.forward(&qin[..HEAD_IN + n_act], &mut w.qc[0])[0];
-                                    qsum += q.abs();
-                                    let mut dx = [0.0f32; HEAD_IN + 3];
-                                    let scale = if a.bc_weight > 0.0 {
-                                        1.0 / q_mean_abs.max(1e-3)
-                                    } else {
-                                        1.0
-                                    };
-                                    critic0.backward(
-                                        &mut w.qc[0],
-                                        &[-scale / a.batch as f32],
-                                        // only dQ/da is wanted: the critic's own gradient
-                                        // buffer (already applied) takes the rest
-                                        &mut w.g_q[0],
-                                        Some(&mut dx[..HEAD_IN + n_act]),
-                                    );
-                                    let mut da = [0.0f32; 3];
-                                    da[..n_act].copy_from_slice(&dx[HEAD_IN..HEAD_IN + n_act]);
-                                    if a.bc_weight > 0.0 {
-                                        let y0 = start_r.forward(&f, &mut sc0).to_vec();
-                                        for k in 0..n_act {
-                                            da[k] += a.bc_weight * 2.0 * (y[k] - y0[k])
-                                                / (a.batch * n_act) as f32;
-                                        }
-                                    }
-                                    head_r.backward(&mut w.ac, &da[..n_act], &mut w.g_actor, None);
-                                }
-                                qsum
-                            })
-                        })
-                        .collect();
-                    hs.into_iter().map(|h| h.join().unwrap_or(0.0)).collect()
-                });
-                q_mean_abs = qs.iter().sum::<f32>() / a.batch as f32;
-                let mut g = vec![0.0f32; actor.head.p.len()];
-                for w in &workers {
-                    for (x, y) in g.iter_mut().zip(&w.g_actor) {
-                        *x += y;
-                    }
-                }
-                opt_a.step(&mut actor.head.p, &g);
-                polyak(&mut t_head.p, &actor.head.p, a.tau);
-                for c in 0..2 {
-                    polyak(&mut t_critics[c].p, &critics[c].p, a.tau);
-                }
-                if scratch {
-                    polyak(&mut t_enc, &actor.enc, a.tau);
-                }
-            }
-        }
-        let mean_r = if recent.is_empty() {
+        Ok(())
+    }
+
+    /// Mean return of the last 20 episodes (0 before the first ends).
+    fn mean_reward(&self) -> f64 {
+        if self.recent.is_empty() {
             0.0
         } else {
-            recent.iter().sum::<f64>() / recent.len() as f64
-        };
-        prog.inc(1, &format!("ep {episode} reward(20) {mean_r:.1}"));
-        let done_all = step + 1 == a.steps;
-        if (step + 1) % a.val_every == 0 || done_all {
-            let (onnx, v) = validate(&actor, step + 1, &format!("{}", step + 1))?;
-            std::fs::write(
-                out.join(format!("actor_{}.json", step + 1)),
-                export::checkpoint_json(&actor).to_string(),
-            )?;
-            let p = CurvePoint {
-                point: curve.len() as u32,
-                env_steps: step + 1,
-                grad_steps,
-                train_metric: mean_r,
-                success: v.success_rate,
-                crash: v.crash_rate,
-                other: common::other_rate(&v),
-                wall_s: t0.elapsed().as_secs_f64(),
-            };
-            writeln!(
-                log,
-                "{}",
-                serde_json::json!({"event": "validation", "env_steps": step + 1, "grad_steps": grad_steps, "actor_updates": updates, "episodes": episode, "mean_reward_20": mean_r, "validation": common::summary_json(&v), "wall_s": p.wall_s})
-            )?;
-            eprintln!(
-                "\n{} env steps: validation {}/{}/{} of {}, reward(20) {mean_r:.1}",
-                step + 1,
-                v.success,
-                v.crash,
-                v.episodes - v.success - v.crash,
-                v.episodes
-            );
-            curve.push(p);
-            common::write_curve(
-                &out,
-                &format!(
-                    "TD3 {} seed {}{}",
-                    a.task.world_name(),
-                    a.seed,
-                    if scratch {
-                        " from scratch"
-                    } else {
-                        " fine-tune"
-                    }
-                ),
-                &curve,
-            )?;
-            let key = (v.success_rate, -v.crash_rate, step + 1);
-            if best.is_none_or(|b| (key.0, key.1) > (b.0, b.1)) {
-                best = Some(key);
-                std::fs::copy(&onnx, out.join("best.onnx"))?;
-                std::fs::write(
-                    out.join("best.json"),
-                    export::checkpoint_json(&actor).to_string(),
-                )?;
-            }
+            self.recent.iter().sum::<f64>() / self.recent.len() as f64
         }
     }
-    if let Some((s, c, at)) = best {
+}
+
+/// The run's record: `log.jsonl`, the held-out curve, and the best point so far
+/// (`best.onnx` / `best.json`).
+struct RunRecord {
+    out: PathBuf,
+    log: std::fs::File,
+    curve: Vec<CurvePoint>,
+    best: Option<(f64, f64, u64)>,
+    t0: Instant,
+    title: String,
+}
+
+impl RunRecord {
+    fn start(out: &std::path::Path, a: &Td3Args) -> Result<Self> {
+        let scratch = a.init.is_none();
+        let mut log = std::fs::File::create(out.join("log.jsonl")).context("log.jsonl")?;
         writeln!(
             log,
             "{}",
-            serde_json::json!({"event": "selected", "env_steps": at, "success": s, "crash": -c, "wall_s": t0.elapsed().as_secs_f64()})
+            serde_json::json!({"event": "start", "command": common::command_line(), "commit": common::git_commit(), "scratch": scratch})
         )?;
+        Ok(Self {
+            out: out.to_path_buf(),
+            log,
+            curve: Vec::new(),
+            best: None,
+            t0: Instant::now(),
+            title: format!(
+                "TD3 {} seed {}{}",
+                a.task.world_name(),
+                a.seed,
+                if scratch {
+                    " from scratch"
+                } else {
+                    " fine-tune"
+                }
+            ),
+        })
     }
-    Ok(out.join("best.onnx"))
+
+    fn wall_s(&self) -> f64 {
+        self.t0.elapsed().as_secs_f64()
+    }
+
+    /// Export `actor` at `steps` and fly it on the validation seeds.
+    fn validate(
+        &self,
+        a: &Td3Args,
+        actor: &Actor,
+        steps: u64,
+        tag: &str,
+    ) -> Result<(PathBuf, sim_harness::env::eval::Summary)> {
+        let scratch = a.init.is_none();
+        let ceiling = a.ceiling.or(a.task.default_ceiling());
+        let onnx = self.out.join(format!("actor_{tag}.onnx"));
+        let prov = provenance(
+            "td3",
+            serde_json::json!({"task": a.task, "seed": a.seed, "scratch": scratch, "init": a.init, "env_steps": steps, "train_seeds": format!("{}+k", a.train_seed0), "validation_seeds": format!("{}..{}", a.val_seed0, a.val_seed0 + a.val_episodes as u64 - 1), "hyper": {"gamma": a.gamma, "lr": a.lr, "batch": a.batch, "tau": a.tau, "policy_delay": a.policy_delay, "target_noise": a.target_noise, "noise_clip": a.noise_clip, "sigma": a.sigma, "learning_starts": a.learning_starts, "buffer": a.buffer, "train_every": a.train_every, "terminal_penalty": a.terminal_penalty, "bc_weight": a.bc_weight, "critic_width": a.critic_width}}),
+        );
+        export_actor(&onnx, actor, a.task, prov)?;
+        let s = common::judge(&onnx, a.task, a.val_seed0, a.val_episodes, ceiling, 1)?;
+        Ok((onnx, s))
+    }
+
+    /// The starting actor's validation (a fine-tune starts from a file that already flies).
+    fn start_point(&mut self, a: &Td3Args, actor: &Actor) -> Result<()> {
+        let (onnx, v) = self.validate(a, actor, 0, "0")?;
+        writeln!(
+            self.log,
+            "{}",
+            serde_json::json!({"event": "validation", "env_steps": 0, "validation": common::summary_json(&v)})
+        )?;
+        eprintln!(
+            "start: validation {}/{}/{} of {}",
+            v.success,
+            v.crash,
+            v.episodes - v.success - v.crash,
+            v.episodes
+        );
+        self.curve.push(CurvePoint {
+            point: 0,
+            env_steps: 0,
+            grad_steps: 0,
+            train_metric: 0.0,
+            success: v.success_rate,
+            crash: v.crash_rate,
+            other: common::other_rate(&v),
+            wall_s: self.wall_s(),
+        });
+        self.best = Some((v.success_rate, -v.crash_rate, 0));
+        std::fs::copy(&onnx, self.out.join("best.onnx"))?;
+        std::fs::write(
+            self.out.join("best.json"),
+            export::checkpoint_json(actor).to_string(),
+        )?;
+        Ok(())
+    }
+
+    /// A validation point after `steps` env steps: log line, curve, checkpoint, and the
+    /// best file when it beats the best so far (success first, then fewer crashes).
+    fn point(
+        &mut self,
+        a: &Td3Args,
+        learner: &Learner,
+        explorer: &Explorer,
+        steps: u64,
+    ) -> Result<()> {
+        let actor = &learner.actor;
+        let mean_r = explorer.mean_reward();
+        let (onnx, v) = self.validate(a, actor, steps, &format!("{steps}"))?;
+        std::fs::write(
+            self.out.join(format!("actor_{steps}.json")),
+            export::checkpoint_json(actor).to_string(),
+        )?;
+        let p = CurvePoint {
+            point: self.curve.len() as u32,
+            env_steps: steps,
+            grad_steps: learner.grad_steps,
+            train_metric: mean_r,
+            success: v.success_rate,
+            crash: v.crash_rate,
+            other: common::other_rate(&v),
+            wall_s: self.wall_s(),
+        };
+        writeln!(
+            self.log,
+            "{}",
+            serde_json::json!({"event": "validation", "env_steps": steps, "grad_steps": learner.grad_steps, "actor_updates": learner.updates, "episodes": explorer.episode, "mean_reward_20": mean_r, "validation": common::summary_json(&v), "wall_s": p.wall_s})
+        )?;
+        eprintln!(
+            "\n{steps} env steps: validation {}/{}/{} of {}, reward(20) {mean_r:.1}",
+            v.success,
+            v.crash,
+            v.episodes - v.success - v.crash,
+            v.episodes
+        );
+        self.curve.push(p);
+        common::write_curve(&self.out, &self.title, &self.curve)?;
+        let key = (v.success_rate, -v.crash_rate, steps);
+        if self.best.is_none_or(|b| (key.0, key.1) > (b.0, b.1)) {
+            self.best = Some(key);
+            std::fs::copy(&onnx, self.out.join("best.onnx"))?;
+            std::fs::write(
+                self.out.join("best.json"),
+                export::checkpoint_json(actor).to_string(),
+            )?;
+        }
+        Ok(())
+    }
+
+    /// The wall-time limit (`--max-wall-s`), logged when it ends the run.
+    fn past_wall_limit(&mut self, a: &Td3Args, step: u64) -> Result<bool> {
+        let Some(m) = a.max_wall_s else {
+            return Ok(false);
+        };
+        if self.wall_s() <= m {
+            return Ok(false);
+        }
+        eprintln!("\nstopped at {step} env steps: wall-time limit {m} s");
+        writeln!(
+            self.log,
+            "{}",
+            serde_json::json!({"event": "wall_limit", "env_steps": step})
+        )?;
+        Ok(true)
+    }
+
+    /// The chosen point, logged; its file is `best.onnx`.
+    fn finish(mut self) -> Result<PathBuf> {
+        if let Some((s, c, at)) = self.best {
+            writeln!(
+                self.log,
+                "{}",
+                serde_json::json!({"event": "selected", "env_steps": at, "success": s, "crash": -c, "wall_s": self.wall_s()})
+            )?;
+        }
+        Ok(self.out.join("best.onnx"))
+    }
+}
+
+/// Run TD3; returns the best validated ONNX file.
+pub fn run(a: &Td3Args) -> Result<PathBuf> {
+    let out = common::out_dir(&a.out)?;
+    let ceiling = a.ceiling.or(a.task.default_ceiling());
+    let mut rng = ChaCha8Rng::seed_from_u64(a.seed);
+    let mut learner = Learner::new(a, &mut rng)?;
+    let scratch = learner.scratch;
+    let mut replay = Replay::new(a.buffer, scratch);
+    let mut env = a.task.env(ceiling)?;
+    let mut record = RunRecord::start(&out, a)?;
+    let mut explorer = Explorer {
+        obs: env.reset(a.train_seed0).map_err(anyhow::Error::msg)?,
+        ec: EncCache::default(),
+        ec_next: EncCache::default(),
+        hc: learner.actor.head.cache(),
+        episode: 0,
+        ep_reward: 0.0,
+        recent: Vec::new(),
+    };
+    let mut prog = Progress::new(
+        &format!(
+            "td3 {} seed {}{}",
+            a.task.world_name(),
+            a.seed,
+            if scratch { " scratch" } else { "" }
+        ),
+        a.steps,
+    );
+    if !scratch {
+        record.start_point(a, &learner.actor)?;
+    }
+    for step in 0..a.steps {
+        if record.past_wall_limit(a, step)? {
+            break;
+        }
+        explorer.step(a, &learner.actor, &mut env, &mut replay, &mut rng, step)?;
+        if step >= a.learning_starts && replay.n >= a.batch && step % a.train_every == 0 {
+            let idx: Vec<usize> = (0..a.batch).map(|_| rng.gen_range(0..replay.n)).collect();
+            learner.learn(a, &replay, &idx, step);
+        }
+        prog.inc(
+            1,
+            &format!(
+                "ep {} reward(20) {:.1}",
+                explorer.episode,
+                explorer.mean_reward()
+            ),
+        );
+        if (step + 1) % a.val_every == 0 || step + 1 == a.steps {
+            record.point(a, &learner, &explorer, step + 1)?;
+        }
+    }
+    record.finish()
 }
