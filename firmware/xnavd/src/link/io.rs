@@ -335,25 +335,30 @@ impl LinkTask {
 
     async fn serve(
         &self,
-        mut conn: Conn,
-        mut backlog: Option<Backlog>,
+        conn: Conn,
+        backlog: Option<Backlog>,
         listener: Option<(TcpListener, SocketAddr)>,
         rx: &mut RxState,
         shared: &Shared,
         mut keeper: Option<&mut super::mark::Keeper>,
     ) -> End {
-        let mut buf = [0u8; READ_BUF];
-        // Serial: when frames wait for the backlog to drain, when to try again.
-        let mut retry: Option<tokio::time::Instant> = None;
-        let sig = if self.signing.is_some() {
-            SIGNATURE_LEN
-        } else {
-            0
+        let mut session = Session {
+            task: self,
+            conn,
+            backlog,
+            listener,
+            retry: None,
+            last_drop_log: (0, 0),
+            sig: if self.signing.is_some() {
+                SIGNATURE_LEN
+            } else {
+                0
+            },
         };
-        open_lane(&conn, shared);
+        let mut buf = [0u8; READ_BUF];
+        open_lane(&session.conn, shared);
         let mut hb = tokio::time::interval(self.heartbeat);
         hb.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-        let mut last_drop_log = (0u64, 0u64);
         let mut beat = tokio::time::interval(BEAT_EVERY);
         beat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let stall_at = self.stall_after.map(|d| tokio::time::Instant::now() + d);
@@ -366,272 +371,356 @@ impl LinkTask {
             if shared.closed.load(Ordering::SeqCst) {
                 return End::Closed;
             }
-            enum Ev {
-                Read(std::io::Result<(usize, Option<SocketAddr>)>),
-                Write,
-                Heartbeat,
-                Beat,
-                Closed,
-                Intruder(std::io::Result<(TcpStream, SocketAddr)>),
-            }
-            let retry_at = retry.unwrap_or_else(tokio::time::Instant::now);
-            let ev = match &mut conn {
-                Conn::Stream(s) => tokio::select! {
-                    r = s.read(&mut buf) => Ev::Read(r.map(|n| (n, None))),
-                    r = async { listener.as_ref().expect("guarded").0.accept().await }, if listener.is_some() => Ev::Intruder(r),
-                    _ = shared.wake.notified() => Ev::Write,
-                    _ = tokio::time::sleep_until(retry_at), if retry.is_some() => Ev::Write,
-                    _ = hb.tick() => Ev::Heartbeat,
-                    _ = beat.tick() => Ev::Beat,
-                    _ = shared.closed_wake.notified() => Ev::Closed,
-                },
-                Conn::Udp { sock, .. } => tokio::select! {
-                    r = sock.recv_from(&mut buf) => Ev::Read(r.map(|(n, a)| (n, Some(a)))),
-                    _ = shared.wake.notified() => Ev::Write,
-                    _ = hb.tick() => Ev::Heartbeat,
-                    _ = beat.tick() => Ev::Beat,
-                    _ = shared.closed_wake.notified() => Ev::Closed,
-                },
-            };
-            match ev {
+            let step = match session
+                .next_event(&mut buf, shared, &mut hb, &mut beat)
+                .await
+            {
                 Ev::Closed => return End::Closed,
                 Ev::Intruder(Ok((s, from))) => {
-                    drop(s);
-                    let c = &mut rx.snapshot_mut().counters;
-                    c.tcp_peers_refused += 1;
-                    let served = listener.as_ref().map(|(_, p)| *p);
-                    tracing::warn!(
-                        address = %self.address,
-                        "refused a second TCP peer {from} ({} so far): the link is {}'s",
-                        c.tcp_peers_refused,
-                        served.map_or_else(|| "?".to_string(), |p| p.to_string())
-                    );
-                    shared.snapshot.write(rx.snapshot());
+                    session.refuse_second_peer(s, from, rx, shared);
+                    Ok(())
                 }
                 Ev::Intruder(Err(e)) => {
                     tracing::debug!("tcpin accept: {e}");
                     tokio::time::sleep(Duration::from_millis(10)).await;
+                    Ok(())
                 }
-                Ev::Beat => {}
+                Ev::Beat => Ok(()),
                 Ev::Read(Err(e)) => {
-                    if let Conn::Udp { .. } = conn {
+                    if let Conn::Udp { .. } = session.conn {
                         // UDP has no connection to lose; e.g. an ICMP error. Keep going.
                         tracing::debug!("udp receive error: {e}");
                         tokio::time::sleep(Duration::from_millis(10)).await;
-                        continue;
+                        Ok(())
+                    } else {
+                        Err(End::Lost(format!("read error: {e}")))
                     }
-                    return End::Lost(format!("read error: {e}"));
                 }
-                Ev::Read(Ok((0, None))) => return End::Lost("closed by the other end".into()),
+                Ev::Read(Ok((0, None))) => Err(End::Lost("closed by the other end".into())),
                 Ev::Read(Ok((n, src))) => {
-                    if matches!(self.address, Address::UdpBcast(_))
-                        && frame_source(&buf[..n]) == Some(self.ids)
-                    {
-                        // Our own broadcast, looped back by the host: not the autopilot.
-                        continue;
-                    }
-                    let now = mono_us();
-                    // UDP: only the pinned endpoint is heard. Anyone else's datagram is
-                    // dropped whole before it is parsed, signed or not: a forged HEARTBEAT
-                    // from another port must neither move our replies nor reach the state.
-                    if let (
-                        Some(src),
-                        Conn::Udp {
-                            heard: Some(p),
-                            last_from_peer_us,
-                            ..
-                        },
-                    ) = (src, &mut conn)
-                    {
-                        // udpout listens to its configured peer only; a pin made at first
-                        // contact may move after a long silence, and only with signing on
-                        // (then only a correctly signed frame can take the pin). Without
-                        // signing anyone could take it: it stays until xnavd is restarted.
-                        let configured = matches!(self.address, Address::UdpOut(_));
-                        let silent = now.saturating_sub(*last_from_peer_us) >= REPIN_AFTER_US;
-                        let may_move = silent && self.signing.is_some();
-                        if src != *p && (configured || !may_move) {
-                            let c = &mut rx.snapshot_mut().counters;
-                            c.drop_other_endpoint += 1;
-                            if c.drop_other_endpoint.is_power_of_two() {
-                                tracing::warn!(
-                                    "dropped {} datagrams from {src}: the autopilot is pinned at {p}",
-                                    c.drop_other_endpoint
-                                );
-                            }
-                            shared.snapshot.write(rx.snapshot());
-                            continue;
-                        }
-                    }
-                    let accepted = rx.feed(&buf[..n], now);
-                    let mut peer_moved = false;
-                    if let Some(src) = src {
-                        // Datagrams carry whole frames: never join two.
-                        rx.reset_stream();
-                        if let Conn::Udp {
-                            peer,
-                            fixed,
-                            heard,
-                            last_from_peer_us,
-                            ..
-                        } = &mut conn
-                        {
-                            if accepted > 0 {
-                                if *heard != Some(src) {
-                                    match heard {
-                                        None => tracing::info!("autopilot at {src}: pinned"),
-                                        Some(old) => tracing::warn!(
-                                            "autopilot moved from {old} to {src} after {} s of silence: pinned there",
-                                            REPIN_AFTER_US / 1_000_000
-                                        ),
-                                    }
-                                    *heard = Some(src);
-                                }
-                                if !*fixed && *peer != Some(src) {
-                                    *peer = Some(src);
-                                    peer_moved = true;
-                                }
-                                *last_from_peer_us = now;
-                            }
-                        }
-                    }
-                    if peer_moved {
-                        open_lane(&conn, shared);
-                    }
-                    if rx.take_new_statustext() {
-                        if let Some(t) = rx.snapshot().statustext {
-                            tracing::info!(severity = t.severity, "autopilot: {}", t.as_str());
-                        }
-                    }
-                    let c = rx.snapshot().counters;
-                    let drops = c.drop_unsigned + c.drop_bad_signature + c.drop_replayed;
-                    if drops != last_drop_log.1
-                        && now.saturating_sub(last_drop_log.0) > DROP_LOG_EVERY_US
-                    {
-                        tracing::warn!(
-                            unsigned = c.drop_unsigned,
-                            bad_signature = c.drop_bad_signature,
-                            replayed = c.drop_replayed,
-                            "dropping frames that fail MAVLink 2 signing"
-                        );
-                        last_drop_log = (now, drops);
-                    }
-                    shared.snapshot.write(rx.snapshot());
+                    session.received(&buf[..n], src, rx, shared);
+                    Ok(())
                 }
-                Ev::Heartbeat => {
-                    let status = match shared.system_status.load(Ordering::Relaxed) {
-                        3 => MavState::MAV_STATE_STANDBY,
-                        5 => MavState::MAV_STATE_CRITICAL,
-                        6 => MavState::MAV_STATE_EMERGENCY,
-                        _ => MavState::MAV_STATE_ACTIVE,
-                    };
-                    let bl = &mut backlog;
-                    let hb = |enc: &mut Encoder, f: &mut OutFrame| {
-                        enc.heartbeat(status, f);
-                        if let Some(b) = bl.as_mut() {
-                            b.wrote(mono_us(), f.as_bytes().len());
-                        }
-                        Stamp::Send
-                    };
-                    if let Err(why) = write_stamped(&mut conn, rx, shared, hb).await {
-                        return End::Lost(why);
-                    }
-                    shared.snapshot.write(rx.snapshot());
-                    if let (Some(k), Some(file)) = (keeper.as_deref_mut(), &self.mark_file) {
-                        self.keep_mark(k, file, shared);
-                    }
+                Ev::Heartbeat => session.heartbeat(rx, shared, keeper.as_deref_mut()).await,
+                Ev::Write => session.write(rx, shared).await,
+            };
+            if let Err(end) = step {
+                return end;
+            }
+        }
+    }
+}
+
+/// What woke the link task.
+enum Ev {
+    /// Bytes (and on UDP their sender) arrived, or the read failed.
+    Read(std::io::Result<(usize, Option<SocketAddr>)>),
+    /// Frames or a setpoint to write (or the serial backlog's retry time came).
+    Write,
+    /// Time for our HEARTBEAT.
+    Heartbeat,
+    /// Time to show the watchdog we are alive.
+    Beat,
+    /// Every handle was dropped.
+    Closed,
+    /// `tcpin`: a second peer connected.
+    Intruder(std::io::Result<(TcpStream, SocketAddr)>),
+}
+
+/// One connection while it is served, with what its handlers share.
+struct Session<'a> {
+    task: &'a LinkTask,
+    conn: Conn,
+    backlog: Option<Backlog>,
+    /// `tcpin`: the listener (kept open to name and refuse a second peer), the served peer.
+    listener: Option<(TcpListener, SocketAddr)>,
+    /// Serial: when frames wait for the backlog to drain, when to try again.
+    retry: Option<tokio::time::Instant>,
+    /// When the signing drops were last logged, and their count then.
+    last_drop_log: (u64, u64),
+    /// Bytes a signature adds to each frame (0 without signing).
+    sig: usize,
+}
+
+impl Session<'_> {
+    /// Wait for the next thing to do.
+    async fn next_event(
+        &mut self,
+        buf: &mut [u8],
+        shared: &Shared,
+        hb: &mut tokio::time::Interval,
+        beat: &mut tokio::time::Interval,
+    ) -> Ev {
+        let retry_at = self.retry.unwrap_or_else(tokio::time::Instant::now);
+        let retrying = self.retry.is_some();
+        let listener = self.listener.as_ref();
+        match &mut self.conn {
+            Conn::Stream(s) => tokio::select! {
+                r = s.read(buf) => Ev::Read(r.map(|n| (n, None))),
+                r = async { listener.expect("guarded").0.accept().await }, if listener.is_some() => Ev::Intruder(r),
+                _ = shared.wake.notified() => Ev::Write,
+                _ = tokio::time::sleep_until(retry_at), if retrying => Ev::Write,
+                _ = hb.tick() => Ev::Heartbeat,
+                _ = beat.tick() => Ev::Beat,
+                _ = shared.closed_wake.notified() => Ev::Closed,
+            },
+            Conn::Udp { sock, .. } => tokio::select! {
+                r = sock.recv_from(buf) => Ev::Read(r.map(|(n, a)| (n, Some(a)))),
+                _ = shared.wake.notified() => Ev::Write,
+                _ = hb.tick() => Ev::Heartbeat,
+                _ = beat.tick() => Ev::Beat,
+                _ = shared.closed_wake.notified() => Ev::Closed,
+            },
+        }
+    }
+
+    /// `tcpin`: one peer owns the link; a second is named, counted and closed at once.
+    fn refuse_second_peer(
+        &self,
+        s: TcpStream,
+        from: SocketAddr,
+        rx: &mut RxState,
+        shared: &Shared,
+    ) {
+        drop(s);
+        let c = &mut rx.snapshot_mut().counters;
+        c.tcp_peers_refused += 1;
+        let served = self.listener.as_ref().map(|(_, p)| *p);
+        tracing::warn!(
+            address = %self.task.address,
+            "refused a second TCP peer {from} ({} so far): the link is {}'s",
+            c.tcp_peers_refused,
+            served.map_or_else(|| "?".to_string(), |p| p.to_string())
+        );
+        shared.snapshot.write(rx.snapshot());
+    }
+
+    /// Frames from the autopilot (UDP: from `src`, dropped whole unless it is the pinned
+    /// endpoint), into the vehicle state.
+    fn received(
+        &mut self,
+        data: &[u8],
+        src: Option<SocketAddr>,
+        rx: &mut RxState,
+        shared: &Shared,
+    ) {
+        if matches!(self.task.address, Address::UdpBcast(_))
+            && frame_source(data) == Some(self.task.ids)
+        {
+            // Our own broadcast, looped back by the host: not the autopilot.
+            return;
+        }
+        let now = mono_us();
+        // UDP: only the pinned endpoint is heard. Anyone else's datagram is
+        // dropped whole before it is parsed, signed or not: a forged HEARTBEAT
+        // from another port must neither move our replies nor reach the state.
+        if let (
+            Some(src),
+            Conn::Udp {
+                heard: Some(p),
+                last_from_peer_us,
+                ..
+            },
+        ) = (src, &mut self.conn)
+        {
+            // udpout listens to its configured peer only; a pin made at first
+            // contact may move after a long silence, and only with signing on
+            // (then only a correctly signed frame can take the pin). Without
+            // signing anyone could take it: it stays until xnavd is restarted.
+            let configured = matches!(self.task.address, Address::UdpOut(_));
+            let silent = now.saturating_sub(*last_from_peer_us) >= REPIN_AFTER_US;
+            let may_move = silent && self.task.signing.is_some();
+            if src != *p && (configured || !may_move) {
+                let c = &mut rx.snapshot_mut().counters;
+                c.drop_other_endpoint += 1;
+                if c.drop_other_endpoint.is_power_of_two() {
+                    tracing::warn!(
+                        "dropped {} datagrams from {src}: the autopilot is pinned at {p}",
+                        c.drop_other_endpoint
+                    );
                 }
-                Ev::Write => {
-                    retry = None;
-                    let mut held = false;
-                    // The setpoint first, if it is still fresh: latest wins, old ones go; it
-                    // is encoded here, as it leaves.
-                    // Taken under the lane's lock, so one the loop sends itself meanwhile
-                    // (newer) never goes out before it. On serial it waits in the slot
-                    // while the backlog is at its bound (and expires there).
-                    let bl = &mut backlog;
-                    let setpoint = |enc: &mut Encoder, f: &mut OutFrame| {
-                        if let Some(b) = bl.as_mut() {
-                            if !b.room(mono_us(), 0, true) {
-                                held = shared.has_setpoint();
-                                return Stamp::Skip;
-                            }
+                shared.snapshot.write(rx.snapshot());
+                return;
+            }
+        }
+        let accepted = rx.feed(data, now);
+        let mut peer_moved = false;
+        if let Some(src) = src {
+            // Datagrams carry whole frames: never join two.
+            rx.reset_stream();
+            if let Conn::Udp {
+                peer,
+                fixed,
+                heard,
+                last_from_peer_us,
+                ..
+            } = &mut self.conn
+            {
+                if accepted > 0 {
+                    if *heard != Some(src) {
+                        match heard {
+                            None => tracing::info!("autopilot at {src}: pinned"),
+                            Some(old) => tracing::warn!(
+                                "autopilot moved from {old} to {src} after {} s of silence: pinned there",
+                                REPIN_AFTER_US / 1_000_000
+                            ),
                         }
-                        let Some((sp, t)) = shared.take_setpoint() else {
-                            return Stamp::Skip;
-                        };
-                        let age = mono_us().saturating_sub(t);
-                        if age > shared.setpoint_max_age_us.load(Ordering::Relaxed) {
-                            let n = shared.setpoints_expired.fetch_add(1, Ordering::Relaxed) + 1;
-                            if n.is_power_of_two() {
-                                tracing::warn!(
-                                    "{n} setpoints dropped: older than one tick when the link could take them ({age} us)"
-                                );
-                            }
-                            return Stamp::Skip;
-                        }
-                        enc.setpoint(&sp, f);
-                        if let Some(b) = bl.as_mut() {
-                            b.wrote(mono_us(), f.as_bytes().len());
-                        }
-                        Stamp::Send
-                    };
-                    if let Err(why) = write_stamped(&mut conn, rx, shared, setpoint).await {
-                        return End::Lost(why);
+                        *heard = Some(src);
                     }
-                    loop {
-                        let mut wait = None;
-                        let bl = &mut backlog;
-                        let queued = |enc: &mut Encoder, f: &mut OutFrame| {
-                            let next = pop_fresh(shared, |q| {
-                                let Some(b) = bl.as_mut() else {
-                                    return true;
-                                };
-                                let now = mono_us();
-                                let bytes = q.as_bytes().len() + sig;
-                                if b.room(now, bytes, false) {
-                                    true
-                                } else {
-                                    wait = Some(b.wait_us(now, bytes));
-                                    false
-                                }
-                            });
-                            match next {
-                                None => Stamp::Skip,
-                                Some(q) => {
-                                    *f = q;
-                                    if enc.finalize(f) {
-                                        if let Some(b) = bl.as_mut() {
-                                            b.wrote(mono_us(), f.as_bytes().len());
-                                        }
-                                        Stamp::Send
-                                    } else {
-                                        Stamp::Failed
-                                    }
-                                }
-                            }
-                        };
-                        let r = write_stamped(&mut conn, rx, shared, queued).await;
-                        if let Some(us) = wait {
-                            shared.tx_deferred.fetch_add(1, Ordering::Relaxed);
-                            retry = Some(tokio::time::Instant::now() + Duration::from_micros(us));
-                        }
-                        match r {
-                            Ok(Stamp::Skip) => break,
-                            Ok(_) => {}
-                            Err(why) => return End::Lost(why),
-                        }
+                    if !*fixed && *peer != Some(src) {
+                        *peer = Some(src);
+                        peer_moved = true;
                     }
-                    if held {
-                        shared.tx_deferred.fetch_add(1, Ordering::Relaxed);
-                        // Try again once a setpoint's worth has drained.
-                        let at = tokio::time::Instant::now() + Duration::from_millis(2);
-                        retry = Some(retry.map_or(at, |r| r.min(at)));
-                    }
-                    shared.snapshot.write(rx.snapshot());
+                    *last_from_peer_us = now;
                 }
             }
         }
+        if peer_moved {
+            open_lane(&self.conn, shared);
+        }
+        if rx.take_new_statustext() {
+            if let Some(t) = rx.snapshot().statustext {
+                tracing::info!(severity = t.severity, "autopilot: {}", t.as_str());
+            }
+        }
+        let c = rx.snapshot().counters;
+        let drops = c.drop_unsigned + c.drop_bad_signature + c.drop_replayed;
+        if drops != self.last_drop_log.1
+            && now.saturating_sub(self.last_drop_log.0) > DROP_LOG_EVERY_US
+        {
+            tracing::warn!(
+                unsigned = c.drop_unsigned,
+                bad_signature = c.drop_bad_signature,
+                replayed = c.drop_replayed,
+                "dropping frames that fail MAVLink 2 signing"
+            );
+            self.last_drop_log = (now, drops);
+        }
+        shared.snapshot.write(rx.snapshot());
+    }
+
+    /// Our HEARTBEAT (its `system_status` the daemon's state), and the signing mark kept.
+    async fn heartbeat(
+        &mut self,
+        rx: &mut RxState,
+        shared: &Shared,
+        keeper: Option<&mut super::mark::Keeper>,
+    ) -> Result<(), End> {
+        let status = match shared.system_status.load(Ordering::Relaxed) {
+            3 => MavState::MAV_STATE_STANDBY,
+            5 => MavState::MAV_STATE_CRITICAL,
+            6 => MavState::MAV_STATE_EMERGENCY,
+            _ => MavState::MAV_STATE_ACTIVE,
+        };
+        let bl = &mut self.backlog;
+        let hb = |enc: &mut Encoder, f: &mut OutFrame| {
+            enc.heartbeat(status, f);
+            if let Some(b) = bl.as_mut() {
+                b.wrote(mono_us(), f.as_bytes().len());
+            }
+            Stamp::Send
+        };
+        if let Err(why) = write_stamped(&mut self.conn, rx, shared, hb).await {
+            return Err(End::Lost(why));
+        }
+        shared.snapshot.write(rx.snapshot());
+        if let (Some(k), Some(file)) = (keeper, &self.task.mark_file) {
+            self.task.keep_mark(k, file, shared);
+        }
+        Ok(())
+    }
+
+    /// The setpoint first (fresh only: latest wins, old ones go), then the queued frames,
+    /// within the serial backlog's bound.
+    async fn write(&mut self, rx: &mut RxState, shared: &Shared) -> Result<(), End> {
+        self.retry = None;
+        let mut held = false;
+        // The setpoint first, if it is still fresh: latest wins, old ones go; it
+        // is encoded here, as it leaves.
+        // Taken under the lane's lock, so one the loop sends itself meanwhile
+        // (newer) never goes out before it. On serial it waits in the slot
+        // while the self.backlog is at its bound (and expires there).
+        let bl = &mut self.backlog;
+        let setpoint = |enc: &mut Encoder, f: &mut OutFrame| {
+            if let Some(b) = bl.as_mut() {
+                if !b.room(mono_us(), 0, true) {
+                    held = shared.has_setpoint();
+                    return Stamp::Skip;
+                }
+            }
+            let Some((sp, t)) = shared.take_setpoint() else {
+                return Stamp::Skip;
+            };
+            let age = mono_us().saturating_sub(t);
+            if age > shared.setpoint_max_age_us.load(Ordering::Relaxed) {
+                let n = shared.setpoints_expired.fetch_add(1, Ordering::Relaxed) + 1;
+                if n.is_power_of_two() {
+                    tracing::warn!(
+                        "{n} setpoints dropped: older than one tick when the link could take them ({age} us)"
+                    );
+                }
+                return Stamp::Skip;
+            }
+            enc.setpoint(&sp, f);
+            if let Some(b) = bl.as_mut() {
+                b.wrote(mono_us(), f.as_bytes().len());
+            }
+            Stamp::Send
+        };
+        if let Err(why) = write_stamped(&mut self.conn, rx, shared, setpoint).await {
+            return Err(End::Lost(why));
+        }
+        loop {
+            let mut wait = None;
+            let bl = &mut self.backlog;
+            let queued = |enc: &mut Encoder, f: &mut OutFrame| {
+                let next = pop_fresh(shared, |q| {
+                    let Some(b) = bl.as_mut() else {
+                        return true;
+                    };
+                    let now = mono_us();
+                    let bytes = q.as_bytes().len() + self.sig;
+                    if b.room(now, bytes, false) {
+                        true
+                    } else {
+                        wait = Some(b.wait_us(now, bytes));
+                        false
+                    }
+                });
+                match next {
+                    None => Stamp::Skip,
+                    Some(q) => {
+                        *f = q;
+                        if enc.finalize(f) {
+                            if let Some(b) = bl.as_mut() {
+                                b.wrote(mono_us(), f.as_bytes().len());
+                            }
+                            Stamp::Send
+                        } else {
+                            Stamp::Failed
+                        }
+                    }
+                }
+            };
+            let r = write_stamped(&mut self.conn, rx, shared, queued).await;
+            if let Some(us) = wait {
+                shared.tx_deferred.fetch_add(1, Ordering::Relaxed);
+                self.retry = Some(tokio::time::Instant::now() + Duration::from_micros(us));
+            }
+            match r {
+                Ok(Stamp::Skip) => break,
+                Ok(_) => {}
+                Err(why) => return Err(End::Lost(why)),
+            }
+        }
+        if held {
+            shared.tx_deferred.fetch_add(1, Ordering::Relaxed);
+            // Try again once a setpoint's worth has drained.
+            let at = tokio::time::Instant::now() + Duration::from_millis(2);
+            self.retry = Some(self.retry.map_or(at, |r| r.min(at)));
+        }
+        shared.snapshot.write(rx.snapshot());
+        Ok(())
     }
 }
 
