@@ -14,7 +14,7 @@ use xnav_policy::DEPTH_LEN;
 use xnav_proto::camera::FrameAssembler;
 use xnavd::depth::sim::fill_frame;
 use xnavd::depth::NoReturn;
-use xnavd::hw::FrameBuf;
+use xnav_logic::ports::FrameBuf;
 
 fuzz_target!(|data: &[u8]| {
     let mut asm = FrameAssembler::new();

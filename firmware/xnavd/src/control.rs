@@ -1,7 +1,7 @@
-//! The control loop ([`xnav_logic::control`]) and the one thing about it the daemon knows
+//! The one thing about the control loop ([`xnav_logic::control`]) that the daemon knows
 //! and the logic crate does not: the configuration file it is set up from.
 
-pub use xnav_logic::control::*;
+use xnav_logic::control::LoopSettings;
 
 use crate::config::Config;
 

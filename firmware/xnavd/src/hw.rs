@@ -1,12 +1,10 @@
 //! The daemon's side of the loop's traits ([`xnav_logic::ports`]): the real clock, a mock
 //! clock for tests, and the flight link over MAVLink; the depth backends (sim UDP stream,
-//! replay, RealSense) live in [`crate::depth`] and implement [`DepthSource`].
+//! replay, RealSense) live in [`crate::depth`] and implement [`xnav_logic::ports::DepthSource`].
 
 use std::time::Duration;
 
-pub use xnav_logic::ports::{
-    Clock, DepthSource, FlightLink, FrameBuf, MockClock, MAX_FRAME_PIXELS,
-};
+use xnav_logic::ports::{Clock, FlightLink};
 
 use crate::link::VehicleSnapshot;
 use xnav_proto::mav::{OutFrame, Setpoint};
@@ -68,6 +66,7 @@ impl FlightLink for MavLink {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use xnav_logic::ports::{FrameBuf, MockClock};
 
     #[test]
     fn mock_clock_sleep_jumps_and_never_goes_back() {

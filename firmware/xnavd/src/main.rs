@@ -33,12 +33,13 @@ use xnav_policy::Policy;
 use xnav_proto::record::LogMeta;
 use xnav_proto::recorder::WriterOptions;
 
+use xnav_logic::control::{ControlLoop, LoopParts};
 use xnav_logic::gcs::Gcs;
 use xnav_logic::handshake::Handshake;
+use xnav_logic::ports::{Clock, DepthSource, FlightLink};
 use xnavd::config::{Config, DepthKind};
-use xnavd::control::{ControlLoop, LoopParts};
 use xnavd::depth::{self, SlotSource, WatchdogHandle};
-use xnavd::hw::{Clock, MavLink, MonotonicClock};
+use xnavd::hw::{MavLink, MonotonicClock};
 use xnavd::recording::{Recorder, RecorderOptions};
 use xnavd::sdnotify::{spawn_watchdog_feeder, LoopHeartbeat, Notifier};
 
@@ -208,7 +209,7 @@ fn open_realsense(
 /// Open the engagement store (`handshake.state_dir`), hand the loop what a previous run
 /// left for this flight, and start its writer. Without a usable store the daemon still
 /// flies, and says loudly what that costs.
-fn attach_engagement<C: xnavd::hw::Clock, D: xnavd::hw::DepthSource, L: xnavd::hw::FlightLink>(
+fn attach_engagement<C: Clock, D: DepthSource, L: FlightLink>(
     cfg: &Config,
     control: &mut ControlLoop<C, D, L>,
     model_hash: u64,

@@ -7,12 +7,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use common::*;
+use xnav_logic::control::{ControlLoop, TickOutcome};
+use xnav_logic::ports::{Clock, MockClock};
 use xnav_logic::safety::Rule;
+use xnav_logic::ticker::Ticker;
 use xnav_policy::Telemetry;
 use xnavd::config::{Config, FailsafeAction};
-use xnavd::control::{ControlLoop, TickOutcome};
-use xnavd::hw::{Clock, MockClock, MonotonicClock};
-use xnavd::ticker::Ticker;
+use xnavd::hw::MonotonicClock;
 
 type Loop = ControlLoop<MockClock, FakeCamera<MockClock>, FakeLink>;
 
@@ -614,7 +615,7 @@ fn the_goal_counts_in_three_dimensions_as_in_the_harness() {
     for _ in 0..5 {
         assert_eq!(r.tick().mode, "navigate");
     }
-    assert!((xnavd::control::goal_distance([1.5, 0.0, -1.8], [0.0; 3]) - 2.343).abs() < 1e-3);
+    assert!((xnav_logic::control::goal_distance([1.5, 0.0, -1.8], [0.0; 3]) - 2.343).abs() < 1e-3);
 }
 
 #[test]
@@ -626,7 +627,7 @@ fn stopping_the_loop_stops_the_setpoints() {
     // The loop sees the vehicle once before the pilot's hand-over switch flips.
     lp.link().update(clock.now_us(), hover(0), PX4_OFFBOARD, 0);
     let now = clock.now_us();
-    lp.tick(&xnavd::ticker::TickInfo {
+    lp.tick(&xnav_logic::ticker::TickInfo {
         index: 0,
         deadline_us: now,
         now_us: now,

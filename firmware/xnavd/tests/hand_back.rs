@@ -9,9 +9,9 @@ use std::sync::Arc;
 use common::*;
 use xnav_logic::handback::{hand_back, HandBackOutcome, HandBackShare};
 use xnav_logic::ports::{Clock, FlightLink, MockClock};
+use xnav_logic::ticker::Ticker;
 use xnav_proto::mav::{Encoder, OutFrame, Setpoint};
 use xnavd::link::VehicleSnapshot;
-use xnavd::ticker::Ticker;
 
 /// The fake autopilot as the exit path sees it: its heartbeat re-stamped at the clock's
 /// time (a live autopilot), frames counted by the fake link underneath.
@@ -38,7 +38,7 @@ impl FlightLink for Live<'_> {
 
 /// A loop that navigates a fake PX4, publishing what there is to hand back.
 fn navigating() -> (
-    xnavd::control::ControlLoop<MockClock, FakeCamera<MockClock>, FakeLink>,
+    xnav_logic::control::ControlLoop<MockClock, FakeCamera<MockClock>, FakeLink>,
     MockClock,
     Arc<HandBackShare>,
 ) {

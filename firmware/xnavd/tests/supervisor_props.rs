@@ -11,13 +11,13 @@ mod common;
 
 use common::*;
 use proptest::prelude::*;
+use xnav_logic::ports::{Clock, MockClock};
 use xnav_logic::safety::{
     Geofence, Limits, SafetyConfig, SafetyInput, SafetyVerdict, Setpoint, Supervisor,
 };
+use xnav_logic::ticker::Ticker;
 use xnav_policy::{Telemetry, MAX_ACTIONS};
 use xnavd::config::{Config, FailsafeAction};
-use xnavd::hw::{Clock, MockClock};
-use xnavd::ticker::Ticker;
 
 /// Any float, with the values that break arithmetic much more often than uniform bits
 /// would give them.

@@ -7,11 +7,12 @@ mod common;
 use std::time::{Duration, Instant};
 
 use common::*;
+use xnav_logic::ports::Clock;
+use xnav_logic::ticker::TickInfo;
 use xnav_proto::record::LogMeta;
 use xnav_proto::recorder::WriterOptions;
-use xnavd::hw::{Clock, MonotonicClock};
+use xnavd::hw::MonotonicClock;
 use xnavd::recording::{Recorder, RecorderOptions};
-use xnavd::ticker::TickInfo;
 
 fn meta() -> LogMeta {
     LogMeta {

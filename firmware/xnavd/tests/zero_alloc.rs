@@ -11,10 +11,10 @@ use std::sync::atomic::Ordering;
 use xnav_testkit::Allocs;
 
 use common::*;
+use xnav_logic::ports::{Clock, MockClock};
+use xnav_logic::ticker::Ticker;
 use xnav_proto::recorder::WriterOptions;
-use xnavd::hw::{Clock, MockClock};
 use xnavd::recording::{Recorder, RecorderOptions};
-use xnavd::ticker::Ticker;
 
 #[global_allocator]
 static A: xnav_testkit::CountingAlloc = xnav_testkit::CountingAlloc;
@@ -91,14 +91,14 @@ fn ten_thousand_full_ticks_allocate_nothing() {
     assert!(ws.records_written > 100);
 }
 
-type Loop = xnavd::control::ControlLoop<MockClock, FakeCamera<MockClock>, FakeLink>;
+type Loop = xnav_logic::control::ControlLoop<MockClock, FakeCamera<MockClock>, FakeLink>;
 
 fn step(
     lp: &mut Loop,
     ticker: &mut Ticker,
     clock: &MockClock,
     k: u64,
-) -> xnavd::control::TickOutcome {
+) -> xnav_logic::control::TickOutcome {
     let info = ticker.wait(clock);
     let link = lp.link();
     // Telemetry stale for 30 ticks out of every 1000 (the camera stalls for 30 others).
@@ -112,7 +112,7 @@ fn step(
 }
 
 fn lp_camera_stall<C: Clock>(
-    lp: &xnavd::control::ControlLoop<C, FakeCamera<C>, FakeLink>,
+    lp: &xnav_logic::control::ControlLoop<C, FakeCamera<C>, FakeLink>,
 ) -> std::sync::Arc<std::sync::atomic::AtomicBool> {
     lp.depth().stalled.clone()
 }

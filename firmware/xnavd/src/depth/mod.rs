@@ -1,4 +1,4 @@
-//! Depth sources behind [`crate::hw::DepthSource`]; the frame watchdog every source gets
+//! Depth sources behind [`xnav_logic::ports::DepthSource`]; the frame watchdog every source gets
 //! is [`xnav_logic::camera`]'s, re-exported here.
 //!
 //! Each backend runs its I/O on a producer thread of its own that fills a
@@ -24,8 +24,8 @@ use std::time::Duration;
 
 pub use xnav_logic::camera::{FrameStatus, NoReturn, Watchdog, WatchdogEvent, WatchdogHandle};
 
-use crate::hw::{Clock, DepthSource, FrameBuf};
 use crate::slots::{triple_buffer, TripleConsumer, TripleProducer};
+use xnav_logic::ports::{Clock, DepthSource, FrameBuf};
 
 /// Counters a producer thread keeps (read by anyone, e.g. the recorder's health events).
 #[derive(Debug, Default)]

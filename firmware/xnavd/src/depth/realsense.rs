@@ -4,7 +4,7 @@
 //! - **All of librealsense lives on one camera thread.** The context, the pipeline and every
 //!   frame are created, used and dropped there; the control loop only ever sees
 //!   [`FrameBuf`]s through a preallocated triple buffer ([`crate::slots::triple_buffer`]):
-//!   [`crate::hw::DepthSource::latest`] takes no lock, makes no call into C and allocates nothing.
+//!   [`xnav_logic::ports::DepthSource::latest`] takes no lock, makes no call into C and allocates nothing.
 //! - **The frame watchdog decides, not the disconnect callback.** librealsense does not always
 //!   report an unplugged camera, so the camera thread restarts the stream whenever no frame
 //!   arrived for `depth.watchdog_ms`, or the loop's [`crate::depth::Watchdog`] calls the
@@ -21,7 +21,7 @@
 //! build; the device part needs the `realsense` feature and a librealsense2 (>= 2.56) that
 //! pkg-config finds (on the Jetson the real one, in CI `scripts/realsense-shim.sh`).
 
-use crate::hw::{FrameBuf, MAX_FRAME_PIXELS};
+use xnav_logic::ports::{FrameBuf, MAX_FRAME_PIXELS};
 
 /// Why a frame from the camera was not taken (the camera thread logs it, keeps the previous
 /// frame in the slot, and the watchdog restarts the stream if it persists).
@@ -176,7 +176,7 @@ mod device {
     use super::copy_z16;
     use crate::config::RealsenseConfig;
     use crate::depth::{Producer, SlotSource, WatchdogHandle};
-    use crate::hw::Clock;
+    use xnav_logic::ports::Clock;
 
     /// How long one wait for a frame blocks the camera thread (then it checks stop/restart;
     /// [`Producer::stop`] must be seen within 100 ms).

@@ -21,7 +21,7 @@ use xnav_proto::record::Record;
 use xnav_proto::recorder::LogReader;
 
 use super::{Producer, SlotSource};
-use crate::hw::{Clock, FrameBuf};
+use xnav_logic::ports::{Clock, FrameBuf};
 
 /// Raw steps over `0..d_max`.
 const STEPS: f32 = 65535.0;
@@ -151,7 +151,8 @@ fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::hw::{DepthSource, MonotonicClock};
+    use crate::hw::MonotonicClock;
+    use xnav_logic::ports::DepthSource;
     use xnav_policy::preprocess::depth_to_input;
     use xnav_proto::record::TickRecord;
     use xnav_proto::recorder::{Writer, WriterOptions};

@@ -15,7 +15,7 @@ use anyhow::Context as _;
 use xnav_proto::camera::{ChunkHeader, FrameAssembler, MAX_DATAGRAM};
 
 use super::{Producer, SlotSource};
-use crate::hw::{Clock, FrameBuf};
+use xnav_logic::ports::{Clock, FrameBuf};
 
 /// How long a blocking receive waits before the thread checks whether to stop.
 const RECV_TIMEOUT: Duration = Duration::from_millis(50);
@@ -101,7 +101,8 @@ pub fn fill_frame(h: &ChunkHeader, pixels: &[u16], received_us: u64, back: &mut 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::hw::{DepthSource, MonotonicClock};
+    use crate::hw::MonotonicClock;
+    use xnav_logic::ports::DepthSource;
     use xnav_proto::camera::{chunk_count, encode_chunk};
 
     fn send_frame(sock: &UdpSocket, to: SocketAddr, id: u32, w: u16, h: u16, px: &[u16]) {

@@ -364,7 +364,7 @@ pub struct LinkRx {
 }
 
 impl LinkRx {
-    /// The link task's heartbeat counter (see [`crate::hw::FlightLink::io_beats`]).
+    /// The link task's heartbeat counter (see [`xnav_logic::ports::FlightLink::io_beats`]).
     pub fn task_beats(&self) -> u64 {
         self.shared.beats.load(Ordering::Relaxed)
     }

@@ -8,15 +8,16 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::Arc;
 
+use xnav_logic::control::{ControlLoop, LoopParts};
 use xnav_logic::gcs::Gcs;
 use xnav_logic::handshake::Handshake;
 use xnav_logic::ports::TickSink;
+use xnav_logic::ports::{Clock, DepthSource, FlightLink, FrameBuf};
 use xnav_policy::{Policy, Telemetry};
 use xnav_proto::mav::{msg, Encoder, OutFrame, Setpoint};
 use xnav_proto::modes::px4;
 use xnavd::config::Config;
-use xnavd::control::{loop_settings, ControlLoop, LoopParts};
-use xnavd::hw::{Clock, DepthSource, FlightLink, FrameBuf};
+use xnavd::control::loop_settings;
 use xnavd::link::{ExtendedState, HeartbeatInfo, RcChannels, VehicleSnapshot};
 use xnavd::recording::RecorderTx;
 
