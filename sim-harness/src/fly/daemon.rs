@@ -42,8 +42,17 @@ impl Daemon {
     /// SIGABRT (systemd's `WatchdogSignal=`), then reap it; SIGKILL if it is still there
     /// after `grace`.
     pub(super) fn abort(&mut self, grace: Duration) -> Option<std::process::ExitStatus> {
+        self.signal_and_reap(nix::sys::signal::Signal::SIGABRT, grace)
+    }
+
+    /// Send `signal`, wait up to `grace` for the exit, then SIGKILL; the exit status.
+    fn signal_and_reap(
+        &mut self,
+        signal: nix::sys::signal::Signal,
+        grace: Duration,
+    ) -> Option<std::process::ExitStatus> {
         let pid = nix::unistd::Pid::from_raw(self.child.id() as i32);
-        let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGABRT);
+        let _ = nix::sys::signal::kill(pid, signal);
         let t0 = Instant::now();
         loop {
             match self.child.try_wait() {
@@ -65,19 +74,7 @@ impl Daemon {
 
     /// SIGTERM, wait, SIGKILL; returns the exit code and the panics in its log.
     pub(super) fn stop(mut self, grace: Duration) -> (Option<i32>, u64) {
-        let pid = nix::unistd::Pid::from_raw(self.child.id() as i32);
-        let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
-        let t0 = Instant::now();
-        let status = loop {
-            match self.child.try_wait() {
-                Ok(Some(st)) => break Some(st),
-                Ok(None) if t0.elapsed() < grace => std::thread::sleep(Duration::from_millis(20)),
-                _ => {
-                    let _ = self.child.kill();
-                    break self.child.wait().ok();
-                }
-            }
-        };
+        let status = self.signal_and_reap(nix::sys::signal::Signal::SIGTERM, grace);
         let panics = self
             .log
             .as_ref()

@@ -661,7 +661,12 @@ impl RunRecord {
             wall_s: self.wall_s(),
         });
         self.best = Some((v.success_rate, -v.crash_rate, 0));
-        std::fs::copy(&onnx, self.out.join("best.onnx"))?;
+        self.save_best(&onnx, actor)
+    }
+
+    /// `best.onnx` and `best.json`: the point chosen so far.
+    fn save_best(&self, onnx: &std::path::Path, actor: &Actor) -> Result<()> {
+        std::fs::copy(onnx, self.out.join("best.onnx"))?;
         std::fs::write(
             self.out.join("best.json"),
             export::checkpoint_json(actor).to_string(),
@@ -712,11 +717,7 @@ impl RunRecord {
         let key = (v.success_rate, -v.crash_rate, steps);
         if self.best.is_none_or(|b| (key.0, key.1) > (b.0, b.1)) {
             self.best = Some(key);
-            std::fs::copy(&onnx, self.out.join("best.onnx"))?;
-            std::fs::write(
-                self.out.join("best.json"),
-                export::checkpoint_json(actor).to_string(),
-            )?;
+            self.save_best(&onnx, actor)?;
         }
         Ok(())
     }
