@@ -138,41 +138,40 @@ pub struct DepthConfig {
 impl DepthConfig {
     /// Ranges of the depth keys and the chosen source's own settings.
     pub fn validate(&self) -> anyhow::Result<()> {
-        let d = self;
-        range_u32("depth.watchdog_ms", d.watchdog_ms, 50, 60_000)?;
+        range_u32("depth.watchdog_ms", self.watchdog_ms, 50, 60_000)?;
         range(
             "depth.max_no_return_fraction",
-            d.max_no_return_fraction,
+            self.max_no_return_fraction,
             0.0,
             1.0,
         )?;
         range(
             "depth.max_no_return_fraction_centre",
-            d.max_no_return_fraction_centre,
+            self.max_no_return_fraction_centre,
             0.0,
             1.0,
         )?;
-        range("depth.min_range_m", d.min_range_m, 0.0, 5.0)?;
-        match d.source {
+        range("depth.min_range_m", self.min_range_m, 0.0, 5.0)?;
+        match self.source {
             DepthKind::Sim => {
-                d.sim.bind.parse::<SocketAddr>().map_err(|e| {
+                self.sim.bind.parse::<SocketAddr>().map_err(|e| {
                     anyhow::anyhow!(
                         "depth.sim.bind: {:?} is not a host:port UDP address ({e})",
-                        d.sim.bind
+                        self.sim.bind
                     )
                 })?;
             }
             DepthKind::Replay => {
-                if d.replay.path.as_os_str().is_empty() {
+                if self.replay.path.as_os_str().is_empty() {
                     bail!("depth.replay.path: source is \"replay\" but no log path is given");
                 }
-                if !d.replay.path.exists() {
+                if !self.replay.path.exists() {
                     bail!(
                         "depth.replay.path: {} does not exist",
-                        d.replay.path.display()
+                        self.replay.path.display()
                     );
                 }
-                range("depth.replay.speed", d.replay.speed, 0.01, 100.0)?;
+                range("depth.replay.speed", self.replay.speed, 0.01, 100.0)?;
             }
             DepthKind::Realsense => {
                 if !cfg!(feature = "realsense") {
@@ -181,9 +180,9 @@ impl DepthConfig {
                          feature (cargo build --features realsense)"
                     );
                 }
-                range_u32("depth.realsense.width", d.realsense.width, 16, 1280)?;
-                range_u32("depth.realsense.height", d.realsense.height, 16, 720)?;
-                range_u32("depth.realsense.fps", d.realsense.fps, 1, 300)?;
+                range_u32("depth.realsense.width", self.realsense.width, 16, 1280)?;
+                range_u32("depth.realsense.height", self.realsense.height, 16, 720)?;
+                range_u32("depth.realsense.fps", self.realsense.fps, 1, 300)?;
             }
         }
 
@@ -383,17 +382,16 @@ pub struct LimitsConfig {
 impl LimitsConfig {
     /// Speed and height limits within what a small drone can fly.
     pub fn validate(&self) -> anyhow::Result<()> {
-        let l = self;
-        range("limits.max_v_xy", l.max_v_xy, 0.0, 20.0)?;
-        range("limits.max_climb", l.max_climb, 0.0, 10.0)?;
-        range("limits.max_descent", l.max_descent, 0.0, 10.0)?;
+        range("limits.max_v_xy", self.max_v_xy, 0.0, 20.0)?;
+        range("limits.max_climb", self.max_climb, 0.0, 10.0)?;
+        range("limits.max_descent", self.max_descent, 0.0, 10.0)?;
         range(
             "limits.max_yaw_rate_deg_s",
-            l.max_yaw_rate_deg_s,
+            self.max_yaw_rate_deg_s,
             0.0,
             360.0,
         )?;
-        range("limits.min_height_m", l.min_height_m, 0.0, 1000.0)?;
+        range("limits.min_height_m", self.min_height_m, 0.0, 1000.0)?;
         Ok(())
     }
 }
@@ -443,26 +441,30 @@ pub struct FailsafeConfig {
 impl FailsafeConfig {
     /// Staleness limits (fresh means within a second, and within one control period at `rate_hz`) and what a hold ends in.
     pub fn validate(&self, rate_hz: f32) -> anyhow::Result<()> {
-        let f = self;
         // Older than a second is not "fresh" at flight speeds (4 m at 4 m/s).
-        range_u32("failsafe.depth_stale_ms", f.depth_stale_ms, 10, 1_000)?;
+        range_u32("failsafe.depth_stale_ms", self.depth_stale_ms, 10, 1_000)?;
         range_u32(
             "failsafe.telemetry_stale_ms",
-            f.telemetry_stale_ms,
+            self.telemetry_stale_ms,
             10,
             1_000,
         )?;
-        range("failsafe.action_after_s", f.action_after_s, 0.1, 600.0)?;
-        range("failsafe.hold_limit_s", f.hold_limit_s, 0.0, 600.0)?;
-        if f.hold_limit_action == FailsafeAction::Hold {
+        range("failsafe.action_after_s", self.action_after_s, 0.1, 600.0)?;
+        range("failsafe.hold_limit_s", self.hold_limit_s, 0.0, 600.0)?;
+        if self.hold_limit_action == FailsafeAction::Hold {
             bail!("failsafe.hold_limit_action: \"hold\" is what the limit ends; use \"stop\", \"land\" or \"return\"");
         }
-        range_u32("failsafe.thread_stall_ms", f.thread_stall_ms, 500, 60_000)?;
+        range_u32(
+            "failsafe.thread_stall_ms",
+            self.thread_stall_ms,
+            500,
+            60_000,
+        )?;
         let period_ms = 1000.0 / rate_hz;
-        if (f.depth_stale_ms as f32) < period_ms {
+        if (self.depth_stale_ms as f32) < period_ms {
             bail!(
                 "failsafe.depth_stale_ms: {} ms is shorter than one control period ({period_ms:.1} ms)",
-                f.depth_stale_ms
+                self.depth_stale_ms
             );
         }
         Ok(())
@@ -501,20 +503,24 @@ pub struct GeofenceConfig {
 impl GeofenceConfig {
     /// A fence with its floor below its ceiling.
     pub fn validate(&self) -> anyhow::Result<()> {
-        let g = self;
-        range("geofence.radius_m", g.radius_m, 1.0, 100_000.0)?;
-        range("geofence.min_rel_alt_m", g.min_rel_alt_m, -100.0, 10_000.0)?;
+        range("geofence.radius_m", self.radius_m, 1.0, 100_000.0)?;
+        range(
+            "geofence.min_rel_alt_m",
+            self.min_rel_alt_m,
+            -100.0,
+            10_000.0,
+        )?;
         range(
             "geofence.max_rel_alt_m",
-            g.max_rel_alt_m,
+            self.max_rel_alt_m,
             -10_000.0,
             10_000.0,
         )?;
-        if g.min_rel_alt_m >= g.max_rel_alt_m {
+        if self.min_rel_alt_m >= self.max_rel_alt_m {
             bail!(
                 "geofence.min_rel_alt_m: {} must be below geofence.max_rel_alt_m ({})",
-                g.min_rel_alt_m,
-                g.max_rel_alt_m
+                self.min_rel_alt_m,
+                self.max_rel_alt_m
             );
         }
         Ok(())
@@ -655,21 +661,25 @@ pub struct RecorderConfig {
 impl RecorderConfig {
     /// Sizes and rates of the flight log.
     pub fn validate(&self) -> anyhow::Result<()> {
-        let r = self;
-        if r.enabled && r.dir.as_os_str().is_empty() {
+        if self.enabled && self.dir.as_os_str().is_empty() {
             bail!("recorder.dir: the recorder is enabled but no directory is given");
         }
-        range_u32("recorder.input_decimation", r.input_decimation, 0, 100_000)?;
-        range_u32("recorder.max_file_mb", r.max_file_mb, 1, 1_000_000)?;
-        if r.max_total_mb != 0 && r.max_total_mb < r.max_file_mb.saturating_mul(2) {
+        range_u32(
+            "recorder.input_decimation",
+            self.input_decimation,
+            0,
+            100_000,
+        )?;
+        range_u32("recorder.max_file_mb", self.max_file_mb, 1, 1_000_000)?;
+        if self.max_total_mb != 0 && self.max_total_mb < self.max_file_mb.saturating_mul(2) {
             bail!(
                 "recorder.max_total_mb: {} MiB leaves no room for two files of recorder.max_file_mb ({} MiB); 0 = no bound",
-                r.max_total_mb,
-                r.max_file_mb
+                self.max_total_mb,
+                self.max_file_mb
             );
         }
-        range_u32("recorder.queue_len", r.queue_len, 2, 10_000)?;
-        range("recorder.sync_interval_s", r.sync_interval_s, 0.05, 60.0)?;
+        range_u32("recorder.queue_len", self.queue_len, 2, 10_000)?;
+        range("recorder.sync_interval_s", self.sync_interval_s, 0.05, 60.0)?;
         Ok(())
     }
 }

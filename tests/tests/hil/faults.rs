@@ -261,20 +261,10 @@ fn pilot_override_stops_setpoints_within_a_tick_and_never_regrabs() {
     eprintln!("{}", f.describe());
     f.assert_invariants();
     let p = f.at(6.0);
-    // Flying up to the override: a second's worth of moving setpoints in the 3 s before it
-    // (a loaded machine engages later after the hand-over) and the last within 0.2 s of it.
-    let moving: Vec<_> = f
-        .setpoints_in(p - 3.0, p)
-        .into_iter()
-        .filter(|(_, s)| s.verdict == "applied" && !s.is_hold())
-        .collect();
-    let last = moving.last().map_or(f64::NEG_INFINITY, |(_, s)| s.t);
-    assert!(
-        moving.len() > 30 && p - last < 0.2,
-        "only {} moving setpoints before the override, the last {:.3} s before it",
-        moving.len(),
-        p - last
-    );
+    // Flying up to the override.
+    crate::assert_flying_until(&f, "before the override", p - 3.0, p, |s| {
+        s.verdict == "applied"
+    });
     // After the vehicle's heartbeat announced the pilot (PX4's next 1 Hz heartbeat, not
     // the switch itself): at most what was already in flight plus one tick.
     let p = f
@@ -660,22 +650,10 @@ fn udpin_spoofer_without_signing_never_takes_the_pin() {
         !f.ticks().any(|t| t.safety == "geofence"),
         "the spoofed position reached the supervisor"
     );
-    // Flying on while the spoofer talks, up to the link drop: a second's worth of moving
-    // setpoints in [1, 4) s (a loaded machine engages later) and the last within 0.2 s of
-    // the drop.
-    let drop_at = f.at(4.0);
-    let moving: Vec<_> = f
-        .setpoints_in(f.at(1.0), drop_at)
-        .into_iter()
-        .filter(|(_, s)| !s.is_hold())
-        .collect();
-    let last = moving.last().map_or(f64::NEG_INFINITY, |(_, s)| s.t);
-    assert!(
-        moving.len() > 30 && drop_at - last < 0.2,
-        "only {} moving setpoints in [1, 4) s, the last {:.3} s before the link drop",
-        moving.len(),
-        drop_at - last
-    );
+    // Flying on while the spoofer talks, up to the link drop.
+    crate::assert_flying_until(&f, "while the spoofer talks", f.at(1.0), f.at(4.0), |_| {
+        true
+    });
     f.note(&format!(
         "udpin spoofer: {sent} spoofed frames dropped, 0 bytes to the spoofer, no re-pin across 10.5 s of autopilot silence"
     ));

@@ -32,6 +32,30 @@ pub fn first_after(f: &Flown, from: f64, pred: impl Fn(&Setpoint) -> bool) -> Op
     f.setpoints.iter().find(|s| s.t >= from && pred(s))
 }
 
+/// Assert the vehicle was still flying up to `to`: more than a second's worth (30) of
+/// moving setpoints that `counts` in `[from, to)` (a loaded machine engages later after the
+/// hand-over, so not a fixed share of the window) and the last within 0.2 s of `to`.
+pub fn assert_flying_until(
+    f: &Flown,
+    what: &str,
+    from: f64,
+    to: f64,
+    counts: impl Fn(&Setpoint) -> bool,
+) {
+    let moving: Vec<_> = f
+        .setpoints_in(from, to)
+        .into_iter()
+        .filter(|(_, s)| !s.is_hold() && counts(s))
+        .collect();
+    let last = moving.last().map_or(f64::NEG_INFINITY, |(_, s)| s.t);
+    assert!(
+        moving.len() > 30 && to - last < 0.2,
+        "{what}: only {} moving setpoints, the last {:.3} s before the end of the window",
+        moving.len(),
+        to - last
+    );
+}
+
 /// Assert every setpoint arriving in `[from, to)` is a hold, and that the ticks that made
 /// them were in one of the `rules` safety states; at least `min` such setpoints.
 pub fn assert_holds(f: &Flown, what: &str, from: f64, to: f64, rules: &[&str], min: usize) {
