@@ -11,6 +11,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use sim_harness::env::eval::NEAR_M;
 use sim_harness::env::{Env, Outcome};
 use xnav_policy::DEPTH_LEN;
 
@@ -19,13 +20,15 @@ use crate::export;
 use crate::net::{enc_backward, enc_forward, signed_halves_gain, Actor, Adam, EncCache, FEATURES};
 use crate::teacher::{Teacher, TeacherParams};
 
-/// Labelled observations: depth quantised to u16 (1/65535 of the 0..1 range), state and
-/// the planner's action.
+/// Labelled observations: depth quantised to u16 (1/65535 of the 0..1 range), state, the
+/// planner's action and whether an obstacle was near in view (the states where a late
+/// reaction crashes).
 #[derive(Default)]
 pub struct Dataset {
     depth: Vec<u16>,
     state: Vec<[f32; 6]>,
     target: Vec<[f32; 3]>,
+    near: Vec<bool>,
 }
 
 impl Dataset {
@@ -37,8 +40,8 @@ impl Dataset {
     pub fn is_empty(&self) -> bool {
         self.state.is_empty()
     }
-    /// Add one sample.
-    pub fn push(&mut self, depth: &[f32], state: &[f32; 6], target: [f32; 3]) {
+    /// Add one sample; `near`: the nearest depth in view is under [`NEAR_M`].
+    pub fn push(&mut self, depth: &[f32], state: &[f32; 6], target: [f32; 3], near: bool) {
         self.depth.extend(
             depth
                 .iter()
@@ -46,6 +49,25 @@ impl Dataset {
         );
         self.state.push(*state);
         self.target.push(target);
+        self.near.push(near);
+    }
+    /// Samples with an obstacle near in view.
+    pub fn near_count(&self) -> usize {
+        self.near.iter().filter(|n| **n).count()
+    }
+    /// Cumulative sampling weights: a near sample `near_weight` times as likely as another
+    /// (`None` when uniform).
+    fn cumulative(&self, near_weight: f32) -> Option<Vec<f64>> {
+        (near_weight != 1.0).then(|| {
+            let mut acc = 0.0f64;
+            self.near
+                .iter()
+                .map(|n| {
+                    acc += if *n { near_weight as f64 } else { 1.0 };
+                    acc
+                })
+                .collect()
+        })
     }
     /// Depth of sample `i` into `out`.
     pub fn depth_into(&self, i: usize, out: &mut [f32]) {
@@ -97,7 +119,7 @@ pub fn rollout(
         let sim = env.sim().context("env not reset")?;
         let t = teacher.act(sim);
         if let Some(d) = data.as_deref_mut() {
-            d.push(&obs.depth[..], &obs.state, t);
+            d.push(&obs.depth[..], &obs.state, t, env.depth_min_m() < NEAR_M);
         }
         let Driver::Mixed { beta } = driver;
         let use_teacher = student.is_none() || rng.gen::<f32>() < beta;
@@ -131,10 +153,13 @@ pub struct FitSettings {
     /// Decay of the weights' exponential moving average kept beside the trained weights
     /// (0 = none).
     pub ema: f32,
+    /// How much likelier a minibatch draws a sample with an obstacle near in view (1 =
+    /// uniform).
+    pub near_weight: f32,
 }
 
 /// `steps` Adam steps of MSE between the student's and the planner's actions on
-/// minibatches drawn uniformly from `data`, moving `average` (when given) towards the
+/// minibatches drawn from `data` (near samples weighted by `s.near_weight`), moving `average` (when given) towards the
 /// weights after each step by `1 - s.ema`. Returns the mean loss of the last tenth.
 #[allow(clippy::too_many_arguments)]
 pub fn fit(
@@ -165,8 +190,17 @@ pub fn fit(
             )
         })
         .collect();
+    let cumulative = data.cumulative(s.near_weight);
     for step in 0..steps {
-        let idx: Vec<usize> = (0..s.batch).map(|_| rng.gen_range(0..data.len())).collect();
+        let idx: Vec<usize> = (0..s.batch)
+            .map(|_| match &cumulative {
+                None => rng.gen_range(0..data.len()),
+                Some(c) => {
+                    let u = rng.gen::<f64>() * c[c.len() - 1];
+                    c.partition_point(|v| *v <= u).min(c.len() - 1)
+                }
+            })
+            .collect();
         let chunk = s.batch.div_ceil(threads);
         let a: &Actor = actor;
         let losses: Vec<f64> = std::thread::scope(|sc| {
@@ -290,6 +324,11 @@ pub struct DaggerArgs {
     /// minibatch moves it. 0 = the last step's weights.
     #[arg(long, default_value_t = 0.0)]
     pub ema: f32,
+    /// Draw samples with an obstacle near in view (nearest depth under 4 m) this many times
+    /// as often as the others when fitting: most of a flight is open air, and the crashes
+    /// come from reacting late in the few near states. 1 = uniform.
+    #[arg(long, default_value_t = 1.0)]
+    pub near_weight: f32,
 }
 
 fn beta_of(round: u32) -> f32 {
@@ -354,11 +393,17 @@ pub fn run(a: &DaggerArgs) -> Result<PathBuf> {
         "--ema {}: a decay in [0, 1)",
         a.ema
     );
+    anyhow::ensure!(
+        a.near_weight.is_finite() && a.near_weight > 0.0,
+        "--near-weight {}: a positive factor",
+        a.near_weight
+    );
     let fs = FitSettings {
         batch: a.batch,
         lr: a.lr,
         threads: a.threads,
         ema: a.ema,
+        near_weight: a.near_weight,
     };
     // What is flown, judged and exported: the average when there is one.
     let mut average = (a.ema > 0.0).then(|| actor.clone());
@@ -422,7 +467,7 @@ pub fn run(a: &DaggerArgs) -> Result<PathBuf> {
         let onnx = out.join(format!("round{round}.onnx"));
         let prov = provenance(
             "dagger",
-            serde_json::json!({"task": a.task, "seed": a.seed, "round": round, "train_seeds": format!("{}+r*10000+e, e<{}", a.train_seed0, a.episodes), "validation_seeds": format!("{}..{}", a.val_seed0, a.val_seed0 + a.val_episodes as u64 - 1), "env_steps": env_steps, "grad_steps": grad_steps, "weights_ema": a.ema}),
+            serde_json::json!({"task": a.task, "seed": a.seed, "round": round, "train_seeds": format!("{}+r*10000+e, e<{}", a.train_seed0, a.episodes), "validation_seeds": format!("{}..{}", a.val_seed0, a.val_seed0 + a.val_episodes as u64 - 1), "env_steps": env_steps, "grad_steps": grad_steps, "weights_ema": a.ema, "near_weight": a.near_weight}),
         );
         export_actor(&onnx, flown, a.task, prov)?;
         std::fs::write(
@@ -445,7 +490,7 @@ pub fn run(a: &DaggerArgs) -> Result<PathBuf> {
         writeln!(
             log,
             "{}",
-            serde_json::json!({"event": "round", "round": round, "beta": beta, "samples": data.len(), "rollout_success": succ, "rollout_crash": crash, "episodes": a.episodes, "fit_loss": loss, "validation": common::summary_json(&v), "rollout_s": roll_s, "fit_s": fit_s, "validation_s": val_s, "env_steps": env_steps, "grad_steps": grad_steps})
+            serde_json::json!({"event": "round", "round": round, "beta": beta, "samples": data.len(), "near_samples": data.near_count(), "rollout_success": succ, "rollout_crash": crash, "episodes": a.episodes, "fit_loss": loss, "validation": common::summary_json(&v), "rollout_s": roll_s, "fit_s": fit_s, "validation_s": val_s, "env_steps": env_steps, "grad_steps": grad_steps})
         )?;
         eprintln!(
             "\nround {round}: beta {beta} samples {} rollouts {succ}/{crash} of {} loss {loss:.4} validation {}/{}/{} (fit {fit_s:.0}s, rollouts {roll_s:.0}s, judge {val_s:.0}s)",
