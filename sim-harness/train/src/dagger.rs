@@ -141,6 +141,17 @@ pub fn rollout(
     }
 }
 
+/// One sample index: uniform without `cumulative`, else proportional to its weight.
+fn draw(cumulative: Option<&[f64]>, len: usize, rng: &mut ChaCha8Rng) -> usize {
+    match cumulative {
+        None => rng.gen_range(0..len),
+        Some(c) => {
+            let u = rng.gen::<f64>() * c[c.len() - 1];
+            c.partition_point(|v| *v <= u).min(c.len() - 1)
+        }
+    }
+}
+
 /// Supervised fitting settings.
 #[derive(Clone, Debug)]
 pub struct FitSettings {
@@ -193,13 +204,7 @@ pub fn fit(
     let cumulative = data.cumulative(s.near_weight);
     for step in 0..steps {
         let idx: Vec<usize> = (0..s.batch)
-            .map(|_| match &cumulative {
-                None => rng.gen_range(0..data.len()),
-                Some(c) => {
-                    let u = rng.gen::<f64>() * c[c.len() - 1];
-                    c.partition_point(|v| *v <= u).min(c.len() - 1)
-                }
-            })
+            .map(|_| draw(cumulative.as_deref(), data.len(), rng))
             .collect();
         let chunk = s.batch.div_ceil(threads);
         let a: &Actor = actor;
@@ -709,4 +714,38 @@ pub fn search(a: &SearchArgs) -> Result<TeacherParams> {
     }
     std::fs::write(&a.out, serde_json::to_string_pretty(&best.1)?)?;
     Ok(best.1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn near_samples_are_drawn_as_often_as_their_weight_says() {
+        let mut d = Dataset::default();
+        let depth = vec![0.0f32; DEPTH_LEN];
+        for i in 0..10 {
+            d.push(&depth, &[0.0; 6], [0.0; 3], i < 2);
+        }
+        assert_eq!(d.near_count(), 2);
+        assert!(
+            d.cumulative(1.0).is_none(),
+            "weight 1 keeps the uniform draw"
+        );
+        // 2 near samples at weight 4 against 8 others at 1: half the draws
+        let c = d.cumulative(4.0).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let n = 20_000;
+        let near = (0..n)
+            .filter(|_| draw(Some(&c), d.len(), &mut rng) < 2)
+            .count();
+        let share = near as f64 / n as f64;
+        assert!((share - 0.5).abs() < 0.02, "near share {share}");
+        // every index can be drawn, none out of range
+        let mut seen = [false; 10];
+        for _ in 0..2000 {
+            seen[draw(Some(&c), d.len(), &mut rng)] = true;
+        }
+        assert!(seen.iter().all(|s| *s));
+    }
 }

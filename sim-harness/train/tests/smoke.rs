@@ -20,7 +20,7 @@ fn every_stage_runs_and_writes_a_file_the_firmware_flies() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path().display();
     let Cli::Dagger(a) = parse(&format!(
-        "dagger --task trees --rounds 1 --episodes 2 --fit-steps0 8 --fit-steps 4 --batch 8 --threads 2 --val-episodes 2 --ema 0.9 --out {d}/dg"
+        "dagger --task trees --rounds 1 --episodes 2 --fit-steps0 8 --fit-steps 4 --batch 8 --threads 2 --val-episodes 2 --ema 0.9 --near-weight 3 --out {d}/dg"
     )) else {
         unreachable!()
     };
