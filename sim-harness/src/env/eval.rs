@@ -104,6 +104,38 @@ pub struct Summary {
 /// "Near" for [`Summary::near_ticks`]: nearest valid depth under this (m).
 pub const NEAR_M: f32 = 4.0;
 
+/// The near-tick share led by the image for each action alone, as one stderr line (the
+/// summary line's fields stay as they are): whether the image leads the turn where a
+/// height rule leads the climb. `None` without near ticks.
+fn near_led_by_action_line(names: &[String], led: &[u64], near: u64) -> Option<String> {
+    (near > 0).then(|| {
+        let parts: Vec<String> = names
+            .iter()
+            .zip(led)
+            .map(|(name, n)| format!("{name} {:.3}", *n as f64 / near as f64))
+            .collect();
+        format!(
+            "near ticks led by the image, per action: {}",
+            parts.join(", ")
+        )
+    })
+}
+
+/// Share of one action's summed |head SHAP| that the 8 CNN features carry.
+pub fn cnn_share_of_action(e: &Explanation, k: usize) -> f32 {
+    let row = &e.head_shap[k];
+    let all: f32 = row.iter().map(|v| v.abs()).sum();
+    let cnn: f32 = row[..xnav_policy::CNN_FEATURES]
+        .iter()
+        .map(|v| v.abs())
+        .sum();
+    if all > 0.0 {
+        cnn / all
+    } else {
+        0.0
+    }
+}
+
 /// Share of the summed |head SHAP| (all live actions) that the 8 CNN features carry.
 pub fn cnn_share(e: &Explanation) -> f32 {
     let mut cnn = 0.0f32;
@@ -225,6 +257,7 @@ struct EpisodeOut {
     steps: u64,
     near: u64,
     near_led: u64,
+    near_led_by_action: [u64; 3],
     /// Meta, ticks (numbered from 0 within the episode) and the Episode record, when
     /// recording.
     records: Vec<Record>,
@@ -242,6 +275,7 @@ fn fly_episode(
     let record = ctx.args.record.is_some();
     let mut records = Vec::new();
     let (mut near, mut near_led, mut steps) = (0u64, 0u64, 0u64);
+    let mut near_led_by_action = [0u64; 3];
     let mut obs = env.reset(seed).map_err(anyhow::Error::msg)?;
     if record {
         let world = env.sim().map(|s| s.world().to_json());
@@ -264,6 +298,9 @@ fn fly_episode(
         if env.depth_min_m() < NEAR_M {
             near += 1;
             near_led += (cnn_share(expl) >= 0.5) as u64;
+            for (k, n) in near_led_by_action[..expl.set.len()].iter_mut().enumerate() {
+                *n += (cnn_share_of_action(expl, k) >= 0.5) as u64;
+            }
         }
         if let (true, Some(sim)) = (record, env.sim()) {
             let s = sim.state();
@@ -325,6 +362,7 @@ fn fly_episode(
         steps,
         near,
         near_led,
+        near_led_by_action,
         records,
     })
 }
@@ -391,6 +429,13 @@ pub fn evaluate(args: &EvalArgs) -> Result<Summary> {
     let t0 = Instant::now();
     let mut all = Vec::with_capacity(args.episodes as usize);
     let (mut steps, mut tick, mut near, mut near_led) = (0u64, 0u64, 0u64, 0u64);
+    let mut near_led_by_action = [0u64; 3];
+    let action_names: Vec<String> = policy
+        .meta()
+        .actions
+        .iter()
+        .map(|a| a.name.clone())
+        .collect();
     let mut record_errors: u64 = 0;
     let mut first_policy = Some(policy);
     let progress = crate::env::progress::Progress::new(args.episodes as u64, "episodes");
@@ -464,6 +509,9 @@ pub fn evaluate(args: &EvalArgs) -> Result<Summary> {
                 tick += out.steps;
                 near += out.near;
                 near_led += out.near_led;
+                for (a, b) in near_led_by_action.iter_mut().zip(out.near_led_by_action) {
+                    *a += b;
+                }
                 let m = out.metrics;
                 let el = t0.elapsed().as_secs_f64();
                 let what = match (m.outcome, m.crash.map(|c| c.kind)) {
@@ -508,6 +556,9 @@ pub fn evaluate(args: &EvalArgs) -> Result<Summary> {
     }
     if record_errors > 0 {
         eprintln!("[eval] warning: {record_errors} log records could not be written");
+    }
+    if let Some(line) = near_led_by_action_line(&action_names, &near_led_by_action, near) {
+        eprintln!("[eval] {line}");
     }
     Ok(Summary::of(&all, steps, t0.elapsed().as_secs_f64()).with_near(near, near_led))
 }

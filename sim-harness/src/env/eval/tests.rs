@@ -150,3 +150,26 @@ fn jobs_2_gives_the_summary_and_log_of_jobs_1() {
     }
     assert!(out[1].1.windows(2).all(|w| w[0].1 <= w[1].1));
 }
+
+#[test]
+fn the_image_share_is_counted_per_action_and_reported_in_one_line() {
+    let mut e = Explanation::new();
+    // yaw row: the CNN features carry 3 of 4; v_xy row: the state carries 3 of 4
+    e.head_shap[0][0] = 1.0;
+    e.head_shap[0][xnav_policy::CNN_FEATURES] = -3.0;
+    e.head_shap[1][2] = -3.0;
+    e.head_shap[1][xnav_policy::CNN_FEATURES + 1] = 1.0;
+    assert!((cnn_share_of_action(&e, 0) - 0.25).abs() < 1e-6);
+    assert!((cnn_share_of_action(&e, 1) - 0.75).abs() < 1e-6);
+    assert_eq!(
+        cnn_share_of_action(&e, 2),
+        0.0,
+        "an empty row is led by nothing"
+    );
+    let names = ["v_xy".to_string(), "yaw_rate".to_string()];
+    assert_eq!(
+        near_led_by_action_line(&names, &[1, 3], 4).unwrap(),
+        "near ticks led by the image, per action: v_xy 0.250, yaw_rate 0.750"
+    );
+    assert!(near_led_by_action_line(&names, &[0, 0], 0).is_none());
+}
