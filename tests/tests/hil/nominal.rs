@@ -388,8 +388,8 @@ fn trained_model_in_stones_reports_its_outcome() {
 /// at 5 m, a depth gain in front of its CNN) flown by the real daemon through a forest: it
 /// must meet trunks on the way (the nearest depth falls under 5 m while navigating), turn
 /// for them, and reach the goal without a crash. The learned `xnav-trees.onnx` flies the
-/// same forest in `learned_trees_model_reports_its_outcome` (it succeeds in 80 % of report
-/// episodes, so one flight's outcome is not asserted).
+/// same forest in `learned_trees_model_reports_its_outcome` (its success rate over the report
+/// episodes is in `models/EVAL.md`; one flight's outcome is not asserted).
 #[test]
 fn trees_fixture_flies_through_a_forest_to_the_goal() {
     let model = xnav_hil::workspace_root().join("models/fixtures/side-trees.onnx");
