@@ -427,16 +427,13 @@ pub fn evaluate(args: &EvalArgs) -> Result<Summary> {
     let stop = AtomicBool::new(false);
     let (tx, rx) = mpsc::channel::<(u32, Result<EpisodeOut>)>();
     let t0 = Instant::now();
-    let mut all = Vec::with_capacity(args.episodes as usize);
-    let (mut steps, mut tick, mut near, mut near_led) = (0u64, 0u64, 0u64, 0u64);
-    let mut near_led_by_action = [0u64; 3];
+    let mut totals = Totals::with_capacity(args.episodes as usize);
     let action_names: Vec<String> = policy
         .meta()
         .actions
         .iter()
         .map(|a| a.name.clone())
         .collect();
-    let mut record_errors: u64 = 0;
     let mut first_policy = Some(policy);
     let progress = crate::env::progress::Progress::new(args.episodes as u64, "episodes");
     let result: Result<()> = std::thread::scope(|scope| {
@@ -496,46 +493,19 @@ pub fn evaluate(args: &EvalArgs) -> Result<Summary> {
                 let i = merged;
                 merged += 1;
                 let seed = args.seed + i as u64;
-                if let Some(w) = writer.as_mut() {
-                    for mut rec in out.records {
-                        if let Record::Tick(t) = &mut rec {
-                            t.tick += tick;
-                            t.frame_id = t.tick as u32;
-                        }
-                        record_errors += w.write(&rec).is_err() as u64;
-                    }
-                }
-                steps += out.steps;
-                tick += out.steps;
-                near += out.near;
-                near_led += out.near_led;
-                for (a, b) in near_led_by_action.iter_mut().zip(out.near_led_by_action) {
-                    *a += b;
-                }
-                let m = out.metrics;
-                let el = t0.elapsed().as_secs_f64();
-                let what = match (m.outcome, m.crash.map(|c| c.kind)) {
-                    (Some(Outcome::Crash), Some(CrashKind::Ground)) => "crash (ground)".to_string(),
-                    (Some(Outcome::Crash), Some(CrashKind::Contact { index })) => {
-                        format!("crash (contact with obstacle {index})")
-                    }
-                    (Some(Outcome::Crash), Some(CrashKind::TooClose { index, distance_m })) => {
-                        format!("crash ({distance_m:.2} m from obstacle {index})")
-                    }
-                    (o, _) => o.map_or("running", Outcome::as_str).to_string(),
-                };
+                let m = totals.merge(out, writer.as_mut());
                 progress.done(&format!(
-                    "[eval] {}/{} seed {seed} {}: {what} after {:.1} s, path {:.1} m, min obstacle {:.2} m, reward {:.1} ({:.0} steps/s)",
+                    "[eval] {}/{} seed {seed} {}: {} after {:.1} s, path {:.1} m, min obstacle {:.2} m, reward {:.1} ({:.0} steps/s)",
                     i + 1,
                     args.episodes,
                     args.world.as_str(),
+                    outcome_text(&m),
                     m.time_s,
                     m.path_m,
                     m.min_obstacle_m,
                     m.total_reward,
-                    steps as f64 / el.max(1e-9),
+                    totals.steps as f64 / t0.elapsed().as_secs_f64().max(1e-9),
                 ));
-                all.push(m);
             }
         }
         if merged < args.episodes {
@@ -550,17 +520,85 @@ pub fn evaluate(args: &EvalArgs) -> Result<Summary> {
     result?;
     if let Some(mut w) = writer {
         if w.flush().is_err() {
-            record_errors += 1;
+            totals.record_errors += 1;
         }
         let _ = w.sync();
     }
-    if record_errors > 0 {
-        eprintln!("[eval] warning: {record_errors} log records could not be written");
+    if totals.record_errors > 0 {
+        eprintln!(
+            "[eval] warning: {} log records could not be written",
+            totals.record_errors
+        );
     }
-    if let Some(line) = near_led_by_action_line(&action_names, &near_led_by_action, near) {
+    let t = &totals;
+    if let Some(line) = near_led_by_action_line(&action_names, &t.near_led_by_action, t.near) {
         eprintln!("[eval] {line}");
     }
-    Ok(Summary::of(&all, steps, t0.elapsed().as_secs_f64()).with_near(near, near_led))
+    Ok(Summary::of(&t.metrics, t.steps, t0.elapsed().as_secs_f64()).with_near(t.near, t.near_led))
+}
+
+/// What the merged episodes add up to, in episode order.
+struct Totals {
+    /// Control steps so far (also the next episode's first tick number in the log).
+    steps: u64,
+    near: u64,
+    near_led: u64,
+    near_led_by_action: [u64; 3],
+    record_errors: u64,
+    metrics: Vec<EpisodeMetrics>,
+}
+
+impl Totals {
+    fn with_capacity(episodes: usize) -> Totals {
+        Totals {
+            steps: 0,
+            near: 0,
+            near_led: 0,
+            near_led_by_action: [0; 3],
+            record_errors: 0,
+            metrics: Vec::with_capacity(episodes),
+        }
+    }
+
+    /// Add the next episode in order: its log records (ticks renumbered to run on from the
+    /// last episode's), counts and metrics; returns its metrics.
+    fn merge(&mut self, out: EpisodeOut, writer: Option<&mut Writer>) -> EpisodeMetrics {
+        if let Some(w) = writer {
+            for mut rec in out.records {
+                if let Record::Tick(t) = &mut rec {
+                    t.tick += self.steps;
+                    t.frame_id = t.tick as u32;
+                }
+                self.record_errors += w.write(&rec).is_err() as u64;
+            }
+        }
+        self.steps += out.steps;
+        self.near += out.near;
+        self.near_led += out.near_led;
+        for (a, b) in self
+            .near_led_by_action
+            .iter_mut()
+            .zip(out.near_led_by_action)
+        {
+            *a += b;
+        }
+        self.metrics.push(out.metrics.clone());
+        out.metrics
+    }
+}
+
+/// How an episode ended, in the progress line's words.
+fn outcome_text(m: &EpisodeMetrics) -> String {
+    match (m.outcome, m.crash.map(|c| c.kind)) {
+        (Some(Outcome::Crash), Some(CrashKind::Ground)) => "crash (ground)".to_string(),
+        (Some(Outcome::Crash), Some(CrashKind::Contact { index })) => {
+            format!("crash (contact with obstacle {index})")
+        }
+        (Some(Outcome::Crash), Some(CrashKind::TooClose { index, distance_m })) => {
+            format!("crash ({distance_m:.2} m from obstacle {index})")
+        }
+        (o, _) => o.map_or("running", Outcome::as_str).to_string(),
+    }
 }
 
 #[cfg(test)]
