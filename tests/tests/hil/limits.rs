@@ -160,13 +160,16 @@ fn px4_geofence_breach_holds_at_the_fence() {
 #[test]
 fn px4_fence_floor_keeps_a_descending_policy_at_the_start_height() {
     let mut fl = Flight::new("limit_fence_floor", models::diver(), 60.0);
-    fl.duration_s = 10.0;
+    fl.duration_s = 12.0;
     fl.stop_on_outcome = false;
     let f = fl.fly();
     eprintln!("{}", f.describe());
     f.assert_invariants();
     let nav: Vec<_> = f.ticks().filter(|t| t.mode == "navigate").collect();
-    assert!(nav.len() > 200, "{} navigating ticks", nav.len());
+    // 150 ticks at 30 Hz: five seconds of navigation, over three times the ~1.5 s in which
+    // the diver would sink to the minimum height without the floor, however late the
+    // engagement comes on a loaded machine.
+    assert!(nav.len() > 150, "{} navigating ticks", nav.len());
     let home_alt = -nav[0].pos_ned[2];
     let lowest = nav
         .iter()
