@@ -123,24 +123,19 @@ fn near_led_by_action_line(names: &[String], led: &[u64], near: u64) -> Option<S
 
 /// Share of one action's summed |head SHAP| that the 8 CNN features carry.
 pub fn cnn_share_of_action(e: &Explanation, k: usize) -> f32 {
-    let row = &e.head_shap[k];
-    let all: f32 = row.iter().map(|v| v.abs()).sum();
-    let cnn: f32 = row[..xnav_policy::CNN_FEATURES]
-        .iter()
-        .map(|v| v.abs())
-        .sum();
-    if all > 0.0 {
-        cnn / all
-    } else {
-        0.0
-    }
+    cnn_share_of_rows(&e.head_shap[k..k + 1])
 }
 
 /// Share of the summed |head SHAP| (all live actions) that the 8 CNN features carry.
 pub fn cnn_share(e: &Explanation) -> f32 {
+    cnn_share_of_rows(&e.head_shap[..e.set.len()])
+}
+
+/// Share of the summed |head SHAP| of `rows` (one per action) that the 8 CNN features carry.
+fn cnn_share_of_rows(rows: &[[f32; xnav_policy::HEAD_INPUTS]]) -> f32 {
     let mut cnn = 0.0f32;
     let mut all = 0.0f32;
-    for row in &e.head_shap[..e.set.len()] {
+    for row in rows {
         for (i, v) in row.iter().enumerate() {
             all += v.abs();
             if i < xnav_policy::CNN_FEATURES {
@@ -257,7 +252,7 @@ struct EpisodeOut {
     steps: u64,
     near: u64,
     near_led: u64,
-    near_led_by_action: [u64; 3],
+    near_led_by_action: [u64; xnav_policy::MAX_ACTIONS],
     /// Meta, ticks (numbered from 0 within the episode) and the Episode record, when
     /// recording.
     records: Vec<Record>,
@@ -275,7 +270,7 @@ fn fly_episode(
     let record = ctx.args.record.is_some();
     let mut records = Vec::new();
     let (mut near, mut near_led, mut steps) = (0u64, 0u64, 0u64);
-    let mut near_led_by_action = [0u64; 3];
+    let mut near_led_by_action = [0u64; xnav_policy::MAX_ACTIONS];
     let mut obs = env.reset(seed).map_err(anyhow::Error::msg)?;
     if record {
         let world = env.sim().map(|s| s.world().to_json());
@@ -543,7 +538,7 @@ struct Totals {
     steps: u64,
     near: u64,
     near_led: u64,
-    near_led_by_action: [u64; 3],
+    near_led_by_action: [u64; xnav_policy::MAX_ACTIONS],
     record_errors: u64,
     metrics: Vec<EpisodeMetrics>,
 }
@@ -554,7 +549,7 @@ impl Totals {
             steps: 0,
             near: 0,
             near_led: 0,
-            near_led_by_action: [0; 3],
+            near_led_by_action: [0; xnav_policy::MAX_ACTIONS],
             record_errors: 0,
             metrics: Vec::with_capacity(episodes),
         }
